@@ -1,0 +1,148 @@
+"""The interface both IRM backends implement (`grid`: the exact voxel map; `learned`: the network).
+
+Conventions (all numpy float64 at this boundary):
+* `T_world_ee`: (K, 4, 4) EE poses in the world.
+* `base_xy_yaw`: (K, 3) mobile-base poses on the ground (x m, y m, yaw rad) in the world; the base is
+  upright, so the arm base sits at T_world_base(x, y, yaw) · T_base_armbase.
+* A score is in [0, 1]: 0 = unreachable, 1 = the best manipulability in the map (see the backend for the
+  normalization). φ_IRM = 1 - score is what the MPC minimizes.
+* `BaseGrid`: the (x, y, yaw) lattice a slice is evaluated on, in the world frame.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+
+import numpy as np
+
+from irm_model.errors import IrmError
+
+
+@dataclass(frozen=True)
+class BaseGrid:
+    """A lattice of base poses: x0 + i·res (i < nx), y0 + j·res (j < ny), yaw -π + k·2π/nyaw (k < nyaw)."""
+
+    x0_m: float
+    y0_m: float
+    resolution_m: float
+    nx: int
+    ny: int
+    nyaw: int
+
+    @staticmethod
+    def around(
+        x_m: float, y_m: float, size_m: float = 3.0, resolution_m: float = 0.05, nyaw: int = 16
+    ) -> BaseGrid:
+        """A square lattice of side `size_m` centred on (x, y)."""
+        n = int(round(size_m / resolution_m))
+        return BaseGrid(
+            x_m - 0.5 * (n - 1) * resolution_m, y_m - 0.5 * (n - 1) * resolution_m, resolution_m, n, n, nyaw
+        )
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.x0_m + self.resolution_m * np.arange(self.nx)
+
+    @property
+    def y(self) -> np.ndarray:
+        return self.y0_m + self.resolution_m * np.arange(self.ny)
+
+    @property
+    def yaw(self) -> np.ndarray:
+        return -np.pi + (2 * np.pi / self.nyaw) * np.arange(self.nyaw)
+
+    def poses(self) -> np.ndarray:
+        """All lattice poses as (nx·ny·nyaw, 3), in [x, y, yaw] index order (C order)."""
+        X, Y, W = np.meshgrid(self.x, self.y, self.yaw, indexing="ij")
+        return np.stack((X.ravel(), Y.ravel(), W.ravel()), axis=1)
+
+
+class IrmBackend(abc.ABC):
+    """Scores base poses for EE poses. Implementations: irm_model.grid.GridBackend, irm_model.learned."""
+
+    name: str  # "grid" or "learned"
+    robot_hash: str  # sim.robot.Robot.model_hash of the robot it was built for
+
+    @abc.abstractmethod
+    def score(self, T_world_ee: np.ndarray, base_xy_yaw: np.ndarray) -> np.ndarray:
+        """(K,) scores in [0, 1] of K (EE pose, base pose) pairs."""
+
+    @abc.abstractmethod
+    def score_and_grad(
+        self, T_world_ee: np.ndarray, base_xy_yaw: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(K,) scores and (K, 3) gradients d score / d(x, y, yaw) of the base pose."""
+
+    def slice(self, T_world_ee: np.ndarray, grid: BaseGrid) -> np.ndarray:
+        """Scores (nx, ny, nyaw) over the base lattice for one EE pose (4, 4)."""
+        poses = grid.poses()
+        T = np.broadcast_to(np.asarray(T_world_ee, dtype=np.float64), (len(poses), 4, 4))
+        return self.score(T, poses).reshape(grid.nx, grid.ny, grid.nyaw)
+
+
+def check_pairs(T_world_ee: np.ndarray, base_xy_yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Validate and broadcast a batch of (EE pose, base pose) pairs, raising IrmError on bad input."""
+    T = np.asarray(T_world_ee, dtype=np.float64)
+    b = np.asarray(base_xy_yaw, dtype=np.float64)
+    if T.ndim == 2:
+        T = T[None]
+    if b.ndim == 1:
+        b = b[None]
+    if T.shape[1:] != (4, 4) or b.shape[1:] != (3,):
+        raise IrmError(f"expected T_world_ee (K, 4, 4) and base_xy_yaw (K, 3), got {T.shape} and {b.shape}")
+    if len(T) != len(b):
+        if len(T) == 1:
+            T = np.broadcast_to(T, (len(b), 4, 4))
+        elif len(b) == 1:
+            b = np.broadcast_to(b, (len(T), 3))
+        else:
+            raise IrmError(f"batch sizes differ: {len(T)} EE poses vs {len(b)} base poses")
+    if not (np.all(np.isfinite(T)) and np.all(np.isfinite(b))):
+        raise IrmError("EE and base poses must be finite (got NaN or inf)")
+    return T, b
+
+
+def T_armbase_ee(
+    robot_T_base_armbase: np.ndarray, T_world_ee: np.ndarray, base_xy_yaw: np.ndarray
+) -> np.ndarray:
+    """EE poses in the arm-base frame, (K, 4, 4), for K (EE pose in world, base pose) pairs."""
+    c, s = np.cos(base_xy_yaw[:, 2]), np.sin(base_xy_yaw[:, 2])
+    T_wb = np.zeros((len(base_xy_yaw), 4, 4))
+    T_wb[:, 0, 0], T_wb[:, 0, 1], T_wb[:, 1, 0], T_wb[:, 1, 1] = c, -s, s, c
+    T_wb[:, 2, 2] = T_wb[:, 3, 3] = 1.0
+    T_wb[:, 0, 3], T_wb[:, 1, 3] = base_xy_yaw[:, 0], base_xy_yaw[:, 1]
+    T_wa = T_wb @ robot_T_base_armbase
+    # inverse of a rigid transform
+    R_t = np.swapaxes(T_wa[:, :3, :3], 1, 2)
+    T_aw = np.zeros_like(T_wa)
+    T_aw[:, :3, :3] = R_t
+    T_aw[:, :3, 3] = -(R_t @ T_wa[:, :3, 3:])[..., 0]
+    T_aw[:, 3, 3] = 1.0
+    return T_aw @ T_world_ee
+
+
+_REGISTRY: dict[str, type] = {}
+
+
+def register(name: str):  # noqa: ANN201 - decorator
+    """Class decorator: make a backend available to `backend_names()` / `load_backend()`."""
+
+    def deco(cls: type) -> type:
+        _REGISTRY[name] = cls
+        return cls
+
+    return deco
+
+
+def backend_names() -> list[str]:
+    """Registered backends (the grid always; the network when torch imports)."""
+    return sorted(_REGISTRY)
+
+
+def get_backend_class(name: str) -> type:
+    if name not in _REGISTRY:
+        raise IrmError(
+            f"unknown IRM backend {name!r}; valid: {', '.join(backend_names()) or 'none registered'}"
+        )
+    return _REGISTRY[name]

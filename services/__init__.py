@@ -1,0 +1,1 @@
+"""irmpc services: the bus, the sim/arm/irm/mpc/recorder services, launch and the command line."""

@@ -1,0 +1,68 @@
+"""The `irmpc` command line: one entry point, one module per subcommand.
+
+Each subcommand lives in `services/commands/<name>.py` and exposes
+`add_parser(subparsers) -> argparse.ArgumentParser`, setting `func` (args -> int exit code) as a default.
+A module that is not there yet simply leaves its command out, so the list of commands is always what
+exists.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from services.errors import ServicesError
+
+# Order is the order of `irmpc --help`.
+COMMANDS: tuple[str, ...] = (
+    "demo",
+    "info",
+    "kin",
+    "irm",
+    "run",
+    "compare",
+    "service",
+    "launch",
+    "record",
+    "replay",
+    "bench",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="irmpc",
+        description="Reachability-aware mobile manipulation: Panda on a Scout 2.0, IRM-guided MPC over Zenoh.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMANDS:
+        try:
+            module = importlib.import_module(f"services.commands.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"services.commands.{name}":
+                continue
+            raise
+        module.add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except (ServicesError, ValueError, FileNotFoundError) as exc:
+        # Errors of ours carry what was wrong and what would be valid: print them, no traceback.
+        name = type(exc).__name__
+        print(f"irmpc {args.command}: {name}: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""One module per `irmpc` subcommand; see services/cli.py."""

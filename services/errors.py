@@ -1,0 +1,5 @@
+"""Root exception of the services package."""
+
+
+class ServicesError(Exception):
+    """Any error raised by irmpc's services, launch or command line."""

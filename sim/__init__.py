@@ -1,0 +1,1 @@
+"""The robot (description, kinematics, dynamics) and the world (scenes, scenarios, physics core)."""

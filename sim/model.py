@@ -1,0 +1,109 @@
+"""The MuJoCo model of the robot, compiled from the URDF with MjSpec.
+
+The URDF gives links, inertias, collision shapes and arm joints; MjSpec adds what a URDF cannot say:
+the base's planar joints (x, y slides and a yaw hinge, in that order, so the base pose is
+T(x, y) Rz(yaw)), the EE site on the flange (with the tool frame), the arm's torque motors, the base's
+velocity actuators, the floor and the physics options. qpos = [base_x, base_y, base_yaw, q1..q7].
+
+Contact bits: robot links have contype 1 / conaffinity 2 and the base contype 2 / conaffinity 1, so the
+arm touches the base but not itself (adjacent Panda links overlap by design); obstacles added by scenes
+use contype 2|4 / conaffinity 1|4 so they touch the arm and the base (bit 4 for the base, see below).
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from sim.robot import ARM_JOINTS, BASE_LINK, FLANGE_LINK, Robot, load_robot
+
+BASE_JOINTS: tuple[str, ...] = ("base_x", "base_y", "base_yaw")
+EE_SITE = "ee"
+PHYSICS_DT_S = 0.001  # 1 kHz physics
+
+# contact bit masks
+ARM_CONTYPE, ARM_CONAFFINITY = 1, 2
+BASE_CONTYPE, BASE_CONAFFINITY = 2 | 4, 1
+OBSTACLE_CONTYPE, OBSTACLE_CONAFFINITY = 2, 1 | 4
+# base translational / yaw velocity-actuator gains (N per m/s, N m per rad/s): time constants ~5 ms
+BASE_KV_LINEAR = 2.0e4
+BASE_KV_YAW = 2.0e3
+
+
+def _matrix_to_quat_wxyz(R: np.ndarray) -> np.ndarray:
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, np.ascontiguousarray(R, dtype=np.float64).ravel())
+    return quat
+
+
+def build_spec(robot: Robot | None = None, timestep_s: float = PHYSICS_DT_S) -> mujoco.MjSpec:
+    """The robot on a floor, ready for a scene to add obstacles, then `spec.compile()`."""
+    robot = robot or load_robot()
+    spec = mujoco.MjSpec.from_string(robot.urdf_text)
+    spec.option.timestep = timestep_s
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+
+    base = spec.body(BASE_LINK)
+    base.add_joint(name="base_x", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[1, 0, 0])
+    base.add_joint(name="base_y", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 1, 0])
+    base.add_joint(name="base_yaw", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 0, 1])
+
+    T_ee = robot.T_flange_tool
+    flange = spec.body(FLANGE_LINK)
+    flange.add_site(name=EE_SITE, pos=T_ee[:3, 3].tolist(), quat=_matrix_to_quat_wxyz(T_ee[:3, :3]).tolist())
+
+    for body in spec.bodies:
+        for geom in body.geoms:
+            if body.name == BASE_LINK:
+                geom.contype, geom.conaffinity = BASE_CONTYPE, BASE_CONAFFINITY
+            else:
+                geom.contype, geom.conaffinity = ARM_CONTYPE, ARM_CONAFFINITY
+    # link0 and link1 sit on the base's top plate: not a collision
+    for link in ("panda_link0", "panda_link1"):
+        spec.add_exclude(bodyname1=BASE_LINK, bodyname2=link)
+
+    for joint, spec_joint in zip(ARM_JOINTS, robot.joints, strict=True):
+        spec.add_actuator(
+            name=f"tau_{joint}",
+            target=joint,
+            trntype=mujoco.mjtTrn.mjTRN_JOINT,
+            ctrlrange=[-spec_joint.effort_nm, spec_joint.effort_nm],
+            ctrllimited=True,
+        )
+    for joint, kv in zip(BASE_JOINTS, (BASE_KV_LINEAR, BASE_KV_LINEAR, BASE_KV_YAW), strict=True):
+        # velocity servo: force = kv (ctrl - qvel)
+        spec.add_actuator(
+            name=f"vel_{joint}",
+            target=joint,
+            trntype=mujoco.mjtTrn.mjTRN_JOINT,
+            gaintype=mujoco.mjtGain.mjGAIN_FIXED,
+            biastype=mujoco.mjtBias.mjBIAS_AFFINE,
+            gainprm=[kv] + [0] * 9,
+            biasprm=[0, 0, -kv] + [0] * 7,
+        )
+
+    floor = spec.worldbody.add_geom(
+        name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[20, 20, 0.1], rgba=[0.8, 0.8, 0.8, 1]
+    )
+    floor.contype, floor.conaffinity = 0, 0  # the base is kinematically on the floor; nothing rests on it
+    spec.worldbody.add_light(pos=[0, 0, 4], dir=[0, 0, -1])
+    return spec
+
+
+def build_model(robot: Robot | None = None, timestep_s: float = PHYSICS_DT_S) -> mujoco.MjModel:
+    """The compiled robot-on-a-floor model (no obstacles)."""
+    return build_spec(robot, timestep_s).compile()
+
+
+def qpos_index(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
+    """qpos addresses of (base_x, base_y, base_yaw) and of the 7 arm joints."""
+    base = np.array([model.joint(n).qposadr[0] for n in BASE_JOINTS])
+    arm = np.array([model.joint(n).qposadr[0] for n in ARM_JOINTS])
+    return base, arm
+
+
+def dof_index(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
+    """qvel addresses of (base_x, base_y, base_yaw) and of the 7 arm joints."""
+    base = np.array([model.joint(n).dofadr[0] for n in BASE_JOINTS])
+    arm = np.array([model.joint(n).dofadr[0] for n in ARM_JOINTS])
+    return base, arm
