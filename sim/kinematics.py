@@ -165,6 +165,7 @@ class ArmDynamics:
         mujoco.mj_kinematics(self.model, d)
         mujoco.mj_comPos(self.model, d)
         mujoco.mj_crb(self.model, d)
+        mujoco.mj_comVel(self.model, d)  # cvel, cdof_dot: the velocity terms of the bias
         mujoco.mj_rne(self.model, d, 0, d.qfrc_bias)
         mujoco.mj_fullM(self.model, d, self._M)
         arm = self._vadr_arm

@@ -1,0 +1,66 @@
+"""`irmpc kin --q q1,...,q7 [--base x,y,yaw] [--json]`: kinematics of one configuration."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+
+from services.errors import ServicesError
+from sim.kinematics import ArmKinematics, T_world_base
+
+
+def parse_floats(text: str, n: int, what: str) -> np.ndarray:
+    """Parse 'a,b,c' into n floats or raise a ServicesError naming what was expected."""
+    try:
+        values = np.array([float(v) for v in text.split(",")])
+    except ValueError:
+        raise ServicesError(f"{what} must be {n} comma-separated numbers, got {text!r}") from None
+    if values.shape != (n,) or not np.all(np.isfinite(values)):
+        raise ServicesError(f"{what} must be {n} finite comma-separated numbers, got {text!r}")
+    return values
+
+
+def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = sub.add_parser("kin", help="EE pose, Jacobian and manipulability of one configuration")
+    p.add_argument("--q", required=True, help="7 joint angles in rad, comma-separated")
+    p.add_argument("--base", default="0,0,0", help="base pose on the ground: x [m], y [m], yaw [rad]")
+    p.add_argument("--json", action="store_true", help="print as JSON")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    kin = ArmKinematics()
+    robot = kin.robot
+    q = parse_floats(args.q, 7, "--q")
+    base = parse_floats(args.base, 3, "--base")
+    outside = [
+        f"q{i + 1}={q[i]:.4f} not in [{robot.q_lower[i]}, {robot.q_upper[i]}]"
+        for i in range(7)
+        if not robot.q_lower[i] <= q[i] <= robot.q_upper[i]
+    ]
+    state = kin.compute(q)
+    T_world_ee = T_world_base(*base) @ robot.T_base_armbase @ state.T_armbase_ee
+    out = {
+        "q_rad": q.tolist(),
+        "base_xy_yaw": base.tolist(),
+        "T_armbase_ee": state.T_armbase_ee.tolist(),
+        "T_world_ee": T_world_ee.tolist(),
+        "jacobian": state.jacobian.tolist(),
+        "jacobian_frame": "arm base (panda_link0), linear rows first, at the EE point",
+        "manipulability": state.manipulability,
+        "manipulability_grad": state.manipulability_grad.tolist(),
+        "outside_joint_limits": outside,
+    }
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    with np.printoptions(precision=5, suppress=True, linewidth=120):
+        print(f"T_armbase_ee\n{state.T_armbase_ee}\nT_world_ee\n{T_world_ee}")
+        print(f"jacobian (arm base frame, linear rows first)\n{state.jacobian}")
+        print(f"manipulability {state.manipulability:.6g}\nmanipulability_grad {state.manipulability_grad}")
+    for line in outside:
+        print(f"warning: {line}")
+    return 0
