@@ -8,7 +8,7 @@ type; anything wrong raises `SchemaError` naming the key, the expected type and 
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 from google.protobuf import descriptor_pb2
 from google.protobuf.descriptor import FileDescriptor
@@ -121,7 +121,7 @@ def _add_file(fd: FileDescriptor, out: descriptor_pb2.FileDescriptorSet, seen: s
     out.file.append(proto)
 
 
-@lru_cache(maxsize=None)
+@cache
 def _fds_bytes(full_name: str) -> bytes:
     msg_type = message_type(full_name)
     out = descriptor_pb2.FileDescriptorSet()

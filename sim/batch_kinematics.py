@@ -17,7 +17,7 @@ import torch
 from sim.robot import Robot, load_robot
 
 # Large batches are cut into chunks that stay in cache; measured best around 1e4 on CPU.
-DEFAULT_CHUNK = 16384
+DEFAULT_CHUNK = 10000
 
 
 class BatchKinState(NamedTuple):
@@ -75,6 +75,7 @@ class BatchKinematics:
         self.q_lower = as_t(self.robot.q_lower)
         self.q_upper = as_t(self.robot.q_upper)
         self._fn: Callable[[torch.Tensor], BatchKinState] = self._compute
+        self._compiled = bool(compile)
         if compile:
             self._fn = torch.compile(self._compute, dynamic=False)
 
@@ -115,9 +116,17 @@ class BatchKinematics:
     def compute(self, q: torch.Tensor) -> BatchKinState:
         """FK (R, p), Jacobian and manipulability for q (B, 7); chunked for large B."""
         q = self._check(q)
-        if q.shape[0] <= self.chunk:
+        if q.shape[0] <= self.chunk and not self._compiled:
             return self._fn(q)
-        parts = [self._fn(part) for part in torch.split(q, self.chunk)]
+        parts = []
+        for part in torch.split(q, self.chunk):
+            n = part.shape[0]
+            if self._compiled and n < self.chunk:
+                # one static shape: pad the tail instead of compiling again for its size
+                part = torch.cat((part, part.new_zeros(self.chunk - n, 7)))
+            parts.append(tuple(t[:n] for t in self._fn(part)))
+        if len(parts) == 1:
+            return BatchKinState(*parts[0])
         return BatchKinState(*(torch.cat(t) for t in zip(*parts, strict=True)))
 
     def fk(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -36,9 +36,15 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     robot = load_robot()
     state = ArmKinematics(robot).compute(robot.q_home)
-    print(f"robot {robot.name} (hash {robot.model_hash}); home EE in arm base: {state.T_armbase_ee[:3, 3].round(4)}")
+    print(
+        f"robot {robot.name} (hash {robot.model_hash}); home EE in arm base: {state.T_armbase_ee[:3, 3].round(4)}"
+    )
     print(f"  manipulability at home {state.manipulability:.4f}")
     missing = [name for name, mod in PIECES.items() if not _exists(mod)]
     if missing:
-        print("not built yet: " + ", ".join(missing) + " — the full experiment needs them; nothing is faked here.")
+        print(
+            "not built yet: "
+            + ", ".join(missing)
+            + " — the full experiment needs them; nothing is faked here."
+        )
     return 0

@@ -1,0 +1,54 @@
+"""The bus layer: Zenoh sessions from config, typed pub/sub/query, liveliness, clean shutdown.
+
+A service is a thin shell around a pure core:
+
+    from services.bus import BusConfig, Publisher, Shutdown, add_bus_arguments, open_session, subscribe
+
+    def main(args) -> int:                      # args from a parser given add_bus_arguments()
+        cfg = BusConfig.from_args(args)
+        stop = Shutdown.install()               # SIGINT / SIGTERM -> stop
+        with open_session(cfg) as session:      # always closed, or the process hangs at exit
+            token = declare_alive(session, cfg.robot, "arm")
+            pub = Publisher(session, cfg.key("arm/torque"), ArmTorque, source="arm")
+            sub = subscribe(session, cfg.key("sim/state"), lambda key, msg: pub.put(core.step(msg)))
+            announce_ready("arm")
+            stop.wait()
+        return 0
+
+Bad input (undecodable bytes, a wrong type on a key, an unknown key) is counted per key in a
+`BadInput`, logged once per key with the reason, and dropped: nothing crashes on it.
+"""
+
+from services.bus.config import DEFAULT_ROBOT, DEFAULT_ROUTER_ENDPOINT, MODES, BusConfig, add_bus_arguments
+from services.bus.errors import BusError
+from services.bus.liveliness import alive_key, alive_now, declare_alive, watch_alive
+from services.bus.pubsub import BAD_INPUT, BadInput, Publisher, subscribe, zenoh_encoding
+from services.bus.query import query, serve
+from services.bus.runtime import READY_FMT, StatusReporter, announce_ready
+from services.bus.session import open_session
+from services.bus.shutdown import Shutdown
+
+__all__ = [
+    "BAD_INPUT",
+    "DEFAULT_ROBOT",
+    "DEFAULT_ROUTER_ENDPOINT",
+    "MODES",
+    "READY_FMT",
+    "BadInput",
+    "BusConfig",
+    "BusError",
+    "Publisher",
+    "Shutdown",
+    "StatusReporter",
+    "add_bus_arguments",
+    "alive_key",
+    "alive_now",
+    "announce_ready",
+    "declare_alive",
+    "open_session",
+    "query",
+    "serve",
+    "subscribe",
+    "watch_alive",
+    "zenoh_encoding",
+]

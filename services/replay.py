@@ -1,0 +1,459 @@
+"""Replay a recording into Rerun: `irmpc replay FILE.mcap [--rrd OUT.rrd | --spawn | --connect URL]`.
+
+What it shows, on the `sim_time` timeline (seconds of simulation time):
+
+- `/world/robot/...`: the robot's geometry from its URDF (sim/robot/panda_scout.urdf), posed from the
+  recorded states: the base (world -> base_link) in `/world/robot/base_tf`, each arm joint in
+  `/world/robot/joints/<joint>` (Rerun's named-frame transforms);
+- `/world/base/position` and the whole base path `/world/base/path`; the MPC plans `/world/mpc/plan`
+  and their IRM references `/world/mpc/reference`;
+- the EE: `/world/ee/actual` (and path), `/world/ee/reference`, the horizons `/world/ee/horizon`;
+- the IRM map as a heat map on the ground, `/world/irm/map`; obstacles, `/world/obstacles`;
+- time series: `/metrics/ee_error_m`, `/metrics/manipulability`, `/metrics/solve_ms/{mpc,irm}`, and
+  every RunMetrics value under `/metrics/run/<name>`.
+
+A blueprint lays them out: the 3-D scene beside the time series.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import defaultdict
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from google.protobuf.message import Message
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+
+from schemas import codec
+from schemas import foxglove as fg
+from schemas.errors import SchemaError
+from schemas.registry import parse_key
+from services.errors import ServicesError
+
+log = logging.getLogger("irmpc.replay")
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_URDF = ROOT / "sim" / "robot" / "panda_scout.urdf"
+TIMELINE = "sim_time"
+ARM_JOINTS: tuple[str, ...] = tuple(f"panda_joint{i}" for i in range(1, 8))
+WORLD = "world"
+ROBOT_PREFIX = "world/robot"
+
+
+@dataclass
+class Recording:
+    """The decoded messages of one robot from an MCAP file, by topic (`<module>/<topic>`), in log-time
+    order."""
+
+    path: Path
+    robot: str
+    by_topic: dict[str, list[Message]] = field(default_factory=lambda: defaultdict(list))
+    skipped: int = 0  # rejected or undecodable messages left out
+
+    def get(self, topic_name: str) -> list[Message]:
+        return self.by_topic.get(topic_name, [])
+
+
+def read_recording(path: Path | str, robot: str | None = None) -> Recording:
+    """Decode every message of `robot` (the only robot in the file when None)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no such recording: {path}")
+    rows: dict[str, list[tuple[str, Message]]] = defaultdict(list)
+    skipped = 0
+    with open(path, "rb") as f:
+        try:
+            reader = make_reader(f)
+            items = list(reader.iter_messages(log_time_order=True))
+        except (McapError, EOFError, ValueError) as exc:
+            raise ServicesError(
+                f"{path} does not read as a complete MCAP file ({exc}); if its recorder was killed, "
+                f"mend it first: irmpc record recover {path} -o GOOD.mcap"
+            ) from None
+    for schema, channel, message in items:
+        if schema is None or channel.message_encoding != "protobuf":
+            skipped += 1  # rejected input, kept raw by the recorder
+            continue
+        try:
+            robot_name, topic_name = parse_key(channel.topic)
+            msg = codec.decode_as(codec.message_type(schema.name), message.data, key=channel.topic)
+        except SchemaError:
+            skipped += 1
+            continue
+        rows[robot_name].append((topic_name, msg))
+    if robot is None:
+        robots = sorted(rows)
+        if len(robots) > 1:
+            raise ServicesError(f"{path} holds several robots; pick one with --robot: {', '.join(robots)}")
+        robot = robots[0] if robots else ""
+    elif robot not in rows:
+        raise ServicesError(
+            f"no robot {robot!r} in {path}; it has: {', '.join(sorted(rows)) or 'no messages'}"
+        )
+    rec = Recording(path=path, robot=robot, skipped=skipped)
+    for topic_name, msg in rows.get(robot, []):
+        rec.by_topic[topic_name].append(msg)
+    return rec
+
+
+def blueprint() -> object:
+    """The layout: the 3-D scene beside EE error, manipulability and solve times."""
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(name="robot, plan and IRM map", origin=f"/{WORLD}"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(name="EE position error [m]", origin="/metrics/ee_error_m"),
+                rrb.TimeSeriesView(name="manipulability", origin="/metrics/manipulability"),
+                rrb.TimeSeriesView(name="solve times [ms]", origin="/metrics/solve_ms"),
+                rrb.TimeSeriesView(name="run metrics", origin="/metrics/run"),
+            ),
+            column_shares=[3, 2],
+        ),
+        rrb.TimePanel(timeline=TIMELINE),
+        collapse_panels=False,
+    )
+
+
+def _times_s(stamps_ns: Iterable[int]) -> np.ndarray:
+    return np.asarray(list(stamps_ns), dtype=np.int64) * 1e-9
+
+
+def _positions(poses: Iterable[object]) -> np.ndarray:
+    return np.array([[p.x, p.y, p.z] for p in poses], dtype=np.float64).reshape(-1, 3)
+
+
+def _decimate(times_ns: np.ndarray, rate_hz: float) -> np.ndarray:
+    """Indices that keep at most one sample per 1/rate_hz of sim time."""
+    if rate_hz <= 0 or times_ns.size == 0:
+        return np.arange(times_ns.size)
+    bins = np.floor(times_ns * 1e-9 * rate_hz).astype(np.int64)
+    _, first = np.unique(bins, return_index=True)
+    return np.sort(first)
+
+
+def _heat_colors(scores: np.ndarray) -> np.ndarray:
+    """RGBA uint8 for scores in [0, 1]: dark blue (0) through green to yellow (1)."""
+    s = np.clip(np.asarray(scores, dtype=np.float64), 0.0, 1.0)[:, None]
+    lo, mid, hi = np.array([40, 20, 90]), np.array([30, 160, 120]), np.array([250, 230, 40])
+    rgb = np.where(s < 0.5, lo + (mid - lo) * (s / 0.5), mid + (hi - mid) * ((s - 0.5) / 0.5))
+    alpha = np.where(s[:, 0] > 0, 200, 60)
+    return np.concatenate([rgb, alpha[:, None]], axis=1).astype(np.uint8)
+
+
+class _Logger:
+    """Logs a Recording to the current Rerun stream, counting rows per entity."""
+
+    def __init__(self, rec: Recording, urdf: Path | None, robot_hz: float) -> None:
+        self.rec = rec
+        self.urdf = urdf
+        self.robot_hz = robot_hz
+        self.rows: dict[str, int] = defaultdict(int)
+
+    def _columns(self, entity: str, times_s: np.ndarray, columns: object) -> None:
+        import rerun as rr
+
+        if len(times_s) == 0:
+            return
+        rr.send_columns(entity, indexes=[rr.TimeColumn(TIMELINE, duration=times_s)], columns=columns)
+        self.rows[entity] += len(times_s)
+
+    def _at(self, entity: str, t_ns: int, archetype: object) -> None:
+        import rerun as rr
+
+        rr.set_time(TIMELINE, duration=t_ns * 1e-9)
+        rr.log(entity, archetype)
+        self.rows[entity] += 1
+
+    def _static(self, entity: str, archetype: object) -> None:
+        import rerun as rr
+
+        rr.log(entity, archetype, static=True)
+        self.rows[entity] += 1
+
+    def log_all(self) -> None:
+        import rerun as rr
+
+        self._static(WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP)
+        self.log_states()
+        self.log_ee_reference()
+        self.log_plans()
+        self.log_irm()
+        self.log_obstacles()
+        self.log_run_metrics()
+
+    # -- robot and base ----------------------------------------------------------------------------
+
+    def log_states(self) -> None:
+        import rerun as rr
+
+        states = self.rec.get("sim/state")
+        if not states:
+            log.warning("no sim/state in %s: no robot, base or EE path", self.rec.path)
+            return
+        t_ns = np.array([s.header.sim_time_ns for s in states], dtype=np.int64)
+        keep = _decimate(t_ns, self.robot_hz)
+        ts = t_ns[keep] * 1e-9
+        base = np.array([[s.base_x, s.base_y, s.base_yaw] for s in states])[keep]  # (n, 3)
+        base_xyz = np.column_stack([base[:, 0], base[:, 1], np.zeros(len(base))])
+        self._columns("world/base/position", ts, rr.Points3D.columns(positions=base_xyz))
+        self._static("world/base/path", rr.LineStrips3D([base_xyz], colors=[(80, 160, 255)], radii=0.01))
+        ee = _positions(s.T_world_ee for s in states)[keep]
+        self._columns("world/ee/actual", ts, rr.Points3D.columns(positions=ee))
+        self._static("world/ee/actual_path", rr.LineStrips3D([ee], colors=[(255, 120, 60)], radii=0.004))
+        self.log_robot(ts, base, [states[i] for i in keep])
+        self.log_ee_error(states)
+
+    def log_robot(self, ts: np.ndarray, base: np.ndarray, states: list[Message]) -> None:
+        import rerun as rr
+
+        if self.urdf is None:
+            return
+        if not self.urdf.is_file():
+            log.warning("robot description %s not found: replaying without the robot's geometry", self.urdf)
+            return
+        from rerun.urdf import UrdfTree
+
+        rr.log_file_from_path(self.urdf, entity_path_prefix=ROBOT_PREFIX, static=True)
+        self.rows[f"{ROBOT_PREFIX}/geometry"] += 1
+        tree = UrdfTree.from_file_path(self.urdf, entity_path_prefix=ROBOT_PREFIX)
+        root = tree.root_link().name
+        half = base[:, 2] / 2
+        quat_xyzw = np.column_stack([np.zeros_like(half), np.zeros_like(half), np.sin(half), np.cos(half)])
+        trans = np.column_stack([base[:, 0], base[:, 1], np.zeros(len(base))])
+        self._columns(
+            f"{ROBOT_PREFIX}/base_tf",
+            ts,
+            rr.Transform3D.columns(
+                translation=trans,
+                quaternion=quat_xyzw,
+                parent_frame=[f"tf#/{WORLD}"] * len(ts),
+                child_frame=[root] * len(ts),
+            ),
+        )
+        q = np.array([list(s.q) + [0.0] * (7 - len(s.q)) for s in states])[:, :7]  # (n, 7)
+        for j, name in enumerate(ARM_JOINTS):
+            joint = tree.get_joint_by_name(name)
+            if joint is None:
+                log.warning(
+                    "URDF %s has no joint %s; valid: %s", self.urdf, name, [x.name for x in tree.joints()]
+                )
+                continue
+            self._columns(
+                f"{ROBOT_PREFIX}/joints/{name}",
+                ts,
+                joint.compute_transform_columns(q[:, j].tolist(), clamp=False),
+            )
+
+    # -- EE reference and error --------------------------------------------------------------------
+
+    def _reference(self) -> tuple[np.ndarray, np.ndarray]:
+        """(times [ns], positions (n, 3)) of the EE reference: the arm's tracked reference when it
+        reports one, else the horizons (each until the next one starts)."""
+        torques = [m for m in self.rec.get("arm/torque") if m.HasField("T_world_ee_ref")]
+        if torques:
+            t = np.array([m.header.sim_time_ns for m in torques], dtype=np.int64)
+            return t, _positions(m.T_world_ee_ref for m in torques)
+        times: list[int] = []
+        poses: list[object] = []
+        horizons = self.rec.get("arm/ee_horizon")
+        for i, h in enumerate(horizons):
+            end = horizons[i + 1].header.sim_time_ns if i + 1 < len(horizons) else None
+            for t_k, p in zip(h.sim_time_ns, h.T_world_ee, strict=False):
+                if end is None or t_k < end:
+                    times.append(t_k)
+                    poses.append(p)
+        return np.array(times, dtype=np.int64), _positions(poses)
+
+    def log_ee_reference(self) -> None:
+        import rerun as rr
+
+        t_ref, p_ref = self._reference()
+        if t_ref.size:
+            keep = _decimate(t_ref, self.robot_hz)
+            self._columns(
+                "world/ee/reference", t_ref[keep] * 1e-9, rr.Points3D.columns(positions=p_ref[keep])
+            )
+        for h in self.rec.get("arm/ee_horizon"):
+            pts = _positions(h.T_world_ee)
+            if len(pts) >= 2:
+                self._at(
+                    "world/ee/horizon", h.header.sim_time_ns, rr.LineStrips3D([pts], colors=[(60, 220, 90)])
+                )
+
+    def log_ee_error(self, states: list[Message]) -> None:
+        import rerun as rr
+
+        t_ref, p_ref = self._reference()
+        if t_ref.size < 1:
+            return
+        order = np.argsort(t_ref, kind="stable")
+        t_ref, p_ref = t_ref[order], p_ref[order]
+        t = np.array([s.header.sim_time_ns for s in states], dtype=np.int64)
+        inside = (t >= t_ref[0]) & (t <= t_ref[-1])
+        if not inside.any():
+            return
+        t = t[inside]
+        p = _positions(s.T_world_ee for s, ok in zip(states, inside, strict=True) if ok)
+        ref = np.column_stack([np.interp(t, t_ref, p_ref[:, k]) for k in range(3)])
+        err = np.linalg.norm(p - ref, axis=1)
+        self._columns("metrics/ee_error_m", t * 1e-9, rr.Scalars.columns(scalars=err))
+        torques = [m for m in self.rec.get("arm/torque") if m.manipulability > 0]
+        if torques:
+            tm = np.array([m.header.sim_time_ns for m in torques], dtype=np.int64)
+            self._columns(
+                "metrics/manipulability",
+                tm * 1e-9,
+                rr.Scalars.columns(scalars=np.array([m.manipulability for m in torques])),
+            )
+
+    # -- MPC, IRM, obstacles, metrics --------------------------------------------------------------
+
+    def log_plans(self) -> None:
+        import rerun as rr
+
+        plans = self.rec.get("mpc/plan")
+        for plan in plans:
+            n = min(len(plan.x), len(plan.y))
+            if n >= 2:
+                pts = np.column_stack([plan.x[:n], plan.y[:n], np.full(n, 0.02)])
+                self._at(
+                    "world/mpc/plan", plan.header.sim_time_ns, rr.LineStrips3D([pts], colors=[(255, 60, 200)])
+                )
+            m = min(len(plan.ref_x), len(plan.ref_y))
+            if m:
+                refs = np.column_stack([plan.ref_x[:m], plan.ref_y[:m], np.full(m, 0.02)])
+                self._at("world/mpc/reference", plan.header.sim_time_ns, rr.Points3D(refs, radii=0.015))
+        if plans:
+            t = _times_s(p.header.sim_time_ns for p in plans)
+            self._columns("metrics/solve_ms/mpc", t, rr.Scalars.columns(scalars=[p.solve_ms for p in plans]))
+        answers = self.rec.get("irm/answer")
+        if answers:
+            t = _times_s(a.header.sim_time_ns for a in answers)
+            self._columns(
+                "metrics/solve_ms/irm", t, rr.Scalars.columns(scalars=[a.compute_ms for a in answers])
+            )
+
+    def log_irm(self) -> None:
+        import rerun as rr
+
+        for ans in self.rec.get("irm/answer"):
+            g = ans.map
+            if not g.nx or not g.ny:
+                continue
+            try:
+                scores = fg.map_scores_xy(g)  # (ny, nx)
+            except ValueError as exc:
+                log.warning("skipping an IRM map at %d ns: %s", ans.header.sim_time_ns, exc)
+                continue
+            iy, ix = np.mgrid[0 : int(g.ny), 0 : int(g.nx)]
+            centers = np.column_stack(
+                [
+                    g.x0 + (ix.ravel() + 0.5) * g.resolution,
+                    g.y0 + (iy.ravel() + 0.5) * g.resolution,
+                    np.zeros(ix.size),
+                ]
+            )
+            half = np.tile([g.resolution / 2, g.resolution / 2, 0.001], (ix.size, 1))
+            self._at(
+                "world/irm/map",
+                ans.header.sim_time_ns,
+                rr.Boxes3D(
+                    centers=centers, half_sizes=half, colors=_heat_colors(scores.ravel()), fill_mode="solid"
+                ),
+            )
+
+    def log_obstacles(self) -> None:
+        import rerun as rr
+
+        for scene in self.rec.get("sim/scene"):
+            centers, half, labels = [], [], []
+            for entity in scene.entities:
+                for cube in entity.cubes:
+                    p = cube.pose.position
+                    centers.append((p.x, p.y, p.z))
+                    half.append((cube.size.x / 2, cube.size.y / 2, cube.size.z / 2))
+                    labels.append(entity.id)
+            if centers:
+                t = codec.sim_time_ns(scene) or 0
+                self._at(
+                    "world/obstacles",
+                    t,
+                    rr.Boxes3D(centers=centers, half_sizes=half, labels=labels, colors=[(200, 80, 60)]),
+                )
+
+    def log_run_metrics(self) -> None:
+        import rerun as rr
+
+        series: dict[str, tuple[list[float], list[float]]] = defaultdict(lambda: ([], []))
+        for m in self.rec.get("run/metrics"):
+            for name, value in m.values.items():
+                series[name][0].append(m.header.sim_time_ns * 1e-9)
+                series[name][1].append(value)
+        for name, (t, v) in sorted(series.items()):
+            entity = f"metrics/run/{rr.escape_entity_path_part(name)}"
+            self._columns(entity, np.array(t), rr.Scalars.columns(scalars=v))
+
+
+@dataclass
+class ReplaySummary:
+    recording: str
+    robot: str
+    messages: dict[str, int]
+    rows: dict[str, int]
+    skipped: int
+    output: str
+
+
+def replay(
+    path: Path | str,
+    *,
+    rrd: Path | str | None = None,
+    spawn: bool = False,
+    connect: str | None = None,
+    urdf: Path | str | None = DEFAULT_URDF,
+    robot: str | None = None,
+    robot_hz: float = 100.0,
+) -> ReplaySummary:
+    """Replay `path` into Rerun: to an .rrd file, a spawned viewer, or a viewer at `connect` (exactly
+    one). `robot_hz` caps the rate of robot poses logged (0: every state)."""
+    import rerun as rr
+
+    chosen = [
+        name for name, on in (("--rrd", rrd is not None), ("--spawn", spawn), ("--connect", connect)) if on
+    ]
+    if len(chosen) != 1:
+        raise ServicesError(
+            f"replay needs exactly one of --rrd OUT.rrd, --spawn, --connect URL; got {chosen or 'none'}"
+        )
+    rec = read_recording(path, robot)
+    rr.init(f"irmpc_replay_{rec.robot or 'robot'}", spawn=False)
+    bp = blueprint()
+    if rrd is not None:
+        Path(rrd).parent.mkdir(parents=True, exist_ok=True)
+        rr.save(str(rrd), default_blueprint=bp)
+        output = str(rrd)
+    elif spawn:
+        rr.spawn(default_blueprint=bp)
+        output = "viewer (spawned)"
+    else:
+        rr.connect_grpc(connect, default_blueprint=bp)
+        output = f"viewer at {connect}"
+    logger = _Logger(rec, Path(urdf) if urdf is not None else None, robot_hz)
+    try:
+        logger.log_all()
+    finally:
+        rr.disconnect()
+    return ReplaySummary(
+        recording=str(path),
+        robot=rec.robot,
+        messages={k: len(v) for k, v in sorted(rec.by_topic.items())},
+        rows=dict(sorted(logger.rows.items())),
+        skipped=rec.skipped,
+        output=output,
+    )

@@ -1,0 +1,45 @@
+"""The router service: `irmpc service router [--listen tcp/0.0.0.0:7447]`.
+
+A Python process in Zenoh router mode, so no zenohd binary is needed: clients and peers exchange
+publications, queries and liveliness through it. Listens on 127.0.0.1:7447 unless told otherwise;
+holds `irmpc/<robot>/router/alive` and publishes `router/status`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+from services.bus import (
+    BusConfig,
+    BusError,
+    Shutdown,
+    StatusReporter,
+    announce_ready,
+    declare_alive,
+    open_session,
+)
+
+SERVICE = "router"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    parser.set_defaults(mode="router")
+    return parser
+
+
+def main(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+    cfg = BusConfig.from_args(args)
+    if cfg.mode != "router":
+        raise BusError(f"the router service runs in Zenoh mode 'router', not {cfg.mode!r}; drop --mode")
+    stop = Shutdown.install()
+    with open_session(cfg) as session:
+        token = declare_alive(session, cfg.robot, SERVICE)
+        status = StatusReporter(session, cfg, SERVICE).start()
+        status.detail = f"zid {session.info.zid()} listening on {', '.join(cfg.listen) or '(config file)'}"
+        announce_ready(SERVICE)
+        stop.wait()
+        status.stop()
+        token.undeclare()
+    return 0

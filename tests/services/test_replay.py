@@ -1,0 +1,128 @@
+"""`irmpc replay` writes an .rrd that `rerun rrd verify` accepts, with the entities and rows expected."""
+
+import collections
+import os
+import subprocess
+import sys
+
+import pytest
+
+from schemas import codec, registry
+from services.bus.probe import SCRIPTED_OBSTACLES, scripted_tick
+from services.errors import ServicesError
+from services.recorder import McapRecorder
+from services.replay import ARM_JOINTS, DEFAULT_URDF, read_recording, replay
+from tests.procs import ROOT
+
+ROBOT = "replay1"
+TICKS = 2000  # 2 s of sim time at 1 kHz
+RERUN = os.path.join(os.path.dirname(sys.executable), "rerun")
+
+
+def _record(path, robot: str = ROBOT, ticks: int = TICKS) -> collections.Counter:
+    sent = collections.Counter()
+    seq = collections.Counter()
+    with McapRecorder(path) as rec:
+        for k in range(ticks):
+            for name, msg in scripted_tick(k, 1, list(SCRIPTED_OBSTACLES)):
+                if "header" in msg.DESCRIPTOR.fields_by_name:
+                    msg.header.seq = seq[name]
+                seq[name] += 1
+                payload, enc = codec.encode(msg)
+                rec.write(
+                    registry.key(robot, name), payload, enc, recv_ns=1_700_000_000_000_000_000 + k * 1_000_000
+                )
+                sent[name] += 1
+    return sent
+
+
+def _rows(rrd) -> tuple[dict[str, int], set[str], object]:
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(rrd)
+    rows: dict[str, int] = collections.defaultdict(int)
+    paths = set()
+    for chunk in reader.stream().to_chunks():
+        paths.add(chunk.entity_path)
+        if not chunk.is_static:
+            assert chunk.timeline_names == ["sim_time"] or "sim_time" in chunk.timeline_names, (
+                chunk.entity_path
+            )
+            rows[chunk.entity_path] += chunk.num_rows
+    return rows, paths, reader
+
+
+@pytest.fixture(scope="module")
+def replayed(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("replay")
+    mcap_path, rrd = tmp / "session.mcap", tmp / "session.rrd"
+    sent = _record(mcap_path)
+    run = subprocess.run(
+        [sys.executable, "-m", "services.cli", "replay", str(mcap_path), "--rrd", str(rrd), "--json"],
+        capture_output=True, text=True, timeout=120, cwd=ROOT,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    return sent, rrd, run.stdout
+
+
+def test_rrd_verifies(replayed):
+    _, rrd, _ = replayed
+    verify = subprocess.run([RERUN, "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120)
+    assert verify.returncode == 0, verify.stdout + verify.stderr
+
+
+def test_entities_and_rows(replayed):
+    sent, rrd, _ = replayed
+    rows, paths, reader = _rows(rrd)
+    robot_rows = TICKS // 10  # robot poses at 100 Hz of sim time
+    expected = {
+        "/world/base/position": robot_rows,
+        "/world/ee/actual": robot_rows,
+        "/world/ee/reference": robot_rows,
+        "/metrics/ee_error_m": sent["sim/state"],
+        "/metrics/manipulability": sent["arm/torque"],
+        "/world/mpc/plan": sent["mpc/plan"],
+        "/world/mpc/reference": sent["mpc/plan"],
+        "/metrics/solve_ms/mpc": sent["mpc/plan"],
+        "/metrics/solve_ms/irm": sent["irm/answer"],
+        "/world/ee/horizon": sent["arm/ee_horizon"],
+        "/world/irm/map": sent["irm/grid"],
+        "/world/obstacles": sent["sim/scene"],
+        "/metrics/run/ee_pos_err_rms_m": sent["run/metrics"],
+    }
+    if DEFAULT_URDF.is_file():
+        expected["/world/robot/base_tf"] = robot_rows
+        expected.update({f"/world/robot/joints/{j}": robot_rows for j in ARM_JOINTS})
+        geometry = [p for p in paths if "/visual_geometries/" in p]
+        assert any("panda_link7" in p for p in geometry) and any("base_link" in p for p in geometry), sorted(
+            paths
+        )
+    for entity, n in expected.items():
+        assert rows.get(entity) == n, (entity, rows.get(entity), n)
+    assert {"/world/base/path", "/world/ee/actual_path", "/world"} <= paths
+    assert reader.blueprints(), "no blueprint in the .rrd"
+
+
+def test_replay_without_robot_description_still_shows_the_rest(tmp_path):
+    mcap_path = tmp_path / "s.mcap"
+    _record(mcap_path, ticks=300)
+    summary = replay(mcap_path, rrd=tmp_path / "s.rrd", urdf=tmp_path / "missing.urdf")
+    assert "world/robot/base_tf" not in summary.rows and summary.rows["world/base/position"] == 30
+    assert summary.robot == ROBOT and summary.messages["sim/state"] == 300
+
+
+def test_replay_errors_are_clear(tmp_path):
+    two = tmp_path / "two.mcap"
+    with McapRecorder(two) as rec:
+        for robot in ("a", "b"):
+            for name, msg in scripted_tick(0):
+                rec.write(registry.key(robot, name), *codec.encode(msg))
+    with pytest.raises(ServicesError, match="pick one with --robot: a, b"):
+        read_recording(two)
+    assert read_recording(two, "b").robot == "b"
+    truncated = tmp_path / "cut.mcap"
+    truncated.write_bytes(two.read_bytes()[:-200])
+    with pytest.raises(ServicesError, match="irmpc record recover"):
+        read_recording(truncated)
+    with pytest.raises(ServicesError, match="exactly one of"):
+        replay(two, robot="a")
