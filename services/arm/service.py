@@ -1,0 +1,216 @@
+"""The arm service: `irmpc service arm --scenario linear`.
+
+A thin shell around `services.arm.controller.ArmController`: for every `sim/state` (RobotState) it
+computes the torque and publishes `arm/torque` (ArmTorque, `for_tick` = the state's tick) from Zenoh's
+callback thread, at once (no queue: the lockstep round trip is the loop's critical path). Every
+`--mpc-period-ticks` ticks it also publishes `arm/ee_horizon` (EeHorizon): the desired EE poses and
+twists over the MPC's horizon. Time comes only from the state's `header.sim_time_ns`.
+
+A state that does not decode or is malformed (wrong sizes, NaN) is counted, logged once and dropped:
+no torque goes out for it, so the sim's watchdog holds the arm. A tick older than the last one seen
+means the sim restarted: the controller resets. Holds `irmpc/<robot>/arm/alive` and publishes
+`arm/status` with its counters and step-time figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+import time
+
+import numpy as np
+import zenoh
+from google.protobuf.message import DecodeError
+
+from schemas import irmpc_pb2 as pb
+from services.arm.controller import (
+    ArmController,
+    ArmControllerError,
+    ArmGains,
+    ArmMeasurement,
+    measurement_from_msg,
+)
+from services.bus import (
+    BadInput,
+    BusConfig,
+    Publisher,
+    Shutdown,
+    StatusReporter,
+    announce_ready,
+    declare_alive,
+    open_session,
+)
+from sim.scenario import load_scenario
+
+SERVICE = "arm"
+log = logging.getLogger("irmpc.arm")
+
+
+class ArmService:
+    """Decode a state, step the controller, encode and publish; counters for the status."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        bus: BusConfig,
+        controller: ArmController,
+        *,
+        mpc_period_ticks: int = 50,
+        horizon_steps: int = 20,
+        horizon_dt_s: float = 0.05,
+    ) -> None:
+        self.controller = controller
+        self.mpc_period_ticks = mpc_period_ticks
+        self.horizon_steps, self.horizon_dt_s = horizon_steps, horizon_dt_s
+        self.bad = BadInput(log)
+        self.counters = {"states": 0, "torques": 0, "horizons": 0, "duplicates": 0, "resets": 0, "clamped": 0}
+        self._last_tick = -1
+        self._last_sim_time_ns = 0
+        self._lock = threading.Lock()
+        self._step_us: list[float] = []
+        self._torque = pb.ArmTorque()
+        self._state = pb.RobotState()
+        self._pub = Publisher(session, bus.key("arm/torque"), pb.ArmTorque, source=SERVICE)
+        self._hpub = Publisher(session, bus.key("arm/ee_horizon"), pb.EeHorizon, source=SERVICE)
+        self._sub = session.declare_subscriber(bus.key("sim/state"), self._on_state)
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        with self._lock:  # one state at a time, in order
+            key = str(sample.key_expr)
+            msg = self._state
+            try:
+                msg.ParseFromString(sample.payload.to_bytes())
+                meas = measurement_from_msg(msg)
+            except (DecodeError, ArmControllerError) as exc:
+                self.bad.record(key, f"bad RobotState: {exc}")
+                return
+            self.counters["states"] += 1
+            if meas.tick == self._last_tick:
+                self.counters["duplicates"] += 1
+                return
+            if meas.tick < self._last_tick:  # the sim restarted
+                self.controller.reset()
+                self.counters["resets"] += 1
+            self._last_tick = meas.tick
+            self._last_sim_time_ns = meas.sim_time_ns
+            t0 = time.perf_counter()
+            try:
+                cmd = self.controller.step(meas)
+            except ArmControllerError as exc:
+                self.bad.record(key, str(exc))
+                return
+            self._step_us.append((time.perf_counter() - t0) * 1e6)
+            out = self._torque
+            out.header.sim_time_ns = meas.sim_time_ns
+            out.header.wall_time_ns = 0
+            out.for_tick = meas.tick
+            out.tau[:] = cmd.tau.tolist()
+            ref = out.T_world_ee_ref
+            ref.x, ref.y, ref.z = (float(v) for v in cmd.ref_pos_m)
+            ref.qw, ref.qx, ref.qy, ref.qz = (float(v) for v in cmd.ref_quat_wxyz)
+            out.manipulability = cmd.manipulability
+            out.ee_pos_err_m = cmd.pos_err_m
+            out.ee_rot_err_rad = cmd.rot_err_rad
+            self._pub.put(out)
+            self.counters["torques"] += 1
+            self.counters["clamped"] += int(cmd.clamped)
+            if meas.tick % self.mpc_period_ticks == 0:
+                self._publish_horizon(meas.sim_time_ns)
+
+    def _publish_horizon(self, sim_time_ns: int) -> None:
+        msg = pb.EeHorizon()
+        msg.header.sim_time_ns = sim_time_ns
+        t_s = sim_time_ns * 1e-9
+        for k in range(self.horizon_steps):
+            t = t_s + k * self.horizon_dt_s
+            smp = self.controller.trajectory.sample(t)
+            p = msg.T_world_ee.add()
+            p.x, p.y, p.z = (float(v) for v in smp.pos_m)
+            p.qw, p.qx, p.qy, p.qz = (float(v) for v in smp.quat_wxyz)
+            msg.sim_time_ns.append(sim_time_ns + int(round(k * self.horizon_dt_s * 1e9)))
+            msg.twist.extend([*smp.vel_mps.tolist(), *smp.omega_radps.tolist()])
+        self._hpub.put(msg)
+        self.counters["horizons"] += 1
+
+    def all_counters(self) -> dict[str, int]:
+        with self._lock:
+            out = dict(self.counters)
+            if self._step_us:
+                a = np.asarray(self._step_us[-10000:])
+                out["step_us_median"] = int(np.median(a))
+                out["step_us_p99"] = int(np.percentile(a, 99))
+                if len(self._step_us) > 100000:
+                    del self._step_us[:-10000]
+        out.update(self.bad.counters())
+        return out
+
+    def sim_time_ns(self) -> int:
+        return self._last_sim_time_ns
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def warm_up(controller: ArmController, scenario: object) -> None:
+    """One step on the scenario's start state (first calls are slow), then a reset: the first answer
+    the sim waits for comes at the usual speed."""
+    meas = ArmMeasurement(0, 0, np.asarray(scenario.base_start), 0.0, 0.0, scenario.q_start, np.zeros(7))
+    for _ in range(3):
+        controller.step(meas)
+    controller.reset()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    d = ArmGains()
+    parser.add_argument("--scenario", default="linear", help="linear | spray | inspection | FILE.toml")
+    parser.add_argument("--alpha", type=float, default=d.alpha, help="null-space manipulability gain")
+    parser.add_argument("--beta", type=float, default=d.beta, help="null-space damping [1/s]")
+    parser.add_argument(
+        "--kp", type=float, default=d.kp_pos, help="task-space stiffness [1/s²] (pos and rot)"
+    )
+    parser.add_argument("--kd", type=float, default=d.kd_pos, help="task-space damping [1/s] (pos and rot)")
+    parser.add_argument("--mpc-period-ticks", type=int, default=50, help="EE horizon every N ticks")
+    parser.add_argument("--horizon-steps", type=int, default=20)
+    parser.add_argument("--horizon-dt-s", type=float, default=0.05)
+    return parser
+
+
+def main(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+    bus = BusConfig.from_args(args)
+    scenario = load_scenario(args.scenario)
+    gains = ArmGains(
+        kp_pos=args.kp, kd_pos=args.kd, kp_rot=args.kp, kd_rot=args.kd, alpha=args.alpha, beta=args.beta
+    )
+    controller = ArmController(scenario.trajectory, gains)
+    warm_up(controller, scenario)
+    stop = Shutdown.install()
+    with open_session(bus) as session:
+        svc = ArmService(
+            session,
+            bus,
+            controller,
+            mpc_period_ticks=args.mpc_period_ticks,
+            horizon_steps=args.horizon_steps,
+            horizon_dt_s=args.horizon_dt_s,
+        )
+        token = declare_alive(session, bus.robot, SERVICE)
+        status = StatusReporter(session, bus, SERVICE, counters=svc.all_counters, sim_time_ns=svc.sim_time_ns)
+        status.detail = f"scenario {scenario.name}, alpha {gains.alpha}, beta {gains.beta}"
+        status.start()
+        announce_ready(SERVICE)
+        stop.wait()
+        status.stop()
+        token.undeclare()
+        svc.close()
+    return 0
+
+
+if __name__ == "__main__":
+    from services.commands.service import run_service
+
+    sys.exit(run_service(SERVICE, sys.argv[1:]))

@@ -1,0 +1,139 @@
+"""The 1 kHz loop: lockstep ticks/s of sim + arm over Zenoh, the arm core's step time, realtime misses.
+
+Three measurements:
+
+* `lockstep_ticks_per_s`: `irmpc service sim --clock lockstep` and `irmpc service arm` as two processes on
+  a peer bus (the sim listens on a free loopback port, multicast off), `--ticks` ticks of the linear
+  scenario; the sim's own count over its wall time (target >= 1500/s, 1.5x real time at 1 kHz).
+* `arm_step_us`: `ArmController.step` in this process, over the states of a pure-core run (median, p99;
+  target p99 < 300 us), wall clock; `arm_step_cpu_us` the same in thread CPU time (without preemption).
+* `realtime_deadline_misses_per_10s`: the same two processes with `--clock realtime` for
+  `--realtime-s` seconds of wall time, scaled to 10 s.
+
+The machine's load is reported next to the figures (other work on the cores skews every one of them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from services.arm.closed_loop import run_closed_loop
+from sim.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--ticks", type=int, default=5000, help="lockstep ticks to time (default 5000)")
+    parser.add_argument("--realtime-s", type=float, default=5.0, help="realtime run length [s] (default 5)")
+    parser.add_argument("--step-ticks", type=int, default=3000, help="arm core steps to time (default 3000)")
+    parser.add_argument("--scenario", default="linear")
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _spawn(args: list[str]) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "service", *args],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
+
+
+def _wait_ready(proc: subprocess.Popen, name: str, timeout_s: float = 60.0) -> None:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        if f"irmpc {name}: ready" in line:
+            return
+    raise RuntimeError(f"bench loop: {name} did not start (exit code {proc.poll()})")
+
+
+def _run_pair(scenario: str, clock: str, duration_s: float) -> dict:
+    """Start sim + arm on a fresh peer bus; the sim's JSON summary."""
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    robot = f"bench{os.getpid()}{clock}"
+    common = ["--robot", robot, "--mode", "peer"]
+    sim = _spawn(
+        ["sim", *common, "--listen", endpoint, "--scenario", scenario, "--clock", clock]
+        + ["--duration-s", f"{duration_s}", "--wait-for", "arm"]
+    )
+    arm = None
+    try:
+        _wait_ready(sim, "sim")
+        arm = _spawn(["arm", *common, "--connect", endpoint, "--scenario", scenario])
+        _wait_ready(arm, "arm")
+        out, _ = sim.communicate(timeout=600)
+        for line in reversed(out.splitlines()):
+            if line.startswith("{"):
+                return json.loads(line)
+        raise RuntimeError(f"bench loop: the sim printed no summary (exit code {sim.returncode})")
+    finally:
+        for p in (arm, sim):
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGINT)
+                try:
+                    p.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+
+
+def run(args: argparse.Namespace) -> dict:
+    sc = load_scenario(args.scenario)
+    load0 = os.getloadavg()[0]
+    pure = run_closed_loop(sc, duration_s=args.step_ticks / 1000.0)
+    step = pure.step_us[100:]  # the first calls warm caches up
+    cpu = pure.step_cpu_us[100:]
+    lock = _run_pair(args.scenario, "lockstep", args.ticks / 1000.0)
+    rt = _run_pair(args.scenario, "realtime", args.realtime_s)
+    rt_ticks = rt["ticks"]
+    return {
+        "lockstep_ticks_per_s": round(lock["ticks_per_s"], 1),
+        "lockstep_ticks": lock["ticks"],
+        "lockstep_timeouts": lock["counters"]["lockstep_timeouts"],
+        "arm_step_us": {
+            "median": round(float(np.median(step)), 1),
+            "p99": round(float(np.percentile(step, 99)), 1),
+            "samples": int(step.size),
+        },
+        "arm_step_cpu_us": {  # thread CPU time: the step without the preemption a loaded machine adds
+            "median": round(float(np.median(cpu)), 1),
+            "p99": round(float(np.percentile(cpu, 99)), 1),
+        },
+        "realtime_deadline_misses_per_10s": round(rt["deadline_misses_per_10s"], 2),
+        "realtime": {
+            "wall_s": round(rt["wall_s"], 3),
+            "ticks": rt_ticks,
+            "deadline_misses": rt["counters"]["deadline_misses"],
+            "resyncs": rt["counters"]["resyncs"],
+            "torque_received": rt["counters"]["torque_received"],
+            "arm_hold_ticks": rt["counters"]["arm_hold_ticks"],
+        },
+        "targets": {"lockstep_ticks_per_s": 1500, "arm_step_us.p99": 300},
+        "machine": {
+            "cpus": os.cpu_count(),
+            "loadavg_1min_before": round(load0, 2),
+            "loadavg_1min_after": round(os.getloadavg()[0], 2),
+        },
+        "scenario": sc.name,
+    }

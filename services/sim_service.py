@@ -1,0 +1,454 @@
+"""The sim service: `irmpc service sim --scenario linear --clock lockstep|realtime`.
+
+A thin shell around `sim.physics.SimCore`: publishes `sim/state` (RobotState) every physics tick, takes
+`arm/torque` (ArmTorque) and `mpc/cmd_vel` (BaseCmd), and steps the core. Holds `irmpc/<robot>/sim/alive`,
+publishes `sim/status` (counters) at 1 Hz, and prints one JSON summary line on stdout when it ends.
+
+Clocks:
+
+* `lockstep`: tick k publishes the state of tick k, then waits for the ArmTorque with `for_tick == k`,
+  and, on MPC ticks (k % mpc_period_ticks == 0, with `--base-source mpc`), for the BaseCmd with
+  `for_tick == k`; then steps. A run is reproducible bit for bit (all but `header.wall_time_ns`).
+  The wait is for services that are alive (liveliness): a live but silent one is waited for at most
+  `--tick-timeout-ms` (wall clock) per tick, after which the tick goes on without its command (counted
+  as `lockstep_timeouts`); a dead one is not waited for at all. So a killed arm costs one timeout, then
+  the sim runs on and the arm's watchdog holds it 5 ms of sim time later; a restarted arm is waited
+  for again from the tick its token appears. Before tick 0 the sim waits (`--start-timeout-s`) for the
+  services of `--wait-for` (default: arm, plus mpc with `--base-source mpc`).
+* `realtime`: paced by the wall clock (1 tick per `timestep_s`); each tick applies the newest command
+  that arrived (if it is fresh: newer than the last applied and at most arm_timeout old), never waits.
+  A tick that starts later than the end of its slot counts as a deadline miss; the schedule re-anchors
+  after a lag of 20 ticks (counted as `resyncs`).
+
+Base commands: `--base-source profile` (default) applies the scenario's scripted (v, ω) profile inside
+the sim each tick (the runs of this issue, no MPC); `mpc` takes `mpc/cmd_vel`; `none` leaves the base
+at rest. Commands are validated by the core: NaN / inf rejected, out of range clamped, both counted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import queue
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import zenoh
+from google.protobuf.message import DecodeError
+
+from schemas import irmpc_pb2 as pb
+from services.bus import (
+    BadInput,
+    BusConfig,
+    Publisher,
+    Shutdown,
+    StatusReporter,
+    announce_ready,
+    declare_alive,
+    open_session,
+    watch_alive,
+)
+from services.bus.liveliness import alive_key
+from services.errors import ServicesError
+from sim.physics import SimConfig, SimCore, SimState
+from sim.scenario import load_scenario
+
+SERVICE = "sim"
+CLOCKS: tuple[str, ...] = ("lockstep", "realtime")
+BASE_SOURCES: tuple[str, ...] = ("profile", "mpc", "none")
+log = logging.getLogger("irmpc.sim")
+
+
+@dataclass
+class SimServiceConfig:
+    """The sim service's settings (see the module docstring)."""
+
+    scenario: str = "linear"
+    clock: str = "lockstep"
+    duration_s: float | None = None  # None: the scenario's; <= 0: until stopped
+    seed: int = 0
+    q_noise_rad: float = 0.0
+    base_source: str = "profile"
+    mpc_period_ticks: int = 50
+    wait_for: list[str] = field(default_factory=list)
+    tick_timeout_s: float = 0.05
+    start_timeout_s: float = 30.0
+
+    def __post_init__(self) -> None:
+        if self.clock not in CLOCKS:
+            raise ServicesError(f"unknown clock {self.clock!r}; valid: {', '.join(CLOCKS)}")
+        if self.base_source not in BASE_SOURCES:
+            raise ServicesError(f"unknown base source {self.base_source!r}; valid: {', '.join(BASE_SOURCES)}")
+        if self.mpc_period_ticks < 1:
+            raise ServicesError(f"mpc_period_ticks must be >= 1, got {self.mpc_period_ticks}")
+        if not self.tick_timeout_s > 0:
+            raise ServicesError(f"tick_timeout_s must be > 0, got {self.tick_timeout_s}")
+
+
+def state_to_msg(state: SimState, msg: pb.RobotState) -> pb.RobotState:
+    """Fill a (reused) RobotState from a SimState; header.seq / wall time are the publisher's."""
+    msg.header.sim_time_ns = state.sim_time_ns
+    msg.header.wall_time_ns = 0  # the publisher stamps it
+    msg.tick = state.tick
+    msg.base_x, msg.base_y, msg.base_yaw = (float(v) for v in state.base_pose)
+    msg.base_v = state.base_v_mps
+    msg.base_omega = state.base_omega_radps
+    msg.q[:] = state.q.tolist()
+    msg.qd[:] = state.qd.tolist()
+    msg.tau[:] = state.tau.tolist()
+    p, qt = state.ee_pos_m, state.ee_quat_wxyz
+    T = msg.T_world_ee
+    T.x, T.y, T.z = float(p[0]), float(p[1]), float(p[2])
+    T.qw, T.qx, T.qy, T.qz = float(qt[0]), float(qt[1]), float(qt[2]), float(qt[3])
+    msg.arm_holding = state.arm_holding
+    msg.base_holding = state.base_holding
+    msg.rejected_commands = state.rejected_commands
+    return msg
+
+
+class _Inbox:
+    """Commands from Zenoh's threads to the sim loop: (for_tick, payload) in arrival order."""
+
+    def __init__(self) -> None:
+        self.q: queue.SimpleQueue = queue.SimpleQueue()
+        self.received = 0
+
+    def put(self, item: tuple[int, object]) -> None:
+        self.received += 1
+        self.q.put(item)
+
+    def wait_for_tick(
+        self, tick: int, timeout_s: float, counters: dict[str, int], name: str
+    ) -> object | None:
+        """The payload answering `tick` (older ones are dropped as stale), or None after timeout_s."""
+        end = time.monotonic() + timeout_s
+        while True:
+            left = end - time.monotonic()
+            try:
+                for_tick, payload = self.q.get(timeout=max(left, 0.0)) if left > 0 else self.q.get_nowait()
+            except queue.Empty:
+                return None
+            if for_tick == tick:
+                return payload
+            counters[f"{name}_stale"] += 1  # an answer to an earlier tick (after a timeout): dropped
+
+    def newest(self) -> tuple[int, object] | None:
+        """The newest item that arrived since the last call (others dropped), or None."""
+        item = None
+        try:
+            while True:
+                item = self.q.get_nowait()
+        except queue.Empty:
+            return item
+
+
+class SimService:
+    """The shell: owns a SimCore, the publishers and the inboxes; `run()` drives one clock."""
+
+    def __init__(self, session: zenoh.Session, bus: BusConfig, cfg: SimServiceConfig, stop: Shutdown) -> None:
+        self.bus, self.cfg, self.stop = bus, cfg, stop
+        self.scenario = load_scenario(cfg.scenario)
+        sim_cfg = SimConfig(seed=cfg.seed, q_noise_rad=cfg.q_noise_rad)
+        self.core = SimCore(
+            self.scenario.build_model(timestep_s=sim_cfg.timestep_s),
+            self.scenario.base_start,
+            self.scenario.q_start,
+            sim_cfg,
+        )
+        self.bad = BadInput(log)
+        self.counters: dict[str, int] = {
+            "ticks": 0,
+            "published": 0,
+            "torque_received": 0,
+            "base_cmd_received": 0,
+            "torque_stale": 0,
+            "base_cmd_stale": 0,
+            "lockstep_timeouts": 0,
+            "deadline_misses": 0,
+            "resyncs": 0,
+        }
+        self._torques, self._cmds = _Inbox(), _Inbox()
+        self._alive: set[str] = set()
+        self._joined: set[str] = set()  # services that appeared and have not answered yet
+        self._alive_lock = threading.Lock()
+        self._alive_changed = threading.Event()
+        self._msg = pb.RobotState()
+        self._pub = Publisher(session, bus.key("sim/state"), pb.RobotState, source=SERVICE)
+        self._subs = [
+            session.declare_subscriber(bus.key("arm/torque"), self._on_torque),
+            session.declare_subscriber(bus.key("mpc/cmd_vel"), self._on_cmd),
+        ]
+        self._watch = watch_alive(session, alive_key(bus.robot, "*"), self._on_alive)
+
+    # ------------------------------------------------------------ Zenoh callbacks (lean: no logging per tick)
+
+    def _on_torque(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        msg = pb.ArmTorque()
+        try:
+            msg.ParseFromString(sample.payload.to_bytes())
+        except DecodeError as exc:
+            self.bad.record(str(sample.key_expr), f"not an ArmTorque: {exc}")
+            return
+        self._torques.put((int(msg.for_tick), list(msg.tau)))  # values are the core's to check
+
+    def _on_cmd(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        msg = pb.BaseCmd()
+        try:
+            msg.ParseFromString(sample.payload.to_bytes())
+        except DecodeError as exc:
+            self.bad.record(str(sample.key_expr), f"not a BaseCmd: {exc}")
+            return
+        self._cmds.put((int(msg.for_tick), (msg.v, msg.omega)))
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        service = key.split("/")[2] if key.count("/") >= 3 else key
+        with self._alive_lock:
+            if alive:
+                if service not in self._alive:
+                    self._joined.add(service)  # its first answer may be slow: wait for it longer
+                self._alive.add(service)
+            else:
+                self._alive.discard(service)
+        self._alive_changed.set()
+
+    def _timeout_for(self, service: str) -> float:
+        """The lockstep wait for a service's answer: start_timeout_s for its first, tick_timeout_s after."""
+        with self._alive_lock:
+            if service in self._joined:
+                self._joined.discard(service)
+                return self.cfg.start_timeout_s
+        return self.cfg.tick_timeout_s
+
+    def alive(self, service: str) -> bool:
+        with self._alive_lock:
+            return service in self._alive
+
+    # ------------------------------------------------------------ counters and status
+
+    def all_counters(self) -> dict[str, int]:
+        out = dict(self.counters)
+        out["torque_received"] = self._torques.received
+        out["base_cmd_received"] = self._cmds.received
+        for k, v in self.core.counters.as_dict().items():
+            out[k] = v
+        out.update(self.bad.counters())
+        return out
+
+    def _publish(self, state: SimState) -> None:
+        self._pub.put(state_to_msg(state, self._msg))
+        self.counters["published"] += 1
+
+    def _base_for(self, state: SimState) -> tuple[float, float] | None:
+        if self.cfg.base_source == "profile":
+            return self.scenario.base_profile.command(state.sim_time_ns * 1e-9)
+        return None
+
+    def wait_for_services(self) -> None:
+        """Block until every service of cfg.wait_for holds its token (ServicesError after the timeout)."""
+        end = time.monotonic() + self.cfg.start_timeout_s
+        while True:
+            missing = [s for s in self.cfg.wait_for if not self.alive(s)]
+            if not missing:
+                return
+            if self.stop.is_set():
+                raise ServicesError("stopped while waiting for services")
+            if time.monotonic() > end:
+                raise ServicesError(
+                    f"sim: services {missing} did not come up within {self.cfg.start_timeout_s} s "
+                    f"(their tokens {[alive_key(self.bus.robot, s) for s in missing]})"
+                )
+            self._alive_changed.wait(0.05)
+            self._alive_changed.clear()
+
+    # ------------------------------------------------------------ the clocks
+
+    def _n_ticks(self) -> int | None:
+        d = self.cfg.duration_s if self.cfg.duration_s is not None else self.scenario.duration_s
+        if d <= 0 or not math.isfinite(d):
+            return None
+        return int(round(d / self.core.config.timestep_s))
+
+    def run_lockstep(self) -> None:
+        core, c, cfg = self.core, self.counters, self.cfg
+        n = self._n_ticks()
+        mpc = cfg.base_source == "mpc"
+        period = cfg.mpc_period_ticks
+        state = core.state
+        while n is None or state.tick < n:
+            if self.stop.is_set():
+                break
+            self._publish(state)
+            tick = state.tick
+            tau = None
+            if self.alive("arm"):
+                tau = self._torques.wait_for_tick(tick, self._timeout_for("arm"), c, "torque")
+                if tau is None:
+                    c["lockstep_timeouts"] += 1
+            else:
+                item = self._torques.newest()
+                if item is not None and item[0] == tick:
+                    tau = item[1]
+            base = self._base_for(state)
+            if mpc:
+                if tick % period == 0 and self.alive("mpc"):
+                    base = self._cmds.wait_for_tick(tick, self._timeout_for("mpc"), c, "base_cmd")
+                    if base is None:
+                        c["lockstep_timeouts"] += 1
+                else:
+                    item = self._cmds.newest()
+                    base = item[1] if item is not None else None
+            state = core.step(tau, base)
+            c["ticks"] += 1
+        self._publish(state)
+
+    def run_realtime(self) -> None:
+        core, c, cfg = self.core, self.counters, self.cfg
+        n = self._n_ticks()
+        dt = core.config.timestep_s
+        stale_ticks = core.config.arm_timeout_ticks
+        last_tau_tick = last_cmd_tick = -1
+        state = core.state
+        self._publish(state)
+        t0 = time.perf_counter()
+        k = 0
+        while n is None or state.tick < n:
+            if self.stop.is_set():
+                break
+            k += 1
+            target = t0 + k * dt
+            now = time.perf_counter()
+            if now < target:
+                time.sleep(target - now)
+            elif now > target + dt:
+                c["deadline_misses"] += 1
+                if now > target + 20 * dt:
+                    c["resyncs"] += 1
+                    t0 = now - k * dt
+            tick = state.tick
+            tau = None
+            item = self._torques.newest()
+            if item is not None:
+                if item[0] > last_tau_tick and item[0] >= tick - stale_ticks:
+                    tau, last_tau_tick = item[1], item[0]
+                else:
+                    c["torque_stale"] += 1
+            base = self._base_for(state)
+            if cfg.base_source == "mpc":
+                item = self._cmds.newest()
+                if item is not None:
+                    if item[0] > last_cmd_tick:
+                        base, last_cmd_tick = item[1], item[0]
+                    else:
+                        c["base_cmd_stale"] += 1
+            state = core.step(tau, base)
+            c["ticks"] += 1
+            self._publish(state)
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self._watch.undeclare()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    d = SimServiceConfig()
+    parser.add_argument("--scenario", default=d.scenario, help="linear | spray | inspection | FILE.toml")
+    parser.add_argument("--clock", choices=CLOCKS, default=d.clock)
+    parser.add_argument(
+        "--duration-s",
+        type=float,
+        default=None,
+        help="sim time to run [s] (default: scenario's; 0: until stopped)",
+    )
+    parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument(
+        "--q-noise-rad", type=float, default=d.q_noise_rad, help="seeded start perturbation [rad]"
+    )
+    parser.add_argument("--base-source", choices=BASE_SOURCES, default=d.base_source)
+    parser.add_argument("--mpc-period-ticks", type=int, default=d.mpc_period_ticks)
+    parser.add_argument(
+        "--wait-for",
+        default=None,
+        help="comma-separated services to wait for before tick 0 (default: arm[,mpc]; '' for none)",
+    )
+    parser.add_argument("--tick-timeout-ms", type=float, default=d.tick_timeout_s * 1e3)
+    parser.add_argument("--start-timeout-s", type=float, default=d.start_timeout_s)
+    return parser
+
+
+def config_from_args(args: argparse.Namespace) -> SimServiceConfig:
+    if args.wait_for is None:
+        wait_for = ["arm"] + (["mpc"] if args.base_source == "mpc" else [])
+    else:
+        wait_for = [s for s in args.wait_for.split(",") if s]
+    return SimServiceConfig(
+        scenario=args.scenario,
+        clock=args.clock,
+        duration_s=args.duration_s,
+        seed=args.seed,
+        q_noise_rad=args.q_noise_rad,
+        base_source=args.base_source,
+        mpc_period_ticks=args.mpc_period_ticks,
+        wait_for=wait_for,
+        tick_timeout_s=args.tick_timeout_ms / 1e3,
+        start_timeout_s=args.start_timeout_s,
+    )
+
+
+def main(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+    cfg = config_from_args(args)
+    bus = BusConfig.from_args(args)
+    stop = Shutdown.install()
+    with open_session(bus) as session:
+        svc = SimService(session, bus, cfg, stop)
+        token = declare_alive(session, bus.robot, SERVICE)
+        status = StatusReporter(
+            session, bus, SERVICE, counters=svc.all_counters, sim_time_ns=lambda: svc.core.sim_time_ns
+        )
+        status.detail = f"scenario {svc.scenario.name}, clock {cfg.clock}, base {cfg.base_source}"
+        status.start("starting")
+        announce_ready(SERVICE)
+        svc.wait_for_services()
+        status.state = "running"
+        wall0 = time.perf_counter()
+        if cfg.clock == "lockstep":
+            svc.run_lockstep()
+        else:
+            svc.run_realtime()
+        wall_s = time.perf_counter() - wall0
+        status.stop("stopping")
+        svc.close()
+        token.undeclare()
+    counters = svc.all_counters()
+    ticks = counters["ticks"]
+    summary = {
+        "service": SERVICE,
+        "scenario": svc.scenario.name,
+        "clock": cfg.clock,
+        "ticks": ticks,
+        "sim_time_s": svc.core.sim_time_ns * 1e-9,
+        "wall_s": wall_s,
+        "ticks_per_s": ticks / wall_s if wall_s > 0 else 0.0,
+        "deadline_misses_per_10s": counters["deadline_misses"] * 10.0 / wall_s if wall_s > 0 else 0.0,
+        "final_q": np.round(svc.core.state.q, 6).tolist(),
+        "counters": counters,
+    }
+    print(json.dumps(summary), flush=True)
+    sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    from services.commands.service import run_service
+
+    sys.exit(run_service(SERVICE, sys.argv[1:]))

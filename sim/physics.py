@@ -1,0 +1,325 @@
+"""The physics core: MuJoCo at 1 kHz on the robot-and-scenario model, no bus, no clock.
+
+`SimCore.step(arm_torque, base_cmd)` advances one physics tick and returns the new `SimState`. Its
+inputs are this tick's fresh commands, or None when none came:
+
+* arm torque (7,) [N·m]: non-finite or wrongly shaped -> rejected (counted, treated as none);
+  beyond ±tau_max -> clamped (counted). A fresh torque is held (zero-order) until the next one.
+* base command (v [m/s], ω [rad/s]): non-finite -> rejected; beyond the Scout's v / ω limits -> clamped.
+  The base's unicycle speeds follow the command through its acceleration limits and drive the world-frame
+  velocity actuators (vx = v cos yaw, vy = v sin yaw, yaw rate = ω): no lateral slip by construction.
+
+Watchdogs, in sim time: with no fresh torque for `arm_timeout_s` (5 ms) the arm holds (bias compensation
+plus joint damping, `tau = c(q, q̇) - M q̇ / T_hold`, T_hold = 20 ms: the velocities decay, whatever
+the link's inertia, as the Panda's own firmware holds); with no fresh base command
+for `base_timeout_s` (100 ms) the base stops (decelerating within its limits). Both show in the state.
+
+Step order (MuJoCo's split step): the state returned after tick k has its kinematics and bias forces
+computed (mj_step1); the next `step` sets the controls and integrates (mj_step2), then runs mj_step1 for
+tick k + 1. `sim_time_ns = tick * dt_ns` exactly (integer), so runs compare bit for bit.
+
+Randomness: `seed` drives only the optional start perturbation (`q_noise_rad`); equal seeds give
+identical runs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import mujoco
+import numpy as np
+
+from sim.errors import SimError
+from sim.model import EE_SITE, build_model, dof_index, qpos_index
+from sim.robot import Robot, load_robot
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Physics and safety settings (times in s of sim time)."""
+
+    timestep_s: float = 0.001
+    arm_timeout_s: float = 0.005
+    base_timeout_s: float = 0.100
+    hold_time_constant_s: float = 0.02  # the hold damps joint velocities with this time constant
+    seed: int = 0
+    q_noise_rad: float = 0.0  # std of a seeded perturbation of the start q
+
+    def __post_init__(self) -> None:
+        if not self.timestep_s > 0:
+            raise SimError(f"timestep_s must be > 0, got {self.timestep_s}")
+        for name in ("arm_timeout_s", "base_timeout_s"):
+            ticks = getattr(self, name) / self.timestep_s
+            if ticks < 1 or abs(ticks - round(ticks)) > 1e-9:
+                raise SimError(
+                    f"{name} = {getattr(self, name)} s must be a whole number (>= 1) of physics steps "
+                    f"of {self.timestep_s} s"
+                )
+        if not self.hold_time_constant_s > 0 or self.q_noise_rad < 0:
+            raise SimError("hold_time_constant_s must be > 0 and q_noise_rad >= 0")
+
+    @property
+    def dt_ns(self) -> int:
+        return int(round(self.timestep_s * 1e9))
+
+    @property
+    def arm_timeout_ticks(self) -> int:
+        return int(round(self.arm_timeout_s / self.timestep_s))
+
+    @property
+    def base_timeout_ticks(self) -> int:
+        return int(round(self.base_timeout_s / self.timestep_s))
+
+
+@dataclass
+class SimCounters:
+    """Bad and stale input, counted since the start."""
+
+    torque_rejected: int = 0  # non-finite or wrong shape: not applied
+    torque_clamped: int = 0  # beyond ±tau_max: clamped
+    base_rejected: int = 0
+    base_clamped: int = 0
+    arm_hold_ticks: int = 0  # ticks spent holding the arm
+    base_hold_ticks: int = 0
+    arm_hold_events: int = 0  # transitions into hold
+    base_hold_events: int = 0
+
+    @property
+    def rejected_total(self) -> int:
+        """What RobotState.rejected_commands reports: rejected plus clamped commands."""
+        return self.torque_rejected + self.torque_clamped + self.base_rejected + self.base_clamped
+
+    def as_dict(self) -> dict[str, int]:
+        return {k: int(v) for k, v in self.__dict__.items()}
+
+
+class SimState(NamedTuple):
+    """The measured state after a tick. World frame unless named; arrays are fresh copies."""
+
+    tick: int
+    sim_time_ns: int
+    base_pose: np.ndarray  # (3,) x m, y m, yaw rad
+    base_qvel: np.ndarray  # (3,) world vx m/s, vy m/s, yaw rate rad/s
+    base_v_mps: float  # forward speed
+    base_omega_radps: float
+    q: np.ndarray  # (7,) rad
+    qd: np.ndarray  # (7,) rad/s
+    tau: np.ndarray  # (7,) N·m applied during the tick that led here
+    ee_pos_m: np.ndarray  # (3,)
+    ee_quat_wxyz: np.ndarray  # (4,)
+    arm_holding: bool
+    base_holding: bool
+    rejected_commands: int
+
+
+@dataclass
+class _Base:
+    v_mps: float = 0.0
+    omega_radps: float = 0.0
+    cmd: tuple[float, float] = (0.0, 0.0)
+    last_cmd_tick: int = -(10**12)
+
+
+@dataclass
+class _Arm:
+    tau: np.ndarray = field(default_factory=lambda: np.zeros(7))
+    last_tau_tick: int = -(10**12)
+
+
+class SimCore:
+    """MuJoCo physics for the robot (and a scenario's obstacles), stepped one tick at a time.
+
+    Args:
+        model: the compiled model (e.g. `Scenario.build_model()`); default: robot on a floor.
+        base_start: (x m, y m, yaw rad) at tick 0.
+        q_start: (7,) arm joints [rad] at tick 0 (default: the robot's home).
+        config: physics and safety settings.
+        robot: limits (tau_max, base limits).
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel | None = None,
+        base_start: np.ndarray | None = None,
+        q_start: np.ndarray | None = None,
+        config: SimConfig | None = None,
+        robot: Robot | None = None,
+    ) -> None:
+        self.robot = robot or load_robot()
+        self.config = config or SimConfig()
+        self.model = model if model is not None else build_model(self.robot, self.config.timestep_s)
+        if abs(self.model.opt.timestep - self.config.timestep_s) > 1e-12:
+            raise SimError(
+                f"model timestep {self.model.opt.timestep} s differs from SimConfig.timestep_s "
+                f"{self.config.timestep_s} s"
+            )
+        self.data = mujoco.MjData(self.model)
+        self._qadr_base, self._qadr_arm = qpos_index(self.model)
+        self._vadr_base, self._vadr_arm = dof_index(self.model)
+        self._site = self.model.site(EE_SITE).id
+        names = [self.model.actuator(i).name for i in range(self.model.nu)]
+        self._act_arm = np.array([names.index(f"tau_{j.name}") for j in self.robot.joints])
+        self._act_base = np.array([names.index(f"vel_{n}") for n in ("base_x", "base_y", "base_yaw")])
+        self._tau_max = self.robot.tau_max
+        self._hold_vec = np.zeros(self.model.nv)
+        self._hold_out = np.zeros(self.model.nv)
+        b = self.robot.base
+        self._v_max, self._w_max = b.v_max_mps, b.omega_max_radps
+        self._dv_max = b.a_max_mps2 * self.config.timestep_s
+        self._dw_max = b.alpha_max_radps2 * self.config.timestep_s
+        self._base_start = np.zeros(3) if base_start is None else np.asarray(base_start, dtype=float)
+        self._q_start = self.robot.q_home if q_start is None else self.robot.check_q(q_start)
+        self.reset()
+
+    # ------------------------------------------------------------ lifecycle
+
+    def reset(self) -> SimState:
+        """Back to tick 0 at the start pose (perturbed by the seeded noise, if any)."""
+        d = self.data
+        mujoco.mj_resetData(self.model, d)
+        q0 = self._q_start.copy()
+        if self.config.q_noise_rad > 0:
+            rng = np.random.default_rng(self.config.seed)
+            q0 = np.clip(
+                q0 + rng.normal(0.0, self.config.q_noise_rad, 7), self.robot.q_lower, self.robot.q_upper
+            )
+        d.qpos[self._qadr_base] = self._base_start
+        d.qpos[self._qadr_arm] = q0
+        self.tick = 0
+        self.counters = SimCounters()
+        self._base = _Base()
+        self._arm = _Arm()
+        self._arm_holding = True
+        self._base_holding = True
+        self._applied = np.zeros(7)
+        mujoco.mj_step1(self.model, d)
+        self._state = self._read_state()
+        return self._state
+
+    @property
+    def state(self) -> SimState:
+        """The state at the current tick."""
+        return self._state
+
+    @property
+    def sim_time_ns(self) -> int:
+        return self.tick * self.config.dt_ns
+
+    # ------------------------------------------------------------ input checks
+
+    def _accept_torque(self, tau: object) -> bool:
+        try:
+            t = np.asarray(tau, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            self.counters.torque_rejected += 1
+            return False
+        if t.shape != (7,) or not np.all(np.isfinite(t)):
+            self.counters.torque_rejected += 1
+            return False
+        if np.any(np.abs(t) > self._tau_max):
+            self.counters.torque_clamped += 1
+            t = np.clip(t, -self._tau_max, self._tau_max)
+        self._arm.tau = t
+        self._arm.last_tau_tick = self.tick
+        return True
+
+    def _accept_base(self, cmd: object) -> bool:
+        try:
+            v, w = (float(x) for x in cmd)  # type: ignore[union-attr]
+        except (TypeError, ValueError):
+            self.counters.base_rejected += 1
+            return False
+        if not (math.isfinite(v) and math.isfinite(w)):
+            self.counters.base_rejected += 1
+            return False
+        if abs(v) > self._v_max or abs(w) > self._w_max:
+            self.counters.base_clamped += 1
+            v = min(max(v, -self._v_max), self._v_max)
+            w = min(max(w, -self._w_max), self._w_max)
+        self._base.cmd = (v, w)
+        self._base.last_cmd_tick = self.tick
+        return True
+
+    # ------------------------------------------------------------ the step
+
+    def step(
+        self, arm_torque: np.ndarray | None = None, base_cmd: tuple[float, float] | None = None
+    ) -> SimState:
+        """Apply this tick's fresh commands (None: none came), integrate one physics step, return the state.
+
+        Args:
+            arm_torque: (7,) joint torques [N·m] for this tick, or None.
+            base_cmd: (v [m/s], ω [rad/s]) for this tick, or None.
+        """
+        cfg, c, d = self.config, self.counters, self.data
+        if arm_torque is not None:
+            self._accept_torque(arm_torque)
+        if base_cmd is not None:
+            self._accept_base(base_cmd)
+
+        # arm: the last fresh torque, or hold when it is too old
+        arm_holding = self.tick - self._arm.last_tau_tick >= cfg.arm_timeout_ticks
+        if arm_holding:
+            # joint damping through the arm's inertia, D = M / T (stable at any T >> dt), plus the bias
+            vec = self._hold_vec
+            vec[self._vadr_arm] = d.qvel[self._vadr_arm]
+            mujoco.mj_mulM(self.model, d, self._hold_out, vec)
+            damp = self._hold_out[self._vadr_arm] / cfg.hold_time_constant_s
+            tau = np.clip(d.qfrc_bias[self._vadr_arm] - damp, -self._tau_max, self._tau_max)
+            c.arm_hold_ticks += 1
+            if not self._arm_holding:
+                c.arm_hold_events += 1
+        else:
+            tau = self._arm.tau
+        self._arm_holding = arm_holding
+        self._applied = tau
+
+        # base: unicycle speeds toward the command (or zero when stale) within the acceleration limits
+        b = self._base
+        base_holding = self.tick - b.last_cmd_tick >= cfg.base_timeout_ticks
+        v_target, w_target = (0.0, 0.0) if base_holding else b.cmd
+        if base_holding:
+            c.base_hold_ticks += 1
+            if not self._base_holding:
+                c.base_hold_events += 1
+        self._base_holding = base_holding
+        b.v_mps += min(max(v_target - b.v_mps, -self._dv_max), self._dv_max)
+        b.omega_radps += min(max(w_target - b.omega_radps, -self._dw_max), self._dw_max)
+        yaw = d.qpos[self._qadr_base[2]]
+        ctrl = d.ctrl
+        ctrl[self._act_arm] = tau
+        ctrl[self._act_base[0]] = b.v_mps * math.cos(yaw)
+        ctrl[self._act_base[1]] = b.v_mps * math.sin(yaw)
+        ctrl[self._act_base[2]] = b.omega_radps
+
+        mujoco.mj_step2(self.model, d)
+        self.tick += 1
+        mujoco.mj_step1(self.model, d)
+        self._state = self._read_state()
+        return self._state
+
+    def _read_state(self) -> SimState:
+        d = self.data
+        base = d.qpos[self._qadr_base].copy()
+        bvel = d.qvel[self._vadr_base].copy()
+        yaw = float(base[2])
+        quat = np.empty(4)
+        mujoco.mju_mat2Quat(quat, d.site_xmat[self._site])
+        return SimState(
+            tick=self.tick,
+            sim_time_ns=self.tick * self.config.dt_ns,
+            base_pose=base,
+            base_qvel=bvel,
+            base_v_mps=float(bvel[0] * math.cos(yaw) + bvel[1] * math.sin(yaw)),
+            base_omega_radps=float(bvel[2]),
+            q=d.qpos[self._qadr_arm].copy(),
+            qd=d.qvel[self._vadr_arm].copy(),
+            tau=np.array(self._applied, dtype=float),
+            ee_pos_m=d.site_xpos[self._site].copy(),
+            ee_quat_wxyz=quat,
+            arm_holding=self._arm_holding,
+            base_holding=self._base_holding,
+            rejected_commands=self.counters.rejected_total,
+        )

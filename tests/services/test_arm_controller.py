@@ -1,0 +1,145 @@
+"""The arm controller's pure core: the moving-base reference, the null space, and the acceptance figures
+of the paper's linear path (sim core + arm core in lockstep, no bus)."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from services.arm.closed_loop import run_closed_loop
+from services.arm.controller import ArmController, ArmControllerError, ArmGains, ArmMeasurement
+from sim.kinematics import ArmDynamics, ArmKinematics
+from sim.scenario import load_scenario, solve_ik
+from sim.trajectory import matrix_to_quat, quat_log, quat_to_matrix
+
+
+@pytest.fixture(scope="module")
+def linear():
+    return load_scenario("linear")
+
+
+def _base_motion():
+    """A unicycle with changing speed and yaw rate, integrated tightly: pose, v, ω, v̇, ω̇ at any t."""
+
+    def v(t):
+        return 0.3 + 0.2 * math.sin(1.3 * t)
+
+    def w(t):
+        return 0.4 * math.cos(0.9 * t)
+
+    def rhs(t, s):
+        return [v(t) * math.cos(s[2]), v(t) * math.sin(s[2]), w(t)]
+
+    sol = solve_ivp(rhs, (0, 10), [0.5, -0.3, 0.2], rtol=1e-12, atol=1e-12, dense_output=True)
+
+    def at(t):
+        return sol.sol(t), v(t), w(t), 0.26 * math.cos(1.3 * t), -0.36 * math.sin(0.9 * t)
+
+    return at
+
+
+def test_reference_in_the_arm_frame_is_consistent_with_its_derivatives(linear):
+    """v_d^A and a_d^A (and ω, α) are the time derivatives of the reference seen from the moving base."""
+    arm = ArmController(linear.trajectory)
+    base = _base_motion()
+
+    def ref(t):
+        pose, v, w, vd, wd = base(t)
+        return arm.reference_in_arm_frame(t, pose, v, w, (vd, wd))
+
+    h = 1e-4
+    for t in (2.0, 2.7, 5.3, 8.1):  # in the blend and the cruise of the LSPB
+        p, R, v, om, a, al, _ = ref(t)
+        pp, Rp, vp, omp, *_ = ref(t + h)
+        pm, Rm, vm, omm, *_ = ref(t - h)
+        np.testing.assert_allclose((pp - pm) / (2 * h), v, atol=1e-6)
+        np.testing.assert_allclose((vp - vm) / (2 * h), a, atol=1e-5)
+        # ω in A: R(t+h) R(t-h)ᵀ = Exp(2h ω)
+        w_fd = 2 * quat_log(matrix_to_quat(Rp @ Rm.T)) / (2 * h)
+        np.testing.assert_allclose(w_fd, om, atol=1e-6)
+        np.testing.assert_allclose((omp - omm) / (2 * h), al, atol=1e-5)
+
+
+def test_a_base_standing_still_sees_the_world_reference(linear):
+    arm = ArmController(linear.trajectory)
+    p, R, v, om, a, al, smp = arm.reference_in_arm_frame(10.0, np.zeros(3), 0.0, 0.0)
+    T_A = arm.robot.T_base_armbase
+    np.testing.assert_allclose(p, smp.pos_m - T_A[:3, 3], atol=1e-12)
+    np.testing.assert_allclose(v, smp.vel_mps, atol=1e-12)
+    np.testing.assert_allclose(R, quat_to_matrix(smp.quat_wxyz), atol=1e-12)
+
+
+def test_null_space_terms_do_not_change_the_task_acceleration(linear):
+    """J q̈ is the same for α = 0 and α > 0 (and joint-limit pushes): they act in the null space only."""
+    rng = np.random.default_rng(5)
+    kin, dyn = ArmKinematics(), ArmDynamics()
+    for _ in range(5):
+        q = linear.q_start + rng.normal(0, 0.01, 7)
+        qd = rng.normal(0, 0.1, 7)
+        meas = ArmMeasurement(1500, 1_500_000_000, np.array([0.0, 0.0, 0.02]), 0.05, 0.02, q, qd)
+        taus = []
+        for gains in (
+            ArmGains(alpha=0.0, beta=0.0, k_limit=0.0),
+            ArmGains(alpha=80.0, beta=9.0, k_limit=50.0),
+        ):
+            cmd = ArmController(linear.trajectory, gains).step(meas)
+            assert not cmd.clamped
+            taus.append(cmd.tau)
+        M, bias = dyn.compute(
+            q, qd, meas.base_pose, np.array([0.05 * math.cos(0.02), 0.05 * math.sin(0.02), 0.02])
+        )
+        J = kin.jacobian(q)
+        x0, x1 = (J @ np.linalg.solve(M, t - bias) for t in taus)
+        np.testing.assert_allclose(x0, x1, atol=1e-6)
+        assert np.abs(taus[0] - taus[1]).max() > 1e-3  # while the joint torques differ
+
+
+def test_joint_limit_push_acts_only_near_the_limits(linear):
+    arm = ArmController(linear.trajectory)
+    lo, hi = arm.robot.q_lower, arm.robot.q_upper
+    np.testing.assert_array_equal(arm.joint_limit_push((lo + hi) / 2), 0.0)
+    assert np.all(arm.joint_limit_push(lo + 1e-3) > 0) and np.all(arm.joint_limit_push(hi - 1e-3) < 0)
+
+
+def test_bad_state_and_gains_are_refused(linear):
+    arm = ArmController(linear.trajectory)
+    q = linear.q_start.copy()
+    q[2] = np.nan
+    with pytest.raises(ArmControllerError, match="finite"):
+        arm.step(ArmMeasurement(0, 0, np.zeros(3), 0.0, 0.0, q, np.zeros(7)))
+    with pytest.raises(ArmControllerError, match="7 q"):
+        arm.step(ArmMeasurement(0, 0, np.zeros(3), 0.0, 0.0, np.zeros(6), np.zeros(7)))
+    with pytest.raises(ArmControllerError, match="alpha"):
+        ArmGains(alpha=-1.0)
+
+
+def test_linear_path_tracking_pure_cores(linear):
+    """The paper's linear path, sim + arm cores in lockstep (first 12 s: start, blend, cruise)."""
+    res = run_closed_loop(linear, duration_s=12.0)
+    s = res.summary()
+    print("linear (pure cores, 12 s):", {k: round(v, 9) for k, v in s.items()})
+    assert s["ee_pos_err_rms_m"] < 1e-3 and s["ee_pos_err_max_m"] < 3e-3
+    assert s["ee_rot_err_rms_rad"] < 0.01
+    assert res.torque_clamped_ticks == 0
+    assert np.all(res.q_min > ArmKinematics().robot.q_lower) and np.all(
+        res.q_max < ArmKinematics().robot.q_upper
+    )
+
+
+def test_null_space_term_raises_manipulability_at_equal_error(linear):
+    """From a poorly conditioned start (same EE pose, another elbow), α > 0 climbs the manipulability."""
+    kin = ArmKinematics()
+    T0 = linear.trajectory.sample_world_T(0.0)
+    q_poor = solve_ik(kin, T0, linear.base_start, np.array([0.8, -0.4, -0.8, -2.2, 0.5, 1.8, 0.785]))
+    sc = dataclasses.replace(linear, q_start=q_poor)
+    off = run_closed_loop(sc, gains=ArmGains(alpha=0.0), duration_s=8.0).summary()
+    on = run_closed_loop(sc, gains=ArmGains(), duration_s=8.0).summary()
+    print(
+        f"manipulability mean: alpha=0 {off['manipulability_mean']:.4f}, alpha={ArmGains().alpha} "
+        f"{on['manipulability_mean']:.4f}; EE error RMS {off['ee_pos_err_rms_m']:.2e} / {on['ee_pos_err_rms_m']:.2e} m"
+    )
+    assert on["manipulability_mean"] > off["manipulability_mean"] * 1.1
+    for s in (off, on):  # equal (and tiny) EE error
+        assert s["ee_pos_err_rms_m"] < 1e-4 and s["ee_rot_err_rms_rad"] < 1e-3

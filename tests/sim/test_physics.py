@@ -1,0 +1,159 @@
+"""The physics core: watchdogs, bad-input handling, base limits, determinism, agreement with the kinematics."""
+
+import math
+
+import numpy as np
+import pytest
+
+from sim.errors import SimError
+from sim.kinematics import ArmDynamics, ArmKinematics
+from sim.physics import SimConfig, SimCore
+from sim.robot import load_robot
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return load_robot()
+
+
+def _gravity(core):
+    """The bias torques at the current state (what holds the arm still)."""
+    st = core.state
+    _, bias = ArmDynamics(core.model).compute(st.q, st.qd, st.base_pose, st.base_qvel)
+    return bias
+
+
+def test_bad_timing_settings_fail_at_construction():
+    with pytest.raises(SimError, match="whole number"):
+        SimConfig(arm_timeout_s=0.0055)
+    with pytest.raises(SimError, match="whole number"):
+        SimConfig(base_timeout_s=0.0)
+
+
+def test_sim_time_is_ticks_times_dt_and_gravity_compensation_holds_still():
+    core = SimCore()
+    q0 = core.state.q.copy()
+    for k in range(200):
+        st = core.step(_gravity(core), None)
+        assert st.tick == k + 1 and st.sim_time_ns == (k + 1) * 1_000_000
+    assert np.abs(st.q - q0).max() < 1e-6
+    assert not st.arm_holding
+
+
+def test_ee_pose_in_the_state_is_the_kinematics_of_the_measured_configuration():
+    core = SimCore(base_start=np.array([0.5, -0.2, 0.7]))
+    st = core.step(np.zeros(7), (0.3, 0.2))
+    for _ in range(50):
+        st = core.step(None, (0.3, 0.2))
+    T = ArmKinematics().T_world_ee(st.q, tuple(st.base_pose))
+    np.testing.assert_allclose(st.ee_pos_m, T[:3, 3], atol=1e-9)
+    R = np.empty(9)
+    import mujoco
+
+    mujoco.mju_quat2Mat(R, st.ee_quat_wxyz)
+    np.testing.assert_allclose(R.reshape(3, 3), T[:3, :3], atol=1e-9)
+
+
+def test_arm_holds_five_ms_after_the_last_fresh_torque():
+    core = SimCore()
+    tau = _gravity(core)
+    st = core.step(tau, None)  # fresh at tick 0, applied during step 0 -> 1
+    assert not st.arm_holding
+    flags = [core.step(None, None).arm_holding for _ in range(8)]  # steps 1..8
+    # steps 1..4 reuse the torque (it is < 5 ms old), step 5 (5 ms after it) holds
+    assert flags == [False, False, False, False, True, True, True, True]
+    assert core.counters.arm_hold_events == 1
+    # the hold damps: joint velocities decay
+    core.data.qvel[3:10] = 0.5
+    import mujoco
+
+    mujoco.mj_step1(core.model, core.data)
+    for _ in range(300):
+        st = core.step(None, None)
+    assert np.abs(st.qd).max() < 0.05 and st.arm_holding
+    st = core.step(_gravity(core), None)
+    assert not st.arm_holding
+
+
+def test_base_stops_100_ms_after_the_last_command_within_its_limits(robot):
+    core = SimCore()
+    st = core.state
+    vs = []
+    for k in range(2500):
+        st = core.step(None, (1.0, 0.0) if k == 0 or k < 1200 else None)
+        vs.append(core._base.v_mps)
+        if k < 1200:
+            assert not st.base_holding
+    dv = np.diff(np.array([0.0, *vs]))
+    assert np.abs(dv).max() <= robot.base.a_max_mps2 * 1e-3 + 1e-12
+    assert vs[1199] == pytest.approx(1.0)  # reached the command at 1 m/s² in 1 s
+    assert st.base_holding and vs[-1] == 0.0 and core.counters.base_hold_events == 1
+    # the first hold tick: 100 ticks after the last command at tick 1199
+    core2 = SimCore()
+    core2.step(None, (0.5, 0.0))
+    flags = [core2.step(None, None).base_holding for _ in range(101)]
+    assert flags.index(True) == 99  # step 100 is the first without a fresh command within 100 ms
+
+
+def test_unicycle_base_moves_along_its_heading():
+    core = SimCore(base_start=np.array([0.0, 0.0, math.pi / 3]))
+    for _ in range(800):
+        st = core.step(_gravity(core), (0.4, 0.0))
+    yaw = st.base_pose[2]
+    lateral = -st.base_qvel[0] * math.sin(yaw) + st.base_qvel[1] * math.cos(yaw)
+    assert abs(lateral) < 1e-3 and st.base_v_mps > 0.3
+    assert st.base_pose[1] / st.base_pose[0] == pytest.approx(math.tan(math.pi / 3), rel=1e-2)
+    for _ in range(500):
+        st = core.step(_gravity(core), (0.0, 0.5))
+    assert st.base_omega_radps == pytest.approx(0.5, abs=0.02)
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [np.full(7, np.nan), np.array([0, 0, np.inf, 0, 0, 0, 0]), np.zeros(6), "seven", None],
+)
+def test_non_finite_or_malformed_torques_are_rejected_and_counted(bad):
+    core = SimCore()
+    good = _gravity(core)
+    core.step(good, None)
+    if bad is None:
+        return
+    st = core.step(bad, None)
+    assert core.counters.torque_rejected == 1
+    np.testing.assert_array_equal(st.tau, good)  # the last good torque, not the bad one
+    assert st.rejected_commands == 1
+
+
+def test_out_of_range_torques_are_clamped_and_counted(robot):
+    core = SimCore()
+    st = core.step(np.full(7, 1e6), None)
+    np.testing.assert_array_equal(st.tau, robot.tau_max)
+    st = core.step(-np.full(7, 1e6), None)
+    np.testing.assert_array_equal(st.tau, -robot.tau_max)
+    assert core.counters.torque_clamped == 2 and np.all(np.isfinite(st.q))
+
+
+def test_bad_base_commands_are_rejected_or_clamped(robot):
+    core = SimCore()
+    core.step(None, (float("nan"), 0.0))
+    core.step(None, (0.0, float("-inf")))
+    core.step(None, "fast")
+    assert core.counters.base_rejected == 3 and core._base.cmd == (0.0, 0.0)
+    core.step(None, (50.0, -9.0))
+    assert core.counters.base_clamped == 1
+    assert core._base.cmd == (robot.base.v_max_mps, -robot.base.omega_max_radps)
+
+
+def test_same_seed_same_run_other_seed_other_run():
+    def run(seed):
+        core = SimCore(config=SimConfig(seed=seed, q_noise_rad=0.01))
+        out = []
+        rng = np.random.default_rng(0)
+        for _ in range(300):
+            st = core.step(rng.normal(0, 2.0, 7) + _gravity(core), (0.2, 0.1))
+            out.append(np.concatenate((st.q, st.qd, st.base_pose, st.ee_pos_m)))
+        return np.array(out)
+
+    a, b, c = run(3), run(3), run(4)
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, c)
