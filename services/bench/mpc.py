@@ -1,0 +1,206 @@
+"""MPC tick figures: IRM query, linearization and QP solve per tick (median, p99), closed loop on `linear`.
+
+The core (`services.mpc.MpcCore`) runs synchronously against an ideal unicycle plant (20 substeps a tick)
+on the linear scenario; the IRM is queried in-process through `BackendIrm` (score and gradient at the
+predicted poses, the Gaussian-weighted centroid on a local lattice), so `irm_ms` is that backend's cost,
+not a bus round trip. `--irm auto` uses the voxel grid (the map at irm_model.grid.DEFAULT_MAP_PATH, or a
+small one built on the spot) and falls back to the analytic field, saying which in `irm_source`.
+Every solved QP's KKT residuals are checked, and a sample of them is re-solved by a second solver
+(qpsolvers, e.g. quadprog) for the largest difference. The first ticks of each run (solver set-up,
+cold caches) are reported apart and left out of the percentiles.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import time
+
+import numpy as np
+
+from services.mpc import dynamics as dyn
+from services.mpc.config import MpcConfig
+from services.mpc.core import BaseState, EeHorizon, MpcCore
+from services.mpc.irm import AnalyticIrm, BackendIrm
+from services.mpc.obstacles import ObstacleMap
+
+TARGETS_MS = {"qp_p99": 0.5, "tick_p99": 5.0}
+WARMUP_TICKS = 3
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--irm", choices=("auto", "grid", "analytic"), default="auto", help="IRM backend")
+    parser.add_argument("--ticks", type=int, default=0, help="ticks per run (default: the whole scenario)")
+    parser.add_argument("--runs", type=int, default=2, help="closed-loop runs (the core reset between)")
+    parser.add_argument("--n-steps", type=int, default=20, help="horizon N")
+    parser.add_argument("--formulation", choices=("dense", "sparse", "auto"), default=None)
+    parser.add_argument("--config", default=None, help="MPC config file (default deploy/mpc.toml)")
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="TABLE.KEY=VALUE", help="config override"
+    )
+    parser.add_argument(
+        "--grid-samples", type=int, default=300_000, help="samples of a grid built on the spot"
+    )
+    parser.add_argument("--scenario", default="linear")
+
+
+def _stats(values: list[float]) -> dict[str, float]:
+    a = np.asarray(values, dtype=np.float64)
+    if a.size == 0:
+        return {"median": float("nan"), "p99": float("nan"), "max": float("nan"), "mean": float("nan")}
+    return {
+        "median": round(float(np.median(a)), 4),
+        "p99": round(float(np.percentile(a, 99)), 4),
+        "max": round(float(a.max()), 4),
+        "mean": round(float(a.mean()), 4),
+    }
+
+
+def _backend(kind: str, robot: object, samples: int) -> tuple[object, str]:
+    """(backend, description) for `kind`; auto tries the grid first."""
+    if kind in ("auto", "grid"):
+        try:
+            from irm_model.grid import DEFAULT_MAP_PATH, GridBackend, GridMap
+
+            if DEFAULT_MAP_PATH.is_file():
+                return GridBackend.from_file(DEFAULT_MAP_PATH, robot), f"grid: {DEFAULT_MAP_PATH.name}"
+            from irm_model.sampling import BuildConfig, build_grid
+
+            t0 = time.perf_counter()
+            cfg = BuildConfig(
+                samples=samples,
+                angle_res_rad=math.pi / 4,
+                azimuth_bins=32,
+                device="cpu",
+                compile=False,
+                progress=False,
+            )
+            result = build_grid(cfg, robot)
+            backend = GridBackend(GridMap.from_build(result, robot.model_hash), robot)
+            return backend, (
+                f"grid: built here, {samples} samples, 5 cm, π/4, 32 azimuth bins, {time.perf_counter() - t0:.1f} s"
+            )
+        except Exception as exc:  # noqa: BLE001 - any failure to get a grid means the analytic field
+            if kind == "grid":
+                raise
+            reason = f"{type(exc).__name__}: {exc}"
+    else:
+        reason = "asked for"
+    return AnalyticIrm(robot.T_base_armbase, robot.model_hash), f"analytic (smooth stand-in; grid: {reason})"
+
+
+def run(args: argparse.Namespace) -> dict:
+    from sim.robot import load_robot
+    from sim.scenario import load_scenario
+
+    robot = load_robot()
+    scenario = load_scenario(args.scenario, robot)
+    overrides = [f"horizon.n_steps={args.n_steps}", *args.set]
+    if args.formulation:
+        overrides.append(f'solver.formulation="{args.formulation}"')
+    cfg = MpcConfig.load(args.config, overrides)
+    backend, source = _backend(args.irm, robot, args.grid_samples)
+    irm = BackendIrm.from_config(backend, cfg.irm)
+    obstacles = ObstacleMap.from_scenario(scenario.obstacles).merged(
+        ObstacleMap.from_records(cfg.obstacles.map)
+    )
+    dt_s, dt_ns = cfg.horizon.dt_s, int(round(cfg.horizon.dt_s * 1e9))
+    ticks = args.ticks or int(round(scenario.duration_s / dt_s))
+    n_ee = cfg.horizon.n_steps + 10
+    ee_cache: dict[int, np.ndarray] = {}
+
+    def ee_at(t_ns: int) -> EeHorizon:
+        times = t_ns + dt_ns * np.arange(n_ee, dtype=np.int64)
+        T = [ee_cache.setdefault(int(t), scenario.trajectory.sample_world_T(t * 1e-9)) for t in times]
+        return EeHorizon(times, np.stack(T))
+
+    timing: dict[str, list[float]] = {"tick": [], "irm": [], "linearize": [], "qp": []}
+    first: list[float] = []
+    iters: list[int] = []
+    statuses: dict[str, int] = {}
+    fallbacks: dict[str, int] = {}
+    kkt = {"primal": 0.0, "dual": 0.0, "complementarity": 0.0}
+    ratios: list[float] = []
+    clearance = math.inf
+    sampled = []
+    from irm_model.backend import BaseGrid
+
+    for _ in range(args.runs):
+        core = MpcCore(cfg, robot.base, robot.model_hash, obstacles=obstacles)
+        x, u = scenario.base_start.copy(), np.zeros(2)
+        for i in range(ticks):
+            t_ns = i * dt_ns
+            ee = ee_at(t_ns)
+            plan = core.step(BaseState(t_ns, *x, *u), ee, irm)
+            if i < WARMUP_TICKS:
+                first.append(plan.timing_ms["tick"])
+            else:
+                for k in timing:
+                    timing[k].append(plan.timing_ms[k])
+            iters.append(plan.iterations)
+            statuses[plan.status] = statuses.get(plan.status, 0) + 1
+            if plan.fallback:
+                fallbacks[plan.fallback_name] = fallbacks.get(plan.fallback_name, 0) + 1
+            if plan.ok and plan.solution is not None:
+                for k, v in plan.solution.kkt_residuals().items():
+                    kkt[k] = max(kkt[k], v)
+                if i % 25 == 0:
+                    sampled.append(plan.solution)
+            if i % 10 == 0:
+                best = backend.slice(ee.T_world_ee[0], BaseGrid.around(x[0], x[1], 2.0, 0.05, 16)).max()
+                if best > 0:
+                    ratios.append(float(backend.score(ee.T_world_ee[:1], x[None])[0] / best))
+            if not obstacles.empty:
+                clearance = min(clearance, float(core.clearance_m(x[None])[0]))
+            u = plan.cmd
+            for _ in range(20):
+                x = dyn.step(x, u, dt_s / 20)
+
+    cross: dict[str, object] = {"solver": None, "max_abs_diff": None, "qps": 0}
+    try:
+        import qpsolvers
+
+        from services.mpc.qp import solve_qpsolvers
+
+        others = [s for s in qpsolvers.available_solvers if s != "proxqp"]
+        if others:
+            diffs = [float(np.max(np.abs(solve_qpsolvers(s.problem, others[0]).x - s.x))) for s in sampled]
+            cross = {"solver": others[0], "max_abs_diff": max(diffs) if diffs else None, "qps": len(diffs)}
+    except ImportError:
+        pass
+
+    tick, qp = _stats(timing["tick"]), _stats(timing["qp"])
+    return {
+        "irm_source": source,
+        "scenario": args.scenario,
+        "plant": "ideal unicycle, 20 substeps a tick",
+        "n_steps": cfg.horizon.n_steps,
+        "dt_s": dt_s,
+        "formulation": "sparse" if cfg.use_sparse else "dense",
+        "solver": "proxqp sparse" if cfg.use_sparse else "proxqp dense PrimalDualLDLT, warm start",
+        "eps_abs": cfg.solver.eps_abs,
+        "ticks": len(timing["tick"]),
+        "runs": args.runs,
+        "cpu_count": os.cpu_count(),
+        "tick_ms": tick,
+        "qp_ms": qp,
+        "irm_ms": _stats(timing["irm"]),
+        "linearize_ms": _stats(timing["linearize"]),
+        "mpc_only_ms": _stats([t - r for t, r in zip(timing["tick"], timing["irm"], strict=True)]),
+        "first_ticks_ms": _stats(first),
+        "iterations": {"median": float(np.median(iters)), "max": int(max(iters))},
+        "rate_hz_at_tick_p99": round(1e3 / tick["p99"], 1) if tick["p99"] > 0 else None,
+        "statuses": statuses,
+        "fallbacks": fallbacks,
+        "kkt_max": kkt,
+        "crosscheck": cross,
+        "score_ratio_mean": round(float(np.mean(ratios)), 4) if ratios else None,
+        "score_ratio_min": round(float(np.min(ratios)), 4) if ratios else None,
+        "min_clearance_m": None if math.isinf(clearance) else round(clearance, 4),
+        "targets_ms": TARGETS_MS,
+        "meets_targets": {
+            "qp_p99": qp["p99"] < TARGETS_MS["qp_p99"],
+            "tick_p99": tick["p99"] < TARGETS_MS["tick_p99"],
+        },
+    }

@@ -1,0 +1,180 @@
+"""The MPC's settings: one frozen dataclass per TOML table of `deploy/mpc.toml`, all in SI units.
+
+`MpcConfig.load(path, overrides)` reads the file, applies "table.key=value" overrides (the command line's),
+and refuses unknown tables or keys, naming the valid ones. Limits left out (None) come from the robot's
+`BaseSpec` (the Scout 2.0's) when the core is built.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from services.mpc.errors import MpcError
+
+DEFAULT_PATH = Path(__file__).resolve().parents[2] / "deploy" / "mpc.toml"
+
+
+@dataclass(frozen=True)
+class HorizonConfig:
+    dt_s: float = 0.1  # MPC step [s]
+    n_steps: int = 20  # horizon N
+
+
+@dataclass(frozen=True)
+class WeightsConfig:
+    """Cost of eq. 5: ||x_k − x̂_k||²_Q + ||u_k||²_R + ||Δu_k||²_S + w_irm·φ_IRM(x_k), plus the terminal Q_N."""
+
+    q_xy: float = 4.0  # [1/m²]
+    q_yaw: float = 0.5  # [1/rad²]; only with irm.yaw_reference = "centroid"
+    terminal_factor: float = 4.0  # Q_N = terminal_factor · Q
+    r_v: float = 0.2  # [s²/m²]
+    r_omega: float = 0.1  # [s²/rad²]
+    s_v: float = 2.0  # on Δv per step [s²/m²]
+    s_omega: float = 1.0  # on Δω per step [s²/rad²]
+    w_irm: float = 10.0  # weight of φ_IRM = 1 − score
+    irm_curvature_xy: float = 30.0  # PSD curvature of φ_IRM's model [1/m²] (qp.py); ~ the score's own
+    irm_curvature_yaw: float = 5.0  # [1/rad²]
+    trust: float = 1e-3  # prox weight on the SQP step ||u − ū||² [s²/m², s²/rad²]
+
+
+@dataclass(frozen=True)
+class IrmConfig:
+    sigma_m: float = 0.3  # Gaussian width of the centroid's weights around the predicted base [m]
+    sigma_yaw_rad: float = 0.6  # its width in yaw [rad]
+    yaw_reference: str = "centroid"  # "centroid": track the centroid's yaw (q_yaw); "free": φ_IRM alone
+    centroid_half_m: float = 0.6  # half-size of the local lattice the in-process centroid is taken on [m]
+    centroid_n_xy: int = 7  # lattice points per axis
+    centroid_half_yaw_rad: float = 1.2  # yaw half-range of the lattice around the predicted yaw [rad]
+    centroid_n_yaw: int = 7
+    good_fraction: float = 0.5  # cells below this fraction of the local best score carry no weight
+    max_age_s: float = 1.0  # the last answer is reused up to this age [s], then the in-process backend
+
+
+@dataclass(frozen=True)
+class LimitsConfig:
+    """Input limits; None = the robot's BaseSpec value. The reverse speed limit defaults to −v_max."""
+
+    v_max_mps: float | None = None
+    v_min_mps: float | None = None
+    omega_max_radps: float | None = None
+    a_max_mps2: float | None = None
+    alpha_max_radps2: float | None = None
+
+
+@dataclass(frozen=True)
+class ObstaclesConfig:
+    margin_m: float = 0.10  # clearance kept between the footprint circles and any obstacle [m]
+    footprint_circles: int = 3  # circles covering the base rectangle
+    activation_m: float = 1.5  # constraints on circles farther than this from any obstacle are off [m]
+    map: tuple[dict[str, Any], ...] = ()  # {"circle" = [x, y, r]} or {"box" = [x, y, yaw, hx, hy]}
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    formulation: str = "auto"  # "dense" (condensed, u only) | "sparse" (x and u) | "auto"
+    sparse_above_steps: int = 60  # "auto" uses the sparse API for N above this
+    eps_abs: float = 1e-8
+    eps_rel: float = 0.0
+    max_iter: int = 200
+    eps_duality_gap: float | None = 1e-7  # also require |duality gap| ≤ this (ProxSuite check_duality_gap)
+    creep_mps: float = 0.05  # linearize standing steps at this speed (see MpcCore._creep) [m/s]
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    state_timeout_s: float = 0.25  # a state older than this (sim time) is refused [s]
+    max_fallback_steps: int | None = None  # shifted-plan fallback ticks in a row; None = N
+
+
+@dataclass(frozen=True)
+class MpcConfig:
+    horizon: HorizonConfig = field(default_factory=HorizonConfig)
+    weights: WeightsConfig = field(default_factory=WeightsConfig)
+    irm: IrmConfig = field(default_factory=IrmConfig)
+    limits: LimitsConfig = field(default_factory=LimitsConfig)
+    obstacles: ObstaclesConfig = field(default_factory=ObstaclesConfig)
+    solver: SolverConfig = field(default_factory=SolverConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+
+    def __post_init__(self) -> None:
+        h, w, irm, s = self.horizon, self.weights, self.irm, self.solver
+        if not (h.dt_s > 0 and math.isfinite(h.dt_s)) or h.n_steps < 1:
+            raise MpcError(f"horizon needs dt_s > 0 and n_steps ≥ 1, got {h.dt_s}, {h.n_steps}")
+        for f in dataclasses.fields(w):
+            v = getattr(w, f.name)
+            if not (math.isfinite(v) and v >= 0):
+                raise MpcError(f"weights.{f.name} must be finite and ≥ 0, got {v}")
+        if min(w.r_v, w.r_omega) + w.trust <= 0:
+            raise MpcError("weights: r_v, r_omega or trust must be > 0 so the QP is strictly convex")
+        if irm.yaw_reference not in ("centroid", "free"):
+            raise MpcError(f"irm.yaw_reference {irm.yaw_reference!r}; valid: 'centroid', 'free'")
+        if irm.sigma_m <= 0 or irm.sigma_yaw_rad <= 0 or irm.centroid_n_xy < 1 or irm.centroid_n_yaw < 1:
+            raise MpcError("irm: sigma_m, sigma_yaw_rad > 0 and centroid_n_xy, centroid_n_yaw ≥ 1 required")
+        if s.formulation not in ("dense", "sparse", "auto"):
+            raise MpcError(f"solver.formulation {s.formulation!r}; valid: 'dense', 'sparse', 'auto'")
+
+    @property
+    def use_sparse(self) -> bool:
+        s = self.solver
+        return s.formulation == "sparse" or (
+            s.formulation == "auto" and self.horizon.n_steps > s.sparse_above_steps
+        )
+
+    @staticmethod
+    def from_dict(data: dict[str, Any]) -> MpcConfig:
+        tables = {f.name: f.type for f in dataclasses.fields(MpcConfig)}
+        kwargs = {}
+        for name, values in data.items():
+            if name not in tables:
+                raise MpcError(f"unknown MPC config table [{name}]; valid: {', '.join(tables)}")
+            cls = _TABLE_TYPES[name]
+            if not isinstance(values, dict):
+                raise MpcError(f"[{name}] must be a table")
+            valid = {f.name for f in dataclasses.fields(cls)}
+            unknown = set(values) - valid
+            if unknown:
+                raise MpcError(
+                    f"unknown key(s) {sorted(unknown)} in [{name}]; valid: {', '.join(sorted(valid))}"
+                )
+            if name == "obstacles" and "map" in values:
+                values = {**values, "map": tuple(dict(r) for r in values["map"])}
+            kwargs[name] = cls(**values)
+        return MpcConfig(**kwargs)
+
+    @staticmethod
+    def load(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> MpcConfig:
+        """Read `path` (default deploy/mpc.toml), then apply overrides "table.key=value" (TOML values)."""
+        p = Path(path) if path is not None else DEFAULT_PATH
+        try:
+            data = tomllib.loads(p.read_text())
+        except FileNotFoundError as exc:
+            raise MpcError(f"MPC config {p} not found") from exc
+        except tomllib.TOMLDecodeError as exc:
+            raise MpcError(f"MPC config {p}: {exc}") from exc
+        for item in overrides:
+            key, sep, value = item.partition("=")
+            table, dot, name = key.strip().partition(".")
+            if not (sep and dot and name):
+                raise MpcError(f"override {item!r}: expected table.key=value, e.g. horizon.n_steps=30")
+            try:
+                parsed = tomllib.loads(f"v = {value.strip()}")["v"]
+            except tomllib.TOMLDecodeError:
+                parsed = value.strip()  # a bare string
+            data.setdefault(table, {})[name] = parsed
+        return MpcConfig.from_dict(data)
+
+
+_TABLE_TYPES = {
+    "horizon": HorizonConfig,
+    "weights": WeightsConfig,
+    "irm": IrmConfig,
+    "limits": LimitsConfig,
+    "obstacles": ObstaclesConfig,
+    "solver": SolverConfig,
+    "safety": SafetyConfig,
+}

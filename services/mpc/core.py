@@ -1,0 +1,471 @@
+"""The MPC core: one synchronous real-time-iteration step per tick, with its fallbacks. No I/O, no clock.
+
+`MpcCore.step(state, ee, irm)` maps (the base state, the EE horizon, the IRM's guide) to a `Plan`:
+
+1. Refuse bad input (the base is held: the command brakes to zero within the rate limits):
+   a non-finite state ("bad_state"), a state older than `safety.state_timeout_s` of sim time or older
+   than the last one ("stale_state"), an EE horizon with NaNs, bad shapes or unordered times
+   ("bad_ee_horizon").
+2. Linearization point: the previous plan shifted to the state's time (held at its last input past its
+   end), rolled out from the measured pose. The first tick holds the measured (v, ω).
+3. The IRM guide, in order: the answer given (an `IrmGuide`, or a callable that computes one for the
+   predicted poses); else the last accepted answer, shifted, while younger than `irm.max_age_s`
+   ("last_map"); else the in-process fallback backend ("grid", or its name); else "hold": the reference is
+   the current pose and w_IRM = 0, so the plan brakes and holds position. An answer that is malformed,
+   for another robot, or stale is refused and named ("irm_refused:<why>") before falling back.
+4. One QP (condensed + ProxSuite dense, or sparse for long horizons), warm-started from the last result.
+   Solved: u = ū + δu is the plan. Infeasible, unconverged or failed: the shifted previous plan is
+   followed ("shifted_plan") for up to `safety.max_fallback_steps` ticks (default N) while it lasts, then
+   "stop" (brake to zero).
+
+Every fallback in use is listed in `Plan.fallback` (the service joins it with "+").
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.mpc import dynamics as dyn
+from services.mpc.config import MpcConfig
+from services.mpc.errors import MpcError
+from services.mpc.irm import IrmGuide
+from services.mpc.obstacles import Footprint, ObstacleMap
+from services.mpc.qp import (
+    Bounds,
+    Linearization,
+    ProxQpSolver,
+    Solution,
+    Weights,
+    build_dense,
+    build_sparse,
+    cost_terms,
+    input_correction,
+    psd_curvature,
+)
+
+# (T_world_ee (K, 4, 4), base_xy_yaw (K, 3), stamp_ns, dt_ns) -> IrmGuide; e.g. services.mpc.irm.BackendIrm
+IrmSource = Callable[[np.ndarray, np.ndarray, int, int], IrmGuide]
+
+
+@dataclass(frozen=True)
+class BaseState:
+    """The measured base at sim time `stamp_ns`: pose (m, m, rad) in the world and twist (m/s, rad/s)."""
+
+    stamp_ns: int
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    v_mps: float = 0.0
+    omega_radps: float = 0.0
+
+    @property
+    def pose(self) -> np.ndarray:
+        return np.array([self.x_m, self.y_m, self.yaw_rad], dtype=np.float64)
+
+    @property
+    def twist(self) -> np.ndarray:
+        return np.array([self.v_mps, self.omega_radps], dtype=np.float64)
+
+    def finite(self) -> bool:
+        return bool(np.all(np.isfinite(np.r_[self.pose, self.twist])))
+
+
+@dataclass(frozen=True)
+class EeHorizon:
+    """The EE's desired poses ahead: (M,) increasing sim times [ns] and (M, 4, 4) poses in the world."""
+
+    sim_time_ns: np.ndarray
+    T_world_ee: np.ndarray
+
+    def problem(self) -> str | None:
+        """Why this horizon cannot be used, or None."""
+        t = np.asarray(self.sim_time_ns)
+        T = np.asarray(self.T_world_ee)
+        if T.ndim != 3 or T.shape[1:] != (4, 4) or t.shape != (len(T),) or len(T) == 0:
+            return f"shape: times {t.shape}, poses {T.shape}; expected (M,) and (M, 4, 4), M ≥ 1"
+        if not np.all(np.isfinite(T)):
+            return "nan: a pose is not finite"
+        if np.any(np.diff(t) <= 0):
+            return "times: not strictly increasing"
+        R = T[:, :3, :3]
+        if np.max(np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3))) > 1e-3:
+            return "rotation: not orthonormal"
+        return None
+
+    def at(self, times_ns: np.ndarray) -> np.ndarray:
+        """Poses (K, 4, 4) at `times_ns`: positions interpolated linearly, rotations of the nearest sample,
+        both held at the ends."""
+        t = np.asarray(self.sim_time_ns, dtype=np.float64)
+        T = np.asarray(self.T_world_ee, dtype=np.float64)
+        q = np.asarray(times_ns, dtype=np.float64)
+        out = np.empty((len(q), 4, 4))
+        nearest = np.clip(np.searchsorted(t, q), 0, len(t) - 1)
+        prev = np.clip(nearest - 1, 0, len(t) - 1)
+        pick = np.where(np.abs(t[prev] - q) <= np.abs(t[nearest] - q), prev, nearest)
+        out[:] = T[pick]
+        for i in range(3):
+            out[:, i, 3] = np.interp(q, t, T[:, i, 3])
+        return out
+
+
+@dataclass(frozen=True)
+class Plan:
+    """One tick's output: the command, the predicted trajectory and how it was obtained."""
+
+    stamp_ns: int  # sim time of states[0] [ns]
+    cmd: np.ndarray  # (2,) (v m/s, ω rad/s) to send now
+    states: np.ndarray  # (N+1, 3) predicted (x, y, yaw)
+    inputs: np.ndarray  # (N, 2) planned (v, ω)
+    refs: np.ndarray  # (N+1, 3) the IRM centroids used as x̂_k (the held pose under "hold")
+    times_ns: np.ndarray  # (N+1,) sim time of each state [ns]
+    status: str  # "solved" | "max_iter" | "primal_infeasible" | "dual_infeasible" | "failed" | "refused"
+    reason: str = ""  # what was refused or why the QP failed; "" when solved
+    fallback: tuple[str, ...] = ()  # "irm_refused:…", "last_map", "grid", "hold", "shifted_plan", "stop"
+    cost_terms: dict[str, float] = field(default_factory=dict)
+    iterations: int = 0
+    timing_ms: dict[str, float] = field(default_factory=dict)  # "irm", "linearize", "qp", "tick"
+    irm_backend: str = ""
+    irm_score: np.ndarray | None = None  # (N+1,) modelled score along the nominal trajectory
+    solution: Solution | None = None  # the QP and its solution (kept for recording a failed solve)
+
+    @property
+    def fallback_name(self) -> str:
+        return "+".join(self.fallback)
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "solved"
+
+
+class MpcCore:
+    """IRM-guided base MPC; see the module docstring. Pure and synchronous: drive it with `step()`."""
+
+    def __init__(
+        self,
+        config: MpcConfig,
+        base: object,
+        robot_hash: str,
+        obstacles: ObstacleMap | None = None,
+        fallback_irm: IrmSource | None = None,
+    ) -> None:
+        """`base`: the robot's BaseSpec (sim.robot), giving limits the config leaves out and the footprint."""
+        self.config = config
+        self.robot_hash = robot_hash
+        self.fallback_irm = fallback_irm
+        c, lim = config, config.limits
+        N = c.horizon.n_steps
+        self.dt_s = c.horizon.dt_s
+        self.dt_ns = int(round(self.dt_s * 1e9))
+        self.n_steps = N
+        v_max = lim.v_max_mps if lim.v_max_mps is not None else base.v_max_mps
+        v_min = lim.v_min_mps if lim.v_min_mps is not None else -v_max
+        w_max = lim.omega_max_radps if lim.omega_max_radps is not None else base.omega_max_radps
+        a_max = lim.a_max_mps2 if lim.a_max_mps2 is not None else base.a_max_mps2
+        al_max = lim.alpha_max_radps2 if lim.alpha_max_radps2 is not None else base.alpha_max_radps2
+        if not (v_min < v_max and w_max > 0 and a_max > 0 and al_max > 0):
+            raise MpcError(
+                f"limits need v_min < v_max and positive ω, a, α limits; got {v_min}, {v_max}, {w_max}, {a_max}, {al_max}"
+            )
+        self.bounds = Bounds(
+            u_min=np.array([v_min, -w_max]),
+            u_max=np.array([v_max, w_max]),
+            du_max=np.array([a_max, al_max]) * self.dt_s,
+        )
+        w = c.weights
+        q_yaw = w.q_yaw if c.irm.yaw_reference == "centroid" else 0.0
+        q = np.array([w.q_xy, w.q_xy, q_yaw])
+        self.weights = Weights(
+            q,
+            w.terminal_factor * q,
+            np.array([w.r_v, w.r_omega]),
+            np.array([w.s_v, w.s_omega]),
+            w.w_irm,
+            w.trust,
+        )
+        self._hold_weights = Weights(q, w.terminal_factor * q, self.weights.r, self.weights.s, 0.0, w.trust)
+        self._curv = np.array([w.irm_curvature_xy, w.irm_curvature_xy, w.irm_curvature_yaw])
+        if obstacles is None:
+            obstacles = ObstacleMap.from_records(c.obstacles.map)
+        self.obstacles = obstacles
+        self.footprint = Footprint.cover(base.length_m, base.width_m, c.obstacles.footprint_circles)
+        self.solver = ProxQpSolver(
+            c.solver.eps_abs, c.solver.eps_rel, c.solver.max_iter, c.solver.eps_duality_gap
+        )
+        self.max_fallback_steps = (
+            c.safety.max_fallback_steps if c.safety.max_fallback_steps is not None else N
+        )
+        self.reset()
+
+    # ------------------------------------------------------------------------------------------ state
+
+    def reset(self) -> None:
+        """Forget the previous plan, the last IRM answer and the warm start."""
+        self._plan: Plan | None = None  # last solved plan
+        self._fallback_ticks = 0
+        self._last_guide: IrmGuide | None = None
+        self._last_stamp_ns: int | None = None
+        self._last_pose: np.ndarray | None = None
+        self._u_cmd: np.ndarray | None = None  # last command sent
+        self.solver.reset()
+
+    @property
+    def last_plan(self) -> Plan | None:
+        return self._plan
+
+    # ------------------------------------------------------------------------------------- helpers
+
+    def _times(self, stamp_ns: int) -> np.ndarray:
+        return stamp_ns + self.dt_ns * np.arange(self.n_steps + 1, dtype=np.int64)
+
+    def _u_prev(self, state: BaseState) -> np.ndarray:
+        u = self._u_cmd if self._u_cmd is not None else state.twist
+        return np.clip(u, self.bounds.u_min, self.bounds.u_max)
+
+    def _shifted_inputs(self, stamp_ns: int, u_prev: np.ndarray) -> tuple[np.ndarray, int]:
+        """ū (N, 2): the last plan at times stamp + k·dt, and the index of now in it (N when none)."""
+        if self._plan is None:
+            return np.tile(u_prev, (self.n_steps, 1)), self.n_steps
+        offset = int(math.floor((stamp_ns - self._plan.stamp_ns) / self.dt_ns + 1e-6))
+        idx = np.clip(offset + np.arange(self.n_steps), 0, self.n_steps - 1)
+        return self._plan.inputs[idx].copy(), max(offset, 0)
+
+    def nominal(self, state: BaseState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The linearization point for `state`: times (N+1,) [ns], ū (N, 2) and x̄ (N+1, 3). The service
+        asks the IRM about x̄ (with the EE horizon at these times) before calling step()."""
+        u_bar, _ = self._shifted_inputs(state.stamp_ns, self._u_prev(state))
+        return self._times(state.stamp_ns), u_bar, dyn.rollout(state.pose, u_bar, self.dt_s)
+
+    def _creep(self, u_bar: np.ndarray, x0: np.ndarray, T_ee: np.ndarray) -> np.ndarray:
+        """Move the linearization point off standstill: steps with |v̄| < creep get v̄ = ±creep (toward the
+        EE's end point along the heading). At v̄ = 0 the linearized unicycle has no yaw-to-position
+        coupling (∂x⁺/∂yaw ∝ v̄), so the QP cannot see that turning lets it move: it stalls beside an
+        obstacle or a reference off its heading. Any linearization point is valid for the QP."""
+        creep = self.config.solver.creep_mps
+        slow = np.abs(u_bar[:, 0]) < creep
+        if creep <= 0 or not slow.any():
+            return u_bar
+        ahead = float(np.dot(T_ee[-1, :2, 3] - x0[:2], [math.cos(x0[2]), math.sin(x0[2])]))
+        out = u_bar.copy()
+        out[slow, 0] = creep if ahead >= 0 else -creep
+        return out
+
+    def _brake(self, u_prev: np.ndarray) -> np.ndarray:
+        """Inputs (N, 2) that bring u_prev to zero within the rate limits."""
+        out = np.empty((self.n_steps, 2))
+        u = u_prev.copy()
+        for k in range(self.n_steps):
+            u = u - np.clip(u, -self.bounds.du_max, self.bounds.du_max)
+            out[k] = u
+        return out
+
+    def _held(self, state: BaseState, status: str, reason: str, fallback: tuple[str, ...], t0: float) -> Plan:
+        u_prev = self._u_cmd if self._u_cmd is not None else np.zeros(2)
+        u_prev = np.where(np.isfinite(u_prev), u_prev, 0.0)
+        inputs = self._brake(np.clip(u_prev, self.bounds.u_min, self.bounds.u_max))
+        pose = (
+            state.pose
+            if state.finite()
+            else (self._last_pose if self._last_pose is not None else np.zeros(3))
+        )
+        states = dyn.rollout(pose, inputs, self.dt_s)
+        stamp = int(state.stamp_ns) if state.finite() else int(self._last_stamp_ns or 0)
+        self._u_cmd = inputs[0].copy()
+        return Plan(
+            stamp_ns=stamp,
+            cmd=inputs[0].copy(),
+            states=states,
+            inputs=inputs,
+            refs=np.tile(pose, (self.n_steps + 1, 1)),
+            times_ns=self._times(stamp),
+            status=status,
+            reason=reason,
+            fallback=fallback,
+            timing_ms={"irm": 0.0, "linearize": 0.0, "qp": 0.0, "tick": 1e3 * (time.perf_counter() - t0)},
+        )
+
+    def _check_guide(self, guide: object, stamp_ns: int) -> str | None:
+        if not isinstance(guide, IrmGuide):
+            return f"type:{type(guide).__name__}"
+        if guide.robot_hash and guide.robot_hash != self.robot_hash:
+            return f"wrong_robot:{guide.robot_hash}"
+        why = guide.problem(guide.n_steps if guide.n_steps >= 1 else self.n_steps + 1)
+        if why is not None:
+            return why.split(":")[0]
+        if guide.n_steps < 1:
+            return "shape"
+        if abs(stamp_ns - guide.stamp_ns) > self.config.irm.max_age_s * 1e9:
+            return "stale"
+        return None
+
+    def _resolve_irm(
+        self, irm: IrmGuide | IrmSource | None, T_ee: np.ndarray, x_bar: np.ndarray, stamp_ns: int
+    ) -> tuple[IrmGuide | None, list[str]]:
+        notes: list[str] = []
+        guide = None
+        if irm is not None and not isinstance(irm, IrmGuide) and callable(irm):
+            try:
+                guide = irm(T_ee, x_bar, stamp_ns, self.dt_ns)
+            except Exception as exc:  # a backend's failure is a missing answer, named, never a crash
+                notes.append(f"irm_refused:error:{type(exc).__name__}")
+        else:
+            guide = irm
+        if guide is not None:
+            why = self._check_guide(guide, stamp_ns)
+            if why is None:
+                self._last_guide = guide
+                return guide.at_time(stamp_ns, self.n_steps + 1), notes
+            notes.append(f"irm_refused:{why}")
+        last = self._last_guide
+        if last is not None and (stamp_ns - last.stamp_ns) <= self.config.irm.max_age_s * 1e9:
+            return last.at_time(stamp_ns, self.n_steps + 1), [*notes, "last_map"]
+        if self.fallback_irm is not None:
+            try:
+                g = self.fallback_irm(T_ee, x_bar, stamp_ns, self.dt_ns)
+                why = self._check_guide(g, stamp_ns)
+            except Exception as exc:
+                g, why = None, f"error:{type(exc).__name__}"
+            if why is None:
+                return g.at_time(stamp_ns, self.n_steps + 1), [*notes, g.backend or "grid"]
+            notes.append(f"fallback_irm_refused:{why}")
+        return None, [*notes, "hold"]
+
+    def _obstacle_terms(self, x_bar: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self.obstacles.empty:
+            return np.zeros((0, 0)), np.zeros((0, 0, 3)), np.zeros((0, 0), dtype=bool)
+        P, J = self.footprint.centres(x_bar[1:])  # (N, m, 2), (N, m, 2, 3)
+        d, grad = self.obstacles.signed_distance(P.reshape(-1, 2))
+        N, m = P.shape[:2]
+        slack = d.reshape(N, m) - self.footprint.radius_m - self.config.obstacles.margin_m
+        jac = np.einsum("kia,kiab->kib", grad.reshape(N, m, 2), J)
+        return slack, jac, slack < self.config.obstacles.activation_m
+
+    def clearance_m(self, poses: np.ndarray) -> np.ndarray:
+        """Signed distance (K,) from the footprint (its covering circles) of each pose to the nearest obstacle."""
+        P, _ = self.footprint.centres(poses)
+        d, _ = self.obstacles.signed_distance(P.reshape(-1, 2))
+        return d.reshape(P.shape[:2]).min(axis=1) - self.footprint.radius_m
+
+    # ---------------------------------------------------------------------------------------- step
+
+    def step(
+        self,
+        state: BaseState,
+        ee: EeHorizon,
+        irm: IrmGuide | IrmSource | None = None,
+        now_ns: int | None = None,
+    ) -> Plan:
+        """One tick; see the module docstring. `now_ns`: the latest sim time the caller has seen (a state
+        older than it by more than the timeout is stale); default the state's own stamp."""
+        t0 = time.perf_counter()
+        if not state.finite():
+            return self._held(state, "refused", "bad_state", ("hold",), t0)
+        now = state.stamp_ns if now_ns is None else now_ns
+        timeout_ns = self.config.safety.state_timeout_s * 1e9
+        if now - state.stamp_ns > timeout_ns or (
+            self._last_stamp_ns is not None and state.stamp_ns < self._last_stamp_ns
+        ):
+            return self._held(state, "refused", "stale_state", ("hold",), t0)
+        why = ee.problem()
+        if why is not None:
+            return self._held(state, "refused", f"bad_ee_horizon:{why}", ("hold",), t0)
+        self._last_stamp_ns, self._last_pose = int(state.stamp_ns), state.pose
+
+        # linearization point
+        stamp = int(state.stamp_ns)
+        times = self._times(stamp)
+        u_prev = self._u_prev(state)
+        u_bar, plan_index = self._shifted_inputs(stamp, u_prev)
+        u_bar = np.clip(u_bar, self.bounds.u_min, self.bounds.u_max)
+        x0 = state.pose
+        T_ee = ee.at(times)
+        u_bar = self._creep(u_bar, x0, T_ee)
+        x_bar = dyn.rollout(x0, u_bar, self.dt_s)
+        t_lin0 = time.perf_counter()
+
+        # the IRM
+        guide, fallback = self._resolve_irm(irm, T_ee, x_bar, stamp)
+        t_irm = time.perf_counter()
+
+        K = self.n_steps + 1
+        if guide is not None:
+            score, grad, hess = guide.recentred(x_bar)
+            x_ref = guide.centroid.copy()
+            x_ref[:, 2] = x_bar[:, 2] + dyn.wrap_angle(x_ref[:, 2] - x_bar[:, 2])
+            phi, phi_grad = 1.0 - score, -grad
+            curv = psd_curvature(hess if guide.hess is not None else None, self._curv, K)
+            weights, backend = self.weights, guide.backend
+        else:
+            score = None
+            x_ref = np.tile(x0, (K, 1))
+            phi, phi_grad, curv = np.zeros(K), np.zeros((K, 3)), np.zeros((K, 3, 3))
+            weights, backend = self._hold_weights, ""
+        A, B = dyn.jacobians(x_bar[:-1], u_bar, self.dt_s)
+        slack, jac, active = self._obstacle_terms(x_bar)
+        lin = Linearization(
+            x0=x0, u_prev=u_prev, u_bar=u_bar, x_bar=x_bar, A=A, B=B, x_ref=x_ref,
+            phi=phi, phi_grad=phi_grad, phi_curv=curv, obs_slack=slack, obs_jac=jac, obs_active=active,
+        )  # fmt: skip
+        build = build_sparse if self.config.use_sparse else build_dense
+        problem = build(lin, weights, self.bounds)
+        t_qp0 = time.perf_counter()
+        sol = self.solver.solve(problem)
+        t_qp1 = time.perf_counter()
+        timing = {
+            "irm": 1e3 * (t_irm - t_lin0),
+            "linearize": 1e3 * ((t_lin0 - t0) + (t_qp0 - t_irm)),
+            "qp": 1e3 * (t_qp1 - t_qp0),
+        }
+        if sol.found:
+            du = input_correction(problem, sol.x, self.n_steps)
+            inputs = np.clip(u_bar + du, self.bounds.u_min, self.bounds.u_max)
+            plan = Plan(
+                stamp_ns=stamp,
+                cmd=inputs[0].copy(),
+                states=dyn.rollout(x0, inputs, self.dt_s),
+                inputs=inputs,
+                refs=x_ref,
+                times_ns=times,
+                status="solved",
+                fallback=tuple(fallback),
+                cost_terms=cost_terms(lin, weights, du),
+                iterations=sol.iterations,
+                timing_ms=timing,
+                irm_backend=backend,
+                irm_score=score,
+                solution=sol,
+            )
+            self._plan, self._fallback_ticks = plan, 0
+        else:
+            self._fallback_ticks += 1
+            if (
+                self._plan is not None
+                and plan_index < self.n_steps
+                and self._fallback_ticks <= self.max_fallback_steps
+            ):
+                inputs, extra = u_bar, "shifted_plan"
+            else:
+                inputs, extra = self._brake(u_prev), "stop"
+            plan = Plan(
+                stamp_ns=stamp,
+                cmd=inputs[0].copy(),
+                states=dyn.rollout(x0, inputs, self.dt_s),
+                inputs=inputs,
+                refs=x_ref,
+                times_ns=times,
+                status=sol.status,
+                reason=f"qp {sol.status} after {sol.iterations} iterations",
+                fallback=(*fallback, extra),
+                iterations=sol.iterations,
+                timing_ms=timing,
+                irm_backend=backend,
+                irm_score=score,
+                solution=sol,
+            )
+        self._u_cmd = plan.cmd.copy()
+        plan.timing_ms["tick"] = 1e3 * (time.perf_counter() - t0)
+        return plan

@@ -1,0 +1,266 @@
+"""The MPC core, driven synchronously: closed loops on the linear scenario, obstacles, every fallback
+and every refusal of bad input."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from irm_model.backend import BaseGrid
+from services.mpc import dynamics as dyn
+from services.mpc.config import MpcConfig
+from services.mpc.core import BaseState, EeHorizon, MpcCore
+from services.mpc.irm import AnalyticIrm, BackendIrm
+from services.mpc.obstacles import ObstacleMap
+from services.mpc.qp import ProxQpSolver
+from sim.robot import load_robot
+from sim.scenario import load_scenario
+
+ROBOT = load_robot()
+SCENARIO = load_scenario("linear")
+IRM = AnalyticIrm(ROBOT.T_base_armbase, ROBOT.model_hash)
+DT_NS = 100_000_000
+
+
+def horizon(t_ns, n=30, traj=SCENARIO.trajectory):
+    times = t_ns + DT_NS * np.arange(n, dtype=np.int64)
+    return EeHorizon(times, np.stack([traj.sample_world_T(t * 1e-9) for t in times]))
+
+
+def make_core(overrides=(), obstacles=None, fallback_irm=None):
+    cfg = MpcConfig.load(None, list(overrides))
+    return MpcCore(cfg, ROBOT.base, ROBOT.model_hash, obstacles=obstacles, fallback_irm=fallback_irm), cfg
+
+
+def closed_loop(core, cfg, seconds, irm, x0=None, traj=SCENARIO.trajectory, every=None):
+    """Perfect unicycle under the commands (20 substeps a tick); yields (tick, x, plan, EE horizon)."""
+    x = SCENARIO.base_start.copy() if x0 is None else np.asarray(x0, float)
+    u = np.zeros(2)
+    for i in range(int(round(seconds / cfg.horizon.dt_s))):
+        t_ns = i * DT_NS
+        ee = horizon(t_ns, traj=traj)
+        plan = core.step(BaseState(t_ns, *x, *u), ee, irm)
+        yield i, x.copy(), plan, ee
+        u = plan.cmd
+        for _ in range(20):
+            x = dyn.step(x, u, cfg.horizon.dt_s / 20)
+
+
+def test_closed_loop_linear_scenario_keeps_the_irm_score_high_within_limits():
+    core, cfg = make_core()
+    src = BackendIrm.from_config(IRM, cfg.irm)
+    ratios, cmds = [], []
+    for i, x, plan, ee in closed_loop(core, cfg, SCENARIO.duration_s, src):
+        assert plan.status == "solved" and plan.fallback == (), (i, plan.status, plan.fallback)
+        cmds.append(plan.cmd)
+        if i % 25 == 0:
+            best = IRM.slice(ee.T_world_ee[0], BaseGrid.around(x[0], x[1], 2.0, 0.05, 32)).max()
+            ratios.append(IRM.score(ee.T_world_ee[:1], x[None])[0] / best)
+    assert np.mean(ratios) >= 0.8
+    cmds = np.array(cmds)
+    b = core.bounds
+    assert np.all(cmds >= b.u_min - 1e-9) and np.all(cmds <= b.u_max + 1e-9)
+    assert np.all(np.abs(np.diff(cmds, axis=0)) <= b.du_max + 1e-6)
+    assert x[0] > 2.5  # it followed the EE along the line (3 m)
+
+
+def test_plan_is_consistent_and_reproducible():
+    runs = []
+    for _ in range(2):
+        core, cfg = make_core()
+        src = BackendIrm.from_config(IRM, cfg.irm)
+        runs.append([p for _, _, p, _ in closed_loop(core, cfg, 3.0, src)])
+    for a, b in zip(*runs, strict=True):
+        np.testing.assert_array_equal(a.inputs, b.inputs)
+    p = runs[0][-1]
+    N = core.n_steps
+    assert p.states.shape == (N + 1, 3) and p.inputs.shape == (N, 2) and p.refs.shape == (N + 1, 3)
+    np.testing.assert_allclose(p.states, dyn.rollout(p.states[0], p.inputs, cfg.horizon.dt_s))
+    assert set(p.cost_terms) == {"tracking", "terminal", "input", "rate", "irm", "trust"}
+    assert set(p.timing_ms) == {"irm", "linearize", "qp", "tick"}
+    assert p.solution.kkt_ok(1e-6)
+    assert p.irm_backend == "analytic" and np.all(p.times_ns == p.stamp_ns + DT_NS * np.arange(N + 1))
+
+
+def test_sparse_formulation_gives_the_dense_plan():
+    plans = {}
+    for form in ("dense", "sparse"):
+        core, cfg = make_core([f'solver.formulation="{form}"', "solver.eps_abs=1e-10"])
+        src = BackendIrm.from_config(IRM, cfg.irm)
+        plans[form] = [p for _, _, p, _ in closed_loop(core, cfg, 1.0, src)]
+        assert all(p.solution.problem.kind == form for p in plans[form])
+    for a, b in zip(plans["dense"], plans["sparse"], strict=True):
+        np.testing.assert_allclose(a.inputs, b.inputs, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "obstacles",
+    [
+        ObstacleMap(circles=np.array([[1.5, -0.55, 0.25]])),  # a post that juts into the base's lane
+        ObstacleMap(boxes=np.array([[2.0, 0.56, 0.05, 0.6, 0.1]])),  # a low wall beside it, askew
+    ],
+    ids=["post", "wall"],
+)
+def test_obstacles_beside_the_path_are_passed_without_contact(obstacles):
+    core, cfg = make_core(obstacles=obstacles)
+    src = BackendIrm.from_config(IRM, cfg.irm)
+    on_line = core.clearance_m(np.column_stack((np.linspace(0, 3.5, 200), np.zeros((200, 2)))))
+    assert on_line.min() < cfg.obstacles.margin_m  # staying on the EE's line would violate the margin
+    clear = []
+    for _, x, plan, _ in closed_loop(core, cfg, SCENARIO.duration_s, src):
+        clear.append(core.clearance_m(x[None])[0])
+        assert plan.ok, (plan.status, plan.fallback)
+    assert min(clear) > 0.0  # no contact of the footprint
+    assert min(clear) > cfg.obstacles.margin_m - 0.01  # the margin holds (to the linearization's error)
+    assert x[0] > 2.5  # and the base got past
+
+
+def _run_ticks(core, ticks, irm, x=(0.0, 0.0, 0.0), start=0):
+    out = []
+    for i in range(start, start + ticks):
+        out.append(core.step(BaseState(i * DT_NS, *x), horizon(i * DT_NS), irm))
+    return out
+
+
+def test_irm_fallback_chain_last_map_then_grid_then_hold():
+    core, cfg = make_core(["irm.max_age_s=0.3"], fallback_irm=None)
+    src = BackendIrm.from_config(IRM, cfg.irm)
+    assert _run_ticks(core, 1, None)[0].fallback == ("hold",)  # nothing at all yet: hold
+    p = _run_ticks(core, 1, src, start=1)[0]
+    assert p.fallback == () and p.irm_backend == "analytic"
+    later = _run_ticks(core, 5, None, start=2)
+    assert [q.fallback for q in later[:3]] == [("last_map",)] * 3  # up to 0.3 s old
+    assert later[3].fallback == ("hold",)
+    hold = later[-1]
+    assert np.allclose(hold.refs, hold.states[0]) and hold.cost_terms["irm"] == 0.0
+    # with an in-process backend as the last resort
+    core2, _ = make_core(["irm.max_age_s=0.3"], fallback_irm=BackendIrm.from_config(IRM, cfg.irm))
+    _run_ticks(core2, 1, src)
+    seq = _run_ticks(core2, 5, None, start=1)
+    assert [q.fallback for q in seq] == [("last_map",)] * 3 + [("analytic",)] * 2
+    assert all(q.ok for q in seq)
+
+
+def test_irm_answer_for_another_robot_is_refused_and_the_base_holds():
+    core, cfg = make_core()
+    src = BackendIrm.from_config(IRM, cfg.irm)
+    other = AnalyticIrm(ROBOT.T_base_armbase, "0000000000000000")
+    plan = _run_ticks(core, 1, BackendIrm.from_config(other, cfg.irm))[0]
+    assert plan.fallback == ("irm_refused:wrong_robot:0000000000000000", "hold")
+    assert np.allclose(plan.cmd, 0.0, atol=1e-6)
+    # a malformed answer is refused the same way, then the last good one is used
+    _run_ticks(core, 1, src, start=1)
+    guide = src(horizon(2 * DT_NS).at(2 * DT_NS + DT_NS * np.arange(21)), np.zeros((21, 3)), 2 * DT_NS, DT_NS)
+    bad = dataclasses.replace(guide, grad=np.full((21, 3), np.nan))
+    p = core.step(BaseState(2 * DT_NS, 0.0, 0.0, 0.0), horizon(2 * DT_NS), bad)
+    assert p.fallback == ("irm_refused:nan", "last_map") and p.ok
+
+
+def test_failing_irm_backend_is_a_missing_answer_not_a_crash():
+    core, _ = make_core()
+
+    def broken(*_):
+        raise RuntimeError("map file gone")
+
+    p = _run_ticks(core, 1, broken)[0]
+    assert p.fallback == ("irm_refused:error:RuntimeError", "hold")
+
+
+def test_bad_input_is_refused_and_the_base_held():
+    core, cfg = make_core()
+    src = BackendIrm.from_config(IRM, cfg.irm)
+    for _, _, p, _ in closed_loop(core, cfg, 4.0, src):  # noqa: B007 - the last plan is used
+        pass
+    moving = p.cmd.copy()
+    assert abs(moving[0]) > 0.02
+    t = 41 * DT_NS
+    # NaN in the EE horizon
+    ee = horizon(t)
+    T = ee.T_world_ee.copy()
+    T[3, 0, 3] = np.nan
+    p = core.step(BaseState(t, 1.0, 0.0, 0.0, *moving), EeHorizon(ee.sim_time_ns, T), src)
+    assert p.status == "refused" and p.reason.startswith("bad_ee_horizon:nan") and p.fallback == ("hold",)
+    assert abs(p.cmd[0]) < abs(moving[0])  # braking within the rate limit
+    assert abs(p.cmd[0] - moving[0]) <= core.bounds.du_max[0] + 1e-12
+    # a stale state (older than the timeout relative to the newest sim time seen)
+    p = core.step(BaseState(t, 1.0, 0.0, 0.0), horizon(t), src, now_ns=t + int(0.5e9))
+    assert p.status == "refused" and p.reason == "stale_state"
+    # a state going back in time
+    p = core.step(BaseState(t - 10 * DT_NS, 1.0, 0.0, 0.0), horizon(t), src)
+    assert p.status == "refused" and p.reason == "stale_state"
+    # a NaN state
+    p = core.step(BaseState(t, np.nan, 0.0, 0.0), horizon(t), src)
+    assert p.status == "refused" and p.reason == "bad_state" and np.all(np.isfinite(p.states))
+    # unordered EE times
+    p = core.step(BaseState(t, 1.0, 0.0, 0.0), EeHorizon(ee.sim_time_ns[::-1], ee.T_world_ee), src)
+    assert p.reason.startswith("bad_ee_horizon:times")
+    # and it recovers on good input
+    p = core.step(BaseState(t, 1.0, 0.0, 0.0, *p.cmd), horizon(t), src)
+    assert p.ok and p.fallback == ()
+
+
+def test_failed_qp_follows_the_shifted_plan_for_n_ticks_then_stops():
+    core, cfg = make_core(["horizon.n_steps=10"])
+    src = BackendIrm.from_config(IRM, cfg.irm)
+    for _, _, p, _ in closed_loop(core, cfg, 3.0, src):  # noqa: B007 - the last plan is used
+        pass
+    good = core.last_plan
+    core.solver = ProxQpSolver(eps_abs=1e-300, max_iter=1)  # can never converge
+    x = p.states[1]
+    out = []
+    for k in range(1, 14):
+        t = good.stamp_ns + k * DT_NS
+        out.append(core.step(BaseState(t, *x), horizon(t), src))
+    assert all(q.status == "max_iter" for q in out)
+    assert [q.fallback for q in out[:9]] == [("shifted_plan",)] * 9
+    for k, q in enumerate(out[:9], start=1):
+        np.testing.assert_array_equal(q.cmd, good.inputs[k])  # the old plan, shifted
+        assert q.solution is not None and q.solution.problem is not None  # the failed QP is kept
+    assert all(q.fallback == ("stop",) for q in out[9:])
+    assert np.allclose(out[-1].cmd, 0.0)
+
+
+def test_state_between_plan_steps_shifts_by_time():
+    core, cfg = make_core()
+    src = BackendIrm.from_config(IRM, cfg.irm)
+    _run_ticks(core, 3, src)
+    plan = core.last_plan
+    half = plan.stamp_ns + DT_NS // 2  # a faster tick rate than the MPC step
+    _, u_bar, x_bar = core.nominal(BaseState(half, *plan.states[0]))
+    np.testing.assert_array_equal(u_bar, plan.inputs)
+    _, u_bar, _ = core.nominal(BaseState(plan.stamp_ns + DT_NS, *plan.states[1]))
+    np.testing.assert_array_equal(u_bar[:-1], plan.inputs[1:])
+    np.testing.assert_array_equal(u_bar[-1], plan.inputs[-1])
+
+
+def test_ee_horizon_resampling():
+    ee = horizon(0, n=5)
+    T = ee.at(np.array([-DT_NS, 0, DT_NS // 2, 10 * DT_NS]))
+    np.testing.assert_allclose(T[0], ee.T_world_ee[0])  # held before the start
+    np.testing.assert_allclose(T[1], ee.T_world_ee[0])
+    np.testing.assert_allclose(T[2, :3, 3], 0.5 * (ee.T_world_ee[0, :3, 3] + ee.T_world_ee[1, :3, 3]))
+    np.testing.assert_allclose(T[3], ee.T_world_ee[-1])  # held past the end
+    assert EeHorizon(np.zeros(0, dtype=np.int64), np.zeros((0, 4, 4))).problem().startswith("shape")
+
+
+def test_config_file_overrides_and_errors():
+    from services.mpc.errors import MpcError
+
+    cfg = MpcConfig.load()
+    assert cfg.horizon.n_steps == 20 and cfg.horizon.dt_s == 0.1
+    cfg = MpcConfig.load(None, ["horizon.n_steps=30", 'irm.yaw_reference="free"'])
+    assert cfg.horizon.n_steps == 30 and cfg.irm.yaw_reference == "free"
+    with pytest.raises(MpcError, match="valid: dt_s, n_steps"):
+        MpcConfig.load(None, ["horizon.steps=30"])
+    with pytest.raises(MpcError, match="valid: horizon"):
+        MpcConfig.from_dict({"nope": {}})
+    with pytest.raises(MpcError, match="yaw_reference"):
+        MpcConfig.load(None, ['irm.yaw_reference="north"'])
+    with pytest.raises(MpcError, match="table.key=value"):
+        MpcConfig.load(None, ["n_steps=3"])
+    core, _ = make_core(["limits.v_max_mps=0.5"])
+    np.testing.assert_allclose(core.bounds.u_max, [0.5, ROBOT.base.omega_max_radps])
+    np.testing.assert_allclose(
+        core.bounds.du_max, [ROBOT.base.a_max_mps2 * 0.1, ROBOT.base.alpha_max_radps2 * 0.1]
+    )
+    assert MpcConfig.load(None, ["horizon.n_steps=80"]).use_sparse

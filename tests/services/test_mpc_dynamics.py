@@ -1,0 +1,86 @@
+"""The unicycle model: Jacobians and the condensed sensitivity against finite differences."""
+
+import numpy as np
+import pytest
+
+from services.mpc import dynamics as dyn
+
+DT = 0.1
+
+
+def _fd(f, x, eps=1e-6):
+    cols = []
+    for i in range(len(x)):
+        e = np.zeros_like(x)
+        e[i] = eps
+        cols.append((f(x + e) - f(x - e)) / (2 * eps))
+    return np.stack(cols, axis=-1)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_step_jacobians_match_finite_differences(seed):
+    rng = np.random.default_rng(seed)
+    x = rng.uniform([-3, -3, -4], [3, 3, 4])
+    u = rng.uniform([-1.5, -1.0], [1.5, 1.0])
+    if seed == 0:
+        u[1] = 0.0  # straight line: no special case
+    A, B = dyn.jacobians(x, u, DT)
+    np.testing.assert_allclose(A, _fd(lambda xx: dyn.step(xx, u, DT), x), atol=1e-8)
+    np.testing.assert_allclose(B, _fd(lambda uu: dyn.step(x, uu, DT), u), atol=1e-8)
+
+
+def test_batched_step_and_jacobians_equal_the_single_ones():
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(5, 3))
+    u = rng.normal(size=(5, 2))
+    A, B = dyn.jacobians(x, u, DT)
+    for k in range(5):
+        a, b = dyn.jacobians(x[k], u[k], DT)
+        np.testing.assert_allclose(A[k], a)
+        np.testing.assert_allclose(B[k], b)
+        np.testing.assert_allclose(dyn.step(x, u, DT)[k], dyn.step(x[k], u[k], DT))
+
+
+def test_rollout_is_repeated_step_and_exact_on_lines_and_headings():
+    rng = np.random.default_rng(2)
+    u = rng.uniform([-1, -1], [1, 1], size=(20, 2))
+    x0 = np.array([0.3, -0.2, 0.7])
+    xs = dyn.rollout(x0, u, DT)
+    x = x0
+    for k in range(20):
+        x = dyn.step(x, u[k], DT)
+        np.testing.assert_allclose(xs[k + 1], x, atol=1e-12)
+    np.testing.assert_allclose(xs[-1, 2], x0[2] + DT * u[:, 1].sum())  # heading is exact
+    line = dyn.rollout(np.zeros(3), np.tile([0.5, 0.0], (10, 1)), DT)
+    np.testing.assert_allclose(line[-1], [0.5, 0.0, 0.0], atol=1e-12)
+
+
+def test_midpoint_rule_is_close_to_the_exact_arc():
+    v, w, T = 1.0, 0.8, 2.0
+    xs = dyn.rollout(np.zeros(3), np.tile([v, w], (int(T / DT), 1)), DT)
+    exact = np.array([v / w * np.sin(w * T), v / w * (1 - np.cos(w * T)), w * T])
+    assert np.max(np.abs(xs[-1] - exact)) < 1e-3
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_condensed_sensitivity_matches_finite_differences_of_the_rollout(seed):
+    rng = np.random.default_rng(seed)
+    N = 12
+    x0 = rng.normal(size=3)
+    u = rng.uniform([-1.5, -1], [1.5, 1], size=(N, 2))
+    xs = dyn.rollout(x0, u, DT)
+    A, B = dyn.jacobians(xs[:-1], u, DT)
+    G = dyn.condensed_sensitivity(A, B).reshape(3 * N, 2 * N)
+    fd = _fd(lambda uu: dyn.rollout(x0, uu.reshape(N, 2), DT)[1:].ravel(), u.ravel())
+    np.testing.assert_allclose(G, fd, atol=1e-7)
+    # causality: x_{k+1} does not depend on u_j for j > k
+    Gk = G.reshape(N, 3, N, 2)
+    for k in range(N):
+        assert np.all(Gk[k, :, k + 1 :] == 0)
+
+
+def test_wrap_angle_range():
+    a = np.linspace(-20, 20, 401)
+    w = dyn.wrap_angle(a)
+    assert np.all(w >= -np.pi) and np.all(w < np.pi)
+    np.testing.assert_allclose(np.cos(w), np.cos(a), atol=1e-12)
