@@ -39,6 +39,7 @@ def robot_state(seq: int = 1, sim_time_ns: int = 1_000_000) -> pb.RobotState:
         arm_holding=True,
         base_holding=True,
         rejected_commands=3,
+        contacts=1,
         tick=sim_time_ns // 1_000_000,
     )
 

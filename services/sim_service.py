@@ -108,6 +108,7 @@ def state_to_msg(state: SimState, msg: pb.RobotState) -> pb.RobotState:
     msg.arm_holding = state.arm_holding
     msg.base_holding = state.base_holding
     msg.rejected_commands = state.rejected_commands
+    msg.contacts = state.contacts
     return msg
 
 

@@ -112,6 +112,7 @@ class SimState(NamedTuple):
     arm_holding: bool
     base_holding: bool
     rejected_commands: int
+    contacts: int = 0  # active robot contacts (arm-base, arm-obstacle, base-obstacle) after the tick
 
 
 @dataclass
@@ -322,4 +323,5 @@ class SimCore:
             arm_holding=self._arm_holding,
             base_holding=self._base_holding,
             rejected_commands=self.counters.rejected_total,
+            contacts=int(d.ncon),  # the floor collides with nothing, so every contact involves the robot
         )
