@@ -1,0 +1,296 @@
+"""Launch manifests: which host runs which service, where the router listens, how to supervise.
+
+A manifest is a TOML file (deploy/manifests/*.toml):
+
+    [deployment]
+    robot = "robot0"                 # the <robot> key chunk
+    security = "tls"                 # "tls": mTLS + access control; "none": plain TCP (one machine)
+    certs = "/etc/irmpc/certs"       # from deploy/certs.sh; relative to the manifest; --certs overrides
+    run_dir = "/tmp/irmpc"           # rendered Zenoh configs, recordings; --run-dir overrides
+
+    [router]
+    listen = ["tls/0.0.0.0:7447"]    # on the router's host
+    connect = ["tls/192.168.1.10:7447"]  # how every participant reaches it
+
+    [hosts.ops]
+    address = "192.168.1.10"         # informational
+    services = ["router", "recorder"]
+
+    [hosts.robot]
+    services = ["sim", "arm"]
+
+    [services.recorder]
+    args = ["--out", "run.mcap"]     # extra flags of `irmpc service recorder` (run from run_dir)
+
+    [supervise]                      # all optional; defaults in SuperviseConfig
+    restart = "on-failure"
+
+`load_manifest(path)` checks everything and raises DeployError naming what is wrong and what is valid:
+unknown tables or keys, unknown services (valid: services/commands/service.py's SERVICES), a service on
+two hosts, no router or two, endpoints that do not match the security mode.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from schemas.errors import SchemaError
+from schemas.registry import check_name
+from services.bus.config import DEFAULT_ROBOT
+from services.commands.service import SERVICES
+from services.deploy.errors import DeployError
+from services.deploy.zenoh_config import CertDir
+
+SECURITY_MODES: tuple[str, ...] = ("tls", "none")
+RESTART_POLICIES: tuple[str, ...] = ("on-failure", "always", "never")
+ROUTER = "router"
+
+
+@dataclass(frozen=True)
+class SuperviseConfig:
+    """How `irmpc launch` supervises its children.
+
+    Attributes:
+        restart: "on-failure" (restart unless it exited 0), "always", or "never".
+        backoff_initial_s: wait before the first restart [s]; then times backoff_factor, up to backoff_max_s.
+        stable_after_s: a child that ran this long [s] before exiting starts again at backoff_initial_s.
+        start_timeout_s: a child whose liveliness token has not appeared this long [s] after its start
+            (while the router's is visible) is restarted.
+        alive_timeout_s: a running child whose liveliness token went missing this long [s] (while the
+            router's is visible) is restarted: it is hung or has lost its session.
+        stop_timeout_s: after SIGTERM, wait this long [s] before SIGKILL.
+        health: watch liveliness tokens (needs a session to the router); False: exits only.
+    """
+
+    restart: str = "on-failure"
+    backoff_initial_s: float = 0.5
+    backoff_factor: float = 2.0
+    backoff_max_s: float = 10.0
+    stable_after_s: float = 30.0
+    start_timeout_s: float = 30.0
+    alive_timeout_s: float = 10.0
+    stop_timeout_s: float = 10.0
+    health: bool = True
+
+    def __post_init__(self) -> None:
+        if self.restart not in RESTART_POLICIES:
+            raise DeployError(f"supervise.restart {self.restart!r}; valid: {', '.join(RESTART_POLICIES)}")
+        for name in (
+            "backoff_initial_s",
+            "backoff_max_s",
+            "stable_after_s",
+            "start_timeout_s",
+            "alive_timeout_s",
+            "stop_timeout_s",
+        ):
+            if float(getattr(self, name)) <= 0:
+                raise DeployError(f"supervise.{name} must be > 0, got {getattr(self, name)}")
+        if self.backoff_factor < 1.0:
+            raise DeployError(f"supervise.backoff_factor must be >= 1, got {self.backoff_factor}")
+
+
+@dataclass(frozen=True)
+class Host:
+    name: str
+    services: tuple[str, ...]
+    address: str = ""
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """A checked manifest; paths are absolute."""
+
+    path: Path
+    robot: str
+    security: str
+    certs: CertDir | None
+    run_dir: Path
+    router_listen: tuple[str, ...]
+    router_connect: tuple[str, ...]
+    hosts: dict[str, Host]
+    service_args: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    supervise: SuperviseConfig = field(default_factory=SuperviseConfig)
+
+    @property
+    def tls(self) -> bool:
+        return self.security == "tls"
+
+    @property
+    def router_host(self) -> str:
+        return next(h.name for h in self.hosts.values() if ROUTER in h.services)
+
+    def host(self, name: str) -> Host:
+        found = self.hosts.get(name)
+        if found is None:
+            raise DeployError(f"host {name!r} is not in {self.path.name}; valid: {', '.join(self.hosts)}")
+        return found
+
+    def where(self, service: str) -> str:
+        """The host that runs `service`."""
+        for h in self.hosts.values():
+            if service in h.services:
+                return h.name
+        raise DeployError(f"no host of {self.path.name} runs {service!r}")
+
+
+_TOP_KEYS = {"deployment", "router", "hosts", "services", "supervise"}
+_DEPLOYMENT_KEYS = {"robot", "security", "certs", "run_dir"}
+_ROUTER_KEYS = {"listen", "connect"}
+_HOST_KEYS = {"services", "address"}
+_SERVICE_KEYS = {"args"}
+
+
+def _keys(table: Any, valid: set[str], where: str) -> dict[str, Any]:
+    if not isinstance(table, dict):
+        raise DeployError(f"{where} must be a table, got {type(table).__name__}")
+    unknown = sorted(set(table) - valid)
+    if unknown:
+        raise DeployError(
+            f"unknown key(s) {', '.join(unknown)} in {where}; valid: {', '.join(sorted(valid))}"
+        )
+    return table
+
+
+def _str_list(value: Any, where: str) -> tuple[str, ...]:
+    if isinstance(value, str) or not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise DeployError(f"{where} must be a list of strings, got {value!r}")
+    return tuple(value)
+
+
+def _endpoints(value: Any, where: str, tls: bool) -> tuple[str, ...]:
+    eps = _str_list(value, where)
+    if not eps:
+        raise DeployError(f"{where} is empty; give at least one endpoint, e.g. tls/192.168.1.10:7447")
+    want = "tls" if tls else "tcp"
+    for ep in eps:
+        proto, sep, addr = ep.partition("/")
+        if not sep or not addr:
+            raise DeployError(f"{where}: {ep!r} is not PROTO/ADDRESS:PORT, e.g. {want}/192.168.1.10:7447")
+        if proto != want:
+            mode = 'security = "tls"' if tls else 'security = "none"'
+            raise DeployError(f"{where}: {ep!r} must be {want}/... with {mode}")
+    return eps
+
+
+def _resolve(base: Path, value: str | Path) -> Path:
+    p = Path(value).expanduser()
+    return p if p.is_absolute() else (base / p).resolve()
+
+
+def parse_manifest(
+    data: dict[str, Any],
+    path: Path,
+    *,
+    certs: Path | None = None,
+    run_dir: Path | None = None,
+) -> Manifest:
+    """Check a parsed manifest; `certs` / `run_dir` override the file's."""
+    path = Path(path).resolve()
+    base = path.parent
+    where = path.name
+    _keys(data, _TOP_KEYS, where)
+    dep = _keys(data.get("deployment", {}), _DEPLOYMENT_KEYS, f"{where} [deployment]")
+    robot = str(dep.get("robot", DEFAULT_ROBOT))
+    try:
+        check_name(robot, "robot")
+    except SchemaError as exc:
+        raise DeployError(f"{where} [deployment] {exc}") from None
+    security = dep.get("security", "tls")
+    if security not in SECURITY_MODES:
+        raise DeployError(f"{where} [deployment] security {security!r}; valid: {', '.join(SECURITY_MODES)}")
+    tls = security == "tls"
+    cert_dir: CertDir | None = None
+    if tls:
+        source = certs if certs is not None else dep.get("certs")
+        if source is None:
+            raise DeployError(
+                f'{where}: security = "tls" needs [deployment] certs = DIR (or --certs DIR); '
+                "make one with deploy/certs.sh DIR"
+            )
+        cert_dir = CertDir(_resolve(base, source) if certs is None else Path(certs).resolve())
+    elif certs is not None:
+        raise DeployError(f'{where}: --certs given but security = "none"; set security = "tls"')
+    run = run_dir if run_dir is not None else dep.get("run_dir", "/tmp/irmpc")
+    run_path = Path(run).resolve() if run_dir is not None else _resolve(base, run)
+
+    if "router" not in data:
+        raise DeployError(f"{where}: no [router] table (listen = [...], connect = [...])")
+    router = _keys(data["router"], _ROUTER_KEYS, f"{where} [router]")
+    for k in ("listen", "connect"):
+        if k not in router:
+            raise DeployError(f"{where} [router] needs {k} = [ENDPOINT, ...]")
+    listen = _endpoints(router["listen"], f"{where} [router] listen", tls)
+    connect = _endpoints(router["connect"], f"{where} [router] connect", tls)
+
+    hosts_t = data.get("hosts")
+    if not isinstance(hosts_t, dict) or not hosts_t:
+        raise DeployError(f"{where}: no hosts; add [hosts.NAME] tables with services = [...]")
+    hosts: dict[str, Host] = {}
+    placed: dict[str, str] = {}
+    for hname, table in hosts_t.items():
+        try:
+            check_name(hname, "host")
+        except SchemaError as exc:
+            raise DeployError(f"{where}: {exc}") from None
+        t = _keys(table, _HOST_KEYS, f"{where} [hosts.{hname}]")
+        svcs = _str_list(t.get("services", []), f"{where} [hosts.{hname}] services")
+        for s in svcs:
+            if s not in SERVICES:
+                raise DeployError(
+                    f"{where} [hosts.{hname}]: unknown service {s!r}; valid: {', '.join(SERVICES)}"
+                )
+            if s in placed:
+                raise DeployError(
+                    f"{where}: service {s!r} is on hosts {placed[s]!r} and {hname!r}; each runs on one host"
+                )
+            placed[s] = hname
+        hosts[hname] = Host(hname, svcs, str(t.get("address", "")))
+    if ROUTER not in placed:
+        raise DeployError(f'{where}: no host runs the router; add "router" to one host\'s services')
+
+    svc_t = _keys(data.get("services", {}), set(SERVICES), f"{where} [services]")
+    args: dict[str, tuple[str, ...]] = {}
+    for sname, table in svc_t.items():
+        t = _keys(table, _SERVICE_KEYS, f"{where} [services.{sname}]")
+        args[sname] = _str_list(t.get("args", []), f"{where} [services.{sname}] args")
+        for a in args[sname]:
+            if a in ("--mode", "--connect", "--listen", "--config", "--robot"):
+                raise DeployError(
+                    f"{where} [services.{sname}] args: {a} is set by launch from the manifest; remove it"
+                )
+
+    valid_sup = {f.name for f in fields(SuperviseConfig)}
+    sup_t = _keys(data.get("supervise", {}), valid_sup, f"{where} [supervise]")
+    try:
+        supervise = SuperviseConfig(**sup_t)
+    except TypeError as exc:
+        raise DeployError(f"{where} [supervise]: {exc}") from None
+    return Manifest(
+        path=path,
+        robot=robot,
+        security=security,
+        certs=cert_dir,
+        run_dir=run_path,
+        router_listen=listen,
+        router_connect=connect,
+        hosts=hosts,
+        service_args=args,
+        supervise=supervise,
+    )
+
+
+def load_manifest(path: Path, *, certs: Path | None = None, run_dir: Path | None = None) -> Manifest:
+    """Read and check a manifest file (see the module docstring)."""
+    path = Path(path)
+    if not path.is_file():
+        near = sorted(p.name for p in path.parent.glob("*.toml")) if path.parent.is_dir() else []
+        hint = f"; manifests there: {', '.join(near)}" if near else ""
+        raise DeployError(f"manifest {path} not found{hint}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise DeployError(f"{path.name} is not valid TOML: {exc}") from None
+    return parse_manifest(data, path, certs=certs, run_dir=run_dir)

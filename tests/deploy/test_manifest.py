@@ -1,0 +1,154 @@
+"""Launch manifests: the committed ones load, mistakes are refused naming what would be valid."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from services.deploy.errors import DeployError
+from services.deploy.manifest import load_manifest, parse_manifest
+from services.launch import Backoff, make_plan, should_restart
+from tests.deploy.conftest import ROOT
+
+MANIFESTS = ROOT / "deploy" / "manifests"
+
+
+def _base(**over) -> dict:
+    data = {
+        "deployment": {"robot": "r0", "security": "none", "run_dir": "run"},
+        "router": {"listen": ["tcp/127.0.0.1:7447"], "connect": ["tcp/127.0.0.1:7447"]},
+        "hosts": {"ops": {"services": ["router", "recorder"]}},
+    }
+    data.update(over)
+    return data
+
+
+@pytest.mark.parametrize("name", ["local.toml", "three_hosts.toml", "two_machines.toml"])
+def test_committed_manifests_load(name, certs):
+    m = load_manifest(MANIFESTS / name, certs=certs.path if name != "local.toml" else None)
+    assert m.router_host in m.hosts
+    placed = [s for h in m.hosts.values() for s in h.services]
+    assert len(placed) == len(set(placed))
+    assert {"router", "sim", "arm", "irm", "mpc", "recorder"} <= set(placed)
+
+
+def test_three_hosts_places_services_as_the_issue_says(certs):
+    m = load_manifest(MANIFESTS / "three_hosts.toml", certs=certs.path)
+    assert {h: set(x.services) for h, x in m.hosts.items()} == {
+        "robot": {"sim", "arm"},
+        "planner": {"irm", "mpc"},
+        "ops": {"router", "recorder"},
+    }
+
+
+@pytest.mark.parametrize(
+    ("data", "match"),
+    [
+        (
+            _base(hosts={"ops": {"services": ["router", "recoder"]}}),
+            "unknown service 'recoder'; valid: router, ",
+        ),
+        (_base(hosts={"a": {"services": ["router"]}, "b": {"services": ["router"]}}), "on hosts 'a' and 'b'"),
+        (_base(hosts={"ops": {"services": ["recorder"]}}), "no host runs the router"),
+        (_base(router={"listen": ["tls/0.0.0.0:7447"], "connect": ["tcp/1.2.3.4:7447"]}), "must be tcp/"),
+        (_base(extra={}), r"unknown key\(s\) extra .*valid: deployment, hosts, router, services, supervise"),
+        (_base(supervise={"restart": "sometimes"}), "valid: on-failure, always, never"),
+        (_base(services={"recorder": {"args": ["--robot", "x"]}}), "--robot is set by launch"),
+        (_base(deployment={"security": "tls"}), "needs .deployment. certs"),
+        (_base(deployment={"security": "ssl"}), "valid: tls, none"),
+    ],
+)
+def test_bad_manifests_are_refused_with_the_valid_choices(tmp_path, data, match):
+    with pytest.raises(DeployError, match=match):
+        parse_manifest(data, tmp_path / "m.toml")
+
+
+def test_unknown_host_lists_the_valid_ones(tmp_path):
+    m = parse_manifest(_base(), tmp_path / "m.toml")
+    with pytest.raises(DeployError, match="host 'robot' is not in m.toml; valid: ops"):
+        make_plan(m, "robot")
+
+
+def test_plan_runs_the_router_first_with_rendered_configs(tmp_path, certs):
+    m = load_manifest(MANIFESTS / "three_hosts.toml", certs=certs.path, run_dir=tmp_path)
+    plan = make_plan(m, "ops")
+    assert [c.name for c in plan.children] == ["router", "recorder"]
+    router, recorder = plan.children
+    assert router.argv[3:] == (
+        "service",
+        "router",
+        "--config",
+        str(router.config_path),
+        "--mode",
+        "router",
+        "--robot",
+        "robot0",
+    )
+    assert recorder.argv[-2:] == ("--out", "run.mcap")
+    assert router.config["access_control"]["enabled"] is True
+    assert recorder.config["connect"]["endpoints"] == ["tls/10.77.0.1:7447"]
+    plan.write_configs()
+    assert router.config_path.is_file() and plan.launch_config_path.is_file()
+
+
+def test_dry_run_prints_the_plan_as_json(tmp_path, certs):
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "launch",
+            str(MANIFESTS / "three_hosts.toml"),
+            "--host",
+            "ops",
+            "--certs",
+            str(certs.path),
+            "--run-dir",
+            str(tmp_path),
+            "--dry-run",
+            "--json",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 0, out.stderr
+    plan = json.loads(out.stdout)
+    assert [c["name"] for c in plan["children"]] == ["router", "recorder"]
+    assert not any(tmp_path.iterdir()), "a dry run writes nothing"
+
+
+def test_dry_run_with_an_unknown_host_fails_with_the_list(certs):
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "launch",
+            str(MANIFESTS / "three_hosts.toml"),
+            "--host",
+            "nas",
+            "--certs",
+            str(certs.path),
+            "--dry-run",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 2
+    assert "host 'nas' is not in three_hosts.toml; valid: ops, robot, planner" in out.stderr
+
+
+def test_backoff_doubles_up_to_the_cap_and_resets_after_a_stable_run():
+    b = Backoff(initial_s=0.5, factor=2.0, max_s=3.0, stable_after_s=30.0)
+    assert [b.next_delay(1.0) for _ in range(5)] == [0.5, 1.0, 2.0, 3.0, 3.0]
+    assert b.next_delay(60.0) == 0.5
+
+
+def test_restart_policies():
+    assert should_restart("on-failure", -9) and not should_restart("on-failure", 0)
+    assert should_restart("always", 0) and not should_restart("never", 1)
