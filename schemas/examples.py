@@ -92,6 +92,17 @@ def _example(name: str, seq: int, t_ns: int) -> Message:
             ref_yaw=[0.0] * (steps + 1),
             iterations=2,
             irm_backend="grid",
+            reason="qp max_iter after 200 iterations",
+        )
+    if name == "planner/joint_plan":
+        rows = 3
+        return pb.JointPlan(
+            header=header(seq, t_ns, "planner"),
+            q=[v + 0.01 * k for k in range(rows) for v in Q_HOME_RAD],
+            qd=[0.1] * (7 * rows),
+            sim_time_ns=[t_ns + k * 100_000_000 for k in range(rows)],
+            n_steps=rows,
+            planner="wholebody",
         )
     if name == "mpc/plan_poses":
         return fg.plan_poses(_example("mpc/plan", seq, t_ns))

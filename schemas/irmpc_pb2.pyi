@@ -201,7 +201,7 @@ class BackendSwitch(_message.Message):
     def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., backend: _Optional[str] = ...) -> None: ...
 
 class MpcPlan(_message.Message):
-    __slots__ = ("header", "x", "y", "yaw", "v", "omega", "cost_terms", "status", "solve_ms", "fallback", "sim_time_ns", "ref_x", "ref_y", "ref_yaw", "iterations", "irm_backend")
+    __slots__ = ("header", "x", "y", "yaw", "v", "omega", "cost_terms", "status", "solve_ms", "fallback", "sim_time_ns", "ref_x", "ref_y", "ref_yaw", "iterations", "irm_backend", "reason")
     class CostTermsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -225,6 +225,7 @@ class MpcPlan(_message.Message):
     REF_YAW_FIELD_NUMBER: _ClassVar[int]
     ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     IRM_BACKEND_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
     header: Header
     x: _containers.RepeatedScalarFieldContainer[float]
     y: _containers.RepeatedScalarFieldContainer[float]
@@ -241,7 +242,24 @@ class MpcPlan(_message.Message):
     ref_yaw: _containers.RepeatedScalarFieldContainer[float]
     iterations: int
     irm_backend: str
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., x: _Optional[_Iterable[float]] = ..., y: _Optional[_Iterable[float]] = ..., yaw: _Optional[_Iterable[float]] = ..., v: _Optional[_Iterable[float]] = ..., omega: _Optional[_Iterable[float]] = ..., cost_terms: _Optional[_Mapping[str, float]] = ..., status: _Optional[str] = ..., solve_ms: _Optional[float] = ..., fallback: _Optional[str] = ..., sim_time_ns: _Optional[_Iterable[int]] = ..., ref_x: _Optional[_Iterable[float]] = ..., ref_y: _Optional[_Iterable[float]] = ..., ref_yaw: _Optional[_Iterable[float]] = ..., iterations: _Optional[int] = ..., irm_backend: _Optional[str] = ...) -> None: ...
+    reason: str
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., x: _Optional[_Iterable[float]] = ..., y: _Optional[_Iterable[float]] = ..., yaw: _Optional[_Iterable[float]] = ..., v: _Optional[_Iterable[float]] = ..., omega: _Optional[_Iterable[float]] = ..., cost_terms: _Optional[_Mapping[str, float]] = ..., status: _Optional[str] = ..., solve_ms: _Optional[float] = ..., fallback: _Optional[str] = ..., sim_time_ns: _Optional[_Iterable[int]] = ..., ref_x: _Optional[_Iterable[float]] = ..., ref_y: _Optional[_Iterable[float]] = ..., ref_yaw: _Optional[_Iterable[float]] = ..., iterations: _Optional[int] = ..., irm_backend: _Optional[str] = ..., reason: _Optional[str] = ...) -> None: ...
+
+class JointPlan(_message.Message):
+    __slots__ = ("header", "q", "qd", "sim_time_ns", "n_steps", "planner")
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    Q_FIELD_NUMBER: _ClassVar[int]
+    QD_FIELD_NUMBER: _ClassVar[int]
+    SIM_TIME_NS_FIELD_NUMBER: _ClassVar[int]
+    N_STEPS_FIELD_NUMBER: _ClassVar[int]
+    PLANNER_FIELD_NUMBER: _ClassVar[int]
+    header: Header
+    q: _containers.RepeatedScalarFieldContainer[float]
+    qd: _containers.RepeatedScalarFieldContainer[float]
+    sim_time_ns: _containers.RepeatedScalarFieldContainer[int]
+    n_steps: int
+    planner: str
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., q: _Optional[_Iterable[float]] = ..., qd: _Optional[_Iterable[float]] = ..., sim_time_ns: _Optional[_Iterable[int]] = ..., n_steps: _Optional[int] = ..., planner: _Optional[str] = ...) -> None: ...
 
 class ServiceStatus(_message.Message):
     __slots__ = ("header", "service", "state", "counters", "detail")

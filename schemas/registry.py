@@ -73,6 +73,7 @@ TOPICS: dict[str, Topic] = _topics(
     Topic("mpc/cmd_vel", pb.BaseCmd, doc="base velocity command"),
     Topic("mpc/plan", pb.MpcPlan, doc="MPC plan of one solve"),
     Topic("mpc/plan_poses", PosesInFrame, doc="foxglove: the predicted base poses in the world"),
+    Topic("planner/joint_plan", pb.JointPlan, doc="joint plan of a whole-body planner (arm posture)"),
     Topic("irm/query", pb.IrmQuery, reply_type=pb.IrmAnswer, doc="queryable: IRM scores over base poses"),
     Topic("irm/answer", pb.IrmAnswer, doc="published copy of every irm/query reply"),
     Topic("irm/grid", Grid, doc="foxglove: the IRM map slice as a grid on the ground"),

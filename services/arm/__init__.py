@@ -6,6 +6,8 @@ from services.arm.controller import (
     ArmControllerError,
     ArmGains,
     ArmMeasurement,
+    JointPlanTrack,
+    joint_plan_from_msg,
     measurement_from_msg,
     measurement_from_sim,
 )
@@ -16,6 +18,8 @@ __all__ = [
     "ArmControllerError",
     "ArmGains",
     "ArmMeasurement",
+    "JointPlanTrack",
+    "joint_plan_from_msg",
     "measurement_from_msg",
     "measurement_from_sim",
 ]

@@ -10,9 +10,12 @@ Per tick, from the measured state (arm q, q̇; base pose and unicycle speeds) an
        R_d^A = Rᵀ R_d,          ω_d^A = Rᵀ (ω_d - ω_b),     α_d^A = Rᵀ (α_d - α_b - ω_b × ω_d),
    where ṙ = v_d - v_A and r̈ = a_d - a_A use the arm base's own world velocity and acceleration.
 2. `xdd_ref = xdd_d + Kd (xd_d - J q̇) + Kp e`, e = (p_d - p, rotation vector of R_d Rᵀ) (6-D, in A).
-3. `qdd_ref = J⁺ (xdd_ref - J̇ q̇) + N (α ∇H + k_lim ∇L - β q̇)`, `N = I - J⁺ J`, J⁺ the damped
-   pseudo-inverse `Jᵀ (J Jᵀ + λ² I)⁻¹` (λ² grows only as H falls below `singular_manip`), H the Yoshikawa
-   manipulability and ∇H its analytic gradient, ∇L a push away from the joint limits inside a margin.
+3. `qdd_ref = J⁺ (xdd_ref - J̇ q̇) + N (α ∇H + k_post (q_post - q) + k_lim ∇L - β q̇)`, `N = I - J⁺ J`,
+   J⁺ the damped pseudo-inverse `Jᵀ (J Jᵀ + λ² I)⁻¹` (λ² grows only as H falls below `singular_manip`),
+   H the Yoshikawa manipulability and ∇H its analytic gradient, ∇L a push away from the joint limits
+   inside a margin. The posture term acts only while a posture target q_post is given (a whole-body
+   planner's joint plan); with the null-space mode "posture" it replaces the manipulability term (α = 0
+   while a target is given), with "manip" (the default) the two add up.
 4. `tau = M qdd_ref + c(q, q̇, base velocity) + M_arm,base a_base` (MuJoCo on the controller's own model:
    the bias includes the base's velocity, the last term its measured acceleration), clamped to ±tau_max.
 
@@ -41,6 +44,11 @@ class ArmControllerError(ServicesError):
     """Bad controller settings or input."""
 
 
+NULLSPACE_MODES: tuple[str, ...] = ("manip", "posture")
+"""What the null space is pulled toward: the manipulability gradient (plus a posture target when one is
+given), or the posture target alone while one is given (the manipulability gradient otherwise)."""
+
+
 @dataclass(frozen=True)
 class ArmGains:
     """Controller gains and settings.
@@ -55,6 +63,7 @@ class ArmGains:
         singular_manip: manipulability below which the pseudo-inverse is damped.
         damping_max: the damping λ at H = 0.
         base_acc_tau_s: time constant of the base-acceleration estimate [s].
+        k_posture: null-space pull toward a posture target [1/s²] (when one is given).
     """
 
     kp_pos: float = 900.0
@@ -68,6 +77,7 @@ class ArmGains:
     singular_manip: float = 0.01
     damping_max: float = 0.05
     base_acc_tau_s: float = 0.01
+    k_posture: float = 25.0
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():
@@ -109,6 +119,7 @@ class ArmController:
         gains: ArmGains.
         robot: the robot (limits, mount).
         model: a MuJoCo model for the dynamics (default: the robot on a floor); obstacles do not matter.
+        nullspace: one of NULLSPACE_MODES.
     """
 
     def __init__(
@@ -117,7 +128,13 @@ class ArmController:
         gains: ArmGains | None = None,
         robot: Robot | None = None,
         model: mujoco.MjModel | None = None,
+        nullspace: str = "manip",
     ) -> None:
+        if nullspace not in NULLSPACE_MODES:
+            raise ArmControllerError(
+                f"unknown null-space mode {nullspace!r}; valid: {', '.join(NULLSPACE_MODES)}"
+            )
+        self.nullspace = nullspace
         self.robot = robot or load_robot()
         self.trajectory = trajectory
         self.gains = gains or ArmGains()
@@ -222,8 +239,18 @@ class ArmController:
 
     # ------------------------------------------------------------ the step
 
-    def step(self, meas: ArmMeasurement, t_s: float | None = None) -> ArmCommand:
-        """One control tick: the torque for the measured state at sim time t_s (default: meas.sim_time_ns)."""
+    def step(
+        self, meas: ArmMeasurement, t_s: float | None = None, q_posture: np.ndarray | None = None
+    ) -> ArmCommand:
+        """One control tick: the torque for the measured state at sim time t_s (default: meas.sim_time_ns).
+
+        `q_posture` (7,) [rad]: a posture target for the null space (a whole-body planner's joint plan at
+        t_s), or None; ArmControllerError when it is not 7 finite values.
+        """
+        if q_posture is not None:
+            q_posture = np.asarray(q_posture, dtype=np.float64)
+            if q_posture.shape != (7,) or not np.all(np.isfinite(q_posture)):
+                raise ArmControllerError(f"posture target needs 7 finite values, got {q_posture.tolist()}")
         if t_s is None:
             t_s = meas.sim_time_ns * 1e-9
         q = np.asarray(meas.q, dtype=np.float64)
@@ -255,7 +282,10 @@ class ArmController:
             A += (g.damping_max**2) * (1.0 - (H / g.singular_manip) ** 2) * self._eye6
         J_pinv = J.T @ np.linalg.inv(A)  # (7, 6)
         qdd = J_pinv @ (xdd_ref - ks.jdot_qd)
-        null = g.alpha * ks.manipulability_grad + self.joint_limit_push(q) - g.beta * qd
+        alpha = 0.0 if (q_posture is not None and self.nullspace == "posture") else g.alpha
+        null = alpha * ks.manipulability_grad + self.joint_limit_push(q) - g.beta * qd
+        if q_posture is not None:
+            null += g.k_posture * (q_posture - q)
         qdd += null - J_pinv @ (J @ null)  # N null, N = I - J⁺J
 
         c, s = math.cos(base_pose[2]), math.sin(base_pose[2])
@@ -284,6 +314,55 @@ class ArmController:
             smp = self.trajectory.sample(t)
             out.append((t, smp.pos_m, smp.quat_wxyz))
         return out
+
+
+class JointPlanTrack:
+    """A joint plan as a posture target over time: rows q (M, 7) [rad] at increasing sim times (M,) [ns].
+
+    `at(t_ns)` interpolates each joint linearly; outside [first time, last time] the plan is not fresh
+    and gives None (the controller then has no posture target).
+    """
+
+    def __init__(self, sim_time_ns: np.ndarray, q: np.ndarray, planner: str = "") -> None:
+        t = np.asarray(sim_time_ns, dtype=np.int64)
+        qa = np.asarray(q, dtype=np.float64)
+        if t.ndim != 1 or len(t) < 1 or qa.shape != (len(t), 7):
+            raise ArmControllerError(
+                f"joint plan needs M >= 1 times and (M, 7) joint angles, got {t.shape} and {qa.shape}"
+            )
+        if not np.all(np.isfinite(qa)) or np.any(np.diff(t) <= 0):
+            raise ArmControllerError("joint plan needs finite joint angles at strictly increasing times")
+        self.sim_time_ns, self.q, self.planner = t, qa, planner
+        self._t_s = (t - t[0]) * 1e-9
+
+    @property
+    def start_ns(self) -> int:
+        return int(self.sim_time_ns[0])
+
+    @property
+    def end_ns(self) -> int:
+        return int(self.sim_time_ns[-1])
+
+    def at(self, t_ns: int) -> np.ndarray | None:
+        """The plan's joint angles (7,) at sim time t_ns, or None outside the plan's time span."""
+        if t_ns < self.start_ns or t_ns > self.end_ns:
+            return None
+        if len(self._t_s) == 1:
+            return self.q[0].copy()
+        x = (t_ns - self.start_ns) * 1e-9
+        return np.array([np.interp(x, self._t_s, self.q[:, j]) for j in range(7)])
+
+
+def joint_plan_from_msg(msg: object) -> JointPlanTrack:
+    """JointPlanTrack from an irmpc.v1.JointPlan message; ArmControllerError if it is malformed."""
+    n = int(msg.n_steps)
+    if len(msg.q) != 7 * n or len(msg.sim_time_ns) != n:
+        raise ArmControllerError(
+            f"JointPlan with n_steps {n} needs {7 * n} q values and {n} times, "
+            f"got {len(msg.q)} and {len(msg.sim_time_ns)}"
+        )
+    q = np.fromiter(msg.q, dtype=np.float64, count=7 * n).reshape(n, 7)
+    return JointPlanTrack(np.fromiter(msg.sim_time_ns, dtype=np.int64, count=n), q, msg.planner)
 
 
 def measurement_from_sim(state: object) -> ArmMeasurement:

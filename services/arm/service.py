@@ -6,6 +6,15 @@ callback thread, at once (no queue: the lockstep round trip is the loop's critic
 `--mpc-period-ticks` ticks it also publishes `arm/ee_horizon` (EeHorizon): the desired EE poses and
 twists over the MPC's horizon. Time comes only from the state's `header.sim_time_ns`.
 
+Posture (whole-body planners): `planner/joint_plan` (JointPlan) messages are kept, and the newest plan made
+at least one MPC period before the state (the plan of MPC tick k steers ticks k + P to k + 2P - 1, P =
+`--mpc-period-ticks`) gives the controller its null-space posture target: the plan's joint angles
+interpolated at the state's sim time, while that time is inside the plan. The period of delay makes
+lockstep runs reproducible: the plan has P lockstep round trips to arrive, where "from tick k + 1" would
+race the sim's next state. `--nullspace posture` makes the target replace the
+manipulability gradient (α = 0 while a plan is fresh); `manip` (default) adds the two. A malformed plan is
+counted and dropped.
+
 A state that does not decode or is malformed (wrong sizes, NaN) is counted, logged once and dropped:
 no torque goes out for it, so the sim's watchdog holds the arm. A tick older than the last one seen
 means the sim restarted: the controller resets. Holds `irmpc/<robot>/arm/alive` and publishes
@@ -26,10 +35,13 @@ from google.protobuf.message import DecodeError
 
 from schemas import irmpc_pb2 as pb
 from services.arm.controller import (
+    NULLSPACE_MODES,
     ArmController,
     ArmControllerError,
     ArmGains,
     ArmMeasurement,
+    JointPlanTrack,
+    joint_plan_from_msg,
     measurement_from_msg,
 )
 from services.bus import (
@@ -65,7 +77,18 @@ class ArmService:
         self.mpc_period_ticks = mpc_period_ticks
         self.horizon_steps, self.horizon_dt_s = horizon_steps, horizon_dt_s
         self.bad = BadInput(log)
-        self.counters = {"states": 0, "torques": 0, "horizons": 0, "duplicates": 0, "resets": 0, "clamped": 0}
+        self.counters = {
+            "states": 0,
+            "torques": 0,
+            "horizons": 0,
+            "duplicates": 0,
+            "resets": 0,
+            "clamped": 0,
+            "joint_plans": 0,
+            "posture_ticks": 0,
+        }
+        self._plans: list[JointPlanTrack] = []  # received, oldest first; the active one is the newest started
+        self._plans_lock = threading.Lock()
         self._last_tick = -1
         self._last_sim_time_ns = 0
         self._lock = threading.Lock()
@@ -75,6 +98,41 @@ class ArmService:
         self._pub = Publisher(session, bus.key("arm/torque"), pb.ArmTorque, source=SERVICE)
         self._hpub = Publisher(session, bus.key("arm/ee_horizon"), pb.EeHorizon, source=SERVICE)
         self._sub = session.declare_subscriber(bus.key("sim/state"), self._on_state)
+        self._plan_sub = session.declare_subscriber(bus.key("planner/joint_plan"), self._on_joint_plan)
+
+    def _on_joint_plan(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        msg = pb.JointPlan()
+        try:
+            msg.ParseFromString(sample.payload.to_bytes())
+            plan = joint_plan_from_msg(msg)
+        except (DecodeError, ArmControllerError) as exc:
+            self.bad.record(str(sample.key_expr), f"bad JointPlan: {exc}")
+            return
+        with self._plans_lock:
+            self._plans.append(plan)
+            self._plans.sort(key=lambda p: p.start_ns)
+            del self._plans[:-8]  # a few in flight at most
+            self.counters["joint_plans"] += 1
+
+    def posture_target(self, sim_time_ns: int, tick: int) -> np.ndarray | None:
+        """The posture target at a state's sim time: the newest plan made at least one MPC period before
+        it (tick), if the plan still covers that time."""
+        if tick <= 0:
+            return None
+        delay_ns = (sim_time_ns // tick) * self.mpc_period_ticks  # one MPC period in sim time
+        with self._plans_lock:
+            if not self._plans:
+                return None
+            active = None
+            for i, plan in enumerate(self._plans):
+                if plan.start_ns + delay_ns <= sim_time_ns:
+                    active = i
+            if active is None:
+                return None
+            del self._plans[:active]  # older plans are superseded
+            return self._plans[0].at(sim_time_ns)
 
     def _on_state(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
@@ -94,12 +152,17 @@ class ArmService:
                 return
             if meas.tick < self._last_tick:  # the sim restarted
                 self.controller.reset()
+                with self._plans_lock:
+                    self._plans.clear()  # plans of the previous run
                 self.counters["resets"] += 1
             self._last_tick = meas.tick
             self._last_sim_time_ns = meas.sim_time_ns
             t0 = time.perf_counter()
+            q_posture = self.posture_target(meas.sim_time_ns, meas.tick)
+            if q_posture is not None:
+                self.counters["posture_ticks"] += 1
             try:
-                cmd = self.controller.step(meas)
+                cmd = self.controller.step(meas, q_posture=q_posture)
             except ArmControllerError as exc:
                 self.bad.record(key, str(exc))
                 return
@@ -153,6 +216,7 @@ class ArmService:
 
     def close(self) -> None:
         self._sub.undeclare()
+        self._plan_sub.undeclare()
 
 
 def warm_up(controller: ArmController, scenario: object) -> None:
@@ -170,6 +234,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--alpha", type=float, default=d.alpha, help="null-space manipulability gain")
     parser.add_argument("--beta", type=float, default=d.beta, help="null-space damping [1/s]")
     parser.add_argument(
+        "--nullspace",
+        choices=NULLSPACE_MODES,
+        default="manip",
+        help="null-space objective: manip (manipulability gradient, plus a joint plan's posture when one "
+        "comes) or posture (a whole-body planner's joint plan alone while it is fresh)",
+    )
+    parser.add_argument(
+        "--k-posture",
+        type=float,
+        default=d.k_posture,
+        help="null-space pull toward the joint plan's posture [1/s²]",
+    )
+    parser.add_argument(
         "--kp", type=float, default=d.kp_pos, help="task-space stiffness [1/s²] (pos and rot)"
     )
     parser.add_argument("--kd", type=float, default=d.kd_pos, help="task-space damping [1/s] (pos and rot)")
@@ -184,9 +261,15 @@ def main(args: argparse.Namespace) -> int:
     bus = BusConfig.from_args(args)
     scenario = load_scenario(args.scenario)
     gains = ArmGains(
-        kp_pos=args.kp, kd_pos=args.kd, kp_rot=args.kp, kd_rot=args.kd, alpha=args.alpha, beta=args.beta
+        kp_pos=args.kp,
+        kd_pos=args.kd,
+        kp_rot=args.kp,
+        kd_rot=args.kd,
+        alpha=args.alpha,
+        beta=args.beta,
+        k_posture=args.k_posture,
     )
-    controller = ArmController(scenario.trajectory, gains)
+    controller = ArmController(scenario.trajectory, gains, nullspace=args.nullspace)
     warm_up(controller, scenario)
     stop = Shutdown.install()
     with open_session(bus) as session:
@@ -200,7 +283,10 @@ def main(args: argparse.Namespace) -> int:
         )
         token = declare_alive(session, bus.robot, SERVICE)
         status = StatusReporter(session, bus, SERVICE, counters=svc.all_counters, sim_time_ns=svc.sim_time_ns)
-        status.detail = f"scenario {scenario.name}, alpha {gains.alpha}, beta {gains.beta}"
+        status.detail = (
+            f"scenario {scenario.name}, alpha {gains.alpha}, beta {gains.beta}, nullspace {args.nullspace}, "
+            f"k_posture {gains.k_posture}"
+        )
         status.start()
         announce_ready(SERVICE)
         stop.wait()

@@ -21,6 +21,7 @@ SERVICES: dict[str, str] = {
     "arm": "services.arm_service",
     "irm": "services.irm_service",
     "mpc": "services.mpc_service",
+    "planner": "services.planner_service",
 }
 
 

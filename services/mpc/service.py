@@ -1,0 +1,748 @@
+"""The MPC service: `irmpc service mpc --scenario linear [--mpc-config deploy/mpc.toml] [--fallback-map F]`.
+
+A thin Zenoh shell around `services.mpc.core.MpcCore`:
+
+* subscribes `sim/state` (RobotState) and `arm/ee_horizon` (EeHorizon); time comes only from the states'
+  `header.sim_time_ns` (the newest one seen is "now");
+* on every MPC tick (a state whose `tick % --mpc-period-ticks == 0`, the ticks on which the sim's lockstep
+  waits for `mpc/cmd_vel` with `for_tick == tick`) it takes the EE horizon of that tick (waiting up to
+  `--horizon-wait-ms` for it while the arm, or `--horizon-source`, is alive; else the newest one), asks `irm/query` about the
+  core's nominal base poses (`MpcCore.nominal`) within `--irm-timeout-ms` (`--irm-first-timeout-ms` for the
+  first answer after the irm service's token appears; not at all while it has none), turns the answer
+  into an `IrmGuide`, calls `core.step`, and publishes `mpc/cmd_vel` (BaseCmd, `for_tick`), then
+  `mpc/plan` (MpcPlan) and the Foxglove `mpc/plan_poses`;
+* the fallback chain is the core's (last map, then the in-process grid backend of `--fallback-map`, then
+  hold); the shell names why the service's answer was missing first ("irm_absent", "irm_timeout",
+  "irm_error:<why>", "irm_refused:<why>"), so `MpcPlan.fallback` reads e.g. "irm_timeout+last_map";
+* bad input never crashes it: a state or horizon that does not decode is counted and dropped (no command
+  for it: the sim's watchdog holds the base); a non-finite or stale state, a horizon with NaNs and a
+  wrong-robot or malformed IRM answer are refused by the core, which brakes the base to a stop ("refused"
+  plans, reason in `MpcPlan.reason`), and the command still goes out for the tick;
+* holds `irmpc/<robot>/mpc/alive`, publishes `mpc/status` (counters, tick-time figures) at 1 Hz and prints
+  one JSON summary line on stdout when it stops.
+
+The fallback map is loaded at start, before the readiness line (a grid map and torch take seconds: loaded
+on first use, the first fallback tick would miss the sim's lockstep deadline and make the run depend on
+the wall clock). A map that does not load is logged and named in the status; the chain then ends at hold.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import zenoh
+from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
+from google.protobuf.message import DecodeError
+
+from schemas import foxglove as fg
+from schemas import irmpc_pb2 as pb
+from services.bus import (
+    BadInput,
+    BusConfig,
+    BusError,
+    Publisher,
+    Shutdown,
+    StatusReporter,
+    alive_key,
+    announce_ready,
+    declare_alive,
+    open_session,
+    query,
+    watch_alive,
+)
+from services.mpc.config import MpcConfig
+from services.mpc.core import BaseState, EeHorizon, IrmSource, MpcCore, Plan
+from services.mpc.irm import BackendIrm, IrmGuide
+from services.mpc.obstacles import ObstacleMap
+
+SERVICE = "mpc"
+log = logging.getLogger("irmpc.mpc")
+
+
+# ------------------------------------------------------------------------------------------ pure helpers
+
+
+def state_from_msg(msg: pb.RobotState) -> BaseState:
+    """The base state of a RobotState, stamped with its sim time."""
+    return BaseState(
+        int(msg.header.sim_time_ns),
+        float(msg.base_x),
+        float(msg.base_y),
+        float(msg.base_yaw),
+        float(msg.base_v),
+        float(msg.base_omega),
+    )
+
+
+def pose_to_matrix(p: pb.Pose) -> np.ndarray:
+    """(4, 4) of a Pose; the quaternion is normalized, a zero (or non-finite) one gives NaN rotation."""
+    q = np.array([p.qw, p.qx, p.qy, p.qz], dtype=np.float64)
+    n = float(np.linalg.norm(q))
+    T = np.eye(4)
+    T[:3, 3] = (p.x, p.y, p.z)
+    if not (n > 1e-9 and math.isfinite(n)):
+        T[:3, :3] = np.nan
+        return T
+    w, x, y, z = q / n
+    T[:3, :3] = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ]
+    return T
+
+
+def matrix_to_pose(T: np.ndarray, out: pb.Pose) -> pb.Pose:
+    """Fill a Pose from a (4, 4) rigid transform (quaternion with w >= 0)."""
+    R = T[:3, :3]
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = (0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s)
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        q = ((R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s)
+    elif R[1, 1] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        q = ((R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s)
+    else:
+        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        q = ((R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s)
+    sign = -1.0 if q[0] < 0 else 1.0
+    out.x, out.y, out.z = (float(v) for v in T[:3, 3])
+    out.qw, out.qx, out.qy, out.qz = (sign * float(v) for v in q)
+    return out
+
+
+@dataclass(frozen=True)
+class Horizon:
+    """A decoded EE horizon: the core's `EeHorizon` plus the stamp of its message and its last velocity."""
+
+    stamp_ns: int  # header.sim_time_ns of the message (the arm's tick)
+    ee: EeHorizon
+    last_vel_mps: np.ndarray  # (3,) linear velocity at the last step (zeros when the message has none)
+
+    def extended(self, until_ns: int, dt_ns: int) -> EeHorizon:
+        """The horizon extended to `until_ns` at its last linear velocity (orientation held), in steps of
+        dt_ns; unchanged when it already reaches that far or is unusable (the core refuses it then)."""
+        t = np.asarray(self.ee.sim_time_ns, dtype=np.int64)
+        if self.ee.problem() is not None or t[-1] >= until_ns or dt_ns <= 0:
+            return self.ee
+        extra = t[-1] + dt_ns * np.arange(1, int(math.ceil((until_ns - t[-1]) / dt_ns)) + 1, dtype=np.int64)
+        T_last = np.asarray(self.ee.T_world_ee[-1])
+        T_extra = np.repeat(T_last[None], len(extra), axis=0)
+        T_extra[:, :3, 3] += ((extra - t[-1]) * 1e-9)[:, None] * self.last_vel_mps[None]
+        return EeHorizon(
+            np.concatenate((t, extra)), np.concatenate((np.asarray(self.ee.T_world_ee), T_extra))
+        )
+
+
+def horizon_from_msg(msg: pb.EeHorizon) -> Horizon:
+    """Decode an EeHorizon message (values are the core's to check: NaN and shapes are refused there)."""
+    K = len(msg.T_world_ee)
+    T = np.stack([pose_to_matrix(p) for p in msg.T_world_ee]) if K else np.zeros((0, 4, 4))
+    times = np.fromiter(msg.sim_time_ns, dtype=np.int64, count=len(msg.sim_time_ns))
+    vel = np.zeros(3)
+    if K and len(msg.twist) == 6 * K:
+        vel = np.array(msg.twist[6 * (K - 1) : 6 * (K - 1) + 3], dtype=np.float64)
+        if not np.all(np.isfinite(vel)):
+            vel = np.zeros(3)
+    return Horizon(int(msg.header.sim_time_ns), EeHorizon(times, T), vel)
+
+
+def build_query(
+    seq: int,
+    robot_hash: str,
+    stamp_ns: int,
+    times_ns: np.ndarray,
+    T_world_ee: np.ndarray,
+    base_xy_yaw: np.ndarray,
+    sigma_m: float,
+    want_map: bool = False,
+    map_radius_m: float = 1.0,
+) -> pb.IrmQuery:
+    """The IrmQuery for K steps: EE poses (K, 4, 4) and predicted base poses (K, 3) at times (K,) [ns]."""
+    msg = pb.IrmQuery(robot_hash=robot_hash, sigma_m=sigma_m, want_map=want_map, map_radius_m=map_radius_m)
+    msg.header.seq = seq
+    msg.header.sim_time_ns = int(stamp_ns)
+    msg.header.source = SERVICE
+    for T in T_world_ee:
+        matrix_to_pose(T, msg.T_world_ee.add())
+    msg.base_x.extend(base_xy_yaw[:, 0].tolist())
+    msg.base_y.extend(base_xy_yaw[:, 1].tolist())
+    msg.base_yaw.extend(base_xy_yaw[:, 2].tolist())
+    msg.sim_time_ns.extend(int(t) for t in times_ns)
+    return msg
+
+
+def guide_from_answer(
+    answer: pb.IrmAnswer, query_msg: pb.IrmQuery, base_xy_yaw: np.ndarray, stamp_ns: int, dt_ns: int
+) -> tuple[IrmGuide | None, str]:
+    """(guide, "") for an answer the core may use, or (None, why) for one that carries no usable values.
+
+    The guide keeps the answer's robot hash and values as they came: the core refuses another robot's map
+    and non-finite or out-of-range values itself, and names them (`irm_refused:wrong_robot:<hash>`, ...).
+    """
+    if answer.status == "error":
+        return None, f"irm_error:{answer.fallback_reason[:80] or 'no reason given'}"
+    if answer.query_seq != query_msg.header.seq:
+        return None, f"irm_refused:query_seq:{answer.query_seq}!={query_msg.header.seq}"
+    K = len(base_xy_yaw)
+    lens = {
+        len(answer.score),
+        len(answer.grad_x),
+        len(answer.grad_y),
+        len(answer.grad_yaw),
+        len(answer.centroid_x),
+        len(answer.centroid_y),
+        len(answer.centroid_yaw),
+    }
+    if lens != {K}:
+        return None, f"irm_refused:shape:{sorted(lens)}!={K}"
+    guide = IrmGuide(
+        base_xy_yaw=np.array(base_xy_yaw, dtype=np.float64),
+        score=np.array(answer.score, dtype=np.float64),
+        grad=np.stack((answer.grad_x, answer.grad_y, answer.grad_yaw), axis=1).astype(np.float64),
+        centroid=np.stack((answer.centroid_x, answer.centroid_y, answer.centroid_yaw), axis=1).astype(
+            np.float64
+        ),
+        stamp_ns=int(stamp_ns),
+        dt_ns=int(dt_ns),
+        backend=answer.backend,
+        robot_hash=answer.robot_hash,
+    )
+    return guide, ""
+
+
+def plan_to_msg(plan: Plan, notes: tuple[str, ...] = ()) -> pb.MpcPlan:
+    """The MpcPlan of a core plan; `notes` (the shell's reasons) come first in `fallback`."""
+    msg = pb.MpcPlan(
+        status=plan.status,
+        solve_ms=float(plan.timing_ms.get("qp", 0.0)),
+        fallback="+".join((*notes, *plan.fallback)),
+        iterations=int(plan.iterations),
+        irm_backend=plan.irm_backend,
+        reason=plan.reason,
+    )
+    msg.header.sim_time_ns = int(plan.stamp_ns)
+    msg.x.extend(plan.states[:, 0].tolist())
+    msg.y.extend(plan.states[:, 1].tolist())
+    msg.yaw.extend(plan.states[:, 2].tolist())
+    msg.v.extend(plan.inputs[:, 0].tolist())
+    msg.omega.extend(plan.inputs[:, 1].tolist())
+    msg.sim_time_ns.extend(int(t) for t in plan.times_ns)
+    msg.ref_x.extend(plan.refs[:, 0].tolist())
+    msg.ref_y.extend(plan.refs[:, 1].tolist())
+    msg.ref_yaw.extend(plan.refs[:, 2].tolist())
+    for name, value in plan.cost_terms.items():
+        if math.isfinite(value):
+            msg.cost_terms[name] = float(value)
+    return msg
+
+
+def percentiles_us(values_ms: list[float], prefix: str) -> dict[str, int]:
+    """{"<prefix>_us_median": ..., "<prefix>_us_p99": ...} of the newest values (for status counters)."""
+    if not values_ms:
+        return {}
+    a = np.asarray(values_ms[-5000:])
+    return {
+        f"{prefix}_us_median": int(1e3 * np.median(a)),
+        f"{prefix}_us_p99": int(1e3 * np.percentile(a, 99)),
+    }
+
+
+class FallbackGrid:
+    """The in-process fallback IRM: the grid backend of a map file, as the core's `IrmSource`.
+
+    `load()` reads the map (torch and the map take seconds); a map that does not load leaves `error` set,
+    and every call then raises, so the core's chain goes on to hold and names it.
+    """
+
+    def __init__(self, path: Path, irm_config: object) -> None:
+        self.path = Path(path)
+        self.irm_config = irm_config
+        self.error = ""
+        self._irm: BackendIrm | None = None
+
+    def load(self) -> bool:
+        try:
+            from irm_model.grid import GridBackend
+
+            self._irm = BackendIrm.from_config(GridBackend.from_file(self.path), self.irm_config)
+            self.error = ""
+            return True
+        except Exception as exc:  # noqa: BLE001 - any failure: no fallback map, the chain ends at hold
+            self.error = f"{type(exc).__name__}: {exc}"
+            return False
+
+    @property
+    def loaded(self) -> bool:
+        return self._irm is not None
+
+    def __call__(
+        self, T_world_ee: np.ndarray, base_xy_yaw: np.ndarray, stamp_ns: int, dt_ns: int
+    ) -> IrmGuide:
+        if self._irm is None:
+            raise RuntimeError(f"fallback map {self.path} not loaded: {self.error or 'not tried'}")
+        return self._irm(T_world_ee, base_xy_yaw, stamp_ns, dt_ns)
+
+
+# ------------------------------------------------------------------------------------------ the shell
+
+
+@dataclass
+class MpcServiceConfig:
+    """The shell's settings (the core's are MpcConfig, deploy/mpc.toml)."""
+
+    scenario: str = "linear"
+    mpc_period_ticks: int = 50
+    irm_timeout_s: float = 0.04
+    irm_first_timeout_s: float = 2.0
+    horizon_wait_s: float = 0.02
+    horizon_source: str = "arm"  # the service publishing arm/ee_horizon: waited for while it is alive
+    irm_map_every: int = 20  # ask for the map slice every this many MPC ticks (0: never)
+    irm_map_radius_m: float = 1.0
+    fallback_map: Path | None = None
+
+    def __post_init__(self) -> None:
+        if self.mpc_period_ticks < 1:
+            raise BusError(f"mpc_period_ticks must be >= 1, got {self.mpc_period_ticks}")
+        if not (self.irm_timeout_s > 0 and self.irm_first_timeout_s > 0 and self.horizon_wait_s >= 0):
+            raise BusError("IRM timeouts must be > 0 and the horizon wait >= 0")
+
+
+class _Mailbox:
+    """MPC-tick states from Zenoh's thread to the worker, in arrival order; at most `size` wait (a full box
+    drops its oldest, counted), so a worker that falls behind the wall clock (realtime) catches up."""
+
+    def __init__(self, size: int = 3) -> None:
+        self._cond = threading.Condition()
+        self._items: deque[object] = deque()
+        self._size = size
+        self.dropped = 0
+
+    def put(self, item: object) -> None:
+        with self._cond:
+            if len(self._items) >= self._size:
+                self._items.popleft()
+                self.dropped += 1
+            self._items.append(item)
+            self._cond.notify()
+
+    def take(self, timeout_s: float) -> object | None:
+        with self._cond:
+            if not self._items:
+                self._cond.wait(timeout_s)
+            return self._items.popleft() if self._items else None
+
+
+class MpcService:
+    """Decode, query, step the core, encode and publish; counters and timings for the status."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        bus: BusConfig,
+        core: MpcCore,
+        cfg: MpcServiceConfig,
+        stop: Shutdown,
+    ) -> None:
+        self.session, self.bus, self.core, self.cfg, self.stop = session, bus, core, cfg, stop
+        self.bad = BadInput(log)
+        self.counters: Counter[str] = Counter()
+        self.statuses: Counter[str] = Counter()
+        self.fallbacks: Counter[str] = Counter()
+        self.timing_ms: dict[str, list[float]] = {"tick": [], "irm_query": [], "core": [], "qp": []}
+        self._lock = threading.Lock()  # counters and timings
+        self._now_ns = 0
+        self._last_tick = -1
+        self._horizon: Horizon | None = None
+        self._horizon_cond = threading.Condition()
+        self._alive: set[str] = set()
+        self._irm_answered = False  # since the irm service's token (re)appeared
+        self._query_seq = 0
+        self._reset_pending = False
+        self._mailbox = _Mailbox()
+        self._cmd_pub = Publisher(session, bus.key("mpc/cmd_vel"), pb.BaseCmd, source=SERVICE)
+        self._plan_pub = Publisher(session, bus.key("mpc/plan"), pb.MpcPlan, source=SERVICE)
+        self._poses_pub = Publisher(session, bus.key("mpc/plan_poses"), PosesInFrame, source=SERVICE)
+        self._subs = [
+            session.declare_subscriber(bus.key("sim/state"), self._on_state),
+            session.declare_subscriber(bus.key("arm/ee_horizon"), self._on_horizon),
+        ]
+        self._watch = watch_alive(session, alive_key(bus.robot, "*"), self._on_alive)
+        self._worker = threading.Thread(target=self._run, name="mpc-worker", daemon=True)
+
+    # ------------------------------------------------------------ Zenoh callbacks
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        msg = pb.RobotState()
+        try:
+            msg.ParseFromString(sample.payload.to_bytes())
+        except DecodeError as exc:
+            self.bad.record(str(sample.key_expr), f"not a RobotState: {exc}")
+            return
+        tick, stamp = int(msg.tick), int(msg.header.sim_time_ns)
+        with self._lock:
+            self.counters["states"] += 1
+            if tick == 0 and self._last_tick > 0:  # the sim restarted: a new run
+                self.counters["restarts"] += 1
+                self._now_ns = stamp
+                self._reset_pending = True
+            self._last_tick = tick
+            self._now_ns = max(self._now_ns, stamp)
+        if tick % self.cfg.mpc_period_ticks == 0:
+            self._mailbox.put(msg)
+
+    def _on_horizon(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        msg = pb.EeHorizon()
+        try:
+            msg.ParseFromString(sample.payload.to_bytes())
+            horizon = horizon_from_msg(msg)
+        except (DecodeError, ValueError) as exc:
+            self.bad.record(str(sample.key_expr), f"bad EeHorizon: {exc}")
+            return
+        with self._horizon_cond:
+            self._horizon = horizon
+            self._horizon_cond.notify_all()
+        with self._lock:
+            self.counters["horizons"] += 1
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        service = key.split("/")[2] if key.count("/") >= 3 else key
+        with self._lock:
+            if alive:
+                if service == "irm" and "irm" not in self._alive:
+                    self._irm_answered = False  # its first answer may be slow
+                self._alive.add(service)
+            else:
+                self._alive.discard(service)
+
+    def alive(self, service: str) -> bool:
+        with self._lock:
+            return service in self._alive
+
+    # ------------------------------------------------------------ the worker
+
+    def start(self) -> None:
+        self._worker.start()
+
+    def _run(self) -> None:
+        while not self.stop.is_set():
+            msg = self._mailbox.take(0.1)
+            if msg is None:
+                continue
+            with self._lock:
+                reset, self._reset_pending = self._reset_pending, False
+            if reset:
+                self.core.reset()
+            try:
+                self.tick(msg)
+            except Exception as exc:  # a bug must not stop the loop: counted, logged once
+                self.bad.record(self.bus.key("sim/state"), f"tick raised {type(exc).__name__}: {exc}")
+                log.debug("tick error", exc_info=True)
+
+    def _horizon_for(self, stamp_ns: int) -> Horizon | None:
+        """The EE horizon of this tick: wait for it (while the arm is alive), else the newest one."""
+        end = time.monotonic() + self.cfg.horizon_wait_s
+        with self._horizon_cond:
+            while self._horizon is None or self._horizon.stamp_ns < stamp_ns:
+                left = end - time.monotonic()
+                if left <= 0 or not self.alive(self.cfg.horizon_source):
+                    if self._horizon is not None:
+                        with self._lock:
+                            self.counters["horizon_late"] += 1
+                    break
+                self._horizon_cond.wait(left)
+            return self._horizon
+
+    def _ask_irm(
+        self, state: BaseState, ee: EeHorizon, tick_index: int
+    ) -> tuple[IrmGuide | None, str, float]:
+        """The guide from the irm service for this tick, or None and why; and the query's wall time [ms]."""
+        if not self.alive("irm"):
+            return None, "irm_absent", 0.0
+        times, _, x_bar = self.core.nominal(state)
+        T_ee = ee.at(times)
+        self._query_seq += 1
+        every = self.cfg.irm_map_every
+        q = build_query(
+            self._query_seq,
+            self.core.robot_hash,
+            state.stamp_ns,
+            times,
+            T_ee,
+            x_bar,
+            self.core.config.irm.sigma_m,
+            want_map=every > 0 and tick_index % every == 0,
+            map_radius_m=self.cfg.irm_map_radius_m,
+        )
+        with self._lock:
+            first = not self._irm_answered
+        timeout_s = self.cfg.irm_first_timeout_s if first else self.cfg.irm_timeout_s
+        t0 = time.perf_counter()
+        try:
+            answer = query(self.session, self.bus.key("irm/query"), q, timeout_s=timeout_s)
+        except BusError as exc:
+            ms = 1e3 * (time.perf_counter() - t0)
+            text = str(exc)
+            if "no reply" in text:
+                return None, "irm_timeout", ms
+            return None, f"irm_error:{text.partition('failed: ')[2][:80]}", ms
+        ms = 1e3 * (time.perf_counter() - t0)
+        with self._lock:
+            self._irm_answered = True
+        guide, why = guide_from_answer(answer, q, x_bar, state.stamp_ns, self.core.dt_ns)
+        return guide, why, ms
+
+    def tick(self, msg: pb.RobotState) -> Plan:
+        """One MPC tick for the state `msg`: query, step, publish. Returns the core's plan."""
+        t0 = time.perf_counter()
+        state = state_from_msg(msg)
+        with self._lock:
+            now_ns = self._now_ns
+            tick_index = self.counters["ticks"]
+        notes: list[str] = []
+        horizon = self._horizon_for(state.stamp_ns)
+        if horizon is None:
+            notes.append("no_ee_horizon")
+            ee = EeHorizon(np.zeros(0, dtype=np.int64), np.zeros((0, 4, 4)))
+        else:
+            until = state.stamp_ns + self.core.dt_ns * self.core.n_steps
+            ee = horizon.extended(until, self.core.dt_ns)
+        guide: IrmGuide | None = None
+        query_ms = 0.0
+        usable = (
+            state.finite()
+            and ee.problem() is None
+            and now_ns - state.stamp_ns <= self.core.config.safety.state_timeout_s * 1e9
+        )
+        if usable:
+            guide, why, query_ms = self._ask_irm(state, ee, tick_index)
+            if why:
+                notes.append(why)
+        t1 = time.perf_counter()
+        plan = self.core.step(state, ee, guide, now_ns=now_ns)
+        t2 = time.perf_counter()
+        cmd = pb.BaseCmd(v=float(plan.cmd[0]), omega=float(plan.cmd[1]), for_tick=int(msg.tick))
+        cmd.header.sim_time_ns = state.stamp_ns if state.finite() else now_ns
+        self._cmd_pub.put(cmd)
+        out = plan_to_msg(plan, tuple(notes))
+        self._plan_pub.put(out)
+        self._poses_pub.put(fg.plan_poses(out))
+        tick_ms = 1e3 * (time.perf_counter() - t0)
+        with self._lock:
+            self.counters["ticks"] += 1
+            self.counters["commands"] += 1
+            self.statuses[plan.status] += 1
+            self.fallbacks[out.fallback or "none"] += 1
+            if plan.status == "refused":
+                self.counters["refused"] += 1
+            if guide is not None:
+                self.counters["irm_replies"] += 1  # answers with values (the core may still refuse them)
+            for name, value in (
+                ("tick", tick_ms),
+                ("irm_query", query_ms),
+                ("core", 1e3 * (t2 - t1)),
+                ("qp", plan.timing_ms.get("qp", 0.0)),
+            ):
+                series = self.timing_ms[name]
+                series.append(value)
+                if len(series) > 100_000:
+                    del series[:-10_000]
+        return plan
+
+    # ------------------------------------------------------------ status and summary
+
+    def all_counters(self) -> dict[str, int]:
+        with self._lock:
+            out = dict(self.counters)
+            out["mailbox_dropped"] = self._mailbox.dropped
+            for name, n in self.statuses.items():
+                out[f"status/{name}"] = n
+            for name, series in self.timing_ms.items():
+                out.update(percentiles_us(series, name))
+        out.update(self.bad.counters())
+        return out
+
+    def sim_time_ns(self) -> int:
+        with self._lock:
+            return self._now_ns
+
+    def summary(self) -> dict:
+        with self._lock:
+
+            def stats(name: str) -> dict[str, float]:
+                a = np.asarray(self.timing_ms[name])
+                if a.size == 0:
+                    return {}
+                return {
+                    "median": round(float(np.median(a)), 3),
+                    "p99": round(float(np.percentile(a, 99)), 3),
+                    "max": round(float(a.max()), 3),
+                }
+
+            return {
+                "service": SERVICE,
+                "ticks": self.counters["ticks"],
+                "statuses": dict(self.statuses),
+                "fallbacks": dict(self.fallbacks),
+                "timing_ms": {name: stats(name) for name in self.timing_ms},
+                "counters": {**dict(self.counters), **self.bad.counters()},
+            }
+
+    def close(self) -> None:
+        self.stop.request()
+        if self._worker.is_alive():
+            self._worker.join(timeout=5.0)
+        for s in self._subs:
+            s.undeclare()
+        self._watch.undeclare()
+
+
+# ------------------------------------------------------------------------------------------ entry point
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    d = MpcServiceConfig()
+    parser.add_argument("--scenario", default=d.scenario, help="linear | spray | inspection | FILE.toml")
+    parser.add_argument(
+        "--mpc-config", type=Path, default=None, help="MPC settings (default: deploy/mpc.toml)"
+    )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="TABLE.KEY=VALUE",
+        help="override one MPC setting, e.g. --set horizon.n_steps=30 (repeatable)",
+    )
+    parser.add_argument(
+        "--mpc-period-ticks", type=int, default=d.mpc_period_ticks, help="solve on ticks k %% N == 0"
+    )
+    parser.add_argument(
+        "--fallback-map",
+        type=Path,
+        default=None,
+        help="grid map for the in-process fallback IRM (default: none; the chain ends at hold)",
+    )
+    parser.add_argument(
+        "--irm-timeout-ms", type=float, default=d.irm_timeout_s * 1e3, help="IRM query budget [ms]"
+    )
+    parser.add_argument(
+        "--irm-first-timeout-ms",
+        type=float,
+        default=d.irm_first_timeout_s * 1e3,
+        help="budget of the first IRM query after the irm service appears [ms]",
+    )
+    parser.add_argument(
+        "--horizon-wait-ms",
+        type=float,
+        default=d.horizon_wait_s * 1e3,
+        help="wait this long for the EE horizon of the tick [ms]",
+    )
+    parser.add_argument(
+        "--horizon-source",
+        default=d.horizon_source,
+        help="service whose liveliness token means an EE horizon is coming (default: arm)",
+    )
+    parser.add_argument(
+        "--irm-map-every",
+        type=int,
+        default=d.irm_map_every,
+        help="ask for the IRM map slice every N MPC ticks (0: never)",
+    )
+    return parser
+
+
+def build_core(args: argparse.Namespace) -> tuple[MpcCore, MpcConfig, object]:
+    """The core from the flags: config file and overrides, the robot, the scenario's obstacles."""
+    from sim.robot import load_robot
+    from sim.scenario import load_scenario
+
+    robot = load_robot()
+    scenario = load_scenario(args.scenario, robot)
+    config = MpcConfig.load(args.mpc_config, args.set)
+    obstacles = ObstacleMap.from_scenario(scenario.obstacles).merged(
+        ObstacleMap.from_records(config.obstacles.map)
+    )
+    return MpcCore(config, robot.base, robot.model_hash, obstacles=obstacles), config, scenario
+
+
+def main(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+    cfg = MpcServiceConfig(
+        scenario=args.scenario,
+        mpc_period_ticks=args.mpc_period_ticks,
+        irm_timeout_s=args.irm_timeout_ms / 1e3,
+        irm_first_timeout_s=args.irm_first_timeout_ms / 1e3,
+        horizon_wait_s=args.horizon_wait_ms / 1e3,
+        horizon_source=args.horizon_source,
+        irm_map_every=args.irm_map_every,
+        fallback_map=args.fallback_map,
+    )
+    bus = BusConfig.from_args(args)
+    core, config, scenario = build_core(args)
+    fallback: FallbackGrid | None = None
+    if cfg.fallback_map is not None:
+        fallback = FallbackGrid(cfg.fallback_map, config.irm)
+        if fallback.load():
+            core.fallback_irm = fallback
+            log.info("fallback IRM: grid map %s", cfg.fallback_map)
+        else:
+            log.warning(
+                "fallback map %s does not load (%s): fallbacks end at hold", cfg.fallback_map, fallback.error
+            )
+    stop = Shutdown.install()
+    with open_session(bus) as session:
+        svc = MpcService(session, bus, core, cfg, stop)
+        token = declare_alive(session, bus.robot, SERVICE)
+        status = StatusReporter(session, bus, SERVICE, counters=svc.all_counters, sim_time_ns=svc.sim_time_ns)
+        fb = "none"
+        if fallback is not None:
+            fb = f"grid {cfg.fallback_map}" if fallback.loaded else f"failed to load ({fallback.error})"
+        status.detail = (
+            f"scenario {scenario.name}, N {config.horizon.n_steps} x {config.horizon.dt_s} s, "
+            f"period {cfg.mpc_period_ticks} ticks, fallback map: {fb}"
+        )
+        status.start("degraded" if fallback is not None and not fallback.loaded else "running")
+        svc.start()
+        announce_ready(SERVICE)
+        stop.wait()
+        status.stop()
+        svc.close()
+        token.undeclare()
+    print(json.dumps(svc.summary()), flush=True)
+    sys.stdout.flush()
+    return 0
+
+
+__all__ = [
+    "FallbackGrid",
+    "Horizon",
+    "IrmSource",
+    "MpcService",
+    "MpcServiceConfig",
+    "add_arguments",
+    "build_core",
+    "build_query",
+    "guide_from_answer",
+    "horizon_from_msg",
+    "main",
+    "plan_to_msg",
+    "pose_to_matrix",
+    "state_from_msg",
+]

@@ -1,0 +1,461 @@
+"""The planner service: `irmpc service planner --planner wholebody|offset|fixed --scenario linear`.
+
+The base planners that are not the IRM-guided MPC (services/planners), behind the same bus contract as
+the MPC service, so the sim, the recorder and the access rules treat every base planner alike:
+
+* subscribes `sim/state` and `arm/ee_horizon`; time comes only from the states' sim time;
+* on every MPC tick (`tick % --mpc-period-ticks == 0`, the ticks the sim's lockstep waits for) it plans
+  from the measured state and the EE reference of that tick, and publishes `mpc/cmd_vel` (BaseCmd with
+  `for_tick`) and `mpc/plan` (MpcPlan: status, solve time, the predicted base poses where the planner has
+  them); `wholebody` first publishes `planner/joint_plan` (JointPlan: the measured configuration, then
+  the planned one at each horizon step), the arm's null-space posture target (`--nullspace posture`);
+* `PlannerCore` is the pure part (state and horizon in, command and plans out, no session): a test or an
+  experiment can drive it synchronously;
+* bad input (a non-finite state, a horizon with NaNs, no horizon yet) and a failed wholebody solve give a
+  held base (v = ω = 0; "refused" or the solver's status in the plan) and no joint plan; nothing crashes;
+* holds `irmpc/<robot>/planner/alive`, publishes `planner/status` at 1 Hz and prints a JSON summary line
+  on stdout when it stops.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zenoh
+from google.protobuf.message import DecodeError
+
+from schemas import irmpc_pb2 as pb
+from services.bus import (
+    BadInput,
+    BusConfig,
+    Publisher,
+    Shutdown,
+    StatusReporter,
+    alive_key,
+    announce_ready,
+    declare_alive,
+    open_session,
+    watch_alive,
+)
+from services.errors import ServicesError
+from services.mpc.core import EeHorizon
+from services.mpc.service import Horizon, horizon_from_msg, percentiles_us
+from services.planners import get_planner
+from services.planners.errors import PlannerError
+
+SERVICE = "planner"
+PLANNERS: tuple[str, ...] = ("wholebody", "offset", "fixed")
+log = logging.getLogger("irmpc.planner")
+
+
+@dataclass
+class PlannerOutput:
+    """One tick's result: the base command, what the plan message says, and the joint plan if any."""
+
+    v_mps: float
+    omega_radps: float
+    status: str  # "solved" | "refused" | the wholebody solver's status
+    reason: str = ""
+    solve_ms: float = 0.0
+    tick_ms: float = 0.0
+    base_plan: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (M, 3) x m, y m, yaw rad
+    base_times_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    cost_terms: dict[str, float] = field(default_factory=dict)
+    joint_times_ns: np.ndarray | None = None  # (M,) with joint_q (M, 7), joint_qd (M, 7): wholebody only
+    joint_q: np.ndarray | None = None
+    joint_qd: np.ndarray | None = None
+
+
+class PlannerCore:
+    """A base planner of services/planners as (state, EE horizon) -> PlannerOutput; no session, no clock.
+
+    Args:
+        name: one of PLANNERS.
+        period_s: the control period (the MPC period) [s]: the offset planner's rate limit uses it.
+        wholebody_config: a WholeBodyConfig file (default deploy/wholebody.toml).
+    """
+
+    def __init__(self, name: str, period_s: float, wholebody_config: Path | None = None) -> None:
+        if name not in PLANNERS:
+            raise ServicesError(f"planner {name!r} is not served here; valid: {', '.join(PLANNERS)}")
+        if not period_s > 0:
+            raise ServicesError(f"period_s must be > 0, got {period_s}")
+        self.name, self.period_s = name, period_s
+        self.entry = get_planner(name).load()
+        self.wholebody = None
+        if name == "wholebody":
+            from services.planners.wholebody import WholeBodyConfig
+
+            config = (
+                WholeBodyConfig.from_toml(wholebody_config)
+                if wholebody_config
+                else WholeBodyConfig.from_toml()
+            )
+            self.wholebody = self.entry(config)
+        self._prev = (0.0, 0.0)
+
+    def reset(self) -> None:
+        self._prev = (0.0, 0.0)
+        if self.wholebody is not None:
+            self.wholebody.reset()
+
+    def _held(self, status: str, reason: str, t0: float) -> PlannerOutput:
+        self._prev = (0.0, 0.0)
+        return PlannerOutput(0.0, 0.0, status, reason, tick_ms=1e3 * (time.perf_counter() - t0))
+
+    def step(
+        self,
+        stamp_ns: int,
+        base_xy_yaw: np.ndarray,
+        base_twist: np.ndarray,
+        q: np.ndarray,
+        ee: EeHorizon | None,
+    ) -> PlannerOutput:
+        """Plan from the base pose (x m, y m, yaw rad) and twist (v m/s, ω rad/s), the joint angles q (7,)
+        [rad], at sim time stamp_ns, toward the EE reference `ee`."""
+        t0 = time.perf_counter()
+        base = np.asarray(base_xy_yaw, dtype=np.float64)
+        twist = np.asarray(base_twist, dtype=np.float64)
+        q = np.asarray(q, dtype=np.float64)
+        if base.shape != (3,) or twist.shape != (2,) or q.shape != (7,):
+            return self._held("refused", f"bad_state: shapes {base.shape}, {twist.shape}, {q.shape}", t0)
+        if not (np.all(np.isfinite(base)) and np.all(np.isfinite(twist)) and np.all(np.isfinite(q))):
+            return self._held("refused", "bad_state: not finite", t0)
+        if ee is None:
+            return self._held("refused", "no_ee_horizon", t0)
+        why = ee.problem()
+        if why is not None:
+            return self._held("refused", f"bad_ee_horizon:{why}", t0)
+        if self.name == "fixed":
+            cmd = self.entry(base, ee.at(np.array([stamp_ns]))[0])
+            out = PlannerOutput(cmd.v, cmd.omega, "solved")
+            out.base_plan, out.base_times_ns = base[None].copy(), np.array([stamp_ns], dtype=np.int64)
+        elif self.name == "offset":
+            cmd = self.entry(
+                base, ee.at(np.array([stamp_ns]))[0], v_omega_prev=self._prev, dt_s=self.period_s
+            )
+            out = PlannerOutput(cmd.v, cmd.omega, "solved")
+            out.base_plan, out.base_times_ns = base[None].copy(), np.array([stamp_ns], dtype=np.int64)
+        else:
+            out = self._wholebody(stamp_ns, base, twist, q, ee)
+        self._prev = (out.v_mps, out.omega_radps)
+        out.tick_ms = 1e3 * (time.perf_counter() - t0)
+        return out
+
+    def _wholebody(
+        self, stamp_ns: int, base: np.ndarray, twist: np.ndarray, q: np.ndarray, ee: EeHorizon
+    ) -> PlannerOutput:
+        wb = self.wholebody
+        n, dt_s = wb.config.horizon_steps, wb.config.dt_s
+        dt_ns = int(round(dt_s * 1e9))
+        times = stamp_ns + dt_ns * np.arange(n + 1, dtype=np.int64)
+        try:
+            plan = wb.step(base, q, ee.at(times), stamp_ns * 1e-9, base_velocity=twist)
+        except PlannerError as exc:
+            self.wholebody.reset()
+            return PlannerOutput(0.0, 0.0, "refused", f"planner_error: {exc}")
+        out = PlannerOutput(
+            plan.v,
+            plan.omega,
+            plan.status,
+            "" if plan.ok else f"qp {plan.status}",
+            solve_ms=plan.solve_ms,
+            cost_terms=dict(plan.cost_terms),
+        )
+        out.base_plan = np.vstack((base[None], plan.base_plan))
+        out.base_times_ns = times
+        if plan.ok:
+            out.joint_times_ns = times
+            out.joint_q = np.vstack((q[None], plan.q_plan))
+            out.joint_qd = np.vstack((plan.qd_plan, plan.qd_plan[-1:]))
+        return out
+
+
+def plan_message(out: PlannerOutput, stamp_ns: int) -> pb.MpcPlan:
+    """The MpcPlan of a planner tick (inputs: the command now; states: the planned base poses)."""
+    msg = pb.MpcPlan(
+        status=out.status,
+        solve_ms=float(out.solve_ms),
+        reason=out.reason,
+        fallback="hold" if out.status != "solved" else "",
+    )
+    msg.header.sim_time_ns = int(stamp_ns)
+    msg.header.source = SERVICE
+    msg.x.extend(out.base_plan[:, 0].tolist())
+    msg.y.extend(out.base_plan[:, 1].tolist())
+    msg.yaw.extend(out.base_plan[:, 2].tolist())
+    msg.sim_time_ns.extend(int(t) for t in out.base_times_ns)
+    msg.v.append(float(out.v_mps))
+    msg.omega.append(float(out.omega_radps))
+    for name, value in out.cost_terms.items():
+        if math.isfinite(value):
+            msg.cost_terms[name] = float(value)
+    return msg
+
+
+def joint_plan_message(out: PlannerOutput, stamp_ns: int, planner: str) -> pb.JointPlan | None:
+    """The JointPlan of a wholebody tick, None when the tick has none."""
+    if out.joint_q is None or out.joint_qd is None or out.joint_times_ns is None:
+        return None
+    msg = pb.JointPlan(n_steps=len(out.joint_times_ns), planner=planner)
+    msg.header.sim_time_ns = int(stamp_ns)
+    msg.q.extend(out.joint_q.reshape(-1).tolist())
+    msg.qd.extend(out.joint_qd.reshape(-1).tolist())
+    msg.sim_time_ns.extend(int(t) for t in out.joint_times_ns)
+    return msg
+
+
+class PlannerService:
+    """The shell: decode, step the core on MPC ticks (a worker thread), encode and publish."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        bus: BusConfig,
+        core: PlannerCore,
+        period_ticks: int,
+        stop: Shutdown,
+        horizon_wait_s: float = 0.02,
+    ) -> None:
+        self.bus, self.core, self.period_ticks, self.stop = bus, core, period_ticks, stop
+        self.horizon_wait_s = horizon_wait_s
+        self.bad = BadInput(log)
+        self.counters: Counter[str] = Counter()
+        self.statuses: Counter[str] = Counter()
+        self.tick_ms: list[float] = []
+        self.solve_ms: list[float] = []
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)  # one lock for the counters and the hand-over
+        self._pending: pb.RobotState | None = None
+        self._horizon: Horizon | None = None
+        self._now_ns = 0
+        self._last_tick = -1
+        self._reset = False
+        self._arm_alive = False
+        self._cmd_pub = Publisher(session, bus.key("mpc/cmd_vel"), pb.BaseCmd, source=SERVICE)
+        self._plan_pub = Publisher(session, bus.key("mpc/plan"), pb.MpcPlan, source=SERVICE)
+        self._joint_pub = Publisher(session, bus.key("planner/joint_plan"), pb.JointPlan, source=SERVICE)
+        self._subs = [
+            session.declare_subscriber(bus.key("sim/state"), self._on_state),
+            session.declare_subscriber(bus.key("arm/ee_horizon"), self._on_horizon),
+        ]
+        self._watch = watch_alive(session, alive_key(bus.robot, "arm"), self._on_arm)
+        self._worker = threading.Thread(target=self._run, name="planner-worker", daemon=True)
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        msg = pb.RobotState()
+        try:
+            msg.ParseFromString(sample.payload.to_bytes())
+        except DecodeError as exc:
+            self.bad.record(str(sample.key_expr), f"not a RobotState: {exc}")
+            return
+        with self._cond:
+            self.counters["states"] += 1
+            if msg.tick == 0 and self._last_tick > 0:
+                self._reset = True
+                self.counters["restarts"] += 1
+                self._now_ns = 0
+            self._last_tick = int(msg.tick)
+            self._now_ns = max(self._now_ns, int(msg.header.sim_time_ns))
+            if msg.tick % self.period_ticks == 0:
+                if self._pending is not None:
+                    self.counters["replaced"] += 1
+                self._pending = msg
+                self._cond.notify_all()
+
+    def _on_horizon(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        msg = pb.EeHorizon()
+        try:
+            msg.ParseFromString(sample.payload.to_bytes())
+            horizon = horizon_from_msg(msg)
+        except (DecodeError, ValueError) as exc:
+            self.bad.record(str(sample.key_expr), f"bad EeHorizon: {exc}")
+            return
+        with self._cond:
+            self._horizon = horizon
+            self.counters["horizons"] += 1
+            self._cond.notify_all()
+
+    def _on_arm(self, key: str, alive: bool) -> None:
+        with self._cond:
+            self._arm_alive = alive
+            self._cond.notify_all()
+
+    def start(self) -> None:
+        self._worker.start()
+
+    def _next(self) -> tuple[pb.RobotState, Horizon | None, bool] | None:
+        """The next MPC-tick state and the EE horizon of its tick (waited for while the arm is alive)."""
+        with self._cond:
+            if self._pending is None:
+                self._cond.wait(0.1)
+            msg, self._pending = self._pending, None
+            if msg is None:
+                return None
+            reset, self._reset = self._reset, False
+            stamp = int(msg.header.sim_time_ns)
+            end = time.monotonic() + self.horizon_wait_s
+            while (self._horizon is None or self._horizon.stamp_ns < stamp) and self._arm_alive:
+                left = end - time.monotonic()
+                if left <= 0:
+                    self.counters["horizon_late"] += 1
+                    break
+                self._cond.wait(left)
+            return msg, self._horizon, reset
+
+    def _run(self) -> None:
+        while not self.stop.is_set():
+            item = self._next()
+            if item is None:
+                continue
+            msg, horizon, reset = item
+            if reset:
+                self.core.reset()
+            try:
+                self.tick(msg, horizon)
+            except Exception as exc:  # a bug must not stop the loop: counted, logged once
+                self.bad.record(self.bus.key("sim/state"), f"tick raised {type(exc).__name__}: {exc}")
+                log.debug("tick error", exc_info=True)
+
+    def tick(self, msg: pb.RobotState, horizon: Horizon | None) -> PlannerOutput:
+        stamp = int(msg.header.sim_time_ns)
+        ee = None
+        if horizon is not None:
+            ee = horizon.extended(stamp + int(round(self._reach_s() * 1e9)), 100_000_000)
+        out = self.core.step(
+            stamp,
+            np.array([msg.base_x, msg.base_y, msg.base_yaw]),
+            np.array([msg.base_v, msg.base_omega]),
+            np.array(msg.q) if len(msg.q) == 7 else np.full(7, np.nan),
+            ee,
+        )
+        joint = joint_plan_message(out, stamp, self.core.name)
+        if joint is not None:  # before the command: the arm has it before the sim's next tick
+            self._joint_pub.put(joint)
+        cmd = pb.BaseCmd(v=float(out.v_mps), omega=float(out.omega_radps), for_tick=int(msg.tick))
+        cmd.header.sim_time_ns = stamp
+        self._cmd_pub.put(cmd)
+        self._plan_pub.put(plan_message(out, stamp))
+        with self._lock:
+            self.counters["ticks"] += 1
+            self.counters["commands"] += 1
+            self.counters["joint_plans"] += int(joint is not None)
+            self.statuses[out.status] += 1
+            self.tick_ms.append(out.tick_ms)
+            self.solve_ms.append(out.solve_ms)
+            if len(self.tick_ms) > 100_000:
+                del self.tick_ms[:-10_000], self.solve_ms[:-10_000]
+        return out
+
+    def _reach_s(self) -> float:
+        wb = self.core.wholebody
+        return wb.config.horizon_steps * wb.config.dt_s if wb is not None else 0.0
+
+    def all_counters(self) -> dict[str, int]:
+        with self._lock:
+            out = dict(self.counters)
+            for name, n in self.statuses.items():
+                out[f"status/{name}"] = n
+            out.update(percentiles_us(self.tick_ms, "tick"))
+            out.update(percentiles_us(self.solve_ms, "solve"))
+        out.update(self.bad.counters())
+        return out
+
+    def sim_time_ns(self) -> int:
+        with self._cond:
+            return self._now_ns
+
+    def summary(self) -> dict:
+        with self._lock:
+            a = np.asarray(self.tick_ms)
+            timing = {}
+            if a.size:
+                timing = {
+                    "median": round(float(np.median(a)), 3),
+                    "p99": round(float(np.percentile(a, 99)), 3),
+                }
+            return {
+                "service": SERVICE,
+                "planner": self.core.name,
+                "ticks": self.counters["ticks"],
+                "statuses": dict(self.statuses),
+                "tick_ms": timing,
+                "counters": {**dict(self.counters), **self.bad.counters()},
+            }
+
+    def close(self) -> None:
+        self.stop.request()
+        if self._worker.is_alive():
+            self._worker.join(timeout=5.0)
+        for s in self._subs:
+            s.undeclare()
+        self._watch.undeclare()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    parser.add_argument("--planner", choices=PLANNERS, required=True, help="the base planner to run")
+    parser.add_argument("--scenario", default="linear", help="linear | spray | inspection | FILE.toml")
+    parser.add_argument("--mpc-period-ticks", type=int, default=50, help="plan on ticks k %% N == 0")
+    parser.add_argument("--tick-s", type=float, default=0.001, help="the sim's physics tick [s]")
+    parser.add_argument(
+        "--wholebody-config",
+        type=Path,
+        default=None,
+        help="wholebody settings (default: deploy/wholebody.toml)",
+    )
+    parser.add_argument(
+        "--horizon-wait-ms",
+        type=float,
+        default=20.0,
+        help="wait this long for the EE horizon of the tick [ms]",
+    )
+    return parser
+
+
+def main(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+    if args.mpc_period_ticks < 1:
+        raise ServicesError(f"--mpc-period-ticks must be >= 1, got {args.mpc_period_ticks}")
+    from sim.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario)  # checks the name; the reference itself comes from the arm
+    core = PlannerCore(args.planner, args.mpc_period_ticks * args.tick_s, args.wholebody_config)
+    bus = BusConfig.from_args(args)
+    stop = Shutdown.install()
+    with open_session(bus) as session:
+        svc = PlannerService(session, bus, core, args.mpc_period_ticks, stop, args.horizon_wait_ms / 1e3)
+        token = declare_alive(session, bus.robot, SERVICE)
+        status = StatusReporter(session, bus, SERVICE, counters=svc.all_counters, sim_time_ns=svc.sim_time_ns)
+        status.detail = (
+            f"planner {args.planner}, scenario {scenario.name}, period {args.mpc_period_ticks} ticks"
+        )
+        status.start()
+        svc.start()
+        announce_ready(SERVICE)
+        stop.wait()
+        status.stop()
+        svc.close()
+        token.undeclare()
+    print(json.dumps(svc.summary()), flush=True)
+    sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    from services.commands.service import run_service
+
+    sys.exit(run_service(SERVICE, sys.argv[1:]))
