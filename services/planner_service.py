@@ -48,12 +48,14 @@ from services.bus import (
     watch_alive,
 )
 from services.errors import ServicesError
+from services.mpc import dynamics
 from services.mpc.core import EeHorizon
 from services.mpc.service import Horizon, horizon_from_msg, percentiles_us
 from services.planners import get_planner
 from services.planners.errors import PlannerError
 
 SERVICE = "planner"
+PHYSICS_TICK_NS = 1_000_000  # the sim's 1 kHz tick
 PLANNERS: tuple[str, ...] = ("wholebody", "offset", "fixed")
 log = logging.getLogger("irmpc.planner")
 
@@ -226,9 +228,12 @@ class PlannerService:
         period_ticks: int,
         stop: Shutdown,
         horizon_wait_s: float = 0.02,
+        cmd_delay_periods: int = 1,
     ) -> None:
         self.bus, self.core, self.period_ticks, self.stop = bus, core, period_ticks, stop
         self.horizon_wait_s = horizon_wait_s
+        self.cmd_delay_periods = cmd_delay_periods
+        self._last_cmd = np.zeros(2)  # (v, omega) the sim applies until this tick's command takes effect
         self.bad = BadInput(log)
         self.counters: Counter[str] = Counter()
         self.statuses: Counter[str] = Counter()
@@ -325,6 +330,7 @@ class PlannerService:
             msg, horizon, reset = item
             if reset:
                 self.core.reset()
+                self._last_cmd = np.zeros(2)
             try:
                 self.tick(msg, horizon)
             except Exception as exc:  # a bug must not stop the loop: counted, logged once
@@ -332,24 +338,31 @@ class PlannerService:
                 log.debug("tick error", exc_info=True)
 
     def tick(self, msg: pb.RobotState, horizon: Horizon | None) -> PlannerOutput:
-        stamp = int(msg.header.sim_time_ns)
+        # the sim applies this command from tick + delay (its --base-cmd-delay-periods): plan from the
+        # state predicted then, under the command it applies until then (joints: at their current rates)
+        delay_ns = self.cmd_delay_periods * self.period_ticks * PHYSICS_TICK_NS
+        measured_ns = int(msg.header.sim_time_ns)  # messages are stamped with the tick they were computed at
+        stamp = measured_ns + delay_ns
+        base = np.array([msg.base_x, msg.base_y, msg.base_yaw])
+        twist = np.array([msg.base_v, msg.base_omega])
+        q = np.array(msg.q) if len(msg.q) == 7 else np.full(7, np.nan)
+        if delay_ns and np.all(np.isfinite(base)):
+            base = dynamics.step(base, self._last_cmd, delay_ns * 1e-9)
+            twist = self._last_cmd.copy()
+            if len(msg.qd) == 7:
+                q = q + np.array(msg.qd) * (delay_ns * 1e-9)
         ee = None
         if horizon is not None:
             ee = horizon.extended(stamp + int(round(self._reach_s() * 1e9)), 100_000_000)
-        out = self.core.step(
-            stamp,
-            np.array([msg.base_x, msg.base_y, msg.base_yaw]),
-            np.array([msg.base_v, msg.base_omega]),
-            np.array(msg.q) if len(msg.q) == 7 else np.full(7, np.nan),
-            ee,
-        )
-        joint = joint_plan_message(out, stamp, self.core.name)
+        out = self.core.step(stamp, base, twist, q, ee)
+        self._last_cmd = np.array([float(out.v_mps), float(out.omega_radps)])
+        joint = joint_plan_message(out, measured_ns, self.core.name)
         if joint is not None:  # before the command: the arm has it before the sim's next tick
             self._joint_pub.put(joint)
         cmd = pb.BaseCmd(v=float(out.v_mps), omega=float(out.omega_radps), for_tick=int(msg.tick))
-        cmd.header.sim_time_ns = stamp
+        cmd.header.sim_time_ns = measured_ns
         self._cmd_pub.put(cmd)
-        self._plan_pub.put(plan_message(out, stamp))
+        self._plan_pub.put(plan_message(out, measured_ns))
         with self._lock:
             self.counters["ticks"] += 1
             self.counters["commands"] += 1
@@ -423,6 +436,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         default=20.0,
         help="wait this long for the EE horizon of the tick [ms]",
     )
+    parser.add_argument(
+        "--base-cmd-delay-periods",
+        type=int,
+        choices=(0, 1),
+        default=1,
+        help="MPC periods between a tick's state and its command taking effect (as the sim's flag; default 1)",
+    )
     return parser
 
 
@@ -437,7 +457,15 @@ def main(args: argparse.Namespace) -> int:
     bus = BusConfig.from_args(args)
     stop = Shutdown.install()
     with open_session(bus) as session:
-        svc = PlannerService(session, bus, core, args.mpc_period_ticks, stop, args.horizon_wait_ms / 1e3)
+        svc = PlannerService(
+            session,
+            bus,
+            core,
+            args.mpc_period_ticks,
+            stop,
+            args.horizon_wait_ms / 1e3,
+            args.base_cmd_delay_periods,
+        )
         token = declare_alive(session, bus.robot, SERVICE)
         status = StatusReporter(session, bus, SERVICE, counters=svc.all_counters, sim_time_ns=svc.sim_time_ns)
         status.detail = (

@@ -75,6 +75,10 @@ class SimServiceConfig:
     q_noise_rad: float = 0.0
     base_source: str = "profile"
     mpc_period_ticks: int = 50
+    # 1: the base command computed from the state of MPC tick k is applied from tick k + period, so the
+    # planner (MPC + IRM query) runs while sim and arm go on, as on a robot; 0: applied at tick k itself.
+    base_cmd_delay_periods: int = 1
+    base_service: str = "mpc"  # whose liveliness says a base command is coming (mpc, or planner)
     wait_for: list[str] = field(default_factory=list)
     tick_timeout_s: float = 0.05
     start_timeout_s: float = 30.0
@@ -84,6 +88,8 @@ class SimServiceConfig:
             raise ServicesError(f"unknown clock {self.clock!r}; valid: {', '.join(CLOCKS)}")
         if self.base_source not in BASE_SOURCES:
             raise ServicesError(f"unknown base source {self.base_source!r}; valid: {', '.join(BASE_SOURCES)}")
+        if self.base_cmd_delay_periods not in (0, 1):
+            raise ServicesError(f"base_cmd_delay_periods must be 0 or 1, got {self.base_cmd_delay_periods}")
         if self.mpc_period_ticks < 1:
             raise ServicesError(f"mpc_period_ticks must be >= 1, got {self.mpc_period_ticks}")
         if not self.tick_timeout_s > 0:
@@ -283,6 +289,7 @@ class SimService:
         n = self._n_ticks()
         mpc = cfg.base_source == "mpc"
         period = cfg.mpc_period_ticks
+        delay = cfg.base_cmd_delay_periods * period  # the command computed from tick k applies at k + delay
         state = core.state
         while n is None or state.tick < n:
             if self.stop.is_set():
@@ -300,13 +307,18 @@ class SimService:
                     tau = item[1]
             base = self._base_for(state)
             if mpc:
-                if tick % period == 0 and self.alive("mpc"):
-                    base = self._cmds.wait_for_tick(tick, self._timeout_for("mpc"), c, "base_cmd")
-                    if base is None:
-                        c["lockstep_timeouts"] += 1
-                else:
-                    item = self._cmds.newest()
-                    base = item[1] if item is not None else None
+                base = None  # between MPC ticks the core keeps the last command (its watchdog ages it)
+                if tick % period == 0 and tick >= delay:
+                    if self.alive(cfg.base_service):
+                        base = self._cmds.wait_for_tick(
+                            tick - delay, self._timeout_for(cfg.base_service), c, "base_cmd"
+                        )
+                        if base is None:
+                            c["lockstep_timeouts"] += 1
+                    else:
+                        item = self._cmds.newest()
+                        if item is not None and item[0] == tick - delay:
+                            base = item[1]
             state = core.step(tau, base)
             c["ticks"] += 1
         self._publish(state)
@@ -377,6 +389,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--base-source", choices=BASE_SOURCES, default=d.base_source)
     parser.add_argument("--mpc-period-ticks", type=int, default=d.mpc_period_ticks)
     parser.add_argument(
+        "--base-cmd-delay-periods",
+        type=int,
+        choices=(0, 1),
+        default=d.base_cmd_delay_periods,
+        help="lockstep: apply the base command of MPC tick k at k + this many MPC periods (default 1)",
+    )
+    parser.add_argument(
+        "--base-service", default=d.base_service, help="the service that sends base commands (mpc | planner)"
+    )
+    parser.add_argument(
         "--wait-for",
         default=None,
         help="comma-separated services to wait for before tick 0 (default: arm[,mpc]; '' for none)",
@@ -388,7 +410,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace) -> SimServiceConfig:
     if args.wait_for is None:
-        wait_for = ["arm"] + (["mpc"] if args.base_source == "mpc" else [])
+        wait_for = ["arm"] + ([args.base_service] if args.base_source == "mpc" else [])
     else:
         wait_for = [s for s in args.wait_for.split(",") if s]
     return SimServiceConfig(
@@ -399,6 +421,8 @@ def config_from_args(args: argparse.Namespace) -> SimServiceConfig:
         q_noise_rad=args.q_noise_rad,
         base_source=args.base_source,
         mpc_period_ticks=args.mpc_period_ticks,
+        base_cmd_delay_periods=args.base_cmd_delay_periods,
+        base_service=args.base_service,
         wait_for=wait_for,
         tick_timeout_s=args.tick_timeout_ms / 1e3,
         start_timeout_s=args.start_timeout_s,

@@ -6,9 +6,10 @@ callback thread, at once (no queue: the lockstep round trip is the loop's critic
 `--mpc-period-ticks` ticks it also publishes `arm/ee_horizon` (EeHorizon): the desired EE poses and
 twists over the MPC's horizon. Time comes only from the state's `header.sim_time_ns`.
 
-Posture (whole-body planners): `planner/joint_plan` (JointPlan) messages are kept, and the newest plan made
-at least one MPC period before the state (the plan of MPC tick k steers ticks k + P to k + 2P - 1, P =
-`--mpc-period-ticks`) gives the controller its null-space posture target: the plan's joint angles
+Posture (whole-body planners): `planner/joint_plan` (JointPlan) messages are kept, and the newest plan
+whose first row is at least one MPC period before the state (P = `--mpc-period-ticks`; with the sim's
+one-period command delay the plan of MPC tick k starts at k + P and steers from k + 2P) gives the
+controller its null-space posture target: the plan's joint angles
 interpolated at the state's sim time, while that time is inside the plan. The period of delay makes
 lockstep runs reproducible: the plan has P lockstep round trips to arrive, where "from tick k + 1" would
 race the sim's next state. `--nullspace posture` makes the target replace the

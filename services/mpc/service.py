@@ -60,12 +60,14 @@ from services.bus import (
     query,
     watch_alive,
 )
+from services.mpc import dynamics
 from services.mpc.config import MpcConfig
 from services.mpc.core import BaseState, EeHorizon, IrmSource, MpcCore, Plan
 from services.mpc.irm import BackendIrm, IrmGuide
 from services.mpc.obstacles import ObstacleMap
 
 SERVICE = "mpc"
+PHYSICS_TICK_NS = 1_000_000  # the sim's 1 kHz tick
 log = logging.getLogger("irmpc.mpc")
 
 
@@ -313,8 +315,13 @@ class MpcServiceConfig:
     irm_map_every: int = 20  # ask for the map slice every this many MPC ticks (0: never)
     irm_map_radius_m: float = 1.0
     fallback_map: Path | None = None
+    # the sim applies the command of MPC tick k from tick k + delay (sim_service --base-cmd-delay-periods):
+    # the core then plans from the state predicted at that time under the command still being applied
+    cmd_delay_periods: int = 1
 
     def __post_init__(self) -> None:
+        if self.cmd_delay_periods not in (0, 1):
+            raise BusError(f"cmd_delay_periods must be 0 or 1, got {self.cmd_delay_periods}")
         if self.mpc_period_ticks < 1:
             raise BusError(f"mpc_period_ticks must be >= 1, got {self.mpc_period_ticks}")
         if not (self.irm_timeout_s > 0 and self.irm_first_timeout_s > 0 and self.horizon_wait_s >= 0):
@@ -371,6 +378,7 @@ class MpcService:
         self._alive: set[str] = set()
         self._irm_answered = False  # since the irm service's token (re)appeared
         self._query_seq = 0
+        self._last_cmd = np.zeros(2)  # (v, omega) of the last command sent: what the base does until the next
         self._reset_pending = False
         self._mailbox = _Mailbox()
         self._cmd_pub = Publisher(session, bus.key("mpc/cmd_vel"), pb.BaseCmd, source=SERVICE)
@@ -450,6 +458,7 @@ class MpcService:
                 reset, self._reset_pending = self._reset_pending, False
             if reset:
                 self.core.reset()
+                self._last_cmd = np.zeros(2)
             try:
                 self.tick(msg)
             except Exception as exc:  # a bug must not stop the loop: counted, logged once
@@ -509,15 +518,26 @@ class MpcService:
         guide, why = guide_from_answer(answer, q, x_bar, state.stamp_ns, self.core.dt_ns)
         return guide, why, ms
 
+    def predicted(self, state: BaseState) -> BaseState:
+        """The base when this tick's command will take effect: `state` rolled forward by the command delay
+        under the last command sent (the one the sim applies until then)."""
+        delay_ns = self.cfg.cmd_delay_periods * self.cfg.mpc_period_ticks * PHYSICS_TICK_NS
+        if delay_ns == 0 or not state.finite():
+            return state
+        v, omega = (float(u) for u in self._last_cmd)
+        x = dynamics.step(state.pose, self._last_cmd, delay_ns * 1e-9)
+        return BaseState(state.stamp_ns + delay_ns, float(x[0]), float(x[1]), float(x[2]), v, omega)
+
     def tick(self, msg: pb.RobotState) -> Plan:
         """One MPC tick for the state `msg`: query, step, publish. Returns the core's plan."""
         t0 = time.perf_counter()
-        state = state_from_msg(msg)
+        measured = state_from_msg(msg)
+        state = self.predicted(measured)
         with self._lock:
             now_ns = self._now_ns
             tick_index = self.counters["ticks"]
         notes: list[str] = []
-        horizon = self._horizon_for(state.stamp_ns)
+        horizon = self._horizon_for(measured.stamp_ns)
         if horizon is None:
             notes.append("no_ee_horizon")
             ee = EeHorizon(np.zeros(0, dtype=np.int64), np.zeros((0, 4, 4)))
@@ -529,7 +549,7 @@ class MpcService:
         usable = (
             state.finite()
             and ee.problem() is None
-            and now_ns - state.stamp_ns <= self.core.config.safety.state_timeout_s * 1e9
+            and now_ns - measured.stamp_ns <= self.core.config.safety.state_timeout_s * 1e9
         )
         if usable:
             guide, why, query_ms = self._ask_irm(state, ee, tick_index)
@@ -539,9 +559,11 @@ class MpcService:
         plan = self.core.step(state, ee, guide, now_ns=now_ns)
         t2 = time.perf_counter()
         cmd = pb.BaseCmd(v=float(plan.cmd[0]), omega=float(plan.cmd[1]), for_tick=int(msg.tick))
-        cmd.header.sim_time_ns = state.stamp_ns if state.finite() else now_ns
+        self._last_cmd = np.array([cmd.v, cmd.omega])
+        cmd.header.sim_time_ns = measured.stamp_ns if measured.finite() else now_ns
         self._cmd_pub.put(cmd)
         out = plan_to_msg(plan, tuple(notes))
+        out.header.sim_time_ns = cmd.header.sim_time_ns  # computed at this tick; its states start one delay later
         self._plan_pub.put(out)
         self._poses_pub.put(fg.plan_poses(out))
         tick_ms = 1e3 * (time.perf_counter() - t0)
@@ -660,6 +682,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         help="service whose liveliness token means an EE horizon is coming (default: arm)",
     )
     parser.add_argument(
+        "--base-cmd-delay-periods",
+        type=int,
+        choices=(0, 1),
+        default=d.cmd_delay_periods,
+        help="MPC periods between a tick's state and its command taking effect (as the sim's flag; default 1)",
+    )
+    parser.add_argument(
         "--irm-map-every",
         type=int,
         default=d.irm_map_every,
@@ -693,6 +722,7 @@ def main(args: argparse.Namespace) -> int:
         horizon_source=args.horizon_source,
         irm_map_every=args.irm_map_every,
         fallback_map=args.fallback_map,
+        cmd_delay_periods=args.base_cmd_delay_periods,
     )
     bus = BusConfig.from_args(args)
     core, config, scenario = build_core(args)

@@ -71,7 +71,11 @@ def test_two_lockstep_runs_with_one_seed_give_identical_state_streams(tmp_path):
     runs = []
     for i in range(2):
         bus, out = peer_bus(), tmp_path / f"run{i}.mcap"
-        with loop(bus, out, ("--duration-s", "1.5", "--seed", "7", "--q-noise-rad", "0.01")) as (
+        with loop(
+            bus,
+            out,
+            ("--duration-s", "1.5", "--seed", "7", "--q-noise-rad", "0.01", "--tick-timeout-ms", "5000"),
+        ) as (
             sim,
             arm,
             rec,
