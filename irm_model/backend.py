@@ -12,11 +12,17 @@ Conventions (all numpy float64 at this boundary):
 from __future__ import annotations
 
 import abc
+import importlib
 from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from irm_model.errors import IrmError
+
+if TYPE_CHECKING:
+    from irm_model.slicing import Centroid
 
 
 @dataclass(frozen=True)
@@ -80,6 +86,37 @@ class IrmBackend(abc.ABC):
         T = np.broadcast_to(np.asarray(T_world_ee, dtype=np.float64), (len(poses), 4, 4))
         return self.score(T, poses).reshape(grid.nx, grid.ny, grid.nyaw)
 
+    def union(self, T_world_ee: np.ndarray, grid: BaseGrid, mode: str = "min") -> np.ndarray:
+        """One map (nx, ny, nyaw) for T EE poses (T, 4, 4) (a trajectory): the min or product of slices."""
+        from irm_model.slicing import combine
+
+        T = np.asarray(T_world_ee, dtype=np.float64).reshape(-1, 4, 4)
+        return combine(np.stack([self.slice(Ti, grid) for Ti in T]), mode)
+
+    def centroid(
+        self,
+        T_world_ee: np.ndarray,
+        around_xy_m: np.ndarray,
+        sigma_m: float,
+        grid: BaseGrid | None = None,
+    ) -> Centroid:
+        """The paper's centroid for one EE pose: Σ w p / Σ w, w = score · exp(-|p - around|² / 2σ²).
+
+        `grid` defaults to 3 m × 3 m × 16 yaws at 5 cm centred on the EE's (x, y), which holds every base
+        pose that can reach it. Returns irm_model.slicing.Centroid(xy_m, yaw_rad, weight, valid).
+        """
+        from irm_model.slicing import centroid_from_slice
+
+        T = np.asarray(T_world_ee, dtype=np.float64).reshape(4, 4)
+        if grid is None:
+            grid = BaseGrid.around(float(T[0, 3]), float(T[1, 3]))
+        return centroid_from_slice(self.slice(T, grid), grid, around_xy_m, sigma_m)
+
+    @classmethod
+    def from_file(cls, path: str | Path | None = None, robot: object | None = None, **options: object):  # noqa: ANN206
+        """Load the backend from its file (None: the backend's default path). Backends override this."""
+        raise IrmError(f"backend {getattr(cls, 'name', cls.__name__)!r} cannot be loaded from a file")
+
 
 def check_pairs(T_world_ee: np.ndarray, base_xy_yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Validate and broadcast a batch of (EE pose, base pose) pairs, raising IrmError on bad input."""
@@ -123,6 +160,17 @@ def T_armbase_ee(
 
 
 _REGISTRY: dict[str, type] = {}
+# Modules that register a backend when imported; imported on demand by the look-ups below.
+_BACKEND_MODULES: dict[str, str] = {"grid": "irm_model.grid", "learned": "irm_model.learned"}
+
+
+def _import_known() -> None:
+    for name, module in _BACKEND_MODULES.items():
+        if name not in _REGISTRY:
+            try:
+                importlib.import_module(module)
+            except ImportError:  # an optional backend whose dependencies are missing
+                continue
 
 
 def register(name: str):  # noqa: ANN201 - decorator
@@ -137,12 +185,22 @@ def register(name: str):  # noqa: ANN201 - decorator
 
 def backend_names() -> list[str]:
     """Registered backends (the grid always; the network when torch imports)."""
+    _import_known()
     return sorted(_REGISTRY)
 
 
 def get_backend_class(name: str) -> type:
     if name not in _REGISTRY:
+        _import_known()
+    if name not in _REGISTRY:
         raise IrmError(
             f"unknown IRM backend {name!r}; valid: {', '.join(backend_names()) or 'none registered'}"
         )
     return _REGISTRY[name]
+
+
+def load_backend(
+    name: str, path: str | Path | None = None, robot: object | None = None, **options: object
+) -> IrmBackend:
+    """The backend `name` loaded from `path` (None: its default file), e.g. load_backend("grid")."""
+    return get_backend_class(name).from_file(path, robot=robot, **options)

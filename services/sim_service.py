@@ -79,6 +79,10 @@ class SimServiceConfig:
     # planner (MPC + IRM query) runs while sim and arm go on, as on a robot; 0: applied at tick k itself.
     base_cmd_delay_periods: int = 1
     base_service: str = "mpc"  # whose liveliness says a base command is coming (mpc, or planner)
+    # 1: the torque computed from the state of tick k is applied at tick k + 1 (a one-cycle control delay,
+    # as a 1 kHz controller on a real robot has), so the arm computes while the sim steps: about twice
+    # the lockstep rate; 0: applied at tick k itself (the sim waits for it)
+    torque_delay_ticks: int = 0
     wait_for: list[str] = field(default_factory=list)
     tick_timeout_s: float = 0.05
     start_timeout_s: float = 30.0
@@ -88,6 +92,8 @@ class SimServiceConfig:
             raise ServicesError(f"unknown clock {self.clock!r}; valid: {', '.join(CLOCKS)}")
         if self.base_source not in BASE_SOURCES:
             raise ServicesError(f"unknown base source {self.base_source!r}; valid: {', '.join(BASE_SOURCES)}")
+        if self.torque_delay_ticks not in (0, 1):
+            raise ServicesError(f"torque_delay_ticks must be 0 or 1, got {self.torque_delay_ticks}")
         if self.base_cmd_delay_periods not in (0, 1):
             raise ServicesError(f"base_cmd_delay_periods must be 0 or 1, got {self.base_cmd_delay_periods}")
         if self.mpc_period_ticks < 1:
@@ -290,6 +296,7 @@ class SimService:
         mpc = cfg.base_source == "mpc"
         period = cfg.mpc_period_ticks
         delay = cfg.base_cmd_delay_periods * period  # the command computed from tick k applies at k + delay
+        tau_delay = cfg.torque_delay_ticks  # 1: the arm computes tick k's torque while the sim steps k - 1
         state = core.state
         while n is None or state.tick < n:
             if self.stop.is_set():
@@ -297,13 +304,16 @@ class SimService:
             self._publish(state)
             tick = state.tick
             tau = None
-            if self.alive("arm"):
-                tau = self._torques.wait_for_tick(tick, self._timeout_for("arm"), c, "torque")
+            want = tick - tau_delay  # the torque computed from this tick's state (or the previous one's)
+            if want < 0:
+                pass
+            elif self.alive("arm"):
+                tau = self._torques.wait_for_tick(want, self._timeout_for("arm"), c, "torque")
                 if tau is None:
                     c["lockstep_timeouts"] += 1
             else:
                 item = self._torques.newest()
-                if item is not None and item[0] == tick:
+                if item is not None and item[0] == want:
                     tau = item[1]
             base = self._base_for(state)
             if mpc:
@@ -396,6 +406,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         help="lockstep: apply the base command of MPC tick k at k + this many MPC periods (default 1)",
     )
     parser.add_argument(
+        "--torque-delay-ticks",
+        type=int,
+        choices=(0, 1),
+        default=d.torque_delay_ticks,
+        help="lockstep: apply the torque computed from tick k at k + this many ticks (default 0)",
+    )
+    parser.add_argument(
         "--base-service", default=d.base_service, help="the service that sends base commands (mpc | planner)"
     )
     parser.add_argument(
@@ -423,6 +440,7 @@ def config_from_args(args: argparse.Namespace) -> SimServiceConfig:
         mpc_period_ticks=args.mpc_period_ticks,
         base_cmd_delay_periods=args.base_cmd_delay_periods,
         base_service=args.base_service,
+        torque_delay_ticks=args.torque_delay_ticks,
         wait_for=wait_for,
         tick_timeout_s=args.tick_timeout_ms / 1e3,
         start_timeout_s=args.start_timeout_s,

@@ -1,50 +1,50 @@
-"""`irmpc demo`: the main job. Runs what the project has built so far and says plainly what is not built yet."""
+"""`irmpc demo`: the main job — the paper's linear-path experiment, every service a process, recorded.
+
+It compares `irm-learned` and `irm-grid` (this project) with the `wholebody` baseline on the `linear`
+scenario (the paper's simulation 1): sim, arm, irm, mpc (or the planner) and the recorder are separate
+processes over a loopback Zenoh bus, in lockstep. On a fresh machine it first builds a small voxel IRM and
+trains a small network on it (cached under artifacts/irm/ for later runs). It prints the table and where
+the files are: per run `metrics.json`, `run.mcap` (every message, schemas embedded) and `run.rrd` (Rerun),
+and for the comparison `table.md`, `table.csv`, `compare.json` and `compare.png` (the paper's Fig. 2).
+"""
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
+import json
+import time
 
-from sim.kinematics import ArmKinematics
-from sim.robot import load_robot
+from services.commands.compare import compare
+from services.commands.run import add_run_settings
 
-# The pieces the full demo (the paper's linear-path comparison over Zenoh) needs, by module.
-PIECES = {
-    "bus and recorder": "services.bus",
-    "sim service": "services.sim_service",
-    "arm service": "services.arm.service",
-    "voxel IRM": "irm_model.grid",
-    "learned IRM": "irm_model.learned",
-    "MPC service": "services.mpc.service",
-    "experiments": "services.experiments",
-}
-
-
-def _exists(module: str) -> bool:
-    try:
-        return importlib.util.find_spec(module) is not None
-    except ModuleNotFoundError:  # a parent package is missing
-        return False
+DEMO_PLANNERS = ("irm-learned", "irm-grid", "wholebody")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    p = sub.add_parser("demo", help="the main job: the paper's linear-path experiment (what exists of it)")
-    p.set_defaults(func=run)
+    p = sub.add_parser(
+        "demo", help="the main job: the paper's linear-path comparison, all services as processes"
+    )
+    p.add_argument(
+        "--scenario", default="linear", help="scenario (default: linear, the paper's simulation 1)"
+    )
+    p.add_argument("--planners", default=",".join(DEMO_PLANNERS), help="comma-separated planners to compare")
+    add_run_settings(p)
+    p.set_defaults(func=run, replay=True)
     return p
 
 
 def run(args: argparse.Namespace) -> int:
-    robot = load_robot()
-    state = ArmKinematics(robot).compute(robot.q_home)
-    print(
-        f"robot {robot.name} (hash {robot.model_hash}); home EE in arm base: {state.T_armbase_ee[:3, 3].round(4)}"
-    )
-    print(f"  manipulability at home {state.manipulability:.4f}")
-    missing = [name for name, mod in PIECES.items() if not _exists(mod)]
-    if missing:
-        print(
-            "not built yet: "
-            + ", ".join(missing)
-            + " — the full experiment needs them; nothing is faked here."
-        )
+    t0 = time.perf_counter()
+    planners = [p for p in args.planners.split(",") if p]
+    out, folder = compare(args, planners)
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    print()
+    print((folder / "table.md").read_text())
+    print(f"demo finished in {time.perf_counter() - t0:.0f} s. Files:")
+    print(f"  comparison  {folder}/table.md, table.csv, compare.json, compare.png")
+    for p in planners:
+        print(f"  {p:12s} {folder / p}/metrics.json, run.mcap, run.rrd (rerun {folder / p}/run.rrd)")
+    print(f"  replay a recording in Rerun: irmpc replay {folder / planners[0]}/run.mcap")
     return 0

@@ -563,7 +563,9 @@ class MpcService:
         cmd.header.sim_time_ns = measured.stamp_ns if measured.finite() else now_ns
         self._cmd_pub.put(cmd)
         out = plan_to_msg(plan, tuple(notes))
-        out.header.sim_time_ns = cmd.header.sim_time_ns  # computed at this tick; its states start one delay later
+        out.header.sim_time_ns = (
+            cmd.header.sim_time_ns
+        )  # computed at this tick; its states start one delay later
         self._plan_pub.put(out)
         self._poses_pub.put(fg.plan_poses(out))
         tick_ms = 1e3 * (time.perf_counter() - t0)

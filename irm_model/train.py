@@ -1,0 +1,464 @@
+"""Training the learned IRM on a voxel map: seeded, with a progress bar, checkpoints and early stopping.
+
+Loss per example: binary cross-entropy of the reachability logit against reachable / unreachable
+(unreachable examples weighted `negative_weight`), plus
+`score_weight` × the cross-entropy of the score logit against the voxel's normalized score (a soft
+target in [0, 1]) on reachable examples only (the score head is the score *given* reachability).
+
+Why weight the negatives: the map calls a voxel reachable when any sample fell in it, so at the boundary
+it over-reaches by up to a voxel, and a pose it calls reachable there is often not (IK says so). Where
+the net and the map disagree at the boundary, IK sides with "unreachable"; weighting the unreachable
+examples moves the net's errors to that side, which keeps F1 against the map about the same and makes
+the net agree with IK at least as often as the map does.
+
+Schedule: AdamW, cosine decay of the learning rate from `lr` to `lr · min_lr_fraction` over the run's
+progress = max(epoch fraction done, time-budget fraction used), so a run cut short by the time budget
+still ends at a low learning rate. Early stopping on the validation loss (`patience` epochs without an
+improvement of `min_delta`); the best epoch's weights are kept. A run is reproducible bit for bit for a
+given seed and device when the time budget does not bind (`time_budget_s = 0` turns it off).
+
+Checkpoints (torch format) in `checkpoint_dir`: `last.pt` every epoch (model, optimizer, epoch, history,
+the best weights so far: `resume=True` continues from it) and `best.pt` on each improvement. The final
+weights go to a safetensors file with metadata (irm_model/learned.py).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from irm_model.dataset import KIND_NAMES, DatasetConfig, VoxelDataset, VoxelMap, VoxelSamples, make_dataset
+from irm_model.errors import IrmError
+from irm_model.learned import save_weights
+from irm_model.network import IrmNet, NetConfig
+
+CHECKPOINT_VERSION = 1
+EVAL_BATCH = 65536
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimization settings. Defaults: ~4-5 min on 2 CPU cores for the default dataset and net."""
+
+    epochs: int = 40
+    batch_size: int = 2048
+    lr: float = 3e-3
+    min_lr_fraction: float = 0.02
+    weight_decay: float = 1e-5
+    score_weight: float = 2.0
+    negative_weight: float = 2.0  # weight of unreachable examples in the reachability loss (see below)
+    patience: int = 6
+    min_delta: float = 1e-4
+    time_budget_s: float = 420.0  # stop (and decay the LR) by this wall time; 0 = no budget
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = 1  # torch intra-op threads (0: torch's default). 1: on a shared 2-core machine two
+    # threads ran ~6x slower per epoch than one (43 s vs 7 s: intra-op threads spin against the other load)
+    weights_dtype: str = "float16"  # how the weights file stores the tensors: float16 or float32
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1 or self.batch_size < 1 or not self.lr > 0:
+            raise IrmError(f"epochs, batch_size must be >= 1 and lr > 0; got {self}")
+        if self.weights_dtype not in ("float16", "float32"):
+            raise IrmError(f"weights_dtype {self.weights_dtype!r}; valid: float16, float32")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class TrainResult:
+    net: IrmNet
+    history: list[dict]
+    best_epoch: int
+    stopped: str  # "early_stop" | "max_epochs" | "time_budget"
+    train_time_s: float
+    metrics: (
+        dict  # "test": the held-out voxel centres; "test_all_kinds": jittered poses too (evaluate_samples)
+    )
+    weights_path: str = ""
+    file_bytes: int = 0
+    dataset: dict = field(default_factory=dict)
+
+
+def resolve_device(device: str) -> torch.device:
+    """ "auto" -> cuda when available; "cuda" is refused with a clear message where there is none."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise IrmError(f"device {device!r} asked for but torch sees no CUDA device; valid here: cpu, auto")
+    if dev.type not in ("cpu", "cuda"):
+        raise IrmError(f"unsupported device {device!r}; valid: cpu, cuda[:i], auto")
+    return dev
+
+
+class _Tensors:
+    """A VoxelSamples split as tensors on the training device."""
+
+    def __init__(self, s: VoxelSamples, device: torch.device) -> None:
+        self.R = torch.as_tensor(s.R_armbase_ee, dtype=torch.float32).to(device)
+        self.p = torch.as_tensor(s.p_armbase_ee_m, dtype=torch.float32).to(device)
+        self.reach = torch.as_tensor(s.reachable, dtype=torch.float32).to(device)
+        self.score = torch.as_tensor(s.score, dtype=torch.float32).to(device)
+        self.n = len(s)
+
+
+def _loss(  # noqa: ANN202
+    net: IrmNet,
+    R: torch.Tensor,
+    p: torch.Tensor,
+    reach: torch.Tensor,
+    score: torch.Tensor,
+    w: float,
+    w_neg: float,
+):
+    logits = net(R, p)
+    weight = reach + w_neg * (1.0 - reach)
+    l_reach = F.binary_cross_entropy_with_logits(logits[:, 0], reach, weight=weight) / weight.mean()
+    l_score = F.binary_cross_entropy_with_logits(logits[:, 1], score, weight=reach, reduction="sum")
+    l_score = l_score / reach.sum().clamp(min=1.0)
+    return l_reach + w * l_score, l_reach, l_score
+
+
+@torch.no_grad()
+def predict(net: IrmNet, R: torch.Tensor, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(P(reachable), normalized score) for poses already on the net's device, in batches."""
+    ps, ss = [], []
+    for i in range(0, len(p), EVAL_BATCH):
+        a, b = net.predict(R[i : i + EVAL_BATCH], p[i : i + EVAL_BATCH])
+        ps.append(a)
+        ss.append(b)
+    return torch.cat(ps), torch.cat(ss)
+
+
+def classification_metrics(pred: np.ndarray, truth: np.ndarray) -> dict:
+    """F1, precision, recall and accuracy of boolean predictions of "reachable"."""
+    pred, truth = np.asarray(pred, bool), np.asarray(truth, bool)
+    tp = int(np.sum(pred & truth))
+    fp = int(np.sum(pred & ~truth))
+    fn = int(np.sum(~pred & truth))
+    precision = tp / (tp + fp) if tp + fp else 1.0
+    recall = tp / (tp + fn) if tp + fn else 1.0
+    f1 = 2 * precision * recall / (precision + recall) if precision + recall else 0.0
+    return {
+        "f1": f1,
+        "precision": precision,
+        "recall": recall,
+        "accuracy": float(np.mean(pred == truth)) if len(pred) else 1.0,
+        "n": int(len(pred)),
+    }
+
+
+def evaluate_samples(net: IrmNet, samples: VoxelSamples, device: torch.device | str | None = None) -> dict:
+    """The net against the map's labels on `samples` (e.g. the held-out voxel centres), on `device`
+    (default: the net's):
+
+    * reachability: the net says reachable where P > 0.5; F1 / precision / recall / accuracy, and the
+      accuracy per kind of example (irm_model.dataset.KIND_NAMES);
+    * `score_mae`: mean |P · s - map score| over the reachable voxels (the backend's score, what the MPC
+      uses, where the map has a score); `score_mae_all`: the same over every example (0 targets included).
+    """
+    net = net.eval()
+    dev = next(net.parameters()).device if device is None else torch.device(device)
+    t = _Tensors(samples, dev)
+    prob, norm = predict(net.to(dev), t.R, t.p)
+    prob, norm = prob.double().cpu().numpy(), norm.double().cpu().numpy()
+    score = prob * norm
+    out = classification_metrics(prob > 0.5, samples.reachable)
+    reach = samples.reachable
+    err = np.abs(score - samples.score)
+    out["score_mae"] = float(err[reach].mean()) if reach.any() else 0.0
+    out["score_mae_all"] = float(err.mean()) if len(err) else 0.0
+    out["score_head_mae"] = float(np.abs(norm - samples.score)[reach].mean()) if reach.any() else 0.0
+    out["by_kind_accuracy"] = {
+        name: float(np.mean((prob[samples.kind == i] > 0.5) == reach[samples.kind == i]))
+        for i, name in enumerate(KIND_NAMES)
+        if np.any(samples.kind == i)
+    }
+    return out
+
+
+def reach_bound_m(dataset: VoxelDataset) -> float:
+    """The net's reach gate: the farthest reachable training pose's reference point from the shoulder,
+    plus one cell (the map has nothing reachable beyond it), and never beyond the lattice's own bound."""
+    spec = dataset.spec
+    s = dataset.train
+    R, p = s.R_armbase_ee[s.reachable].astype(np.float64), s.p_armbase_ee_m[s.reachable].astype(np.float64)
+    if len(p) == 0:
+        return float(spec.r_max_m)
+    c = p + R @ np.asarray(spec.ref_point_ee_m)
+    shoulder = np.array([0.0, 0.0, 0.5 * (spec.z_min_m + spec.z_max_m)])
+    d = float(np.linalg.norm(c - shoulder, axis=1).max())
+    return min(d + spec.position_res_m, float(spec.r_max_m))
+
+
+def _lr_at(config: TrainConfig, progress: float) -> float:
+    lo = config.lr * config.min_lr_fraction
+    return lo + (config.lr - lo) * 0.5 * (1.0 + math.cos(math.pi * min(1.0, max(0.0, progress))))
+
+
+def train(
+    dataset: VoxelDataset,
+    net_config: NetConfig | None = None,
+    config: TrainConfig | None = None,
+    *,
+    robot_hash: str,
+    out: str | os.PathLike | None = None,
+    checkpoint_dir: str | os.PathLike | None = None,
+    resume: bool = False,
+    extra_meta: dict | None = None,
+) -> TrainResult:
+    """Train a net on `dataset`; writes the weights to `out` (safetensors) when given."""
+    spec = dataset.spec
+    net_config = replace(  # what the map says of the robot: the reference point and the reach bound
+        net_config or NetConfig(),
+        ref_point_ee_m=tuple(float(v) for v in spec.ref_point_ee_m),
+        reach_m=reach_bound_m(dataset),
+        shoulder_z_m=0.5 * float(spec.z_min_m + spec.z_max_m),
+    )
+    config = config or TrainConfig()
+    device = resolve_device(config.device)
+    if config.threads > 0:
+        torch.set_num_threads(config.threads)
+    torch.manual_seed(config.seed)
+    net = IrmNet(net_config).to(device)
+    opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    gen = torch.Generator().manual_seed(config.seed)
+    train_t, val_t = _Tensors(dataset.train, device), _Tensors(dataset.val, device)
+    history: list[dict] = []
+    best = (math.inf, -1, None)  # (val loss, epoch, state dict)
+    start_epoch = 0
+    ckpt_dir = Path(checkpoint_dir) if checkpoint_dir is not None else None
+    if ckpt_dir is not None:
+        ckpt_dir.mkdir(parents=True, exist_ok=True)
+        if resume and (ckpt_dir / "last.pt").is_file():
+            start_epoch, history, best = _load_checkpoint(
+                ckpt_dir / "last.pt", net, opt, gen, net_config, config
+            )
+    n_batches = max(1, math.ceil(train_t.n / config.batch_size))
+    t0 = time.perf_counter() - (history[-1]["elapsed_s"] if history else 0.0)
+    stopped = "max_epochs"
+    stale = sum(1 for h in history[best[1] + 1 :]) if history else 0
+    for epoch in range(start_epoch, config.epochs):
+        net.train()
+        perm = torch.randperm(train_t.n, generator=gen).to(device)
+        sums = np.zeros(3)
+        bar = tqdm(
+            range(n_batches),
+            desc=f"irm train {epoch + 1}/{config.epochs}",
+            unit="batch",
+            disable=not config.progress,
+            leave=False,
+        )
+        for b in bar:
+            elapsed = time.perf_counter() - t0
+            progress = (epoch + b / n_batches) / config.epochs
+            if config.time_budget_s > 0:
+                progress = max(progress, elapsed / config.time_budget_s)
+            for g in opt.param_groups:
+                g["lr"] = _lr_at(config, progress)
+            idx = perm[b * config.batch_size : (b + 1) * config.batch_size]
+            loss, l_r, l_s = _loss(
+                net,
+                train_t.R[idx],
+                train_t.p[idx],
+                train_t.reach[idx],
+                train_t.score[idx],
+                config.score_weight,
+                config.negative_weight,
+            )
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sums += (loss.item(), l_r.item(), l_s.item())
+            if b % 20 == 0:
+                bar.set_postfix(loss=f"{sums[0] / (b + 1):.4f}", lr=f"{opt.param_groups[0]['lr']:.1e}")
+        bar.close()
+        net.eval()
+        with torch.no_grad():
+            v = np.zeros(3)
+            for i in range(0, val_t.n, EVAL_BATCH):
+                sl = slice(i, i + EVAL_BATCH)
+                parts = _loss(
+                    net,
+                    val_t.R[sl],
+                    val_t.p[sl],
+                    val_t.reach[sl],
+                    val_t.score[sl],
+                    config.score_weight,
+                    config.negative_weight,
+                )
+                v += np.array([x.item() for x in parts]) * (min(val_t.n, i + EVAL_BATCH) - i)
+            v /= max(val_t.n, 1)
+        vm = evaluate_samples(net, dataset.val, device)
+        elapsed = time.perf_counter() - t0
+        row = {
+            "epoch": epoch + 1,
+            "train_loss": sums[0] / n_batches,
+            "val_loss": float(v[0]),
+            "val_reach_loss": float(v[1]),
+            "val_score_loss": float(v[2]),
+            "val_f1": vm["f1"],
+            "val_score_mae": vm["score_mae"],
+            "lr": opt.param_groups[0]["lr"],
+            "elapsed_s": elapsed,
+        }
+        history.append(row)
+        improved = row["val_loss"] < best[0] - config.min_delta
+        if improved:
+            best = (row["val_loss"], epoch, {k: x.detach().clone() for k, x in net.state_dict().items()})
+            stale = 0
+        else:
+            stale += 1
+        if config.progress:
+            tqdm.write(
+                f"epoch {epoch + 1:3d}  train {row['train_loss']:.4f}  val {row['val_loss']:.4f}  "
+                f"F1 {row['val_f1']:.4f}  MAE {row['val_score_mae']:.4f}  {elapsed:6.1f} s"
+                + ("  *" if improved else "")
+            )
+        if ckpt_dir is not None:
+            _save_checkpoint(
+                ckpt_dir / "last.pt", net, opt, gen, epoch + 1, history, best, net_config, config
+            )
+            if improved:
+                torch.save(
+                    {"model": best[2], "epoch": epoch + 1, "net_config": net_config.to_dict()},
+                    ckpt_dir / "best.pt",
+                )
+        if stale >= config.patience:
+            stopped = "early_stop"
+            break
+        if config.time_budget_s > 0 and elapsed >= config.time_budget_s:
+            stopped = "time_budget"
+            break
+    train_time_s = time.perf_counter() - t0
+    if best[2] is not None:
+        net.load_state_dict(best[2])
+    net.eval()
+    metrics = {
+        "test": evaluate_samples(net, dataset.test.centres(), device),
+        "test_all_kinds": evaluate_samples(net, dataset.test, device),
+        "val": evaluate_samples(net, dataset.val.centres(), device),
+        "best_epoch": best[1] + 1,
+        "epochs_run": len(history),
+        "stopped": stopped,
+        "train_time_s": train_time_s,
+        "n_parameters": net.n_parameters(),
+    }
+    result = TrainResult(net, history, best[1] + 1, stopped, train_time_s, metrics, dataset=dataset.summary())
+    if out is not None:
+        meta_train = {
+            "train": config.to_dict(),
+            "data": dataset.config.to_dict(),
+            "dataset_counts": dataset.summary(),
+            **(extra_meta or {}),
+        }
+        result.weights_path = str(out)
+        result.file_bytes = save_weights(
+            net,
+            out,
+            robot_hash=robot_hash,
+            train_config=meta_train,
+            metrics=_json_safe(metrics),
+            dtype=torch.float16 if config.weights_dtype == "float16" else torch.float32,
+        )
+    return result
+
+
+def train_from_map(
+    grid_map: VoxelMap,
+    *,
+    robot_hash: str,
+    data_config: DatasetConfig | None = None,
+    net_config: NetConfig | None = None,
+    config: TrainConfig | None = None,
+    out: str | os.PathLike | None = None,
+    checkpoint_dir: str | os.PathLike | None = None,
+    resume: bool = False,
+    extra_meta: dict | None = None,
+) -> TrainResult:
+    """Draw the dataset from a map (a GridMap or BuildResult) and train on it."""
+    t0 = time.perf_counter()
+    dataset = make_dataset(grid_map, data_config)
+    data_s = time.perf_counter() - t0
+    result = train(
+        dataset,
+        net_config,
+        config,
+        robot_hash=robot_hash,
+        out=out,
+        checkpoint_dir=checkpoint_dir,
+        resume=resume,
+        extra_meta={"dataset_time_s": data_s, **(extra_meta or {})},
+    )
+    result.metrics["dataset_time_s"] = data_s
+    return result
+
+
+def _json_safe(d: dict) -> dict:
+    return json.loads(json.dumps(d, default=float))
+
+
+def _save_checkpoint(
+    path: Path,
+    net: IrmNet,
+    opt: torch.optim.Optimizer,
+    gen: torch.Generator,
+    epoch: int,
+    history: list[dict],
+    best: tuple,
+    net_config: NetConfig,
+    config: TrainConfig,
+) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(
+        {
+            "version": CHECKPOINT_VERSION,
+            "model": net.state_dict(),
+            "optimizer": opt.state_dict(),
+            "generator": gen.get_state(),
+            "epoch": epoch,
+            "history": history,
+            "best_val_loss": best[0],
+            "best_epoch": best[1],
+            "best_model": best[2],
+            "net_config": net_config.to_dict(),
+            "train_config": config.to_dict(),
+        },
+        tmp,
+    )
+    os.replace(tmp, path)
+
+
+def _load_checkpoint(
+    path: Path,
+    net: IrmNet,
+    opt: torch.optim.Optimizer,
+    gen: torch.Generator,
+    net_config: NetConfig,
+    config: TrainConfig,
+) -> tuple[int, list[dict], tuple]:
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:
+        raise IrmError(f"checkpoint {path} does not load: {exc}") from None
+    if ck.get("version") != CHECKPOINT_VERSION or ck.get("net_config") != net_config.to_dict():
+        raise IrmError(
+            f"checkpoint {path} is for another net or version; delete it or train without --resume"
+        )
+    net.load_state_dict(ck["model"])
+    opt.load_state_dict(ck["optimizer"])
+    gen.set_state(ck["generator"])
+    best = (ck["best_val_loss"], ck["best_epoch"], ck["best_model"])
+    return int(ck["epoch"]), list(ck["history"]), best

@@ -1,0 +1,70 @@
+"""`irmpc compare --scenario S`: every planner on the same scenario and seed; a table, CSV, JSON and a figure."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from services.commands.run import add_run_settings, settings_from_args
+from services.errors import ServicesError
+from services.experiments.report import comparison_json, figure, markdown_table, write_csv
+from services.experiments.runner import PLANNERS, SCENARIOS, run_experiment
+
+
+def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = sub.add_parser("compare", help="every planner on a scenario: a table and a figure")
+    p.add_argument("--scenario", default="linear", help=f"one of {', '.join(SCENARIOS)} or a .toml file")
+    p.add_argument(
+        "--planners", default=",".join(PLANNERS), help=f"comma-separated subset of {', '.join(PLANNERS)}"
+    )
+    p.add_argument("--replay", action="store_true", help="also write each run's recording as a Rerun .rrd")
+    add_run_settings(p)
+    p.set_defaults(func=run)
+    return p
+
+
+def compare(args: argparse.Namespace, planners: list[str]) -> tuple[dict, Path]:
+    """Run every planner; write table.md, table.csv, compare.json and compare.png; returns (json, folder)."""
+    bad = [p for p in planners if p not in PLANNERS]
+    if bad:
+        raise ServicesError(f"unknown planners {bad}; valid: {', '.join(PLANNERS)}")
+    settings = settings_from_args(args, set(planners))
+    folder = args.out / Path(args.scenario).stem
+    results = []
+    for i, planner in enumerate(planners, 1):
+        print(f"[{i}/{len(planners)}] {args.scenario} / {planner} ...", flush=True)
+        res = run_experiment(args.scenario, planner, folder / planner, settings)
+        f = res.figures
+        print(
+            f"      EE RMS {f.ee_pos_rms_m * 1e3:.3f} mm, manipulability mean {f.manip_mean:.4f}"
+            f" min {f.manip_min:.4f}, success {f.success} ({res.wall_s:.0f} s wall)",
+            flush=True,
+        )
+        if getattr(args, "replay", False):
+            from services.replay import replay
+
+            replay(res.recording, rrd=folder / planner / "run.rrd")
+        results.append(res)
+    figures = [r.figures for r in results]
+    (folder / "table.md").write_text(markdown_table(figures))
+    write_csv(figures, folder / "table.csv")
+    out = comparison_json(figures)
+    (folder / "compare.json").write_text(json.dumps(out, indent=2) + "\n")
+    figure(
+        figures, [r.series for r in results], folder / "compare.png", f"{args.scenario}: planners compared"
+    )
+    return out, folder
+
+
+def run(args: argparse.Namespace) -> int:
+    planners = [p for p in args.planners.split(",") if p]
+    out, folder = compare(args, planners)
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print((folder / "table.md").read_text())
+        print(
+            f"files: {folder}/table.md, table.csv, compare.json, compare.png; recordings {folder}/*/run.mcap"
+        )
+    return 0

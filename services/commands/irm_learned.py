@@ -1,0 +1,306 @@
+"""`irmpc irm train` and `irmpc irm eval`: the learned IRM's subcommands (hooked into services/commands/irm.py).
+
+    irmpc irm train [--map artifacts/irm/grid.npz] [--out artifacts/irm/learned.safetensors] [--device cuda]
+    irmpc irm eval  [--map ...] [--weights ...] [--ik-pairs 1000] [--json]
+
+`add_train_parser(sub)` / `add_eval_parser(sub)` add them to the `irm` command's subparsers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from irm_model.dataset import DatasetConfig
+from irm_model.network import NetConfig
+from irm_model.train import TrainConfig
+
+
+def _map_args(p: argparse.ArgumentParser) -> None:
+    from irm_model.grid import DEFAULT_MAP_PATH
+
+    p.add_argument(
+        "--map", type=Path, default=DEFAULT_MAP_PATH, help=f"voxel map (default: {DEFAULT_MAP_PATH})"
+    )
+
+
+def add_train_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    from irm_model.learned import DEFAULT_WEIGHTS_PATH
+
+    p = sub.add_parser(
+        "train",
+        help="train the network on the voxel map",
+        description="Train the learned IRM on a voxel map: seeded split, progress bar, checkpoints, early stopping.",
+    )
+    _map_args(p)
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=DEFAULT_WEIGHTS_PATH,
+        help=f"weights file (default: {DEFAULT_WEIGHTS_PATH})",
+    )
+    p.add_argument(
+        "--checkpoint-dir",
+        type=Path,
+        default=None,
+        help="checkpoints (last.pt, best.pt); default: <out>.ckpt/",
+    )
+    p.add_argument("--resume", action="store_true", help="continue from <checkpoint-dir>/last.pt")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:i or auto (default: cpu)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=TrainConfig.threads,
+        help="torch CPU threads, 0 = torch's default (default: 1)",
+    )
+    d, n, t = DatasetConfig(), NetConfig(), TrainConfig()
+    g = p.add_argument_group("data")
+    counts = (
+        ("voxel", "reachable voxel centres"),
+        ("near", "poses jittered within reachable voxels"),
+        ("boundary", "unreachable voxel centres next to reachable ones"),
+        ("boundary-near", "poses ~1 cell off reachable voxels"),
+        ("far", "unreachable voxel centres far from them"),
+        ("outside", "poses beyond the lattice"),
+    )
+    for name, what in counts:
+        attr = "n_" + name.replace("-", "_")
+        g.add_argument(
+            f"--n-{name}", type=int, default=getattr(d, attr), help=f"{what} (default {getattr(d, attr)})"
+        )
+    g.add_argument(
+        "--data-scale", type=float, default=1.0, help="multiply every count (e.g. 0.01: a smoke test)"
+    )
+    g = p.add_argument_group("network")
+    g.add_argument("--hidden", type=int, default=n.hidden)
+    g.add_argument("--depth", type=int, default=n.depth)
+    g.add_argument("--n-freqs", type=int, default=n.n_freqs, help="Fourier feature octaves")
+    g = p.add_argument_group("optimization")
+    g.add_argument("--epochs", type=int, default=t.epochs)
+    g.add_argument("--batch-size", type=int, default=t.batch_size)
+    g.add_argument("--lr", type=float, default=t.lr)
+    g.add_argument(
+        "--patience", type=int, default=t.patience, help="early stopping: epochs without improvement"
+    )
+    g.add_argument(
+        "--time-budget-s", type=float, default=t.time_budget_s, help="wall-time budget [s]; 0 = none"
+    )
+    g.add_argument("--seed", type=int, default=0, help="seeds the split, the init and the batches")
+    g.add_argument("--weights-dtype", choices=("float16", "float32"), default=t.weights_dtype)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    p.set_defaults(func=run_train)
+    return p
+
+
+def add_eval_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    from irm_model.learned import DEFAULT_WEIGHTS_PATH
+
+    p = sub.add_parser(
+        "eval",
+        help="compare the network with the grid (held-out voxels, IK, size, speed)",
+        description="The network against the grid: F1 and score MAE on held-out voxels, agreement with IK "
+        "on random base poses, file sizes, query throughput and slice time.",
+    )
+    _map_args(p)
+    p.add_argument(
+        "--weights", type=Path, default=DEFAULT_WEIGHTS_PATH, help=f"(default: {DEFAULT_WEIGHTS_PATH})"
+    )
+    p.add_argument("--ik-pairs", type=int, default=1000, help="random base poses checked against IK")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu", help="device of the network and of IK (default: cpu)")
+    p.add_argument(
+        "--threads", type=int, default=1, help="torch CPU threads, 0 = torch's default (default: 1)"
+    )
+    p.add_argument("--no-speed", action="store_true", help="skip the speed figures")
+    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    p.set_defaults(func=run_eval)
+    return p
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from irm_model.errors import IrmError
+    from irm_model.grid import GridBackend
+    from irm_model.train import train_from_map
+    from services.errors import ServicesError
+    from sim.robot import load_robot
+
+    try:
+        robot = load_robot()
+        grid = GridBackend.from_file(args.map, robot)
+        k = args.data_scale
+        data = DatasetConfig(
+            n_voxel=int(k * args.n_voxel),
+            n_near=int(k * args.n_near),
+            n_boundary=int(k * args.n_boundary),
+            n_boundary_near=int(k * args.n_boundary_near),
+            n_far=int(k * args.n_far),
+            n_outside=int(k * args.n_outside),
+            seed=args.seed,
+        )
+        net = NetConfig(hidden=args.hidden, depth=args.depth, n_freqs=args.n_freqs)
+        cfg = TrainConfig(
+            epochs=args.epochs,
+            batch_size=args.batch_size,
+            lr=args.lr,
+            patience=args.patience,
+            time_budget_s=args.time_budget_s,
+            seed=args.seed,
+            device=args.device,
+            threads=args.threads,
+            weights_dtype=args.weights_dtype,
+            progress=not args.no_progress,
+        )
+        meta = grid.map.meta
+        map_info = {k: meta[k] for k in ("samples", "seed", "n_cells_occupied", "created_utc") if k in meta}
+        map_info["path"] = str(args.map)
+        t0 = time.perf_counter()
+        res = train_from_map(
+            grid.map,
+            robot_hash=robot.model_hash,
+            data_config=data,
+            net_config=net,
+            config=cfg,
+            out=args.out,
+            checkpoint_dir=args.checkpoint_dir or args.out.with_name(args.out.name + ".ckpt"),
+            resume=args.resume,
+            extra_meta={"map": map_info},
+        )
+        total_s = time.perf_counter() - t0
+    except IrmError as exc:
+        raise ServicesError(str(exc)) from None
+    test = res.metrics["test"]
+    grid_bytes = int(meta.get("file_bytes", 0))
+    out = {
+        "f1": test["f1"],
+        "score_mae": test["score_mae"],
+        "test": test,
+        "weights": str(args.out),
+        "file_bytes": res.file_bytes,
+        "grid_file_bytes": grid_bytes,
+        "size_ratio": grid_bytes / res.file_bytes if res.file_bytes else None,
+        "n_parameters": res.metrics["n_parameters"],
+        "train_time_s": res.train_time_s,
+        "total_time_s": total_s,
+        "dataset_time_s": res.metrics.get("dataset_time_s"),
+        "epochs_run": len(res.history),
+        "best_epoch": res.best_epoch,
+        "stopped": res.stopped,
+        "device": args.device,
+        "dataset": res.dataset,
+    }
+    if args.json:
+        print(json.dumps(out, indent=2, sort_keys=True))
+    else:
+        print(
+            f"trained in {res.train_time_s:.0f} s ({len(res.history)} epochs, {res.stopped}, best epoch "
+            f"{res.best_epoch}); held-out F1 {test['f1']:.4f}, score MAE {test['score_mae']:.4f}; "
+            f"{res.file_bytes} bytes ({out['size_ratio'] or 0:.0f}x smaller than the grid) -> {args.out}",
+            file=sys.stderr,
+        )
+    return 0
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    from irm_model.errors import IrmError
+    from irm_model.evaluate import evaluate
+    from irm_model.grid import GridBackend
+    from irm_model.learned import LearnedBackend
+    from services.errors import ServicesError
+    from sim.robot import load_robot
+
+    if args.threads > 0:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    try:
+        robot = load_robot()
+        grid = GridBackend.from_file(args.map, robot)
+        learned = LearnedBackend(args.weights, robot=robot, device=args.device)
+        out = evaluate(
+            grid, learned, ik_n=args.ik_pairs, seed=args.seed, device=args.device, speed=not args.no_speed
+        )
+    except IrmError as exc:
+        raise ServicesError(str(exc)) from None
+    if args.json:
+        print(json.dumps(out, indent=2, sort_keys=True))
+        return 0
+    ik, size = out["ik_agreement"], out["size"]
+    lines = [
+        f"held-out voxels ({out['held_out']['n']}): F1 {out['f1']:.4f}  score MAE {out['score_mae']:.4f}",
+        f"IK agreement on {ik['n']} random base poses ({ik['ik_reachable_fraction']:.0%} reachable): "
+        f"learned {ik['learned']:.3f}, grid {ik['grid']:.3f}",
+        f"size: learned {size['learned_file_bytes']} B, grid {size['grid_file_bytes']} B (x{size['ratio'] or 0:.0f})",
+    ]
+    for name, sp in out.get("speed", {}).items():
+        lines.append(
+            f"{name:8s} slice {sp['slice_ms']:.1f} ms  {sp['queries_per_s']:.3g} queries/s  "
+            f"horizon score+grad {sp['horizon_grad_ms']:.2f} ms"
+        )
+    print("\n".join(lines))
+    return 0
+
+
+def add_switch_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    from services.bus.config import add_bus_arguments
+    from services.irm.core import BACKENDS
+
+    p = sub.add_parser(
+        "switch",
+        help="switch the backend of a running irm service",
+        description="Publish a BackendSwitch on irm/backend and wait for the irm service's status to confirm it. "
+        "Exit code 0: the backend asked for answers; 1: the service fell back (the reason is printed); "
+        "2: no irm service confirmed within --timeout.",
+    )
+    p.add_argument("backend", choices=BACKENDS, help="the backend to answer with")
+    p.add_argument("--timeout", type=float, default=5.0, help="how long to wait for the confirmation [s]")
+    p.add_argument("--json", action="store_true", help="print the service's status as JSON")
+    add_bus_arguments(p)
+    p.set_defaults(func=run_switch)
+    return p
+
+
+def run_switch(args: argparse.Namespace) -> int:
+    import threading
+
+    from schemas import irmpc_pb2 as pb
+    from services.bus import BusConfig, Publisher, open_session, subscribe
+
+    cfg = BusConfig.from_args(args)
+    seen: list[pb.ServiceStatus] = []
+    cond = threading.Condition()
+
+    def on_status(key: str, msg: pb.ServiceStatus) -> None:
+        with cond:
+            seen.append(msg)
+            cond.notify_all()
+
+    want = f"requested={args.backend}"
+    with open_session(cfg) as session:
+        sub = subscribe(session, cfg.key("irm/status"), on_status)
+        pub = Publisher(session, cfg.key("irm/backend"), pb.BackendSwitch, source="irmpc")
+        pub.wait_matching(min(args.timeout, 2.0))
+        t0 = time.monotonic()
+        pub.put(pb.BackendSwitch(backend=args.backend))
+        status = None
+        with cond:
+            while status is None and time.monotonic() - t0 < args.timeout:
+                status = next((s for s in reversed(seen) if want in s.detail), None)
+                if status is None:
+                    cond.wait(0.05)
+        sub.undeclare()
+    if status is None:
+        print(
+            f"irmpc irm switch: no irm service on {cfg.key('irm/status')} confirmed within {args.timeout:g} s",
+            file=sys.stderr,
+        )
+        return 2
+    ok = f"backend={args.backend} " in status.detail + " "
+    if args.json:
+        print(json.dumps({"switched": ok, "state": status.state, "detail": status.detail}, indent=2))
+    else:
+        print(f"irm: {status.state}: {status.detail}")
+    return 0 if ok else 1

@@ -1,0 +1,162 @@
+"""Metrics of one run, computed from its recording (the bytes the bus carried), not from any service's claims.
+
+EE errors are against the scenario's trajectory at each state's sim time; manipulability and the smallest
+singular value of J come from the recorded joint angles through `ArmKinematics`; collisions are the
+contact episodes the sim reported (`RobotState.contacts`), so a planner can not hide them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from schemas import irmpc_pb2 as pb
+from sim.kinematics import ArmKinematics
+from sim.robot import Robot
+from sim.scenario import Scenario
+from sim.trajectory import rotation_error
+
+# A joint is "near its limit" inside this fraction of its range from either end.
+NEAR_LIMIT_FRACTION = 0.05
+# `success`: completed, no collision, EE RMS error below this [m] (the spray / inspection criterion).
+SUCCESS_EE_RMS_M = 0.005
+
+
+@dataclass
+class TimeSeries:
+    """Per-state series of a run (sim time [s]), decimated for figures."""
+
+    t_s: list[float] = field(default_factory=list)
+    ee_pos_err_m: list[float] = field(default_factory=list)
+    manipulability: list[float] = field(default_factory=list)
+    base_x_m: list[float] = field(default_factory=list)
+    base_y_m: list[float] = field(default_factory=list)
+
+
+@dataclass
+class RunFigures:
+    """The figures of one run (JSON and CSV columns)."""
+
+    scenario: str
+    planner: str
+    seed: int
+    ticks: int
+    sim_time_s: float
+    completed: bool
+    ee_pos_rms_m: float
+    ee_pos_max_m: float
+    ee_rot_rms_rad: float
+    ee_rot_max_rad: float
+    manip_mean: float
+    manip_min: float
+    sigma_min_mean: float
+    sigma_min_min: float
+    near_limit_fraction: float
+    base_path_m: float
+    collisions: int
+    contact_ticks: int
+    arm_hold_ticks: int
+    base_hold_ticks: int
+    solve_ms_median: float
+    solve_ms_p99: float
+    plan_fallbacks: dict[str, int]
+    irm_backends: dict[str, int]
+    success: bool
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def _episodes(flags: np.ndarray) -> int:
+    """Number of rising edges (separate episodes) in a boolean series."""
+    if flags.size == 0:
+        return 0
+    return int(flags[0]) + int(np.count_nonzero(flags[1:] & ~flags[:-1]))
+
+
+def compute_figures(
+    scenario: Scenario,
+    robot: Robot,
+    states: list[pb.RobotState],
+    plans: list[pb.MpcPlan] | None = None,
+    *,
+    planner: str,
+    seed: int,
+    expected_ticks: int | None = None,
+    series_every: int = 20,
+) -> tuple[RunFigures, TimeSeries]:
+    """Figures and decimated time series of a run from its recorded states (and MPC plans)."""
+    if not states:
+        raise ValueError("the recording holds no sim/state messages: the run did not start")
+    kin = ArmKinematics(robot)
+    n = len(states)
+    t_s = np.array([s.header.sim_time_ns for s in states], dtype=np.int64) * 1e-9
+    pos_err = np.empty(n)
+    rot_err = np.empty(n)
+    manip = np.empty(n)
+    sigma_min = np.empty(n)
+    near = np.zeros(n, dtype=bool)
+    base_xy = np.empty((n, 2))
+    lower, upper = robot.q_lower, robot.q_upper
+    margin = NEAR_LIMIT_FRACTION * (upper - lower)
+    for i, s in enumerate(states):
+        ref = scenario.trajectory.sample(t_s[i])
+        p = np.array([s.T_world_ee.x, s.T_world_ee.y, s.T_world_ee.z])
+        quat = np.array([s.T_world_ee.qw, s.T_world_ee.qx, s.T_world_ee.qy, s.T_world_ee.qz])
+        pos_err[i] = np.linalg.norm(ref.pos_m - p)
+        rot_err[i] = np.linalg.norm(rotation_error(ref.quat_wxyz, quat))
+        q = np.asarray(s.q)
+        J = kin.jacobian(q)
+        sv = np.linalg.svd(J, compute_uv=False)
+        manip[i] = float(np.prod(sv))  # = sqrt(det(J Jᵀ))
+        sigma_min[i] = float(sv[-1])
+        near[i] = bool(np.any((q - lower < margin) | (upper - q < margin)))
+        base_xy[i] = (s.base_x, s.base_y)
+    contacts = np.array([s.contacts > 0 for s in states])
+    solve_ms = np.array([p.solve_ms for p in plans or []], dtype=float)
+    fallbacks: dict[str, int] = {}
+    backends: dict[str, int] = {}
+    for p in plans or []:
+        fallbacks[p.fallback or "none"] = fallbacks.get(p.fallback or "none", 0) + 1
+        if p.irm_backend:
+            backends[p.irm_backend] = backends.get(p.irm_backend, 0) + 1
+    completed = expected_ticks is None or n >= expected_ticks
+    collisions = _episodes(contacts)
+    ee_rms = float(np.sqrt(np.mean(pos_err**2)))
+    figures = RunFigures(
+        scenario=scenario.name,
+        planner=planner,
+        seed=seed,
+        ticks=n,
+        sim_time_s=float(t_s[-1]),
+        completed=completed,
+        ee_pos_rms_m=ee_rms,
+        ee_pos_max_m=float(pos_err.max()),
+        ee_rot_rms_rad=float(np.sqrt(np.mean(rot_err**2))),
+        ee_rot_max_rad=float(rot_err.max()),
+        manip_mean=float(manip.mean()),
+        manip_min=float(manip.min()),
+        sigma_min_mean=float(sigma_min.mean()),
+        sigma_min_min=float(sigma_min.min()),
+        near_limit_fraction=float(near.mean()),
+        base_path_m=float(np.sum(np.linalg.norm(np.diff(base_xy, axis=0), axis=1))),
+        collisions=collisions,
+        contact_ticks=int(contacts.sum()),
+        arm_hold_ticks=int(sum(s.arm_holding for s in states)),
+        base_hold_ticks=int(sum(s.base_holding for s in states)),
+        solve_ms_median=float(np.median(solve_ms)) if solve_ms.size else 0.0,
+        solve_ms_p99=float(np.percentile(solve_ms, 99)) if solve_ms.size else 0.0,
+        plan_fallbacks=fallbacks,
+        irm_backends=backends,
+        success=bool(completed and collisions == 0 and ee_rms < SUCCESS_EE_RMS_M),
+    )
+    k = slice(None, None, max(1, series_every))
+    series = TimeSeries(
+        t_s=t_s[k].tolist(),
+        ee_pos_err_m=pos_err[k].tolist(),
+        manipulability=manip[k].tolist(),
+        base_x_m=base_xy[k, 0].tolist(),
+        base_y_m=base_xy[k, 1].tolist(),
+    )
+    return figures, series

@@ -1,0 +1,79 @@
+"""The comparison of planners on one scenario: a Markdown table, CSV, JSON and a figure like the paper's Fig. 2."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # headless: figures go to files
+import matplotlib.pyplot as plt  # noqa: E402
+
+from services.experiments.metrics import RunFigures, TimeSeries  # noqa: E402
+
+TABLE_COLUMNS: tuple[tuple[str, str, str], ...] = (
+    # (field, header, format)
+    ("ee_pos_rms_m", "EE pos RMS [mm]", "{:.3f}"),
+    ("ee_pos_max_m", "EE pos max [mm]", "{:.3f}"),
+    ("ee_rot_rms_rad", "EE rot RMS [mrad]", "{:.3f}"),
+    ("manip_mean", "manip. mean", "{:.4f}"),
+    ("manip_min", "manip. min", "{:.4f}"),
+    ("sigma_min_min", "min σ(J)", "{:.4f}"),
+    ("near_limit_fraction", "near limits [%]", "{:.1f}"),
+    ("base_path_m", "base path [m]", "{:.2f}"),
+    ("collisions", "collisions", "{}"),
+    ("solve_ms_median", "solve median [ms]", "{:.2f}"),
+    ("success", "success", "{!s}"),
+)
+_SCALE = {"ee_pos_rms_m": 1e3, "ee_pos_max_m": 1e3, "ee_rot_rms_rad": 1e3, "near_limit_fraction": 100.0}
+
+
+def markdown_table(figures: list[RunFigures]) -> str:
+    """One row per planner."""
+    head = "| planner | " + " | ".join(h for _, h, _ in TABLE_COLUMNS) + " |"
+    rule = "|---" * (len(TABLE_COLUMNS) + 1) + "|"
+    rows = []
+    for f in figures:
+        d = f.as_dict()
+        cells = [fmt.format(d[k] * _SCALE[k] if k in _SCALE else d[k]) for k, _, fmt in TABLE_COLUMNS]
+        rows.append(f"| {f.planner} | " + " | ".join(cells) + " |")
+    return "\n".join([head, rule, *rows]) + "\n"
+
+
+def write_csv(figures: list[RunFigures], path: Path) -> None:
+    flat = [
+        {k: (json.dumps(v) if isinstance(v, dict) else v) for k, v in f.as_dict().items()} for f in figures
+    ]
+    with open(path, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(flat[0]))
+        writer.writeheader()
+        writer.writerows(flat)
+
+
+def figure(figures: list[RunFigures], series: list[TimeSeries], path: Path, title: str) -> None:
+    """EE position error and manipulability over time for every planner (the paper's Fig. 2), plus base paths."""
+    fig, axes = plt.subplots(3, 1, figsize=(9, 10), constrained_layout=True)
+    for f, s in zip(figures, series, strict=True):
+        axes[0].plot(s.t_s, [e * 1e3 for e in s.ee_pos_err_m], label=f.planner, lw=1.2)
+        axes[1].plot(s.t_s, s.manipulability, label=f.planner, lw=1.2)
+        axes[2].plot(s.base_x_m, s.base_y_m, label=f.planner, lw=1.2)
+    axes[0].set(ylabel="EE position error [mm]", xlabel="sim time [s]", title=title)
+    axes[0].set_yscale("symlog", linthresh=1e-2)
+    axes[1].set(ylabel="manipulability sqrt(det(J Jᵀ))", xlabel="sim time [s]")
+    axes[2].set(xlabel="base x [m]", ylabel="base y [m]", title="base paths (world)")
+    axes[2].set_aspect("equal", adjustable="datalim")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def comparison_json(figures: list[RunFigures]) -> dict:
+    """`planners.<name>` with every figure (the `irmpc compare --json` contract)."""
+    return {
+        "scenario": figures[0].scenario if figures else "",
+        "planners": {f.planner: f.as_dict() for f in figures},
+    }

@@ -1,0 +1,178 @@
+"""One experiment: a scenario and a planner, every service its own process on a loopback Zenoh bus.
+
+`run_experiment` starts the sim (which listens), the recorder, the planner's services and the arm (which
+connect to it as peers, multicast off), waits for the sim to finish the scenario in lockstep, stops the
+rest (SIGINT: the recorder closes its file), reads the recording back and computes the figures
+(services/experiments/metrics.py). Each process's output goes to `<out>/logs/<name>.log`.
+
+Planners (`PLANNERS`):
+* `irm-grid` / `irm-learned`: the IRM service (voxel grid / network backend) and the MPC service;
+* `wholebody`: the whole-body kinematic MPC baseline (the planner service), its joint plan tracked by the
+  arm in the null space (`--nullspace posture`);
+* `offset`: the base follows the EE at a fixed offset; `fixed`: the base does not move.
+Every planner drives the base through the same sim (`--base-source mpc`), the same limits and the same
+arm controller, so differences come from the planning alone.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from contextlib import ExitStack
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from services.errors import ServicesError
+from services.experiments.metrics import RunFigures, TimeSeries, compute_figures
+from services.procs import Proc, free_port, loopback
+from sim.robot import load_robot
+from sim.scenario import load_scenario
+
+PLANNERS: tuple[str, ...] = ("irm-grid", "irm-learned", "wholebody", "offset", "fixed")
+SCENARIOS: tuple[str, ...] = ("linear", "spray", "inspection")
+SERVICE_MODULE = "services.commands.service"
+READY = "irmpc {name}: ready"
+
+
+@dataclass
+class RunSettings:
+    """What one run needs besides scenario and planner."""
+
+    seed: int = 0
+    duration_s: float | None = None  # None: the scenario's own
+    mpc_period_ticks: int = 50  # 20 Hz MPC at 1 kHz physics
+    irm_map: Path | None = None  # the voxel map (irm-* planners, and the MPC's in-process fallback)
+    irm_weights: Path | None = None  # the network (irm-learned)
+    start_timeout_s: float = 120.0
+    robot: str = "robot0"
+
+
+@dataclass
+class RunResult:
+    """A finished run: where its files are and its figures."""
+
+    out_dir: Path
+    recording: Path
+    figures: RunFigures
+    series: TimeSeries
+    sim_summary: dict = field(default_factory=dict)
+    wall_s: float = 0.0
+
+    def write(self) -> None:
+        (self.out_dir / "metrics.json").write_text(json.dumps(self.figures.as_dict(), indent=2) + "\n")
+        (self.out_dir / "series.json").write_text(json.dumps(self.series.__dict__) + "\n")
+        (self.out_dir / "sim_summary.json").write_text(json.dumps(self.sim_summary, indent=2) + "\n")
+
+
+def _check(scenario: str, planner: str) -> None:
+    if planner not in PLANNERS:
+        raise ServicesError(f"unknown planner {planner!r}; valid: {', '.join(PLANNERS)}")
+    if scenario not in SCENARIOS and not Path(scenario).is_file():
+        raise ServicesError(f"unknown scenario {scenario!r}; valid: {', '.join(SCENARIOS)} or a .toml file")
+
+
+def service_commands(
+    scenario: str, planner: str, settings: RunSettings, endpoint: str, recording: Path
+) -> dict:
+    """The argv (after `python -m`) of every process of the run, by name, in start order."""
+    listen = ["--mode", "peer", "--listen", endpoint, "--robot", settings.robot]
+    peer = ["--mode", "peer", "--connect", endpoint, "--robot", settings.robot]
+    svc = [SERVICE_MODULE]
+    period = ["--mpc-period-ticks", str(settings.mpc_period_ticks)]
+    base_planner = "mpc" if planner.startswith("irm-") else "planner"
+    sim = [*svc, "sim", *listen, "--scenario", scenario, "--clock", "lockstep", "--seed", str(settings.seed)]
+    sim += ["--base-source", "mpc", "--base-service", base_planner, *period]
+    sim += ["--wait-for", f"arm,recorder,{base_planner}"]
+    # a live but silent service is waited for 1 s per tick (a dead one not at all): load never breaks lockstep
+    sim += ["--start-timeout-s", str(settings.start_timeout_s), "--tick-timeout-ms", "1000"]
+    if settings.duration_s is not None:
+        sim += ["--duration-s", str(settings.duration_s)]
+    cmds: dict[str, list[str]] = {"sim": sim}
+    cmds["recorder"] = [*svc, "recorder", *peer, "--out", str(recording)]
+    map_args = ["--map", str(settings.irm_map)] if settings.irm_map else []
+    if planner.startswith("irm-"):
+        backend = planner.removeprefix("irm-")
+        # a generous latency budget: a wall-clock fallback would make lockstep runs differ under load
+        irm = [*svc, "irm", *peer, "--backend", backend, *map_args, "--latency-budget-ms", "1000"]
+        if settings.irm_weights:
+            irm += ["--weights", str(settings.irm_weights)]
+        cmds["irm"] = irm
+        # lockstep runs wait for the IRM's answer (a wall-clock timeout would make them differ under load);
+        # the sim still goes on if the MPC itself dies (its liveliness), and realtime runs use the defaults
+        mpc = [*svc, "mpc", *peer, "--scenario", scenario, *period, "--irm-timeout-ms", "800"]
+        mpc += ["--horizon-wait-ms", "500"]
+        if settings.irm_map:
+            mpc += ["--fallback-map", str(settings.irm_map)]
+        cmds["mpc"] = mpc
+    else:
+        cmds["planner"] = [*svc, "planner", *peer, "--planner", planner, "--scenario", scenario, *period]
+        cmds["planner"] += ["--horizon-wait-ms", "500"]
+    arm = [*svc, "arm", *peer, "--scenario", scenario, *period]
+    if planner == "wholebody":
+        arm += ["--nullspace", "posture"]
+    cmds["arm"] = arm
+    return cmds
+
+
+def run_experiment(
+    scenario: str, planner: str, out_dir: Path, settings: RunSettings | None = None
+) -> RunResult:
+    """Run `scenario` with `planner`; files under `out_dir`; figures from the recording."""
+    settings = settings or RunSettings()
+    _check(scenario, planner)
+    out_dir = Path(out_dir)
+    (out_dir / "logs").mkdir(parents=True, exist_ok=True)
+    recording = out_dir / "run.mcap"
+    endpoint = loopback(free_port())
+    cmds = service_commands(scenario, planner, settings, endpoint, recording)
+    sc = load_scenario(scenario)
+    duration_s = settings.duration_s if settings.duration_s is not None else sc.duration_s
+    t0 = time.perf_counter()
+    procs: dict[str, Proc] = {}
+    with ExitStack() as stack:
+        for name, argv in cmds.items():
+            log = stack.enter_context(open(out_dir / "logs" / f"{name}.log", "w"))
+            proc = Proc([sys.executable, "-m", *argv], name, log=log)
+            procs[name] = proc
+            stack.callback(_terminate, proc)
+            try:
+                proc.wait_line(READY.format(name=name), settings.start_timeout_s)
+            except TimeoutError as exc:
+                raise ServicesError(
+                    f"{name} did not start; see {out_dir / 'logs' / (name + '.log')}\n{exc}"
+                ) from None
+        sim = procs["sim"]
+        # lockstep may run slower than real time on a loaded machine: allow 10x, plus start-up
+        rc = sim.wait(timeout_s=settings.start_timeout_s + 10 * duration_s + 60)
+        if rc != 0:
+            raise ServicesError(f"sim exited with {rc}; see {out_dir / 'logs' / 'sim.log'}")
+        summary = sim.json_out()
+        for name in reversed(list(procs)):
+            if name != "sim":
+                procs[name].stop(timeout_s=30)
+    wall_s = time.perf_counter() - t0
+    from services.replay import read_recording
+
+    rec = read_recording(recording, settings.robot)
+    figures, series = compute_figures(
+        sc,
+        load_robot(),
+        rec.get("sim/state"),
+        rec.get("mpc/plan"),
+        planner=planner,
+        seed=settings.seed,
+        expected_ticks=int(round(duration_s * 1000)),
+    )
+    result = RunResult(out_dir, recording, figures, series, summary, wall_s)
+    result.write()
+    return result
+
+
+def _terminate(proc: Proc) -> None:
+    if proc.running():
+        proc.popen.terminate()
+        try:
+            proc.popen.wait(timeout=10)
+        except Exception:
+            proc.kill()

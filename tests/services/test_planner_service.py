@@ -1,0 +1,187 @@
+"""The planner service (wholebody, offset, fixed) over real Zenoh with the sim and the arm as processes, and
+the arm's null-space posture term that takes the wholebody joint plan.
+
+Each planner drives the base through `mpc/cmd_vel` in lockstep on a shortened linear path: the EE tracks
+within a millimetre, every MPC tick has a plan, and for wholebody (arm in `--nullspace posture`) every joint
+plan reaches the arm and steers its null space (counted in the arm's own status).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from contextlib import ExitStack
+
+import numpy as np
+import pytest
+
+from schemas import irmpc_pb2 as pb
+from services.arm.controller import (
+    ArmController,
+    ArmControllerError,
+    ArmMeasurement,
+    JointPlanTrack,
+    joint_plan_from_msg,
+)
+from services.mpc.core import EeHorizon
+from services.planner_service import PlannerCore, joint_plan_message
+from sim.scenario import load_scenario
+from tests.procs import start
+from tests.services.loop_procs import peer_bus, recorded, states
+from tests.services.test_mpc_service import PERIOD, SVC, _arm, _ee_errors, _last_status, _sim
+
+SC = load_scenario("linear")
+
+
+def _horizon(t_ns: int, n: int = 21, dt_ns: int = 100_000_000) -> EeHorizon:
+    times = t_ns + dt_ns * np.arange(n, dtype=np.int64)
+    return EeHorizon(times, np.stack([SC.trajectory.sample_world_T(t * 1e-9) for t in times]))
+
+
+# ------------------------------------------------------------------------------------------ pure parts
+
+
+def test_posture_term_acts_only_in_the_null_space_and_replaces_the_manipulability_gradient():
+    # at the start pose, the EE on its reference (waiting at the first waypoint): torques stay unclamped
+    meas = ArmMeasurement(500, 500_000_000, SC.base_start, 0.0, 0.0, SC.q_start, np.full(7, 0.01))
+    target = SC.q_start + np.array([0.3, -0.2, 0.25, 0.1, -0.3, 0.2, 0.4])
+    out = {}
+    for mode in ("manip", "posture"):
+        ctrl = ArmController(SC.trajectory, nullspace=mode)
+        plain = ctrl.step(meas)
+        ctrl.reset()
+        steered = ctrl.step(meas, q_posture=target)
+        assert not (plain.clamped or steered.clamped)
+        base, with_target = plain.tau, steered.tau
+        M, _ = ctrl.dyn.compute(meas.q, meas.qd, meas.base_pose, np.zeros(3))
+        J = ctrl.kin.compute(meas.q, meas.qd).jacobian
+        dqdd = np.linalg.solve(M, with_target - base)  # the change of the commanded joint acceleration
+        assert np.linalg.norm(dqdd) > 1e-2  # the target changes something ...
+        np.testing.assert_allclose(
+            J @ dqdd, 0.0, atol=1e-9 * max(1.0, np.linalg.norm(dqdd))
+        )  # ... not the EE
+        out[mode] = dqdd
+    # "posture" drops α ∇H while a target is given: the two modes differ by exactly the projected α ∇H
+    assert np.linalg.norm(out["manip"] - out["posture"]) > 1e-6
+    with pytest.raises(ArmControllerError, match="7 finite"):
+        ArmController(SC.trajectory).step(meas, q_posture=np.full(7, np.nan))
+    with pytest.raises(ArmControllerError, match="valid: manip, posture"):
+        ArmController(SC.trajectory, nullspace="both")
+
+
+def test_joint_plan_track_interpolates_inside_its_span_only():
+    t = np.array([1_000_000_000, 1_100_000_000, 1_200_000_000])
+    q = np.stack([np.zeros(7), np.ones(7), 3 * np.ones(7)])
+    track = JointPlanTrack(t, q, "wholebody")
+    np.testing.assert_allclose(track.at(1_050_000_000), 0.5)
+    np.testing.assert_allclose(track.at(1_150_000_000), 2.0)
+    np.testing.assert_allclose(track.at(1_200_000_000), 3.0)
+    assert track.at(999_999_999) is None and track.at(1_200_000_001) is None
+    with pytest.raises(ArmControllerError, match="strictly increasing"):
+        JointPlanTrack(t[::-1], q)
+
+
+def test_wholebody_core_gives_a_joint_plan_that_round_trips_through_the_message():
+    core = PlannerCore("wholebody", period_s=0.05)
+    out = core.step(0, SC.base_start, np.zeros(2), SC.q_start, _horizon(0))
+    assert out.status == "solved" and out.joint_q.shape == (11, 7) and out.joint_qd.shape == (11, 7)
+    np.testing.assert_array_equal(out.joint_q[0], SC.q_start)  # row 0: the measured configuration
+    msg = joint_plan_message(out, 0, "wholebody")
+    back = pb.JointPlan()
+    back.ParseFromString(msg.SerializeToString())
+    track = joint_plan_from_msg(back)
+    np.testing.assert_array_equal(track.q, out.joint_q)
+    assert track.planner == "wholebody" and track.end_ns == 1_000_000_000
+
+
+@pytest.mark.parametrize("name", ["wholebody", "offset", "fixed"])
+def test_planner_core_refuses_bad_input_and_holds_the_base(name):
+    core = PlannerCore(name, period_s=0.05)
+    bad_ee = _horizon(0)
+    T = bad_ee.T_world_ee.copy()
+    T[3, 0, 3] = np.nan
+    for args, why in (
+        ((SC.base_start, np.zeros(2), np.full(7, np.nan), _horizon(0)), "bad_state"),
+        ((SC.base_start, np.zeros(2), SC.q_start, EeHorizon(bad_ee.sim_time_ns, T)), "bad_ee_horizon:nan"),
+        ((SC.base_start, np.zeros(2), SC.q_start, None), "no_ee_horizon"),
+    ):
+        out = core.step(0, *args)
+        assert (out.status, out.v_mps, out.omega_radps, out.joint_q) == ("refused", 0.0, 0.0, None)
+        assert out.reason.startswith(why)
+
+
+# ------------------------------------------------------------------------------------------ closed loops
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["wholebody", "offset", "fixed"])
+def test_planner_closed_loop_over_zenoh(tmp_path, name):
+    duration_s = 4.0
+    n_ticks = int(duration_s * 1000)
+    bus, out = peer_bus(), tmp_path / f"{name}.mcap"
+    arm_args = _arm(bus) + (["--nullspace", "posture"] if name == "wholebody" else [])
+    planner_args = [SVC, "planner", *bus.connect_args(), "--planner", name, "--scenario", "linear"]
+    planner_args += ["--mpc-period-ticks", str(PERIOD)]
+    with ExitStack() as stack:
+        sim = stack.enter_context(
+            start(
+                [*_sim(bus, duration_s, "arm,planner,recorder"), "--base-service", "planner"],
+                ready="irmpc sim: ready",
+            )
+        )
+        rec = stack.enter_context(
+            start([SVC, "recorder", "--out", str(out), *bus.connect_args()], ready="irmpc recorder: ready")
+        )
+        planner = stack.enter_context(start(planner_args, ready="irmpc planner: ready", timeout_s=60))
+        arm = stack.enter_context(start(arm_args, ready="irmpc arm: ready", name="arm"))
+        assert sim.wait(240) == 0, sim.output()
+        assert planner.stop() == 0, planner.output()
+        assert arm.stop() == 0, arm.output()  # its last status goes out before the recorder stops
+        assert rec.stop() == 0
+        planner_summary = planner.json_out()
+        sim_summary = sim.json_out()
+
+    msgs = states(out, bus)
+    assert [m.tick for m in msgs] == list(range(n_ticks + 1))
+    assert sim_summary["counters"]["lockstep_timeouts"] == 0
+    rms, mx = _ee_errors(SC, msgs)
+    assert rms < 1e-3 and mx < 3e-3
+    assert all(m.contacts == 0 for m in msgs)
+    plans = recorded(out, bus.key("mpc/plan"), pb.MpcPlan)
+    cmds = recorded(out, bus.key("mpc/cmd_vel"), pb.BaseCmd)
+    mpc_ticks = list(range(0, n_ticks + 1, PERIOD))
+    assert [p.header.sim_time_ns // 1_000_000 for p in plans] == mpc_ticks
+    assert [c.for_tick for c in cmds] == mpc_ticks
+    assert Counter(p.status for p in plans) == {"solved": len(plans)}
+    assert all(p.header.source == "planner" for p in plans)
+    arm_status = _last_status(out, bus, "arm")
+    joint_plans = recorded(out, bus.key("planner/joint_plan"), pb.JointPlan)
+    travel_m = msgs[-1].base_x - msgs[0].base_x
+    extra = ""
+    if name == "wholebody":
+        assert len(joint_plans) == len(plans)
+        assert all(j.n_steps == 11 and len(j.q) == 77 and j.planner == "wholebody" for j in joint_plans)
+        assert arm_status.counters["joint_plans"] == len(joint_plans)  # every plan reached the arm
+        # the plan of MPC tick k starts at k + P (the command delay) and steers the null space from k + 2P
+        assert (
+            arm_status.counters["posture_ticks"] == n_ticks + 1 - 2 * PERIOD
+        )  # plans start one delay (P) late, used from start + P
+        q_err = []
+        for m in msgs[2 * PERIOD - 1 :: PERIOD]:  # the last tick of each plan's turn, its target the oldest
+            target = joint_plan_from_msg(joint_plans[(m.tick - PERIOD) // PERIOD]).at(m.header.sim_time_ns)
+            q_err.append(float(np.abs(np.array(m.q) - target).max()))
+        extra = f", posture ticks {arm_status.counters['posture_ticks']}, max |q - q_plan| mean {np.mean(q_err):.2e} rad, max {np.max(q_err):.2e} rad"
+        assert travel_m > 0.05
+    else:
+        assert not joint_plans and arm_status.counters["joint_plans"] == 0
+        assert arm_status.counters["posture_ticks"] == 0
+    if name == "fixed":
+        assert all(c.v == 0 and c.omega == 0 for c in cmds)
+        # zero commands: the base stands (the arm's reaction moves it by tens of µm in the physics)
+        assert abs(travel_m) < 1e-3 and abs(msgs[-1].base_y - msgs[0].base_y) < 1e-3
+    if name == "offset":
+        assert travel_m > 0.05
+    print(
+        f"\nplanner {name}, {duration_s:.0f} s linear: EE RMS {rms * 1e3:.3f} mm, max {mx * 1e3:.3f} mm; base "
+        f"x travel {travel_m:.3f} m; {len(plans)} plans, {len(joint_plans)} joint plans{extra}; tick [ms] "
+        f"{planner_summary['tick_ms']}"
+    )
