@@ -5,6 +5,8 @@ Three measurements:
 * `lockstep_ticks_per_s`: `irmpc service sim --clock lockstep` and `irmpc service arm` as two processes on
   a peer bus (the sim listens on a free loopback port, multicast off), `--ticks` ticks of the linear
   scenario; the sim's own count over its wall time (target >= 1500/s, 1.5x real time at 1 kHz).
+  `lockstep_ticks_per_s_torque_delay_1`: the same with `--torque-delay-ticks 1` (tick k's torque applied at
+  k + 1, so arm and sim overlap), the mode the experiments run in.
 * `arm_step_us`: `ArmController.step` in this process, over the states of a pure-core run (median, p99;
   target p99 < 300 us), wall clock; `arm_step_cpu_us` the same in thread CPU time (without preemption).
 * `realtime_deadline_misses_per_10s`: the same two processes with `--clock realtime` for
@@ -69,7 +71,7 @@ def _wait_ready(proc: subprocess.Popen, name: str, timeout_s: float = 60.0) -> N
     raise RuntimeError(f"bench loop: {name} did not start (exit code {proc.poll()})")
 
 
-def _run_pair(scenario: str, clock: str, duration_s: float) -> dict:
+def _run_pair(scenario: str, clock: str, duration_s: float, torque_delay_ticks: int = 0) -> dict:
     """Start sim + arm on a fresh peer bus; the sim's JSON summary."""
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     robot = f"bench{os.getpid()}{clock}"
@@ -77,6 +79,7 @@ def _run_pair(scenario: str, clock: str, duration_s: float) -> dict:
     sim = _spawn(
         ["sim", *common, "--listen", endpoint, "--scenario", scenario, "--clock", clock]
         + ["--duration-s", f"{duration_s}", "--wait-for", "arm"]
+        + (["--torque-delay-ticks", str(torque_delay_ticks)] if clock == "lockstep" else [])
     )
     arm = None
     try:
@@ -105,10 +108,13 @@ def run(args: argparse.Namespace) -> dict:
     step = pure.step_us[100:]  # the first calls warm caches up
     cpu = pure.step_cpu_us[100:]
     lock = _run_pair(args.scenario, "lockstep", args.ticks / 1000.0)
+    # the same with the one-tick torque delay (the arm computes while the sim steps): what the runs use
+    lock1 = _run_pair(args.scenario, "lockstep", args.ticks / 1000.0, torque_delay_ticks=1)
     rt = _run_pair(args.scenario, "realtime", args.realtime_s)
     rt_ticks = rt["ticks"]
     return {
         "lockstep_ticks_per_s": round(lock["ticks_per_s"], 1),
+        "lockstep_ticks_per_s_torque_delay_1": round(lock1["ticks_per_s"], 1),
         "lockstep_ticks": lock["ticks"],
         "lockstep_timeouts": lock["counters"]["lockstep_timeouts"],
         "arm_step_us": {

@@ -24,14 +24,14 @@ TABLE_COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("near_limit_fraction", "near limits [%]", "{:.1f}"),
     ("base_path_m", "base path [m]", "{:.2f}"),
     ("collisions", "collisions", "{}"),
-    ("solve_ms_median", "solve median [ms]", "{:.2f}"),
     ("success", "success", "{!s}"),
 )
 _SCALE = {"ee_pos_rms_m": 1e3, "ee_pos_max_m": 1e3, "ee_rot_rms_rad": 1e3, "near_limit_fraction": 100.0}
 
 
 def markdown_table(figures: list[RunFigures]) -> str:
-    """One row per planner."""
+    """One row per planner. Only figures of the simulation: a lockstep run repeats them bit for bit (the
+    wall-clock solve times are in the JSON and CSV)."""
     head = "| planner | " + " | ".join(h for _, h, _ in TABLE_COLUMNS) + " |"
     rule = "|---" * (len(TABLE_COLUMNS) + 1) + "|"
     rows = []

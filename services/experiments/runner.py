@@ -42,6 +42,7 @@ class RunSettings:
     seed: int = 0
     duration_s: float | None = None  # None: the scenario's own
     mpc_period_ticks: int = 50  # 20 Hz MPC at 1 kHz physics
+    torque_delay_ticks: int = 1  # the arm's torque for tick k applies at k + 1 (see sim_service)
     irm_map: Path | None = None  # the voxel map (irm-* planners, and the MPC's in-process fallback)
     irm_weights: Path | None = None  # the network (irm-learned)
     start_timeout_s: float = 120.0
@@ -83,6 +84,7 @@ def service_commands(
     base_planner = "mpc" if planner.startswith("irm-") else "planner"
     sim = [*svc, "sim", *listen, "--scenario", scenario, "--clock", "lockstep", "--seed", str(settings.seed)]
     sim += ["--base-source", "mpc", "--base-service", base_planner, *period]
+    sim += ["--torque-delay-ticks", str(settings.torque_delay_ticks)]
     sim += ["--wait-for", f"arm,recorder,{base_planner}"]
     # a live but silent service is waited for 1 s per tick (a dead one not at all): load never breaks lockstep
     sim += ["--start-timeout-s", str(settings.start_timeout_s), "--tick-timeout-ms", "1000"]
@@ -90,6 +92,11 @@ def service_commands(
         sim += ["--duration-s", str(settings.duration_s)]
     cmds: dict[str, list[str]] = {"sim": sim}
     cmds["recorder"] = [*svc, "recorder", *peer, "--out", str(recording)]
+    arm = [*svc, "arm", *peer, "--scenario", scenario, *period]
+    if planner == "wholebody":
+        arm += ["--nullspace", "posture"]
+    # the arm before the planners: they then know it is alive (and wait for its EE horizon) from tick 0
+    cmds["arm"] = arm
     map_args = ["--map", str(settings.irm_map)] if settings.irm_map else []
     if planner.startswith("irm-"):
         backend = planner.removeprefix("irm-")
@@ -108,10 +115,6 @@ def service_commands(
     else:
         cmds["planner"] = [*svc, "planner", *peer, "--planner", planner, "--scenario", scenario, *period]
         cmds["planner"] += ["--horizon-wait-ms", "500"]
-    arm = [*svc, "arm", *peer, "--scenario", scenario, *period]
-    if planner == "wholebody":
-        arm += ["--nullspace", "posture"]
-    cmds["arm"] = arm
     return cmds
 
 
