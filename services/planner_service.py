@@ -44,6 +44,7 @@ from services.bus import (
     alive_key,
     announce_ready,
     declare_alive,
+    decode_put,
     open_session,
     watch_alive,
 )
@@ -258,13 +259,8 @@ class PlannerService:
         self._worker = threading.Thread(target=self._run, name="planner-worker", daemon=True)
 
     def _on_state(self, sample: zenoh.Sample) -> None:
-        if sample.kind != zenoh.SampleKind.PUT:
-            return
-        msg = pb.RobotState()
-        try:
-            msg.ParseFromString(sample.payload.to_bytes())
-        except DecodeError as exc:
-            self.bad.record(str(sample.key_expr), f"not a RobotState: {exc}")
+        msg = decode_put(sample, pb.RobotState, self.bad)
+        if msg is None:
             return
         with self._cond:
             self.counters["states"] += 1

@@ -39,7 +39,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import zenoh
-from google.protobuf.message import DecodeError
 
 from schemas import irmpc_pb2 as pb
 from services.bus import (
@@ -50,6 +49,7 @@ from services.bus import (
     StatusReporter,
     announce_ready,
     declare_alive,
+    decode_put,
     open_session,
     watch_alive,
 )
@@ -201,24 +201,14 @@ class SimService:
     # ------------------------------------------------------------ Zenoh callbacks (lean: no logging per tick)
 
     def _on_torque(self, sample: zenoh.Sample) -> None:
-        if sample.kind != zenoh.SampleKind.PUT:
-            return
-        msg = pb.ArmTorque()
-        try:
-            msg.ParseFromString(sample.payload.to_bytes())
-        except DecodeError as exc:
-            self.bad.record(str(sample.key_expr), f"not an ArmTorque: {exc}")
+        msg = decode_put(sample, pb.ArmTorque, self.bad)
+        if msg is None:
             return
         self._torques.put((int(msg.for_tick), list(msg.tau)))  # values are the core's to check
 
     def _on_cmd(self, sample: zenoh.Sample) -> None:
-        if sample.kind != zenoh.SampleKind.PUT:
-            return
-        msg = pb.BaseCmd()
-        try:
-            msg.ParseFromString(sample.payload.to_bytes())
-        except DecodeError as exc:
-            self.bad.record(str(sample.key_expr), f"not a BaseCmd: {exc}")
+        msg = decode_put(sample, pb.BaseCmd, self.bad)
+        if msg is None:
             return
         self._cmds.put((int(msg.for_tick), (msg.v, msg.omega)))
 

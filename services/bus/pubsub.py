@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable
 
 import zenoh
-from google.protobuf.message import Message
+from google.protobuf.message import DecodeError, Message
 
 from schemas import codec
 from schemas.errors import SchemaError
@@ -65,6 +65,20 @@ class BadInput:
 
 BAD_INPUT = BadInput()
 """The process-wide default tracker used when none is passed."""
+
+
+def decode_put(sample: zenoh.Sample, msg_type: type[Message], bad: BadInput) -> Message | None:
+    """The message of a PUT sample, parsed as `msg_type` on a service's hot path (no encoding check);
+    None for a DELETE, and for bytes that do not parse (counted and logged once per key in `bad`)."""
+    if sample.kind != zenoh.SampleKind.PUT:
+        return None
+    msg = msg_type()
+    try:
+        msg.ParseFromString(sample.payload.to_bytes())
+    except DecodeError as exc:
+        bad.record(str(sample.key_expr), f"not a {msg_type.DESCRIPTOR.name}: {exc}")
+        return None
+    return msg
 
 
 def zenoh_encoding(msg_type: Message | type[Message]) -> zenoh.Encoding:

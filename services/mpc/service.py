@@ -56,6 +56,7 @@ from services.bus import (
     alive_key,
     announce_ready,
     declare_alive,
+    decode_put,
     open_session,
     query,
     watch_alive,
@@ -394,13 +395,8 @@ class MpcService:
     # ------------------------------------------------------------ Zenoh callbacks
 
     def _on_state(self, sample: zenoh.Sample) -> None:
-        if sample.kind != zenoh.SampleKind.PUT:
-            return
-        msg = pb.RobotState()
-        try:
-            msg.ParseFromString(sample.payload.to_bytes())
-        except DecodeError as exc:
-            self.bad.record(str(sample.key_expr), f"not a RobotState: {exc}")
+        msg = decode_put(sample, pb.RobotState, self.bad)
+        if msg is None:
             return
         tick, stamp = int(msg.tick), int(msg.header.sim_time_ns)
         with self._lock:
