@@ -141,7 +141,9 @@ class BackendIrm:
         T, b = check_pairs(T_world_ee, base_xy_yaw)
         K, L = len(b), len(self._offsets)
         poses = (b[:, None, :] + self._offsets[None]).reshape(K * L, 3)
-        if self.per_step_calls:  # one EE pose broadcast (stride 0) over the step's lattice, per step
+        if hasattr(self.backend, "score_grouped"):  # every step's lattice in one lookup (the grid)
+            s = self.backend.score_grouped(T, poses.reshape(K, L, 3))
+        elif self.per_step_calls:  # one EE pose broadcast (stride 0) over the step's lattice, per step
             s = np.stack(
                 [
                     self.backend.score(np.broadcast_to(T[k], (L, 4, 4)), poses[k * L : (k + 1) * L])

@@ -158,3 +158,28 @@ def test_map_of_another_robot_is_refused(small_map, robot):
     )
     with pytest.raises(IrmError, match="0123456789abcdef"):
         GridBackend(other, robot)
+
+
+def test_grouped_scores_equal_pairwise_scores(small_backend):
+    rng = np.random.default_rng(5)
+    K, L = 6, 40
+    T = np.stack(
+        [
+            make_transform(
+                [rng.uniform(0.3, 0.8), rng.uniform(-0.3, 0.3), 0.8], [math.pi, 0, rng.uniform(-1, 1)]
+            )
+            for _ in range(K)
+        ]
+    )
+    bases = np.stack(
+        [
+            np.column_stack((rng.uniform(-0.5, 0.5, L), rng.uniform(-0.5, 0.5, L), rng.uniform(-3, 3, L)))
+            for _ in range(K)
+        ]
+    )
+    grouped = small_backend.score_grouped(T, bases)
+    pairwise = small_backend.score(np.repeat(T, L, axis=0), bases.reshape(K * L, 3)).reshape(K, L)
+    np.testing.assert_array_equal(grouped, pairwise)
+    assert grouped.max() > 0  # the test poses are in reach: the comparison is not between zeros
+    with pytest.raises(IrmError, match=r"\(K, L, 3\)"):
+        small_backend.score_grouped(T, bases[:, :, :2])
