@@ -40,6 +40,8 @@ def robot_state(seq: int = 1, sim_time_ns: int = 1_000_000) -> pb.RobotState:
         base_holding=True,
         rejected_commands=3,
         contacts=1,
+        base_acc_v=0.05,
+        base_acc_omega=-0.01,
         tick=sim_time_ns // 1_000_000,
     )
 

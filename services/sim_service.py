@@ -121,6 +121,8 @@ def state_to_msg(state: SimState, msg: pb.RobotState) -> pb.RobotState:
     msg.base_holding = state.base_holding
     msg.rejected_commands = state.rejected_commands
     msg.contacts = state.contacts
+    msg.base_acc_v = state.base_acc_v_mps2
+    msg.base_acc_omega = state.base_acc_omega_radps2
     return msg
 
 

@@ -113,6 +113,8 @@ class SimState(NamedTuple):
     base_holding: bool
     rejected_commands: int
     contacts: int = 0  # active robot contacts (arm-base, arm-obstacle, base-obstacle) after the tick
+    base_acc_v_mps2: float = 0.0  # forward acceleration of the base over the step that led here
+    base_acc_omega_radps2: float = 0.0  # yaw acceleration over that step
 
 
 @dataclass
@@ -308,6 +310,10 @@ class SimCore:
         yaw = float(base[2])
         quat = np.empty(4)
         mujoco.mju_mat2Quat(quat, d.site_xmat[self._site])
+        acc = d.qacc[self._vadr_base]  # the step's accelerations (mj_step1 does not touch qacc)
+        c, s = math.cos(yaw), math.sin(yaw)
+        # d/dt (vx cos + vy sin) = ax cos + ay sin + ω (-vx sin + vy cos)
+        acc_v = float(acc[0] * c + acc[1] * s + bvel[2] * (-bvel[0] * s + bvel[1] * c))
         return SimState(
             tick=self.tick,
             sim_time_ns=self.tick * self.config.dt_ns,
@@ -324,4 +330,6 @@ class SimCore:
             base_holding=self._base_holding,
             rejected_commands=self.counters.rejected_total,
             contacts=int(d.ncon),  # the floor collides with nothing, so every contact involves the robot
+            base_acc_v_mps2=acc_v,
+            base_acc_omega_radps2=float(acc[2]),
         )

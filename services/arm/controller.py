@@ -97,6 +97,8 @@ class ArmMeasurement(NamedTuple):
     base_omega_radps: float
     q: np.ndarray  # (7,) rad
     qd: np.ndarray  # (7,) rad/s
+    # measured (v̇ m/s², ω̇ rad/s²) of the base when the state carries it; None: the controller estimates it
+    base_acc: tuple[float, float] | None = None
 
 
 class ArmCommand(NamedTuple):
@@ -264,7 +266,9 @@ class ArmController:
                 f"qd={qd.tolist()}, base={base_pose.tolist()}, v={v_b}, omega={w_b}"
             )
         g = self.gains
-        acc = self.base_acceleration(t_s, v_b, w_b)
+        acc = self.base_acceleration(t_s, v_b, w_b)  # keeps the estimate current either way
+        if meas.base_acc is not None and math.isfinite(meas.base_acc[0] + meas.base_acc[1]):
+            acc = (float(meas.base_acc[0]), float(meas.base_acc[1]))
         p_d, R_d, v_d, om_d, a_d, al_d, smp = self.reference_in_arm_frame(t_s, base_pose, v_b, w_b, acc)
 
         ks = self.kin.compute(q, qd)
@@ -375,6 +379,7 @@ def measurement_from_sim(state: object) -> ArmMeasurement:
         state.base_omega_radps,
         state.q,
         state.qd,
+        (state.base_acc_v_mps2, state.base_acc_omega_radps2),
     )
 
 
@@ -392,6 +397,7 @@ def measurement_from_msg(msg: object) -> ArmMeasurement:
         float(msg.base_omega),
         q,
         qd,
+        (float(msg.base_acc_v), float(msg.base_acc_omega)),
     )
 
 
