@@ -35,6 +35,7 @@ import queue
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -132,29 +133,57 @@ class _Inbox:
     def __init__(self) -> None:
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.received = 0
+        self.pending: dict[int, object] = {}  # answers to later ticks than the one waited for
+        self.skipped = False  # the last wait ended because the answerer had moved past the tick
 
     def put(self, item: tuple[int, object]) -> None:
         self.received += 1
         self.q.put(item)
 
     def wait_for_tick(
-        self, tick: int, timeout_s: float, counters: dict[str, int], name: str
+        self,
+        tick: int,
+        timeout_s: float,
+        counters: dict[str, int],
+        name: str,
+        alive: Callable[[], bool] | None = None,
     ) -> object | None:
-        """The payload answering `tick` (older ones are dropped as stale), or None after timeout_s."""
+        """The payload answering `tick`, or None: after timeout_s, as soon as `alive()` turns false, or at
+        once when an answer to a later tick is there (the answerer joined late or skipped this tick; it
+        answers in order, so this one will not come). Answers to later ticks are kept for their tick;
+        older ones are dropped as stale."""
+        self.skipped = False
+        for t in [t for t in self.pending if t < tick]:
+            del self.pending[t]
+            counters[f"{name}_stale"] += 1
+        if tick in self.pending:
+            return self.pending.pop(tick)
+        if self.pending:
+            self.skipped = True
+            return None
         end = time.monotonic() + timeout_s
         while True:
             left = end - time.monotonic()
-            try:
-                for_tick, payload = self.q.get(timeout=max(left, 0.0)) if left > 0 else self.q.get_nowait()
-            except queue.Empty:
+            if left <= 0:
                 return None
+            try:
+                for_tick, payload = self.q.get(timeout=min(left, 0.005) if alive else left)
+            except queue.Empty:
+                if alive is not None and not alive():
+                    return None  # it died while we waited: no answer is coming
+                continue
             if for_tick == tick:
                 return payload
+            if for_tick > tick:
+                self.pending[for_tick] = payload
+                self.skipped = True
+                return None
             counters[f"{name}_stale"] += 1  # an answer to an earlier tick (after a timeout): dropped
 
     def newest(self) -> tuple[int, object] | None:
         """The newest item that arrived since the last call (others dropped), or None."""
-        item = None
+        item = max(self.pending.items()) if self.pending else None
+        self.pending.clear()
         try:
             while True:
                 item = self.q.get_nowait()
@@ -184,6 +213,8 @@ class SimService:
             "torque_stale": 0,
             "base_cmd_stale": 0,
             "lockstep_timeouts": 0,
+            "torque_skipped": 0,  # a (re)joined or lagging service answered a later tick: this one goes on
+            "base_cmd_skipped": 0,
             "deadline_misses": 0,
             "resyncs": 0,
         }
@@ -300,9 +331,11 @@ class SimService:
             if want < 0:
                 pass
             elif self.alive("arm"):
-                tau = self._torques.wait_for_tick(want, self._timeout_for("arm"), c, "torque")
+                tau = self._torques.wait_for_tick(
+                    want, self._timeout_for("arm"), c, "torque", alive=lambda: self.alive("arm")
+                )
                 if tau is None:
-                    c["lockstep_timeouts"] += 1
+                    c["torque_skipped" if self._torques.skipped else "lockstep_timeouts"] += 1
             else:
                 item = self._torques.newest()
                 if item is not None and item[0] == want:
@@ -312,11 +345,16 @@ class SimService:
                 base = None  # between MPC ticks the core keeps the last command (its watchdog ages it)
                 if tick % period == 0 and tick >= delay:
                     if self.alive(cfg.base_service):
+                        service = cfg.base_service
                         base = self._cmds.wait_for_tick(
-                            tick - delay, self._timeout_for(cfg.base_service), c, "base_cmd"
+                            tick - delay,
+                            self._timeout_for(service),
+                            c,
+                            "base_cmd",
+                            alive=lambda s=service: self.alive(s),
                         )
                         if base is None:
-                            c["lockstep_timeouts"] += 1
+                            c["base_cmd_skipped" if self._cmds.skipped else "lockstep_timeouts"] += 1
                     else:
                         item = self._cmds.newest()
                         if item is not None and item[0] == tick - delay:

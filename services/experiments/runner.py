@@ -5,6 +5,12 @@ connect to it as peers, multicast off), waits for the sim to finish the scenario
 rest (SIGINT: the recorder closes its file), reads the recording back and computes the figures
 (services/experiments/metrics.py). Each process's output goes to `<out>/logs/<name>.log`.
 
+Faults: `run_experiment(..., during=f)` calls `f(procs, cmds, out_dir)` once every process is ready and
+before the runner waits for the sim; `f` may kill services and start them again (`restart`: the same argv,
+a recorder with a new `--out`), putting the new `Proc` into `procs` so that the runner stops it at the end.
+The runner reads back every file a recorder wrote (one a killed recorder left without a footer is mended
+first with `services.recorder.recover`, into `<name>.recovered.mcap`), in the order they were started.
+
 Planners (`PLANNERS`):
 * `irm-grid` / `irm-learned`: the IRM service (voxel grid / network backend) and the MPC service;
 * `wholebody`: the whole-body kinematic MPC baseline (the planner service), its joint plan tracked by the
@@ -19,15 +25,20 @@ from __future__ import annotations
 import json
 import sys
 import time
+from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, TextIO
 
 from services.errors import ServicesError
 from services.experiments.metrics import RunFigures, TimeSeries, compute_figures
 from services.procs import Proc, free_port, loopback
 from sim.robot import load_robot
 from sim.scenario import load_scenario
+
+if TYPE_CHECKING:
+    from services.replay import Recording
 
 PLANNERS: tuple[str, ...] = ("irm-grid", "irm-learned", "wholebody", "offset", "fixed")
 SCENARIOS: tuple[str, ...] = ("linear", "spray", "inspection")
@@ -59,6 +70,8 @@ class RunResult:
     series: TimeSeries
     sim_summary: dict = field(default_factory=dict)
     wall_s: float = 0.0
+    recordings: list[Path] = field(default_factory=list)  # every file read back (mended ones as mended)
+    exit_codes: dict[str, int] = field(default_factory=dict)  # of the processes running at the end
 
     def write(self) -> None:
         (self.out_dir / "metrics.json").write_text(json.dumps(self.figures.as_dict(), indent=2) + "\n")
@@ -118,10 +131,90 @@ def service_commands(
     return cmds
 
 
+During = Callable[[dict[str, Proc], dict[str, list[str]], Path], None]
+"""`during(procs, cmds, out_dir)`: called while the run goes on (see the module docstring)."""
+
+
+class _Procs(dict):
+    """The run's processes by name; remembers every one ever put in (restarts included)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.history: list[Proc] = []
+
+    def __setitem__(self, name: str, proc: Proc) -> None:
+        self.history.append(proc)
+        super().__setitem__(name, proc)
+
+
+def _out_of(argv: list[str]) -> Path | None:
+    return Path(argv[argv.index("--out") + 1]) if "--out" in argv else None
+
+
+def restart(
+    procs: dict[str, Proc],
+    cmds: dict[str, list[str]],
+    name: str,
+    out_dir: Path,
+    timeout_s: float = 120.0,
+) -> Proc:
+    """Start service `name` again with its argv (a recorder writes a new file, `run.<n>.mcap`), wait for
+    its ready line, put it into `procs` (and its argv into `cmds`); its output goes to
+    `<out>/logs/<name>.<n>.log`. Kill the old one first (this does not)."""
+    out_dir = Path(out_dir)
+    n = 1
+    while (out_dir / "logs" / f"{name}.{n}.log").exists():
+        n += 1
+    argv = list(cmds[name])
+    if name == "recorder":
+        i = argv.index("--out") + 1
+        argv[i] = str(Path(argv[i]).with_name(f"run.{n}.mcap"))
+    log: TextIO = open(out_dir / "logs" / f"{name}.{n}.log", "w")  # closed by the runner at the end
+    proc = Proc([sys.executable, "-m", *argv], name, log=log)
+    proc.log_file = log
+    procs[name] = proc
+    cmds[name] = argv
+    proc.wait_line(READY.format(name=name), timeout_s)
+    return proc
+
+
+def read_recordings(paths: list[Path], robot: str) -> tuple[Recording, list[Path]]:
+    """The messages of every recording in `paths`, in that order, as one; and the files read (a file
+    without a footer is mended into `<stem>.recovered.mcap` first)."""
+    from services.recorder import recover
+    from services.replay import read_recording
+
+    merged: Recording | None = None
+    read: list[Path] = []
+    for path in paths:
+        try:
+            rec = read_recording(path, robot)
+        except ServicesError:
+            mended = path.with_name(path.stem + ".recovered.mcap")
+            recover(path, mended)
+            rec = read_recording(mended, robot)
+            path = mended
+        read.append(path)
+        if merged is None:
+            merged = rec
+        else:
+            merged.skipped += rec.skipped
+            for topic, msgs in rec.by_topic.items():
+                merged.by_topic[topic].extend(msgs)
+    if merged is None:
+        raise ServicesError("no recording to read")
+    return merged, read
+
+
 def run_experiment(
-    scenario: str, planner: str, out_dir: Path, settings: RunSettings | None = None
+    scenario: str,
+    planner: str,
+    out_dir: Path,
+    settings: RunSettings | None = None,
+    during: During | None = None,
 ) -> RunResult:
-    """Run `scenario` with `planner`; files under `out_dir`; figures from the recording."""
+    """Run `scenario` with `planner`; files under `out_dir`; figures from the recording(s).
+    `during(procs, cmds, out_dir)`, if given, runs once every process is ready (e.g. to inject faults)."""
     settings = settings or RunSettings()
     _check(scenario, planner)
     out_dir = Path(out_dir)
@@ -132,7 +225,8 @@ def run_experiment(
     sc = load_scenario(scenario)
     duration_s = settings.duration_s if settings.duration_s is not None else sc.duration_s
     t0 = time.perf_counter()
-    procs: dict[str, Proc] = {}
+    procs = _Procs()
+    exit_codes: dict[str, int] = {}
     with ExitStack() as stack:
         for name, argv in cmds.items():
             log = stack.enter_context(open(out_dir / "logs" / f"{name}.log", "w"))
@@ -145,19 +239,33 @@ def run_experiment(
                 raise ServicesError(
                     f"{name} did not start; see {out_dir / 'logs' / (name + '.log')}\n{exc}"
                 ) from None
+        if during is not None:
+            first = len(procs.history)
+            try:
+                during(procs, cmds, out_dir)
+            finally:
+                for proc in procs.history[first:]:  # started by `during`: stopped (and logs closed) here
+                    log_file = getattr(proc, "log_file", None)
+                    if log_file is not None:
+                        stack.callback(log_file.close)
+                    stack.callback(_terminate, proc)
         sim = procs["sim"]
         # lockstep may run slower than real time on a loaded machine: allow 10x, plus start-up
         rc = sim.wait(timeout_s=settings.start_timeout_s + 10 * duration_s + 60)
         if rc != 0:
             raise ServicesError(f"sim exited with {rc}; see {out_dir / 'logs' / 'sim.log'}")
+        exit_codes["sim"] = rc
         summary = sim.json_out()
         for name in reversed(list(procs)):
             if name != "sim":
-                procs[name].stop(timeout_s=30)
+                exit_codes[name] = procs[name].stop(timeout_s=30)
     wall_s = time.perf_counter() - t0
-    from services.replay import read_recording
-
-    rec = read_recording(recording, settings.robot)
+    paths: list[Path] = []
+    for proc in procs.history:
+        out = _out_of(proc.argv) if proc.name == "recorder" else None
+        if out is not None and out not in paths:
+            paths.append(out)
+    rec, read = read_recordings(paths, settings.robot)
     figures, series = compute_figures(
         sc,
         load_robot(),
@@ -167,7 +275,7 @@ def run_experiment(
         seed=settings.seed,
         expected_ticks=int(round(duration_s * 1000)),
     )
-    result = RunResult(out_dir, recording, figures, series, summary, wall_s)
+    result = RunResult(out_dir, recording, figures, series, summary, wall_s, read, exit_codes)
     result.write()
     return result
 

@@ -227,6 +227,9 @@ def test_closed_loop_with_the_irm_service_tracks_and_keeps_the_base_where_the_ir
                 name="irm",
             )
         )
+        arm = stack.enter_context(
+            start(_arm(bus), ready="irmpc arm: ready", name="arm")
+        )  # before the mpc: it then waits for the EE horizon from tick 0
         mpc = stack.enter_context(
             start(
                 _mpc(bus, "--fallback-map", str(grid_map), *MPC_SLACK),
@@ -234,7 +237,6 @@ def test_closed_loop_with_the_irm_service_tracks_and_keeps_the_base_where_the_ir
                 timeout_s=120,
             )
         )
-        arm = stack.enter_context(start(_arm(bus), ready="irmpc arm: ready", name="arm"))
         summary = _finish(sim, [mpc, arm, irm], rec)
         mpc_summary = mpc.json_out()
 
@@ -289,6 +291,9 @@ def test_without_the_irm_service_the_in_process_grid_answers_and_every_plan_name
         rec = stack.enter_context(
             start([SVC, "recorder", "--out", str(out), *bus.connect_args()], ready="irmpc recorder: ready")
         )
+        arm = stack.enter_context(
+            start(_arm(bus), ready="irmpc arm: ready", name="arm")
+        )  # before the mpc: it then waits for the EE horizon from tick 0
         mpc = stack.enter_context(
             start(
                 _mpc(bus, "--fallback-map", str(grid_map), *MPC_SLACK),
@@ -296,7 +301,6 @@ def test_without_the_irm_service_the_in_process_grid_answers_and_every_plan_name
                 timeout_s=120,
             )
         )
-        arm = stack.enter_context(start(_arm(bus), ready="irmpc arm: ready", name="arm"))
         _finish(sim, [mpc, arm], rec)
     msgs = states(out, bus)
     rms, mx = _ee_errors(sc, msgs)

@@ -131,8 +131,8 @@ def test_planner_closed_loop_over_zenoh(tmp_path, name):
         rec = stack.enter_context(
             start([SVC, "recorder", "--out", str(out), *bus.connect_args()], ready="irmpc recorder: ready")
         )
-        planner = stack.enter_context(start(planner_args, ready="irmpc planner: ready", timeout_s=60))
         arm = stack.enter_context(start(arm_args, ready="irmpc arm: ready", name="arm"))
+        planner = stack.enter_context(start(planner_args, ready="irmpc planner: ready", timeout_s=60))
         assert sim.wait(240) == 0, sim.output()
         assert planner.stop() == 0, planner.output()
         assert arm.stop() == 0, arm.output()  # its last status goes out before the recorder stops
