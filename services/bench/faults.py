@@ -48,7 +48,9 @@ ALL: tuple[str, ...] = (*INJECTED, *SKIPPED)
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="linear")
     parser.add_argument("--planner", default="offset", choices=PLANNERS)
-    parser.add_argument("--duration-s", type=float, default=30.0, help="sim time of each run [s] (default 30)")
+    parser.add_argument(
+        "--duration-s", type=float, default=30.0, help="sim time of each run [s] (default 30)"
+    )
     parser.add_argument(
         "--faults", default=",".join(ALL), help=f"services to kill, comma-separated (default {','.join(ALL)})"
     )
