@@ -310,7 +310,9 @@ class PlannerService:
             reset, self._reset = self._reset, False
             stamp = int(msg.header.sim_time_ns)
             end = time.monotonic() + self.horizon_wait_s
-            while (self._horizon is None or self._horizon.stamp_ns < stamp) and self._arm_alive:
+            # wait for the tick's horizon whatever liveliness says: right after start-up the arm's token
+            # may not have reached us yet, and planning without the horizon would make runs differ
+            while self._horizon is None or self._horizon.stamp_ns < stamp:
                 left = end - time.monotonic()
                 if left <= 0:
                     self.counters["horizon_late"] += 1

@@ -121,7 +121,7 @@ def service_commands(
         # lockstep runs wait for the IRM's answer (a wall-clock timeout would make them differ under load);
         # the sim still goes on if the MPC itself dies (its liveliness), and realtime runs use the defaults
         mpc = [*svc, "mpc", *peer, "--scenario", scenario, *period, "--irm-timeout-ms", "800"]
-        mpc += ["--horizon-wait-ms", "500"]
+        mpc += ["--horizon-wait-ms", "500", "--wait-for-peers", "arm,irm"]
         if settings.irm_map:
             mpc += ["--fallback-map", str(settings.irm_map)]
         cmds["mpc"] = mpc

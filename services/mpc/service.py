@@ -462,12 +462,13 @@ class MpcService:
                 log.debug("tick error", exc_info=True)
 
     def _horizon_for(self, stamp_ns: int) -> Horizon | None:
-        """The EE horizon of this tick: wait for it (while the arm is alive), else the newest one."""
+        """The EE horizon of this tick: wait for it (up to horizon_wait_s, whatever liveliness says: right
+        after start-up the arm's token may not have reached us yet), else the newest one."""
         end = time.monotonic() + self.cfg.horizon_wait_s
         with self._horizon_cond:
             while self._horizon is None or self._horizon.stamp_ns < stamp_ns:
                 left = end - time.monotonic()
-                if left <= 0 or not self.alive(self.cfg.horizon_source):
+                if left <= 0:
                     if self._horizon is not None:
                         with self._lock:
                             self.counters["horizon_late"] += 1
@@ -680,6 +681,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         help="service whose liveliness token means an EE horizon is coming (default: arm)",
     )
     parser.add_argument(
+        "--wait-for-peers",
+        default="",
+        help="comma-separated services whose liveliness to see before announcing ready (e.g. arm,irm)",
+    )
+    parser.add_argument("--peers-timeout-s", type=float, default=10.0, help="how long to wait for them [s]")
+    parser.add_argument(
         "--base-cmd-delay-periods",
         type=int,
         choices=(0, 1),
@@ -748,6 +755,12 @@ def main(args: argparse.Namespace) -> int:
         )
         status.start("degraded" if fallback is not None and not fallback.loaded else "running")
         svc.start()
+        # know who is there before the first tick (liveliness history arrives asynchronously): a lockstep
+        # run must not plan tick 0 without the IRM that answers every later tick
+        end = time.monotonic() + args.peers_timeout_s
+        peers = [p for p in args.wait_for_peers.split(",") if p]
+        while any(not svc.alive(p) for p in peers) and time.monotonic() < end:
+            time.sleep(0.01)
         announce_ready(SERVICE)
         stop.wait()
         status.stop()
