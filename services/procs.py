@@ -116,6 +116,16 @@ class Proc:
             self.popen.send_signal(sig)
         return self.wait(timeout_s)
 
+    def terminate(self, timeout_s: float = 5.0) -> None:
+        """SIGTERM, wait up to timeout_s, then SIGKILL; reaped either way (a no-op once it has exited)."""
+        if not self.running():
+            return
+        self.popen.terminate()
+        try:
+            self.popen.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.kill()
+
     def kill(self) -> None:
         """SIGKILL, and reap."""
         if self.running():
@@ -152,9 +162,4 @@ def start(
             proc.wait_line(ready, timeout_s)
         yield proc
     finally:
-        if proc.running():
-            proc.popen.terminate()
-            try:
-                proc.popen.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+        proc.terminate()

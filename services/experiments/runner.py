@@ -232,7 +232,7 @@ def run_experiment(
             log = stack.enter_context(open(out_dir / "logs" / f"{name}.log", "w"))
             proc = Proc([sys.executable, "-m", *argv], name, log=log)
             procs[name] = proc
-            stack.callback(_terminate, proc)
+            stack.callback(proc.terminate, 10.0)
             try:
                 proc.wait_line(READY.format(name=name), settings.start_timeout_s)
             except TimeoutError as exc:
@@ -248,7 +248,7 @@ def run_experiment(
                     log_file = getattr(proc, "log_file", None)
                     if log_file is not None:
                         stack.callback(log_file.close)
-                    stack.callback(_terminate, proc)
+                    stack.callback(proc.terminate, 10.0)
         sim = procs["sim"]
         # lockstep may run slower than real time on a loaded machine: allow 10x, plus start-up
         rc = sim.wait(timeout_s=settings.start_timeout_s + 10 * duration_s + 60)
@@ -278,12 +278,3 @@ def run_experiment(
     result = RunResult(out_dir, recording, figures, series, summary, wall_s, read, exit_codes)
     result.write()
     return result
-
-
-def _terminate(proc: Proc) -> None:
-    if proc.running():
-        proc.popen.terminate()
-        try:
-            proc.popen.wait(timeout=10)
-        except Exception:
-            proc.kill()

@@ -207,12 +207,7 @@ class Network:
     def close(self) -> None:
         """Kill what was started here, stop the relays, delete the namespaces (and so their links)."""
         for proc in reversed(self._procs):
-            if proc.running():
-                proc.popen.terminate()
-                try:
-                    proc.popen.wait(timeout=5)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+            proc.terminate()
         self._procs.clear()
         for link in self.links.values():
             if link.relay is not None and link.relay.poll() is None:
@@ -249,12 +244,7 @@ class Network:
                 proc.wait_line(ready, timeout_s)
             yield proc
         finally:
-            if proc.running():
-                proc.popen.terminate()
-                try:
-                    proc.popen.wait(timeout=5)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+            proc.terminate()
 
     # -- faults ----------------------------------------------------------------------------------
 
