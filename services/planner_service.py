@@ -51,7 +51,7 @@ from services.bus import (
 from services.errors import ServicesError
 from services.mpc import dynamics
 from services.mpc.core import EeHorizon
-from services.mpc.service import Horizon, horizon_from_msg, percentiles_us
+from services.mpc.service import Horizon, HorizonBook, horizon_from_msg, percentiles_us
 from services.planners import get_planner
 from services.planners.errors import PlannerError
 
@@ -243,7 +243,7 @@ class PlannerService:
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)  # one lock for the counters and the hand-over
         self._pending: pb.RobotState | None = None
-        self._horizon: Horizon | None = None
+        self._horizons = HorizonBook()
         self._now_ns = 0
         self._last_tick = -1
         self._reset = False
@@ -287,7 +287,7 @@ class PlannerService:
             self.bad.record(str(sample.key_expr), f"bad EeHorizon: {exc}")
             return
         with self._cond:
-            self._horizon = horizon
+            self._horizons.add(horizon)
             self.counters["horizons"] += 1
             self._cond.notify_all()
 
@@ -312,13 +312,13 @@ class PlannerService:
             end = time.monotonic() + self.horizon_wait_s
             # wait for the tick's horizon whatever liveliness says: right after start-up the arm's token
             # may not have reached us yet, and planning without the horizon would make runs differ
-            while self._horizon is None or self._horizon.stamp_ns < stamp:
+            while not self._horizons.settled(stamp):
                 left = end - time.monotonic()
-                if left <= 0:
+                if left <= 0 or self.stop.is_set():
                     self.counters["horizon_late"] += 1
                     break
-                self._cond.wait(left)
-            return msg, self._horizon, reset
+                self._cond.wait(min(left, 0.05))  # wakes to notice a stop request
+            return msg, self._horizons.for_stamp(stamp), reset
 
     def _run(self) -> None:
         while not self.stop.is_set():

@@ -150,6 +150,34 @@ class Horizon:
         )
 
 
+class HorizonBook:
+    """The last few EE horizons by their stamp (the arm's tick): a planner behind the sim by a period takes
+    the horizon of its own tick, not a newer one that arrived meanwhile (runs stay the same under load)."""
+
+    def __init__(self, keep: int = 16) -> None:
+        self._by_stamp: dict[int, Horizon] = {}
+        self._keep = keep
+        self.newest: Horizon | None = None
+
+    def add(self, horizon: Horizon) -> None:
+        self._by_stamp[horizon.stamp_ns] = horizon
+        if self.newest is None or horizon.stamp_ns >= self.newest.stamp_ns:
+            self.newest = horizon
+        while len(self._by_stamp) > self._keep:
+            del self._by_stamp[min(self._by_stamp)]
+
+    def settled(self, stamp_ns: int) -> bool:
+        """Whether waiting for `stamp_ns`'s horizon is over: it is here, or a later one is (then it never comes)."""
+        return stamp_ns in self._by_stamp or (self.newest is not None and self.newest.stamp_ns > stamp_ns)
+
+    def for_stamp(self, stamp_ns: int) -> Horizon | None:
+        """The horizon of that tick, else the newest one not after it, else the newest."""
+        if stamp_ns in self._by_stamp:
+            return self._by_stamp[stamp_ns]
+        older = [s for s in self._by_stamp if s <= stamp_ns]
+        return self._by_stamp[max(older)] if older else self.newest
+
+
 def horizon_from_msg(msg: pb.EeHorizon) -> Horizon:
     """Decode an EeHorizon message (values are the core's to check: NaN and shapes are refused there)."""
     K = len(msg.T_world_ee)
@@ -374,7 +402,7 @@ class MpcService:
         self._lock = threading.Lock()  # counters and timings
         self._now_ns = 0
         self._last_tick = -1
-        self._horizon: Horizon | None = None
+        self._horizons = HorizonBook()
         self._horizon_cond = threading.Condition()
         self._alive: set[str] = set()
         self._irm_answered = False  # since the irm service's token (re)appeared
@@ -421,7 +449,7 @@ class MpcService:
             self.bad.record(str(sample.key_expr), f"bad EeHorizon: {exc}")
             return
         with self._horizon_cond:
-            self._horizon = horizon
+            self._horizons.add(horizon)
             self._horizon_cond.notify_all()
         with self._lock:
             self.counters["horizons"] += 1
@@ -466,15 +494,15 @@ class MpcService:
         after start-up the arm's token may not have reached us yet), else the newest one."""
         end = time.monotonic() + self.cfg.horizon_wait_s
         with self._horizon_cond:
-            while self._horizon is None or self._horizon.stamp_ns < stamp_ns:
+            while not self._horizons.settled(stamp_ns):
                 left = end - time.monotonic()
-                if left <= 0:
-                    if self._horizon is not None:
+                if left <= 0 or self.stop.is_set():
+                    if self._horizons.newest is not None:
                         with self._lock:
                             self.counters["horizon_late"] += 1
                     break
-                self._horizon_cond.wait(left)
-            return self._horizon
+                self._horizon_cond.wait(min(left, 0.05))  # wakes to notice a stop request
+            return self._horizons.for_stamp(stamp_ns)
 
     def _ask_irm(
         self, state: BaseState, ee: EeHorizon, tick_index: int

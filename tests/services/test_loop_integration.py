@@ -38,7 +38,8 @@ def test_linear_path_over_zenoh_tracks_within_a_millimetre(tmp_path):
     and the first 2 s equal the pure-core loop bit for bit."""
     sc = load_scenario("linear")
     bus, out = peer_bus(), tmp_path / "linear.mcap"
-    with loop(bus, out) as (sim, arm, rec):
+    # a generous per-tick wait: a loaded CI machine may stall the arm > 50 ms, which is not a lockstep fault
+    with loop(bus, out, ("--tick-timeout-ms", "5000")) as (sim, arm, rec):
         assert sim.wait(240) == 0
         summary = sim.json_out()
         rec.stop()

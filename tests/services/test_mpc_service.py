@@ -436,7 +436,9 @@ def test_bad_input_is_refused_the_base_is_held_and_the_mpc_stays_alive(tmp_path)
         return [p for k in sorted(ticks) for p in by_tick[k] if p.reason != "stale_state"]
 
     good = phase(0.0, NAN_FROM_S)
-    assert {(p.status, p.fallback, p.irm_backend) for p in good} == {("solved", "", "analytic")}
+    assert {(p.status, p.fallback, p.irm_backend) for p in good} == {("solved", "", "analytic")}, [
+        (p.header.sim_time_ns, p.status, p.reason) for p in good if p.status != "solved"
+    ]
     # NaN horizons: refused, the command brakes to zero (within the rate limits) and stays there
     nan = phase(NAN_FROM_S, NAN_TO_S)
     assert len(nan) == 20
