@@ -103,6 +103,19 @@ class GridMap:
         # (N + 1, 4) extent bounds as fractions of a cell, margin included; the last row rejects everything
         bounds = extent.astype(np.float32) / 255.0 + np.array([-1, 1, -1, 1], np.float32) * EXTENT_MARGIN
         self._bounds = torch.from_numpy(np.concatenate((bounds, [[2.0, -2.0, 2.0, -2.0]])).astype(np.float32))
+        # (r, z) columns with any occupied cell: most of a slice falls outside them and skips the lookup
+        rz_occupied = np.zeros(spec.nr * spec.nz, dtype=bool)
+        rz_occupied[cells // spec.n_orientations] = True
+        self._rz_occupied = torch.from_numpy(rz_occupied)
+
+    def rz_occupied(self, r_m: torch.Tensor, z_m: torch.Tensor) -> torch.Tensor:
+        """Whether any cell of the (r, z) column is occupied: False means a score of 0 at every R_rel, φ."""
+        spec = self.spec
+        ir = torch.floor(r_m / spec.position_res_m).long()  # as voxel.cell_index, to the bit
+        iz = torch.floor((z_m - spec.z_min_m) / spec.position_res_m).long()
+        inside = (ir >= 0) & (ir < spec.nr) & (iz >= 0) & (iz < spec.nz)
+        col = torch.where(inside, ir * spec.nz + iz, torch.zeros_like(ir))
+        return inside & self._rz_occupied[col]
 
     @staticmethod
     def from_build(result: BuildResult, robot_hash: str, meta: dict | None = None) -> GridMap:
@@ -213,15 +226,28 @@ class GridBackend(IrmBackend):
         dx = p_we[..., 0] - (x + (c * tx - s * ty))
         dy = p_we[..., 1] - (y + (s * tx + c * ty))
         dx, dy = torch.broadcast_tensors(dx, dy)
-        psi = torch.atan2(dy, dx).reshape(-1)
+        shape = dx.shape
+        dx, dy = dx.reshape(-1), dy.reshape(-1)
+        r = torch.hypot(dx, dy)
+        dz = torch.broadcast_to(p_we[..., 2] - tz, shape).reshape(-1)
+        th = torch.broadcast_to(th, shape).reshape(-1)
+        w, qx, qy, qz = (torch.broadcast_to(q_we[..., i], shape).reshape(-1) for i in range(4))
+        # only pairs whose (r, z) column holds a cell can score > 0 (a slice: about a fifth of its poses)
+        keep = self.map.rz_occupied(r, dz)
+        out = torch.zeros(r.shape, dtype=torch.float32)
+        idx = keep.nonzero().squeeze(1)
+        if len(idx) == 0:
+            return out
+        if len(idx) < len(r):
+            dx, dy, r, dz, th = dx[idx], dy[idx], r[idx], dz[idx], th[idx]
+            w, qx, qy, qz = w[idx], qx[idx], qy[idx], qz[idx]
+        psi = torch.atan2(dy, dx)
         ch, sh = torch.cos(0.5 * psi), torch.sin(0.5 * psi)
-        w, qx, qy, qz = (torch.broadcast_to(q_we[..., i], dx.shape).reshape(-1) for i in range(4))
         # q_rel = (cos ψ/2, 0, 0, -sin ψ/2) ⊗ q_we
         q_rel = torch.stack((ch * w + sh * qz, ch * qx + sh * qy, ch * qy - sh * qx, ch * qz - sh * w), -1)
-        r = torch.hypot(dx, dy).reshape(-1)
-        dz = torch.broadcast_to(p_we[..., 2] - tz, dx.shape).reshape(-1)
-        phi = psi - (torch.broadcast_to(th, dx.shape).reshape(-1) + self._beta)
-        return self.map.lookup(r, dz, phi, q_rel)
+        phi = psi - (th + self._beta)
+        out[idx] = self.map.lookup(r, dz, phi, q_rel)
+        return out
 
     def _ee_tensors(self, T: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """(reference point c (K, 3) in the world, quaternion (K, 4) up to sign/scale) of EE poses."""
