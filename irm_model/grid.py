@@ -232,13 +232,14 @@ class GridBackend(IrmBackend):
         dz = torch.broadcast_to(p_we[..., 2] - tz, shape).reshape(-1)
         th = torch.broadcast_to(th, shape).reshape(-1)
         w, qx, qy, qz = (torch.broadcast_to(q_we[..., i], shape).reshape(-1) for i in range(4))
-        # only pairs whose (r, z) column holds a cell can score > 0 (a slice: about a fifth of its poses)
+        # only pairs whose (r, z) column holds a cell can score > 0 (a slice: about a fifth of its poses);
+        # where most do, the gathers would cost more than the lookups they save
         keep = self.map.rz_occupied(r, dz)
-        out = torch.zeros(r.shape, dtype=torch.float32)
-        idx = keep.nonzero().squeeze(1)
-        if len(idx) == 0:
-            return out
-        if len(idx) < len(r):
+        n_keep = int(keep.sum())
+        if n_keep == 0:
+            return torch.zeros(r.shape, dtype=torch.float32)
+        idx = keep.nonzero().squeeze(1) if n_keep < 0.7 * len(r) else None
+        if idx is not None:
             dx, dy, r, dz, th = dx[idx], dy[idx], r[idx], dz[idx], th[idx]
             w, qx, qy, qz = w[idx], qx[idx], qy[idx], qz[idx]
         psi = torch.atan2(dy, dx)
@@ -246,6 +247,22 @@ class GridBackend(IrmBackend):
         # q_rel = (cos ψ/2, 0, 0, -sin ψ/2) ⊗ q_we
         q_rel = torch.stack((ch * w + sh * qz, ch * qx + sh * qy, ch * qy - sh * qx, ch * qz - sh * w), -1)
         phi = psi - (th + self._beta)
+        s = self.map.lookup(r, dz, phi, q_rel)  # 0 wherever keep is False
+        if idx is None:
+            return s
+        out = torch.zeros(keep.shape, dtype=torch.float32)
+        out[idx] = s
+        return out
+        if len(idx) < 0.7 * len(r):  # else the gathers cost more than the lookups they save
+            dx, dy, r, dz, th = dx[idx], dy[idx], r[idx], dz[idx], th[idx]
+            w, qx, qy, qz = w[idx], qx[idx], qy[idx], qz[idx]
+        psi = torch.atan2(dy, dx)
+        ch, sh = torch.cos(0.5 * psi), torch.sin(0.5 * psi)
+        # q_rel = (cos ψ/2, 0, 0, -sin ψ/2) ⊗ q_we
+        q_rel = torch.stack((ch * w + sh * qz, ch * qx + sh * qy, ch * qy - sh * qx, ch * qz - sh * w), -1)
+        phi = psi - (th + self._beta)
+        if len(idx) < len(r) and len(idx) >= 0.7 * len(r):
+            return torch.where(keep, self.map.lookup(r, dz, phi, q_rel), out)
         out[idx] = self.map.lookup(r, dz, phi, q_rel)
         return out
 

@@ -386,8 +386,7 @@ class IrmServiceCore:
         if backend is None:
             return None, "is not loaded"
         try:
-            score, grad = backend.score_and_grad(T, b)
-            centroid = self._centroider(backend, sigma_m, spec).centroid(T, b)
+            score, grad, centroid = self._centroider(backend, sigma_m, spec).score_grad_centroid(T, b)
             slice_ = self._map(backend, T[0], b[0], map_radius_m) if want_map else None
         except Exception as exc:  # noqa: BLE001 - a failing backend is a reason to fall back, never a crash
             return None, f"raised {type(exc).__name__}: {exc}"

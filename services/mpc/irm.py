@@ -152,30 +152,56 @@ class BackendIrm:
             )
         else:  # one call over all K·L pairs
             s = self.backend.score(np.repeat(T, L, axis=0), poses).reshape(K, L)
+        return self._centroid_from_scores(s, b)
+
+    def _centroid_from_scores(self, s: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Centroids (K, 3) from the scores (K, L) of each step's lattice around its pose b (K, 3)."""
+        K, L = s.shape
+        poses = b[:, None, :] + self._offsets[None]  # (K, L, 3)
         best = s.max(axis=1, keepdims=True)
         norm = np.where(best > 0, s / np.where(best > 0, best, 1.0), 0.0)
         w = np.where(norm >= self.good_fraction, norm, 0.0) * self._prior[None]  # (K, L)
         wsum = w.sum(axis=1)
         safe = np.where(wsum > 0, wsum, 1.0)
-        P = poses.reshape(K, L, 3)
         out = b.copy()
         ok = wsum > 0
-        out[ok, 0] = (w * P[..., 0]).sum(1)[ok] / safe[ok]
-        out[ok, 1] = (w * P[..., 1]).sum(1)[ok] / safe[ok]
+        out[ok, 0] = (w * poses[..., 0]).sum(1)[ok] / safe[ok]
+        out[ok, 1] = (w * poses[..., 1]).sum(1)[ok] / safe[ok]
         dyaw = self._offsets[None, :, 2]
         out[ok, 2] = b[ok, 2] + np.arctan2((w * np.sin(dyaw)).sum(1), (w * np.cos(dyaw)).sum(1))[ok]
         return out
+
+    def score_grad_centroid(
+        self, T_world_ee: np.ndarray, base_xy_yaw: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(score (K,), gradient (K, 3), centroid (K, 3)) at K predicted poses for their EE poses.
+
+        A grid-like backend (`score_grouped` and a central-difference `grad_step`) gets the gradient
+        stencil and the centroid lattice of every step in one lookup: the values are those of
+        `score_and_grad` and `centroid`, at about half the per-call overhead of two lookups.
+        """
+        T, b = check_pairs(T_world_ee, base_xy_yaw)
+        step = getattr(self.backend, "grad_step", None)
+        if not hasattr(self.backend, "score_grouped") or step is None:
+            s, g = self.backend.score_and_grad(T, b)
+            return np.asarray(s, np.float64), np.asarray(g, np.float64), self.centroid(T, b)
+        step = np.asarray(step, dtype=np.float64)
+        stencil = np.concatenate((np.zeros((1, 3)), np.diag(step), -np.diag(step)))  # (7, 3)
+        offsets = np.concatenate((stencil, self._offsets))  # (7 + L, 3)
+        s = self.backend.score_grouped(T, b[:, None, :] + offsets[None])  # (K, 7 + L)
+        grad = (s[:, 1:4] - s[:, 4:7]) / (2 * step)
+        return s[:, 0].copy(), grad, self._centroid_from_scores(s[:, 7:], b)
 
     def __call__(
         self, T_world_ee: np.ndarray, base_xy_yaw: np.ndarray, stamp_ns: int = 0, dt_ns: int = 100_000_000
     ) -> IrmGuide:
         T, b = check_pairs(T_world_ee, base_xy_yaw)
-        s, g = self.backend.score_and_grad(T, b)
+        s, g, centroid = self.score_grad_centroid(T, b)
         return IrmGuide(
             base_xy_yaw=b.copy(),
-            score=np.asarray(s, dtype=np.float64),
-            grad=np.asarray(g, dtype=np.float64),
-            centroid=self.centroid(T, b),
+            score=s,
+            grad=g,
+            centroid=centroid,
             stamp_ns=int(stamp_ns),
             dt_ns=int(dt_ns),
             backend=self.backend.name,
