@@ -21,6 +21,12 @@ from sim.trajectory import rotation_error
 NEAR_LIMIT_FRACTION = 0.05
 # `success`: completed, no collision, EE RMS error below this [m] (the spray / inspection criterion).
 SUCCESS_EE_RMS_M = 0.005
+# The IRM ratio (score at the actual base pose / best score of the slice for the desired EE pose): sampled
+# this often [s], over a slice of this size [m] around the EE, at this resolution [m] and yaw count.
+IRM_RATIO_EVERY_S = 0.25
+IRM_RATIO_SLICE_M = 3.0
+IRM_RATIO_RES_M = 0.05
+IRM_RATIO_NYAW = 32
 
 
 @dataclass
@@ -63,6 +69,8 @@ class RunFigures:
     plan_fallbacks: dict[str, int]
     irm_backends: dict[str, int]
     success: bool
+    irm_ratio_mean: float | None = None  # see irm_score_ratio; None when no voxel map was given
+    irm_ratio_min: float | None = None
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -75,6 +83,37 @@ def _episodes(flags: np.ndarray) -> int:
     return int(flags[0]) + int(np.count_nonzero(flags[1:] & ~flags[:-1]))
 
 
+def irm_score_ratio(
+    grid: object, scenario: Scenario, states: list[pb.RobotState], t_from_s: float = 0.0
+) -> tuple[float, float, int]:
+    """(mean, min, samples) over states every IRM_RATIO_EVERY_S of t ≥ t_from_s of the IRM score at the
+    actual base pose over the best score of the slice (IRM_RATIO_SLICE_M square around the desired EE
+    pose, IRM_RATIO_RES_M, IRM_RATIO_NYAW yaws): how close to the best reachable base the base stayed.
+
+    `grid` is an irm_model.grid.GridBackend (the exact map: the reference, whatever planned the run).
+    Samples where no base pose of the slice reaches the EE are left out.
+    """
+    from irm_model.backend import BaseGrid
+
+    ratios = []
+    next_t_s = t_from_s
+    for m in states:
+        t_s = m.header.sim_time_ns * 1e-9
+        if t_s + 1e-9 < next_t_s:
+            continue
+        next_t_s = t_s + IRM_RATIO_EVERY_S
+        T = scenario.trajectory.sample_world_T(t_s)
+        lattice = BaseGrid.around(T[0, 3], T[1, 3], IRM_RATIO_SLICE_M, IRM_RATIO_RES_M, IRM_RATIO_NYAW)
+        best = float(grid.slice(T, lattice).max())
+        if best <= 0.0:
+            continue
+        score = float(grid.score(T[None], np.array([[m.base_x, m.base_y, m.base_yaw]]))[0])
+        ratios.append(score / best)
+    if not ratios:
+        raise ValueError(f"no state at t >= {t_from_s:.2f} s with a reachable EE pose: no IRM ratio")
+    return float(np.mean(ratios)), float(np.min(ratios)), len(ratios)
+
+
 def compute_figures(
     scenario: Scenario,
     robot: Robot,
@@ -85,8 +124,10 @@ def compute_figures(
     seed: int,
     expected_ticks: int | None = None,
     series_every: int = 20,
+    irm_grid: object | None = None,
 ) -> tuple[RunFigures, TimeSeries]:
-    """Figures and decimated time series of a run from its recorded states (and MPC plans)."""
+    """Figures and decimated time series of a run from its recorded states (and MPC plans); with
+    `irm_grid` (a GridBackend) also the IRM ratio over the whole run (`irm_score_ratio`)."""
     if not states:
         raise ValueError("the recording holds no sim/state messages: the run did not start")
     kin = ArmKinematics(robot)
@@ -151,6 +192,8 @@ def compute_figures(
         irm_backends=backends,
         success=bool(completed and collisions == 0 and ee_rms < SUCCESS_EE_RMS_M),
     )
+    if irm_grid is not None:
+        figures.irm_ratio_mean, figures.irm_ratio_min, _ = irm_score_ratio(irm_grid, scenario, states)
     k = slice(None, None, max(1, series_every))
     series = TimeSeries(
         t_s=t_s[k].tolist(),

@@ -23,6 +23,7 @@ TABLE_COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("sigma_min_min", "min σ(J)", "{:.4f}"),
     ("near_limit_fraction", "near limits [%]", "{:.1f}"),
     ("base_path_m", "base path [m]", "{:.2f}"),
+    ("irm_ratio_mean", "IRM ratio mean", "{:.3f}"),
     ("collisions", "collisions", "{}"),
     ("success", "success", "{!s}"),
 )
@@ -37,7 +38,10 @@ def markdown_table(figures: list[RunFigures]) -> str:
     rows = []
     for f in figures:
         d = f.as_dict()
-        cells = [fmt.format(d[k] * _SCALE[k] if k in _SCALE else d[k]) for k, _, fmt in TABLE_COLUMNS]
+        cells = [
+            "—" if d[k] is None else fmt.format(d[k] * _SCALE[k] if k in _SCALE else d[k])
+            for k, _, fmt in TABLE_COLUMNS
+        ]
         rows.append(f"| {f.planner} | " + " | ".join(cells) + " |")
     return "\n".join([head, rule, *rows]) + "\n"
 

@@ -178,6 +178,15 @@ def restart(
     return proc
 
 
+def _reference_grid(path: Path | None) -> object | None:
+    """The voxel map the IRM ratio of a run is measured on (whatever planned it), or None without one."""
+    if path is None or not Path(path).exists():
+        return None
+    from irm_model.grid import GridBackend
+
+    return GridBackend.from_file(path)
+
+
 def read_recordings(paths: list[Path], robot: str) -> tuple[Recording, list[Path]]:
     """The messages of every recording in `paths`, in that order, as one; and the files read (a file
     without a footer is mended into `<stem>.recovered.mcap` first)."""
@@ -274,6 +283,7 @@ def run_experiment(
         planner=planner,
         seed=settings.seed,
         expected_ticks=int(round(duration_s * 1000)),
+        irm_grid=_reference_grid(settings.irm_map),
     )
     result = RunResult(out_dir, recording, figures, series, summary, wall_s, read, exit_codes)
     result.write()

@@ -113,25 +113,6 @@ def _finish(sim: Proc, others: list[Proc], rec: Proc) -> dict:
     return sim.json_out()
 
 
-def _irm_ratio(grid_map: Path, scenario, msgs: list[pb.RobotState], t_from_s: float) -> tuple[float, float]:
-    """(mean, min) over states every 0.25 s from t_from_s of the grid score at the actual base pose over
-    the best score of the slice (3 m x 3 m around the EE, 5 cm, 32 yaws) for the desired EE pose."""
-    from irm_model.backend import BaseGrid
-    from irm_model.grid import GridBackend
-
-    grid = GridBackend.from_file(grid_map, ROBOT)
-    ratios = []
-    for m in msgs[::250]:
-        t_s = m.header.sim_time_ns * 1e-9
-        if t_s < t_from_s:
-            continue
-        T = scenario.trajectory.sample_world_T(t_s)
-        score = grid.score(T[None], np.array([[m.base_x, m.base_y, m.base_yaw]]))[0]
-        best = grid.slice(T, BaseGrid.around(T[0, 3], T[1, 3], 3.0, 0.05, 32)).max()
-        ratios.append(score / best)
-    return float(np.mean(ratios)), float(np.min(ratios))
-
-
 def _last_status(path: Path, bus: PeerBus, service: str) -> pb.ServiceStatus:
     found = recorded(path, bus.key(f"{service}/status"), pb.ServiceStatus)
     assert found, f"no {service}/status recorded"
@@ -266,11 +247,14 @@ def test_closed_loop_with_the_irm_service_tracks_and_keeps_the_base_where_the_ir
     assert answers and all(a.status == "ok" and a.backend == "grid" for a in answers)
 
     base_travel_m = msgs[-1].base_x - msgs[0].base_x
-    ratio_mean, ratio_min = _irm_ratio(grid_map, sc, msgs, t_from_s=2.0)
+    from irm_model.grid import GridBackend
+    from services.experiments.metrics import irm_score_ratio
+
+    ratio_mean, ratio_min, _ = irm_score_ratio(GridBackend.from_file(grid_map, ROBOT), sc, msgs)
     status = _last_status(out, bus, "mpc")
     print(
         f"\nmpc closed loop, {duration_s:.0f} s linear: EE RMS {rms * 1e3:.3f} mm, max {mx * 1e3:.3f} mm; "
-        f"IRM score / best in slice (t >= 2 s) mean {ratio_mean:.3f}, min {ratio_min:.3f}; base x travel "
+        f"IRM score / best in slice (whole run) mean {ratio_mean:.3f}, min {ratio_min:.3f}; base x travel "
         f"{base_travel_m:.3f} m, end pose ({msgs[-1].base_x:.3f}, {msgs[-1].base_y:.3f}, "
         f"{msgs[-1].base_yaw:.3f}); plans {dict(statuses)}, fallbacks {dict(fallbacks)}; "
         f"timing [ms] {json.dumps(mpc_summary['timing_ms'])}; {summary['ticks_per_s']:.0f} lockstep ticks/s"
