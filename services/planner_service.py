@@ -24,34 +24,29 @@ import json
 import logging
 import math
 import sys
-import threading
 import time
-from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import zenoh
-from google.protobuf.message import DecodeError
 
 from schemas import irmpc_pb2 as pb
 from services.bus import (
-    BadInput,
     BusConfig,
     Publisher,
     Shutdown,
     StatusReporter,
-    alive_key,
     announce_ready,
     declare_alive,
-    decode_put,
     open_session,
-    watch_alive,
 )
 from services.errors import ServicesError
 from services.mpc import dynamics
 from services.mpc.core import EeHorizon
-from services.mpc.service import Horizon, HorizonBook, horizon_from_msg, percentiles_us
+from services.mpc.horizon import Horizon
+from services.mpc.service import percentiles_us
+from services.mpc.shell import PlannerShell
 from services.planners import get_planner
 from services.planners.errors import PlannerError
 
@@ -218,8 +213,8 @@ def joint_plan_message(out: PlannerOutput, stamp_ns: int, planner: str) -> pb.Jo
     return msg
 
 
-class PlannerService:
-    """The shell: decode, step the core on MPC ticks (a worker thread), encode and publish."""
+class PlannerService(PlannerShell):
+    """The shell (services.mpc.shell): steps the core on MPC ticks, encodes and publishes."""
 
     def __init__(
         self,
@@ -231,109 +226,29 @@ class PlannerService:
         horizon_wait_s: float = 0.02,
         cmd_delay_periods: int = 1,
     ) -> None:
-        self.bus, self.core, self.period_ticks, self.stop = bus, core, period_ticks, stop
-        self.horizon_wait_s = horizon_wait_s
+        super().__init__(
+            session,
+            bus,
+            stop,
+            service=SERVICE,
+            period_ticks=period_ticks,
+            horizon_wait_s=horizon_wait_s,
+            watch="arm",
+            log=log,
+        )
+        self.core = core
         self.cmd_delay_periods = cmd_delay_periods
         self._last_cmd = np.zeros(2)  # (v, omega) the sim applies until this tick's command takes effect
-        self.bad = BadInput(log)
-        self.counters: Counter[str] = Counter()
-        self.statuses: Counter[str] = Counter()
         self.tick_ms: list[float] = []
         self.solve_ms: list[float] = []
-        self._lock = threading.Lock()
-        self._cond = threading.Condition(self._lock)  # one lock for the counters and the hand-over
-        self._pending: pb.RobotState | None = None
-        self._horizons = HorizonBook()
-        self._now_ns = 0
-        self._last_tick = -1
-        self._reset = False
-        self._arm_alive = False
-        self._cmd_pub = Publisher(session, bus.key("mpc/cmd_vel"), pb.BaseCmd, source=SERVICE)
-        self._plan_pub = Publisher(session, bus.key("mpc/plan"), pb.MpcPlan, source=SERVICE)
         self._joint_pub = Publisher(session, bus.key("planner/joint_plan"), pb.JointPlan, source=SERVICE)
-        self._subs = [
-            session.declare_subscriber(bus.key("sim/state"), self._on_state),
-            session.declare_subscriber(bus.key("arm/ee_horizon"), self._on_horizon),
-        ]
-        self._watch = watch_alive(session, alive_key(bus.robot, "arm"), self._on_arm)
-        self._worker = threading.Thread(target=self._run, name="planner-worker", daemon=True)
 
-    def _on_state(self, sample: zenoh.Sample) -> None:
-        msg = decode_put(sample, pb.RobotState, self.bad)
-        if msg is None:
-            return
-        with self._cond:
-            self.counters["states"] += 1
-            if msg.tick == 0 and self._last_tick > 0:
-                self._reset = True
-                self.counters["restarts"] += 1
-                self._now_ns = 0
-            self._last_tick = int(msg.tick)
-            self._now_ns = max(self._now_ns, int(msg.header.sim_time_ns))
-            if msg.tick % self.period_ticks == 0:
-                if self._pending is not None:
-                    self.counters["replaced"] += 1
-                self._pending = msg
-                self._cond.notify_all()
+    def reset_core(self) -> None:
+        self.core.reset()
+        self._last_cmd = np.zeros(2)
 
-    def _on_horizon(self, sample: zenoh.Sample) -> None:
-        if sample.kind != zenoh.SampleKind.PUT:
-            return
-        msg = pb.EeHorizon()
-        try:
-            msg.ParseFromString(sample.payload.to_bytes())
-            horizon = horizon_from_msg(msg)
-        except (DecodeError, ValueError) as exc:
-            self.bad.record(str(sample.key_expr), f"bad EeHorizon: {exc}")
-            return
-        with self._cond:
-            self._horizons.add(horizon)
-            self.counters["horizons"] += 1
-            self._cond.notify_all()
-
-    def _on_arm(self, key: str, alive: bool) -> None:
-        with self._cond:
-            self._arm_alive = alive
-            self._cond.notify_all()
-
-    def start(self) -> None:
-        self._worker.start()
-
-    def _next(self) -> tuple[pb.RobotState, Horizon | None, bool] | None:
-        """The next MPC-tick state and the EE horizon of its tick (waited for while the arm is alive)."""
-        with self._cond:
-            if self._pending is None:
-                self._cond.wait(0.1)
-            msg, self._pending = self._pending, None
-            if msg is None:
-                return None
-            reset, self._reset = self._reset, False
-            stamp = int(msg.header.sim_time_ns)
-            end = time.monotonic() + self.horizon_wait_s
-            # wait for the tick's horizon whatever liveliness says: right after start-up the arm's token
-            # may not have reached us yet, and planning without the horizon would make runs differ
-            while not self._horizons.settled(stamp):
-                left = end - time.monotonic()
-                if left <= 0 or self.stop.is_set():
-                    self.counters["horizon_late"] += 1
-                    break
-                self._cond.wait(min(left, 0.05))  # wakes to notice a stop request
-            return msg, self._horizons.for_stamp(stamp), reset
-
-    def _run(self) -> None:
-        while not self.stop.is_set():
-            item = self._next()
-            if item is None:
-                continue
-            msg, horizon, reset = item
-            if reset:
-                self.core.reset()
-                self._last_cmd = np.zeros(2)
-            try:
-                self.tick(msg, horizon)
-            except Exception as exc:  # a bug must not stop the loop: counted, logged once
-                self.bad.record(self.bus.key("sim/state"), f"tick raised {type(exc).__name__}: {exc}")
-                log.debug("tick error", exc_info=True)
+    def handle(self, msg: pb.RobotState) -> PlannerOutput:
+        return self.tick(msg, self.horizon_for(int(msg.header.sim_time_ns)))
 
     def tick(self, msg: pb.RobotState, horizon: Horizon | None) -> PlannerOutput:
         # the sim applies this command from tick + delay (its --base-cmd-delay-periods): plan from the
@@ -378,17 +293,11 @@ class PlannerService:
 
     def all_counters(self) -> dict[str, int]:
         with self._lock:
-            out = dict(self.counters)
-            for name, n in self.statuses.items():
-                out[f"status/{name}"] = n
+            out = self.base_counters()
             out.update(percentiles_us(self.tick_ms, "tick"))
             out.update(percentiles_us(self.solve_ms, "solve"))
         out.update(self.bad.counters())
         return out
-
-    def sim_time_ns(self) -> int:
-        with self._cond:
-            return self._now_ns
 
     def summary(self) -> dict:
         with self._lock:
@@ -407,14 +316,6 @@ class PlannerService:
                 "tick_ms": timing,
                 "counters": {**dict(self.counters), **self.bad.counters()},
             }
-
-    def close(self) -> None:
-        self.stop.request()
-        if self._worker.is_alive():
-            self._worker.join(timeout=5.0)
-        for s in self._subs:
-            s.undeclare()
-        self._watch.undeclare()
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:

@@ -33,39 +33,35 @@ import json
 import logging
 import math
 import sys
-import threading
 import time
-from collections import Counter, deque
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import zenoh
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
-from google.protobuf.message import DecodeError
 
 from schemas import foxglove as fg
 from schemas import irmpc_pb2 as pb
 from services.bus import (
-    BadInput,
     BusConfig,
     BusError,
     Publisher,
     Shutdown,
     StatusReporter,
-    alive_key,
     announce_ready,
     declare_alive,
-    decode_put,
     open_session,
     query,
-    watch_alive,
 )
 from services.mpc import dynamics
 from services.mpc.config import MpcConfig
 from services.mpc.core import BaseState, EeHorizon, IrmSource, MpcCore, Plan
+from services.mpc.horizon import Horizon, horizon_from_msg, matrix_to_pose, pose_to_matrix
 from services.mpc.irm import BackendIrm, IrmGuide
 from services.mpc.obstacles import ObstacleMap
+from services.mpc.shell import PlannerShell
 
 SERVICE = "mpc"
 PHYSICS_TICK_NS = 1_000_000  # the sim's 1 kHz tick
@@ -85,110 +81,6 @@ def state_from_msg(msg: pb.RobotState) -> BaseState:
         float(msg.base_v),
         float(msg.base_omega),
     )
-
-
-def pose_to_matrix(p: pb.Pose) -> np.ndarray:
-    """(4, 4) of a Pose; the quaternion is normalized, a zero (or non-finite) one gives NaN rotation."""
-    q = np.array([p.qw, p.qx, p.qy, p.qz], dtype=np.float64)
-    n = float(np.linalg.norm(q))
-    T = np.eye(4)
-    T[:3, 3] = (p.x, p.y, p.z)
-    if not (n > 1e-9 and math.isfinite(n)):
-        T[:3, :3] = np.nan
-        return T
-    w, x, y, z = q / n
-    T[:3, :3] = [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ]
-    return T
-
-
-def matrix_to_pose(T: np.ndarray, out: pb.Pose) -> pb.Pose:
-    """Fill a Pose from a (4, 4) rigid transform (quaternion with w >= 0)."""
-    R = T[:3, :3]
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = (0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s)
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        q = ((R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s)
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        q = ((R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s)
-    else:
-        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        q = ((R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s)
-    sign = -1.0 if q[0] < 0 else 1.0
-    out.x, out.y, out.z = (float(v) for v in T[:3, 3])
-    out.qw, out.qx, out.qy, out.qz = (sign * float(v) for v in q)
-    return out
-
-
-@dataclass(frozen=True)
-class Horizon:
-    """A decoded EE horizon: the core's `EeHorizon` plus the stamp of its message and its last velocity."""
-
-    stamp_ns: int  # header.sim_time_ns of the message (the arm's tick)
-    ee: EeHorizon
-    last_vel_mps: np.ndarray  # (3,) linear velocity at the last step (zeros when the message has none)
-
-    def extended(self, until_ns: int, dt_ns: int) -> EeHorizon:
-        """The horizon extended to `until_ns` at its last linear velocity (orientation held), in steps of
-        dt_ns; unchanged when it already reaches that far or is unusable (the core refuses it then)."""
-        t = np.asarray(self.ee.sim_time_ns, dtype=np.int64)
-        if self.ee.problem() is not None or t[-1] >= until_ns or dt_ns <= 0:
-            return self.ee
-        extra = t[-1] + dt_ns * np.arange(1, int(math.ceil((until_ns - t[-1]) / dt_ns)) + 1, dtype=np.int64)
-        T_last = np.asarray(self.ee.T_world_ee[-1])
-        T_extra = np.repeat(T_last[None], len(extra), axis=0)
-        T_extra[:, :3, 3] += ((extra - t[-1]) * 1e-9)[:, None] * self.last_vel_mps[None]
-        return EeHorizon(
-            np.concatenate((t, extra)), np.concatenate((np.asarray(self.ee.T_world_ee), T_extra))
-        )
-
-
-class HorizonBook:
-    """The last few EE horizons by their stamp (the arm's tick): a planner behind the sim by a period takes
-    the horizon of its own tick, not a newer one that arrived meanwhile (runs stay the same under load)."""
-
-    def __init__(self, keep: int = 16) -> None:
-        self._by_stamp: dict[int, Horizon] = {}
-        self._keep = keep
-        self.newest: Horizon | None = None
-
-    def add(self, horizon: Horizon) -> None:
-        self._by_stamp[horizon.stamp_ns] = horizon
-        if self.newest is None or horizon.stamp_ns >= self.newest.stamp_ns:
-            self.newest = horizon
-        while len(self._by_stamp) > self._keep:
-            del self._by_stamp[min(self._by_stamp)]
-
-    def settled(self, stamp_ns: int) -> bool:
-        """Whether waiting for `stamp_ns`'s horizon is over: it is here, or a later one is (then it never comes)."""
-        return stamp_ns in self._by_stamp or (self.newest is not None and self.newest.stamp_ns > stamp_ns)
-
-    def for_stamp(self, stamp_ns: int) -> Horizon | None:
-        """The horizon of that tick, else the newest one not after it, else the newest."""
-        if stamp_ns in self._by_stamp:
-            return self._by_stamp[stamp_ns]
-        older = [s for s in self._by_stamp if s <= stamp_ns]
-        return self._by_stamp[max(older)] if older else self.newest
-
-
-def horizon_from_msg(msg: pb.EeHorizon) -> Horizon:
-    """Decode an EeHorizon message (values are the core's to check: NaN and shapes are refused there)."""
-    K = len(msg.T_world_ee)
-    T = np.stack([pose_to_matrix(p) for p in msg.T_world_ee]) if K else np.zeros((0, 4, 4))
-    times = np.fromiter(msg.sim_time_ns, dtype=np.int64, count=len(msg.sim_time_ns))
-    vel = np.zeros(3)
-    if K and len(msg.twist) == 6 * K:
-        vel = np.array(msg.twist[6 * (K - 1) : 6 * (K - 1) + 3], dtype=np.float64)
-        if not np.all(np.isfinite(vel)):
-            vel = np.zeros(3)
-    return Horizon(int(msg.header.sim_time_ns), EeHorizon(times, T), vel)
 
 
 def build_query(
@@ -357,32 +249,7 @@ class MpcServiceConfig:
             raise BusError("IRM timeouts must be > 0 and the horizon wait >= 0")
 
 
-class _Mailbox:
-    """MPC-tick states from Zenoh's thread to the worker, in arrival order; at most `size` wait (a full box
-    drops its oldest, counted), so a worker that falls behind the wall clock (realtime) catches up."""
-
-    def __init__(self, size: int = 3) -> None:
-        self._cond = threading.Condition()
-        self._items: deque[object] = deque()
-        self._size = size
-        self.dropped = 0
-
-    def put(self, item: object) -> None:
-        with self._cond:
-            if len(self._items) >= self._size:
-                self._items.popleft()
-                self.dropped += 1
-            self._items.append(item)
-            self._cond.notify()
-
-    def take(self, timeout_s: float) -> object | None:
-        with self._cond:
-            if not self._items:
-                self._cond.wait(timeout_s)
-            return self._items.popleft() if self._items else None
-
-
-class MpcService:
+class MpcService(PlannerShell):
     """Decode, query, step the core, encode and publish; counters and timings for the status."""
 
     def __init__(
@@ -393,68 +260,33 @@ class MpcService:
         cfg: MpcServiceConfig,
         stop: Shutdown,
     ) -> None:
-        self.session, self.bus, self.core, self.cfg, self.stop = session, bus, core, cfg, stop
-        self.bad = BadInput(log)
-        self.counters: Counter[str] = Counter()
-        self.statuses: Counter[str] = Counter()
+        super().__init__(
+            session,
+            bus,
+            stop,
+            service=SERVICE,
+            period_ticks=cfg.mpc_period_ticks,
+            horizon_wait_s=cfg.horizon_wait_s,
+            watch="*",
+            log=log,
+        )
+        self.core, self.cfg = core, cfg
         self.fallbacks: Counter[str] = Counter()
         self.timing_ms: dict[str, list[float]] = {"tick": [], "irm_query": [], "core": [], "qp": []}
-        self._lock = threading.Lock()  # counters and timings
-        self._now_ns = 0
-        self._last_tick = -1
-        self._horizons = HorizonBook()
-        self._horizon_cond = threading.Condition()
         self._alive: set[str] = set()
         self._irm_answered = False  # since the irm service's token (re)appeared
         self._query_seq = 0
         self._last_cmd = np.zeros(2)  # (v, omega) of the last command sent: what the base does until the next
-        self._reset_pending = False
-        self._mailbox = _Mailbox()
-        self._cmd_pub = Publisher(session, bus.key("mpc/cmd_vel"), pb.BaseCmd, source=SERVICE)
-        self._plan_pub = Publisher(session, bus.key("mpc/plan"), pb.MpcPlan, source=SERVICE)
         self._poses_pub = Publisher(session, bus.key("mpc/plan_poses"), PosesInFrame, source=SERVICE)
-        self._subs = [
-            session.declare_subscriber(bus.key("sim/state"), self._on_state),
-            session.declare_subscriber(bus.key("arm/ee_horizon"), self._on_horizon),
-        ]
-        self._watch = watch_alive(session, alive_key(bus.robot, "*"), self._on_alive)
-        self._worker = threading.Thread(target=self._run, name="mpc-worker", daemon=True)
 
-    # ------------------------------------------------------------ Zenoh callbacks
+    def reset_core(self) -> None:
+        self.core.reset()
+        self._last_cmd = np.zeros(2)
 
-    def _on_state(self, sample: zenoh.Sample) -> None:
-        msg = decode_put(sample, pb.RobotState, self.bad)
-        if msg is None:
-            return
-        tick, stamp = int(msg.tick), int(msg.header.sim_time_ns)
-        with self._lock:
-            self.counters["states"] += 1
-            if tick == 0 and self._last_tick > 0:  # the sim restarted: a new run
-                self.counters["restarts"] += 1
-                self._now_ns = stamp
-                self._reset_pending = True
-            self._last_tick = tick
-            self._now_ns = max(self._now_ns, stamp)
-        if tick % self.cfg.mpc_period_ticks == 0:
-            self._mailbox.put(msg)
+    def handle(self, msg: pb.RobotState) -> Plan:
+        return self.tick(msg)
 
-    def _on_horizon(self, sample: zenoh.Sample) -> None:
-        if sample.kind != zenoh.SampleKind.PUT:
-            return
-        msg = pb.EeHorizon()
-        try:
-            msg.ParseFromString(sample.payload.to_bytes())
-            horizon = horizon_from_msg(msg)
-        except (DecodeError, ValueError) as exc:
-            self.bad.record(str(sample.key_expr), f"bad EeHorizon: {exc}")
-            return
-        with self._horizon_cond:
-            self._horizons.add(horizon)
-            self._horizon_cond.notify_all()
-        with self._lock:
-            self.counters["horizons"] += 1
-
-    def _on_alive(self, key: str, alive: bool) -> None:
+    def on_alive(self, key: str, alive: bool) -> None:
         service = key.split("/")[2] if key.count("/") >= 3 else key
         with self._lock:
             if alive:
@@ -467,42 +299,6 @@ class MpcService:
     def alive(self, service: str) -> bool:
         with self._lock:
             return service in self._alive
-
-    # ------------------------------------------------------------ the worker
-
-    def start(self) -> None:
-        self._worker.start()
-
-    def _run(self) -> None:
-        while not self.stop.is_set():
-            msg = self._mailbox.take(0.1)
-            if msg is None:
-                continue
-            with self._lock:
-                reset, self._reset_pending = self._reset_pending, False
-            if reset:
-                self.core.reset()
-                self._last_cmd = np.zeros(2)
-            try:
-                self.tick(msg)
-            except Exception as exc:  # a bug must not stop the loop: counted, logged once
-                self.bad.record(self.bus.key("sim/state"), f"tick raised {type(exc).__name__}: {exc}")
-                log.debug("tick error", exc_info=True)
-
-    def _horizon_for(self, stamp_ns: int) -> Horizon | None:
-        """The EE horizon of this tick: wait for it (up to horizon_wait_s, whatever liveliness says: right
-        after start-up the arm's token may not have reached us yet), else the newest one."""
-        end = time.monotonic() + self.cfg.horizon_wait_s
-        with self._horizon_cond:
-            while not self._horizons.settled(stamp_ns):
-                left = end - time.monotonic()
-                if left <= 0 or self.stop.is_set():
-                    if self._horizons.newest is not None:
-                        with self._lock:
-                            self.counters["horizon_late"] += 1
-                    break
-                self._horizon_cond.wait(min(left, 0.05))  # wakes to notice a stop request
-            return self._horizons.for_stamp(stamp_ns)
 
     def _ask_irm(
         self, state: BaseState, ee: EeHorizon, tick_index: int
@@ -562,7 +358,7 @@ class MpcService:
             now_ns = self._now_ns
             tick_index = self.counters["ticks"]
         notes: list[str] = []
-        horizon = self._horizon_for(measured.stamp_ns)
+        horizon = self.horizon_for(measured.stamp_ns)
         if horizon is None:
             notes.append("no_ee_horizon")
             ee = EeHorizon(np.zeros(0, dtype=np.int64), np.zeros((0, 4, 4)))
@@ -619,18 +415,11 @@ class MpcService:
 
     def all_counters(self) -> dict[str, int]:
         with self._lock:
-            out = dict(self.counters)
-            out["mailbox_dropped"] = self._mailbox.dropped
-            for name, n in self.statuses.items():
-                out[f"status/{name}"] = n
+            out = self.base_counters()
             for name, series in self.timing_ms.items():
                 out.update(percentiles_us(series, name))
         out.update(self.bad.counters())
         return out
-
-    def sim_time_ns(self) -> int:
-        with self._lock:
-            return self._now_ns
 
     def summary(self) -> dict:
         with self._lock:
@@ -653,14 +442,6 @@ class MpcService:
                 "timing_ms": {name: stats(name) for name in self.timing_ms},
                 "counters": {**dict(self.counters), **self.bad.counters()},
             }
-
-    def close(self) -> None:
-        self.stop.request()
-        if self._worker.is_alive():
-            self._worker.join(timeout=5.0)
-        for s in self._subs:
-            s.undeclare()
-        self._watch.undeclare()
 
 
 # ------------------------------------------------------------------------------------------ entry point

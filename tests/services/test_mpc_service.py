@@ -27,8 +27,8 @@ import zenoh
 from schemas import irmpc_pb2 as pb
 from services.arm.closed_loop import tracking_error
 from services.bus import Publisher, declare_alive, open_session, serve
+from services.mpc.horizon import horizon_from_msg, matrix_to_pose, pose_to_matrix
 from services.mpc.irm import AnalyticIrm, BackendIrm
-from services.mpc.service import horizon_from_msg, matrix_to_pose, pose_to_matrix
 from sim.physics import SimState
 from sim.robot import load_robot
 from sim.scenario import load_scenario

@@ -1,0 +1,116 @@
+"""EE horizons on the bus: poses to and from messages, a decoded horizon (`Horizon`) and the last few of
+them by stamp (`HorizonBook`), for every planner service (services.mpc.shell)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from schemas import irmpc_pb2 as pb
+from services.mpc.core import EeHorizon
+
+
+def pose_to_matrix(p: pb.Pose) -> np.ndarray:
+    """(4, 4) of a Pose; the quaternion is normalized, a zero (or non-finite) one gives NaN rotation."""
+    q = np.array([p.qw, p.qx, p.qy, p.qz], dtype=np.float64)
+    n = float(np.linalg.norm(q))
+    T = np.eye(4)
+    T[:3, 3] = (p.x, p.y, p.z)
+    if not (n > 1e-9 and math.isfinite(n)):
+        T[:3, :3] = np.nan
+        return T
+    w, x, y, z = q / n
+    T[:3, :3] = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ]
+    return T
+
+
+def matrix_to_pose(T: np.ndarray, out: pb.Pose) -> pb.Pose:
+    """Fill a Pose from a (4, 4) rigid transform (quaternion with w >= 0)."""
+    R = T[:3, :3]
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = (0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s)
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        q = ((R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s)
+    elif R[1, 1] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        q = ((R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s)
+    else:
+        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        q = ((R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s)
+    sign = -1.0 if q[0] < 0 else 1.0
+    out.x, out.y, out.z = (float(v) for v in T[:3, 3])
+    out.qw, out.qx, out.qy, out.qz = (sign * float(v) for v in q)
+    return out
+
+
+@dataclass(frozen=True)
+class Horizon:
+    """A decoded EE horizon: the core's `EeHorizon` plus the stamp of its message and its last velocity."""
+
+    stamp_ns: int  # header.sim_time_ns of the message (the arm's tick)
+    ee: EeHorizon
+    last_vel_mps: np.ndarray  # (3,) linear velocity at the last step (zeros when the message has none)
+
+    def extended(self, until_ns: int, dt_ns: int) -> EeHorizon:
+        """The horizon extended to `until_ns` at its last linear velocity (orientation held), in steps of
+        dt_ns; unchanged when it already reaches that far or is unusable (the core refuses it then)."""
+        t = np.asarray(self.ee.sim_time_ns, dtype=np.int64)
+        if self.ee.problem() is not None or t[-1] >= until_ns or dt_ns <= 0:
+            return self.ee
+        extra = t[-1] + dt_ns * np.arange(1, int(math.ceil((until_ns - t[-1]) / dt_ns)) + 1, dtype=np.int64)
+        T_last = np.asarray(self.ee.T_world_ee[-1])
+        T_extra = np.repeat(T_last[None], len(extra), axis=0)
+        T_extra[:, :3, 3] += ((extra - t[-1]) * 1e-9)[:, None] * self.last_vel_mps[None]
+        return EeHorizon(
+            np.concatenate((t, extra)), np.concatenate((np.asarray(self.ee.T_world_ee), T_extra))
+        )
+
+
+class HorizonBook:
+    """The last few EE horizons by their stamp (the arm's tick): a planner behind the sim by a period takes
+    the horizon of its own tick, not a newer one that arrived meanwhile (runs stay the same under load)."""
+
+    def __init__(self, keep: int = 16) -> None:
+        self._by_stamp: dict[int, Horizon] = {}
+        self._keep = keep
+        self.newest: Horizon | None = None
+
+    def add(self, horizon: Horizon) -> None:
+        self._by_stamp[horizon.stamp_ns] = horizon
+        if self.newest is None or horizon.stamp_ns >= self.newest.stamp_ns:
+            self.newest = horizon
+        while len(self._by_stamp) > self._keep:
+            del self._by_stamp[min(self._by_stamp)]
+
+    def settled(self, stamp_ns: int) -> bool:
+        """Whether waiting for `stamp_ns`'s horizon is over: it is here, or a later one is (then it never comes)."""
+        return stamp_ns in self._by_stamp or (self.newest is not None and self.newest.stamp_ns > stamp_ns)
+
+    def for_stamp(self, stamp_ns: int) -> Horizon | None:
+        """The horizon of that tick, else the newest one not after it, else the newest."""
+        if stamp_ns in self._by_stamp:
+            return self._by_stamp[stamp_ns]
+        older = [s for s in self._by_stamp if s <= stamp_ns]
+        return self._by_stamp[max(older)] if older else self.newest
+
+
+def horizon_from_msg(msg: pb.EeHorizon) -> Horizon:
+    """Decode an EeHorizon message (values are the core's to check: NaN and shapes are refused there)."""
+    K = len(msg.T_world_ee)
+    T = np.stack([pose_to_matrix(p) for p in msg.T_world_ee]) if K else np.zeros((0, 4, 4))
+    times = np.fromiter(msg.sim_time_ns, dtype=np.int64, count=len(msg.sim_time_ns))
+    vel = np.zeros(3)
+    if K and len(msg.twist) == 6 * K:
+        vel = np.array(msg.twist[6 * (K - 1) : 6 * (K - 1) + 3], dtype=np.float64)
+        if not np.all(np.isfinite(vel)):
+            vel = np.zeros(3)
+    return Horizon(int(msg.header.sim_time_ns), EeHorizon(times, T), vel)

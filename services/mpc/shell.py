@@ -1,0 +1,200 @@
+"""What every base planner's service shares (the MPC's and `irmpc service planner`'s): the bus plumbing
+around a planning core, so both obey one contract and the sim, the recorder and the ACL treat them alike.
+
+* `sim/state` in (Zenoh's thread): counted, the sim's restarts (tick 0 after a later tick) noticed, and
+  the states of MPC ticks (`tick % period_ticks == 0`) handed to one worker thread through a small
+  mailbox (a full one drops its oldest, counted as `mailbox_dropped`);
+* `arm/ee_horizon` in: kept by stamp (`HorizonBook`); `horizon_for(stamp)` waits for the horizon of a
+  tick, whatever liveliness says (right after start-up the arm's token may not have reached us yet, and
+  planning without it would make lockstep runs differ);
+* `mpc/cmd_vel` and `mpc/plan` out (the subclass fills them); the liveliness of `irmpc/<robot>/<watch>`;
+* the worker calls `reset_core()` after a sim restart and `handle(msg)` per MPC-tick state; an exception
+  there is counted and logged once, never the end of the loop;
+* `close()`: stop the worker, undeclare everything.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter, deque
+
+import zenoh
+from google.protobuf.message import DecodeError
+
+from schemas import irmpc_pb2 as pb
+from services.bus import BadInput, BusConfig, Publisher, Shutdown, alive_key, decode_put, watch_alive
+from services.mpc.horizon import Horizon, HorizonBook, horizon_from_msg
+
+
+class _Mailbox:
+    """MPC-tick states from Zenoh's thread to the worker, in arrival order; at most `size` wait (a full box
+    drops its oldest, counted), so a worker that falls behind the wall clock (realtime) catches up."""
+
+    def __init__(self, size: int) -> None:
+        self._cond = threading.Condition()
+        self._items: deque[object] = deque()
+        self._size = size
+        self.dropped = 0
+
+    def put(self, item: object) -> None:
+        with self._cond:
+            if len(self._items) >= self._size:
+                self._items.popleft()
+                self.dropped += 1
+            self._items.append(item)
+            self._cond.notify()
+
+    def take(self, timeout_s: float) -> object | None:
+        with self._cond:
+            if not self._items:
+                self._cond.wait(timeout_s)
+            return self._items.popleft() if self._items else None
+
+
+class PlannerShell:
+    """The shared shell; subclasses give `handle(msg)` and `reset_core()` (see the module docstring).
+
+    `self._lock` guards the counters, statuses and whatever the subclass keeps beside them.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        bus: BusConfig,
+        stop: Shutdown,
+        *,
+        service: str,
+        period_ticks: int,
+        horizon_wait_s: float,
+        watch: str,
+        log: logging.Logger,
+        mailbox_size: int = 3,
+    ) -> None:
+        self.session, self.bus, self.stop = session, bus, stop
+        self.period_ticks = period_ticks
+        self.horizon_wait_s = horizon_wait_s
+        self.log = log
+        self.bad = BadInput(log)
+        self.counters: Counter[str] = Counter()
+        self.statuses: Counter[str] = Counter()
+        self._lock = threading.Lock()
+        self._now_ns = 0
+        self._last_tick = -1
+        self._reset_pending = False
+        self._horizons = HorizonBook()
+        self._horizon_cond = threading.Condition()
+        self._mailbox = _Mailbox(mailbox_size)
+        self._cmd_pub = Publisher(session, bus.key("mpc/cmd_vel"), pb.BaseCmd, source=service)
+        self._plan_pub = Publisher(session, bus.key("mpc/plan"), pb.MpcPlan, source=service)
+        self._subs = [
+            session.declare_subscriber(bus.key("sim/state"), self._on_state),
+            session.declare_subscriber(bus.key("arm/ee_horizon"), self._on_horizon),
+        ]
+        self._watch = watch_alive(session, alive_key(bus.robot, watch), self.on_alive)
+        self._worker = threading.Thread(target=self._run, name=f"{service}-worker", daemon=True)
+
+    # ------------------------------------------------------------ for the subclass
+
+    def handle(self, msg: pb.RobotState) -> object:
+        """Plan one MPC tick's state and publish; runs on the worker thread."""
+        raise NotImplementedError
+
+    def reset_core(self) -> None:
+        """Forget the previous run (the sim restarted at tick 0)."""
+        raise NotImplementedError
+
+    def on_alive(self, key: str, alive: bool) -> None:
+        """A liveliness change under the watched key (Zenoh's thread); default: nothing."""
+
+    # ------------------------------------------------------------ Zenoh callbacks
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        msg = decode_put(sample, pb.RobotState, self.bad)
+        if msg is None:
+            return
+        tick, stamp = int(msg.tick), int(msg.header.sim_time_ns)
+        with self._lock:
+            self.counters["states"] += 1
+            if tick == 0 and self._last_tick > 0:  # the sim restarted: a new run
+                self.counters["restarts"] += 1
+                self._now_ns = stamp
+                self._reset_pending = True
+            self._last_tick = tick
+            self._now_ns = max(self._now_ns, stamp)
+        if tick % self.period_ticks == 0:
+            self._mailbox.put(msg)
+
+    def _on_horizon(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        msg = pb.EeHorizon()
+        try:
+            msg.ParseFromString(sample.payload.to_bytes())
+            horizon = horizon_from_msg(msg)
+        except (DecodeError, ValueError) as exc:
+            self.bad.record(str(sample.key_expr), f"bad EeHorizon: {exc}")
+            return
+        with self._horizon_cond:
+            self._horizons.add(horizon)
+            self._horizon_cond.notify_all()
+        with self._lock:
+            self.counters["horizons"] += 1
+
+    # ------------------------------------------------------------ the worker
+
+    def start(self) -> None:
+        self._worker.start()
+
+    def _run(self) -> None:
+        while not self.stop.is_set():
+            msg = self._mailbox.take(0.1)
+            if msg is None:
+                continue
+            with self._lock:
+                reset, self._reset_pending = self._reset_pending, False
+            if reset:
+                self.reset_core()
+            try:
+                self.handle(msg)
+            except Exception as exc:  # a bug must not stop the loop: counted, logged once
+                self.bad.record(self.bus.key("sim/state"), f"tick raised {type(exc).__name__}: {exc}")
+                self.log.debug("tick error", exc_info=True)
+
+    def horizon_for(self, stamp_ns: int) -> Horizon | None:
+        """The EE horizon of this tick: waited for up to horizon_wait_s (see the module docstring), else
+        the newest one before it (counted as `horizon_late`), or None when none came yet."""
+        end = time.monotonic() + self.horizon_wait_s
+        with self._horizon_cond:
+            while not self._horizons.settled(stamp_ns):
+                left = end - time.monotonic()
+                if left <= 0 or self.stop.is_set():
+                    if self._horizons.newest is not None:
+                        with self._lock:
+                            self.counters["horizon_late"] += 1
+                    break
+                self._horizon_cond.wait(min(left, 0.05))  # wakes to notice a stop request
+            return self._horizons.for_stamp(stamp_ns)
+
+    # ------------------------------------------------------------ status and stop
+
+    def base_counters(self) -> dict[str, int]:
+        """Under self._lock: the counters, the mailbox's drops and the statuses (status/<name>)."""
+        out = dict(self.counters)
+        out["mailbox_dropped"] = self._mailbox.dropped
+        for name, n in self.statuses.items():
+            out[f"status/{name}"] = n
+        return out
+
+    def sim_time_ns(self) -> int:
+        with self._lock:
+            return self._now_ns
+
+    def close(self) -> None:
+        self.stop.request()
+        if self._worker.is_alive():
+            self._worker.join(timeout=5.0)
+        for s in self._subs:
+            s.undeclare()
+        self._watch.undeclare()
