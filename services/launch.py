@@ -85,7 +85,7 @@ class Plan:
     def describe(self) -> str:
         m = self.manifest
         lines = [
-            f"manifest {m.path} host {self.host} robot {m.robot} security {m.security}"
+            f"manifest {m.path} host {self.host} robot {m.robot} security {m.security} lease {m.lease_ms} ms"
             + (f" certs {m.certs.path}" if m.certs else " (plain TCP, no access control)"),
             f"router on {m.router_host}: listen {', '.join(m.router_listen)}; "
             f"clients connect {', '.join(m.router_connect)}",
@@ -121,10 +121,12 @@ def make_plan(manifest: Manifest, host: str, *, python: str = sys.executable) ->
     children = []
     for name in order:
         if name == ROUTER:
-            conf = router_config(list(manifest.router_listen), certs, robot=manifest.robot)
+            conf = router_config(
+                list(manifest.router_listen), certs, robot=manifest.robot, lease_ms=manifest.lease_ms
+            )
             mode = "router"
         else:
-            conf = client_config(name, list(manifest.router_connect), certs)
+            conf = client_config(name, list(manifest.router_connect), certs, lease_ms=manifest.lease_ms)
             mode = "client"
         path = zdir / f"{name}.json5"
         argv = (
@@ -142,7 +144,7 @@ def make_plan(manifest: Manifest, host: str, *, python: str = sys.executable) ->
             *manifest.service_args.get(name, ()),
         )
         children.append(ChildSpec(name, argv, path, conf))
-    launch_conf = client_config(LAUNCH, list(manifest.router_connect), certs)
+    launch_conf = client_config(LAUNCH, list(manifest.router_connect), certs, lease_ms=manifest.lease_ms)
     return Plan(manifest, host, tuple(children), zdir / f"{LAUNCH}.json5", launch_conf)
 
 

@@ -7,6 +7,7 @@ A manifest is a TOML file (deploy/manifests/*.toml):
     security = "tls"                 # "tls": mTLS + access control; "none": plain TCP (one machine)
     certs = "/etc/irmpc/certs"       # from deploy/certs.sh; relative to the manifest; --certs overrides
     run_dir = "/tmp/irmpc"           # rendered Zenoh configs, recordings; --run-dir overrides
+    lease_ms = 2000                  # Zenoh session lease of every participant (zenoh_config.py)
 
     [router]
     listen = ["tls/0.0.0.0:7447"]    # on the router's host
@@ -20,7 +21,8 @@ A manifest is a TOML file (deploy/manifests/*.toml):
     services = ["sim", "arm"]
 
     [services.recorder]
-    args = ["--out", "run.mcap"]     # extra flags of `irmpc service recorder` (run from run_dir)
+    args = ["--out", "run.mcap"]     # extra flags of `irmpc service recorder`; children run in run_dir,
+                                     # so relative paths (a recording, a map) are from there
 
     [supervise]                      # all optional; defaults in SuperviseConfig
     restart = "on-failure"
@@ -42,7 +44,7 @@ from schemas.registry import check_name
 from services.bus.config import DEFAULT_ROBOT
 from services.commands.service import SERVICES
 from services.deploy.errors import DeployError
-from services.deploy.zenoh_config import CertDir
+from services.deploy.zenoh_config import DEFAULT_LEASE_MS, CertDir
 
 SECURITY_MODES: tuple[str, ...] = ("tls", "none")
 RESTART_POLICIES: tuple[str, ...] = ("on-failure", "always", "never")
@@ -113,6 +115,7 @@ class Manifest:
     hosts: dict[str, Host]
     service_args: dict[str, tuple[str, ...]] = field(default_factory=dict)
     supervise: SuperviseConfig = field(default_factory=SuperviseConfig)
+    lease_ms: int = DEFAULT_LEASE_MS
 
     @property
     def tls(self) -> bool:
@@ -137,7 +140,7 @@ class Manifest:
 
 
 _TOP_KEYS = {"deployment", "router", "hosts", "services", "supervise"}
-_DEPLOYMENT_KEYS = {"robot", "security", "certs", "run_dir"}
+_DEPLOYMENT_KEYS = {"robot", "security", "certs", "run_dir", "lease_ms"}
 _ROUTER_KEYS = {"listen", "connect"}
 _HOST_KEYS = {"services", "address"}
 _SERVICE_KEYS = {"args"}
@@ -213,6 +216,9 @@ def parse_manifest(
         cert_dir = CertDir(_resolve(base, source) if certs is None else Path(certs).resolve())
     elif certs is not None:
         raise DeployError(f'{where}: --certs given but security = "none"; set security = "tls"')
+    lease_ms = dep.get("lease_ms", DEFAULT_LEASE_MS)
+    if isinstance(lease_ms, bool) or not isinstance(lease_ms, int) or lease_ms < 100:
+        raise DeployError(f"{where} [deployment] lease_ms must be an integer >= 100 [ms], got {lease_ms!r}")
     run = run_dir if run_dir is not None else dep.get("run_dir", "/tmp/irmpc")
     run_path = Path(run).resolve() if run_dir is not None else _resolve(base, run)
 
@@ -279,6 +285,7 @@ def parse_manifest(
         hosts=hosts,
         service_args=args,
         supervise=supervise,
+        lease_ms=lease_ms,
     )
 
 

@@ -22,7 +22,8 @@ its liveliness tokens within ~2 s; `irmpc launch` and the fault report see it th
 *safety* does not wait for the lease: the sim holds on a stale command after its own watchdog (tens of
 ms). Shorter leases risk closing healthy sessions on lossy links: TCP retransmission stalls (RTO 200 ms,
 doubling) reach ~1.4 s after three losses of one segment, which 20 % loss does produce; 2 s survives the
-20 % loss / 5 ms delay case of tests/deploy/test_netns.py.
+20 % loss / 5 ms delay case of tests/deploy/test_netns.py, but not always the traffic of a whole run
+(tests/deploy/test_netns_linear.py): a manifest sets its own (`[deployment] lease_ms`).
 """
 
 from __future__ import annotations

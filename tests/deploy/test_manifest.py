@@ -24,7 +24,10 @@ def _base(**over) -> dict:
     return data
 
 
-@pytest.mark.parametrize("name", ["local.toml", "three_hosts.toml", "two_machines.toml"])
+COMMITTED = ["local.toml", "three_hosts.toml", "three_hosts_linear.toml", "two_machines.toml"]
+
+
+@pytest.mark.parametrize("name", COMMITTED)
 def test_committed_manifests_load(name, certs):
     m = load_manifest(MANIFESTS / name, certs=certs.path if name != "local.toml" else None)
     assert m.router_host in m.hosts
@@ -33,13 +36,48 @@ def test_committed_manifests_load(name, certs):
     assert {"router", "sim", "arm", "irm", "mpc", "recorder"} <= set(placed)
 
 
-def test_three_hosts_places_services_as_the_issue_says(certs):
-    m = load_manifest(MANIFESTS / "three_hosts.toml", certs=certs.path)
+@pytest.mark.parametrize("name", ["three_hosts.toml", "three_hosts_linear.toml"])
+def test_three_hosts_places_services_as_the_issue_says(name, certs):
+    m = load_manifest(MANIFESTS / name, certs=certs.path)
     assert {h: set(x.services) for h, x in m.hosts.items()} == {
         "robot": {"sim", "arm"},
         "planner": {"irm", "mpc"},
         "ops": {"router", "recorder"},
     }
+
+
+@pytest.mark.parametrize("name", COMMITTED)
+def test_committed_manifests_give_flags_their_services_accept(name, certs, tmp_path):
+    """Every child's command line parses with its service's own flags: a typo fails here, not on a host."""
+    from services.commands.service import load, service_parser
+
+    m = load_manifest(MANIFESTS / name, certs=certs.path if name != "local.toml" else None, run_dir=tmp_path)
+    for host in m.hosts:
+        for child in make_plan(m, host).children:
+            assert child.argv[3:5] == ("service", child.name)
+            args = service_parser(child.name, load(child.name)).parse_args(list(child.argv[5:]))
+            assert args.mode in ("router", "client")
+
+
+def test_linear_manifest_runs_the_scenario_with_the_irm_and_mpc_pair(certs, tmp_path):
+    m = load_manifest(MANIFESTS / "three_hosts_linear.toml", certs=certs.path, run_dir=tmp_path)
+    sim = m.service_args["sim"]
+    assert sim[sim.index("--scenario") + 1] == "linear" and sim[sim.index("--clock") + 1] == "lockstep"
+    assert sim[sim.index("--base-source") + 1] == "mpc" and sim[sim.index("--base-service") + 1] == "mpc"
+    assert set(sim[sim.index("--wait-for") + 1].split(",")) == {"arm", "recorder", "mpc"}
+    irm = m.service_args["irm"]
+    assert irm[irm.index("--backend") + 1] == "grid"
+    mpc = m.service_args["mpc"]
+    assert mpc[mpc.index("--scenario") + 1] == "linear"
+
+    def flag(args: tuple[str, ...], name: str) -> float:
+        return float(args[args.index(name) + 1])
+
+    # lockstep over a slow link: the sim waits longer per tick than the MPC's worst case, so that a late
+    # command is applied, not dropped; and the lease outlasts TCP's retransmission stalls under loss
+    mpc_worst_ms = flag(mpc, "--horizon-wait-ms") + flag(mpc, "--irm-timeout-ms")
+    assert flag(sim, "--tick-timeout-ms") > mpc_worst_ms
+    assert m.lease_ms >= 5000
 
 
 @pytest.mark.parametrize(
@@ -57,6 +95,8 @@ def test_three_hosts_places_services_as_the_issue_says(certs):
         (_base(services={"recorder": {"args": ["--robot", "x"]}}), "--robot is set by launch"),
         (_base(deployment={"security": "tls"}), "needs .deployment. certs"),
         (_base(deployment={"security": "ssl"}), "valid: tls, none"),
+        (_base(deployment={"security": "none", "lease_ms": 50}), "lease_ms must be an integer >= 100"),
+        (_base(deployment={"security": "none", "lease_ms": "5s"}), "lease_ms must be an integer >= 100"),
     ],
 )
 def test_bad_manifests_are_refused_with_the_valid_choices(tmp_path, data, match):
@@ -90,6 +130,15 @@ def test_plan_runs_the_router_first_with_rendered_configs(tmp_path, certs):
     assert recorder.config["connect"]["endpoints"] == ["tls/10.77.0.1:7447"]
     plan.write_configs()
     assert router.config_path.is_file() and plan.launch_config_path.is_file()
+
+
+def test_the_manifest_lease_reaches_every_rendered_config(tmp_path):
+    data = _base(deployment={"security": "none", "run_dir": "run", "lease_ms": 5000})
+    plan = make_plan(parse_manifest(data, tmp_path / "m.toml"), "ops")
+    for conf in [c.config for c in plan.children] + [plan.launch_config]:
+        assert conf["transport"]["link"]["tx"]["lease"] == 5000
+    default = make_plan(parse_manifest(_base(), tmp_path / "m.toml"), "ops")
+    assert default.children[0].config["transport"]["link"]["tx"]["lease"] == 2000
 
 
 def test_dry_run_prints_the_plan_as_json(tmp_path, certs):
