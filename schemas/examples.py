@@ -42,6 +42,8 @@ def robot_state(seq: int = 1, sim_time_ns: int = 1_000_000) -> pb.RobotState:
         contacts=1,
         base_acc_v=0.05,
         base_acc_omega=-0.01,
+        base_v_lateral=0.0002,
+        base_acc_lateral=-0.001,
         tick=sim_time_ns // 1_000_000,
     )
 

@@ -37,7 +37,7 @@ class Pose(_message.Message):
     def __init__(self, x: _Optional[float] = ..., y: _Optional[float] = ..., z: _Optional[float] = ..., qw: _Optional[float] = ..., qx: _Optional[float] = ..., qy: _Optional[float] = ..., qz: _Optional[float] = ...) -> None: ...
 
 class RobotState(_message.Message):
-    __slots__ = ("header", "base_x", "base_y", "base_yaw", "base_v", "base_omega", "q", "qd", "tau", "T_world_ee", "arm_holding", "base_holding", "rejected_commands", "tick", "contacts", "base_acc_v", "base_acc_omega")
+    __slots__ = ("header", "base_x", "base_y", "base_yaw", "base_v", "base_omega", "q", "qd", "tau", "T_world_ee", "arm_holding", "base_holding", "rejected_commands", "tick", "contacts", "base_acc_v", "base_acc_omega", "base_v_lateral", "base_acc_lateral")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     BASE_X_FIELD_NUMBER: _ClassVar[int]
     BASE_Y_FIELD_NUMBER: _ClassVar[int]
@@ -55,6 +55,8 @@ class RobotState(_message.Message):
     CONTACTS_FIELD_NUMBER: _ClassVar[int]
     BASE_ACC_V_FIELD_NUMBER: _ClassVar[int]
     BASE_ACC_OMEGA_FIELD_NUMBER: _ClassVar[int]
+    BASE_V_LATERAL_FIELD_NUMBER: _ClassVar[int]
+    BASE_ACC_LATERAL_FIELD_NUMBER: _ClassVar[int]
     header: Header
     base_x: float
     base_y: float
@@ -72,7 +74,9 @@ class RobotState(_message.Message):
     contacts: int
     base_acc_v: float
     base_acc_omega: float
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., base_x: _Optional[float] = ..., base_y: _Optional[float] = ..., base_yaw: _Optional[float] = ..., base_v: _Optional[float] = ..., base_omega: _Optional[float] = ..., q: _Optional[_Iterable[float]] = ..., qd: _Optional[_Iterable[float]] = ..., tau: _Optional[_Iterable[float]] = ..., T_world_ee: _Optional[_Union[Pose, _Mapping]] = ..., arm_holding: _Optional[bool] = ..., base_holding: _Optional[bool] = ..., rejected_commands: _Optional[int] = ..., tick: _Optional[int] = ..., contacts: _Optional[int] = ..., base_acc_v: _Optional[float] = ..., base_acc_omega: _Optional[float] = ...) -> None: ...
+    base_v_lateral: float
+    base_acc_lateral: float
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., base_x: _Optional[float] = ..., base_y: _Optional[float] = ..., base_yaw: _Optional[float] = ..., base_v: _Optional[float] = ..., base_omega: _Optional[float] = ..., q: _Optional[_Iterable[float]] = ..., qd: _Optional[_Iterable[float]] = ..., tau: _Optional[_Iterable[float]] = ..., T_world_ee: _Optional[_Union[Pose, _Mapping]] = ..., arm_holding: _Optional[bool] = ..., base_holding: _Optional[bool] = ..., rejected_commands: _Optional[int] = ..., tick: _Optional[int] = ..., contacts: _Optional[int] = ..., base_acc_v: _Optional[float] = ..., base_acc_omega: _Optional[float] = ..., base_v_lateral: _Optional[float] = ..., base_acc_lateral: _Optional[float] = ...) -> None: ...
 
 class ArmTorque(_message.Message):
     __slots__ = ("header", "tau", "for_tick", "T_world_ee_ref", "manipulability", "ee_pos_err_m", "ee_rot_err_rad")

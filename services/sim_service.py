@@ -15,6 +15,11 @@ Clocks:
   the sim runs on and the arm's watchdog holds it 5 ms of sim time later; a restarted arm is waited
   for again from the tick its token appears. Before tick 0 the sim waits (`--start-timeout-s`) for the
   services of `--wait-for` (default: arm, plus mpc with `--base-source mpc`).
+  No hand-off on the loop's critical path: while the arm is alive and no base command is awaited at the
+  tick, the torque callback itself (Zenoh's thread) steps the core and publishes the next state; the
+  stepping thread only watches the per-tick timeout and the arm's liveliness, and takes over for the
+  ticks that need more (base commands, answers that came early, a silent or dead arm). The sequence of
+  core steps, hence the run, is the same either way.
 * `realtime`: paced by the wall clock (1 tick per `timestep_s`); each tick applies the newest command
   that arrived (if it is fresh: newer than the last applied and at most arm_timeout old), never waits.
   A tick that starts later than the end of its slot counts as a deadline miss; the schedule re-anchors
@@ -124,6 +129,8 @@ def state_to_msg(state: SimState, msg: pb.RobotState) -> pb.RobotState:
     msg.contacts = state.contacts
     msg.base_acc_v = state.base_acc_v_mps2
     msg.base_acc_omega = state.base_acc_omega_radps2
+    msg.base_v_lateral = state.base_v_lateral_mps
+    msg.base_acc_lateral = state.base_acc_lateral_mps2
     return msg
 
 
@@ -223,7 +230,17 @@ class SimService:
         self._joined: set[str] = set()  # services that appeared and have not answered yet
         self._alive_lock = threading.Lock()
         self._alive_changed = threading.Event()
+        # lockstep: the torque callback finishes the tick it answers (steps, publishes the next state)
+        # instead of handing the torque to the stepping thread; all under _step_lock
+        self._step_lock = threading.Lock()
+        self._armed: int | None = None  # the tick whose torque the callback may finish; None: not armed
+        self._armed_state: SimState | None = None
+        self._armed_deadline = 0.0  # time.monotonic() after which the stepping thread takes the tick over
+        self._fast_n: int | None = None
+        self._fast_outcome: tuple[str, object] = ("", None)
+        self._wake = threading.Event()  # the callback handed back, or a service came or went
         self._msg = pb.RobotState()
+        self._msg_cb = pb.RobotState()  # the callback's own: the two threads never share a message
         self._pub = Publisher(session, bus.key("sim/state"), pb.RobotState, source=SERVICE)
         self._subs = [
             session.declare_subscriber(bus.key("arm/torque"), self._on_torque),
@@ -237,7 +254,22 @@ class SimService:
         msg = decode_put(sample, pb.ArmTorque, self.bad)
         if msg is None:
             return
-        self._torques.put((int(msg.for_tick), list(msg.tau)))  # values are the core's to check
+        for_tick, tau = int(msg.for_tick), list(msg.tau)  # values are the core's to check
+        with self._step_lock:
+            armed = self._armed
+            if armed is None or for_tick > armed:
+                if armed is not None:  # the arm skipped the awaited tick: the stepping thread goes on
+                    self._fast_hand_back("skipped", None)
+                self._torques.put((for_tick, tau))
+                return
+            self._torques.received += 1
+            if for_tick < armed:
+                self.counters["torque_stale"] += 1  # an answer to an earlier tick (after a timeout)
+                return
+            try:
+                self._fast_step(tau)
+            except BaseException as exc:  # never into Zenoh's thread: the stepping thread raises it
+                self._fast_hand_back("error", exc)
 
     def _on_cmd(self, sample: zenoh.Sample) -> None:
         msg = decode_put(sample, pb.BaseCmd, self.bad)
@@ -255,6 +287,7 @@ class SimService:
             else:
                 self._alive.discard(service)
         self._alive_changed.set()
+        self._wake.set()
 
     def _timeout_for(self, service: str) -> float:
         """The lockstep wait for a service's answer: start_timeout_s for its first, tick_timeout_s after."""
@@ -272,6 +305,7 @@ class SimService:
 
     def all_counters(self) -> dict[str, int]:
         out = dict(self.counters)
+        out["published"] = self._pub.seq
         out["torque_received"] = self._torques.received
         out["base_cmd_received"] = self._cmds.received
         for k, v in self.core.counters.as_dict().items():
@@ -279,9 +313,8 @@ class SimService:
         out.update(self.bad.counters())
         return out
 
-    def _publish(self, state: SimState) -> None:
-        self._pub.put(state_to_msg(state, self._msg))
-        self.counters["published"] += 1
+    def _publish(self, state: SimState, msg: pb.RobotState | None = None) -> None:
+        self._pub.put(state_to_msg(state, self._msg if msg is None else msg))
 
     def _base_for(self, state: SimState) -> tuple[float, float] | None:
         if self.cfg.base_source == "profile":
@@ -313,6 +346,66 @@ class SimService:
             return None
         return int(round(d / self.core.config.timestep_s))
 
+    def _fast_eligible(self, tick: int) -> bool:
+        """Whether the torque callback may finish this tick: a torque is awaited, no base command."""
+        cfg = self.cfg
+        if tick < cfg.torque_delay_ticks:
+            return False
+        if cfg.base_source == "mpc":
+            delay = cfg.base_cmd_delay_periods * cfg.mpc_period_ticks
+            if tick % cfg.mpc_period_ticks == 0 and tick >= delay:
+                return False
+        return True
+
+    def _fast_arm(self, state: SimState) -> bool:
+        """With _step_lock held: let the callback finish the tick of `state` when the torque it waits for
+        comes. Not when the inbox holds answers (that one, a later tick's, stale ones): the stepping thread
+        takes those."""
+        if self._torques.pending or not self._torques.q.empty():
+            return False
+        self._armed, self._armed_state = state.tick - self.cfg.torque_delay_ticks, state
+        self._armed_deadline = time.monotonic() + self._timeout_for("arm")
+        return True
+
+    def _fast_hand_back(self, outcome: str, value: object) -> None:
+        """With _step_lock held: the stepping thread takes over (outcome "stepped": value is the new state,
+        not published yet; "skipped": the armed tick goes on without its torque; "error": value raised)."""
+        self._armed = None
+        self._fast_outcome = (outcome, value)
+        self._wake.set()
+
+    def _fast_step(self, tau: list[float]) -> None:
+        """With _step_lock held, in Zenoh's thread: the armed tick's torque came; step, and publish the next
+        state with the callback armed for it (armed first: the lock keeps its answer out until the state is
+        out), or hand the state back to the stepping thread."""
+        state = self.core.step(tau, self._base_for(self._armed_state))
+        self.counters["ticks"] += 1
+        n = self._fast_n
+        if (
+            (n is None or state.tick < n)
+            and not self.stop.is_set()
+            and self._fast_eligible(state.tick)
+            and self.alive("arm")
+            and self._fast_arm(state)
+        ):
+            self._publish(state, self._msg_cb)
+        else:
+            self._fast_hand_back("stepped", state)
+
+    def _fast_wait(self) -> tuple[str, object]:
+        """The stepping thread while the callback steps: back when it hands back, or when the armed tick's
+        torque is overdue or the arm is gone ("timeout": that tick goes on without it, here)."""
+        while True:
+            self._wake.clear()  # before the checks: a later set() ends the wait below
+            with self._step_lock:
+                if self._armed is None:
+                    return self._fast_outcome
+                left = self._armed_deadline - time.monotonic()
+                if left <= 0 or not self.alive("arm"):
+                    self._armed = None
+                    return ("timeout", None)
+            self._wake.wait(min(left, 0.05))
+
     def run_lockstep(self) -> None:
         core, c, cfg = self.core, self.counters, self.cfg
         n = self._n_ticks()
@@ -320,15 +413,28 @@ class SimService:
         period = cfg.mpc_period_ticks
         delay = cfg.base_cmd_delay_periods * period  # the command computed from tick k applies at k + delay
         tau_delay = cfg.torque_delay_ticks  # 1: the arm computes tick k's torque while the sim steps k - 1
+        self._fast_n = n
         state = core.state
         while n is None or state.tick < n:
             if self.stop.is_set():
                 break
-            self._publish(state)
             tick = state.tick
+            self._publish(state)
+            fast = False
+            if self._fast_eligible(tick) and self.alive("arm"):
+                with self._step_lock:  # an answer that came meanwhile is in the inbox: then not fast
+                    fast = self._fast_arm(state)
             tau = None
             want = tick - tau_delay  # the torque computed from this tick's state (or the previous one's)
-            if want < 0:
+            if fast:
+                outcome, value = self._fast_wait()
+                if outcome == "stepped":  # the callback stepped one tick or more
+                    state = value
+                    continue
+                if outcome == "error":
+                    raise value
+                c["torque_skipped" if outcome == "skipped" else "lockstep_timeouts"] += 1
+            elif want < 0:
                 pass
             elif self.alive("arm"):
                 tau = self._torques.wait_for_tick(

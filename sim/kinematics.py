@@ -3,11 +3,14 @@
 * `ArmKinematics`: one configuration, numpy float64, for control at 1 kHz. EE pose, the 6x7 geometric
   Jacobian (linear rows first, arm-base frame, at the EE point), the kinematic Hessian built from Jacobian
   columns (Haviland & Corke, "Manipulator Differential Kinematics", part II), J̇·q̇, Yoshikawa
-  manipulability H = sqrt(det(J Jᵀ)) and its analytic gradient dH/dq_i = H · tr(J⁺ ∂J/∂q_i).
+  manipulability H = sqrt(det(J Jᵀ)) and its analytic gradient dH/dq_i = H · tr(J⁺ ∂J/∂q_i): one
+  Cholesky factorization of J Jᵀ (LAPACK dposv) gives both det(J Jᵀ) and J⁺. `compute_from_jacobian`
+  does the same from a pose and Jacobian found elsewhere (the controller takes them from MuJoCo).
 * `BatchKinematics` (sim/batch_kinematics.py): B configurations in torch for the IRM.
 
 Both walk the same chain parsed from the URDF: T_armbase_ee = Π_i (T_parent_joint_i · Rz(q_i)) · T_link7_ee.
-`ArmDynamics` gives M(q) and the bias forces C(q, q̇) from MuJoCo on a model copy of its own.
+`ArmDynamics` gives M(q), the bias forces C(q, q̇), the inverse dynamics and the EE site's pose and Jacobian from
+MuJoCo on a model copy of its own.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from typing import NamedTuple
 
 import mujoco
 import numpy as np
+from scipy.linalg.lapack import dposv as _dposv
 
 from sim.robot import Robot, load_robot
 
@@ -29,6 +33,7 @@ class KinState(NamedTuple):
     jdot_qd: np.ndarray  # (6,) J̇ q̇, linear first (zeros when qd is None)
     manipulability: float  # sqrt(det(J Jᵀ))
     manipulability_grad: np.ndarray  # (7,) dH/dq
+    J_pinv: np.ndarray | None = None  # (7, 6) Jᵀ (J Jᵀ)⁻¹ (undamped); None at a numerical singularity
 
 
 def T_world_base(x_m: float, y_m: float, yaw_rad: float) -> np.ndarray:
@@ -40,15 +45,31 @@ def T_world_base(x_m: float, y_m: float, yaw_rad: float) -> np.ndarray:
     return T
 
 
-def _cross_cols(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross products of broadcast (..., 3) arrays (faster than np.cross for small inputs)."""
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0), axis=-1)
+# vec(skew(w)) = _SKEW_T.T @ w (row-major 3x3), so skew matrices of many axes come from one matmul
+_SKEW_T = np.zeros((3, 9))
+_SKEW_T[2, 1], _SKEW_T[1, 2], _SKEW_T[2, 3], _SKEW_T[0, 5], _SKEW_T[1, 6], _SKEW_T[0, 7] = -1, 1, 1, -1, -1, 1
+
+
+def _hessian_index() -> np.ndarray:
+    """Flat indices into [w_j × v_i (7, 3, 7); w_j × w_i (7, 3, 7); 0] that assemble the Hessian (7, 6, 7):
+    [j, :3, i] = w_j × v_i for j < i, w_i × v_j for j >= i; [j, 3:, i] = w_j × w_i for j < i, else 0."""
+    idx = np.empty((7, 6, 7), dtype=np.intp)
+    zero = 2 * 7 * 3 * 7
+    for j in range(7):
+        for i in range(7):
+            for a in range(3):
+                lin_j, lin_i = (j, i) if j < i else (i, j)
+                idx[j, a, i] = (lin_j * 3 + a) * 7 + lin_i
+                idx[j, 3 + a, i] = 7 * 3 * 7 + (j * 3 + a) * 7 + i if j < i else zero
+    return idx
 
 
 class ArmKinematics:
-    """Single-configuration kinematics of the arm (numpy, float64)."""
+    """Single-configuration kinematics of the arm (numpy, float64).
+
+    Built for the 1 kHz loop: few numpy calls per configuration, reused work buffers (so one instance is
+    not for concurrent use from several threads); every array it returns is fresh.
+    """
 
     def __init__(self, robot: Robot | None = None) -> None:
         self.robot = robot or load_robot()
@@ -56,75 +77,129 @@ class ArmKinematics:
         self._T_link7_ee = self.robot.T_link7_ee
         self._Rz = np.zeros((7, 4, 4))
         self._Rz[:, 2, 2] = self._Rz[:, 3, 3] = 1.0
-        self._j_lt_i = np.triu(np.ones((7, 7), dtype=bool), k=1)[:, None, :]  # (j, 1, i): j < i
+        self._local = np.empty((7, 4, 4))  # T_parent_joint_i · Rz(q_i)
+        self._frames = np.empty((7, 4, 4))  # joint frames in the arm base
+        self._local_i = list(self._local)  # per-joint views, made once: indexing costs in the hot loop
+        self._frames_i = list(self._frames)
+        self._cross = np.empty(2 * 7 * 3 * 7 + 1)  # [w_j × v_i; w_j × w_i; 0], flat
+        self._cross[-1] = 0.0
+        self._cross_out = self._cross[:-1].reshape(2, 7, 3, 7)
+        self._hess_idx = _hessian_index()
+
+    def _chain(self, q: np.ndarray) -> np.ndarray:
+        """Fill the joint-frame buffer for q; returns the EE pose (fresh 4x4)."""
+        c, s = np.cos(q), np.sin(q)
+        Rz = self._Rz  # only the rotation entries change
+        Rz[:, 0, 0] = c
+        Rz[:, 1, 1] = c
+        Rz[:, 1, 0] = s
+        np.negative(s, out=Rz[:, 0, 1])
+        np.matmul(self._T_fixed, Rz, out=self._local)
+        loc, fr = self._local_i, self._frames_i
+        fr[0][...] = loc[0]
+        for i in range(1, 7):
+            np.matmul(fr[i - 1], loc[i], out=fr[i])
+        return fr[6] @ self._T_link7_ee
 
     def joint_frames(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Joint frames after rotation, (7, 4, 4), and the EE pose (4, 4), in the arm-base frame."""
-        c, s = np.cos(q), np.sin(q)
-        Rz = self._Rz  # reused buffer: only the rotation entries change
-        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1] = c, -s, s, c
-        local = self._T_fixed @ Rz  # (7, 4, 4): T_parent_joint_i · Rz(q_i)
-        frames = np.empty((7, 4, 4))
-        T = frames[0] = local[0]
-        for i in range(1, 7):
-            T = frames[i] = T @ local[i]
-        return frames, T @ self._T_link7_ee
+        T_ee = self._chain(np.asarray(q, dtype=np.float64))
+        return self._frames.copy(), T_ee
 
     def fk(self, q: np.ndarray) -> np.ndarray:
         """T_armbase_ee (4x4) for joint angles q (rad)."""
-        return self.joint_frames(np.asarray(q, dtype=np.float64))[1]
+        return self._chain(np.asarray(q, dtype=np.float64))
 
     def jacobian(self, q: np.ndarray) -> np.ndarray:
         """Geometric Jacobian (6x7) at the EE point, linear rows first, arm-base frame."""
-        frames, T_ee = self.joint_frames(np.asarray(q, dtype=np.float64))
-        return self._jacobian_from(frames, T_ee)
+        T_ee = self._chain(np.asarray(q, dtype=np.float64))
+        return self._jacobian_and_skew(T_ee)[0]
+
+    def _jacobian_and_skew(self, T_ee: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """J (6, 7) from the frame buffer, and skew(z_i) (7, 3, 3) of the joint axes (the Hessian's too)."""
+        return self._jacobian_skew_from(self._frames, T_ee)
+
+    @staticmethod
+    def _jacobian_skew_from(frames: np.ndarray, T_ee: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        z = frames[:, :3, 2]  # (7, 3) joint axes
+        S = (z @ _SKEW_T).reshape(7, 3, 3)
+        r = T_ee[:3, 3] - frames[:, :3, 3]  # (7, 3) joint origin -> EE point
+        J = np.empty((6, 7))
+        J[:3] = (S @ r[:, :, None])[:, :, 0].T  # z_i × r_i
+        J[3:] = z.T
+        return J, S
 
     @staticmethod
     def _jacobian_from(frames: np.ndarray, T_ee: np.ndarray) -> np.ndarray:
-        z = frames[:, :3, 2]  # (7, 3) joint axes
-        p = frames[:, :3, 3]  # (7, 3) joint origins
-        J = np.empty((6, 7))
-        J[:3] = _cross_cols(z, T_ee[:3, 3] - p).T
-        J[3:] = z.T
-        return J
+        """J (6, 7) from joint frames (7, 4, 4) and the EE pose of `joint_frames` (the planner's model uses it)."""
+        return ArmKinematics._jacobian_skew_from(frames, T_ee)[0]
+
+    def _hessian_from(self, J: np.ndarray, S: np.ndarray) -> np.ndarray:
+        np.matmul(S, J.reshape(2, 1, 3, 7), out=self._cross_out)  # [w_j × v_i ; w_j × w_i]
+        return self._cross.take(self._hess_idx)
 
     def hessian(self, J: np.ndarray) -> np.ndarray:
         """Kinematic Hessian (7, 6, 7) from the Jacobian's columns; [j, :, i] = ∂J_i/∂q_j.
 
         For revolute joints: j < i -> [w_j × v_i ; w_j × w_i]; j >= i -> [w_i × v_j ; 0].
         """
-        w = J[3:]
-        S = np.zeros((7, 3, 3))  # skew(w_j)
-        S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -w[2], w[1], -w[0]
-        S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = w[2], -w[1], w[0]
-        wv = S @ J[:3]  # (j, 3, i) = w_j × v_i
-        ww = S @ w  # (j, 3, i) = w_j × w_i
-        H = np.empty((7, 6, 7))
-        H[:, :3, :] = np.where(self._j_lt_i, wv, wv.transpose(2, 1, 0))
-        H[:, 3:, :] = np.where(self._j_lt_i, ww, 0.0)
-        return H
+        S = (np.ascontiguousarray(J[3:].T) @ _SKEW_T).reshape(7, 3, 3)
+        return self._hessian_from(np.ascontiguousarray(J, dtype=np.float64), S)
+
+    @staticmethod
+    def _manipulability(J: np.ndarray, hessian: np.ndarray) -> tuple[float, np.ndarray, np.ndarray | None]:
+        """(H, dH/dq, J⁺ or None); one Cholesky of J Jᵀ gives det(J Jᵀ) and (J Jᵀ)⁻¹ J together."""
+        chol, X, info = _dposv(J @ J.T, J)  # X = (J Jᵀ)⁻¹ J = J⁺ᵀ
+        if info != 0:  # not positive definite: singular
+            return 0.0, np.zeros(J.shape[1]), None
+        H = float(chol[0, 0] * chol[1, 1] * chol[2, 2] * chol[3, 3] * chol[4, 4] * chol[5, 5])
+        if not H > 1e-150:  # det(J Jᵀ) = H² at the edge of float64
+            return 0.0, np.zeros(J.shape[1]), None
+        # dH/dq_j = H tr(J⁺ ∂J/∂q_j) = H Σ_{a,i} X[a, i] hessian[j, a, i]
+        grad = H * (hessian.reshape(7, 42) @ X.ravel())
+        return H, grad, X.T
 
     @staticmethod
     def manipulability_and_grad(J: np.ndarray, hessian: np.ndarray) -> tuple[float, np.ndarray]:
         """H = sqrt(det(J Jᵀ)) and dH/dq_j = H tr(J⁺ ∂J/∂q_j); zero at (numerical) singularities."""
-        A = J @ J.T
-        det = np.linalg.det(A)
-        if not det > 1e-300:
-            return 0.0, np.zeros(J.shape[1])
-        H = float(np.sqrt(det))
-        J_pinv = J.T @ np.linalg.inv(A)  # (7, 6)
-        grad = H * np.einsum("jai,ia->j", hessian, J_pinv)
+        H, grad, _ = ArmKinematics._manipulability(np.asarray(J, dtype=np.float64), hessian)
         return H, grad
 
     def compute(self, q: np.ndarray, qd: np.ndarray | None = None) -> KinState:
         """Everything the controller needs for one configuration (q, q̇ in rad, rad/s)."""
-        q = np.asarray(q, dtype=np.float64)
-        frames, T_ee = self.joint_frames(q)
-        J = self._jacobian_from(frames, T_ee)
-        Hs = self.hessian(J)
-        jdot_qd = np.zeros(6) if qd is None else np.einsum("jai,j,i->a", Hs, qd, qd)
-        H, grad = self.manipulability_and_grad(J, Hs)
-        return KinState(T_ee, J, Hs, jdot_qd, H, grad)
+        T_ee = self._chain(np.asarray(q, dtype=np.float64))
+        J, S = self._jacobian_and_skew(T_ee)
+        return self._state_from(T_ee, J, S, qd)
+
+    def compute_from_jacobian(
+        self, T_ee: np.ndarray, J: np.ndarray, qd: np.ndarray | None = None
+    ) -> KinState:
+        """`compute` for a pose T_ee (4, 4) and Jacobian J (6, 7) found elsewhere (e.g. by MuJoCo, see
+        ArmDynamics.ee_kinematics), in any one frame: the Hessian, J̇q̇, H and ∇H from them."""
+        return KinState(T_ee, J, *self.differential(J, qd))
+
+    def differential(
+        self, J: np.ndarray, qd: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray, np.ndarray | None]:
+        """(hessian, J̇q̇, H, ∇H, J⁺ or None) of a Jacobian J (6, 7) in any frame (those of KinState)."""
+        J = np.ascontiguousarray(J, dtype=np.float64)
+        S = (J[3:].T @ _SKEW_T).reshape(7, 3, 3)
+        return self._differential(J, S, qd)
+
+    def _state_from(self, T_ee: np.ndarray, J: np.ndarray, S: np.ndarray, qd: np.ndarray | None) -> KinState:
+        return KinState(T_ee, J, *self._differential(J, S, qd))
+
+    def _differential(
+        self, J: np.ndarray, S: np.ndarray, qd: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray, np.ndarray | None]:
+        Hs = self._hessian_from(J, S)
+        if qd is None:
+            jdot_qd = np.zeros(6)
+        else:
+            qd = np.asarray(qd, dtype=np.float64)
+            jdot_qd = (qd @ Hs.reshape(7, 42)).reshape(6, 7) @ qd  # Σ_j Σ_i q̇_j q̇_i ∂J_i/∂q_j
+        H, grad, J_pinv = self._manipulability(J, Hs)
+        return Hs, jdot_qd, H, grad, J_pinv
 
     def T_world_ee(
         self, q: np.ndarray, base_xy_yaw: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -137,17 +212,43 @@ class ArmDynamics:
     """M(q) and bias forces C(q, q̇) (Coriolis, centrifugal, gravity) from MuJoCo, on a model copy of its own.
 
     The full model includes the base joints; `compute` returns the arm's 7x7 block of M and the arm's part of
-    the bias, given the base's measured velocity, so base motion enters the arm's dynamics.
+    the bias, given the base's measured velocity, so base motion enters the arm's dynamics. `torque` gives the
+    inverse dynamics the controller needs in one go (M q̈ + c + M_arm,base q̈_base, no dense M).
     """
 
     def __init__(self, model: mujoco.MjModel | None = None) -> None:
-        from sim.model import build_model, dof_index, qpos_index
+        from sim.model import EE_SITE, build_model, dof_index, qpos_index
+        from sim.physics import index_slice
 
         self.model = model if model is not None else build_model()
         self.data = mujoco.MjData(self.model)
         self._qadr_base, self._qadr_arm = qpos_index(self.model)
         self._vadr_base, self._vadr_arm = dof_index(self.model)
+        # slices where the addresses are contiguous (they are in the robot's model): cheaper than fancy indexing
+        self._qs_base, self._qs_arm = index_slice(self._qadr_base), index_slice(self._qadr_arm)
+        self._vs_base, self._vs_arm = index_slice(self._vadr_base), index_slice(self._vadr_arm)
         self._M = np.zeros((self.model.nv, self.model.nv))
+        self._arm_ix = np.ix_(self._vadr_arm, self._vadr_arm)
+        self._site = self.model.site(EE_SITE).id
+        self._jac = np.zeros((2, 3, self.model.nv))  # linear, angular rows of the EE site's Jacobian
+        self._acc = np.zeros(self.model.nv)
+        self._Macc = np.zeros(self.model.nv)
+
+    def forward(
+        self, q: np.ndarray, qd: np.ndarray, base_qpos: np.ndarray | None, base_qvel: np.ndarray | None
+    ) -> None:
+        """Kinematics, composite inertia (qM) and bias forces (qfrc_bias) at the state; `ee_kinematics` and
+        `torque_now` read them."""
+        m, d = self.model, self.data
+        d.qpos[self._qs_arm] = q
+        d.qvel[self._vs_arm] = qd
+        d.qpos[self._qs_base] = 0.0 if base_qpos is None else base_qpos
+        d.qvel[self._vs_base] = 0.0 if base_qvel is None else base_qvel
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_crb(m, d)
+        mujoco.mj_comVel(m, d)  # cvel, cdof_dot: the velocity terms of the bias
+        mujoco.mj_rne(m, d, 0, d.qfrc_bias)
 
     def compute(
         self,
@@ -157,16 +258,36 @@ class ArmDynamics:
         base_qvel: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """(M_arm (7x7), bias_arm (7,)) at the arm state and the base's (x, y, yaw) pose and world velocity."""
-        d = self.data
-        d.qpos[self._qadr_arm] = q
-        d.qvel[self._vadr_arm] = qd
-        d.qpos[self._qadr_base] = 0.0 if base_qpos is None else base_qpos
-        d.qvel[self._vadr_base] = 0.0 if base_qvel is None else base_qvel
-        mujoco.mj_kinematics(self.model, d)
-        mujoco.mj_comPos(self.model, d)
-        mujoco.mj_crb(self.model, d)
-        mujoco.mj_comVel(self.model, d)  # cvel, cdof_dot: the velocity terms of the bias
-        mujoco.mj_rne(self.model, d, 0, d.qfrc_bias)
-        mujoco.mj_fullM(self.model, d, self._M)
-        arm = self._vadr_arm
-        return self._M[np.ix_(arm, arm)], d.qfrc_bias[arm].copy()
+        self.forward(q, qd, base_qpos, base_qvel)
+        mujoco.mj_fullM(self.model, self.data, self._M)
+        return self._M[self._arm_ix], self.data.qfrc_bias[self._vs_arm].copy()
+
+    def torque(
+        self,
+        q: np.ndarray,
+        qd: np.ndarray,
+        base_qpos: np.ndarray | None,
+        base_qvel: np.ndarray | None,
+        qdd: np.ndarray,
+        base_qacc: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Arm torques (7,) [N·m] for arm accelerations qdd (7,) while the base has world acceleration
+        base_qacc (x, y, yaw; None: 0): M_arm q̈ + c(q, q̇, base velocity) + M_arm,base q̈_base."""
+        self.forward(q, qd, base_qpos, base_qvel)
+        return self.torque_now(qdd, base_qacc)
+
+    def torque_now(self, qdd: np.ndarray, base_qacc: np.ndarray | None = None) -> np.ndarray:
+        """`torque` at the state of the last `forward`."""
+        acc = self._acc
+        acc[self._vs_arm] = qdd
+        acc[self._vs_base] = 0.0 if base_qacc is None else base_qacc
+        mujoco.mj_mulM(self.model, self.data, self._Macc, acc)
+        return self._Macc[self._vs_arm] + self.data.qfrc_bias[self._vs_arm]
+
+    def ee_kinematics(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """At the state of the last `forward`, in the world: the EE site's position (3,), orientation (3, 3)
+        and geometric Jacobian of the arm's joints (2, 3, 7): linear, angular rows (views, valid until the
+        next call)."""
+        m, d = self.model, self.data
+        mujoco.mj_jacSite(m, d, self._jac[0], self._jac[1], self._site)
+        return d.site_xpos[self._site], d.site_xmat[self._site].reshape(3, 3), self._jac[:, :, self._vs_arm]

@@ -8,6 +8,10 @@ inputs are this tick's fresh commands, or None when none came:
 * base command (v [m/s], ω [rad/s]): non-finite -> rejected; beyond the Scout's v / ω limits -> clamped.
   The base's unicycle speeds follow the command through its acceleration limits and drive the world-frame
   velocity actuators (vx = v cos yaw, vy = v sin yaw, yaw rate = ω): no lateral slip by construction.
+  Commands that come at a steady rate (the MPC's 20 Hz) are interpolated, as a base driver's velocity
+  smoother does: a new command is reached linearly over the interval since the previous one (at most
+  `base_cmd_interp_max_s`), so the speeds ramp between commands instead of jumping to each at the
+  acceleration limit; commands every tick, and the watchdog's stop, go at the acceleration limits.
 
 Watchdogs, in sim time: with no fresh torque for `arm_timeout_s` (5 ms) the arm holds (bias compensation
 plus joint damping, `tau = c(q, q̇) - M q̇ / T_hold`, T_hold = 20 ms: the velocities decay, whatever
@@ -46,6 +50,7 @@ class SimConfig:
     hold_time_constant_s: float = 0.02  # the hold damps joint velocities with this time constant
     seed: int = 0
     q_noise_rad: float = 0.0  # std of a seeded perturbation of the start q
+    base_cmd_interp_max_s: float = 0.1  # ramp a base command over its interval up to this long; 0 = off
 
     def __post_init__(self) -> None:
         if not self.timestep_s > 0:
@@ -59,6 +64,8 @@ class SimConfig:
                 )
         if not self.hold_time_constant_s > 0 or self.q_noise_rad < 0:
             raise SimError("hold_time_constant_s must be > 0 and q_noise_rad >= 0")
+        if not (math.isfinite(self.base_cmd_interp_max_s) and self.base_cmd_interp_max_s >= 0):
+            raise SimError(f"base_cmd_interp_max_s must be >= 0 s, got {self.base_cmd_interp_max_s}")
 
     @property
     def dt_ns(self) -> int:
@@ -115,6 +122,11 @@ class SimState(NamedTuple):
     contacts: int = 0  # active robot contacts (arm-base, arm-obstacle, base-obstacle) after the tick
     base_acc_v_mps2: float = 0.0  # forward acceleration of the base over the step that led here
     base_acc_omega_radps2: float = 0.0  # yaw acceleration over that step
+    # sideways speed (base frame y) and its change over the step: the velocity servos lag a turning
+    # heading, so the base slips a little, as a skid-steer does; a controller that takes v and ω alone
+    # for the base's twist misses it (µm of EE error at 0.3 rad/s)
+    base_v_lateral_mps: float = 0.0
+    base_acc_lateral_mps2: float = 0.0
 
 
 @dataclass
@@ -123,12 +135,23 @@ class _Base:
     omega_radps: float = 0.0
     cmd: tuple[float, float] = (0.0, 0.0)
     last_cmd_tick: int = -(10**12)
+    # per-tick speed steps toward `cmd` (m/s, rad/s): the acceleration limits, or less while interpolating
+    dv_step: float = 0.0
+    dw_step: float = 0.0
 
 
 @dataclass
 class _Arm:
     tau: np.ndarray = field(default_factory=lambda: np.zeros(7))
     last_tau_tick: int = -(10**12)
+
+
+def index_slice(idx: np.ndarray) -> slice | np.ndarray:
+    """A slice for contiguous ascending indices (cheaper to index with), else the indices themselves."""
+    idx = np.asarray(idx)
+    if len(idx) and np.array_equal(idx, np.arange(idx[0], idx[0] + len(idx))):
+        return slice(int(idx[0]), int(idx[0]) + len(idx))
+    return idx
 
 
 class SimCore:
@@ -159,12 +182,14 @@ class SimCore:
                 f"{self.config.timestep_s} s"
             )
         self.data = mujoco.MjData(self.model)
-        self._qadr_base, self._qadr_arm = qpos_index(self.model)
-        self._vadr_base, self._vadr_arm = dof_index(self.model)
+        # slices where the addresses are contiguous (they are in the robot's model): cheaper per tick
+        self._qadr_base, self._qadr_arm = (index_slice(a) for a in qpos_index(self.model))
+        self._vadr_base, self._vadr_arm = (index_slice(a) for a in dof_index(self.model))
+        self._yaw_adr = int(qpos_index(self.model)[0][2])
         self._site = self.model.site(EE_SITE).id
         names = [self.model.actuator(i).name for i in range(self.model.nu)]
-        self._act_arm = np.array([names.index(f"tau_{j.name}") for j in self.robot.joints])
-        self._act_base = np.array([names.index(f"vel_{n}") for n in ("base_x", "base_y", "base_yaw")])
+        self._act_arm = index_slice(np.array([names.index(f"tau_{j.name}") for j in self.robot.joints]))
+        self._act_base = [names.index(f"vel_{n}") for n in ("base_x", "base_y", "base_yaw")]
         self._tau_max = self.robot.tau_max
         self._hold_vec = np.zeros(self.model.nv)
         self._hold_out = np.zeros(self.model.nv)
@@ -172,6 +197,9 @@ class SimCore:
         self._v_max, self._w_max = b.v_max_mps, b.omega_max_radps
         self._dv_max = b.a_max_mps2 * self.config.timestep_s
         self._dw_max = b.alpha_max_radps2 * self.config.timestep_s
+        self._interp_max_ticks = int(round(self.config.base_cmd_interp_max_s / self.config.timestep_s))
+        self._dt_ns = self.config.dt_ns
+        self._dt_s = self.config.timestep_s
         self._base_start = np.zeros(3) if base_start is None else np.asarray(base_start, dtype=float)
         self._q_start = self.robot.q_home if q_start is None else self.robot.check_q(q_start)
         self.reset()
@@ -198,6 +226,7 @@ class SimCore:
         self._base_holding = True
         self._applied = np.zeros(7)
         mujoco.mj_step1(self.model, d)
+        self._base_speeds_prev = (0.0, 0.0, 0.0)  # (v, ω, lateral) of the last state read: at rest
         self._state = self._read_state()
         return self._state
 
@@ -214,14 +243,18 @@ class SimCore:
 
     def _accept_torque(self, tau: object) -> bool:
         try:
-            t = np.asarray(tau, dtype=np.float64).reshape(-1)
+            t = np.array(tau, dtype=np.float64).reshape(-1)  # a copy: the held torque is the core's own
         except (TypeError, ValueError):
             self.counters.torque_rejected += 1
             return False
-        if t.shape != (7,) or not np.all(np.isfinite(t)):
+        if t.shape != (7,):
             self.counters.torque_rejected += 1
             return False
-        if np.any(np.abs(t) > self._tau_max):
+        a = np.abs(t)
+        if not a.max() < math.inf:  # NaN or inf (NaN fails every comparison)
+            self.counters.torque_rejected += 1
+            return False
+        if (a > self._tau_max).any():
             self.counters.torque_clamped += 1
             t = np.clip(t, -self._tau_max, self._tau_max)
         self._arm.tau = t
@@ -241,8 +274,15 @@ class SimCore:
             self.counters.base_clamped += 1
             v = min(max(v, -self._v_max), self._v_max)
             w = min(max(w, -self._w_max), self._w_max)
-        self._base.cmd = (v, w)
-        self._base.last_cmd_tick = self.tick
+        b = self._base
+        interval_ticks = self.tick - b.last_cmd_tick
+        if 2 <= interval_ticks <= self._interp_max_ticks:  # a command stream: reach it when the next is due
+            b.dv_step = min(abs(v - b.v_mps) / interval_ticks, self._dv_max)
+            b.dw_step = min(abs(w - b.omega_radps) / interval_ticks, self._dw_max)
+        else:
+            b.dv_step, b.dw_step = self._dv_max, self._dw_max
+        b.cmd = (v, w)
+        b.last_cmd_tick = self.tick
         return True
 
     # ------------------------------------------------------------ the step
@@ -288,14 +328,16 @@ class SimCore:
             if not self._base_holding:
                 c.base_hold_events += 1
         self._base_holding = base_holding
-        b.v_mps += min(max(v_target - b.v_mps, -self._dv_max), self._dv_max)
-        b.omega_radps += min(max(w_target - b.omega_radps, -self._dw_max), self._dw_max)
-        yaw = d.qpos[self._qadr_base[2]]
+        dv, dw = (self._dv_max, self._dw_max) if base_holding else (b.dv_step, b.dw_step)
+        b.v_mps += min(max(v_target - b.v_mps, -dv), dv)
+        b.omega_radps += min(max(w_target - b.omega_radps, -dw), dw)
+        yaw = float(d.qpos[self._yaw_adr])
         ctrl = d.ctrl
         ctrl[self._act_arm] = tau
-        ctrl[self._act_base[0]] = b.v_mps * math.cos(yaw)
-        ctrl[self._act_base[1]] = b.v_mps * math.sin(yaw)
-        ctrl[self._act_base[2]] = b.omega_radps
+        ax, ay, aw = self._act_base
+        ctrl[ax] = b.v_mps * math.cos(yaw)
+        ctrl[ay] = b.v_mps * math.sin(yaw)
+        ctrl[aw] = b.omega_radps
 
         mujoco.mj_step2(self.model, d)
         self.tick += 1
@@ -308,28 +350,35 @@ class SimCore:
         base = d.qpos[self._qadr_base].copy()
         bvel = d.qvel[self._vadr_base].copy()
         yaw = float(base[2])
+        vx, vy, wz = bvel.tolist()
         quat = np.empty(4)
         mujoco.mju_mat2Quat(quat, d.site_xmat[self._site])
-        acc = d.qacc[self._vadr_base]  # the step's accelerations (mj_step1 does not touch qacc)
         c, s = math.cos(yaw), math.sin(yaw)
-        # d/dt (vx cos + vy sin) = ax cos + ay sin + ω (-vx sin + vy cos)
-        acc_v = float(acc[0] * c + acc[1] * s + bvel[2] * (-bvel[0] * s + bvel[1] * c))
+        # the step's accelerations as the velocity change over it: qacc is the acceleration before the
+        # implicit integration of the velocity servos' damping, ~1.3x the realized one on this base
+        v_fwd, v_lat = vx * c + vy * s, vy * c - vx * s
+        v_prev, w_prev, lat_prev = self._base_speeds_prev
+        acc_v, aw = (v_fwd - v_prev) / self._dt_s, (wz - w_prev) / self._dt_s
+        acc_lat = (v_lat - lat_prev) / self._dt_s
+        self._base_speeds_prev = (v_fwd, wz, v_lat)
         return SimState(
-            tick=self.tick,
-            sim_time_ns=self.tick * self.config.dt_ns,
-            base_pose=base,
-            base_qvel=bvel,
-            base_v_mps=float(bvel[0] * math.cos(yaw) + bvel[1] * math.sin(yaw)),
-            base_omega_radps=float(bvel[2]),
-            q=d.qpos[self._qadr_arm].copy(),
-            qd=d.qvel[self._vadr_arm].copy(),
-            tau=np.array(self._applied, dtype=float),
-            ee_pos_m=d.site_xpos[self._site].copy(),
-            ee_quat_wxyz=quat,
-            arm_holding=self._arm_holding,
-            base_holding=self._base_holding,
-            rejected_commands=self.counters.rejected_total,
-            contacts=int(d.ncon),  # the floor collides with nothing, so every contact involves the robot
-            base_acc_v_mps2=acc_v,
-            base_acc_omega_radps2=float(acc[2]),
+            self.tick,
+            self.tick * self._dt_ns,
+            base,
+            bvel,
+            v_fwd,
+            wz,
+            d.qpos[self._qadr_arm].copy(),
+            d.qvel[self._vadr_arm].copy(),
+            np.array(self._applied, dtype=float),
+            d.site_xpos[self._site].copy(),
+            quat,
+            self._arm_holding,
+            self._base_holding,
+            self.counters.rejected_total,
+            int(d.ncon),  # the floor collides with nothing, so every contact involves the robot
+            acc_v,
+            aw,
+            v_lat,
+            acc_lat,
         )

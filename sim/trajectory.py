@@ -27,6 +27,7 @@ has a continuous angular velocity. Angular velocity and acceleration are the ana
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -161,40 +162,55 @@ def rotation_error(q_ref_wxyz: np.ndarray, q_wxyz: np.ndarray) -> np.ndarray:
     return 2.0 * quat_log(qe)
 
 
-def _tmul(a: tuple, b: tuple) -> tuple:
-    aw, ax, ay, az = a
+# plain-float quaternion steps (tuples) for the hot path: one call each, no numpy
+
+
+def _conj_mul_log(a: tuple, b: tuple) -> tuple:
+    """log(a* ⊗ b) (the pure part, = rotation vector / 2) of unit quaternions as tuples (wxyz)."""
+    aw, ax, ay, az = a[0], -a[1], -a[2], -a[3]
     bw, bx, by, bz = b
+    w = aw * bw - ax * bx - ay * by - az * bz
+    x = aw * bx + ax * bw + ay * bz - az * by
+    y = aw * by - ax * bz + ay * bw + az * bx
+    z = aw * bz + ax * by - ay * bx + az * bw
+    s = math.sqrt(x * x + y * y + z * z)
+    if s < 1e-12:
+        return (x, y, z)
+    f = math.atan2(s, w) / s
+    return (f * x, f * y, f * z)
+
+
+def _mul_conj_log(a: tuple, b: tuple) -> tuple:
+    """log(a ⊗ b*) (the pure part) of unit quaternions as tuples (wxyz)."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b[0], -b[1], -b[2], -b[3]
+    w = aw * bw - ax * bx - ay * by - az * bz
+    x = aw * bx + ax * bw + ay * bz - az * by
+    y = aw * by - ax * bz + ay * bw + az * bx
+    z = aw * bz + ax * by - ay * bx + az * bw
+    s = math.sqrt(x * x + y * y + z * z)
+    if s < 1e-12:
+        return (x, y, z)
+    f = math.atan2(s, w) / s
+    return (f * x, f * y, f * z)
+
+
+def _mul_exp(q: tuple, L: tuple, u: float) -> tuple:
+    """q ⊗ exp(u L) for a quaternion q and a log L (3,), as tuples: slerp from q, fraction u."""
+    v0, v1, v2 = u * L[0], u * L[1], u * L[2]
+    a = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    if a < 1e-12:
+        bw, bx, by, bz = 1.0, v0, v1, v2
+    else:
+        f = math.sin(a) / a
+        bw, bx, by, bz = math.cos(a), f * v0, f * v1, f * v2
+    aw, ax, ay, az = q
     return (
         aw * bw - ax * bx - ay * by - az * bz,
         aw * bx + ax * bw + ay * bz - az * by,
         aw * by - ax * bz + ay * bw + az * bx,
         aw * bz + ax * by - ay * bx + az * bw,
     )
-
-
-def _tconj(q: tuple) -> tuple:
-    return (q[0], -q[1], -q[2], -q[3])
-
-
-def _tlog(q: tuple) -> tuple:
-    s = math.sqrt(q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    if s < 1e-12:
-        return (q[1], q[2], q[3])
-    f = math.atan2(s, q[0]) / s
-    return (f * q[1], f * q[2], f * q[3])
-
-
-def _texp(v: tuple) -> tuple:
-    a = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-    if a < 1e-12:
-        return (1.0, v[0], v[1], v[2])
-    f = math.sin(a) / a
-    return (math.cos(a), f * v[0], f * v[1], f * v[2])
-
-
-def _tslerp(a: tuple, b: tuple, u: float) -> tuple:
-    lg = _tlog(_tmul(_tconj(a), b))
-    return _tmul(a, _texp((u * lg[0], u * lg[1], u * lg[2])))
 
 
 # ---------------------------------------------------------------- scalar schemes (vectorized over dims)
@@ -240,18 +256,23 @@ class _Lspb:
         self.dv = np.diff(v, axis=0)  # (n, d)
         self.tb = tb
         self.t0, self.t1 = float(times[0]), float(times[-1])
+        self._blends = list(zip(c.tolist(), self.dv.tolist(), strict=True))  # plain floats: the hot path
+        self._p0 = self.p0.tolist()
 
-    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        p = self.p0.copy()
-        v = np.zeros_like(p)
-        a = np.zeros_like(p)
-        for ci, dvi in zip(self.centres, self.dv, strict=True):
+    def __call__(self, t: float) -> tuple[list, list, list]:
+        p = list(self._p0)
+        d = len(p)
+        v = [0.0] * d
+        a = [0.0] * d
+        for ci, dvi in self._blends:
             r, dr, ddr = _smooth_ramp(t - ci, self.tb)
             if r == 0.0 and dr == 0.0:
                 break  # later blends have not started either
-            p += dvi * r
-            v += dvi * dr
-            a += dvi * ddr
+            for j in range(d):
+                x = dvi[j]
+                p[j] += x * r
+                v[j] += x * dr
+                a[j] += x * ddr
         return p, v, a
 
 
@@ -266,18 +287,21 @@ class _BSpline:
         self.n_spans = len(self.ctrl) - 3
         self.t0, self.t1 = float(times[0]), float(times[-1])
         self.h = (self.t1 - self.t0) / self.n_spans
+        # per span and dimension, the coefficients of u^3, u^2, u, 1 as plain floats: made once
+        self._coef = [(self._M @ self.ctrl[k : k + 4]).T.tolist() for k in range(self.n_spans)]
 
-    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def __call__(self, t: float) -> tuple[list, list, list]:
         x = (min(max(t, self.t0), self.t1) - self.t0) / self.h
         k = min(int(x), self.n_spans - 1)
         u = x - k
-        P = self.ctrl[k : k + 4]  # (4, d)
-        C = self._M @ P  # (4, d): coefficients of u^3, u^2, u, 1
-        p = ((C[0] * u + C[1]) * u + C[2]) * u + C[3]
-        v = ((3 * C[0] * u + 2 * C[1]) * u + C[2]) / self.h
-        a = (6 * C[0] * u + 2 * C[1]) / (self.h * self.h)
-        if t < self.t0 or t > self.t1:
-            v, a = np.zeros_like(v), np.zeros_like(a)
+        h = self.h
+        hh = h * h
+        inside = self.t0 <= t <= self.t1
+        p, v, a = [], [], []
+        for c0, c1, c2, c3 in self._coef[k]:  # per dimension
+            p.append(((c0 * u + c1) * u + c2) * u + c3)
+            v.append(((3 * c0 * u + 2 * c1) * u + c2) / h if inside else 0.0)
+            a.append((6 * c0 * u + 2 * c1) / hh if inside else 0.0)
         return p, v, a
 
 
@@ -291,23 +315,27 @@ class _CatmullRom:
             m[i] = (values[i + 1] - values[i - 1]) / (times[i + 1] - times[i - 1])
         self.times, self.values, self.tangents = times.astype(float), values.astype(float), m
         self.t0, self.t1 = float(times[0]), float(times[-1])
+        self._ts, self._vs, self._ms = self.times.tolist(), self.values.tolist(), m.tolist()  # plain floats
 
-    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        ts = self.times
+    def __call__(self, t: float) -> tuple[list, list, list]:
+        ts = self._ts
         if t <= self.t0 or t >= self.t1:
-            p = self.values[0] if t <= self.t0 else self.values[-1]
-            return p.copy(), np.zeros_like(p), np.zeros_like(p)
-        k = min(int(np.searchsorted(ts, t, side="right")) - 1, len(ts) - 2)
+            p = self._vs[0] if t <= self.t0 else self._vs[-1]
+            return list(p), [0.0] * len(p), [0.0] * len(p)
+        k = min(bisect.bisect_right(ts, t) - 1, len(ts) - 2)
         dt = ts[k + 1] - ts[k]
         u = (t - ts[k]) / dt
-        p0, p1, m0, m1 = self.values[k], self.values[k + 1], self.tangents[k] * dt, self.tangents[k + 1] * dt
         u2, u3 = u * u, u * u * u
         h00, h10, h01, h11 = 2 * u3 - 3 * u2 + 1, u3 - 2 * u2 + u, -2 * u3 + 3 * u2, u3 - u2
         d00, d10, d01, d11 = 6 * u2 - 6 * u, 3 * u2 - 4 * u + 1, -6 * u2 + 6 * u, 3 * u2 - 2 * u
         e00, e10, e01, e11 = 12 * u - 6, 6 * u - 4, -12 * u + 6, 6 * u - 2
-        p = h00 * p0 + h10 * m0 + h01 * p1 + h11 * m1
-        v = (d00 * p0 + d10 * m0 + d01 * p1 + d11 * m1) / dt
-        a = (e00 * p0 + e10 * m0 + e01 * p1 + e11 * m1) / (dt * dt)
+        dt2 = dt * dt
+        p, v, a = [], [], []
+        for p0, p1, t0, t1 in zip(self._vs[k], self._vs[k + 1], self._ms[k], self._ms[k + 1], strict=True):
+            m0, m1 = t0 * dt, t1 * dt
+            p.append(h00 * p0 + h10 * m0 + h01 * p1 + h11 * m1)
+            v.append((d00 * p0 + d10 * m0 + d01 * p1 + d11 * m1) / dt)
+            a.append((e00 * p0 + e10 * m0 + e01 * p1 + e11 * m1) / dt2)
         return p, v, a
 
 
@@ -380,6 +408,9 @@ class Trajectory:
         self._inner = np.array(inner)
         self._qt = [tuple(float(c) for c in q) for q in self._quats]  # plain floats for the hot path
         self._it = [tuple(float(c) for c in q) for q in self._inner]
+        self._q0 = self._qt[0]
+        self._seg_log = [_conj_mul_log(a, b) for a, b in zip(self._qt[:-1], self._qt[1:], strict=True)]
+        self._inner_log = [_conj_mul_log(a, b) for a, b in zip(self._it[:-1], self._it[1:], strict=True)]
 
     @property
     def duration_s(self) -> float:
@@ -390,22 +421,23 @@ class Trajectory:
         s = min(max(s, 0.0), n - 1.0)
         k = min(int(s), n - 2)
         u = s - k
-        q0, q1, a0, a1 = self._qt[k], self._qt[k + 1], self._it[k], self._it[k + 1]
-        return _tslerp(_tslerp(q0, q1, u), _tslerp(a0, a1, u), 2 * u * (1 - u))
+        # slerp(q0, q1, u) = q0 exp(u log(q0* q1)), the logs made once per segment
+        qa = _mul_exp(self._qt[k], self._seg_log[k], u)
+        qb = _mul_exp(self._it[k], self._inner_log[k], u)
+        return _mul_exp(qa, _conj_mul_log(qa, qb), 2 * u * (1 - u))
 
     def quat_at_progress(self, s: float) -> np.ndarray:
         """The orientation at progress s in [0, n-1] (s = i at waypoint i)."""
         return quat_normalize(np.array(self._squad(s)))
 
-    def sample(self, t_s: float) -> TrajectorySample:
-        """Pose, twist and acceleration at time t_s [s] (world frame)."""
+    def sample_lists(self, t_s: float) -> tuple[list, list, list, list, list, list]:
+        """`sample` as plain-float lists (pos, quat, vel, omega, acc, alpha): for the 1 kHz loop."""
         pv, vv, av = self._scheme(float(t_s))
         pos, vel, acc = pv[:3], vv[:3], av[:3]
         if self._constant_rot:
-            z = np.zeros(3)
-            return TrajectorySample(pos, self._quats[0].copy(), vel, z, acc, z.copy())
+            return pos, list(self._q0), vel, [0.0, 0.0, 0.0], acc, [0.0, 0.0, 0.0]
         s, sd, sdd = float(pv[3]), float(vv[3]), float(av[3])
-        q = self.quat_at_progress(s)
+        q = self.quat_at_progress(s).tolist()
         # ω per unit progress (world): ω_s(x) = 2 log(q(x+h) q(x-h)*) / 2h, on x in [h, n-1-h];
         # its derivative in s by a difference over a window of 2 h2 kept inside that range
         n1 = len(self._quats) - 1.0
@@ -413,11 +445,18 @@ class Trajectory:
         w_s = self._omega_per_progress(min(max(s, h), n1 - h), h)
         x1 = min(max(s - h2, h), n1 - h - 2 * h2)
         x2 = x1 + 2 * h2
-        dw_s = (self._omega_per_progress(x2, h) - self._omega_per_progress(x1, h)) / (x2 - x1)
-        return TrajectorySample(pos, q, vel, w_s * sd, acc, dw_s * sd * sd + w_s * sdd)
+        w1, w2 = self._omega_per_progress(x1, h), self._omega_per_progress(x2, h)
+        omega = [w * sd for w in w_s]
+        alpha = [(b - a) / (x2 - x1) * sd * sd + w * sdd for a, b, w in zip(w1, w2, w_s, strict=True)]
+        return pos, q, vel, omega, acc, alpha
 
-    def _omega_per_progress(self, x: float, h: float) -> np.ndarray:
-        return np.array(_tlog(_tmul(self._squad(x + h), _tconj(self._squad(x - h))))) / h
+    def sample(self, t_s: float) -> TrajectorySample:
+        """Pose, twist and acceleration at time t_s [s] (world frame)."""
+        return TrajectorySample(*(np.array(x) for x in self.sample_lists(t_s)))
+
+    def _omega_per_progress(self, x: float, h: float) -> tuple[float, float, float]:
+        w = _mul_conj_log(self._squad(x + h), self._squad(x - h))
+        return w[0] / h, w[1] / h, w[2] / h
 
     def sample_world_T(self, t_s: float) -> np.ndarray:
         """The 4x4 world pose at t_s."""

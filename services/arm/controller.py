@@ -19,6 +19,13 @@ Per tick, from the measured state (arm q, q̇; base pose and unicycle speeds) an
 4. `tau = M qdd_ref + c(q, q̇, base velocity) + M_arm,base a_base` (MuJoCo on the controller's own model:
    the bias includes the base's velocity, the last term its measured acceleration), clamped to ±tau_max.
 
+`step` evaluates steps 1-3 in world coordinates: every vector above times R_world_A. That is the same law
+(the gains act per 3-D block, isotropically; J⁺, N, H and ∇H do not change under the rotation), so the
+torque is the same, without rotating anything into A. One MuJoCo pass per tick gives the dynamics and the
+EE pose and Jacobian; the Hessian, J̇q̇, H and ∇H come from the Jacobian's columns (sim.kinematics), and
+the one Cholesky factor of J Jᵀ that gives H also gives J⁺ (undamped) for step 3. The loop runs at 1 kHz
+in Python: scalar work is done in plain floats, vectors in as few numpy calls as the algebra allows.
+
 The base's acceleration is not in the state: the core differentiates the measured unicycle speeds
 (first-order filter, `base_acc_tau_s`). Everything depends only on the sequence of states given, so a
 lockstep run is reproducible bit for bit. The core never reads a clock.
@@ -35,9 +42,8 @@ import numpy as np
 
 from services.errors import ServicesError
 from sim.kinematics import ArmDynamics, ArmKinematics
-from sim.model import dof_index
 from sim.robot import Robot, load_robot
-from sim.trajectory import Trajectory, TrajectorySample, matrix_to_quat, quat_log, quat_to_matrix
+from sim.trajectory import Trajectory, TrajectorySample, quat_to_matrix
 
 
 class ArmControllerError(ServicesError):
@@ -99,6 +105,8 @@ class ArmMeasurement(NamedTuple):
     qd: np.ndarray  # (7,) rad/s
     # measured (v̇ m/s², ω̇ rad/s²) of the base when the state carries it; None: the controller estimates it
     base_acc: tuple[float, float] | None = None
+    # the base's sideways speed (base frame y) [m/s] and its rate [m/s²]: the slip of a turning base
+    base_lateral: tuple[float, float] = (0.0, 0.0)
 
 
 class ArmCommand(NamedTuple):
@@ -111,6 +119,34 @@ class ArmCommand(NamedTuple):
     pos_err_m: float  # |p_d - p|
     rot_err_rad: float  # angle of R_d Rᵀ
     clamped: bool  # the torque hit ±tau_max
+
+
+def _rotation_vector(R: list) -> tuple[float, float, float]:
+    """Rotation vector (rad) of a rotation matrix given as nested lists: 2 log(q), q its unit quaternion
+    with w >= 0 (Shepperd's method, as sim.trajectory.matrix_to_quat; plain floats: it runs every tick)."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+    tr = r00 + r11 + r22
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        w, x, y, z = 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
+    elif r00 > r11 and r00 > r22:
+        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
+        w, x, y, z = (r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s
+    elif r11 > r22:
+        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
+        w, x, y, z = (r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s
+    else:
+        s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
+        w, x, y, z = (r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if w < 0:
+        n = -n
+    w, x, y, z = w / n, x / n, y / n, z / n
+    sv = math.sqrt(x * x + y * y + z * z)
+    if sv < 1e-12:
+        return 2.0 * x, 2.0 * y, 2.0 * z
+    f = 2.0 * math.atan2(sv, w) / sv
+    return f * x, f * y, f * z
 
 
 class ArmController:
@@ -142,9 +178,6 @@ class ArmController:
         self.gains = gains or ArmGains()
         self.kin = ArmKinematics(self.robot)
         self.dyn = ArmDynamics(model)
-        self._vadr_base, self._vadr_arm = dof_index(self.dyn.model)
-        self._acc_vec = np.zeros(self.dyn.model.nv)
-        self._acc_out = np.zeros(self.dyn.model.nv)
         self._T_base_A = self.robot.T_base_armbase
         self._tau_max = self.robot.tau_max
         lo, hi = self.robot.q_lower, self.robot.q_upper
@@ -155,9 +188,14 @@ class ArmController:
         self._kd = np.array([g.kd_pos] * 3 + [g.kd_rot] * 3)
         self._eye6 = np.eye(6)
         self._R_base_A = self._T_base_A[:3, :3].copy()
+        # the mount is usually unrotated: R_A_world is then Rz(yaw)ᵀ, no matmul needed
+        self._R_A_base = None if np.array_equal(self._R_base_A, np.eye(3)) else self._R_base_A.T.copy()
         self._t_base_A = [float(v) for v in self._T_base_A[:3, 3]]
-        self._e, self._xd_d, self._xdd_d = np.empty(6), np.empty(6), np.empty(6)
+        self._limit_gain = self.gains.k_limit / (self._margin * self._margin)
         self._base_qvel = np.zeros(3)
+        self._base_qacc = np.zeros(3)
+        self._quat_key: list | None = None  # the last reference quaternion and its matrix (cache)
+        self._R_world_d_cache = np.eye(3)
         self.reset()
 
     def reset(self) -> None:
@@ -183,6 +221,52 @@ class ArmController:
         self._prev_t_s, self._prev_v, self._prev_w = t_s, v_mps, omega_radps
         return self._acc_v, self._acc_w
 
+    def _relative_reference(
+        self,
+        t_s: float,
+        x: float,
+        y: float,
+        yaw: float,
+        v: float,
+        w: float,
+        vd: float,
+        wd: float,
+        u: float = 0.0,
+        ud: float = 0.0,
+    ) -> tuple[tuple[float, ...], tuple[list, ...]]:
+        """The reference relative to the moving arm base A, in world coordinates (Rᵀ of these is the A-frame
+        reference of the module docstring): r = p_d - p_A, ṙ - ω_b × r, ω_d - ω_b, the relative acceleration
+        and α_d - α_b - ω_b × ω_d, 15 plain floats; and the world-frame sample (Trajectory.sample_lists).
+        The base's planar twist is (v forward, u sideways, ω), its rates (vd, ud, wd)."""
+        smp = self.trajectory.sample_lists(t_s)
+        (px, py, pz), _, (vx, vy, vz), (ox, oy, oz), (ax, ay, az), (alx, aly, alz) = smp
+        c, s = math.cos(yaw), math.sin(yaw)
+        tx, ty, tz = self._t_base_A
+        # base origin -> arm base in the world, and the arm base's world velocity and acceleration
+        rx, ry = c * tx - s * ty, s * tx + c * ty
+        vAx, vAy = v * c - u * s - w * ry, v * s + u * c + w * rx
+        # d/dt R(yaw) (v, u) = R(yaw) (vd - ω u, ud + ω v), plus the mount's α × ρ and ω × (ω × ρ)
+        aAx = (vd - w * u) * c - (ud + w * v) * s - wd * ry - w * w * rx
+        aAy = (vd - w * u) * s + (ud + w * v) * c + wd * rx - w * w * ry
+        r0, r1, r2 = px - (x + rx), py - (y + ry), pz - tz
+        d0, d1, d2 = vx - vAx, vy - vAy, vz
+        dd0, dd1, dd2 = ax - aAx, ay - aAy, az
+        # ω_b = (0, 0, w): ω × u = (-w u_y, w u_x, 0)
+        rel = (
+            *(r0, r1, r2),
+            *(d0 + w * r1, d1 - w * r0, d2),
+            *(ox, oy, oz - w),
+            *(dd0 + wd * r1 + 2.0 * w * d1 - w * w * r0, dd1 - wd * r0 - 2.0 * w * d0 - w * w * r1, dd2),
+            *(alx + w * oy, aly - w * ox, alz - wd),
+        )
+        return rel, smp
+
+    def _R_world_d(self, quat_wxyz: list) -> np.ndarray:
+        """The reference orientation as a matrix; a constant one (most paths) is converted once."""
+        if quat_wxyz != self._quat_key:
+            self._quat_key, self._R_world_d_cache = quat_wxyz, quat_to_matrix(quat_wxyz)
+        return self._R_world_d_cache
+
     def reference_in_arm_frame(
         self,
         t_s: float,
@@ -190,54 +274,37 @@ class ArmController:
         base_v_mps: float,
         base_omega_radps: float,
         base_acc: tuple[float, float] = (0.0, 0.0),
+        base_lateral: tuple[float, float] = (0.0, 0.0),
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, TrajectorySample]:
         """The trajectory at t_s seen from the moving arm base A (the base moves in the plane, yaw only).
 
         Returns (p_d (3,), R_d (3, 3), v_d, omega_d, a_d, alpha_d) in A, and the world-frame sample.
         """
-        smp = self.trajectory.sample(t_s)
-        x, y, yaw = float(base_pose[0]), float(base_pose[1]), float(base_pose[2])
+        x, y, yaw = (float(v) for v in base_pose)
+        rel, smp = self._relative_reference(
+            t_s,
+            x,
+            y,
+            yaw,
+            float(base_v_mps),
+            float(base_omega_radps),
+            float(base_acc[0]),
+            float(base_acc[1]),
+            float(base_lateral[0]),
+            float(base_lateral[1]),
+        )
         c, s = math.cos(yaw), math.sin(yaw)
-        Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        Rt = (Rz @ self._R_base_A).T  # R_A_world
-        w, wd, v, vd = base_omega_radps, base_acc[1], base_v_mps, base_acc[0]
-        # base origin -> arm base in the world, and the arm base's world velocity and acceleration
-        rx, ry, rz = (
-            c * self._t_base_A[0] - s * self._t_base_A[1],
-            s * self._t_base_A[0] + c * self._t_base_A[1],
-            self._t_base_A[2],
-        )
-        vAx, vAy = v * c - w * ry, v * s + w * rx
-        aAx = vd * c - v * w * s - wd * ry - w * w * rx
-        aAy = vd * s + v * w * c + wd * rx - w * w * ry
-        px, py, pz = smp.pos_m
-        r0, r1, r2 = px - (x + rx), py - (y + ry), pz - rz
-        vx, vy, vz = smp.vel_mps
-        d0, d1, d2 = vx - vAx, vy - vAy, vz
-        ax, ay, az = smp.acc_mps2
-        dd0, dd1, dd2 = ax - aAx, ay - aAy, az
-        # ω_b = (0, 0, w): ω × u = (-w u_y, w u_x, 0)
-        p_d = Rt @ np.array([r0, r1, r2])
-        v_d = Rt @ np.array([d0 + w * r1, d1 - w * r0, d2])
-        a_d = Rt @ np.array(
-            [
-                dd0 + wd * r1 + 2.0 * w * d1 - w * w * r0,
-                dd1 - wd * r0 - 2.0 * w * d0 - w * w * r1,
-                dd2,
-            ]
-        )
-        R_d = Rt @ quat_to_matrix(smp.quat_wxyz)
-        ox, oy, oz = smp.omega_radps
-        om_d = Rt @ np.array([ox, oy, oz - w])
-        alx, aly, alz = smp.alpha_radps2
-        al_d = Rt @ np.array([alx + w * oy, aly - w * ox, alz - wd])
-        return p_d, R_d, v_d, om_d, a_d, al_d, smp
+        Rt = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])  # Rz(yaw)ᵀ
+        if self._R_A_base is not None:
+            Rt = self._R_A_base @ Rt
+        p, v, om, a, al = (Rt @ np.array(rel[i : i + 3]) for i in range(0, 15, 3))
+        R_d = Rt @ self._R_world_d(smp[1])
+        return p, R_d, v, om, a, al, TrajectorySample(*map(np.array, smp))
 
     def joint_limit_push(self, q: np.ndarray) -> np.ndarray:
         """(7,) push away from the limits [rad/s²]: k_limit (depth / margin)², inside the margins only."""
-        lo = np.maximum(self._lim_lo - q, 0.0) / self._margin
-        hi = np.maximum(q - self._lim_hi, 0.0) / self._margin
-        return self.gains.k_limit * (lo * lo - hi * hi)
+        d = np.minimum(np.maximum(q, self._lim_lo), self._lim_hi) - q  # > 0 below the low margin, < 0 above
+        return d * np.abs(d) * self._limit_gain
 
     # ------------------------------------------------------------ the step
 
@@ -259,8 +326,12 @@ class ArmController:
         qd = np.asarray(meas.qd, dtype=np.float64)
         base_pose = np.asarray(meas.base_pose, dtype=np.float64)
         v_b, w_b = float(meas.base_v_mps), float(meas.base_omega_radps)
-        checksum = float(q.sum() + qd.sum() + base_pose.sum()) + v_b + w_b  # nan/inf if any entry is
-        if q.shape != (7,) or qd.shape != (7,) or base_pose.shape != (3,) or not math.isfinite(checksum):
+        if q.shape != (7,) or qd.shape != (7,) or base_pose.shape != (3,):
+            checksum = math.nan
+        else:
+            x_b, y_b, yaw_b = base_pose.tolist()
+            checksum = float((q + qd).sum()) + x_b + y_b + yaw_b + v_b + w_b  # nan/inf if any entry is
+        if not math.isfinite(checksum):
             raise ArmControllerError(
                 f"state needs 7 q, 7 qd, 3 base pose values, all finite; got q={q.tolist()}, "
                 f"qd={qd.tolist()}, base={base_pose.tolist()}, v={v_b}, omega={w_b}"
@@ -269,46 +340,57 @@ class ArmController:
         acc = self.base_acceleration(t_s, v_b, w_b)  # keeps the estimate current either way
         if meas.base_acc is not None and math.isfinite(meas.base_acc[0] + meas.base_acc[1]):
             acc = (float(meas.base_acc[0]), float(meas.base_acc[1]))
-        p_d, R_d, v_d, om_d, a_d, al_d, smp = self.reference_in_arm_frame(t_s, base_pose, v_b, w_b, acc)
+        u_b, ud_b = meas.base_lateral
+        if not math.isfinite(u_b + ud_b):
+            u_b = ud_b = 0.0
+        rel, smp = self._relative_reference(t_s, x_b, y_b, yaw_b, v_b, w_b, acc[0], acc[1], u_b, ud_b)
 
-        ks = self.kin.compute(q, qd)
-        T, J = ks.T_armbase_ee, ks.jacobian
-        e, xd_d, xdd_d = self._e, self._xd_d, self._xdd_d
-        e[:3] = p_d - T[:3, 3]
-        e[3:] = 2.0 * quat_log(matrix_to_quat(R_d @ T[:3, :3].T))  # rotation vector of R_d Rᵀ (in A)
-        xd_d[:3], xd_d[3:] = v_d, om_d
-        xdd_d[:3], xdd_d[3:] = a_d, al_d
+        # MuJoCo on the controller's model: M, the bias, and the EE pose and Jacobian (world) in one pass
+        c, s = math.cos(yaw_b), math.sin(yaw_b)
+        bq = self._base_qvel
+        bq[0], bq[1], bq[2] = v_b * c - u_b * s, v_b * s + u_b * c, w_b
+        dyn = self.dyn
+        dyn.forward(q, qd, base_pose, bq)
+        p_world_ee, R_world_ee, J_world = dyn.ee_kinematics()
+        # The law of the module docstring in world coordinates: it is R_world_A times the A-frame one (the
+        # gains act per 3-D block, isotropically), so q̈ and the torque are the same without rotating into A.
+        J = J_world.reshape(6, 7)  # arm columns (a view of MuJoCo's buffer: valid this tick)
+        _, jdot_qd, H, grad_H, J_pinv = self.kin.differential(J, qd)
+        (px, py, pz), quat_d = smp[0], smp[1]
+        ex, ey, ez = p_world_ee.tolist()
+        dx, dy, dz = px - ex, py - ey, pz - ez
+        rx, ry, rz = _rotation_vector((self._R_world_d(quat_d) @ R_world_ee.T).tolist())  # of R_d Rᵀ
+        e = np.array([dx, dy, dz, rx, ry, rz])
+        xd_d, xdd_d = np.array(rel[3:9]), np.array(rel[9:15])  # (v_d, ω_d), (a_d, α_d)
         xdd_ref = xdd_d + self._kd * (xd_d - J @ qd) + self._kp * e
 
-        H = ks.manipulability
-        A = J @ J.T
-        if H < g.singular_manip:  # damped least squares near singularities
-            A += (g.damping_max**2) * (1.0 - (H / g.singular_manip) ** 2) * self._eye6
-        J_pinv = J.T @ np.linalg.inv(A)  # (7, 6)
-        qdd = J_pinv @ (xdd_ref - ks.jdot_qd)
         alpha = 0.0 if (q_posture is not None and self.nullspace == "posture") else g.alpha
-        null = alpha * ks.manipulability_grad + self.joint_limit_push(q) - g.beta * qd
+        null = self.joint_limit_push(q) - g.beta * qd
+        if alpha != 0.0:
+            null += alpha * grad_H
         if q_posture is not None:
             null += g.k_posture * (q_posture - q)
-        qdd += null - J_pinv @ (J @ null)  # N null, N = I - J⁺J
+        # q̈ = J⁺ (ẍ_ref - J̇q̇) + N null with N = I - J⁺J, as null + J⁺ (ẍ_ref - J̇q̇ - J null): one product
+        task = xdd_ref - jdot_qd - J @ null
+        if J_pinv is not None and not H < g.singular_manip:
+            qdd = null + J_pinv @ task  # the kinematics' own (J Jᵀ)⁻¹: no second factorization
+        else:
+            A = J @ J.T
+            if H < g.singular_manip:  # damped least squares near singularities
+                A += (g.damping_max**2) * (1.0 - (H / g.singular_manip) ** 2) * self._eye6
+            qdd = null + J.T @ np.linalg.solve(A, task)
 
-        c, s = math.cos(base_pose[2]), math.sin(base_pose[2])
-        bq = self._base_qvel
-        bq[0], bq[1], bq[2] = v_b * c, v_b * s, w_b
-        M, bias = self.dyn.compute(q, qd, base_pose, bq)
-        tau = M @ qdd + bias
-        if acc[0] != 0.0 or acc[1] != 0.0:  # M_arm,base · base acceleration (world x, y, yaw)
-            av = self._acc_vec
-            av[self._vadr_base] = (acc[0] * c - v_b * w_b * s, acc[0] * s + v_b * w_b * c, acc[1])
-            mujoco.mj_mulM(self.dyn.model, self.dyn.data, self._acc_out, av)
-            tau += self._acc_out[self._vadr_arm]
-        over = np.abs(tau) > self._tau_max
-        clamped = bool(over.any())
+        # the base's world acceleration (x, y, yaw): M_arm,base · it joins M q̈ + c in one product
+        ba = self._base_qacc
+        a_fwd, a_side = acc[0] - w_b * u_b, ud_b + w_b * v_b  # base-frame acceleration of the origin
+        ba[0], ba[1], ba[2] = a_fwd * c - a_side * s, a_fwd * s + a_side * c, acc[1]
+        tau = dyn.torque_now(qdd, ba)
+        clamped = bool((np.abs(tau) > self._tau_max).any())
         if clamped:
             tau = np.clip(tau, -self._tau_max, self._tau_max)
-        pos_err = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
-        rot_err = math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5])
-        return ArmCommand(tau, smp.pos_m, smp.quat_wxyz, H, pos_err, rot_err, clamped)
+        pos_err = math.sqrt(dx * dx + dy * dy + dz * dz)
+        rot_err = math.sqrt(rx * rx + ry * ry + rz * rz)
+        return ArmCommand(tau, np.array(smp[0]), np.array(smp[1]), H, pos_err, rot_err, clamped)
 
     def horizon(self, t_s: float, n_steps: int, dt_s: float) -> list[tuple[float, np.ndarray, np.ndarray]]:
         """The EE reference over a horizon: [(t, pos_m (3,), quat_wxyz (4,)) for t = t_s + k dt_s, k < n]."""
@@ -380,13 +462,14 @@ def measurement_from_sim(state: object) -> ArmMeasurement:
         state.q,
         state.qd,
         (state.base_acc_v_mps2, state.base_acc_omega_radps2),
+        (state.base_v_lateral_mps, state.base_acc_lateral_mps2),
     )
 
 
 def measurement_from_msg(msg: object) -> ArmMeasurement:
     """ArmMeasurement from an irmpc.v1.RobotState message; ArmControllerError if it is malformed."""
-    q = np.fromiter(msg.q, dtype=np.float64, count=len(msg.q))
-    qd = np.fromiter(msg.qd, dtype=np.float64, count=len(msg.qd))
+    q = np.array(msg.q[:], dtype=np.float64)  # a slice is a plain list: faster than iterating the field
+    qd = np.array(msg.qd[:], dtype=np.float64)
     if q.shape != (7,) or qd.shape != (7,):
         raise ArmControllerError(f"RobotState needs 7 q and 7 qd, got {q.size} and {qd.size}")
     return ArmMeasurement(
@@ -398,6 +481,7 @@ def measurement_from_msg(msg: object) -> ArmMeasurement:
         q,
         qd,
         (float(msg.base_acc_v), float(msg.base_acc_omega)),
+        (float(msg.base_v_lateral), float(msg.base_acc_lateral)),
     )
 
 

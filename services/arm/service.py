@@ -77,6 +77,7 @@ class ArmService:
         self.controller = controller
         self.mpc_period_ticks = mpc_period_ticks
         self.horizon_steps, self.horizon_dt_s = horizon_steps, horizon_dt_s
+        self._horizon_offsets_ns = [int(round(k * horizon_dt_s * 1e9)) for k in range(horizon_steps)]
         self.bad = BadInput(log)
         self.counters = {
             "states": 0,
@@ -139,33 +140,34 @@ class ArmService:
         if sample.kind != zenoh.SampleKind.PUT:
             return
         with self._lock:  # one state at a time, in order
-            key = str(sample.key_expr)
             msg = self._state
             try:
                 msg.ParseFromString(sample.payload.to_bytes())
                 meas = measurement_from_msg(msg)
             except (DecodeError, ArmControllerError) as exc:
-                self.bad.record(key, f"bad RobotState: {exc}")
+                self.bad.record(str(sample.key_expr), f"bad RobotState: {exc}")
                 return
-            self.counters["states"] += 1
+            counters = self.counters
+            counters["states"] += 1
             if meas.tick == self._last_tick:
-                self.counters["duplicates"] += 1
+                counters["duplicates"] += 1
                 return
             if meas.tick < self._last_tick:  # the sim restarted
                 self.controller.reset()
                 with self._plans_lock:
                     self._plans.clear()  # plans of the previous run
-                self.counters["resets"] += 1
+                counters["resets"] += 1
             self._last_tick = meas.tick
             self._last_sim_time_ns = meas.sim_time_ns
             t0 = time.perf_counter()
-            q_posture = self.posture_target(meas.sim_time_ns, meas.tick)
+            # no plan, no lock to take (one arriving now counts from the next state, as under the lock)
+            q_posture = self.posture_target(meas.sim_time_ns, meas.tick) if self._plans else None
             if q_posture is not None:
-                self.counters["posture_ticks"] += 1
+                counters["posture_ticks"] += 1
             try:
                 cmd = self.controller.step(meas, q_posture=q_posture)
             except ArmControllerError as exc:
-                self.bad.record(key, str(exc))
+                self.bad.record(str(sample.key_expr), str(exc))
                 return
             self._step_us.append((time.perf_counter() - t0) * 1e6)
             out = self._torque
@@ -174,14 +176,15 @@ class ArmService:
             out.for_tick = meas.tick
             out.tau[:] = cmd.tau.tolist()
             ref = out.T_world_ee_ref
-            ref.x, ref.y, ref.z = (float(v) for v in cmd.ref_pos_m)
-            ref.qw, ref.qx, ref.qy, ref.qz = (float(v) for v in cmd.ref_quat_wxyz)
+            ref.x, ref.y, ref.z = cmd.ref_pos_m.tolist()
+            ref.qw, ref.qx, ref.qy, ref.qz = cmd.ref_quat_wxyz.tolist()
             out.manipulability = cmd.manipulability
             out.ee_pos_err_m = cmd.pos_err_m
             out.ee_rot_err_rad = cmd.rot_err_rad
             self._pub.put(out)
-            self.counters["torques"] += 1
-            self.counters["clamped"] += int(cmd.clamped)
+            counters["torques"] += 1
+            if cmd.clamped:
+                counters["clamped"] += 1
             if meas.tick % self.mpc_period_ticks == 0:
                 self._publish_horizon(meas.sim_time_ns)
 
@@ -189,14 +192,17 @@ class ArmService:
         msg = pb.EeHorizon()
         msg.header.sim_time_ns = sim_time_ns
         t_s = sim_time_ns * 1e-9
+        sample = self.controller.trajectory.sample_lists
+        poses, twist = msg.T_world_ee, []
         for k in range(self.horizon_steps):
-            t = t_s + k * self.horizon_dt_s
-            smp = self.controller.trajectory.sample(t)
-            p = msg.T_world_ee.add()
-            p.x, p.y, p.z = (float(v) for v in smp.pos_m)
-            p.qw, p.qx, p.qy, p.qz = (float(v) for v in smp.quat_wxyz)
-            msg.sim_time_ns.append(sim_time_ns + int(round(k * self.horizon_dt_s * 1e9)))
-            msg.twist.extend([*smp.vel_mps.tolist(), *smp.omega_radps.tolist()])
+            pos, quat, vel, omega, _, _ = sample(t_s + k * self.horizon_dt_s)
+            p = poses.add()
+            p.x, p.y, p.z = pos
+            p.qw, p.qx, p.qy, p.qz = quat
+            twist += vel
+            twist += omega
+        msg.sim_time_ns.extend([sim_time_ns + dt_ns for dt_ns in self._horizon_offsets_ns])
+        msg.twist.extend(twist)
         self._hpub.put(msg)
         self.counters["horizons"] += 1
 

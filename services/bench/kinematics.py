@@ -47,11 +47,24 @@ def run(args: argparse.Namespace) -> dict:
         kin.compute(q, qd)  # FK + J + J̇q̇ + H + ∇H
         dyn.compute(q, qd)  # M + C
         times[i] = time.perf_counter() - t0
+    # what the arm controller runs: one MuJoCo pass (M, C, EE pose and Jacobian), the rest from J (numpy)
+    control = np.empty(args.single_iters)
+    base_pose, base_vel, qdd = np.zeros(3), np.zeros(3), np.zeros(7)
+    for i in range(args.single_iters):
+        q, qd = qs[i % 256], qds[i % 256]
+        t0 = time.perf_counter()
+        dyn.forward(q, qd, base_pose, base_vel)
+        _, _, J_world = dyn.ee_kinematics()
+        kin.differential(J_world.reshape(6, 7), qd)
+        dyn.torque_now(qdd)
+        control[i] = time.perf_counter() - t0
 
     g = torch.Generator().manual_seed(0)
     result = {
         "single_step_us": _percentiles_us(times[100:]),
         "single_step_includes": "FK + J + Jdot*qd + H + grad H (numpy) + M + C (MuJoCo)",
+        "control_path_us": _percentiles_us(control[100:]),
+        "control_path_includes": "M + C + EE pose + J (one MuJoCo pass) + Jdot*qd + H + grad H + M qdd + c",
         "torch_threads": torch.get_num_threads(),
     }
     eager = BatchKinematics(dtype=torch.float32)

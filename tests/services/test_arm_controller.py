@@ -143,3 +143,28 @@ def test_null_space_term_raises_manipulability_at_equal_error(linear):
     assert on["manipulability_mean"] > off["manipulability_mean"] * 1.1
     for s in (off, on):  # equal (and tiny) EE error
         assert s["ee_pos_err_rms_m"] < 1e-4 and s["ee_rot_err_rms_rad"] < 1e-3
+
+
+def test_a_turning_base_s_sideways_slip_is_fed_forward(linear):
+    """On a base that turns at 0.3 rad/s at 0.1 m/s, the velocity servos lag the heading: the base slips
+    sideways by ~1e-4 m/s. Fed forward (RobotState.base_v_lateral), the EE error while turning drops
+    several-fold against a controller that takes (v, ω) alone as the base's twist."""
+    from sim.scenario import BaseProfile
+
+    knots = [[0, 0, 0], [2, 0, 0], [4, 0.1, 0.3], [6, 0.1, 0.3], [6.1, 0.1, -0.2], [7, 0.1, -0.2]]
+    sc = dataclasses.replace(linear, base_profile=BaseProfile(np.array(knots, float)))
+    with_slip = run_closed_loop(sc, duration_s=7.0).pos_err_m[4000:]
+    import services.arm.closed_loop as cl
+
+    real = cl.measurement_from_sim
+    try:
+        cl.measurement_from_sim = lambda st: real(st)._replace(base_lateral=(0.0, 0.0))
+        without = run_closed_loop(sc, duration_s=7.0).pos_err_m[4000:]
+    finally:
+        cl.measurement_from_sim = real
+    rms = lambda e: float(np.sqrt(np.mean(e**2)))  # noqa: E731
+    print(
+        f"EE error RMS while turning: {rms(with_slip) * 1e6:.2f} µm fed forward, {rms(without) * 1e6:.2f} without"
+    )
+    assert rms(with_slip) < 0.5 * rms(without)
+    assert rms(with_slip) < 1e-5

@@ -2,18 +2,23 @@
 and MPC through their liveliness tokens and sends NaN, infinite, out-of-range and undecodable commands)."""
 
 import threading
+import time
 
 import numpy as np
 import pytest
 import zenoh
 
 from schemas import irmpc_pb2 as pb
-from services.bus import declare_alive, open_session
+from services.arm.closed_loop import run_closed_loop
+from services.arm.controller import ArmController, measurement_from_sim
+from services.bus import BusConfig, declare_alive, open_session
+from services.bus.liveliness import alive_key
 from services.errors import ServicesError
-from services.sim_service import SimServiceConfig, state_to_msg
-from sim.physics import SimCore
+from services.sim_service import SimService, SimServiceConfig, state_to_msg
+from sim.physics import SimCore, SimState
 from sim.robot import load_robot
-from tests.procs import start
+from sim.scenario import load_scenario
+from tests.procs import free_port, loopback, start, unique_robot
 from tests.services.loop_procs import peer_bus, sim_cmd
 
 
@@ -97,3 +102,79 @@ def test_bad_commands_over_the_bus_are_never_applied(tmp_path):
         )
         assert np.all(np.isfinite(m.q))
     assert msgs[-1].rejected_commands > 0
+
+
+class _TorqueSample:
+    """What SimService._on_torque reads of a Zenoh sample."""
+
+    kind = zenoh.SampleKind.PUT
+    key_expr = "irmpc/test/arm/torque"
+
+    def __init__(self, for_tick: int, tau: np.ndarray) -> None:
+        payload = pb.ArmTorque(tau=tau.tolist(), for_tick=for_tick).SerializeToString()
+        self.payload = zenoh.ZBytes(payload)
+
+
+def _play_arm(bus: BusConfig, sc, n: int, delay: int, skip_at: int | None = None) -> tuple[dict, SimState]:
+    """An in-process SimService in lockstep; the test plays the arm by calling its torque callback as Zenoh's
+    thread would, once the sim waits for that torque. Returns the sim's counters and final state."""
+    with open_session(bus) as session:
+        cfg = SimServiceConfig(duration_s=n / 1000.0, torque_delay_ticks=delay)
+        svc = SimService(session, bus, cfg, threading.Event())
+        svc._on_alive(alive_key(bus.robot, "arm"), True)
+        arm = ArmController(sc.trajectory, model=svc.core.model)
+        seen = {0: svc.core.state}  # the states by tick, as the arm would have them
+        runner = threading.Thread(target=svc.run_lockstep)
+        runner.start()
+        k, deadline = 0, time.monotonic() + 60.0  # k: the tick whose torque the sim waits for
+        while k < n - delay and time.monotonic() < deadline:  # the last tick waits for torque n - 1 - delay
+            with svc._step_lock:
+                armed, state = svc._armed, svc._armed_state
+            if armed is None or armed < k:
+                time.sleep(1e-4)
+                continue
+            assert armed == k
+            seen[state.tick] = state
+            tau = arm.step(measurement_from_sim(seen[k])).tau
+            if k == skip_at:
+                svc._on_torque(_TorqueSample(k + 1, tau))  # the arm answers a later tick: k goes on
+                k += 2
+                continue
+            svc._on_torque(_TorqueSample(k, tau))
+            if k == 100:
+                svc._on_torque(_TorqueSample(k, tau))  # a duplicate: stale by now
+            k += 1
+        runner.join(60.0)
+        assert not runner.is_alive()
+        svc.close()
+    return svc.all_counters(), svc.core.state
+
+
+def test_lockstep_steps_in_the_torque_callback_as_the_pure_cores_do():
+    """Torque delay 0: the torque callback steps the core itself. The run equals the pure-core loop bit for
+    bit; a stale answer is dropped and counted, an answer to a later tick makes the awaited one go on."""
+    sc, n = load_scenario("linear"), 300
+    bus = BusConfig(mode="peer", listen=[loopback(free_port())], robot=unique_robot("fast"))
+    counters, final = _play_arm(bus, sc, n, delay=0)
+    assert counters["ticks"] == n and counters["published"] == n + 1
+    assert counters["torque_stale"] == 1 and counters["lockstep_timeouts"] == 0
+    pure = run_closed_loop(sc, duration_s=n / 1000.0).final_state
+    np.testing.assert_array_equal(final.q, pure.q)
+    np.testing.assert_array_equal(final.qd, pure.qd)
+    counters, _ = _play_arm(bus, sc, n, delay=0, skip_at=200)
+    assert counters["ticks"] == n and counters["torque_skipped"] == 1 and counters["lockstep_timeouts"] == 0
+
+
+def test_lockstep_with_torque_delay_applies_each_torque_one_tick_late_bit_for_bit():
+    sc, n = load_scenario("linear"), 300
+    bus = BusConfig(mode="peer", listen=[loopback(free_port())], robot=unique_robot("fast1"))
+    counters, final = _play_arm(bus, sc, n, delay=1)
+    assert counters["ticks"] == n and counters["lockstep_timeouts"] == 0 and counters["torque_stale"] == 1
+    core = SimCore(sc.build_model(), sc.base_start, sc.q_start)
+    arm = ArmController(sc.trajectory, model=core.model)
+    state, tau = core.state, None
+    for _ in range(n):  # the torque from the state of tick k is applied at k + 1
+        tau, applied = arm.step(measurement_from_sim(state)).tau, tau
+        state = core.step(applied, sc.base_profile.command(state.sim_time_ns * 1e-9))
+    np.testing.assert_array_equal(final.q, state.q)
+    np.testing.assert_array_equal(final.qd, state.qd)

@@ -178,3 +178,64 @@ def test_dynamics_match_the_simulation_model(robot, configs):
         np.testing.assert_allclose(M, M_full[np.ix_(vadr_arm, vadr_arm)], atol=1e-12)
         np.testing.assert_allclose(bias, data.qfrc_bias[vadr_arm], atol=1e-10)
         assert np.all(np.linalg.eigvalsh(M) > 0)
+
+
+def test_pseudo_inverse_from_the_cholesky_factor_is_the_moore_penrose_one(robot, configs):
+    q, _ = configs
+    kin = ArmKinematics(robot)
+    for qn in q[:100]:
+        state = kin.compute(qn)
+        np.testing.assert_allclose(state.J_pinv, np.linalg.pinv(state.jacobian), atol=1e-9)
+        assert state.manipulability == pytest.approx(
+            np.sqrt(np.linalg.det(state.jacobian @ state.jacobian.T))
+        )
+
+
+def test_a_singular_jacobian_has_zero_manipulability_and_no_pseudo_inverse(robot):
+    kin = ArmKinematics(robot)
+    J = np.zeros((6, 7))
+    J[:, :5] = np.random.default_rng(1).normal(size=(6, 5))  # rank 5
+    H, grad = kin.manipulability_and_grad(J, kin.hessian(J))
+    assert H == 0.0 and np.all(grad == 0.0)
+
+
+def test_mujoco_ee_kinematics_give_the_same_state_as_the_chain(robot, configs):
+    """The controller's path: EE pose and Jacobian from ArmDynamics (world), rotated into the arm base."""
+    q, base = configs
+    kin, dyn = ArmKinematics(robot), ArmDynamics()
+    rng = np.random.default_rng(11)
+    for n in range(100):
+        qd = rng.normal(size=7)
+        dyn.forward(q[n], qd, base[n], np.zeros(3))
+        p_w, R_w, J_w = dyn.ee_kinematics()
+        T_world_A = T_world_base(*base[n]) @ robot.T_base_armbase
+        R_A_w = T_world_A[:3, :3].T
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R_A_w @ R_w, R_A_w @ (p_w - T_world_A[:3, 3])
+        via_mujoco = kin.compute_from_jacobian(T, (R_A_w @ J_w).reshape(6, 7), qd)
+        chain = kin.compute(q[n], qd)
+        for a, b in zip(via_mujoco[:4], chain[:4], strict=True):
+            np.testing.assert_allclose(a, b, atol=1e-9)
+        assert via_mujoco.manipulability == pytest.approx(chain.manipulability, rel=1e-9)
+        np.testing.assert_allclose(via_mujoco.manipulability_grad, chain.manipulability_grad, atol=1e-9)
+
+
+def test_inverse_dynamics_is_m_qdd_plus_bias_plus_the_base_coupling(configs):
+    q, base = configs
+    dyn = ArmDynamics()
+    _, vadr_arm = dof_index(dyn.model)
+    vadr_base = dof_index(dyn.model)[0]
+    M_full = np.zeros((dyn.model.nv, dyn.model.nv))
+    rng = np.random.default_rng(4)
+    for n in range(50):
+        qd, qdd, base_vel, base_acc = (
+            rng.normal(size=7),
+            rng.normal(size=7),
+            rng.normal(size=3),
+            rng.normal(size=3),
+        )
+        tau = dyn.torque(q[n], qd, base[n], base_vel, qdd, base_acc)
+        M, bias = dyn.compute(q[n], qd, base[n], base_vel)
+        mujoco.mj_fullM(dyn.model, dyn.data, M_full)
+        expected = M @ qdd + bias + M_full[np.ix_(vadr_arm, vadr_base)] @ base_acc
+        np.testing.assert_allclose(tau, expected, atol=1e-10)

@@ -108,6 +108,53 @@ def test_unicycle_base_moves_along_its_heading():
     assert st.base_omega_radps == pytest.approx(0.5, abs=0.02)
 
 
+def test_reported_base_accelerations_and_sideways_speed_are_the_realized_ones(robot):
+    """The state's base accelerations are the velocity change over the step (MuJoCo's qacc, taken before
+    the implicit damping of the velocity servos, read ~1.3x high); the sideways speed is the base-frame y
+    velocity the servos leave while the heading turns."""
+    core = SimCore(base_start=np.array([0.0, 0.0, 0.3]))
+    prev = core.state
+    accs, lats = [], []
+    for k in range(1500):
+        st = core.step(_gravity(core), (0.8, 0.6) if k < 400 else (0.8, 0.0))
+        yaw = st.base_pose[2]
+        lat = -st.base_qvel[0] * math.sin(yaw) + st.base_qvel[1] * math.cos(yaw)
+        assert st.base_v_lateral_mps == pytest.approx(lat, abs=1e-15)
+        assert st.base_acc_v_mps2 == pytest.approx(
+            (st.base_v_mps - prev.base_v_mps) / 1e-3, rel=1e-9, abs=1e-9
+        )
+        assert st.base_acc_omega_radps2 == pytest.approx(
+            (st.base_omega_radps - prev.base_omega_radps) / 1e-3, rel=1e-9, abs=1e-9
+        )
+        assert st.base_acc_lateral_mps2 == pytest.approx((lat - prev.base_v_lateral_mps) / 1e-3, abs=1e-9)
+        accs.append(st.base_acc_v_mps2)
+        lats.append(lat)
+        prev = st
+    # ramping to 0.8 m/s at the 1 m/s² limit: the realized acceleration is the limit, never above it
+    assert max(accs[100:700]) == pytest.approx(robot.base.a_max_mps2, rel=1e-3)
+    assert max(accs) <= robot.base.a_max_mps2 * (1 + 1e-3)
+    # turning at 0.6 rad/s at speed: a small sideways slip (the servo lag), never a skid
+    assert 1e-5 < abs(lats[390]) and max(abs(x) for x in lats) < 1e-2
+
+
+def test_steady_base_commands_are_reached_over_their_interval(robot):
+    """Commands 50 ticks apart (the MPC's 20 Hz) are interpolated over the 50 ticks, not taken at the
+    acceleration limit; commands every tick still go at the limits."""
+    core = SimCore()
+    v = []
+    for k in range(200):
+        cmd = (0.05 if k < 100 else 0.10, 0.0) if k % 50 == 0 else None
+        core.step(None, cmd)
+        v.append(core._base.v_mps)
+    ramp = np.diff(np.array(v[99:150]))  # v[k]: after step k; the command of step 100 ramps 100..149
+    assert np.allclose(ramp, ramp[0]) and ramp[0] == pytest.approx(0.05 / 50)  # linear over the interval
+    assert v[149] == pytest.approx(0.10)
+    every_tick = SimCore()
+    for _ in range(10):
+        every_tick.step(None, (0.5, 0.0))
+    assert every_tick._base.v_mps == pytest.approx(10 * robot.base.a_max_mps2 * 1e-3)
+
+
 @pytest.mark.parametrize(
     "bad",
     [np.full(7, np.nan), np.array([0, 0, np.inf, 0, 0, 0, 0]), np.zeros(6), "seven", None],

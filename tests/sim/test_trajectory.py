@@ -128,3 +128,12 @@ def test_bad_trajectories_say_what_is_wrong():
         Trajectory([Waypoint(0, [0, 0, 0], q), Waypoint(1, [1, 0, 0], q)], "lspb", blend_s=0.8)
     with pytest.raises(TrajectoryError, match="no direction"):
         Trajectory([Waypoint(0, [0, 0, 0], [0, 0, 0, 0]), Waypoint(1, [1, 0, 0], q)])
+
+
+@pytest.mark.parametrize("generator", GENERATORS)
+def test_plain_float_samples_equal_the_array_samples(generator):
+    tr = Trajectory(_random_waypoints(4), generator, blend_s=0.8)
+    for t in np.linspace(tr.t_start_s - 0.5, tr.t_end_s + 0.5, 60):
+        lists, smp = tr.sample_lists(float(t)), tr.sample(float(t))
+        for a, b in zip(lists, smp, strict=True):
+            assert isinstance(a, list) and np.array_equal(np.array(a), b)
