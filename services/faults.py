@@ -9,6 +9,9 @@ Each fault is measured on the recorded RobotState stream (`sim/state`), from the
   None when the robot never needed to hold (e.g. the recorder was killed);
 - `resume_ms`: until the first state after that with both flags clear (tracking resumed); when the sim
   itself was killed, until its first state after the restart;
+- with `settle_ms` > 0 (realtime runs on a loaded machine, where a late torque holds the arm for a
+  tick or two now and then), tracking has resumed at the first clear state after the hold that stays
+  clear for `settle_ms` (the fault's hold is not over at a one-tick gap in it);
 - `messages_lost`: states missing from the recording (gaps in `header.seq` of one publisher; a restarted
   sim starts a new sequence, which is not a loss).
 The run's own report (launch events, the kill time) travels in `detail`.
@@ -97,11 +100,41 @@ def lost_in(samples: Sequence[StateSample]) -> int:
     return lost
 
 
+def hold_stretches(samples: Sequence[StateSample]) -> list[tuple[StateSample, StateSample | None]]:
+    """Each run of holding states: (its first state, the first clear state after it, None if none)."""
+    out: list[tuple[StateSample, StateSample | None]] = []
+    start: StateSample | None = None
+    for s in samples:
+        if s.holding and start is None:
+            start = s
+        elif not s.holding and start is not None:
+            out.append((start, s))
+            start = None
+    if start is not None:
+        out.append((start, None))
+    return out
+
+
+def _settled(after: Sequence[StateSample], i: int, settle_ns: int) -> bool:
+    """`after[i]` (clear) starts a clear stretch of at least settle_ns (or one that lasts to the end)."""
+    t0 = after[i].wall_ns
+    for s in after[i:]:
+        if s.holding:
+            return s.wall_ns - t0 >= settle_ns
+    return True
+
+
 def measure(
-    fault: Fault, samples: Sequence[StateSample], fault_wall_ns: int, detail: dict[str, Any] | None = None
+    fault: Fault,
+    samples: Sequence[StateSample],
+    fault_wall_ns: int,
+    detail: dict[str, Any] | None = None,
+    *,
+    settle_ms: float = 0.0,
 ) -> FaultReport:
     """hold, resume and loss of one fault from the recorded states (see the module docstring)."""
     after = [s for s in samples if s.wall_ns >= fault_wall_ns]
+    settle_ns = int(settle_ms * 1e6)
 
     def ms(s: StateSample) -> float:
         return round((s.wall_ns - fault_wall_ns) / 1e6, 3)
@@ -109,7 +142,14 @@ def measure(
     hold = next((s for s in after if s.holding), None)
     resume: StateSample | None = None
     if hold is not None:
-        resume = next((s for s in after if s.wall_ns > hold.wall_ns and not s.holding), None)
+        resume = next(
+            (
+                s
+                for i, s in enumerate(after)
+                if s.wall_ns > hold.wall_ns and not s.holding and _settled(after, i, settle_ns)
+            ),
+            None,
+        )
     elif fault.service == "sim" and after:
         resume = after[0]  # the restarted sim's first state
     return FaultReport(

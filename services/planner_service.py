@@ -365,13 +365,13 @@ def main(args: argparse.Namespace) -> int:
             args.horizon_wait_ms / 1e3,
             args.base_cmd_delay_periods,
         )
+        svc.start()  # subscribed before the token: a lockstep sim waiting for it then sends tick 0
         token = declare_alive(session, bus.robot, SERVICE)
         status = StatusReporter(session, bus, SERVICE, counters=svc.all_counters, sim_time_ns=svc.sim_time_ns)
         status.detail = (
             f"planner {args.planner}, scenario {scenario.name}, period {args.mpc_period_ticks} ticks"
         )
         status.start()
-        svc.start()
         announce_ready(SERVICE)
         stop.wait()
         status.stop()

@@ -3,7 +3,14 @@
 Each sample's bytes are written as they came. Channels are per (key, type): topic = the Zenoh key,
 message encoding "protobuf", schema = the type's FileDescriptorSet (MCAP's protobuf profile), so any
 MCAP tool can decode them. Log time = receive time (wall clock, ns); publish time = the header's sim
-time (a Foxglove message's timestamp). A sample that fails the contract (does not decode, wrong type
+time (a Foxglove message's timestamp); except for a sample that came from its publisher's cache (see
+services/bus/pubsub.py): one published before `history_from_ns` (what a restarted recorder fetches),
+received more than `late_ns` (default 500 ms) after it was published, or published before one of its
+source (key and `header.source`) already recorded (both: what Zenoh fetched again after a gap, e.g.
+while the router was down): its log time is the header's wall time, when it was
+published, so readers that sort by log time put it where it belongs; those are counted in
+`counts.from_history`. Cached samples can come twice (the subscription's history and a later sweep,
+`write_cached`): one published before `history_from_ns` + `sweep_window_ns` is written once. A sample that fails the contract (does not decode, wrong type
 on its key, unknown key) is still kept, raw, on a channel of its own with no schema, message encoding
 "application/octet-stream" and metadata `irmpc.rejected` = the reason; it is counted per key and
 logged once per key.
@@ -35,6 +42,11 @@ log = logging.getLogger("irmpc.recorder")
 
 PROFILE = ""  # no ROS profile; channels say "protobuf" themselves
 REJECTED_ENCODING = "application/octet-stream"
+SWEEP_WINDOW_NS = 3_000_000_000
+"""A history sweep may fill in samples published up to this long after `history_from_ns` (Zenoh can
+lose a few at the seam of history and live samples) [ns]; those are checked against what was written."""
+LATE_NS = 500_000_000
+"""A sample received this long after its header's wall time came from a cache, not live [ns]."""
 COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 
 
@@ -44,6 +56,9 @@ class RecordedCounts:
 
     good: dict[str, int] = field(default_factory=dict)
     rejected: dict[str, int] = field(default_factory=dict)
+    from_history: int = 0  # published before the recorder subscribed (fetched from a cache)
+    swept: int = 0  # of those, what a later history sweep filled in (see McapRecorder.write_cached)
+    history_duplicates: int = 0  # cached samples that came twice (subscription and sweep), kept once
 
     @property
     def total(self) -> int:
@@ -59,6 +74,10 @@ class McapRecorder:
         compression: one of COMPRESSIONS.
         bad_input: where rejected samples are counted (a new BadInput if None).
         metadata: written as an MCAP metadata record "irmpc.recording" at the start.
+
+    `history_from_ns` (wall clock [ns], 0: off) and `late_ns`: a sample whose header says it was
+    published before the first, or more than the second before it came, is logged at its publication
+    time (see the module docstring).
     """
 
     def __init__(
@@ -91,6 +110,11 @@ class McapRecorder:
         self.bad_input = bad_input or BadInput(log)
         self.counts = RecordedCounts()
         self.last_log_time_ns = 0
+        self.history_from_ns = 0
+        self.late_ns = LATE_NS
+        self._latest_published: dict[tuple[str, str], int] = {}  # newest header wall time per (key, source)
+        self.sweep_window_ns = SWEEP_WINDOW_NS
+        self._history_ids: set[tuple[str, str, int, int]] = set()  # (key, source, seq, wall), see write
         self._closed = False
         if metadata:
             self._writer.add_metadata("irmpc.recording", {k: str(v) for k, v in metadata.items()})
@@ -125,25 +149,50 @@ class McapRecorder:
             self._channel_seq[cid] = 0
         return cid
 
-    def write(self, key: str, payload: bytes, encoding: object, recv_ns: int | None = None) -> bool:
-        """Record one sample; True when it passed the contract, False when kept as rejected."""
+    def write(
+        self, key: str, payload: bytes, encoding: object, recv_ns: int | None = None, *, swept: bool = False
+    ) -> bool:
+        """Record one sample; True when it passed the contract, False when kept as rejected. A cached
+        sample (see the module docstring) already written is dropped (counted in
+        `counts.history_duplicates`); `swept`: it came from a history sweep (`write_cached`)."""
         log_time = time.time_ns() if recv_ns is None else int(recv_ns)
         enc = str(encoding) if encoding is not None else ""
         reason: str | None = None
         publish_time = log_time
         seq = None
+        published_ns, source = 0, ""
+        sim_time: int | None = None
         try:
             msg = codec.decode(key, payload, enc)
             enc = codec.encoding_for(msg)  # canonical, also when the sample said just application/protobuf
-            t = codec.sim_time_ns(msg)
-            publish_time = t if t is not None and t >= 0 else log_time
             if "header" in msg.DESCRIPTOR.fields_by_name:
                 seq = msg.header.seq
+                published_ns, source = msg.header.wall_time_ns, msg.header.source
+            sim_time = codec.sim_time_ns(msg)
         except SchemaError as exc:
             reason = exc.reason
         with self._lock:
             if self._closed:
                 return False
+            history = False
+            if published_ns > 0:
+                latest = self._latest_published.get((key, source), 0)
+                if (
+                    published_ns < self.history_from_ns
+                    or log_time - published_ns > self.late_ns
+                    or published_ns < latest  # fetched again after later ones came live
+                ):
+                    log_time = published_ns  # from a cache: when it was sent, not when it came
+                    history = True
+                self._latest_published[(key, source)] = max(latest, published_ns)
+                if self.history_from_ns and published_ns < self.history_from_ns + self.sweep_window_ns:
+                    ident = (key, source, int(seq or 0), published_ns)
+                    if ident in self._history_ids:  # a sweep and the subscription both brought it
+                        self.counts.history_duplicates += 1
+                        return True
+                    self._history_ids.add(ident)
+                    self.counts.swept += swept
+            publish_time = sim_time if sim_time is not None and sim_time >= 0 else log_time
             cid = self._channel_id(key, enc, reason)
             if seq is None:
                 seq = self._channel_seq[cid]
@@ -158,9 +207,35 @@ class McapRecorder:
             self.last_log_time_ns = max(self.last_log_time_ns, log_time)
             table = self.counts.good if reason is None else self.counts.rejected
             table[key] = table.get(key, 0) + 1
+            self.counts.from_history += history
         if reason is not None:
             self.bad_input.record(key, reason)
         return reason is None
+
+    def write_cached(self, key: str, payload: bytes, encoding: object, recv_ns: int | None = None) -> bool:
+        """Record a sample a history sweep fetched (services.bus.fetch_history), unless this file has it
+        (counted in `counts.history_duplicates`), it is not older than the newest recorded sample of its
+        source (it may still come live), or it was published later than `sweep_window_ns` after
+        `history_from_ns`; True when written (`counts.swept`)."""
+        if not self.history_from_ns:
+            return False
+        try:
+            msg = codec.decode(key, payload, str(encoding) if encoding is not None else "")
+        except SchemaError:
+            return False  # a sweep fills gaps of good samples; rejected ones come live or not at all
+        if "header" not in msg.DESCRIPTOR.fields_by_name:
+            return False
+        h = msg.header
+        if not 0 < h.wall_time_ns < self.history_from_ns + self.sweep_window_ns:
+            return False
+        with self._lock:
+            # only what is older than its source's newest recorded sample: live samples come in order,
+            # so those will not come any more; a newer one may still be on its way live
+            if h.wall_time_ns >= self._latest_published.get((key, h.source), 0):
+                return False
+        before = self.counts.history_duplicates
+        self.write(key, payload, encoding, recv_ns, swept=True)
+        return self.counts.history_duplicates == before
 
     def flush(self) -> None:
         """Close the current chunk and hand everything to the OS (not fsync)."""

@@ -1,9 +1,18 @@
 """The recorder service: `irmpc service recorder --out FILE.mcap` (and `irmpc record`).
 
 Subscribes to `irmpc/**` and writes every sample's bytes to MCAP (see services/recorder.py). Flushes
-a chunk every `--flush-ms` (default 50), so a SIGKILL loses at most that much; SIGINT / SIGTERM (or
-`--duration`) finish the file. Holds `irmpc/<robot>/recorder/alive` and publishes
-`recorder/status` with its counters.
+a chunk every `--flush-ms` (default 50); SIGINT / SIGTERM (or `--duration`) finish the file.
+
+A restarted recorder loses nothing its publishers still cache: it subscribes with history
+(services.bus.HistorySubscriber), so every Publisher's last `--history-s` seconds (default 10) come to
+it first, logged at their publication time; what was in the killed recorder's last unflushed chunk
+comes back too, and what both files hold is dropped when they are read together
+(services.experiments.runner.read_recordings). Zenoh's history can miss a publisher the session had
+not discovered yet (a peer found by gossip a moment later), so the recorder sweeps the caches again
+SWEEPS_AFTER_S after subscribing and writes what it lacks (`swept`; what came twice:
+`history_duplicates`). `--no-history` subscribes plainly (live samples only). Samples that Zenoh
+found missing and could not fetch again are counted (`missed`). Holds `irmpc/<robot>/recorder/alive`
+and publishes `recorder/status` with its counters.
 """
 
 from __future__ import annotations
@@ -11,16 +20,29 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import threading
 import time
 from pathlib import Path
 
 import zenoh
 
 from schemas.registry import ALL_KEYS
-from services.bus import BusConfig, Shutdown, StatusReporter, announce_ready, declare_alive, open_session
+from services.bus import (
+    BusConfig,
+    HistorySubscriber,
+    Shutdown,
+    StatusReporter,
+    announce_ready,
+    declare_alive,
+    fetch_history,
+    open_session,
+)
 from services.recorder import COMPRESSIONS, McapRecorder
 
 SERVICE = "recorder"
+SWEEPS_AFTER_S: tuple[float, ...] = (1.0,)
+SWEEP_TIMEOUT_S = 2.0  # the caches answer in well under a second; a longer wait only delays a stop
+"""When (after subscribing) the recorder asks every cache once more for what it may have missed."""
 log = logging.getLogger("irmpc.recorder")
 
 
@@ -33,7 +55,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--chunk-kb", type=int, default=1024, help="largest chunk [KiB] (default: 1024)")
     parser.add_argument("--compression", choices=sorted(COMPRESSIONS), default="zstd")
     parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    parser.add_argument(
+        "--no-history",
+        action="store_true",
+        help="do not fetch what publishers cached before this recorder joined (live samples only)",
+    )
     return parser
+
+
+def _sweep(session: zenoh.Session, keys: str, recorder: McapRecorder, stop: Shutdown) -> None:
+    """Fill in cached samples the history subscription missed (see services.bus.fetch_history)."""
+    t0 = time.monotonic()
+    for at_s in SWEEPS_AFTER_S:
+        if stop.wait(max(0.0, t0 + at_s - time.monotonic())):
+            return
+        try:
+            n = fetch_history(
+                session,
+                keys,
+                lambda s: recorder.write_cached(
+                    str(s.key_expr), s.payload.to_bytes(), s.encoding, time.time_ns()
+                ),
+                timeout_s=SWEEP_TIMEOUT_S,
+            )
+        except Exception as exc:  # a closing session: the recording goes on without the sweep
+            log.warning("history sweep failed: %s", exc)
+            return
+        log.info("history sweep %.1f s: %d replies, %d filled in so far", at_s, n, recorder.counts.swept)
 
 
 def record(cfg: BusConfig, args: argparse.Namespace, stop: Shutdown) -> int:
@@ -49,15 +97,32 @@ def record(cfg: BusConfig, args: argparse.Namespace, stop: Shutdown) -> int:
         if sample.kind == zenoh.SampleKind.PUT:
             recorder.write(str(sample.key_expr), sample.payload.to_bytes(), sample.encoding, time.time_ns())
 
+    sub: HistorySubscriber | None = None
+    sweeper: threading.Thread | None = None
+
     def counters() -> dict[str, int]:
         c = recorder.counts
-        out = {"recorded": c.total, "rejected": sum(c.rejected.values())}
+        out = {"recorded": c.total, "rejected": sum(c.rejected.values()), "from_history": c.from_history}
+        out["swept"], out["history_duplicates"] = c.swept, c.history_duplicates
+        out["missed"] = sub.misses.total() if sub is not None else 0
         out.update(recorder.bad_input.counters())
         return out
 
     try:
         with open_session(cfg) as session:
-            sub = session.declare_subscriber(args.keys, on_sample)
+            if args.no_history:
+                subscription = session.declare_subscriber(args.keys, on_sample)
+            else:
+                # anything published before now that still arrives came from a publisher's cache
+                recorder.history_from_ns = time.time_ns()
+                sub = subscription = HistorySubscriber(session, args.keys, on_sample, logger=log)
+                sweeper = threading.Thread(
+                    target=_sweep,
+                    args=(session, args.keys, recorder, stop),
+                    name="history-sweep",
+                    daemon=True,
+                )
+                sweeper.start()
             token = declare_alive(session, cfg.robot, SERVICE)
             status = StatusReporter(session, cfg, SERVICE, counters=counters).start()
             announce_ready(SERVICE)
@@ -69,12 +134,16 @@ def record(cfg: BusConfig, args: argparse.Namespace, stop: Shutdown) -> int:
                     break
             status.stop()
             time.sleep(0.05)  # let the last status come back through the subscriber
-            sub.undeclare()
+            if sweeper is not None:  # a query in flight while the session closes can hang the close
+                sweeper.join(timeout=SWEEP_TIMEOUT_S + 1.0)
+            subscription.undeclare()
             token.undeclare()
     finally:
         counts = recorder.close()
+    missed = sub.misses.total() if sub is not None else 0
     print(
-        f"irmpc recorder: wrote {counts.total} messages ({sum(counts.rejected.values())} rejected) "
+        f"irmpc recorder: wrote {counts.total} messages ({sum(counts.rejected.values())} rejected, "
+        f"{counts.from_history} from publishers' history, {missed} missed) "
         f"on {len(counts.good) + len(counts.rejected)} keys to {args.out}",
         file=sys.stderr,
         flush=True,

@@ -3,6 +3,11 @@
 A Python process in Zenoh router mode, so no zenohd binary is needed: clients and peers exchange
 publications, queries and liveliness through it. Listens on 127.0.0.1:7447 unless told otherwise;
 holds `irmpc/<robot>/router/alive` and publishes `router/status`.
+
+It keeps no state of its own: a SIGKILLed router started again on the same endpoint is the same router
+to its clients, which reconnect by themselves (their connect/retry settings), get their subscriptions
+and liveliness back, and fetch what they missed meanwhile from the publishers' caches (history,
+services/bus/pubsub.py); `irmpc bench faults --faults router` measures it.
 """
 
 from __future__ import annotations

@@ -6,6 +6,9 @@ Latency is one way: the publisher stamps `header.wall_time_ns` right before `put
 scouting off. The recorder's CPU share is its CPU time over wall time (1.0 = one core) while a
 scripted pipeline (state and torque at 1 kHz, the rest at 20-100 Hz) runs; its throughput is what it
 wrote per second while a publisher floods it with states.
+
+Publishers keep `--history-s` seconds of samples for late subscribers and the recorder subscribes
+with history (services/bus/pubsub.py); `--history-s 0` measures plain publishers, to compare.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ import numpy as np
 
 from schemas import irmpc_pb2 as pb
 from services.bus import BusConfig, open_session, subscribe
+from services.bus.pubsub import HISTORY_ENV, default_history_s
 from services.errors import ServicesError
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -39,6 +43,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pipeline-s", type=float, default=5.0, help="seconds of pipeline traffic")
     parser.add_argument("--flood-s", type=float, default=3.0, help="seconds of flooding the recorder")
     parser.add_argument("--quick", action="store_true", help="small runs (a smoke test, not figures)")
+    parser.add_argument(
+        "--history-s",
+        type=float,
+        default=None,
+        help="publishers' history [s] in every process of the bench (default: $IRMPC_HISTORY_S or 10; "
+        "0: plain publishers, to compare)",
+    )
 
 
 def _free_port() -> int:
@@ -212,6 +223,10 @@ def run(args: argparse.Namespace) -> dict:
     count, pipeline_s, flood_s = args.count, args.pipeline_s, args.flood_s
     if args.quick:
         count, pipeline_s, flood_s = min(count, 300), min(pipeline_s, 1.5), min(flood_s, 1.0)
+    if getattr(args, "history_s", None) is not None:
+        if args.history_s < 0:
+            raise ServicesError(f"--history-s must be >= 0, got {args.history_s}")
+        os.environ[HISTORY_ENV] = str(args.history_s)  # the children inherit it; so does this process
     return {
         "latency_us": {
             "peer": _latency("peer", count, args.hz),
@@ -224,5 +239,6 @@ def run(args: argparse.Namespace) -> dict:
             "pipeline_s": pipeline_s,
             "flood_s": flood_s,
             "cpus": os.cpu_count(),
+            "history_s": default_history_s(),
         },
     }

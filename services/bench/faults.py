@@ -1,25 +1,53 @@
 """The fault matrix on real runs: SIGKILL one service mid-run, restart it, measure hold / resume / loss.
 
 One run of the experiment runner per fault (`--scenario linear`, `--planner offset`: no IRM map needed),
-every service its own process on the runner's loopback peer bus, lockstep. `--kill-after-s` seconds
-(wall clock) after every process is ready, the service is SIGKILLed; `--restart-after-s` later it is
-started again with the same argv (the recorder with a new `--out`; the killed recorder's file is mended
-with `services.recorder.recover` and both files are read back). Measured with `services.faults` on the
-recorded `sim/state` stream:
+every service its own process. `--kill-after-s` seconds (wall clock) after every process is ready, the
+service is SIGKILLed; `--restart-after-s` later it is started again with the same argv (the recorder
+with a new `--out`; the killed recorder's file is mended with `services.recorder.recover` and both files
+are read back, a message both hold kept once: `duplicates_dropped`). Measured with `services.faults` on
+the recorded `sim/state` stream:
 
 * `hold_ms` / `resume_ms`: sim time [ms] from the kill (the state the sim had published when the kill
   came) to the first state holding (`arm_holding` or `base_holding`) and the first one after it with both
   clear; `hold_wall_ms` / `resume_wall_ms`: the same in wall time (the states' `header.wall_time_ns`);
-* `messages_lost`: gaps in the states' `header.seq` across the recording(s).
+  in realtime runs tracking has resumed once clear for REALTIME_SETTLE_MS (`settle_ms`; a loaded machine
+  misses a torque deadline now and then, `holds_after_kill` counts every holding stretch);
+* `messages_lost`: states the sim published (its summary's `published`) that no recording holds, each
+  state counted once (gaps and a tail lost after the last state recorded); `seq_gaps` / `out_of_order`:
+  forward jumps / steps back in `header.seq` in log-time order (0 / 0 when the recording is whole and
+  in order);
+* `recorder`: the recorders' last counters, summed: `from_history` (samples fetched from publishers'
+  caches), `missed` (found missing by Zenoh and not fetched again);
+* `timeline`: what happened when, in wall ms from the kill (and sim ms where a state says it): the
+  kill, the restart, the restarted service ready, the robot holding, tracking resumed.
 
-Torque delay: the runner's (1). A restarted service answers the tick it first sees; the lockstep sim takes
-an answer to a later tick than the one it waits for as "that one is skipped" and goes on (counted as
-`torque_skipped` / `base_cmd_skipped`), and it stops waiting for a service the moment its liveliness token
-goes, so the arm is held by the sim's watchdog, not by a wait. Without the arm the sim runs fast, so
-`--duration-s` must cover the dead time at that pace (the default does).
+Injected (`INJECTED`):
 
-Not injected (listed with `skipped` and the reason): `router` (the runner's bus is peer to peer, no router)
-and `sim` (see SIM_REASON).
+* `arm`, `planner`: on the runner's peer bus, lockstep (`--clock`, `--bus` change that). Torque delay:
+  the runner's (1). A restarted service answers the tick it first sees; the lockstep sim takes an answer
+  to a later tick than the one it waits for as "that one is skipped" and goes on (counted as
+  `torque_skipped` / `base_cmd_skipped`), and it stops waiting for a service the moment its liveliness
+  token goes, so the arm is held by the sim's watchdog (5 ms), not by a wait. Without the arm the sim
+  runs fast, so `--duration-s` must cover the dead time at that pace (the default does).
+* `recorder`: publishers keep their last seconds (`--history-s`, default 10 s; services/bus/pubsub.py)
+  and the restarted recorder fetches them (Zenoh advanced pub/sub, and one sweep of every cache 1 s
+  later for what Zenoh's history missed: a peer it had not discovered yet, replies dropped from a full
+  queue; see services/recorder_service.py), so the recording loses what neither
+  the killed file nor the caches hold: nothing, when the restart takes less than the cache (measured:
+  0 lost; 2147, the ~2 s it was down, with plain pub/sub). The robot never holds. Behind the TLS + ACL
+  router of services/deploy the caches' `@adv` keys need rules of their own; without them the restarted
+  recorder gets live samples only.
+* `router` (`ROUTED`): always on the routed bus (`RunSettings.bus = "router"`: every service a client of
+  an `irmpc service router` process) and, unless `--clock` says otherwise, the realtime clock. The
+  router's death takes every liveliness token with it, so the sim waits for nobody: the arm holds on
+  its 5 ms watchdog and the base on its 100 ms one; the restarted router is back in 1-2 s, the clients
+  reconnect by themselves, the sim waits for them again and tracking resumes; the states published in
+  between are fetched from the sim's cache (gap recovery; measured: hold 5-7 ms, resume 1.0-1.7 s after
+  the kill with `--restart-after-s` 0.5-1, 0 lost). In lockstep the free-running sim (~10-20k
+  ticks/s) finishes the run before the router is back, so nothing after the kill is recorded or
+  resumed (measured: 26978 of 30001 states lost, no hold seen): realtime is the default there.
+
+Not injected (listed with `skipped` and the reason): `sim` (see SKIPPED).
 """
 
 from __future__ import annotations
@@ -30,19 +58,29 @@ import time
 from pathlib import Path
 
 from services.errors import ServicesError
-from services.experiments.runner import PLANNERS, RunSettings, read_recordings, restart, run_experiment
-from services.faults import Fault, StateSample, lost_in, measure
+from services.experiments.runner import (
+    BUSES,
+    CLOCKS,
+    PLANNERS,
+    RunSettings,
+    read_recordings,
+    restart,
+    run_experiment,
+)
+from services.faults import Fault, StateSample, hold_stretches, lost_in, measure
 from services.procs import Proc
 
-INJECTED: tuple[str, ...] = ("arm", "planner", "recorder")
+INJECTED: tuple[str, ...] = ("arm", "planner", "recorder", "router")
+ROUTED: tuple[str, ...] = ("router",)
+"""Faults that always run on the routed bus (every service a client of a router process)."""
 SKIPPED: dict[str, str] = {
-    "router": "the experiment runner's bus is peer to peer (the sim listens on loopback, the others "
-    "connect to it): no router takes part in the run",
     "sim": "the sim holds the run (its physics state and the listening endpoint every peer connects to): "
     "a restarted sim starts the scenario over at tick 0 with a fresh robot, so the recording would hold "
     "two runs, not one run that recovered; measured by tests/deploy/test_faults.py on scripted streams",
 }
 ALL: tuple[str, ...] = (*INJECTED, *SKIPPED)
+REALTIME_SETTLE_MS = 20.0
+"""Realtime runs: tracking has resumed at a clear state that stays clear this long [ms]."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -66,7 +104,38 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=1,
         help="the sim's torque delay (default 1, the runner's)",
     )
+    parser.add_argument(
+        "--bus",
+        choices=BUSES,
+        default="peer",
+        help="the runs' bus: peer to peer (default) or clients of a router (the router fault always is)",
+    )
+    parser.add_argument(
+        "--clock",
+        choices=CLOCKS,
+        default=None,
+        help="the sim's clock (default: lockstep, realtime for the router fault)",
+    )
     parser.add_argument("--out", type=Path, default=None, help="keep the runs here (default: temporary)")
+
+
+def _recorder_counters(statuses: list) -> dict[str, int]:
+    """The last counters each recorder process reported (its final status), summed over them:
+    `recorded`, `from_history` (fetched from publishers' caches), `missed` (found missing by Zenoh and
+    not fetched again), `rejected`. A killed recorder's last status is up to 1 s old."""
+    by_process: list[dict[str, int]] = []  # a restarted recorder's status seq counts from 0 again
+    prev_seq = None
+    for st in statuses:
+        if prev_seq is None or st.header.seq <= prev_seq:
+            by_process.append({})
+        by_process[-1] = dict(st.counters)
+        prev_seq = st.header.seq
+    out: dict[str, int] = {}
+    for c in by_process:
+        for k in ("recorded", "from_history", "missed", "rejected"):
+            out[k] = out.get(k, 0) + int(c.get(k, 0))
+    out["processes"] = len(by_process)
+    return out
 
 
 def _skipped(service: str) -> dict:
@@ -90,8 +159,15 @@ def run_fault(
     kill_after_s: float = 3.0,
     restart_after_s: float = 1.0,
     torque_delay_ticks: int = 0,
+    bus: str = "peer",
+    clock: str | None = None,
 ) -> dict:
-    """One run with `service` SIGKILLed and restarted; its entry of the bench's `faults` list."""
+    """One run with `service` SIGKILLed and restarted; its entry of the bench's `faults` list.
+    `clock` None: lockstep, realtime for a ROUTED fault (see the module docstring)."""
+    if service in ROUTED:
+        bus = "router"
+    if clock is None:
+        clock = "realtime" if service in ROUTED else "lockstep"
     if service in SKIPPED:
         return _skipped(service)
     if service not in INJECTED:
@@ -103,10 +179,12 @@ def run_fault(
         if not procs["sim"].running():
             raise ServicesError(f"the sim ended before the kill: make --duration-s longer than {duration_s}")
         victim = procs[service]
+        seen["pid"] = victim.popen.pid
         seen["kill_wall_ns"] = time.time_ns()
         victim.popen.kill()  # SIGKILL
         seen["killed_exit_code"] = victim.popen.wait(timeout=10)
         time.sleep(restart_after_s)
+        seen["restart_wall_ms"] = round((time.time_ns() - seen["kill_wall_ns"]) / 1e6, 1)
         restart(procs, cmds, service, out)
         seen["restart_ready_wall_ms"] = round((time.time_ns() - seen["kill_wall_ns"]) / 1e6, 1)
 
@@ -114,10 +192,11 @@ def run_fault(
         scenario,
         planner,
         out_dir,
-        RunSettings(duration_s=duration_s, torque_delay_ticks=torque_delay_ticks),
+        RunSettings(duration_s=duration_s, torque_delay_ticks=torque_delay_ticks, bus=bus, clock=clock),
         during=during,
     )
     rec, _ = read_recordings(result.recordings, "robot0")
+    recorder_counters = _recorder_counters(rec.get("recorder/status"))
     states = rec.get("sim/state")
     t_kill = seen["kill_wall_ns"]
     by_sim = [StateSample(s.header.sim_time_ns, s.header.seq, s.arm_holding, s.base_holding) for s in states]
@@ -127,12 +206,43 @@ def run_fault(
     before = [s for s in states if s.header.wall_time_ns <= t_kill]
     kill_sim_ns = before[-1].header.sim_time_ns if before else 0
     fault = Fault(service, at_s=kill_sim_ns * 1e-9)
-    sim_r = measure(fault, by_sim, kill_sim_ns)
-    wall_r = measure(fault, by_wall, t_kill)
+    # realtime on a loaded machine holds the arm for a tick now and then: resumed = clear for a while
+    settle_ms = REALTIME_SETTLE_MS if clock == "realtime" else 0.0
+    sim_r = measure(fault, by_sim, kill_sim_ns, settle_ms=settle_ms)
+    wall_r = measure(fault, by_wall, t_kill, settle_ms=settle_ms)
+    holds_after_kill = len(hold_stretches([x for x in by_sim if x.wall_ns >= kill_sim_ns]))
     figures = result.figures
+    counters = result.sim_summary.get("counters", {})
+    published = counters.get("published")
+    gaps = lost_in(by_sim)
+    # what the sim published and no recording holds (one sim: one seq per state): the gaps,
+    # and a tail lost after the last state recorded; without the sim's count, the gaps
+    lost = int(published) - len({x.seq for x in by_sim}) if published is not None else gaps
+    out_of_order = sum(1 for a, b in zip(by_sim, by_sim[1:], strict=False) if b.seq <= a.seq)
+    held = next((x for x in by_sim if x.wall_ns >= kill_sim_ns and x.holding), None)
+    timeline = [
+        {"wall_ms": 0.0, "sim_ms": 0.0, "event": f"SIGKILL {service} (pid {seen['pid']})"},
+        {"wall_ms": seen["restart_wall_ms"], "event": f"{service} started again"},
+        {"wall_ms": seen["restart_ready_wall_ms"], "event": f"{service} ready"},
+    ]
+    if sim_r.hold_ms is not None and held is not None:
+        what = " and ".join(n for n, on in (("arm", held.arm_holding), ("base", held.base_holding)) if on)
+        timeline.append({"wall_ms": wall_r.hold_ms, "sim_ms": sim_r.hold_ms, "event": f"{what} holding"})
+    if sim_r.resume_ms is not None:
+        timeline.append({"wall_ms": wall_r.resume_ms, "sim_ms": sim_r.resume_ms, "event": "tracking resumed"})
+    timeline.sort(key=lambda e: e["wall_ms"] if e["wall_ms"] is not None else float("inf"))
     return {
         **sim_r.as_json(),
-        "messages_lost": lost_in(by_sim),
+        "messages_lost": lost,
+        "seq_gaps": gaps,
+        "out_of_order": out_of_order,
+        "states_published": published,
+        "bus": bus,
+        "clock": clock,
+        "duplicates_dropped": result.duplicates,
+        "recorder": recorder_counters,
+        "settle_ms": settle_ms,
+        "holds_after_kill": holds_after_kill,
         "hold_wall_ms": wall_r.hold_ms,
         "resume_wall_ms": wall_r.resume_ms,
         "kill_sim_s": round(kill_sim_ns * 1e-9, 3),
@@ -143,9 +253,12 @@ def run_fault(
         "ticks": figures.ticks,
         "states_recorded": len(states),
         "holding_states": sum(1 for s in by_sim if s.holding),
-        "lockstep_timeouts": result.sim_summary.get("counters", {}).get("lockstep_timeouts"),
+        "lockstep_timeouts": counters.get("lockstep_timeouts"),
+        "sim_arm_hold_events": counters.get("arm_hold_events"),
+        "sim_base_hold_events": counters.get("base_hold_events"),
         "recordings": [p.name for p in result.recordings],
         "wall_s": round(result.wall_s, 2),
+        "timeline": timeline,
     }
 
 
@@ -168,6 +281,8 @@ def run(args: argparse.Namespace) -> dict:
                     kill_after_s=args.kill_after_s,
                     restart_after_s=args.restart_after_s,
                     torque_delay_ticks=args.torque_delay_ticks,
+                    bus=args.bus,
+                    clock=args.clock,
                 )
             )
     return {
@@ -177,6 +292,8 @@ def run(args: argparse.Namespace) -> dict:
         "kill_after_s": args.kill_after_s,
         "restart_after_s": args.restart_after_s,
         "torque_delay_ticks": args.torque_delay_ticks,
+        "bus": args.bus,
+        "clock": args.clock or "lockstep; router: realtime",
         "time_base": "hold_ms / resume_ms: sim time from the kill; *_wall_ms: wall time from the kill",
         "faults": faults,
     }

@@ -22,7 +22,17 @@ Bad input (undecodable bytes, a wrong type on a key, an unknown key) is counted 
 from services.bus.config import DEFAULT_ROBOT, DEFAULT_ROUTER_ENDPOINT, MODES, BusConfig, add_bus_arguments
 from services.bus.errors import BusError
 from services.bus.liveliness import alive_key, alive_now, declare_alive, watch_alive
-from services.bus.pubsub import BAD_INPUT, BadInput, Publisher, decode_put, subscribe, zenoh_encoding
+from services.bus.pubsub import (
+    BAD_INPUT,
+    BadInput,
+    HistorySubscriber,
+    MissCounter,
+    Publisher,
+    decode_put,
+    fetch_history,
+    subscribe,
+    zenoh_encoding,
+)
 from services.bus.query import query, serve
 from services.bus.runtime import READY_FMT, StatusReporter, announce_ready
 from services.bus.session import open_session
@@ -38,6 +48,8 @@ __all__ = [
     "BadInput",
     "BusConfig",
     "BusError",
+    "HistorySubscriber",
+    "MissCounter",
     "Publisher",
     "Shutdown",
     "StatusReporter",
@@ -46,6 +58,7 @@ __all__ = [
     "alive_now",
     "announce_ready",
     "declare_alive",
+    "fetch_history",
     "open_session",
     "query",
     "serve",

@@ -3,7 +3,8 @@
 Shared flags (every service and tool): `--mode peer|client|router`, `--connect ENDPOINT` (repeat),
 `--listen ENDPOINT` (repeat), `--config FILE.json5` (a Zenoh config file, flags override it),
 `--cfg KEY:VALUE` (any Zenoh setting, VALUE in JSON5), `--robot NAME` (the `<robot>` key chunk),
-`--multicast-scouting` (off unless asked).
+`--multicast-scouting` (off unless asked), `--history-s SECONDS` (what each publisher keeps for late
+subscribers, see services/bus/pubsub.py; default $IRMPC_HISTORY_S or 10, 0: none).
 
 With neither --connect nor --listen, a peer or client connects to DEFAULT_ROUTER_ENDPOINT and a router
 listens there, so `irmpc service router` and `irmpc service X` find each other on one machine.
@@ -39,6 +40,8 @@ class BusConfig:
         robot: the `<robot>` chunk of every key, `irmpc/<robot>/<module>/<topic>`.
         multicast_scouting: enable Zenoh's multicast discovery (off: endpoints are explicit).
         overrides: extra (key, JSON5 value) Zenoh settings, applied last.
+        history_s: seconds of samples each Publisher of the process caches for late subscribers
+            (None: $IRMPC_HISTORY_S or pubsub.DEFAULT_HISTORY_S; 0: plain publishers).
     """
 
     mode: str = "peer"
@@ -48,10 +51,13 @@ class BusConfig:
     robot: str = DEFAULT_ROBOT
     multicast_scouting: bool = False
     overrides: list[tuple[str, str]] = field(default_factory=list)
+    history_s: float | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise BusError(f"unknown Zenoh mode {self.mode!r}; valid: {', '.join(MODES)}")
+        if self.history_s is not None and not 0 <= self.history_s < float("inf"):
+            raise BusError(f"--history-s must be >= 0, got {self.history_s}")
         try:
             check_name(self.robot, "robot")
         except SchemaError as exc:
@@ -84,6 +90,7 @@ class BusConfig:
             robot=args.robot,
             multicast_scouting=args.multicast_scouting,
             overrides=overrides,
+            history_s=getattr(args, "history_s", None),
         )
 
     def key(self, topic_name: str) -> str:
@@ -103,6 +110,8 @@ class BusConfig:
             out.append("--multicast-scouting")
         for name, value in self.overrides:
             out += ["--cfg", f"{name}:{value}"]
+        if self.history_s is not None:
+            out += ["--history-s", str(self.history_s)]
         return out
 
     def zenoh_config(self) -> zenoh.Config:
@@ -148,5 +157,13 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
     )
     g.add_argument(
         "--multicast-scouting", action="store_true", help="enable multicast discovery (off by default)"
+    )
+    g.add_argument(
+        "--history-s",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="seconds of samples each publisher keeps for late subscribers, e.g. a restarted recorder "
+        "(default: $IRMPC_HISTORY_S or 10; 0: none)",
     )
     return parser

@@ -5,23 +5,87 @@ pub.put(state)                        # header.seq / wall_time_ns / source fille
 
 def on_state(key: str, msg: RobotState) -> None: ...
 sub = subscribe(session, cfg.key("sim/state"), on_state)   # type from the registry
+
+History: a Publisher is a Zenoh advanced publisher (zenoh.ext) that keeps its last `history_s` seconds
+of samples (sized per topic from its rate, TOPIC_RATE_HZ) and announces itself, so an advanced
+subscriber that joins late (a restarted recorder: `HistorySubscriber`) fetches what it missed; each
+sample carries a per-publisher sequence number, so the subscriber drops history that overlaps live
+samples, reports gaps and asks for them again. `history_s` comes from `open_session(cfg)`
+(`--history-s`, default $IRMPC_HISTORY_S or DEFAULT_HISTORY_S); 0 makes plain publishers.
+Plain subscribers (`subscribe`) see no difference.
 """
 
 from __future__ import annotations
 
 import logging
+import math
+import os
 import threading
 import time
 from collections.abc import Callable
 
 import zenoh
 from google.protobuf.message import DecodeError, Message
+from zenoh import ext as zext
 
 from schemas import codec
 from schemas.errors import SchemaError
 from services.bus.errors import BusError
 
 log = logging.getLogger("irmpc.bus")
+
+
+DEFAULT_HISTORY_S = 10.0
+"""Seconds of samples a publisher keeps for late subscribers: a recorder restart takes 1-3 s, and a
+lockstep sim runs at up to ~3x real time while its 1 kHz cache is sized for real time."""
+HISTORY_ENV = "IRMPC_HISTORY_S"
+"""Environment variable overriding DEFAULT_HISTORY_S (the default of every service's --history-s)."""
+TOPIC_RATE_HZ: dict[str, float] = {"sim/state": 1000.0, "arm/torque": 1000.0}
+"""Publication rate [Hz] per topic (`<module>/<topic>`), to size the caches; others DEFAULT_RATE_HZ."""
+DEFAULT_RATE_HZ = 50.0  # the 20 Hz MPC / horizon topics with margin; status is 1 Hz
+MIN_CACHE_SAMPLES = 8
+HEARTBEAT_S = 1.0
+"""A publisher sends its last sequence number this often, only when it changed (sporadic
+heartbeat): a subscriber then notices a lost last sample too and asks for it."""
+
+HISTORY_DEPTH_FACTOR = 2.0
+"""A HistorySubscriber holds back up to this many caches' worth of live samples per publisher."""
+
+_history_s: float | None = None  # set by open_session (the process's --history-s); None: the default
+
+
+def default_history_s() -> float:
+    """$IRMPC_HISTORY_S if set (seconds, >= 0), else DEFAULT_HISTORY_S."""
+    raw = os.environ.get(HISTORY_ENV, "")
+    if not raw:
+        return DEFAULT_HISTORY_S
+    try:
+        value = float(raw)
+    except ValueError:
+        raise BusError(f"${HISTORY_ENV} must be a number of seconds, got {raw!r}") from None
+    if value < 0 or not math.isfinite(value):
+        raise BusError(f"${HISTORY_ENV} must be >= 0, got {raw!r}")
+    return value
+
+
+def set_history_s(history_s: float | None) -> None:
+    """The history of the Publishers this process declares from now on (None: the default)."""
+    global _history_s
+    if history_s is not None and (history_s < 0 or not math.isfinite(history_s)):
+        raise BusError(f"history must be >= 0 s, got {history_s}")
+    _history_s = history_s
+
+
+def process_history_s() -> float:
+    """The history [s] a Publisher declared now gets."""
+    return default_history_s() if _history_s is None else _history_s
+
+
+def cache_samples(key_expr: str, seconds: float) -> int:
+    """Samples to cache for `seconds` of `key_expr` (`irmpc/<robot>/<module>/<topic>`) at its rate."""
+    topic_name = "/".join(str(key_expr).split("/")[2:])
+    rate_hz = TOPIC_RATE_HZ.get(topic_name, DEFAULT_RATE_HZ)
+    return max(MIN_CACHE_SAMPLES, math.ceil(rate_hz * seconds))
 
 
 class BadInput:
@@ -100,6 +164,8 @@ class Publisher:
         source: the publishing service's name, for `header.source`.
         block: congestion control BLOCK (default; nothing is dropped, a full queue waits) or DROP.
         express: send at once, without batching (lower latency, more packets).
+        history_s: seconds of samples kept for late subscribers (None: the process's, `process_history_s()`;
+            0: a plain Zenoh publisher, no cache, no sequence numbers); see the module docstring.
     """
 
     def __init__(
@@ -111,6 +177,7 @@ class Publisher:
         source: str = "",
         block: bool = True,
         express: bool = False,
+        history_s: float | None = None,
     ) -> None:
         self.key_expr = str(key_expr)
         self.msg_type = msg_type
@@ -118,12 +185,34 @@ class Publisher:
         self._has_header = "header" in msg_type.DESCRIPTOR.fields_by_name
         self._seq = 0
         self._lock = threading.Lock()
-        self._pub = session.declare_publisher(
-            self.key_expr,
-            encoding=zenoh_encoding(msg_type),
-            congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
-            express=express,
-        )
+        self._session = session
+        self._matcher: zenoh.Publisher | None = None
+        seconds = process_history_s() if history_s is None else float(history_s)
+        congestion = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+        self.cache_samples = cache_samples(self.key_expr, seconds) if seconds > 0 else 0
+        if self.cache_samples:
+            self._pub = zext.declare_advanced_publisher(
+                session,
+                self.key_expr,
+                encoding=zenoh_encoding(msg_type),
+                congestion_control=congestion,
+                express=express,
+                # replies keep Zenoh's default congestion control (drop on a full queue): a late
+                # subscriber's history is one burst of thousands, and blocking on it stalls this
+                # publisher's own puts (measured: a lockstep sim closed its link after 5 s); what a
+                # burst drops, the recorder's sweep asks for again
+                cache=zext.CacheConfig(max_samples=self.cache_samples),
+                sample_miss_detection=zext.MissDetectionConfig(sporadic_heartbeat=HEARTBEAT_S),
+                publisher_detection=True,
+            )
+        else:
+            self._pub = session.declare_publisher(
+                self.key_expr,
+                encoding=zenoh_encoding(msg_type),
+                congestion_control=congestion,
+                express=express,
+            )
+            self._matcher = self._pub
 
     @property
     def seq(self) -> int:
@@ -155,7 +244,9 @@ class Publisher:
 
     def matching(self) -> bool:
         """True when at least one subscriber matches this key."""
-        return bool(self._pub.matching_status.matching)
+        if self._matcher is None:  # an advanced publisher has no matching status: ask a plain one
+            self._matcher = self._session.declare_publisher(self.key_expr)
+        return bool(self._matcher.matching_status.matching)
 
     def wait_matching(self, timeout_s: float) -> bool:
         """Wait until a subscriber matches (or the timeout); True when one does."""
@@ -167,6 +258,8 @@ class Publisher:
         return self.matching()
 
     def undeclare(self) -> None:
+        if self._matcher is not None and self._matcher is not self._pub:
+            self._matcher.undeclare()
         self._pub.undeclare()
 
 
@@ -212,3 +305,106 @@ def subscribe(
             log.debug("callback error on %s", key, exc_info=True)
 
     return session.declare_subscriber(key_expr, on_sample)
+
+
+class MissCounter:
+    """Samples an advanced subscriber found missing (gaps in a publisher's sequence numbers that it
+    could not fetch again), per publisher (`<zid>/<eid>` of its entity id). Thread-safe."""
+
+    def __init__(self, logger: logging.Logger | None = None) -> None:
+        self._lock = threading.Lock()
+        self._counts: dict[str, int] = {}
+        self._log = logger or log
+
+    def __call__(self, miss: zext.Miss) -> None:
+        src = f"{miss.source.zid}/{miss.source.eid}"
+        with self._lock:
+            first = src not in self._counts
+            self._counts[src] = self._counts.get(src, 0) + int(miss.nb)
+        if first:
+            self._log.warning("missed %d samples of publisher %s (logged once per publisher)", miss.nb, src)
+
+    def counts(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._counts)
+
+    def total(self) -> int:
+        with self._lock:
+            return sum(self._counts.values())
+
+
+class HistorySubscriber:
+    """An advanced subscriber (zenoh.ext) on `key_expr` that also gets what matching Publishers cached:
+    at declaration from those present, and from each one that appears later (a late joiner); gaps in
+    a publisher's sequence are asked for again (heartbeats catch a lost last sample), and what stays
+    missing is counted in `misses`. `callback(sample)` runs on Zenoh's threads; per publisher, samples
+    come in order and once (history that overlaps live samples is dropped by Zenoh).
+
+    Args:
+        history_s: ask for samples at most this old [s] (None: all a publisher cached).
+        max_samples: per publisher, the most samples asked for, and the most live samples held back
+            while its history is on the way (Zenoh delivers them once the history is in; without a
+            bound it delivers live samples at once and then drops the older history as stale).
+            Default: twice the largest cache of `process_history_s()` (HISTORY_DEPTH_FACTOR).
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key_expr: str,
+        callback: Callable[[zenoh.Sample], None],
+        *,
+        history_s: float | None = None,
+        max_samples: int | None = None,
+        logger: logging.Logger | None = None,
+    ) -> None:
+        self.misses = MissCounter(logger)
+        if max_samples is None:
+            seconds = process_history_s() if history_s is None else history_s
+            fastest_hz = max([DEFAULT_RATE_HZ, *TOPIC_RATE_HZ.values()])
+            max_samples = max(MIN_CACHE_SAMPLES, math.ceil(HISTORY_DEPTH_FACTOR * fastest_hz * seconds))
+        self.max_samples = max_samples
+        self._sub = zext.declare_advanced_subscriber(
+            session,
+            key_expr,
+            callback,
+            history=zext.HistoryConfig(
+                detect_late_publishers=True, max_samples=max_samples, max_age=history_s
+            ),
+            recovery=zext.RecoveryConfig(heartbeat=True),
+            subscriber_detection=True,
+        )
+        self._miss_listener = self._sub.sample_miss_listener(self.misses)
+
+    def undeclare(self) -> None:
+        self._miss_listener.undeclare()
+        self._sub.undeclare()
+
+
+def fetch_history(
+    session: zenoh.Session,
+    key_expr: str,
+    callback: Callable[[zenoh.Sample], None],
+    *,
+    timeout_s: float = 5.0,
+) -> int:
+    """Ask every matching Publisher's cache for all it holds, once; `callback(sample)` for each reply
+    (in no particular order, possibly samples the caller already has); blocks until the replies are
+    in (or `timeout_s`); returns how many came.
+
+    A HistorySubscriber's own history can miss a publisher that the session had not discovered yet when
+    it asked (a peer found later by gossip): Zenoh then delivers that publisher's live samples first and
+    drops its older cached ones as stale. A late sweep with this fills them in."""
+    n = 0
+    replies = session.get(
+        f"{key_expr}/@adv/**",
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+        accept_replies=zenoh.ReplyKeyExpr.ANY,  # a cache answers with the data key, not the @adv one
+        timeout=timeout_s,
+    )
+    for reply in replies:
+        if reply.ok is not None:
+            n += 1
+            callback(reply.ok)
+    return n

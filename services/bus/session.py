@@ -6,6 +6,7 @@ import zenoh
 
 from services.bus.config import BusConfig
 from services.bus.errors import BusError
+from services.bus.pubsub import set_history_s
 
 _log_initialized = False
 
@@ -17,12 +18,15 @@ def open_session(config: BusConfig) -> zenoh.Session:
             ...
 
     A process that keeps callback subscribers or queryables hangs at exit unless its session is
-    closed. Zenoh's own log level comes from RUST_LOG (default: error).
+    closed. Zenoh's own log level comes from RUST_LOG (default: error). The config's `history_s`
+    becomes the process's (services.bus.pubsub.set_history_s) when it is set.
     """
     global _log_initialized
     if not _log_initialized:
         zenoh.init_log_from_env_or("error")
         _log_initialized = True
+    if config.history_s is not None:
+        set_history_s(config.history_s)
     try:
         return zenoh.open(config.zenoh_config())
     except BusError:

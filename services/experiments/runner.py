@@ -9,7 +9,15 @@ Faults: `run_experiment(..., during=f)` calls `f(procs, cmds, out_dir)` once eve
 before the runner waits for the sim; `f` may kill services and start them again (`restart`: the same argv,
 a recorder with a new `--out`), putting the new `Proc` into `procs` so that the runner stops it at the end.
 The runner reads back every file a recorder wrote (one a killed recorder left without a footer is mended
-first with `services.recorder.recover`, into `<name>.recovered.mcap`), in the order they were started.
+first with `services.recorder.recover`, into `<name>.recovered.mcap`), in the order they were started;
+a message in more than one of them (a restarted recorder fetches what its publishers cached, which
+overlaps what the killed one wrote) is kept once and counted in `RunResult.duplicates`.
+
+Buses (`RunSettings.bus`, `BUSES`): `peer` (the default, above) or `router`: a router process
+(`irmpc service router`) listens on the loopback endpoint and every service is a Zenoh client of it
+(`connect/timeout_ms: -1`, so a client started while the router is down waits for it instead of failing;
+clients reconnect by themselves after a router restart, retrying after 0.25, 0.5, 1, 2, 2... s). The
+router is started first and stopped last.
 
 Planners (`PLANNERS`):
 * `irm-grid` / `irm-learned`: the IRM service (voxel grid / network backend) and the MPC service;
@@ -38,9 +46,13 @@ from sim.robot import load_robot
 from sim.scenario import load_scenario
 
 if TYPE_CHECKING:
+    from google.protobuf.message import Message
+
     from services.replay import Recording
 
 PLANNERS: tuple[str, ...] = ("irm-grid", "irm-learned", "wholebody", "offset", "fixed")
+BUSES: tuple[str, ...] = ("peer", "router")
+CLOCKS: tuple[str, ...] = ("lockstep", "realtime")
 SCENARIOS: tuple[str, ...] = ("linear", "spray", "inspection")
 SERVICE_MODULE = "services.commands.service"
 READY = "irmpc {name}: ready"
@@ -58,6 +70,8 @@ class RunSettings:
     irm_weights: Path | None = None  # the network (irm-learned)
     start_timeout_s: float = 120.0
     robot: str = "robot0"
+    bus: str = "peer"  # one of BUSES: peer to peer (the sim listens), or clients of a router process
+    clock: str = "lockstep"  # the sim's: lockstep (repeatable) or realtime (1 kHz wall clock)
 
 
 @dataclass
@@ -72,6 +86,7 @@ class RunResult:
     wall_s: float = 0.0
     recordings: list[Path] = field(default_factory=list)  # every file read back (mended ones as mended)
     exit_codes: dict[str, int] = field(default_factory=dict)  # of the processes running at the end
+    duplicates: int = 0  # messages found in more than one recording, kept once
 
     def write(self) -> None:
         (self.out_dir / "metrics.json").write_text(json.dumps(self.figures.as_dict(), indent=2) + "\n")
@@ -79,7 +94,11 @@ class RunResult:
         (self.out_dir / "sim_summary.json").write_text(json.dumps(self.sim_summary, indent=2) + "\n")
 
 
-def _check(scenario: str, planner: str) -> None:
+def _check(scenario: str, planner: str, bus: str = "peer", clock: str = "lockstep") -> None:
+    if bus not in BUSES:
+        raise ServicesError(f"unknown bus {bus!r}; valid: {', '.join(BUSES)}")
+    if clock not in CLOCKS:
+        raise ServicesError(f"unknown clock {clock!r}; valid: {', '.join(CLOCKS)}")
     if planner not in PLANNERS:
         raise ServicesError(f"unknown planner {planner!r}; valid: {', '.join(PLANNERS)}")
     if scenario not in SCENARIOS and not Path(scenario).is_file():
@@ -90,12 +109,23 @@ def service_commands(
     scenario: str, planner: str, settings: RunSettings, endpoint: str, recording: Path
 ) -> dict:
     """The argv (after `python -m`) of every process of the run, by name, in start order."""
-    listen = ["--mode", "peer", "--listen", endpoint, "--robot", settings.robot]
-    peer = ["--mode", "peer", "--connect", endpoint, "--robot", settings.robot]
     svc = [SERVICE_MODULE]
+    cmds: dict[str, list[str]] = {}
+    if settings.bus == "router":
+        cmds["router"] = [*svc, "router", "--listen", endpoint, "--robot", settings.robot]
+        client = ["--mode", "client", "--connect", endpoint, "--robot", settings.robot]
+        # wait for a router that is down instead of failing; after a restart, reconnect within ~2 s
+        # (the retry schedule of deploy's client configs, services/deploy/zenoh_config.client_config)
+        client += ["--cfg", "connect/timeout_ms:-1"]
+        client += ["--cfg", "connect/retry:{period_init_ms:250,period_max_ms:2000,period_increase_factor:2}"]
+        listen = peer = client
+    else:
+        listen = ["--mode", "peer", "--listen", endpoint, "--robot", settings.robot]
+        peer = ["--mode", "peer", "--connect", endpoint, "--robot", settings.robot]
     period = ["--mpc-period-ticks", str(settings.mpc_period_ticks)]
     base_planner = "mpc" if planner.startswith("irm-") else "planner"
-    sim = [*svc, "sim", *listen, "--scenario", scenario, "--clock", "lockstep", "--seed", str(settings.seed)]
+    sim = [*svc, "sim", *listen, "--scenario", scenario, "--clock", settings.clock]
+    sim += ["--seed", str(settings.seed)]
     sim += ["--base-source", "mpc", "--base-service", base_planner, *period]
     sim += ["--torque-delay-ticks", str(settings.torque_delay_ticks)]
     sim += ["--wait-for", f"arm,recorder,{base_planner}"]
@@ -103,7 +133,7 @@ def service_commands(
     sim += ["--start-timeout-s", str(settings.start_timeout_s), "--tick-timeout-ms", "1000"]
     if settings.duration_s is not None:
         sim += ["--duration-s", str(settings.duration_s)]
-    cmds: dict[str, list[str]] = {"sim": sim}
+    cmds["sim"] = sim
     cmds["recorder"] = [*svc, "recorder", *peer, "--out", str(recording)]
     arm = [*svc, "arm", *peer, "--scenario", scenario, *period]
     if planner == "wholebody":
@@ -187,14 +217,30 @@ def _reference_grid(path: Path | None) -> object | None:
     return GridBackend.from_file(path)
 
 
-def read_recordings(paths: list[Path], robot: str) -> tuple[Recording, list[Path]]:
+def _identity(msg: Message) -> tuple:
+    """What makes a message one publication: its publisher's (source, seq, wall time) when it has a
+    stamped header (a restarted publisher counts seq from 0 again, at another wall time), else its
+    bytes."""
+    if "header" in msg.DESCRIPTOR.fields_by_name and msg.header.wall_time_ns:
+        h = msg.header
+        return (h.source, h.seq, h.wall_time_ns)
+    return (msg.SerializeToString(deterministic=True),)
+
+
+def read_recordings(
+    paths: list[Path], robot: str, counts: dict[str, int] | None = None
+) -> tuple[Recording, list[Path]]:
     """The messages of every recording in `paths`, in that order, as one; and the files read (a file
-    without a footer is mended into `<stem>.recovered.mcap` first)."""
+    without a footer is mended into `<stem>.recovered.mcap` first). A message that an earlier file
+    already had is left out (see the module docstring); `counts["duplicates"]`, when given, says how
+    many."""
     from services.recorder import recover
     from services.replay import read_recording
 
     merged: Recording | None = None
     read: list[Path] = []
+    seen: dict[str, set[tuple]] = {}
+    duplicates = 0
     for path in paths:
         try:
             rec = read_recording(path, robot)
@@ -204,6 +250,18 @@ def read_recordings(paths: list[Path], robot: str) -> tuple[Recording, list[Path
             rec = read_recording(mended, robot)
             path = mended
         read.append(path)
+        if len(paths) > 1:
+            for topic, msgs in rec.by_topic.items():
+                mine = seen.setdefault(topic, set())
+                kept = []
+                for m in msgs:
+                    ident = _identity(m)
+                    if ident in mine:
+                        duplicates += 1
+                        continue
+                    mine.add(ident)
+                    kept.append(m)
+                rec.by_topic[topic] = kept
         if merged is None:
             merged = rec
         else:
@@ -212,6 +270,8 @@ def read_recordings(paths: list[Path], robot: str) -> tuple[Recording, list[Path
                 merged.by_topic[topic].extend(msgs)
     if merged is None:
         raise ServicesError("no recording to read")
+    if counts is not None:
+        counts["duplicates"] = duplicates
     return merged, read
 
 
@@ -225,7 +285,7 @@ def run_experiment(
     """Run `scenario` with `planner`; files under `out_dir`; figures from the recording(s).
     `during(procs, cmds, out_dir)`, if given, runs once every process is ready (e.g. to inject faults)."""
     settings = settings or RunSettings()
-    _check(scenario, planner)
+    _check(scenario, planner, settings.bus, settings.clock)
     out_dir = Path(out_dir)
     (out_dir / "logs").mkdir(parents=True, exist_ok=True)
     recording = out_dir / "run.mcap"
@@ -274,7 +334,8 @@ def run_experiment(
         out = _out_of(proc.argv) if proc.name == "recorder" else None
         if out is not None and out not in paths:
             paths.append(out)
-    rec, read = read_recordings(paths, settings.robot)
+    read_counts: dict[str, int] = {}
+    rec, read = read_recordings(paths, settings.robot, read_counts)
     figures, series = compute_figures(
         sc,
         load_robot(),
@@ -285,6 +346,8 @@ def run_experiment(
         expected_ticks=int(round(duration_s * 1000)),
         irm_grid=_reference_grid(settings.irm_map),
     )
-    result = RunResult(out_dir, recording, figures, series, summary, wall_s, read, exit_codes)
+    result = RunResult(
+        out_dir, recording, figures, series, summary, wall_s, read, exit_codes, read_counts["duplicates"]
+    )
     result.write()
     return result

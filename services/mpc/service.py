@@ -553,6 +553,7 @@ def main(args: argparse.Namespace) -> int:
     stop = Shutdown.install()
     with open_session(bus) as session:
         svc = MpcService(session, bus, core, cfg, stop)
+        svc.start()  # subscribed before the token: a lockstep sim waiting for it then sends tick 0
         token = declare_alive(session, bus.robot, SERVICE)
         status = StatusReporter(session, bus, SERVICE, counters=svc.all_counters, sim_time_ns=svc.sim_time_ns)
         fb = "none"
@@ -563,7 +564,6 @@ def main(args: argparse.Namespace) -> int:
             f"period {cfg.mpc_period_ticks} ticks, fallback map: {fb}"
         )
         status.start("degraded" if fallback is not None and not fallback.loaded else "running")
-        svc.start()
         # know who is there before the first tick (liveliness history arrives asynchronously): a lockstep
         # run must not plan tick 0 without the IRM that answers every later tick
         end = time.monotonic() + args.peers_timeout_s

@@ -88,11 +88,9 @@ class PlannerShell:
         self._mailbox = _Mailbox(mailbox_size)
         self._cmd_pub = Publisher(session, bus.key("mpc/cmd_vel"), pb.BaseCmd, source=service)
         self._plan_pub = Publisher(session, bus.key("mpc/plan"), pb.MpcPlan, source=service)
-        self._subs = [
-            session.declare_subscriber(bus.key("sim/state"), self._on_state),
-            session.declare_subscriber(bus.key("arm/ee_horizon"), self._on_horizon),
-        ]
-        self._watch = watch_alive(session, alive_key(bus.robot, watch), self.on_alive)
+        self._watch_key = alive_key(bus.robot, watch)
+        self._subs: list = []
+        self._watch = None
         self._worker = threading.Thread(target=self._run, name=f"{service}-worker", daemon=True)
 
     # ------------------------------------------------------------ for the subclass
@@ -145,6 +143,13 @@ class PlannerShell:
     # ------------------------------------------------------------ the worker
 
     def start(self) -> None:
+        """Subscribe and start the worker. Not in __init__: callbacks (liveliness history comes at once)
+        must not run before the subclass has set up what they touch."""
+        self._subs = [
+            self.session.declare_subscriber(self.bus.key("sim/state"), self._on_state),
+            self.session.declare_subscriber(self.bus.key("arm/ee_horizon"), self._on_horizon),
+        ]
+        self._watch = watch_alive(self.session, self._watch_key, self.on_alive)
         self._worker.start()
 
     def _run(self) -> None:
@@ -197,4 +202,5 @@ class PlannerShell:
             self._worker.join(timeout=5.0)
         for s in self._subs:
             s.undeclare()
-        self._watch.undeclare()
+        if self._watch is not None:
+            self._watch.undeclare()

@@ -1,4 +1,5 @@
-"""`irmpc bench faults` on a real run: the arm SIGKILLed mid-run and restarted (one fault, a short run)."""
+"""`irmpc bench faults` on real runs: the arm, and the recorder, SIGKILLed mid-run and restarted (one
+fault per run, short runs)."""
 
 from __future__ import annotations
 
@@ -41,3 +42,67 @@ def test_arm_kill_holds_within_the_watchdog_and_resumes(tmp_path):
     assert arm["ticks"] == 30001, arm  # the sim ran every tick
     assert arm["killed_exit_code"] == -9
     assert arm["exit_codes"] == {"sim": 0, "recorder": 0, "arm": 0, "planner": 0}, arm
+
+
+@pytest.mark.slow
+def test_recorder_kill_loses_at_most_100_ms_of_states(tmp_path):
+    """The restarted recorder fetches what the publishers cached while it was down (Zenoh advanced
+    pub/sub); read back from the real MCAP files, the merged states have no gap over 100 ms worth."""
+    from services.experiments.runner import read_recordings
+    from services.faults import StateSample, lost_in
+
+    argv = [sys.executable, "-m", "services.cli", "bench", "faults", "--json", "--faults", "recorder"]
+    argv += ["--duration-s", "8", "--kill-after-s", "1.0", "--restart-after-s", "1.0", "--out", str(tmp_path)]
+    proc = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    (rec,) = json.loads(proc.stdout)["faults"]
+    assert KEYS <= set(rec) and rec["fault"] == "sigkill:recorder"
+    assert rec["hold_ms"] is None and rec["resume_ms"] is None, rec  # the robot never needed to hold
+    assert rec["messages_lost"] <= 100, rec  # 100 ms at 1 kHz
+    assert rec["killed_exit_code"] == -9 and rec["completed"], rec
+    assert rec["recorder"]["from_history"] > 0, rec  # the restarted one did fetch the cached samples
+    # read back independently from the files the bench kept
+    files = [tmp_path / "recorder" / name for name in rec["recordings"]]
+    assert len(files) == 2 and all(f.is_file() for f in files), files
+    merged, _ = read_recordings(files, "robot0")
+    states = merged.get("sim/state")
+    samples = [StateSample(s.header.wall_time_ns, s.header.seq, False, False) for s in states]
+    assert lost_in(samples) == rec["messages_lost"]
+    seqs = [s.header.seq for s in states]
+    assert len(seqs) == len(set(seqs)), "a state recorded twice"
+    assert seqs == sorted(seqs)  # one sim, in order across both files
+    assert seqs[0] == 0 and seqs[-1] + 1 == len(seqs) + rec["messages_lost"]
+
+
+@pytest.mark.slow
+def test_router_kill_holds_resumes_and_the_recording_recovers(tmp_path):
+    """Every service a client of a router process, realtime clock: the router SIGKILLed and restarted;
+    the arm holds on its 5 ms watchdog, tracking resumes once the clients are back, and the states
+    published meanwhile are fetched from the sim's cache."""
+    argv = [sys.executable, "-m", "services.cli", "bench", "faults", "--json", "--faults", "router"]
+    argv += [
+        "--duration-s",
+        "12",
+        "--kill-after-s",
+        "2.0",
+        "--restart-after-s",
+        "0.5",
+        "--out",
+        str(tmp_path),
+    ]
+    proc = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    (router,) = json.loads(proc.stdout)["faults"]
+    assert KEYS <= set(router) and router["fault"] == "sigkill:router"
+    assert router["bus"] == "router" and router["clock"] == "realtime", router
+    why = json.dumps(router, indent=1)
+    assert router["hold_ms"] is not None and 0 <= router["hold_ms"] <= 10.0, why
+    assert router["resume_ms"] is not None and router["resume_ms"] > router["hold_ms"], why
+    assert router["messages_lost"] <= 100, why
+    assert router["killed_exit_code"] == -9 and router["completed"], why
+    assert router["exit_codes"] == {"router": 0, "sim": 0, "recorder": 0, "arm": 0, "planner": 0}, why
+    # the report says what happened and when
+    events = [e["event"] for e in router["timeline"]]
+    assert events[0].startswith("SIGKILL router") and "router ready" in events, why
+    assert any(e.endswith("holding") for e in events) and "tracking resumed" in events, why
+    assert [e["wall_ms"] for e in router["timeline"]] == sorted(e["wall_ms"] for e in router["timeline"])

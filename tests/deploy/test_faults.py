@@ -19,6 +19,15 @@ def test_arm_kill_holds_then_resumes():
     assert r.as_json() == {"fault": "sigkill:arm", "hold_ms": 50.0, "resume_ms": 890.0, "messages_lost": 0}
 
 
+def test_a_one_tick_gap_in_the_hold_is_not_a_resume_when_settling():
+    # a late torque holds one tick right at the kill, the fault's hold follows after a 4 ms gap
+    s = _stream([(0, 0, 0, 0), (10, 1, 1, 0), (11, 2, 0, 0), (15, 3, 1, 0), (815, 4, 0, 0), (900, 5, 1, 0)])
+    first = measure(Fault("router"), s, fault_wall_ns=10 * MS)
+    assert (first.hold_ms, first.resume_ms) == (0.0, 1.0)
+    settled = measure(Fault("router"), s, fault_wall_ns=10 * MS, settle_ms=20.0)
+    assert (settled.hold_ms, settled.resume_ms) == (0.0, 805.0)
+
+
 def test_recorder_kill_never_holds_and_counts_the_gap():
     s = _stream([(0, 0, 0, 0), (1, 1, 0, 0), (80, 81, 0, 0), (81, 82, 0, 0)])
     r = measure(Fault("recorder"), s, fault_wall_ns=1 * MS)
