@@ -270,6 +270,9 @@ def shared_rules() -> list[dict[str, Any]]:
     ]
 
 
+ADV_ALL = f"{KEY_ROOT}/**/@adv/**"  # advanced pub/sub's keys: <key>/@adv/pub|sub/<zid>/<eid>/...
+
+
 def role_rules(r: Role, robot: str = ROBOT_ANY) -> list[dict[str, Any]]:
     """The ACL rules (all `allow`) granting one role, besides the shared ones; ids are `<role>.<what>`.
 
@@ -284,6 +287,37 @@ def role_rules(r: Role, robot: str = ROBOT_ANY) -> list[dict[str, Any]]:
         ),
         _rule(f"{n}.alive", ["liveliness_token"], ["ingress"], [f"{KEY_ROOT}/{robot}/{n}/alive"]),
     ]
+    # Publishers' history (zenoh.ext advanced pub/sub, services.bus.Publisher): each role's caches on its
+    # own topics only (queryable, detection token, heartbeats under <key>/@adv/**; a cache replies with
+    # the data key itself), and history queries, which come on a wildcard, reach every cache
+    pubs = [_topic_key(robot, t) for t in r.all_publishes()]
+    rules += [
+        _rule(
+            f"{n}.history",
+            ["declare_queryable", "liveliness_token", "put"],
+            ["ingress"],
+            [f"{k}/@adv/**" for k in pubs],
+        ),
+        _rule(f"{n}.history-answers", ["reply"], ["ingress"], pubs),
+        _rule(f"{n}.history-asked", ["query"], ["egress"], [ADV_ALL]),
+    ]
+    if ALL in r.subscribes:  # the recorder: asks every cache, learns of every publisher
+        rules += [
+            _rule(
+                f"{n}.history-ask",
+                [
+                    "query",
+                    "declare_subscriber",
+                    "declare_liveliness_subscriber",
+                    "liveliness_query",
+                    "liveliness_token",
+                ],
+                ["ingress"],
+                [ADV_ALL],
+            ),
+            _rule(f"{n}.history-learn", ["liveliness_token", "put"], ["egress"], [ADV_ALL]),
+            _rule(f"{n}.history-in", ["reply"], ["egress"], [f"{KEY_ROOT}/**"]),
+        ]
     if r.subscribes:
         keys = [
             _topic_key(robot, t) if t != STATUS_ALL else f"{KEY_ROOT}/{robot}/{STATUS_ALL}"

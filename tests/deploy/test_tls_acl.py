@@ -135,3 +135,44 @@ def test_a_certificate_without_grants_can_neither_read_nor_command(bus):
             rec_in.wait(_key(cfg, "arm/torque"), 100)
             assert rec_in.counts[_key(cfg, "mpc/cmd_vel")] == 0
             assert sum(guest_in.counts.values()) == 0
+
+
+def test_a_late_recorder_gets_the_publishers_history_through_the_acl(bus):
+    """The ACL grants each role its own caches and the recorder their history: a recorder that joins after
+    300 states were published still gets all 300 from the sim's cache, then the live ones, each once."""
+    import time
+
+    from services.bus import BadInput, HistorySubscriber, decode_put
+
+    sim_cfg = bus("sim")
+    sim_cfg = BusConfig(mode="client", config_file=sim_cfg.config_file, robot=sim_cfg.robot, history_s=5.0)
+    with open_session(sim_cfg) as sim:
+        pub = Publisher(sim, sim_cfg.key("sim/state"), pb.RobotState, source="sim")
+        for _ in range(300):
+            pub.put(pb.RobotState())
+        with open_session(bus("recorder")) as rec:
+            seqs: list[int] = []
+            lock = threading.Lock()
+            bad = BadInput()
+
+            def on_sample(sample) -> None:
+                msg = decode_put(sample, pb.RobotState, bad)
+                if msg is not None and str(sample.key_expr) == sim_cfg.key("sim/state"):
+                    with lock:
+                        seqs.append(msg.header.seq)
+
+            sub = HistorySubscriber(rec, "irmpc/**", on_sample)
+            end = time.monotonic() + 15.0
+            while time.monotonic() < end and len(seqs) < 300:
+                time.sleep(0.05)
+            from_history = len(seqs)
+            assert pub.wait_matching(5)
+            for _ in range(100):
+                pub.put(pb.RobotState())
+            end = time.monotonic() + 15.0
+            while time.monotonic() < end and len(seqs) < 400:
+                time.sleep(0.05)
+            sub.undeclare()
+    print(f"late recorder through TLS + ACL: {from_history} of 300 from history, {len(seqs)} of 400 in all")
+    assert from_history == 300
+    assert sorted(seqs) == list(range(400))

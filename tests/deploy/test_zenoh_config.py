@@ -40,7 +40,10 @@ def test_only_arm_may_put_torques_and_only_mpc_cmd_vel():
         puts = _granted(acl, cn, "put", "ingress")
         assert ("irmpc/robot0/arm/torque" in puts) == (cn == "arm"), cn
         assert ("irmpc/robot0/mpc/cmd_vel" in puts) == (cn == "mpc"), cn
-        assert not any("*" in k for k in puts), f"{cn} may put on a wildcard: {puts}"
+        # wildcards only inside a topic's own history namespace (its cache's heartbeats), never on data
+        data_puts = {k for k in puts if not k.endswith("/@adv/**")}
+        assert not any("*" in k for k in data_puts), f"{cn} may put on a wildcard: {puts}"
+        assert {k.removesuffix("/@adv/**") for k in puts - data_puts} <= data_puts, puts
     assert publishers_of("arm/torque") == ["arm"] and publishers_of("mpc/cmd_vel") == ["mpc"]
 
 
@@ -48,7 +51,8 @@ def test_recorder_reads_everything_and_commands_nothing():
     acl = acl_config("robot0")
     assert "irmpc/**" in _granted(acl, "recorder", "declare_subscriber", "ingress")
     assert "irmpc/**" in _granted(acl, "recorder", "put", "egress")
-    assert _granted(acl, "recorder", "put", "ingress") == {"irmpc/robot0/recorder/status"}
+    status = "irmpc/robot0/recorder/status"
+    assert _granted(acl, "recorder", "put", "ingress") == {status, f"{status}/@adv/**"}  # + its cache's
 
 
 def test_an_unlisted_common_name_is_granted_nothing():
@@ -60,7 +64,10 @@ def test_an_unlisted_common_name_is_granted_nothing():
 
 def test_the_irm_query_is_served_by_irm_and_asked_by_mpc():
     acl = acl_config("robot0")
-    assert _granted(acl, "irm", "declare_queryable", "ingress") == {"irmpc/robot0/irm/query"}
+    queryables = _granted(acl, "irm", "declare_queryable", "ingress")
+    # the IRM query, and the history caches of its own topics (never another role's)
+    assert {k for k in queryables if not k.endswith("/@adv/**")} == {"irmpc/robot0/irm/query"}
+    assert all(k.startswith("irmpc/robot0/irm/") for k in queryables), queryables
     assert "irmpc/robot0/irm/query" in _granted(acl, "mpc", "query", "ingress")
     assert _granted(acl, "sim", "query", "ingress") == set()
 
