@@ -36,12 +36,14 @@ import argparse
 import json
 import logging
 import math
+import os
 import queue
 import sys
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import zenoh
@@ -61,6 +63,7 @@ from services.bus import (
 )
 from services.bus.liveliness import alive_key
 from services.errors import ServicesError
+from sim.errors import SimError
 from sim.physics import SimConfig, SimCore, SimState
 from sim.scenario import load_scenario
 
@@ -92,6 +95,11 @@ class SimServiceConfig:
     wait_for: list[str] = field(default_factory=list)
     tick_timeout_s: float = 0.05
     start_timeout_s: float = 30.0
+    # every checkpoint_every_ticks the core's snapshot goes to `checkpoint` (atomically); with `resume` a
+    # (re)started sim continues from that file when it is there: a SIGKILLed sim comes back where it was
+    checkpoint: Path | None = None
+    checkpoint_every_ticks: int = 100
+    resume: bool = False
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
@@ -106,6 +114,10 @@ class SimServiceConfig:
             raise ServicesError(f"mpc_period_ticks must be >= 1, got {self.mpc_period_ticks}")
         if not self.tick_timeout_s > 0:
             raise ServicesError(f"tick_timeout_s must be > 0, got {self.tick_timeout_s}")
+        if self.checkpoint_every_ticks < 1:
+            raise ServicesError(f"checkpoint_every_ticks must be >= 1, got {self.checkpoint_every_ticks}")
+        if self.resume and self.checkpoint is None:
+            raise ServicesError("resume needs a checkpoint file (--checkpoint PATH)")
 
 
 def state_to_msg(state: SimState, msg: pb.RobotState) -> pb.RobotState:
@@ -212,6 +224,9 @@ class SimService:
             sim_cfg,
         )
         self.bad = BadInput(log)
+        first_seq, self.resumed_from_tick = 0, None
+        if cfg.resume and cfg.checkpoint is not None and Path(cfg.checkpoint).exists():
+            first_seq = self._resume(Path(cfg.checkpoint))
         self.counters: dict[str, int] = {
             "ticks": 0,
             "published": 0,
@@ -241,7 +256,10 @@ class SimService:
         self._wake = threading.Event()  # the callback handed back, or a service came or went
         self._msg = pb.RobotState()
         self._msg_cb = pb.RobotState()  # the callback's own: the two threads never share a message
-        self._pub = Publisher(session, bus.key("sim/state"), pb.RobotState, source=SERVICE)
+        self._pub = Publisher(
+            session, bus.key("sim/state"), pb.RobotState, source=SERVICE, first_seq=first_seq
+        )
+        self._last_checkpoint_tick = -1
         self._subs = [
             session.declare_subscriber(bus.key("arm/torque"), self._on_torque),
             session.declare_subscriber(bus.key("mpc/cmd_vel"), self._on_cmd),
@@ -314,7 +332,54 @@ class SimService:
         return out
 
     def _publish(self, state: SimState, msg: pb.RobotState | None = None) -> None:
+        cfg = self.cfg
+        if (
+            cfg.checkpoint is not None
+            and state.tick % cfg.checkpoint_every_ticks == 0
+            and state.tick != self._last_checkpoint_tick
+        ):
+            self._write_checkpoint(state.tick)
         self._pub.put(state_to_msg(state, self._msg if msg is None else msg))
+
+    def _write_checkpoint(self, tick: int) -> None:
+        """The core's snapshot and the seq its state gets, to cfg.checkpoint (write, then rename: a kill
+        mid-write leaves the previous one)."""
+        path = Path(self.cfg.checkpoint)
+        tmp = path.with_name(path.name + ".tmp")
+        with open(tmp, "wb") as fh:
+            np.savez(
+                fh,
+                **self.core.snapshot(),
+                pub_seq=np.array(self._pub.seq, dtype=np.int64),
+                scenario=np.array(self.scenario.name),
+                robot_hash=np.array(self.core.robot.model_hash),
+            )
+        os.replace(tmp, path)
+        self._last_checkpoint_tick = tick
+        self.counters["checkpoints"] = self.counters.get("checkpoints", 0) + 1
+
+    def _resume(self, path: Path) -> int:
+        """Restore the core from a checkpoint file; returns the seq of its state. ServicesError when the
+        file is of another scenario or robot, or unreadable."""
+        try:
+            with np.load(path) as z:
+                snap = {k: z[k] for k in z.files}
+        except (OSError, ValueError) as exc:
+            raise ServicesError(f"checkpoint {path} is unreadable: {exc}") from None
+        scenario, robot_hash = str(snap.pop("scenario", "")), str(snap.pop("robot_hash", ""))
+        if scenario != self.scenario.name or robot_hash != self.core.robot.model_hash:
+            raise ServicesError(
+                f"checkpoint {path} is of scenario {scenario!r}, robot {robot_hash!r}; this sim runs "
+                f"{self.scenario.name!r} on {self.core.robot.model_hash!r}"
+            )
+        first_seq = int(snap.pop("pub_seq"))
+        try:
+            state = self.core.restore(snap)
+        except SimError as exc:
+            raise ServicesError(f"checkpoint {path}: {exc}") from None
+        self.resumed_from_tick = state.tick
+        log.info("resumed from %s at tick %d", path, state.tick)
+        return first_seq
 
     def _base_for(self, state: SimState) -> tuple[float, float] | None:
         if self.cfg.base_source == "profile":
@@ -558,6 +623,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     )
     parser.add_argument("--tick-timeout-ms", type=float, default=d.tick_timeout_s * 1e3)
     parser.add_argument("--start-timeout-s", type=float, default=d.start_timeout_s)
+    parser.add_argument(
+        "--checkpoint",
+        type=Path,
+        default=None,
+        help="write the sim's state here every --checkpoint-every-ticks",
+    )
+    parser.add_argument("--checkpoint-every-ticks", type=int, default=d.checkpoint_every_ticks)
+    parser.add_argument(
+        "--resume", action="store_true", help="start from --checkpoint when it exists (a restarted sim)"
+    )
     return parser
 
 
@@ -580,6 +655,9 @@ def config_from_args(args: argparse.Namespace) -> SimServiceConfig:
         wait_for=wait_for,
         tick_timeout_s=args.tick_timeout_ms / 1e3,
         start_timeout_s=args.start_timeout_s,
+        checkpoint=args.checkpoint,
+        checkpoint_every_ticks=args.checkpoint_every_ticks,
+        resume=args.resume,
     )
 
 
@@ -616,6 +694,7 @@ def main(args: argparse.Namespace) -> int:
         "clock": cfg.clock,
         "ticks": ticks,
         "sim_time_s": svc.core.sim_time_ns * 1e-9,
+        "resumed_from_tick": svc.resumed_from_tick,
         "wall_s": wall_s,
         "ticks_per_s": ticks / wall_s if wall_s > 0 else 0.0,
         "deadline_misses_per_10s": counters["deadline_misses"] * 10.0 / wall_s if wall_s > 0 else 0.0,

@@ -29,7 +29,7 @@ identical runs.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import astuple, dataclass, field
 from typing import NamedTuple
 
 import mujoco
@@ -100,6 +100,9 @@ class SimCounters:
 
     def as_dict(self) -> dict[str, int]:
         return {k: int(v) for k, v in self.__dict__.items()}
+
+
+SNAPSHOT_VERSION = 1  # of SimCore.snapshot's layout
 
 
 class SimState(NamedTuple):
@@ -235,6 +238,60 @@ class SimCore:
         """The state at the current tick."""
         return self._state
 
+    # ------------------------------------------------------------ checkpoints
+
+    def snapshot(self) -> dict[str, np.ndarray]:
+        """Everything that decides the steps to come, as arrays (`np.savez` writes them): MuJoCo's full
+        integration state, the tick, the base's and the arm's command state, the watchdog flags and the
+        counters. `restore` on a core of the same model continues from here bit for bit."""
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        mj_state = np.empty(mujoco.mj_stateSize(self.model, spec))
+        mujoco.mj_getState(self.model, self.data, mj_state, spec)
+        b, a = self._base, self._arm
+        return {
+            "snapshot_version": np.array(SNAPSHOT_VERSION),
+            "nq_nv": np.array([self.model.nq, self.model.nv]),
+            "mj_state": mj_state,
+            "tick": np.array(self.tick, dtype=np.int64),
+            "base": np.array([b.v_mps, b.omega_radps, b.cmd[0], b.cmd[1], b.dv_step, b.dw_step]),
+            "base_last_cmd_tick": np.array(b.last_cmd_tick, dtype=np.int64),
+            "arm_tau": a.tau.copy(),
+            "arm_last_tau_tick": np.array(a.last_tau_tick, dtype=np.int64),
+            "holding": np.array([self._arm_holding, self._base_holding]),
+            "applied": np.array(self._applied, dtype=np.float64),
+            "speeds_for_acc": np.array(self._speeds_for_acc),
+            "counters": np.array(astuple(self.counters), dtype=np.int64),
+        }
+
+    def restore(self, snap: dict[str, np.ndarray]) -> SimState:
+        """Continue from a `snapshot` (of a core of this model); SimError when it is of another kind."""
+        try:
+            version = int(snap["snapshot_version"])
+            nq_nv = [int(v) for v in snap["nq_nv"]]
+            mj_state = np.asarray(snap["mj_state"], dtype=np.float64)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise SimError(f"not a sim snapshot: {exc}") from None
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        if version != SNAPSHOT_VERSION or nq_nv != [self.model.nq, self.model.nv]:
+            raise SimError(
+                f"snapshot version {version} of a model with (nq, nv) = {nq_nv}; this core reads version "
+                f"{SNAPSHOT_VERSION} of ({self.model.nq}, {self.model.nv})"
+            )
+        if mj_state.shape != (mujoco.mj_stateSize(self.model, spec),):
+            raise SimError(f"snapshot state has {mj_state.size} values, this model needs a different size")
+        mujoco.mj_setState(self.model, self.data, mj_state, spec)
+        self.tick = int(snap["tick"])
+        v, w, cv, cw, dv, dw = (float(x) for x in snap["base"])
+        self._base = _Base(v, w, (cv, cw), int(snap["base_last_cmd_tick"]), dv, dw)
+        self._arm = _Arm(np.array(snap["arm_tau"], dtype=np.float64), int(snap["arm_last_tau_tick"]))
+        self._arm_holding, self._base_holding = (bool(x) for x in snap["holding"])
+        self._applied = np.array(snap["applied"], dtype=np.float64)
+        self.counters = SimCounters(*(int(x) for x in snap["counters"]))
+        mujoco.mj_step1(self.model, self.data)  # the derived quantities, as after the step that led here
+        self._base_speeds_prev = tuple(float(x) for x in snap["speeds_for_acc"])
+        self._state = self._read_state()
+        return self._state
+
     @property
     def sim_time_ns(self) -> int:
         return self.tick * self.config.dt_ns
@@ -357,7 +414,7 @@ class SimCore:
         # the step's accelerations as the velocity change over it: qacc is the acceleration before the
         # implicit integration of the velocity servos' damping, ~1.3x the realized one on this base
         v_fwd, v_lat = vx * c + vy * s, vy * c - vx * s
-        v_prev, w_prev, lat_prev = self._base_speeds_prev
+        v_prev, w_prev, lat_prev = self._speeds_for_acc = self._base_speeds_prev
         acc_v, aw = (v_fwd - v_prev) / self._dt_s, (wz - w_prev) / self._dt_s
         acc_lat = (v_lat - lat_prev) / self._dt_s
         self._base_speeds_prev = (v_fwd, wz, v_lat)

@@ -47,7 +47,12 @@ Injected (`INJECTED`):
   ticks/s) finishes the run before the router is back, so nothing after the kill is recorded or
   resumed (measured: 26978 of 30001 states lost, no hold seen): realtime is the default there.
 
-Not injected (listed with `skipped` and the reason): `sim` (see SKIPPED).
+* `sim`: the run's sim checkpoints every 100 ticks (`RunSettings.sim_checkpoint`: sim_service
+  `--checkpoint <out>/sim.ckpt.npz --resume`); the restarted sim continues from its last checkpoint with
+  the same ticks and seq numbers, and the peers (which connect to the sim's endpoint) reconnect. While
+  it is down there is no robot to hold and sim time stands still, so `hold_ms` is None; the ticks since
+  the checkpoint are simulated, published and recorded twice (`duplicates_dropped` does not count
+  them: their wall times differ), `messages_lost` counts seq gaps.
 """
 
 from __future__ import annotations
@@ -70,14 +75,10 @@ from services.experiments.runner import (
 from services.faults import Fault, StateSample, hold_stretches, lost_in, measure
 from services.procs import Proc
 
-INJECTED: tuple[str, ...] = ("arm", "planner", "recorder", "router")
+INJECTED: tuple[str, ...] = ("arm", "planner", "recorder", "router", "sim")
 ROUTED: tuple[str, ...] = ("router",)
 """Faults that always run on the routed bus (every service a client of a router process)."""
-SKIPPED: dict[str, str] = {
-    "sim": "the sim holds the run (its physics state and the listening endpoint every peer connects to): "
-    "a restarted sim starts the scenario over at tick 0 with a fresh robot, so the recording would hold "
-    "two runs, not one run that recovered; measured by tests/deploy/test_faults.py on scripted streams",
-}
+SKIPPED: dict[str, str] = {}
 ALL: tuple[str, ...] = (*INJECTED, *SKIPPED)
 REALTIME_SETTLE_MS = 20.0
 """Realtime runs: tracking has resumed at a clear state that stays clear this long [ms]."""
@@ -192,7 +193,13 @@ def run_fault(
         scenario,
         planner,
         out_dir,
-        RunSettings(duration_s=duration_s, torque_delay_ticks=torque_delay_ticks, bus=bus, clock=clock),
+        RunSettings(
+            duration_s=duration_s,
+            torque_delay_ticks=torque_delay_ticks,
+            bus=bus,
+            clock=clock,
+            sim_checkpoint=service == "sim",
+        ),
         during=during,
     )
     rec, _ = read_recordings(result.recordings, "robot0")

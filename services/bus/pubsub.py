@@ -166,6 +166,7 @@ class Publisher:
         express: send at once, without batching (lower latency, more packets).
         history_s: seconds of samples kept for late subscribers (None: the process's, `process_history_s()`;
             0: a plain Zenoh publisher, no cache, no sequence numbers); see the module docstring.
+        first_seq: the header.seq of the first message (a resumed stream goes on with its numbers).
     """
 
     def __init__(
@@ -178,12 +179,13 @@ class Publisher:
         block: bool = True,
         express: bool = False,
         history_s: float | None = None,
+        first_seq: int = 0,
     ) -> None:
         self.key_expr = str(key_expr)
         self.msg_type = msg_type
         self.source = source
         self._has_header = "header" in msg_type.DESCRIPTOR.fields_by_name
-        self._seq = 0
+        self._seq = int(first_seq)  # a restarted publisher continues its stream (the sim's --resume)
         self._lock = threading.Lock()
         self._session = session
         self._matcher: zenoh.Publisher | None = None

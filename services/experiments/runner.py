@@ -55,6 +55,7 @@ BUSES: tuple[str, ...] = ("peer", "router")
 CLOCKS: tuple[str, ...] = ("lockstep", "realtime")
 SCENARIOS: tuple[str, ...] = ("linear", "spray", "inspection")
 SERVICE_MODULE = "services.commands.service"
+SIM_CHECKPOINT = "sim.ckpt.npz"
 READY = "irmpc {name}: ready"
 
 
@@ -72,6 +73,8 @@ class RunSettings:
     robot: str = "robot0"
     bus: str = "peer"  # one of BUSES: peer to peer (the sim listens), or clients of a router process
     clock: str = "lockstep"  # the sim's: lockstep (repeatable) or realtime (1 kHz wall clock)
+    # the sim checkpoints every 100 ticks to <out>/sim.ckpt.npz and a restarted one resumes from it
+    sim_checkpoint: bool = False
 
 
 @dataclass
@@ -133,6 +136,8 @@ def service_commands(
     sim += ["--start-timeout-s", str(settings.start_timeout_s), "--tick-timeout-ms", "1000"]
     if settings.duration_s is not None:
         sim += ["--duration-s", str(settings.duration_s)]
+    if settings.sim_checkpoint:
+        sim += ["--checkpoint", str(recording.with_name(SIM_CHECKPOINT)), "--resume"]
     cmds["sim"] = sim
     cmds["recorder"] = [*svc, "recorder", *peer, "--out", str(recording)]
     arm = [*svc, "arm", *peer, "--scenario", scenario, *period]
@@ -289,6 +294,7 @@ def run_experiment(
     out_dir = Path(out_dir)
     (out_dir / "logs").mkdir(parents=True, exist_ok=True)
     recording = out_dir / "run.mcap"
+    (out_dir / SIM_CHECKPOINT).unlink(missing_ok=True)  # another run's: never resume from it
     endpoint = loopback(free_port())
     cmds = service_commands(scenario, planner, settings, endpoint, recording)
     sc = load_scenario(scenario)

@@ -106,3 +106,30 @@ def test_router_kill_holds_resumes_and_the_recording_recovers(tmp_path):
     assert events[0].startswith("SIGKILL router") and "router ready" in events, why
     assert any(e.endswith("holding") for e in events) and "tracking resumed" in events, why
     assert [e["wall_ms"] for e in router["timeline"]] == sorted(e["wall_ms"] for e in router["timeline"])
+
+
+@pytest.mark.slow
+def test_sim_kill_resumes_from_its_checkpoint_and_loses_nothing(tmp_path):
+    """The SIGKILLed sim, started again, goes on from its last checkpoint (every 100 ticks): the others
+    stay up, the run completes, the state stream (read back from the MCAP) has every tick and no seq gap."""
+    argv = [sys.executable, "-m", "services.cli", "bench", "faults", "--json", "--faults", "sim"]
+    argv += [
+        "--duration-s",
+        "10",
+        "--kill-after-s",
+        "1.0",
+        "--restart-after-s",
+        "0.5",
+        "--out",
+        str(tmp_path),
+    ]
+    proc = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    (sim,) = json.loads(proc.stdout)["faults"]
+    assert KEYS <= set(sim) and sim["fault"] == "sigkill:sim"
+    assert sim["killed_exit_code"] == -9 and sim["completed"], sim
+    assert sim["exit_codes"] == {"sim": 0, "recorder": 0, "arm": 0, "planner": 0}, sim
+    assert sim["messages_lost"] == 0 and sim["seq_gaps"] == 0, sim
+    # the ticks between the checkpoint and the kill come twice: at most one checkpoint interval
+    assert 10001 <= sim["ticks"] <= 10001 + 100, sim
+    assert sim["resume_ms"] is not None, sim

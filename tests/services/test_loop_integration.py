@@ -195,3 +195,46 @@ def test_realtime_clock_runs_paced_and_reports_its_deadline_misses(tmp_path):
     assert summary["ticks"] == 1000 and c["torque_received"] > 0
     assert {"deadline_misses", "resyncs"} <= set(c) and "deadline_misses_per_10s" in summary
     assert [m.tick for m in states(out, bus)] == list(range(1001))
+
+
+@pytest.mark.slow
+def test_a_killed_sim_restarted_with_resume_continues_where_its_checkpoint_was(tmp_path):
+    """SIGKILL the sim mid-run; started again with --resume it goes on from its last checkpoint (every
+    100 ticks): the arm and the recorder stay up, the state stream's ticks and seqs go on without a gap
+    (the ticks since the checkpoint come twice), and the run ends at its duration, tracking."""
+    sc = load_scenario("linear")
+    bus, out = peer_bus(), tmp_path / "simkill.mcap"
+    ckpt = tmp_path / "sim.ckpt.npz"
+    argv = sim_cmd(
+        bus,
+        *("--duration-s", "3", "--wait-for", "arm,recorder", "--tick-timeout-ms", "5000"),
+        *("--checkpoint", str(ckpt), "--resume"),
+    )
+    with open_session(bus.config()) as session:
+        watch = _Watch(session, bus)
+        with start(argv, ready="irmpc sim: ready", name="sim") as sim:
+            with start(recorder_cmd(bus, out), ready="irmpc recorder: ready", name="recorder") as rec:
+                with start(arm_cmd(bus), ready="irmpc arm: ready", name="arm") as arm:
+                    watch.wait_tick(1250)
+                    sim.popen.send_signal(signal.SIGKILL)
+                    sim.popen.wait(10)
+                    killed_at = watch.tick()
+                    assert arm.running() and rec.running()
+                    with start(argv, ready="irmpc sim: ready", name="sim-restarted") as sim2:
+                        assert sim2.wait(180) == 0, sim2.output()
+                        summary = sim2.json_out()
+                    assert arm.running() and rec.running()
+                rec.stop()
+        for s in watch.subs:
+            s.undeclare()
+    resumed = summary["resumed_from_tick"]
+    print(f"sim killed at tick {killed_at}, resumed from its checkpoint at tick {resumed}")
+    assert resumed is not None and resumed % 100 == 0 and killed_at - 100 <= resumed <= killed_at
+    msgs = states(out, bus)
+    ticks = sorted({m.tick for m in msgs})
+    assert ticks == list(range(3001)), "every tick recorded at least once"
+    seqs = {m.header.seq for m in msgs}
+    assert seqs == set(range(max(seqs) + 1)), "the seq stream goes on over the restart"
+    tail = [m for m in msgs if m.tick >= 2500]
+    pos, _ = _errors(sc, tail)
+    assert pos.max() < 1e-3

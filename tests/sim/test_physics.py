@@ -204,3 +204,31 @@ def test_same_seed_same_run_other_seed_other_run():
     a, b, c = run(3), run(3), run(4)
     assert np.array_equal(a, b)
     assert not np.array_equal(a, c)
+
+
+def test_a_restored_snapshot_continues_bit_for_bit():
+    """snapshot() mid-run, restore() on a fresh core of the same model: the same inputs give the same
+    states, field by field (what a restarted sim service resumes from); another model is refused."""
+    from sim.scenario import load_scenario
+
+    sc = load_scenario("linear")
+    rng = np.random.default_rng(0)
+    taus = rng.normal(0.0, 2.0, (400, 7))
+    cmds = [(0.1 * math.sin(k / 50), 0.2 * math.cos(k / 70)) if k % 50 == 0 else None for k in range(400)]
+    a = SimCore(sc.build_model(), sc.base_start, sc.q_start)
+    states = []
+    for k in range(400):
+        if k == 200:
+            snap = a.snapshot()
+        states.append(a.step(taus[k] if k % 3 else None, cmds[k]))
+    b = SimCore(sc.build_model(), sc.base_start, sc.q_start)
+    assert b.restore(snap).tick == 200
+    for k in range(200, 400):
+        st = b.step(taus[k] if k % 3 else None, cmds[k])
+        for name in st._fields:
+            assert np.array_equal(np.asarray(getattr(st, name)), np.asarray(getattr(states[k], name))), (
+                k,
+                name,
+            )
+    with pytest.raises(SimError, match="snapshot"):
+        SimCore().restore({**snap, "nq_nv": np.array([1, 1])})
