@@ -47,6 +47,10 @@ Injected (`INJECTED`):
   ticks/s) finishes the run before the router is back, so nothing after the kill is recorded or
   resumed (measured: 26978 of 30001 states lost, no hold seen): realtime is the default there.
 
+* `irm`, `mpc` (`IRM_PLANNED`): on an `irm-grid` run (`--map`; skipped, with the reason, without a
+  map). A killed irm service: the MPC's fallback chain answers (its last answer, then its in-process
+  grid: `MpcPlan.fallback`), the base does not stop. A killed mpc: the base stops on its 100 ms
+  watchdog, and the restarted MPC plans again from the tick it first sees.
 * `sim`: the run's sim checkpoints every 100 ticks (`RunSettings.sim_checkpoint`: sim_service
   `--checkpoint <out>/sim.ckpt.npz --resume`); the restarted sim continues from its last checkpoint with
   the same ticks and seq numbers, and the peers (which connect to the sim's endpoint) reconnect. While
@@ -75,7 +79,9 @@ from services.experiments.runner import (
 from services.faults import Fault, StateSample, hold_stretches, lost_in, measure
 from services.procs import Proc
 
-INJECTED: tuple[str, ...] = ("arm", "planner", "recorder", "router", "sim")
+INJECTED: tuple[str, ...] = ("arm", "planner", "recorder", "router", "sim", "irm", "mpc")
+IRM_PLANNED: tuple[str, ...] = ("irm", "mpc")
+"""Faults of services only an IRM-guided run has: run with the `irm-grid` planner on `--map`."""
 ROUTED: tuple[str, ...] = ("router",)
 """Faults that always run on the routed bus (every service a client of a router process)."""
 SKIPPED: dict[str, str] = {}
@@ -117,6 +123,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="the sim's clock (default: lockstep, realtime for the router fault)",
     )
+    parser.add_argument(
+        "--map",
+        type=Path,
+        default=None,
+        help="voxel IRM of the irm and mpc faults' irm-grid runs (default: irm_model.grid.DEFAULT_MAP_PATH)",
+    )
     parser.add_argument("--out", type=Path, default=None, help="keep the runs here (default: temporary)")
 
 
@@ -139,14 +151,14 @@ def _recorder_counters(statuses: list) -> dict[str, int]:
     return out
 
 
-def _skipped(service: str) -> dict:
+def _skipped(service: str, reason: str | None = None) -> dict:
     return {
         "fault": Fault(service).name,
         "hold_ms": None,
         "resume_ms": None,
         "messages_lost": None,
         "skipped": True,
-        "reason": SKIPPED[service],
+        "reason": reason or SKIPPED[service],
     }
 
 
@@ -162,6 +174,7 @@ def run_fault(
     torque_delay_ticks: int = 0,
     bus: str = "peer",
     clock: str | None = None,
+    irm_map: Path | None = None,
 ) -> dict:
     """One run with `service` SIGKILLed and restarted; its entry of the bench's `faults` list.
     `clock` None: lockstep, realtime for a ROUTED fault (see the module docstring)."""
@@ -171,6 +184,13 @@ def run_fault(
         clock = "realtime" if service in ROUTED else "lockstep"
     if service in SKIPPED:
         return _skipped(service)
+    if service in IRM_PLANNED:
+        from irm_model.grid import DEFAULT_MAP_PATH
+
+        irm_map = Path(irm_map or DEFAULT_MAP_PATH)
+        if not irm_map.exists():
+            return _skipped(service, f"no voxel map at {irm_map} for the irm-grid run: `irmpc irm build`")
+        planner = "irm-grid"
     if service not in INJECTED:
         raise ServicesError(f"unknown fault service {service!r}; valid: {', '.join(ALL)}")
     seen: dict = {}
@@ -199,6 +219,7 @@ def run_fault(
             bus=bus,
             clock=clock,
             sim_checkpoint=service == "sim",
+            irm_map=irm_map if service in IRM_PLANNED else None,
         ),
         during=during,
     )
@@ -244,6 +265,7 @@ def run_fault(
         "seq_gaps": gaps,
         "out_of_order": out_of_order,
         "states_published": published,
+        "planner": planner,
         "bus": bus,
         "clock": clock,
         "duplicates_dropped": result.duplicates,
@@ -290,6 +312,7 @@ def run(args: argparse.Namespace) -> dict:
                     torque_delay_ticks=args.torque_delay_ticks,
                     bus=args.bus,
                     clock=args.clock,
+                    irm_map=args.map,
                 )
             )
     return {
