@@ -129,7 +129,11 @@ class Recorder:
 
 
 def test_live_backend_swap_answers_every_query(files):
-    with router() as bus, irm_service(bus, files, "--weights", str(files / "learned.safetensors")) as proc:
+    slack = ("--latency-budget-ms", "2000")  # no load reaches it: this test is about the swap
+    with (
+        router() as bus,
+        irm_service(bus, files, "--weights", str(files / "learned.safetensors"), *slack) as proc,
+    ):
         cfg = bus.config()
         with open_session(cfg) as session:
             rec = Recorder(session, bus)
