@@ -253,18 +253,6 @@ class GridBackend(IrmBackend):
         out = torch.zeros(keep.shape, dtype=torch.float32)
         out[idx] = s
         return out
-        if len(idx) < 0.7 * len(r):  # else the gathers cost more than the lookups they save
-            dx, dy, r, dz, th = dx[idx], dy[idx], r[idx], dz[idx], th[idx]
-            w, qx, qy, qz = w[idx], qx[idx], qy[idx], qz[idx]
-        psi = torch.atan2(dy, dx)
-        ch, sh = torch.cos(0.5 * psi), torch.sin(0.5 * psi)
-        # q_rel = (cos ψ/2, 0, 0, -sin ψ/2) ⊗ q_we
-        q_rel = torch.stack((ch * w + sh * qz, ch * qx + sh * qy, ch * qy - sh * qx, ch * qz - sh * w), -1)
-        phi = psi - (th + self._beta)
-        if len(idx) < len(r) and len(idx) >= 0.7 * len(r):
-            return torch.where(keep, self.map.lookup(r, dz, phi, q_rel), out)
-        out[idx] = self.map.lookup(r, dz, phi, q_rel)
-        return out
 
     def _ee_tensors(self, T: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """(reference point c (K, 3) in the world, quaternion (K, 4) up to sign/scale) of EE poses."""

@@ -165,9 +165,9 @@ def rotation_error(q_ref_wxyz: np.ndarray, q_wxyz: np.ndarray) -> np.ndarray:
 # plain-float quaternion steps (tuples) for the hot path: one call each, no numpy
 
 
-def _conj_mul_log(a: tuple, b: tuple) -> tuple:
-    """log(a* ⊗ b) (the pure part, = rotation vector / 2) of unit quaternions as tuples (wxyz)."""
-    aw, ax, ay, az = a[0], -a[1], -a[2], -a[3]
+def _mul_log(a: tuple, b: tuple) -> tuple:
+    """log(a ⊗ b) (the pure part, = rotation vector / 2) of unit quaternions as tuples (wxyz)."""
+    aw, ax, ay, az = a
     bw, bx, by, bz = b
     w = aw * bw - ax * bx - ay * by - az * bz
     x = aw * bx + ax * bw + ay * bz - az * by
@@ -180,19 +180,14 @@ def _conj_mul_log(a: tuple, b: tuple) -> tuple:
     return (f * x, f * y, f * z)
 
 
+def _conj_mul_log(a: tuple, b: tuple) -> tuple:
+    """log(a* ⊗ b) of unit quaternions as tuples (wxyz)."""
+    return _mul_log((a[0], -a[1], -a[2], -a[3]), b)
+
+
 def _mul_conj_log(a: tuple, b: tuple) -> tuple:
-    """log(a ⊗ b*) (the pure part) of unit quaternions as tuples (wxyz)."""
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b[0], -b[1], -b[2], -b[3]
-    w = aw * bw - ax * bx - ay * by - az * bz
-    x = aw * bx + ax * bw + ay * bz - az * by
-    y = aw * by - ax * bz + ay * bw + az * bx
-    z = aw * bz + ax * by - ay * bx + az * bw
-    s = math.sqrt(x * x + y * y + z * z)
-    if s < 1e-12:
-        return (x, y, z)
-    f = math.atan2(s, w) / s
-    return (f * x, f * y, f * z)
+    """log(a ⊗ b*) of unit quaternions as tuples (wxyz)."""
+    return _mul_log(a, (b[0], -b[1], -b[2], -b[3]))
 
 
 def _mul_exp(q: tuple, L: tuple, u: float) -> tuple:
