@@ -15,23 +15,24 @@ from services.procs import ROOT
 KEYS = {"fault", "hold_ms", "resume_ms", "messages_lost"}
 
 
+def _bench(
+    fault: str, tmp_path, timeout_s: float, duration_s: str, kill_after_s: str, restart_after_s: str
+) -> dict:
+    """`irmpc bench faults --json` for one fault, as a user runs it; its one row."""
+    argv = [sys.executable, "-m", "services.cli", "bench", "faults", "--json", "--faults", fault]
+    argv += ["--duration-s", duration_s, "--kill-after-s", kill_after_s, "--restart-after-s", restart_after_s]
+    proc = subprocess.run(
+        [*argv, "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=timeout_s
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    (row,) = json.loads(proc.stdout)["faults"]
+    return row
+
+
 @pytest.mark.slow
 def test_arm_kill_holds_within_the_watchdog_and_resumes(tmp_path):
-    argv = [sys.executable, "-m", "services.cli", "bench", "faults", "--json", "--faults", "arm"]
-    argv += [
-        "--duration-s",
-        "30",  # without an arm the lockstep sim runs far faster than real time: cover the restart
-        "--kill-after-s",
-        "0.5",
-        "--restart-after-s",
-        "1.2",
-        "--out",
-        str(tmp_path),
-    ]
-    proc = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    out = json.loads(proc.stdout)
-    (arm,) = out["faults"]
+    # without an arm the lockstep sim runs far faster than real time: 30 s cover the restart
+    arm = _bench("arm", tmp_path, 120, "30", "0.5", "1.2")
     assert KEYS <= set(arm) and arm["fault"] == "sigkill:arm"
     # the sim holds the arm 5 ms (sim time) after its last torque
     assert arm["hold_ms"] is not None and 0 < arm["hold_ms"] <= 10.0, arm
@@ -51,11 +52,7 @@ def test_recorder_kill_loses_at_most_100_ms_of_states(tmp_path):
     from services.experiments.runner import read_recordings
     from services.faults import StateSample, lost_in
 
-    argv = [sys.executable, "-m", "services.cli", "bench", "faults", "--json", "--faults", "recorder"]
-    argv += ["--duration-s", "8", "--kill-after-s", "1.0", "--restart-after-s", "1.0", "--out", str(tmp_path)]
-    proc = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=180)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    (rec,) = json.loads(proc.stdout)["faults"]
+    rec = _bench("recorder", tmp_path, 180, "8", "1.0", "1.0")
     assert KEYS <= set(rec) and rec["fault"] == "sigkill:recorder"
     assert rec["hold_ms"] is None and rec["resume_ms"] is None, rec  # the robot never needed to hold
     assert rec["messages_lost"] <= 100, rec  # 100 ms at 1 kHz
@@ -79,20 +76,7 @@ def test_router_kill_holds_resumes_and_the_recording_recovers(tmp_path):
     """Every service a client of a router process, realtime clock: the router SIGKILLed and restarted;
     the arm holds on its 5 ms watchdog, tracking resumes once the clients are back, and the states
     published meanwhile are fetched from the sim's cache."""
-    argv = [sys.executable, "-m", "services.cli", "bench", "faults", "--json", "--faults", "router"]
-    argv += [
-        "--duration-s",
-        "12",
-        "--kill-after-s",
-        "2.0",
-        "--restart-after-s",
-        "0.5",
-        "--out",
-        str(tmp_path),
-    ]
-    proc = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=240)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    (router,) = json.loads(proc.stdout)["faults"]
+    router = _bench("router", tmp_path, 240, "12", "2.0", "0.5")
     assert KEYS <= set(router) and router["fault"] == "sigkill:router"
     assert router["bus"] == "router" and router["clock"] == "realtime", router
     why = json.dumps(router, indent=1)
@@ -112,20 +96,7 @@ def test_router_kill_holds_resumes_and_the_recording_recovers(tmp_path):
 def test_sim_kill_resumes_from_its_checkpoint_and_loses_nothing(tmp_path):
     """The SIGKILLed sim, started again, goes on from its last checkpoint (every 100 ticks): the others
     stay up, the run completes, the state stream (read back from the MCAP) has every tick and no seq gap."""
-    argv = [sys.executable, "-m", "services.cli", "bench", "faults", "--json", "--faults", "sim"]
-    argv += [
-        "--duration-s",
-        "10",
-        "--kill-after-s",
-        "1.0",
-        "--restart-after-s",
-        "0.5",
-        "--out",
-        str(tmp_path),
-    ]
-    proc = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=180)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    (sim,) = json.loads(proc.stdout)["faults"]
+    sim = _bench("sim", tmp_path, 180, "10", "1.0", "0.5")
     assert KEYS <= set(sim) and sim["fault"] == "sigkill:sim"
     assert sim["killed_exit_code"] == -9 and sim["completed"], sim
     assert sim["exit_codes"] == {"sim": 0, "recorder": 0, "arm": 0, "planner": 0}, sim
