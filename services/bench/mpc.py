@@ -8,6 +8,13 @@ small one built on the spot) and falls back to the analytic field, saying which 
 Every solved QP's KKT residuals are checked, and a sample of them is re-solved by a second solver
 (qpsolvers, e.g. quadprog) for the largest difference. The first ticks of each run (solver set-up,
 cold caches) are reported apart and left out of the percentiles.
+
+As the service does, the IRM is asked about the core's nominal poses (`MpcCore.nominal`) before each step.
+Lossy links: `--drop-irm 0.2` (seeded by `--drop-seed`) or `--drop-every k` leaves answers out (the core
+falls back: last map, then `--fallback-grid`, then hold); `--drop-stall-ms` makes each missing answer cost
+that long with the base running its last command (a query waiting out its timeout); `--cmd-delay 1` plans
+from the state predicted one period ahead, as the service. `base_path_m`, `yaw_travel_rad` and the score
+ratio show how gently it degrades.
 """
 
 from __future__ import annotations
@@ -30,7 +37,9 @@ WARMUP_TICKS = 3
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--irm", choices=("auto", "grid", "analytic"), default="auto", help="IRM backend")
+    parser.add_argument(
+        "--irm", choices=("auto", "grid", "analytic", "learned"), default="auto", help="IRM backend"
+    )
     parser.add_argument("--ticks", type=int, default=0, help="ticks per run (default: the whole scenario)")
     parser.add_argument("--runs", type=int, default=2, help="closed-loop runs (the core reset between)")
     parser.add_argument("--n-steps", type=int, default=20, help="horizon N")
@@ -43,6 +52,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--grid-samples", type=int, default=300_000, help="samples of a grid built on the spot"
     )
     parser.add_argument("--scenario", default="linear")
+    parser.add_argument(
+        "--drop-irm",
+        type=float,
+        default=0.0,
+        metavar="FRACTION",
+        help="drop this fraction of IRM answers (seeded): the core gets none, as the service on a timeout",
+    )
+    parser.add_argument("--drop-every", type=int, default=0, help="drop every k-th IRM answer instead")
+    parser.add_argument(
+        "--cmd-delay",
+        type=int,
+        choices=(0, 1),
+        default=0,
+        help="periods a command takes to apply (1: the core plans from the state predicted under the last one, as the service)",
+    )
+    parser.add_argument(
+        "--drop-stall-ms",
+        type=float,
+        default=0.0,
+        help="wall time a missing answer costs (its query timeout): the base runs the last command meanwhile",
+    )
+    parser.add_argument("--drop-seed", type=int, default=0, help="seed of the dropped answers")
+    parser.add_argument(
+        "--fallback-grid",
+        action="store_true",
+        help="give the core an in-process grid fallback IRM (the service's --fallback-map)",
+    )
 
 
 def _stats(values: list[float]) -> dict[str, float]:
@@ -57,8 +93,21 @@ def _stats(values: list[float]) -> dict[str, float]:
     }
 
 
+def _drops(ticks: int, fraction: float, every: int, seed: int) -> np.ndarray:
+    """(ticks,) bool: the ticks whose IRM answer is missing (every k-th, else a seeded random fraction)."""
+    if every > 0:
+        return (np.arange(ticks) % every) == every - 1
+    if fraction <= 0:
+        return np.zeros(ticks, dtype=bool)
+    return np.random.default_rng(seed).random(ticks) < fraction
+
+
 def _backend(kind: str, robot: object, samples: int) -> tuple[object, str]:
     """(backend, description) for `kind`; auto tries the grid first."""
+    if kind == "learned":
+        from irm_model.learned import LearnedBackend
+
+        return LearnedBackend(None, robot), "learned: default weights"
     if kind in ("auto", "grid"):
         try:
             from irm_model.grid import DEFAULT_MAP_PATH, GridBackend, GridMap
@@ -102,6 +151,10 @@ def run(args: argparse.Namespace) -> dict:
     cfg = MpcConfig.load(args.config, overrides)
     backend, source = _backend(args.irm, robot, args.grid_samples)
     irm = BackendIrm.from_config(backend, cfg.irm)
+    fallback_irm = None
+    if args.fallback_grid:  # the service's --fallback-map: the grid, whatever answers the queries
+        grid = backend if backend.name == "grid" else _backend("grid", robot, args.grid_samples)[0]
+        fallback_irm = BackendIrm.from_config(grid, cfg.irm)
     obstacles = ObstacleMap.from_scenario(scenario.obstacles).merged(
         ObstacleMap.from_records(cfg.obstacles.map)
     )
@@ -126,13 +179,25 @@ def run(args: argparse.Namespace) -> dict:
     sampled = []
     from irm_model.backend import BaseGrid
 
+    path_m: list[float] = []
+    yaw_travel_rad: list[float] = []
     for _ in range(args.runs):
-        core = MpcCore(cfg, robot.base, robot.model_hash, obstacles=obstacles)
+        core = MpcCore(cfg, robot.base, robot.model_hash, obstacles=obstacles, fallback_irm=fallback_irm)
+        drops = _drops(ticks, args.drop_irm, args.drop_every, args.drop_seed)
         x, u = scenario.base_start.copy(), np.zeros(2)
-        for i in range(ticks):
-            t_ns = i * dt_ns
+        path_m.append(0.0)
+        yaw_travel_rad.append(0.0)
+        t_ns, i = 0, 0
+        while t_ns < ticks * dt_ns:
             ee = ee_at(t_ns)
-            plan = core.step(BaseState(t_ns, *x, *u), ee, irm)
+            state = BaseState(t_ns, *x, *u)
+            if args.cmd_delay:  # as MpcService.predicted: the base when this command takes effect
+                state = BaseState(t_ns + dt_ns, *dyn.step(x, u, dt_s), *u)
+            answer = None
+            if not drops[i]:  # as the service: the IRM is asked about the core's nominal poses before step()
+                times, _, x_nom = core.nominal(state)
+                answer = irm(ee.at(times), x_nom, state.stamp_ns, dt_ns)
+            plan = core.step(state, ee, answer)
             if i < WARMUP_TICKS:
                 first.append(plan.timing_ms["tick"])
             else:
@@ -153,9 +218,21 @@ def run(args: argparse.Namespace) -> dict:
                     ratios.append(float(backend.score(ee.T_world_ee[:1], x[None])[0] / best))
             if not obstacles.empty:
                 clearance = min(clearance, float(core.clearance_m(x[None])[0]))
-            u = plan.cmd
-            for _ in range(20):
-                x = dyn.step(x, u, dt_s / 20)
+            u_next = plan.cmd
+            # a missing answer that waited out its timeout: the base runs the last command meanwhile
+            stall_s = args.drop_stall_ms * 1e-3 if drops[i] else 0.0
+            for u_run, run_s in (
+                (u if stall_s else u_next, stall_s),
+                (u if args.cmd_delay else u_next, dt_s),
+            ):
+                x_before = x
+                for _ in range(20):
+                    x = dyn.step(x, u_run, run_s / 20)
+                path_m[-1] += abs(float(u_run[0])) * run_s
+                yaw_travel_rad[-1] += abs(float(dyn.wrap_angle(x[2] - x_before[2])))
+            u = u_next
+            t_ns += dt_ns + int(round(stall_s * 1e9))
+            i += 1
 
     cross: dict[str, object] = {"solver": None, "max_abs_diff": None, "qps": 0}
     try:
@@ -197,6 +274,14 @@ def run(args: argparse.Namespace) -> dict:
         "crosscheck": cross,
         "score_ratio_mean": round(float(np.mean(ratios)), 4) if ratios else None,
         "score_ratio_min": round(float(np.min(ratios)), 4) if ratios else None,
+        "drop_irm": {
+            "fraction": args.drop_irm,
+            "every": args.drop_every,
+            "seed": args.drop_seed,
+            "stall_ms": args.drop_stall_ms,
+        },
+        "base_path_m": [round(v, 3) for v in path_m],
+        "yaw_travel_rad": [round(v, 3) for v in yaw_travel_rad],
         "min_clearance_m": None if math.isinf(clearance) else round(clearance, 4),
         "targets_ms": TARGETS_MS,
         "meets_targets": {

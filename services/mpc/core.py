@@ -288,6 +288,14 @@ class MpcCore:
             timing_ms={"irm": 0.0, "linearize": 0.0, "qp": 0.0, "tick": 1e3 * (time.perf_counter() - t0)},
         )
 
+    def irm_fallback_at(self, stamp_ns: int) -> str:
+        """What a tick at `stamp_ns` without an IRM answer would use: "last_map", "fallback" (the in-process
+        backend) or "hold"."""
+        last = self._last_guide
+        if last is not None and (stamp_ns - last.stamp_ns) <= self.config.irm.max_age_s * 1e9:
+            return "last_map"
+        return "fallback" if self.fallback_irm is not None else "hold"
+
     def _check_guide(self, guide: object, stamp_ns: int) -> str | None:
         if not isinstance(guide, IrmGuide):
             return f"type:{type(guide).__name__}"

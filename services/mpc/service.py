@@ -8,7 +8,8 @@ A thin Zenoh shell around `services.mpc.core.MpcCore`:
   waits for `mpc/cmd_vel` with `for_tick == tick`) it takes the EE horizon of that tick (waiting up to
   `--horizon-wait-ms` for it while the arm, or `--horizon-source`, is alive; else the newest one), asks `irm/query` about the
   core's nominal base poses (`MpcCore.nominal`) within `--irm-timeout-ms` (`--irm-first-timeout-ms` for the
-  first answer after the irm service's token appears; not at all while it has none), turns the answer
+  first answer, and for the first after the irm service's token reappears while the core has no last map or
+  fallback map to use instead; not at all while it has none), turns the answer
   into an `IrmGuide`, calls `core.step`, and publishes `mpc/cmd_vel` (BaseCmd, `for_tick`), then
   `mpc/plan` (MpcPlan) and the Foxglove `mpc/plan_poses`;
 * the fallback chain is the core's (last map, then the in-process grid backend of `--fallback-map`, then
@@ -275,12 +276,14 @@ class MpcService(PlannerShell):
         self.timing_ms: dict[str, list[float]] = {"tick": [], "irm_query": [], "core": [], "qp": []}
         self._alive: set[str] = set()
         self._irm_answered = False  # since the irm service's token (re)appeared
+        self._irm_ever_answered = False  # since this service started
         self._query_seq = 0
         self._last_cmd = np.zeros(2)  # (v, omega) of the last command sent: what the base does until the next
         self._poses_pub = Publisher(session, bus.key("mpc/plan_poses"), PosesInFrame, source=SERVICE)
 
     def reset_core(self) -> None:
         self.core.reset()
+        self._irm_ever_answered = False  # a new run waits for its first answer as the first run did
         self._last_cmd = np.zeros(2)
 
     def handle(self, msg: pb.RobotState) -> Plan:
@@ -323,6 +326,10 @@ class MpcService(PlannerShell):
         )
         with self._lock:
             first = not self._irm_answered
+            ever = self._irm_ever_answered
+        # after the first answer, the long budget only while the core has nothing else: a liveliness flap on
+        # a lossy link would block the tick for seconds while the base runs its last command (it wanders)
+        first = first and (not ever or self.core.irm_fallback_at(state.stamp_ns) == "hold")
         timeout_s = self.cfg.irm_first_timeout_s if first else self.cfg.irm_timeout_s
         t0 = time.perf_counter()
         try:
@@ -335,7 +342,7 @@ class MpcService(PlannerShell):
             return None, f"irm_error:{text.partition('failed: ')[2][:80]}", ms
         ms = 1e3 * (time.perf_counter() - t0)
         with self._lock:
-            self._irm_answered = True
+            self._irm_answered = self._irm_ever_answered = True
         guide, why = guide_from_answer(answer, q, x_bar, state.stamp_ns, self.core.dt_ns)
         return guide, why, ms
 
