@@ -53,6 +53,7 @@ from services.bus import (
     StatusReporter,
     announce_ready,
     declare_alive,
+    decode_put,
     open_session,
 )
 from sim.scenario import load_scenario
@@ -103,13 +104,12 @@ class ArmService:
         self._plan_sub = session.declare_subscriber(bus.key("planner/joint_plan"), self._on_joint_plan)
 
     def _on_joint_plan(self, sample: zenoh.Sample) -> None:
-        if sample.kind != zenoh.SampleKind.PUT:
+        msg = decode_put(sample, pb.JointPlan, self.bad)
+        if msg is None:
             return
-        msg = pb.JointPlan()
         try:
-            msg.ParseFromString(sample.payload.to_bytes())
             plan = joint_plan_from_msg(msg)
-        except (DecodeError, ArmControllerError) as exc:
+        except ArmControllerError as exc:
             self.bad.record(str(sample.key_expr), f"bad JointPlan: {exc}")
             return
         with self._plans_lock:

@@ -21,7 +21,6 @@ import time
 from collections import Counter, deque
 
 import zenoh
-from google.protobuf.message import DecodeError
 
 from schemas import irmpc_pb2 as pb
 from services.bus import BadInput, BusConfig, Publisher, Shutdown, alive_key, decode_put, watch_alive
@@ -125,13 +124,12 @@ class PlannerShell:
             self._mailbox.put(msg)
 
     def _on_horizon(self, sample: zenoh.Sample) -> None:
-        if sample.kind != zenoh.SampleKind.PUT:
+        msg = decode_put(sample, pb.EeHorizon, self.bad)
+        if msg is None:
             return
-        msg = pb.EeHorizon()
         try:
-            msg.ParseFromString(sample.payload.to_bytes())
             horizon = horizon_from_msg(msg)
-        except (DecodeError, ValueError) as exc:
+        except ValueError as exc:
             self.bad.record(str(sample.key_expr), f"bad EeHorizon: {exc}")
             return
         with self._horizon_cond:
