@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import threading
 import time
@@ -41,6 +42,7 @@ from services.recorder import COMPRESSIONS, McapRecorder
 
 SERVICE = "recorder"
 SWEEPS_AFTER_S: tuple[float, ...] = (1.0,)
+TEARDOWN_TIMEOUT_S = 5.0  # undeclare + session close, after the file is finished
 SWEEP_TIMEOUT_S = 2.0  # the caches answer in well under a second; a longer wait only delays a stop
 """When (after subscribing) the recorder asks every cache once more for what it may have missed."""
 log = logging.getLogger("irmpc.recorder")
@@ -99,6 +101,7 @@ def record(cfg: BusConfig, args: argparse.Namespace, stop: Shutdown) -> int:
 
     sub: HistorySubscriber | None = None
     sweeper: threading.Thread | None = None
+    watchdog: threading.Timer | None = None
 
     def counters() -> dict[str, int]:
         c = recorder.counts
@@ -136,19 +139,38 @@ def record(cfg: BusConfig, args: argparse.Namespace, stop: Shutdown) -> int:
             time.sleep(0.05)  # let the last status come back through the subscriber
             if sweeper is not None:  # a query in flight while the session closes can hang the close
                 sweeper.join(timeout=SWEEP_TIMEOUT_S + 1.0)
+            # the file is complete before Zenoh's teardown: that has hung (rarely, > 20 s) with a history
+            # subscription; then the process ends anyway once the recording is safe
+            _summary(recorder.close(), sub, args.out)
+            watchdog = threading.Timer(TEARDOWN_TIMEOUT_S, _teardown_hung)
+            watchdog.daemon = True
+            watchdog.start()
             subscription.undeclare()
             token.undeclare()
     finally:
-        counts = recorder.close()
+        recorder.close()  # idempotent: a failure above still leaves a finished file
+    if watchdog is not None:
+        watchdog.cancel()
+    return 0
+
+
+def _summary(counts: object, sub: HistorySubscriber | None, out: Path) -> None:
     missed = sub.misses.total() if sub is not None else 0
     print(
         f"irmpc recorder: wrote {counts.total} messages ({sum(counts.rejected.values())} rejected, "
         f"{counts.from_history} from publishers' history, {missed} missed) "
-        f"on {len(counts.good) + len(counts.rejected)} keys to {args.out}",
+        f"on {len(counts.good) + len(counts.rejected)} keys to {out}",
         file=sys.stderr,
         flush=True,
     )
-    return 0
+
+
+def _teardown_hung() -> None:
+    log.warning(
+        "Zenoh teardown still running after %.0f s; the recording is complete: exiting", TEARDOWN_TIMEOUT_S
+    )
+    logging.shutdown()
+    os._exit(0)
 
 
 def main(args: argparse.Namespace) -> int:
