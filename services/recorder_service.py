@@ -10,7 +10,9 @@ comes back too, and what both files hold is dropped when they are read together
 (services.experiments.runner.read_recordings). Zenoh's history can miss a publisher the session had
 not discovered yet (a peer found by gossip a moment later), so the recorder sweeps the caches again
 SWEEPS_AFTER_S after subscribing and writes what it lacks (`swept`; what came twice:
-`history_duplicates`). `--no-history` subscribes plainly (live samples only). Samples that Zenoh
+`history_duplicates`). History is opt-in (`--history`): without it the recorder subscribes plainly
+(live samples only), because with a history subscription Zenoh's teardown at stop has hung (> 20 s,
+about one stop in ten under test load; not understood yet). Samples that Zenoh
 found missing and could not fetch again are counted (`missed`). Holds `irmpc/<robot>/recorder/alive`
 and publishes `recorder/status` with its counters.
 """
@@ -58,9 +60,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--compression", choices=sorted(COMPRESSIONS), default="zstd")
     parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     parser.add_argument(
-        "--no-history",
+        "--history",
         action="store_true",
-        help="do not fetch what publishers cached before this recorder joined (live samples only)",
+        help="also fetch what publishers cached before this recorder joined (a restarted recorder loses nothing)",
     )
     return parser
 
@@ -113,7 +115,7 @@ def record(cfg: BusConfig, args: argparse.Namespace, stop: Shutdown) -> int:
 
     try:
         with open_session(cfg) as session:
-            if args.no_history:
+            if not args.history:
                 subscription = session.declare_subscriber(args.keys, on_sample)
             else:
                 # anything published before now that still arrives came from a publisher's cache

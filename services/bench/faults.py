@@ -219,6 +219,7 @@ def run_fault(
             bus=bus,
             clock=clock,
             sim_checkpoint=service == "sim",
+            recorder_history=True,
             irm_map=irm_map if service in IRM_PLANNED else None,
         ),
         during=during,
