@@ -12,8 +12,11 @@ occupied-cell table, then the cell's row of azimuth scores): the slice of one EE
 3 m × 3 m × 16 yaws at 5 cm (57 600 base poses) is one vectorized call.
 
 Gradient (`score_and_grad`): the map is piecewise constant, so d score / d(x, y, yaw) is a central
-difference over one voxel: steps of `position_res_m` in x and y and of half an orientation cell in yaw.
-It is the gradient of the map smoothed at its own resolution, zero inside a plateau.
+difference over one voxel (steps h of `position_res_m` in x and y and of half an orientation cell in
+yaw), averaged over the 8 corners (±h/2 per axis) of a box around the pose. One central difference is
+the gradient of the map smoothed at its own resolution: it jumps whenever the pose crosses a voxel face,
+and an MPC linearizing it sees a new slope every tick as the base moves (the base speed chattered ±20 %
+at 20 Hz). Averaged over the box it is the gradient of the map smoothed twice, which changes in eighths.
 """
 
 from __future__ import annotations
@@ -44,6 +47,24 @@ from sim.robot import Robot, load_robot
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_MAP_DIR = REPO_ROOT / "artifacts" / "irm"
 DEFAULT_MAP_PATH = DEFAULT_MAP_DIR / "grid.npz"  # what `irmpc irm build` writes and the grid backend loads
+
+# the gradient stencil's box: its 8 corners, in units of the step h (see the module docstring)
+_GRAD_CORNERS = np.array([[sx, sy, sw] for sx in (-0.5, 0.5) for sy in (-0.5, 0.5) for sw in (-0.5, 0.5)])
+
+
+def gradient_stencil(step: np.ndarray) -> np.ndarray:
+    """Base-pose offsets (1 + 48, 3) whose scores give the score and the box-averaged gradient: the pose
+    itself, then at each of the box's 8 corners its ±h_i e_i neighbours (see `gradient_from_stencil`)."""
+    h = np.asarray(step, dtype=np.float64)
+    pairs = np.concatenate((np.diag(h), -np.diag(h)))  # (6, 3): +h_i e_i, then -h_i e_i
+    corners = _GRAD_CORNERS * h  # (8, 3)
+    return np.concatenate((np.zeros((1, 3)), (corners[:, None, :] + pairs[None]).reshape(-1, 3)))
+
+
+def gradient_from_stencil(s: np.ndarray, step: np.ndarray) -> np.ndarray:
+    """The gradient (..., 3) from the scores (..., 49) at `gradient_stencil(step)`'s offsets."""
+    d = np.asarray(s)[..., 1:].reshape(*np.shape(s)[:-1], len(_GRAD_CORNERS), 6)
+    return ((d[..., :3] - d[..., 3:]) / (2 * np.asarray(step, dtype=np.float64))).mean(axis=-2)
 
 
 class UnreachableWarning(UserWarning):
@@ -292,15 +313,15 @@ class GridBackend(IrmBackend):
             T = T[:1]
         p, q = self._ee_tensors(T)
         K = len(b)
-        # the pairs and their six neighbours ±h_i e_i, in one lookup
-        offsets = np.concatenate((np.zeros((1, 3)), np.diag(self.grad_step), -np.diag(self.grad_step)))
-        bases = (b[None, :, :] + offsets[:, None, :]).reshape(-1, 3)  # (7K, 3)
+        # the pairs and their stencil (module docstring), in one lookup
+        offsets = gradient_stencil(self.grad_step)
+        M = len(offsets)
+        bases = (b[None, :, :] + offsets[:, None, :]).reshape(-1, 3)  # (M K, 3)
         if len(p) > 1:
-            p, q = p.repeat(7, 1), q.repeat(7, 1)
+            p, q = p.repeat(M, 1), q.repeat(M, 1)
         bt = torch.from_numpy(bases)
-        s = self._score_t(p, q, bt[:, 0], bt[:, 1], bt[:, 2]).double().numpy().reshape(7, K)
-        grad = (s[1:4] - s[4:7]).T / (2 * self.grad_step)  # (K, 3)
-        return s[0], grad
+        s = self._score_t(p, q, bt[:, 0], bt[:, 1], bt[:, 2]).double().numpy().reshape(M, K).T  # (K, M)
+        return s[:, 0].copy(), gradient_from_stencil(s, self.grad_step)
 
     def slice(self, T_world_ee: np.ndarray, grid: BaseGrid) -> np.ndarray:
         """Scores (nx, ny, nyaw) over the base lattice for one EE pose (4, 4); warns when all zero."""

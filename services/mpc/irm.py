@@ -19,6 +19,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from irm_model.backend import IrmBackend, check_pairs
+from irm_model.grid import gradient_from_stencil, gradient_stencil
 from services.mpc.dynamics import wrap_angle
 from services.mpc.errors import MpcError
 
@@ -176,7 +177,7 @@ class BackendIrm:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(score (K,), gradient (K, 3), centroid (K, 3)) at K predicted poses for their EE poses.
 
-        A grid-like backend (`score_grouped` and a central-difference `grad_step`) gets the gradient
+        A grid-like backend (`score_grouped` and a `grad_step` for irm_model.grid's gradient stencil) gets the gradient
         stencil and the centroid lattice of every step in one lookup: the values are those of
         `score_and_grad` and `centroid`, at about half the per-call overhead of two lookups.
         """
@@ -185,12 +186,11 @@ class BackendIrm:
         if not hasattr(self.backend, "score_grouped") or step is None:
             s, g = self.backend.score_and_grad(T, b)
             return np.asarray(s, np.float64), np.asarray(g, np.float64), self.centroid(T, b)
-        step = np.asarray(step, dtype=np.float64)
-        stencil = np.concatenate((np.zeros((1, 3)), np.diag(step), -np.diag(step)))  # (7, 3)
-        offsets = np.concatenate((stencil, self._offsets))  # (7 + L, 3)
-        s = self.backend.score_grouped(T, b[:, None, :] + offsets[None])  # (K, 7 + L)
-        grad = (s[:, 1:4] - s[:, 4:7]) / (2 * step)
-        return s[:, 0].copy(), grad, self._centroid_from_scores(s[:, 7:], b)
+        stencil = gradient_stencil(step)  # (M, 3): the grid's own gradient stencil
+        M = len(stencil)
+        s = self.backend.score_grouped(T, b[:, None, :] + np.concatenate((stencil, self._offsets))[None])
+        grad = gradient_from_stencil(s[:, :M], step)
+        return s[:, 0].copy(), grad, self._centroid_from_scores(s[:, M:], b)
 
     def __call__(
         self, T_world_ee: np.ndarray, base_xy_yaw: np.ndarray, stamp_ns: int = 0, dt_ns: int = 100_000_000

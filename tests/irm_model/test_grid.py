@@ -1,5 +1,6 @@
 """The grid backend: inversion, slicing, its symmetries, the gradient, bad input."""
 
+import itertools
 import math
 import warnings
 
@@ -106,7 +107,7 @@ def test_reachable_slice_does_not_warn(small_backend):
         assert small_backend.slice(EE, BaseGrid.around(0.9, -0.3)).any()
 
 
-def test_gradient_is_the_central_difference_over_one_voxel(small_backend):
+def test_gradient_is_the_box_average_of_central_differences_over_one_voxel(small_backend):
     rng = np.random.default_rng(2)
     n = 400
     b = np.column_stack((rng.uniform(0.0, 1.8, n), rng.uniform(-1.2, 0.6, n), rng.uniform(-np.pi, np.pi, n)))
@@ -114,12 +115,38 @@ def test_gradient_is_the_central_difference_over_one_voxel(small_backend):
     assert s.shape == (n,) and g.shape == (n, 3)
     np.testing.assert_array_equal(s, small_backend.score(EE, b))
     h = small_backend.grad_step
-    for i in range(3):
-        e = np.zeros(3)
-        e[i] = h[i]
-        ref = (small_backend.score(EE, b + e) - small_backend.score(EE, b - e)) / (2 * h[i])
-        np.testing.assert_allclose(g[:, i], ref, atol=1e-9)
+    ref = np.zeros((n, 3))
+    for corner in itertools.product((-0.5, 0.5), repeat=3):
+        c = np.array(corner) * h
+        for i in range(3):
+            e = np.zeros(3)
+            e[i] = h[i]
+            ref[:, i] += (small_backend.score(EE, b + c + e) - small_backend.score(EE, b + c - e)) / (
+                2 * h[i]
+            )
+    np.testing.assert_allclose(g, ref / 8, atol=1e-9)
     assert np.abs(g).max() > 0
+
+
+def test_gradient_changes_in_smaller_steps_than_one_central_difference(grid_backend):
+    """Along a base path the box-averaged gradient jumps less than a single central difference (the MPC
+    linearizes it every tick: its jumps made the base speed chatter)."""
+    t = np.linspace(0.0, 0.4, 401)
+    b = np.column_stack((0.2 + t, -0.1 + 0.5 * t, 0.3 * t))
+    _, g = grid_backend.score_and_grad(EE, b)
+    h = grid_backend.grad_step
+    one = np.column_stack(
+        [
+            (grid_backend.score(EE, b + e) - grid_backend.score(EE, b - e)) / (2 * h[i])
+            for i, e in enumerate(np.diag(h))
+        ]
+    )
+    assert np.abs(one).max() > 0
+    jumps_box = np.abs(np.diff(g, axis=0)).sum(axis=1)
+    jumps_one = np.abs(np.diff(one, axis=0)).sum(axis=1)
+    # on this test map: 0.68x the RMS jump and 0.68x the largest one
+    assert np.sqrt(np.mean(jumps_box**2)) < 0.8 * np.sqrt(np.mean(jumps_one**2))
+    assert jumps_box.max() < 0.8 * jumps_one.max()
 
 
 def test_gradient_points_uphill_on_average(grid_backend):
