@@ -80,6 +80,11 @@ class IrmBackend(abc.ABC):
     ) -> tuple[np.ndarray, np.ndarray]:
         """(K,) scores and (K, 3) gradients d score / d(x, y, yaw) of the base pose."""
 
+    def says_reachable(self, T_world_ee: np.ndarray, base_xy_yaw: np.ndarray) -> np.ndarray:
+        """(K,) bool: the backend's reachability verdict of K pairs. Here: score > 0 (the grid's: a
+        sample fell in the voxel); the learned backend overrides it with P(reachable) > its threshold."""
+        return self.score(T_world_ee, base_xy_yaw) > 0
+
     def slice(self, T_world_ee: np.ndarray, grid: BaseGrid) -> np.ndarray:
         """Scores (nx, ny, nyaw) over the base lattice for one EE pose (4, 4)."""
         poses = grid.poses()

@@ -1,13 +1,19 @@
 """The learned IRM against the grid: held-out voxels, IK on random base poses, size and speed.
 
+The learned backend's verdict is P(reachable) > τ, τ = its `reach_threshold` (`learned_threshold` in the
+output): calibrated at training time on IK pairs of their own seed (irm_model.calibrate), or 0.5 for
+weights trained before calibration (then `notes` says so). The grid's verdict is score > 0.
+
 * Held-out voxels: the voxel centres of the test split of the dataset the weights were trained on, drawn
   again from the map with the data config stored in the weights (same map + same seed = same split).
-  Reachability F1 (the net says reachable where P > 0.5), score MAE on the reachable voxels (see
-  irm_model.train.evaluate_samples); `held_out.all_kinds`: the same with the jittered poses included.
+  Reachability F1 (the net says reachable where P > τ; `f1_at_half`: the same at 0.5), score MAE on the
+  reachable voxels (see irm_model.train.evaluate_samples; it does not depend on τ);
+  `held_out.all_kinds`: the same with the jittered poses included.
 * IK agreement (`ik_agreement`): the grid issue's protocol (`ik_pairs`: two fixed EE poses, 1000 base
   poses each, uniform in a 1.5 m disc around the EE, IK as truth). A backend agrees on a pair when it calls
-  it reachable exactly when IK does (grid: score > 0; learned: P > 0.5). `ik_agreement_near_boundary`: a
-  harder set (`ik_pairs_near_boundary`): EE poses of random joint angles asked from perturbed base poses.
+  it reachable exactly when IK does (grid: score > 0; learned: P > τ; `learned_at_half`: the net at 0.5,
+  for reference). `ik_agreement_near_boundary`: a harder set (`ik_pairs_near_boundary`): EE poses of
+  random joint angles asked from perturbed base poses.
 * Size: file bytes of both; speed: batch query throughput, slice time, score + gradient of a horizon.
 """
 
@@ -24,7 +30,7 @@ from irm_model.backend import BaseGrid, IrmBackend, T_armbase_ee
 from irm_model.dataset import DatasetConfig, make_dataset
 from irm_model.errors import IrmError
 from irm_model.ik import IkConfig, IkSolver
-from irm_model.learned import LearnedBackend
+from irm_model.learned import DEFAULT_REACH_THRESHOLD, LearnedBackend
 from irm_model.train import classification_metrics, evaluate_samples
 from sim.batch_kinematics import BatchKinematics
 from sim.robot import Robot, load_robot
@@ -59,15 +65,23 @@ def _ik_solver(robot: Robot, device: str) -> IkSolver:
     )
 
 
-def ik_pairs(n: int = 1000, robot: Robot | None = None, device: str = "cpu") -> IkPairs:
-    """`n` base poses per EE pose of IK_EE_POSES (the grid issue's protocol) and whether IK reaches them."""
+def ik_pairs(
+    n: int = 1000,
+    robot: Robot | None = None,
+    device: str = "cpu",
+    rng_seed: int = IK_RNG_SEED,
+    solver_seed: int = IK_SOLVER_SEED,
+) -> IkPairs:
+    """`n` base poses per EE pose of IK_EE_POSES (the grid issue's protocol) and whether IK reaches them.
+
+    The eval uses the default seeds; irm_model.calibrate draws its own set with other ones."""
     from sim.robot import make_transform
 
     robot = robot or load_robot()
     Ts, bs, oks, cases = [], [], [], []
     for name, ee in IK_EE_POSES.items():
         T = make_transform(np.array(ee[:3]), np.array(ee[3:]))
-        rng = np.random.default_rng(IK_RNG_SEED)
+        rng = np.random.default_rng(rng_seed)
         rad = IK_DISC_RADIUS_M * np.sqrt(rng.uniform(0, 1, n))
         ang = rng.uniform(-np.pi, np.pi, n)
         b = np.column_stack(
@@ -75,7 +89,7 @@ def ik_pairs(n: int = 1000, robot: Robot | None = None, device: str = "cpu") -> 
         )
         Tn = np.broadcast_to(T, (n, 4, 4)).copy()
         targets = T_armbase_ee(robot.T_base_armbase, Tn, b)
-        oks.append(_ik_solver(robot, device).solve(targets, seed=IK_SOLVER_SEED).success)
+        oks.append(_ik_solver(robot, device).solve(targets, seed=solver_seed).success)
         Ts.append(Tn)
         bs.append(b)
         cases.append(np.full(n, name))
@@ -113,10 +127,9 @@ def ik_pairs_near_boundary(
 
 
 def says_reachable(backend: IrmBackend, T_world_ee: np.ndarray, base_xy_yaw: np.ndarray) -> np.ndarray:
-    """A backend's reachability verdict: P > 0.5 for the network, score > 0 for the grid."""
-    if isinstance(backend, LearnedBackend):
-        return backend.reach_probability(T_world_ee, base_xy_yaw) > 0.5
-    return backend.score(T_world_ee, base_xy_yaw) > 0
+    """A backend's reachability verdict (IrmBackend.says_reachable): P > τ (its reach_threshold) for the
+    network, score > 0 for the grid."""
+    return backend.says_reachable(T_world_ee, base_xy_yaw)
 
 
 def ik_agreement(backends: dict[str, IrmBackend], pairs: IkPairs) -> dict:
@@ -207,9 +220,34 @@ def held_out(grid_map: object, learned: LearnedBackend) -> dict:
                 "retrain, or evaluate against the map they were trained on"
             )
     dataset = make_dataset(grid_map, DatasetConfig(**data))
-    out = evaluate_samples(learned.net, dataset.test.centres(), learned.device)
-    out["all_kinds"] = evaluate_samples(learned.net, dataset.test, learned.device)
+    tau = learned.reach_threshold
+    out = evaluate_samples(learned.net, dataset.test.centres(), learned.device, threshold=tau)
+    out["all_kinds"] = evaluate_samples(learned.net, dataset.test, learned.device, threshold=tau)
     return out
+
+
+def threshold_notes(learned: LearnedBackend, seed: int) -> list[str]:
+    """What the eval should say about the learned backend's threshold: uncalibrated weights, or an eval
+    seed that is the calibration's (then the near-boundary pairs are the calibration's own)."""
+    info = learned.info
+    notes = []
+    if learned.threshold_given:
+        notes.append(
+            f"the learned verdict uses the threshold given, P > {learned.reach_threshold:g} (the weights' own: "
+            f"{info.reach_threshold:g}, {'calibrated' if info.threshold_calibrated else 'default'})"
+        )
+    elif not info.threshold_calibrated:
+        notes.append(
+            f"{info.path or 'the net'} has no calibrated reach_threshold (trained before calibration): "
+            f"the learned verdict uses P > {learned.reach_threshold:g}; retrain with `irmpc irm train`"
+        )
+    cal_seed = (info.calibration or {}).get("seed")
+    if cal_seed is not None and int(cal_seed) in (int(seed), IK_RNG_SEED):
+        notes.append(
+            f"warning: the eval seed {seed} meets the calibration seed {cal_seed}: the threshold was chosen "
+            "on these pairs; evaluate with another --seed"
+        )
+    return notes
 
 
 def evaluate(
@@ -230,12 +268,22 @@ def evaluate(
     hard = ik_pairs_near_boundary(ik_n, seed=seed, robot=learned.robot, device=device)
     t_ik = time.perf_counter() - t0 - t_ho
     grid_bytes = int(getattr(grid_map, "meta", {}).get("file_bytes", 0))
+    backends: dict[str, IrmBackend] = {"learned": learned, "grid": grid_backend}
+    if learned.reach_threshold != DEFAULT_REACH_THRESHOLD:  # the net at 0.5 too, for reference
+        backends["learned_at_half"] = LearnedBackend(
+            learned.net, robot=learned.robot, device=learned.device, reach_threshold=DEFAULT_REACH_THRESHOLD
+        )
     out = {
         "f1": ho["f1"],
+        "f1_at_half": ho.get("at_half", ho)["f1"],
         "score_mae": ho["score_mae"],
+        "learned_threshold": learned.reach_threshold,
+        "learned_threshold_calibrated": learned.info.threshold_calibrated and not learned.threshold_given,
+        "calibration": learned.info.calibration,
+        "notes": threshold_notes(learned, seed),
         "held_out": ho,
-        "ik_agreement": ik_agreement({"learned": learned, "grid": grid_backend}, pairs),
-        "ik_agreement_near_boundary": ik_agreement({"learned": learned, "grid": grid_backend}, hard),
+        "ik_agreement": ik_agreement(backends, pairs),
+        "ik_agreement_near_boundary": ik_agreement(backends, hard),
         "size": {
             "learned_file_bytes": learned.file_bytes(),
             "grid_file_bytes": grid_bytes,

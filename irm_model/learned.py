@@ -9,7 +9,11 @@
 
 Weights file (safetensors): the net's tensors (float16 or float32) and text metadata:
 `format` (= WEIGHTS_FORMAT), `version`, `robot_hash`, `net_config` (JSON), `train_config` (JSON),
-`metrics` (JSON). `load_weights` refuses, with an IrmError saying what is wrong, a file that is missing,
+`metrics` (JSON), and, from calibrated training on, `reach_threshold` (τ: the net says "reachable" where
+P(reachable) > τ; chosen by irm_model.calibrate on IK pairs of their own seed) and `calibration` (JSON:
+how τ was chosen and how well it does there). A file without `reach_threshold` (trained before
+calibration) still loads, with τ = DEFAULT_REACH_THRESHOLD = 0.5 (`WeightsInfo.threshold_calibrated`
+False). `load_weights` refuses, with an IrmError saying what is wrong, a file that is missing,
 not safetensors, of another format or version, for another robot, or with non-finite weights.
 """
 
@@ -33,6 +37,19 @@ WEIGHTS_VERSION = "1"
 DEFAULT_WEIGHTS_PATH = Path(__file__).resolve().parents[1] / "artifacts" / "irm" / "learned.safetensors"
 """Where `irmpc irm train` writes the weights and the backend looks for them (next to the grid's map)."""
 SLICE_CHUNK = 65536  # poses per forward pass when slicing
+DEFAULT_REACH_THRESHOLD = 0.5
+"""The verdict threshold of weights (or a net in memory) that carry no calibrated one."""
+
+
+def check_threshold(tau: object, where: str = "reach_threshold") -> float:
+    """τ as a float in (0, 1), or IrmError."""
+    try:
+        t = float(tau)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise IrmError(f"{where} {tau!r} is not a number") from None
+    if not 0.0 < t < 1.0:
+        raise IrmError(f"{where} {t} must lie in (0, 1)")
+    return t
 
 
 @dataclass(frozen=True)
@@ -46,6 +63,9 @@ class WeightsInfo:
     train_config: dict = field(default_factory=dict)
     metrics: dict = field(default_factory=dict)
     file_bytes: int = 0
+    reach_threshold: float = DEFAULT_REACH_THRESHOLD  # τ: "reachable" where P(reachable) > τ
+    threshold_calibrated: bool = False  # False: the file holds no τ (trained before calibration): 0.5
+    calibration: dict = field(default_factory=dict)  # how τ was chosen (irm_model.calibrate)
 
 
 def save_weights(
@@ -56,8 +76,13 @@ def save_weights(
     train_config: dict | None = None,
     metrics: dict | None = None,
     dtype: torch.dtype = torch.float16,
+    reach_threshold: float | None = None,
+    calibration: dict | None = None,
 ) -> int:
-    """Write the net's weights with their metadata (atomically: temp file, then rename); returns bytes."""
+    """Write the net's weights with their metadata (atomically: temp file, then rename); returns bytes.
+
+    `reach_threshold` (τ) is stored when given; without it the file reads back with τ = 0.5, uncalibrated.
+    """
     from safetensors.torch import save_file
 
     path = Path(path)
@@ -71,6 +96,9 @@ def save_weights(
         "train_config": json.dumps(train_config or {}, sort_keys=True, default=str),
         "metrics": json.dumps(metrics or {}, sort_keys=True),
     }
+    if reach_threshold is not None:
+        meta["reach_threshold"] = repr(check_threshold(reach_threshold))
+        meta["calibration"] = json.dumps(calibration or {}, sort_keys=True)
     tmp = path.with_name(path.name + ".tmp")
     save_file(tensors, str(tmp), metadata=meta)
     os.replace(tmp, path)
@@ -101,8 +129,15 @@ def read_info(path: str | os.PathLike) -> WeightsInfo:
         net_config = NetConfig.from_dict(json.loads(meta["net_config"]))
         train_config = json.loads(meta.get("train_config", "{}"))
         metrics = json.loads(meta.get("metrics", "{}"))
+        calibration = json.loads(meta.get("calibration", "{}"))
     except (KeyError, ValueError, TypeError) as exc:
         raise IrmError(f"{path}: bad metadata ({type(exc).__name__}: {exc})") from None
+    calibrated = "reach_threshold" in meta
+    tau = (
+        check_threshold(meta["reach_threshold"], f"{path}: reach_threshold")
+        if calibrated
+        else DEFAULT_REACH_THRESHOLD
+    )
     return WeightsInfo(
         path=str(path),
         robot_hash=meta.get("robot_hash", ""),
@@ -111,6 +146,9 @@ def read_info(path: str | os.PathLike) -> WeightsInfo:
         train_config=train_config,
         metrics=metrics,
         file_bytes=path.stat().st_size,
+        reach_threshold=tau,
+        threshold_calibrated=calibrated,
+        calibration=calibration,
     )
 
 
@@ -190,6 +228,10 @@ class LearnedBackend(IrmBackend):
         robot: the robot (default: the packaged one); weights for another model hash are refused.
         device: "cpu", "cuda", "cuda:1", ...
         dtype: the net's dtype (float32; float64 for finite-difference checks).
+        reach_threshold: τ of the verdict `says_reachable` (P(reachable) > τ); default: the weights
+            file's (0.5 for a file without one, and for a net in memory).
+
+    The score (P · s, what the MPC and the slices use) does not depend on τ.
     """
 
     name = "learned"
@@ -200,6 +242,7 @@ class LearnedBackend(IrmBackend):
         robot: Robot | None = None,
         device: str | torch.device = "cpu",
         dtype: torch.dtype = torch.float32,
+        reach_threshold: float | None = None,
     ) -> None:
         self.robot = robot or load_robot()
         self.robot_hash = self.robot.model_hash
@@ -216,10 +259,21 @@ class LearnedBackend(IrmBackend):
             net, self.info = load_weights(
                 weights if weights is not None else DEFAULT_WEIGHTS_PATH, robot_hash=self.robot_hash
             )
+        self.threshold_given = reach_threshold is not None  # True: τ overrides the file's
+        self.reach_threshold = (
+            check_threshold(reach_threshold) if reach_threshold is not None else self.info.reach_threshold
+        )
         self.net = net.to(self.device, dtype).eval()
         for p in self.net.parameters():
             p.requires_grad_(False)
         self._T_ba = torch.as_tensor(self.robot.T_base_armbase, dtype=torch.float64, device=self.device)
+
+    @classmethod
+    def from_file(
+        cls, path: str | os.PathLike | None = None, robot: Robot | None = None, **options: object
+    ) -> LearnedBackend:
+        """Load a weights file (default DEFAULT_WEIGHTS_PATH); `options`: device, dtype, reach_threshold."""
+        return cls(path, robot=robot, **options)  # type: ignore[arg-type]
 
     # --- core evaluation -------------------------------------------------------------------------
     def _tensor(self, a: np.ndarray) -> torch.Tensor:
@@ -247,7 +301,7 @@ class LearnedBackend(IrmBackend):
         return np.concatenate(out_p), np.concatenate(out_s)
 
     def reach_probability(self, T_world_ee: np.ndarray, base_xy_yaw: np.ndarray) -> np.ndarray:
-        """(K,) P(reachable) of K (EE pose, base pose) pairs: the net says "reachable" where > 0.5."""
+        """(K,) P(reachable) of K (EE pose, base pose) pairs (the net says "reachable" where > τ)."""
         T, b = check_pairs(T_world_ee, base_xy_yaw)
         out = []
         with torch.no_grad():
@@ -257,6 +311,10 @@ class LearnedBackend(IrmBackend):
                 )
                 out.append(self.net.predict(R.to(self.dtype), p.to(self.dtype))[0])
         return torch.cat(out).double().cpu().numpy() if out else np.zeros(0)
+
+    def says_reachable(self, T_world_ee: np.ndarray, base_xy_yaw: np.ndarray) -> np.ndarray:
+        """(K,) bool: the net's verdict, P(reachable) > reach_threshold (τ)."""
+        return self.reach_probability(T_world_ee, base_xy_yaw) > self.reach_threshold
 
     # --- IrmBackend ------------------------------------------------------------------------------
     def score(self, T_world_ee: np.ndarray, base_xy_yaw: np.ndarray) -> np.ndarray:

@@ -17,6 +17,14 @@ still ends at a low learning rate. Early stopping on the validation loss (`patie
 improvement of `min_delta`); the best epoch's weights are kept. A run is reproducible bit for bit for a
 given seed and device when the time budget does not bind (`time_budget_s = 0` turns it off).
 
+Calibration: after training, the decision threshold τ (the net says "reachable" where P > τ) is chosen
+to agree best with IK on `calib_ik_n`-sized pairs of the eval's two protocols, drawn with a seed of their
+own (irm_model.calibrate: 1 000 000 + the train seed; ~10-15 s on one CPU thread for the default
+3000 pairs), on the net as the weights file stores it (float16 by default), among the τ whose F1 against
+the map on the validation split is >= `calib_min_val_f1` (0.97; 0.5 always competes; 0 = no constraint). τ and the calibration's
+figures go into the weights' metadata (`reach_threshold`, `calibration`) and `metrics["calibration"]`;
+the test metrics are computed at τ (`at_half`: at 0.5). `calib_ik_n = 0`: no calibration, τ = 0.5.
+
 Checkpoints (torch format) in `checkpoint_dir`: `last.pt` every epoch (model, optimizer, epoch, history,
 the best weights so far: `resume=True` continues from it) and `best.pt` on each improvement. The final
 weights go to a safetensors file with metadata (irm_model/learned.py).
@@ -40,6 +48,7 @@ from irm_model.dataset import KIND_NAMES, DatasetConfig, VoxelDataset, VoxelMap,
 from irm_model.errors import IrmError
 from irm_model.learned import save_weights
 from irm_model.network import IrmNet, NetConfig
+from sim.robot import Robot
 
 CHECKPOINT_VERSION = 1
 EVAL_BATCH = 65536
@@ -64,11 +73,18 @@ class TrainConfig:
     threads: int = 1  # torch intra-op threads (0: torch's default). 1: on a shared 2-core machine two
     # threads ran ~6x slower per epoch than one (43 s vs 7 s: intra-op threads spin against the other load)
     weights_dtype: str = "float16"  # how the weights file stores the tensors: float16 or float32
+    calib_ik_n: int = 1000  # threshold calibration: 2n random base poses + n near the boundary; 0 = none
+    calib_min_val_f1: float = 0.97  # only τ with validation F1 (vs the map) >= this compete; 0 = any τ
     progress: bool = True
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1 or not self.lr > 0:
             raise IrmError(f"epochs, batch_size must be >= 1 and lr > 0; got {self}")
+        if self.calib_ik_n < 0 or not 0 <= self.calib_min_val_f1 <= 1:
+            raise IrmError(
+                f"calib_ik_n must be >= 0 (0: no calibration) and calib_min_val_f1 in [0, 1]; got "
+                f"{self.calib_ik_n}, {self.calib_min_val_f1}"
+            )
         if self.weights_dtype not in ("float16", "float32"):
             raise IrmError(f"weights_dtype {self.weights_dtype!r}; valid: float16, float32")
 
@@ -89,6 +105,8 @@ class TrainResult:
     weights_path: str = ""
     file_bytes: int = 0
     dataset: dict = field(default_factory=dict)
+    reach_threshold: float = 0.5  # τ (calibrated when config.calib_ik_n > 0)
+    calibration: dict = field(default_factory=dict)  # irm_model.calibrate.calibrate's figures
 
 
 def resolve_device(device: str) -> torch.device:
@@ -160,12 +178,18 @@ def classification_metrics(pred: np.ndarray, truth: np.ndarray) -> dict:
     }
 
 
-def evaluate_samples(net: IrmNet, samples: VoxelSamples, device: torch.device | str | None = None) -> dict:
+def evaluate_samples(
+    net: IrmNet,
+    samples: VoxelSamples,
+    device: torch.device | str | None = None,
+    threshold: float = 0.5,
+) -> dict:
     """The net against the map's labels on `samples` (e.g. the held-out voxel centres), on `device`
     (default: the net's):
 
-    * reachability: the net says reachable where P > 0.5; F1 / precision / recall / accuracy, and the
-      accuracy per kind of example (irm_model.dataset.KIND_NAMES);
+    * reachability: the net says reachable where P > `threshold` (τ); F1 / precision / recall / accuracy,
+      and the accuracy per kind of example (irm_model.dataset.KIND_NAMES); `threshold`; when τ is not 0.5,
+      `at_half`: F1 / precision / recall / accuracy at 0.5 too;
     * `score_mae`: mean |P · s - map score| over the reachable voxels (the backend's score, what the MPC
       uses, where the map has a score); `score_mae_all`: the same over every example (0 targets included).
     """
@@ -175,14 +199,18 @@ def evaluate_samples(net: IrmNet, samples: VoxelSamples, device: torch.device | 
     prob, norm = predict(net.to(dev), t.R, t.p)
     prob, norm = prob.double().cpu().numpy(), norm.double().cpu().numpy()
     score = prob * norm
-    out = classification_metrics(prob > 0.5, samples.reachable)
+    tau = float(threshold)
+    out = classification_metrics(prob > tau, samples.reachable)
+    out["threshold"] = tau
+    if tau != 0.5:
+        out["at_half"] = classification_metrics(prob > 0.5, samples.reachable)
     reach = samples.reachable
     err = np.abs(score - samples.score)
     out["score_mae"] = float(err[reach].mean()) if reach.any() else 0.0
     out["score_mae_all"] = float(err.mean()) if len(err) else 0.0
     out["score_head_mae"] = float(np.abs(norm - samples.score)[reach].mean()) if reach.any() else 0.0
     out["by_kind_accuracy"] = {
-        name: float(np.mean((prob[samples.kind == i] > 0.5) == reach[samples.kind == i]))
+        name: float(np.mean((prob[samples.kind == i] > tau) == reach[samples.kind == i]))
         for i, name in enumerate(KIND_NAMES)
         if np.any(samples.kind == i)
     }
@@ -218,8 +246,10 @@ def train(
     checkpoint_dir: str | os.PathLike | None = None,
     resume: bool = False,
     extra_meta: dict | None = None,
+    robot: Robot | None = None,
 ) -> TrainResult:
-    """Train a net on `dataset`; writes the weights to `out` (safetensors) when given."""
+    """Train a net on `dataset`, calibrate its threshold against IK on `robot` (default: the packaged one,
+    which must have `robot_hash`); writes the weights to `out` (safetensors) when given."""
     spec = dataset.spec
     net_config = replace(  # what the map says of the robot: the reference point and the reach bound
         net_config or NetConfig(),
@@ -346,17 +376,44 @@ def train(
     if best[2] is not None:
         net.load_state_dict(best[2])
     net.eval()
+    store_dtype = torch.float16 if config.weights_dtype == "float16" else torch.float32
+    calibration: dict = {}
+    tau = 0.5
+    if config.calib_ik_n > 0:
+        calibration = calibrate_threshold(
+            net, config, store_dtype, robot_hash=robot_hash, robot=robot, val_samples=dataset.val.centres()
+        )
+        tau = calibration["tau"]
+        if config.progress:
+            tqdm.write(
+                f"threshold: tau {tau:g} on {calibration['n']} IK pairs (seed {calibration['seed']}): "
+                f"agreement {calibration['agreement_at_half']:.4f} at 0.5, "
+                f"{calibration['agreement_at_tau']:.4f} at tau; IK-best tau without the validation-F1 "
+                f"constraint {calibration['unconstrained_tau']:g} ({calibration['time_s']:.1f} s)"
+            )
     metrics = {
-        "test": evaluate_samples(net, dataset.test.centres(), device),
-        "test_all_kinds": evaluate_samples(net, dataset.test, device),
-        "val": evaluate_samples(net, dataset.val.centres(), device),
+        "test": evaluate_samples(net, dataset.test.centres(), device, threshold=tau),
+        "test_all_kinds": evaluate_samples(net, dataset.test, device, threshold=tau),
+        "val": evaluate_samples(net, dataset.val.centres(), device, threshold=tau),
+        "reach_threshold": tau,
+        "calibration": calibration,
         "best_epoch": best[1] + 1,
         "epochs_run": len(history),
         "stopped": stopped,
         "train_time_s": train_time_s,
         "n_parameters": net.n_parameters(),
     }
-    result = TrainResult(net, history, best[1] + 1, stopped, train_time_s, metrics, dataset=dataset.summary())
+    result = TrainResult(
+        net,
+        history,
+        best[1] + 1,
+        stopped,
+        train_time_s,
+        metrics,
+        dataset=dataset.summary(),
+        reach_threshold=tau,
+        calibration=calibration,
+    )
     if out is not None:
         meta_train = {
             "train": config.to_dict(),
@@ -371,9 +428,49 @@ def train(
             robot_hash=robot_hash,
             train_config=meta_train,
             metrics=_json_safe(metrics),
-            dtype=torch.float16 if config.weights_dtype == "float16" else torch.float32,
+            dtype=store_dtype,
+            reach_threshold=tau if calibration else None,
+            calibration=_json_safe(calibration) if calibration else None,
         )
     return result
+
+
+def calibrate_threshold(
+    net: IrmNet,
+    config: TrainConfig,
+    store_dtype: torch.dtype,
+    *,
+    robot_hash: str,
+    robot: Robot | None = None,
+    val_samples: VoxelSamples | None = None,
+) -> dict:
+    """irm_model.calibrate.calibrate on the net as its weights file will hold it (rounded to
+    `store_dtype`), IK on the training device, `config.calib_ik_n` pairs per protocol part, within
+    `config.calib_min_val_f1` on `val_samples` (the validation split's voxel centres)."""
+    from irm_model.calibrate import calibrate
+    from irm_model.learned import LearnedBackend
+    from sim.robot import load_robot
+
+    robot = robot or load_robot()
+    if robot.model_hash != robot_hash:
+        raise IrmError(
+            f"threshold calibration needs the robot the weights are for ({robot_hash!r}); "
+            f"got {robot.model_hash!r}: pass robot= to train, or calib_ik_n=0"
+        )
+    stored = IrmNet(net.config)
+    stored.load_state_dict(
+        {k: v.detach().to("cpu", store_dtype).float() for k, v in net.state_dict().items()}
+    )
+    dev = str(next(net.parameters()).device)
+    backend = LearnedBackend(stored, robot=robot, device=dev)
+    return calibrate(
+        backend,
+        train_seed=config.seed,
+        n=config.calib_ik_n,
+        device=dev,
+        val_samples=val_samples,
+        min_val_f1=config.calib_min_val_f1,
+    )
 
 
 def train_from_map(
@@ -387,8 +484,9 @@ def train_from_map(
     checkpoint_dir: str | os.PathLike | None = None,
     resume: bool = False,
     extra_meta: dict | None = None,
+    robot: Robot | None = None,
 ) -> TrainResult:
-    """Draw the dataset from a map (a GridMap or BuildResult) and train on it."""
+    """Draw the dataset from a map (a GridMap or BuildResult), train on it and calibrate (see train)."""
     t0 = time.perf_counter()
     dataset = make_dataset(grid_map, data_config)
     data_s = time.perf_counter() - t0
@@ -401,6 +499,7 @@ def train_from_map(
         checkpoint_dir=checkpoint_dir,
         resume=resume,
         extra_meta={"dataset_time_s": data_s, **(extra_meta or {})},
+        robot=robot,
     )
     result.metrics["dataset_time_s"] = data_s
     return result

@@ -216,7 +216,9 @@ def run_show(args: argparse.Namespace) -> int:
         "png": str(args.png),
         "npz": str(args.npz) if args.npz else None,
         "slice_ms": slice_ms,
-        "reachable_fraction": float(np.mean(scores > 0)),
+        "reachable_fraction": float(  # the backend's verdict (learned: P > its threshold), not score > 0
+            np.mean(backend.says_reachable(np.broadcast_to(T_world_ee, (scores.size, 4, 4)), grid.poses()))
+        ),
         "max_score": float(scores.max()),
         "best_poses_xy_yaw_score": top.tolist(),
     }

@@ -90,6 +90,21 @@ def add_train_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
     )
     g.add_argument("--seed", type=int, default=0, help="seeds the split, the init and the batches")
     g.add_argument("--weights-dtype", choices=("float16", "float32"), default=t.weights_dtype)
+    g = p.add_argument_group("threshold calibration")
+    g.add_argument(
+        "--calib-ik-pairs",
+        type=int,
+        default=t.calib_ik_n,
+        help="IK calibration of the reach threshold: N random base poses per fixed EE pose + N near the "
+        f"boundary, seed 1000000 + --seed (default {t.calib_ik_n}; 0: no calibration, threshold 0.5)",
+    )
+    g.add_argument(
+        "--calib-min-val-f1",
+        type=float,
+        default=t.calib_min_val_f1,
+        help="only thresholds whose F1 against the map on the validation split reaches this compete "
+        f"(0.5 always does; default {t.calib_min_val_f1}; 0: maximize IK agreement alone)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
     p.set_defaults(func=run_train)
@@ -152,6 +167,8 @@ def run_train(args: argparse.Namespace) -> int:
             device=args.device,
             threads=args.threads,
             weights_dtype=args.weights_dtype,
+            calib_ik_n=args.calib_ik_pairs,
+            calib_min_val_f1=args.calib_min_val_f1,
             progress=not args.no_progress,
         )
         meta = grid.map.meta
@@ -168,15 +185,20 @@ def run_train(args: argparse.Namespace) -> int:
             checkpoint_dir=args.checkpoint_dir or args.out.with_name(args.out.name + ".ckpt"),
             resume=args.resume,
             extra_meta={"map": map_info},
+            robot=robot,
         )
         total_s = time.perf_counter() - t0
     except IrmError as exc:
         raise ServicesError(str(exc)) from None
     test = res.metrics["test"]
     grid_bytes = int(meta.get("file_bytes", 0))
+    cal = res.calibration
     out = {
         "f1": test["f1"],
+        "f1_at_half": test.get("at_half", test)["f1"],
         "score_mae": test["score_mae"],
+        "reach_threshold": res.reach_threshold,
+        "calibration": cal,
         "test": test,
         "weights": str(args.out),
         "file_bytes": res.file_bytes,
@@ -201,6 +223,16 @@ def run_train(args: argparse.Namespace) -> int:
             f"{res.file_bytes} bytes ({out['size_ratio'] or 0:.0f}x smaller than the grid) -> {args.out}",
             file=sys.stderr,
         )
+        if cal:
+            print(
+                f"reach threshold {cal['tau']:g} (IK agreement on {cal['n']} calibration pairs, seed "
+                f"{cal['seed']}: {cal['agreement_at_half']:.4f} at 0.5, {cal['agreement_at_tau']:.4f} at "
+                f"{cal['tau']:g}; IK-best without the validation-F1 floor {cal['unconstrained_tau']:g}; "
+                f"{cal['time_s']:.0f} s)",
+                file=sys.stderr,
+            )
+        else:
+            print("reach threshold 0.5 (not calibrated: --calib-ik-pairs 0)", file=sys.stderr)
     return 0
 
 
@@ -225,14 +257,24 @@ def run_eval(args: argparse.Namespace) -> int:
         )
     except IrmError as exc:
         raise ServicesError(str(exc)) from None
+    for note in out["notes"]:
+        print(f"irmpc irm eval: {note}", file=sys.stderr)
     if args.json:
         print(json.dumps(out, indent=2, sort_keys=True))
         return 0
     ik, size = out["ik_agreement"], out["size"]
+    tau = out["learned_threshold"]
+    at_half = (
+        f" (at 0.5: F1 {out['f1_at_half']:.4f}, IK {ik['learned_at_half']:.4f})"
+        if "learned_at_half" in ik
+        else ""
+    )
     lines = [
+        f"learned threshold: P > {tau:g} ({'calibrated' if out['learned_threshold_calibrated'] else 'default'})"
+        + at_half,
         f"held-out voxels ({out['held_out']['n']}): F1 {out['f1']:.4f}  score MAE {out['score_mae']:.4f}",
         f"IK agreement on {ik['n']} random base poses ({ik['ik_reachable_fraction']:.0%} reachable): "
-        f"learned {ik['learned']:.3f}, grid {ik['grid']:.3f}",
+        f"learned {ik['learned']:.4f}, grid {ik['grid']:.4f}",
         f"size: learned {size['learned_file_bytes']} B, grid {size['grid_file_bytes']} B (x{size['ratio'] or 0:.0f})",
     ]
     for name, sp in out.get("speed", {}).items():

@@ -119,12 +119,14 @@ def test_classification_metrics():
 
 
 def quick(**kw) -> TrainConfig:
-    base = dict(epochs=6, batch_size=256, progress=False, threads=1, time_budget_s=0, seed=5)
+    base = dict(epochs=6, batch_size=256, progress=False, threads=1, time_budget_s=0, seed=5, calib_ik_n=0)
     return TrainConfig(**{**base, **kw})
 
 
 def test_training_learns_and_is_reproducible(tiny_map, dataset, tmp_path):
-    a = train(dataset, TINY_NET, quick(), robot_hash=ROBOT.model_hash, out=tmp_path / "a.safetensors")
+    a = train(
+        dataset, TINY_NET, quick(calib_ik_n=12), robot_hash=ROBOT.model_hash, out=tmp_path / "a.safetensors"
+    )
     b = train(dataset, TINY_NET, quick(), robot_hash=ROBOT.model_hash)
     for k, v in a.net.state_dict().items():
         assert torch.equal(v, b.net.state_dict()[k]), k
@@ -141,6 +143,17 @@ def test_training_learns_and_is_reproducible(tiny_map, dataset, tmp_path):
     assert info.net_config.ref_point_ee_m == tuple(tiny_map.spec.ref_point_ee_m)
     be = LearnedBackend(tmp_path / "a.safetensors")
     assert be.net.config == info.net_config
+    # the threshold: calibrated on 3 x 12 IK pairs of seed 1e6 + 5, stored, used by the test metrics
+    cal = a.calibration
+    assert cal["n"] == 36 and cal["seed"] == 1_000_005 and cal["tau"] == a.reach_threshold
+    assert cal["agreement_at_tau"] >= cal["agreement_at_half"] and cal["min_val_f1"] == 0.97
+    assert set(cal["by_protocol"]) == {"random_base", "near_boundary"}
+    assert info.threshold_calibrated and info.reach_threshold == a.reach_threshold == be.reach_threshold
+    assert (
+        info.calibration["tau"] == a.reach_threshold and info.metrics["reach_threshold"] == a.reach_threshold
+    )
+    assert test["threshold"] == a.reach_threshold
+    assert b.calibration == {} and b.reach_threshold == 0.5 and b.metrics["test"]["threshold"] == 0.5
 
 
 def test_checkpoints_resume_and_early_stopping(dataset, tmp_path):
@@ -200,10 +213,20 @@ def test_train_and_eval_commands(tiny_map, tmp_path):
     out = irmpc(
         "irm", "train", "--map", str(grid_file), "--out", str(weights), "--data-scale", "0.02",
         "--hidden", "16", "--depth", "1", "--epochs", "2", "--threads", "1", "--no-progress", "--json",
+        "--calib-ik-pairs", "10", "--calib-min-val-f1", "0",
     )  # fmt: skip
     assert out.returncode == 0, out.stderr
     res = json.loads(out.stdout)
-    assert {"f1", "score_mae", "file_bytes", "train_time_s", "size_ratio", "stopped"} <= set(res)
+    assert {
+        "f1",
+        "score_mae",
+        "file_bytes",
+        "train_time_s",
+        "size_ratio",
+        "stopped",
+        "reach_threshold",
+    } <= set(res)
+    assert res["calibration"]["n"] == 30 and res["calibration"]["min_val_f1"] == 0
     assert (
         res["file_bytes"] == weights.stat().st_size
         and (tmp_path / "learned.safetensors.ckpt" / "last.pt").is_file()
@@ -224,6 +247,8 @@ def test_train_and_eval_commands(tiny_map, tmp_path):
     ev = json.loads(out.stdout)
     assert 0 <= ev["f1"] <= 1 and ev["score_mae"] >= 0
     assert ev["f1"] == pytest.approx(res["f1"])  # the same held-out voxels, drawn again from the map
+    assert ev["learned_threshold"] == res["reach_threshold"] and ev["learned_threshold_calibrated"]
+    assert ev["calibration"]["seed"] == 1_000_000 and ev["notes"] == []
     ik = ev["ik_agreement"]
     assert ik["n"] == 80 and 0 <= ik["learned"] <= 1 and 0 <= ik["grid"] <= 1  # 40 bases x 2 EE poses
     assert ev["size"]["grid_file_bytes"] == grid_file.stat().st_size
