@@ -4,27 +4,34 @@ Subscribes to `irmpc/**` and writes every sample's bytes to MCAP (see services/r
 a chunk every `--flush-ms` (default 50); SIGINT / SIGTERM (or `--duration`) finish the file.
 
 A restarted recorder loses nothing its publishers still cache: it subscribes with history
-(services.bus.HistorySubscriber), so every Publisher's last `--history-s` seconds (default 10) come to
-it first, logged at their publication time; what was in the killed recorder's last unflushed chunk
-comes back too, and what both files hold is dropped when they are read together
-(services.experiments.runner.read_recordings). Zenoh's history can miss a publisher the session had
-not discovered yet (a peer found by gossip a moment later), so the recorder sweeps the caches again
-SWEEPS_AFTER_S after subscribing and writes what it lacks (`swept`; what came twice:
-`history_duplicates`). History is opt-in (`--history`): without it the recorder subscribes plainly
-(live samples only), because with a history subscription Zenoh's teardown at stop has hung (> 20 s,
-about one stop in ten under test load; not understood yet). Samples that Zenoh
-found missing and could not fetch again are counted (`missed`). Holds `irmpc/<robot>/recorder/alive`
-and publishes `recorder/status` with its counters.
+(services.bus.HistorySubscriber; `--no-history`: live samples only), so every Publisher's last
+`--history-s` seconds (default 10) come to it first, logged at their publication time; what was in the
+killed recorder's last unflushed chunk comes back too, and what both files hold is dropped when they
+are read together (services.experiments.runner.read_recordings). Zenoh's history can miss a publisher
+the session had not discovered yet (a peer found by gossip a moment later), so the recorder sweeps the
+other sessions' caches again SWEEPS_AFTER_S after subscribing and writes what it lacks (`swept`; what
+came twice: `history_duplicates`). Samples that Zenoh found missing and could not fetch again are
+counted (`missed`). Holds `irmpc/<robot>/recorder/alive` and publishes `recorder/status` with its
+counters.
+
+A stop is bounded: the sweep is cancelled, the last status goes out, what is already queued is written
+(at most DRAIN_TIMEOUT_S), and the file is finished before Zenoh's teardown. Should the stop still hang
+(STOP_TIMEOUT_S before the file is finished, TEARDOWN_TIMEOUT_S after), every thread's stack goes to
+stderr, the file is finished and the process exits (2 when the file had to be finished that way, else
+0). `kill -USR1 <pid>` prints the stacks at any time.
 """
 
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
 import os
+import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import zenoh
@@ -44,9 +51,11 @@ from services.recorder import COMPRESSIONS, McapRecorder
 
 SERVICE = "recorder"
 SWEEPS_AFTER_S: tuple[float, ...] = (1.0,)
-TEARDOWN_TIMEOUT_S = 5.0  # undeclare + session close, after the file is finished
-SWEEP_TIMEOUT_S = 2.0  # the caches answer in well under a second; a longer wait only delays a stop
 """When (after subscribing) the recorder asks every cache once more for what it may have missed."""
+SWEEP_TIMEOUT_S = 2.0  # the caches answer in well under a second; a longer wait only delays a stop
+DRAIN_TIMEOUT_S = 2.0  # at stop, writing what was already queued (a history burst's tail) [s]
+STOP_TIMEOUT_S = 15.0  # from the stop to the finished file; the steps above take at most ~8 s
+TEARDOWN_TIMEOUT_S = 5.0  # undeclare + session close, after the file is finished
 log = logging.getLogger("irmpc.recorder")
 
 
@@ -61,8 +70,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     parser.add_argument(
         "--history",
-        action="store_true",
-        help="also fetch what publishers cached before this recorder joined (a restarted recorder loses nothing)",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also fetch what publishers cached before this recorder joined, so a restarted recorder "
+        "loses nothing (default: on; --no-history: live samples only)",
     )
     return parser
 
@@ -81,6 +92,7 @@ def _sweep(session: zenoh.Session, keys: str, recorder: McapRecorder, stop: Shut
                     str(s.key_expr), s.payload.to_bytes(), s.encoding, time.time_ns()
                 ),
                 timeout_s=SWEEP_TIMEOUT_S,
+                cancel=stop.is_set,
             )
         except Exception as exc:  # a closing session: the recording goes on without the sweep
             log.warning("history sweep failed: %s", exc)
@@ -103,7 +115,7 @@ def record(cfg: BusConfig, args: argparse.Namespace, stop: Shutdown) -> int:
 
     sub: HistorySubscriber | None = None
     sweeper: threading.Thread | None = None
-    watchdog: threading.Timer | None = None
+    guard = _StopGuard(recorder, lambda: sub, args.out)
 
     def counters() -> dict[str, int]:
         c = recorder.counts
@@ -137,22 +149,25 @@ def record(cfg: BusConfig, args: argparse.Namespace, stop: Shutdown) -> int:
                 recorder.flush()
                 if deadline is not None and time.monotonic() >= deadline:
                     break
-            status.stop()
-            time.sleep(0.05)  # let the last status come back through the subscriber
-            if sweeper is not None:  # a query in flight while the session closes can hang the close
+            # the stop: the sweep and the status thread end and what is queued is written, then the
+            # file is finished, then Zenoh is torn down; each step bounded, the guard bounds them all
+            guard.arm(STOP_TIMEOUT_S, file_done=False)
+            stop.request()  # (--duration) cancels the sweep too
+            if sweeper is not None:
                 sweeper.join(timeout=SWEEP_TIMEOUT_S + 1.0)
-            # the file is complete before Zenoh's teardown: that has hung (rarely, > 20 s) with a history
-            # subscription; then the process ends anyway once the recording is safe
+            status.stop()
+            if sub is not None:
+                sub.drain(timeout_s=DRAIN_TIMEOUT_S)  # what came before the stop, and the last status
+            else:
+                time.sleep(0.05)  # let the last status come back through the subscriber
             _summary(recorder.close(), sub, args.out)
-            watchdog = threading.Timer(TEARDOWN_TIMEOUT_S, _teardown_hung)
-            watchdog.daemon = True
-            watchdog.start()
+            guard.arm(TEARDOWN_TIMEOUT_S, file_done=True)
             subscription.undeclare()
             token.undeclare()
+            # the session's close undeclares the rest (the status publisher), without holding the GIL
     finally:
         recorder.close()  # idempotent: a failure above still leaves a finished file
-    if watchdog is not None:
-        watchdog.cancel()
+    guard.cancel()
     return 0
 
 
@@ -167,15 +182,39 @@ def _summary(counts: object, sub: HistorySubscriber | None, out: Path) -> None:
     )
 
 
-def _teardown_hung() -> None:
-    log.warning(
-        "Zenoh teardown still running after %.0f s; the recording is complete: exiting", TEARDOWN_TIMEOUT_S
-    )
-    logging.shutdown()
-    os._exit(0)
+class _StopGuard:
+    """Ends a stop that hangs: prints every thread's stack, finishes the file if it is not yet, exits."""
+
+    def __init__(
+        self, recorder: McapRecorder, sub: Callable[[], HistorySubscriber | None], out: Path
+    ) -> None:
+        self._recorder, self._sub, self._out = recorder, sub, out
+        self._timer: threading.Timer | None = None
+
+    def arm(self, timeout_s: float, *, file_done: bool) -> None:
+        self.cancel()
+        self._timer = threading.Timer(timeout_s, self._fire, args=(timeout_s, file_done))
+        self._timer.daemon = True
+        self._timer.start()
+
+    def cancel(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+
+    def _fire(self, timeout_s: float, file_done: bool) -> None:
+        what = "Zenoh teardown" if file_done else "the stop"
+        log.warning("%s still running after %.0f s; stacks follow", what, timeout_s)
+        faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
+        if not file_done:
+            _summary(self._recorder.close(), self._sub(), self._out)
+        log.warning("the recording is complete: exiting")
+        logging.shutdown()
+        os._exit(0 if file_done else 2)
 
 
 def main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+    if hasattr(signal, "SIGUSR1"):  # `kill -USR1 <pid>`: every thread's stack to stderr (a hung stop)
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
     stop = Shutdown.install()
     return record(BusConfig.from_args(args), args, stop)

@@ -335,12 +335,26 @@ class MissCounter:
             return sum(self._counts.values())
 
 
+_BATCH = 1000  # samples a HistorySubscriber delivers per turn of its lock
+HISTORY_CHANNEL_FACTOR = 8
+"""A HistorySubscriber's channel holds this many times `max_samples` samples (a history burst from every
+publisher at once, and the live ones behind it) before Zenoh's network threads wait for it."""
+
+
 class HistorySubscriber:
     """An advanced subscriber (zenoh.ext) on `key_expr` that also gets what matching Publishers cached:
     at declaration from those present, and from each one that appears later (a late joiner); gaps in
     a publisher's sequence are asked for again (heartbeats catch a lost last sample), and what stays
-    missing is counted in `misses`. `callback(sample)` runs on Zenoh's threads; per publisher, samples
-    come in order and once (history that overlaps live samples is dropped by Zenoh).
+    missing is counted in `misses`. `callback(sample)` runs on one thread of this subscriber's own,
+    per publisher in order and once (history that overlaps live samples is dropped by Zenoh);
+    an exception in it is logged and dropped.
+
+    Samples reach that thread through a channel of `capacity` samples, not through a Zenoh callback:
+    Zenoh delivers to an advanced subscriber while holding the subscriber's lock, and a Python callback
+    sits behind a small bounded channel, so a history burst (tens of thousands of samples, each taking
+    the GIL) kept Zenoh's network threads waiting inside that lock for seconds; anything else that
+    needed it waited too (a session close for as long as the backlog took, and a call that holds the
+    GIL, such as undeclaring an advanced publisher whose key this subscriber matches, for ever).
 
     Args:
         history_s: ask for samples at most this old [s] (None: all a publisher cached).
@@ -348,6 +362,8 @@ class HistorySubscriber:
             while its history is on the way (Zenoh delivers them once the history is in; without a
             bound it delivers live samples at once and then drops the older history as stale).
             Default: twice the largest cache of `process_history_s()` (HISTORY_DEPTH_FACTOR).
+        capacity: samples queued for `callback` before Zenoh waits (default HISTORY_CHANNEL_FACTOR
+            times `max_samples`; memory is taken only by what is queued).
     """
 
     def __init__(
@@ -358,29 +374,107 @@ class HistorySubscriber:
         *,
         history_s: float | None = None,
         max_samples: int | None = None,
+        capacity: int | None = None,
         logger: logging.Logger | None = None,
     ) -> None:
+        self._log = logger or log
         self.misses = MissCounter(logger)
         if max_samples is None:
             seconds = process_history_s() if history_s is None else history_s
             fastest_hz = max([DEFAULT_RATE_HZ, *TOPIC_RATE_HZ.values()])
             max_samples = max(MIN_CACHE_SAMPLES, math.ceil(HISTORY_DEPTH_FACTOR * fastest_hz * seconds))
         self.max_samples = max_samples
+        self.capacity = capacity or max(1 << 16, HISTORY_CHANNEL_FACTOR * max_samples)
+        self._callback = callback
+        self._lock = threading.Lock()  # one delivery at a time: the thread's or drain()'s
+        self._closed = False
+        self._failed = False
+        self.delivered = 0  # samples taken off the channel
         self._sub = zext.declare_advanced_subscriber(
             session,
             key_expr,
-            callback,
+            zenoh.handlers.FifoChannel(self.capacity),
             history=zext.HistoryConfig(
                 detect_late_publishers=True, max_samples=max_samples, max_age=history_s
             ),
             recovery=zext.RecoveryConfig(heartbeat=True),
             subscriber_detection=True,
         )
-        self._miss_listener = self._sub.sample_miss_listener(self.misses)
+        # read through the handler: a call on the subscriber object itself borrows it, and undeclare()
+        # from another thread then fails ("Already borrowed")
+        self._samples = self._sub.handler
+        self._miss_listener = self._sub.sample_miss_listener(zenoh.handlers.FifoChannel(self.capacity))
+        self._thread = threading.Thread(target=self._run, name="history-subscriber", daemon=True)
+        self._thread.start()
 
-    def undeclare(self) -> None:
-        self._miss_listener.undeclare()
+    def _deliver(self, sample: zenoh.Sample) -> None:  # holding self._lock
+        self.delivered += 1
+        if self._closed:
+            return
+        try:
+            self._callback(sample)
+        except Exception as exc:  # a subscriber's bug must not end the delivery
+            if not self._failed:
+                self._failed = True
+                self._log.warning(
+                    "history subscriber callback raised %s: %s (logged once)", type(exc).__name__, exc
+                )
+
+    def _take_queued(self, limit: int | None = None) -> int:  # holding self._lock
+        n = 0
+        while (limit is None or n < limit) and (sample := self._samples.try_recv()) is not None:
+            self._deliver(sample)
+            n += 1
+        while (miss := self._miss_listener.try_recv()) is not None:
+            self.misses(miss)
+        return n
+
+    def _run(self) -> None:
+        while True:
+            try:
+                sample = self._samples.recv()  # without the GIL
+            except zenoh.ZError:  # the channel is closed: undeclared, or the session closed
+                return
+            with self._lock:  # in batches: drain() gets its turn
+                self._deliver(sample)
+                self._take_queued(_BATCH)
+
+    def drain(self, timeout_s: float = 1.0, quiet_s: float = 0.02) -> bool:
+        """Deliver what is queued now, on the calling thread too: True once the channel was found empty
+        twice, `quiet_s` apart (a sample the delivery thread had just taken is delivered by then too);
+        False when `timeout_s` passed first. Live samples that keep coming do not keep it waiting."""
+        end = time.monotonic() + timeout_s
+        for attempt in range(2):
+            while True:
+                if not self._lock.acquire(timeout=max(0.0, end - time.monotonic())):
+                    return False
+                try:
+                    n = self._take_queued(_BATCH)
+                finally:
+                    self._lock.release()
+                if n < _BATCH:
+                    break
+                if time.monotonic() >= end:
+                    return False
+            if attempt == 0:
+                time.sleep(quiet_s)
+        return True
+
+    def undeclare(self, timeout_s: float = 2.0) -> None:
+        """No callback after this returns (unless one is still running after `timeout_s`)."""
+        self._closed = True
+        if self._lock.acquire(timeout=timeout_s):  # the miss listener is read under the lock only
+            try:
+                self._miss_listener.undeclare()
+            finally:
+                self._lock.release()
         self._sub.undeclare()
+        self._thread.join(timeout=timeout_s)
+
+
+FETCH_CAPACITY = 1 << 16
+"""Replies a history sweep buffers before Zenoh's network thread waits for the caller to take them: more
+than all caches of a run hold, so a sweep never stalls the link it comes on (and the live samples on it)."""
 
 
 def fetch_history(
@@ -389,23 +483,37 @@ def fetch_history(
     callback: Callable[[zenoh.Sample], None],
     *,
     timeout_s: float = 5.0,
+    capacity: int = FETCH_CAPACITY,
+    cancel: Callable[[], bool] | None = None,
 ) -> int:
-    """Ask every matching Publisher's cache for all it holds, once; `callback(sample)` for each reply
-    (in no particular order, possibly samples the caller already has); blocks until the replies are
-    in (or `timeout_s`); returns how many came.
+    """Ask every matching Publisher's cache in other sessions for all it holds, once; `callback(sample)`
+    for each reply (in no particular order, possibly samples the caller already has); blocks until the
+    replies are in (or `timeout_s`, or `cancel()` says so after a reply); returns how many came.
 
     A HistorySubscriber's own history can miss a publisher that the session had not discovered yet when
     it asked (a peer found later by gossip): Zenoh then delivers that publisher's live samples first and
-    drops its older cached ones as stale. A late sweep with this fills them in."""
+    drops its older cached ones as stale. A late sweep with this fills them in.
+
+    Only remote caches are asked (`Locality.REMOTE`): Zenoh serves a query to a queryable of the asking
+    session inside `get` itself, on the calling thread, holding that cache's lock while it pushes the
+    replies into the reply channel, which only this caller drains, after `get` returns. Once the channel
+    was full (remote replies come first), that thread waited on itself for ever, the network thread that
+    delivered into the same channel with it, and the session's next put on that publisher (the
+    recorder's status at stop) waited on the cache lock: a recorder hung at stop (seen > 20 s). A
+    session's own publications are live in it anyway."""
     n = 0
     replies = session.get(
         f"{key_expr}/@adv/**",
+        zenoh.handlers.FifoChannel(max(1, int(capacity))),
         target=zenoh.QueryTarget.ALL,
         consolidation=zenoh.ConsolidationMode.NONE,
         accept_replies=zenoh.ReplyKeyExpr.ANY,  # a cache answers with the data key, not the @adv one
+        allowed_destination=zenoh.Locality.REMOTE,
         timeout=timeout_s,
     )
     for reply in replies:
+        if cancel is not None and cancel():
+            break  # the rest are dropped with the channel
         if reply.ok is not None:
             n += 1
             callback(reply.ok)
