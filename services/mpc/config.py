@@ -23,6 +23,10 @@ DEFAULT_PATH = Path(__file__).resolve().parents[2] / "deploy" / "mpc.toml"
 class HorizonConfig:
     dt_s: float = 0.1  # MPC step [s]
     n_steps: int = 20  # horizon N
+    # time between two commands [s] (the service's MPC period; None: dt_s). The first step's change from
+    # the last command is limited to (a_max, α_max) times this: the base has only this long to reach it
+    # before the next one. Limited by dt_s instead, a 20 Hz stream asked for twice the base's acceleration.
+    command_period_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -105,6 +109,10 @@ class MpcConfig:
         h, w, irm, s = self.horizon, self.weights, self.irm, self.solver
         if not (h.dt_s > 0 and math.isfinite(h.dt_s)) or h.n_steps < 1:
             raise MpcError(f"horizon needs dt_s > 0 and n_steps ≥ 1, got {h.dt_s}, {h.n_steps}")
+        if h.command_period_s is not None and not (0 < h.command_period_s <= h.dt_s):
+            raise MpcError(
+                f"horizon.command_period_s must be in (0, dt_s = {h.dt_s}], got {h.command_period_s}"
+            )
         for f in dataclasses.fields(w):
             v = getattr(w, f.name)
             if not (math.isfinite(v) and v >= 0):

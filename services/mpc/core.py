@@ -175,6 +175,7 @@ class MpcCore:
             u_min=np.array([v_min, -w_max]),
             u_max=np.array([v_max, w_max]),
             du_max=np.array([a_max, al_max]) * self.dt_s,
+            du0_max=np.array([a_max, al_max]) * (c.horizon.command_period_s or self.dt_s),
         )
         w = c.weights
         q_yaw = w.q_yaw if c.irm.yaw_reference == "centroid" else 0.0

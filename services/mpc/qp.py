@@ -207,6 +207,7 @@ class Bounds:
     u_min: np.ndarray  # (2,) [m/s, rad/s]
     u_max: np.ndarray  # (2,)
     du_max: np.ndarray  # (2,) per step: (a_max, α_max)·dt [m/s, rad/s]
+    du0_max: np.ndarray | None = None  # (2,) the first step's, from the last command (None: du_max)
 
 
 @dataclass(frozen=True)
@@ -285,6 +286,8 @@ def _input_terms(lin: Linearization, w: Weights) -> tuple[np.ndarray, np.ndarray
 def _rate_bounds(lin: Linearization, bnd: Bounds) -> tuple[np.ndarray, np.ndarray]:
     du_bar = (lin.u_bar - np.vstack((lin.u_prev[None], lin.u_bar[:-1]))).ravel()
     dmax = np.tile(bnd.du_max, lin.n_steps)
+    if bnd.du0_max is not None:
+        dmax[:2] = bnd.du0_max
     return -dmax - du_bar, dmax - du_bar
 
 

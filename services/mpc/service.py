@@ -30,6 +30,7 @@ the wall clock). A map that does not load is logged and named in the status; the
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import math
@@ -526,6 +527,12 @@ def build_core(args: argparse.Namespace) -> tuple[MpcCore, MpcConfig, object]:
     robot = load_robot()
     scenario = load_scenario(args.scenario, robot)
     config = MpcConfig.load(args.mpc_config, args.set)
+    if config.horizon.command_period_s is None:
+        # commands go out every MPC period: the first step's rate limit is the base's over that long
+        period_s = min(args.mpc_period_ticks * PHYSICS_TICK_NS * 1e-9, config.horizon.dt_s)
+        config = dataclasses.replace(
+            config, horizon=dataclasses.replace(config.horizon, command_period_s=period_s)
+        )
     obstacles = ObstacleMap.from_scenario(scenario.obstacles).merged(
         ObstacleMap.from_records(config.obstacles.map)
     )

@@ -250,7 +250,7 @@ def test_config_file_overrides_and_errors():
     assert cfg.horizon.n_steps == 20 and cfg.horizon.dt_s == 0.1
     cfg = MpcConfig.load(None, ["horizon.n_steps=30", 'irm.yaw_reference="free"'])
     assert cfg.horizon.n_steps == 30 and cfg.irm.yaw_reference == "free"
-    with pytest.raises(MpcError, match="valid: dt_s, n_steps"):
+    with pytest.raises(MpcError, match="valid: command_period_s, dt_s, n_steps"):
         MpcConfig.load(None, ["horizon.steps=30"])
     with pytest.raises(MpcError, match="valid: horizon"):
         MpcConfig.from_dict({"nope": {}})
@@ -264,3 +264,25 @@ def test_config_file_overrides_and_errors():
         core.bounds.du_max, [ROBOT.base.a_max_mps2 * 0.1, ROBOT.base.alpha_max_radps2 * 0.1]
     )
     assert MpcConfig.load(None, ["horizon.n_steps=80"]).use_sparse
+
+
+def test_first_step_rate_limit_is_the_bases_over_one_command_period():
+    """At 20 Hz commands with a 0.1 s MPC step, the first change from the last command must be what the
+    base can do in 0.05 s: limited per MPC step, the stream asked for twice its acceleration."""
+    from services.mpc.errors import MpcError
+
+    ee = horizon(0, traj=SCENARIO.trajectory)
+    far = EeHorizon(ee.sim_time_ns, ee.T_world_ee.copy())
+    far.T_world_ee[:, 0, 3] += 3.0  # the EE far ahead: the MPC wants to accelerate at once
+    a_max = ROBOT.base.a_max_mps2
+    firsts = {}
+    for period in (None, 0.05):
+        core, cfg = make_core([] if period is None else [f"horizon.command_period_s={period}"])
+        plan = core.step(BaseState(0, 0.0, 0.0, 0.0, 0.0, 0.0), far, BackendIrm.from_config(IRM, cfg.irm))
+        assert plan.status == "solved"
+        firsts[period] = abs(plan.cmd[0])
+        np.testing.assert_allclose(core.bounds.du0_max[0], a_max * (period or 0.1))
+    assert firsts[0.05] <= a_max * 0.05 + 1e-9
+    assert firsts[None] > a_max * 0.05 + 1e-3  # without it the first step takes the whole MPC step's
+    with pytest.raises(MpcError, match="command_period_s"):
+        MpcConfig.load(None, ["horizon.command_period_s=0.2"])
