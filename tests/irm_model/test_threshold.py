@@ -24,12 +24,7 @@ from sim.robot import load_robot
 ROBOT = load_robot()
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 # --- the choice: a pure function ------------------------------------------------------------------
