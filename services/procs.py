@@ -105,10 +105,19 @@ class Proc:
         try:
             rc = self.popen.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
+            self.dump_stacks()
             raise TimeoutError(f"{self.name} still running after {timeout_s} s\n{self.output()}") from None
         for t in self._threads:
             t.join(timeout=2.0)
         return rc
+
+    def dump_stacks(self, wait_s: float = 1.0) -> None:
+        """Ask a hung service for every thread's stack (SIGUSR1: `irmpc service` registers faulthandler,
+        which answers without the GIL) and give its stderr `wait_s` to take them in. Only for `irmpc
+        service` processes: SIGUSR1's default action ends any other."""
+        if self.running() and any("services.commands.service" in str(a) for a in self.popen.args):
+            self.popen.send_signal(signal.SIGUSR1)
+            time.sleep(wait_s)
 
     def stop(self, sig: int = signal.SIGINT, timeout_s: float = 20.0) -> int:
         """Send `sig` (default SIGINT) and wait for the exit code."""

@@ -3,8 +3,9 @@
 Subscribes to `irmpc/**` and writes every sample's bytes to MCAP (see services/recorder.py). Flushes
 a chunk every `--flush-ms` (default 50); SIGINT / SIGTERM (or `--duration`) finish the file.
 
-A restarted recorder loses nothing its publishers still cache: it subscribes with history
-(services.bus.HistorySubscriber; `--no-history`: live samples only), so every Publisher's last
+With `--history` a restarted recorder loses nothing its publishers still cache: it subscribes with
+history (services.bus.HistorySubscriber; the default, `--no-history`, takes live samples only; see
+below why), so every Publisher's last
 `--history-s` seconds (default 10) come to it first, logged at their publication time; what was in the
 killed recorder's last unflushed chunk comes back too, and what both files hold is dropped when they
 are read together (services.experiments.runner.read_recordings). Zenoh's history can miss a publisher
@@ -19,6 +20,11 @@ A stop is bounded: the sweep is cancelled, the last status goes out, what is alr
 (STOP_TIMEOUT_S before the file is finished, TEARDOWN_TIMEOUT_S after), every thread's stack goes to
 stderr, the file is finished and the process exits (2 when the file had to be finished that way, else
 0). `kill -USR1 <pid>` prints the stacks at any time.
+
+History is not the default yet: with it, a full `make test` still saw one recorder that did not end
+within 20 s of its SIGINT (1 of 2 fresh-clone runs, with the two causes fixed that 140 stress stops no
+longer hit) and printed nothing, so neither its own guard nor its signal handler ran: a thread held
+the GIL. The fault bench turns history on (its recorder row measures what a restart loses).
 """
 
 from __future__ import annotations
@@ -71,9 +77,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument(
         "--history",
         action=argparse.BooleanOptionalAction,
-        default=True,
+        default=False,
         help="also fetch what publishers cached before this recorder joined, so a restarted recorder "
-        "loses nothing (default: on; --no-history: live samples only)",
+        "loses nothing (default: off, live samples only; see the module docstring)",
     )
     return parser
 

@@ -8,7 +8,9 @@ always added. Names whose module is not there yet are listed but refused with a 
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import importlib
+import signal
 from types import ModuleType
 
 from services.bus.config import add_bus_arguments
@@ -67,6 +69,8 @@ def run_service(name: str, argv: list[str]) -> int:
     module = load(name)
     args = service_parser(name, module).parse_args(argv)
     args.service = name
+    if hasattr(signal, "SIGUSR1"):  # `kill -USR1 <pid>`: every thread's stack to stderr, GIL or not
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
     return int(module.main(args) or 0)
 
 

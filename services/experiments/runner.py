@@ -75,7 +75,7 @@ class RunSettings:
     clock: str = "lockstep"  # the sim's: lockstep (repeatable) or realtime (1 kHz wall clock)
     # the sim checkpoints every 100 ticks to <out>/sim.ckpt.npz and a restarted one resumes from it
     sim_checkpoint: bool = False
-    recorder_history: bool = True  # the recorder fetches publishers' caches (False: recorder --no-history)
+    recorder_history: bool = False  # the recorder fetches publishers' caches (recorder_service --history)
 
 
 @dataclass
@@ -141,8 +141,8 @@ def service_commands(
         sim += ["--checkpoint", str(recording.with_name(SIM_CHECKPOINT)), "--resume"]
     cmds["sim"] = sim
     cmds["recorder"] = [*svc, "recorder", *peer, "--out", str(recording)]
-    if not settings.recorder_history:
-        cmds["recorder"].append("--no-history")
+    if settings.recorder_history:
+        cmds["recorder"].append("--history")
     arm = [*svc, "arm", *peer, "--scenario", scenario, *period]
     if planner == "wholebody":
         arm += ["--nullspace", "posture"]

@@ -140,6 +140,9 @@ def test_killed_arm_is_held_within_5_ms_and_a_restarted_arm_resumes_tracking(tmp
                     watch.wait_tick(2500)
                     arm.popen.send_signal(signal.SIGKILL)
                     arm.popen.wait(10)
+                # read the last torque once the sim is 500 ticks on: a torque still in flight to this
+                # watcher when the arm died (the sim had it) arrives by then
+                watch.wait_tick(watch.tick() + 500)
                 with watch.lock:
                     last = max(watch.torque_ticks)
                 watch.wait_tick(last + 500)

@@ -60,7 +60,7 @@ def test_undeclaring_a_matching_publisher_during_a_history_burst_does_not_wait_f
 
 
 def test_a_recorder_with_history_stops_promptly_with_every_published_message(tmp_path):
-    """The default recorder (with history) joins a publisher that has been sending for a second, and is
+    """A recorder with history joins a publisher that has been sending for a second, and is
     stopped after it: every message is in the file once (the first second from the publisher's cache),
     the file is complete, and the stop takes no watchdog."""
     robot, ep = unique_robot("recstop"), loopback(free_port())
@@ -69,7 +69,7 @@ def test_a_recorder_with_history_stops_promptly_with_every_published_message(tmp
               "--wait-s", "0", *_net(ep, robot, True)]  # fmt: skip
     with start(script, ready="irmpc script: ready", name="script") as pub:
         time.sleep(1.0)  # published before the recorder exists: only the cache has it
-        with start(["services.commands.service", "recorder", "--out", str(out), *_net(ep, robot, False)],
+        with start(["services.commands.service", "recorder", "--history", "--out", str(out), *_net(ep, robot, False)],
                    ready="irmpc recorder: ready", timeout_s=60, name="recorder") as rec:  # fmt: skip
             assert pub.wait(60) == 0, pub.output()
             published = pub.json_out()["published"]
