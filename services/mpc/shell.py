@@ -6,7 +6,9 @@ around a planning core, so both obey one contract and the sim, the recorder and 
   mailbox (a full one drops its oldest, counted as `mailbox_dropped`);
 * `arm/ee_horizon` in: kept by stamp (`HorizonBook`); `horizon_for(stamp)` waits for the horizon of a
   tick, whatever liveliness says (right after start-up the arm's token may not have reached us yet, and
-  planning without it would make lockstep runs differ);
+  planning without it would make lockstep runs differ); the first tick, with no horizon yet, waits up
+  to FIRST_HORIZON_WAIT_S (there is nothing older to fall back on, and a loaded machine delays the arm's
+  first one past the per-tick wait: the first plan was then refused with "no_ee_horizon");
 * `mpc/cmd_vel` and `mpc/plan` out (the subclass fills them); the liveliness of `irmpc/<robot>/<watch>`;
 * the worker calls `reset_core()` after a sim restart and `handle(msg)` per MPC-tick state; an exception
   there is counted and logged once, never the end of the loop;
@@ -25,6 +27,9 @@ import zenoh
 from schemas import irmpc_pb2 as pb
 from services.bus import BadInput, BusConfig, Publisher, Shutdown, alive_key, decode_put, watch_alive
 from services.mpc.horizon import Horizon, HorizonBook, horizon_from_msg
+
+FIRST_HORIZON_WAIT_S = 2.0
+"""How long a tick waits for the EE horizon while none has come yet (afterwards: horizon_wait_s)."""
 
 
 class _Mailbox:
@@ -74,6 +79,7 @@ class PlannerShell:
         self.session, self.bus, self.stop = session, bus, stop
         self.period_ticks = period_ticks
         self.horizon_wait_s = horizon_wait_s
+        self._waited_first = False
         self.log = log
         self.bad = BadInput(log)
         self.counters: Counter[str] = Counter()
@@ -167,9 +173,12 @@ class PlannerShell:
 
     def horizon_for(self, stamp_ns: int) -> Horizon | None:
         """The EE horizon of this tick: waited for up to horizon_wait_s (see the module docstring), else
-        the newest one before it (counted as `horizon_late`), or None when none came yet."""
-        end = time.monotonic() + self.horizon_wait_s
+        the newest one before it (counted as `horizon_late`), or None when none came yet (the first call
+        waits up to FIRST_HORIZON_WAIT_S for it)."""
         with self._horizon_cond:
+            first = self._horizons.newest is None and not self._waited_first
+            self._waited_first = True  # the long wait once: a run without an arm must not pay it each tick
+            end = time.monotonic() + max(self.horizon_wait_s, FIRST_HORIZON_WAIT_S if first else 0.0)
             while not self._horizons.settled(stamp_ns):
                 left = end - time.monotonic()
                 if left <= 0 or self.stop.is_set():
