@@ -18,8 +18,8 @@ from irm_model.errors import IrmError
 from irm_model.evaluate import IK_RNG_SEED, says_reachable, threshold_notes
 from irm_model.learned import LearnedBackend, read_info, save_weights
 from irm_model.network import IrmNet, NetConfig
-from irm_model.voxel import matrix_from_quat
 from sim.robot import load_robot
+from tests.irm_model.test_learned import random_pairs
 
 ROBOT = load_robot()
 
@@ -121,13 +121,7 @@ def net() -> IrmNet:
 
 
 def _pairs(K: int = 400) -> tuple[np.ndarray, np.ndarray]:
-    rng = np.random.default_rng(7)
-    q = rng.normal(size=(K, 4))
-    T = np.tile(np.eye(4), (K, 1, 1))
-    T[:, :3, :3] = matrix_from_quat(q / np.linalg.norm(q, axis=1, keepdims=True))
-    T[:, :3, 3] = rng.uniform([-0.8, -0.8, 0.2], [0.8, 0.8, 1.3], size=(K, 3))
-    b = np.stack((rng.uniform(-0.5, 0.5, K), rng.uniform(-0.5, 0.5, K), rng.uniform(-np.pi, np.pi, K)), 1)
-    return T, b
+    return random_pairs(np.random.default_rng(7), K)
 
 
 def test_threshold_round_trips_through_the_weights_file(net, tmp_path):
