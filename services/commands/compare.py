@@ -37,7 +37,7 @@ def compare(args: argparse.Namespace, planners: list[str]) -> tuple[dict, Path]:
         res = run_experiment(args.scenario, planner, folder / planner, settings)
         f = res.figures
         print(
-            f"      EE RMS {f.ee_pos_rms_m * 1e3:.3f} mm, manipulability mean {f.manip_mean:.4f}"
+            f"      EE RMS {f.ee_pos_rms_m * 1e6:.3f} µm, manipulability mean {f.manip_mean:.4f}"
             f" min {f.manip_min:.4f}, success {f.success} ({res.wall_s:.0f} s wall)",
             flush=True,
         )

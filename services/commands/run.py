@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(f.as_dict(), indent=2))
     else:
         print(
-            f"{f.scenario} / {f.planner}: EE RMS {f.ee_pos_rms_m * 1e3:.3f} mm (max {f.ee_pos_max_m * 1e3:.3f}),"
+            f"{f.scenario} / {f.planner}: EE RMS {f.ee_pos_rms_m * 1e6:.3f} µm (max {f.ee_pos_max_m * 1e6:.2f}),"
             f" manipulability mean {f.manip_mean:.4f} min {f.manip_min:.4f}, collisions {f.collisions},"
             f" success {f.success}; {f.ticks} ticks in {result.wall_s:.1f} s wall"
         )

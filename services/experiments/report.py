@@ -15,9 +15,10 @@ from services.experiments.metrics import RunFigures, TimeSeries  # noqa: E402
 
 TABLE_COLUMNS: tuple[tuple[str, str, str], ...] = (
     # (field, header, format)
-    ("ee_pos_rms_m", "EE pos RMS [mm]", "{:.3f}"),
-    ("ee_pos_max_m", "EE pos max [mm]", "{:.3f}"),
-    ("ee_rot_rms_rad", "EE rot RMS [mrad]", "{:.3f}"),
+    # µm and µrad: the simulated errors are ~1 µm, and millimetres would round every planner to 0.001
+    ("ee_pos_rms_m", "EE pos RMS [µm]", "{:.3f}"),
+    ("ee_pos_max_m", "EE pos max [µm]", "{:.2f}"),
+    ("ee_rot_rms_rad", "EE rot RMS [µrad]", "{:.2f}"),
     ("manip_mean", "manip. mean", "{:.4f}"),
     ("manip_min", "manip. min", "{:.4f}"),
     ("sigma_min_min", "min σ(J)", "{:.4f}"),
@@ -27,7 +28,7 @@ TABLE_COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("collisions", "collisions", "{}"),
     ("success", "success", "{!s}"),
 )
-_SCALE = {"ee_pos_rms_m": 1e3, "ee_pos_max_m": 1e3, "ee_rot_rms_rad": 1e3, "near_limit_fraction": 100.0}
+_SCALE = {"ee_pos_rms_m": 1e6, "ee_pos_max_m": 1e6, "ee_rot_rms_rad": 1e6, "near_limit_fraction": 100.0}
 
 
 def markdown_table(figures: list[RunFigures]) -> str:

@@ -255,6 +255,15 @@ class MpcCore:
         out[slow, 0] = creep if ahead >= 0 else -creep
         return out
 
+    @staticmethod
+    def _phi_model(guide: IrmGuide, x_bar: np.ndarray, curv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """φ (K,) and ∇φ (K, 3) at x̄ of φ ≈ φ_g + ∇φ_gᵀd + ½ dᵀW d, d = x̄ − the guide's poses (yaw wrapped)."""
+        d = x_bar - guide.base_xy_yaw
+        d[:, 2] = dyn.wrap_angle(d[:, 2])
+        Wd = np.einsum("kij,kj->ki", curv, d)
+        phi = 1.0 - guide.score - np.einsum("ki,ki->k", guide.grad, d) + 0.5 * np.einsum("ki,ki->k", d, Wd)
+        return phi, Wd - guide.grad
+
     def _brake(self, u_prev: np.ndarray) -> np.ndarray:
         """Inputs (N, 2) that bring u_prev to zero within the rate limits."""
         out = np.empty((self.n_steps, 2))
@@ -402,11 +411,13 @@ class MpcCore:
 
         K = self.n_steps + 1
         if guide is not None:
-            score, grad, hess = guide.recentred(x_bar)
+            score, _, hess = guide.recentred(x_bar)
             x_ref = guide.centroid.copy()
             x_ref[:, 2] = x_bar[:, 2] + dyn.wrap_angle(x_ref[:, 2] - x_bar[:, 2])
-            phi, phi_grad = 1.0 - score, -grad
             curv = psd_curvature(hess if guide.hess is not None else None, self._curv, K)
+            # φ's quadratic model is centred where the IRM was asked (the guide's poses), whatever x̄ is:
+            # centred at a crept x̄ (_creep) its curvature pulled a standing base along the creep
+            phi, phi_grad = self._phi_model(guide, x_bar, curv)
             weights, backend = self.weights, guide.backend
         else:
             score = None

@@ -3,6 +3,7 @@ of the paper's linear path (sim core + arm core in lockstep, no bus)."""
 
 import dataclasses
 import math
+import re
 
 import numpy as np
 import pytest
@@ -11,13 +12,26 @@ from scipy.integrate import solve_ivp
 from services.arm.closed_loop import run_closed_loop
 from services.arm.controller import ArmController, ArmControllerError, ArmGains, ArmMeasurement
 from sim.kinematics import ArmDynamics, ArmKinematics
-from sim.scenario import load_scenario, solve_ik
+from sim.scenario import load_scenario, scenario_path, solve_ik
 from sim.trajectory import matrix_to_quat, quat_log, quat_to_matrix
 
 
 @pytest.fixture(scope="module")
 def linear():
     return load_scenario("linear")
+
+
+@pytest.fixture(scope="module")
+def linear_origin(tmp_path_factory):
+    """`linear` with the base at the world origin, the first EE pose 0.65 m ahead (the scenario's start before
+    it moved back to the arm's well-conditioned 0.82 m): the null-space and slip tests need the EE close
+    enough that a poor elbow, or a base turning off the path, still leaves it in reach."""
+    text = scenario_path("linear").read_text()
+    text, n = re.subn(r"(?m)^base = \[[^\]]*\]", "base = [0.0, 0.0, 0.0]", text)
+    assert n == 1, "linear.toml has one [start] base"
+    path = tmp_path_factory.mktemp("scenario") / "linear_origin.toml"
+    path.write_text(text)
+    return load_scenario(path)
 
 
 def _base_motion():
@@ -71,12 +85,12 @@ def test_a_base_standing_still_sees_the_world_reference(linear):
     np.testing.assert_allclose(R, quat_to_matrix(smp.quat_wxyz), atol=1e-12)
 
 
-def test_null_space_terms_do_not_change_the_task_acceleration(linear):
+def test_null_space_terms_do_not_change_the_task_acceleration(linear_origin):
     """J q̈ is the same for α = 0 and α > 0 (and joint-limit pushes): they act in the null space only."""
     rng = np.random.default_rng(5)
     kin, dyn = ArmKinematics(), ArmDynamics()
     for _ in range(5):
-        q = linear.q_start + rng.normal(0, 0.01, 7)
+        q = linear_origin.q_start + rng.normal(0, 0.01, 7)
         qd = rng.normal(0, 0.1, 7)
         meas = ArmMeasurement(1500, 1_500_000_000, np.array([0.0, 0.0, 0.02]), 0.05, 0.02, q, qd)
         taus = []
@@ -84,7 +98,7 @@ def test_null_space_terms_do_not_change_the_task_acceleration(linear):
             ArmGains(alpha=0.0, beta=0.0, k_limit=0.0),
             ArmGains(alpha=80.0, beta=9.0, k_limit=50.0),
         ):
-            cmd = ArmController(linear.trajectory, gains).step(meas)
+            cmd = ArmController(linear_origin.trajectory, gains).step(meas)
             assert not cmd.clamped
             taus.append(cmd.tau)
         M, bias = dyn.compute(
@@ -128,12 +142,12 @@ def test_linear_path_tracking_pure_cores(linear):
     )
 
 
-def test_null_space_term_raises_manipulability_at_equal_error(linear):
+def test_null_space_term_raises_manipulability_at_equal_error(linear_origin):
     """From a poorly conditioned start (same EE pose, another elbow), α > 0 climbs the manipulability."""
     kin = ArmKinematics()
-    T0 = linear.trajectory.sample_world_T(0.0)
-    q_poor = solve_ik(kin, T0, linear.base_start, np.array([0.8, -0.4, -0.8, -2.2, 0.5, 1.8, 0.785]))
-    sc = dataclasses.replace(linear, q_start=q_poor)
+    T0 = linear_origin.trajectory.sample_world_T(0.0)
+    q_poor = solve_ik(kin, T0, linear_origin.base_start, np.array([0.8, -0.4, -0.8, -2.2, 0.5, 1.8, 0.785]))
+    sc = dataclasses.replace(linear_origin, q_start=q_poor)
     off = run_closed_loop(sc, gains=ArmGains(alpha=0.0), duration_s=8.0).summary()
     on = run_closed_loop(sc, gains=ArmGains(), duration_s=8.0).summary()
     print(
@@ -145,14 +159,14 @@ def test_null_space_term_raises_manipulability_at_equal_error(linear):
         assert s["ee_pos_err_rms_m"] < 1e-4 and s["ee_rot_err_rms_rad"] < 1e-3
 
 
-def test_a_turning_base_s_sideways_slip_is_fed_forward(linear):
+def test_a_turning_base_s_sideways_slip_is_fed_forward(linear_origin):
     """On a base that turns at 0.3 rad/s at 0.1 m/s, the velocity servos lag the heading: the base slips
     sideways by ~1e-4 m/s. Fed forward (RobotState.base_v_lateral), the EE error while turning drops
     several-fold against a controller that takes (v, ω) alone as the base's twist."""
     from sim.scenario import BaseProfile
 
     knots = [[0, 0, 0], [2, 0, 0], [4, 0.1, 0.3], [6, 0.1, 0.3], [6.1, 0.1, -0.2], [7, 0.1, -0.2]]
-    sc = dataclasses.replace(linear, base_profile=BaseProfile(np.array(knots, float)))
+    sc = dataclasses.replace(linear_origin, base_profile=BaseProfile(np.array(knots, float)))
     with_slip = run_closed_loop(sc, duration_s=7.0).pos_err_m[4000:]
     import services.arm.closed_loop as cl
 

@@ -10,7 +10,7 @@ from irm_model.backend import BaseGrid
 from services.mpc import dynamics as dyn
 from services.mpc.config import MpcConfig
 from services.mpc.core import BaseState, EeHorizon, MpcCore
-from services.mpc.irm import AnalyticIrm, BackendIrm
+from services.mpc.irm import AnalyticIrm, BackendIrm, IrmGuide
 from services.mpc.obstacles import ObstacleMap
 from services.mpc.qp import ProxQpSolver
 from sim.robot import load_robot
@@ -286,3 +286,24 @@ def test_first_step_rate_limit_is_the_bases_over_one_command_period():
     assert firsts[None] > a_max * 0.05 + 1e-3  # without it the first step takes the whole MPC step's
     with pytest.raises(MpcError, match="command_period_s"):
         MpcConfig.load(None, ["horizon.command_period_s=0.2"])
+
+
+def test_irm_model_is_centred_on_the_guides_poses_not_on_the_crept_linearization():
+    """A standing base on a flat IRM (zero gradient, the centroid where it stands) stays put: the guide is
+    asked at the nominal poses (`nominal`), the QP linearizes at crept ones, and φ's curvature must not pull
+    the plan toward the creep."""
+    core, cfg = make_core()
+    t_ns, x0 = 0, np.array([0.0, 0.0, 0.0])
+    state = BaseState(t_ns, *x0, 0.0, 0.0)
+    times, _, x_nom = core.nominal(state)
+    K = len(times)
+    assert np.allclose(x_nom, x0)  # standing: the nominal does not move (the creep is step()'s own)
+    guide = IrmGuide(
+        base_xy_yaw=x_nom, score=np.full(K, 0.9), grad=np.zeros((K, 3)), centroid=x_nom.copy(),
+        stamp_ns=t_ns, dt_ns=DT_NS, backend="analytic", robot_hash=ROBOT.model_hash,
+    )  # fmt: skip
+    ee = horizon(t_ns, traj=SCENARIO.trajectory)  # the EE ahead of the base: the creep goes forward
+    plan = core.step(state, ee, guide)
+    assert plan.status == "solved" and plan.fallback == ()
+    assert np.allclose(plan.cmd, 0.0, atol=1e-6), plan.cmd
+    assert np.allclose(plan.states[-1], x0, atol=1e-5)

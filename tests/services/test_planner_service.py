@@ -115,7 +115,8 @@ def test_planner_core_refuses_bad_input_and_holds_the_base(name):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["wholebody", "offset", "fixed"])
 def test_planner_closed_loop_over_zenoh(tmp_path, name):
-    duration_s = 4.0
+    # a fixed base has the EE out of reach after ~3 s: it starts 0.82 m ahead and is 1.02 m ahead at 4 s
+    duration_s = 3.0 if name == "fixed" else 4.0
     n_ticks = int(duration_s * 1000)
     bus, out = peer_bus(), tmp_path / f"{name}.mcap"
     arm_args = _arm(bus) + (["--nullspace", "posture"] if name == "wholebody" else [])
