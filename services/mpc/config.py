@@ -33,15 +33,15 @@ class HorizonConfig:
 class WeightsConfig:
     """Cost of eq. 5: ||x_k − x̂_k||²_Q + ||u_k||²_R + ||Δu_k||²_S + w_irm·φ_IRM(x_k), plus the terminal Q_N."""
 
-    q_xy: float = 4.0  # [1/m²]
+    q_xy: float = 0.5  # [1/m²]
     q_yaw: float = 0.5  # [1/rad²]; only with irm.yaw_reference = "centroid"
     terminal_factor: float = 4.0  # Q_N = terminal_factor · Q
     r_v: float = 0.2  # [s²/m²]
     r_omega: float = 0.1  # [s²/rad²]
     s_v: float = 2.0  # on Δv per step [s²/m²]
     s_omega: float = 1.0  # on Δω per step [s²/rad²]
-    w_irm: float = 10.0  # weight of φ_IRM = 1 − score
-    irm_curvature_xy: float = 30.0  # PSD curvature of φ_IRM's model [1/m²] (qp.py); ~ the score's own
+    w_irm: float = 3.0  # weight of φ_IRM = 1 − score
+    irm_curvature_xy: float = 60.0  # PSD curvature of φ_IRM's model [1/m²] (qp.py); ~ the score's own
     irm_curvature_yaw: float = 5.0  # [1/rad²]
     trust: float = 1e-3  # prox weight on the SQP step ||u − ū||² [s²/m², s²/rad²]
 

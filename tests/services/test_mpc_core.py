@@ -147,7 +147,7 @@ def test_irm_answer_for_another_robot_is_refused_and_the_base_holds():
     other = AnalyticIrm(ROBOT.T_base_armbase, "0000000000000000")
     plan = _run_ticks(core, 1, BackendIrm.from_config(other, cfg.irm))[0]
     assert plan.fallback == ("irm_refused:wrong_robot:0000000000000000", "hold")
-    assert np.allclose(plan.cmd, 0.0, atol=1e-6)
+    assert np.allclose(plan.cmd, 0.0, atol=1e-5)  # 5e-6 m/s: the QP's tolerance on the weak hold pull
     # a malformed answer is refused the same way, then the last good one is used
     _run_ticks(core, 1, src, start=1)
     guide = src(horizon(2 * DT_NS).at(2 * DT_NS + DT_NS * np.arange(21)), np.zeros((21, 3)), 2 * DT_NS, DT_NS)
@@ -277,12 +277,14 @@ def test_first_step_rate_limit_is_the_bases_over_one_command_period():
     a_max = ROBOT.base.a_max_mps2
     firsts = {}
     for period in (None, 0.05):
-        core, cfg = make_core([] if period is None else [f"horizon.command_period_s={period}"])
+        # a strong pull toward the centroid, so the plan wants more than the rate limit allows
+        strong = ["weights.q_xy=4.0"]
+        core, cfg = make_core(strong if period is None else [*strong, f"horizon.command_period_s={period}"])
         plan = core.step(BaseState(0, 0.0, 0.0, 0.0, 0.0, 0.0), far, BackendIrm.from_config(IRM, cfg.irm))
         assert plan.status == "solved"
         firsts[period] = abs(plan.cmd[0])
         np.testing.assert_allclose(core.bounds.du0_max[0], a_max * (period or 0.1))
-    assert firsts[0.05] <= a_max * 0.05 + 1e-9
+    assert firsts[0.05] <= a_max * 0.05 + 1e-8  # to the QP's eps_abs
     assert firsts[None] > a_max * 0.05 + 1e-3  # without it the first step takes the whole MPC step's
     with pytest.raises(MpcError, match="command_period_s"):
         MpcConfig.load(None, ["horizon.command_period_s=0.2"])
