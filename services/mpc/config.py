@@ -41,7 +41,7 @@ class WeightsConfig:
     s_v: float = 2.0  # on Δv per step [s²/m²]
     s_omega: float = 1.0  # on Δω per step [s²/rad²]
     w_irm: float = 3.0  # weight of φ_IRM = 1 − score
-    irm_curvature_xy: float = 60.0  # PSD curvature of φ_IRM's model [1/m²] (qp.py); ~ the score's own
+    irm_curvature_xy: float = 60.0  # PSD curvature of φ_IRM's model [1/m²] (qp.py): damps the RTI
     irm_curvature_yaw: float = 5.0  # [1/rad²]
     trust: float = 1e-3  # prox weight on the SQP step ||u − ū||² [s²/m², s²/rad²]
 
