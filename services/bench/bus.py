@@ -147,6 +147,19 @@ def _latency(mode: str, count: int, hz: float) -> dict[str, float]:
     }
 
 
+def _wait_idle(proc: object, quiet_s: float = 0.3, timeout_s: float = 10.0) -> None:
+    """Until the process `proc` (psutil) has used no CPU for `quiet_s`, at most `timeout_s` (at least 0.5 s)."""
+    time.sleep(0.5)
+    end = time.monotonic() + timeout_s
+    last = sum(proc.cpu_times()[:2])
+    while time.monotonic() < end:
+        time.sleep(quiet_s)
+        now = sum(proc.cpu_times()[:2])
+        if now - last < 0.01 * quiet_s:  # under 1% of a core: nothing left to write
+            return
+        last = now
+
+
 def _recorder(pipeline_s: float, flood_s: float) -> dict[str, float]:
     import psutil
     from mcap.reader import make_reader
@@ -197,7 +210,7 @@ def _recorder(pipeline_s: float, flood_s: float) -> dict[str, float]:
             )
             flood.wait()
             flooded = json.loads(flood.lines[-1])
-            time.sleep(0.5)
+            _wait_idle(proc)  # the flood's tail is still in flight to the recorder: let it drain first
             rec.stop()
         finally:
             router.stop()
