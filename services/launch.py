@@ -327,7 +327,11 @@ class HealthWatch:
             except Exception:  # the session may be gone with the router already
                 pass
         if session is not None:
-            session.close()
+            try:
+                session.close()
+            except Exception as exc:  # zenoh.ZError "close operation timed out" over a lossy link: the
+                # watch is over either way, and the launch's exit code is its children's, not this close's
+                self._log.emit(LAUNCH, "health", detail=f"session close: {exc}")
         self._thread.join(timeout=5.0)
 
 
