@@ -148,8 +148,18 @@ def test_killed_arm_is_held_within_5_ms_and_a_restarted_arm_resumes_tracking(tmp
                 watch.wait_tick(last + 500)
                 assert sim.running() and rec.running()
                 with watch.lock:
-                    after = [m for m in watch.states if m.tick > last]
-                first_hold = next(m.tick for m in after if m.arm_holding)
+                    seen = list(watch.states)
+                first_hold = next(m.tick for m in seen if m.tick > last and m.arm_holding)
+                # the SIGKILL can cut the arm's link to this watcher after its link to the sim carried the
+                # last torque: the sim's own states tell the newest torque it applied (tau changes with
+                # every new command; the state of tick k + 1 carries the torque of tick k)
+                changed = [
+                    b.tick
+                    for a, b in zip(seen[:-1], seen[1:], strict=True)
+                    if b.tick < first_hold and a.tau != b.tau
+                ]
+                last = max(last, changed[-1] - 1)
+                after = [m for m in seen if m.tick > last]
                 # the torque of tick `last` is applied during last -> last+1; the hold from step last+5 (5 ms
                 # later), reported by the state of tick last+6
                 assert first_hold <= last + 6
