@@ -7,16 +7,18 @@ from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class Header(_message.Message):
-    __slots__ = ("seq", "sim_time_ns", "wall_time_ns", "source")
+    __slots__ = ("seq", "sim_time_ns", "wall_time_ns", "source", "run_id")
     SEQ_FIELD_NUMBER: _ClassVar[int]
     SIM_TIME_NS_FIELD_NUMBER: _ClassVar[int]
     WALL_TIME_NS_FIELD_NUMBER: _ClassVar[int]
     SOURCE_FIELD_NUMBER: _ClassVar[int]
+    RUN_ID_FIELD_NUMBER: _ClassVar[int]
     seq: int
     sim_time_ns: int
     wall_time_ns: int
     source: str
-    def __init__(self, seq: _Optional[int] = ..., sim_time_ns: _Optional[int] = ..., wall_time_ns: _Optional[int] = ..., source: _Optional[str] = ...) -> None: ...
+    run_id: int
+    def __init__(self, seq: _Optional[int] = ..., sim_time_ns: _Optional[int] = ..., wall_time_ns: _Optional[int] = ..., source: _Optional[str] = ..., run_id: _Optional[int] = ...) -> None: ...
 
 class Pose(_message.Message):
     __slots__ = ("x", "y", "z", "qw", "qx", "qy", "qz")

@@ -4,7 +4,8 @@
   Jacobian (linear rows first, arm-base frame, at the EE point), the kinematic Hessian built from Jacobian
   columns (Haviland & Corke, "Manipulator Differential Kinematics", part II), J̇·q̇, Yoshikawa
   manipulability H = sqrt(det(J Jᵀ)) and its analytic gradient dH/dq_i = H · tr(J⁺ ∂J/∂q_i): one
-  Cholesky factorization of J Jᵀ (LAPACK dposv) gives both det(J Jᵀ) and J⁺. `compute_from_jacobian`
+  Cholesky factorization of J Jᵀ (LAPACK dposv) gives both det(J Jᵀ) and J⁺; J counts as singular (H = 0,
+  no J⁺) when σ_min / σ_max < RANK_RTOL (`is_singular`). `compute_from_jacobian`
   does the same from a pose and Jacobian found elsewhere (the controller takes them from MuJoCo).
 * `BatchKinematics` (sim/batch_kinematics.py): B configurations in torch for the IRM.
 
@@ -15,14 +16,39 @@ MuJoCo on a model copy of its own.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import mujoco
 import numpy as np
+from scipy.linalg.lapack import dgesdd as _dgesdd
 from scipy.linalg.lapack import dposv as _dposv
 
 from sim.model import EE_SITE, build_model, dof_index, index_slice, qpos_index
 from sim.robot import Robot, load_robot
+
+RANK_RTOL = 1e-5
+"""J is singular (H = 0, ∇H = 0, no J⁺) when σ_min(J) / σ_max(J) < RANK_RTOL: J⁺ would then amplify a task
+by more than 1e5 / σ_max. Decided on the singular values, not on whether a Cholesky of J Jᵀ happens to
+fail (on a rank-5 J one CPU's LAPACK fails, another's returns H = 5e-8 and a J⁺ of 1e8)."""
+_CHEAP_SLACK_SQ = 36.0  # κ ≤ ‖J‖_F ‖J⁺‖_F ≤ 6 κ for a 6-row J: outside that band no SVD is needed
+_RTOL_SQ_INV = 1.0 / RANK_RTOL**2
+
+
+def is_singular(J: np.ndarray, J_pinv_T: np.ndarray) -> bool:
+    """σ_min(J) / σ_max(J) < RANK_RTOL, for J (6, n) and a computed (J Jᵀ)⁻¹ J (its J⁺ᵀ).
+
+    The Frobenius norms bound the condition number κ = σ_max / σ_min: κ ≤ ‖J‖_F ‖J⁺‖_F ≤ 6 κ (6 singular
+    values each), so only a J whose bound falls in [1/rtol, 6/rtol] pays for its singular values (dgesdd);
+    a J⁺ that is garbage (a numerically rank-deficient J) is enormous and decided by the bound."""
+    j, x = J.ravel("K"), J_pinv_T.ravel("K")  # views, whatever the memory order
+    bound_sq = float(j @ j) * float(x @ x)  # (‖J‖_F ‖J⁺‖_F)²
+    if bound_sq <= _RTOL_SQ_INV:  # κ ≤ bound ≤ 1/rtol (False for NaN)
+        return False
+    if not math.isfinite(bound_sq) or bound_sq > _CHEAP_SLACK_SQ * _RTOL_SQ_INV:  # κ ≥ bound / 6 > 1/rtol
+        return True
+    sv = _dgesdd(J, compute_uv=0)[1]
+    return not (sv[0] > 0 and sv[-1] >= RANK_RTOL * sv[0])
 
 
 class KinState(NamedTuple):
@@ -151,7 +177,7 @@ class ArmKinematics:
     def _manipulability(J: np.ndarray, hessian: np.ndarray) -> tuple[float, np.ndarray, np.ndarray | None]:
         """(H, dH/dq, J⁺ or None); one Cholesky of J Jᵀ gives det(J Jᵀ) and (J Jᵀ)⁻¹ J together."""
         chol, X, info = _dposv(J @ J.T, J)  # X = (J Jᵀ)⁻¹ J = J⁺ᵀ
-        if info != 0:  # not positive definite: singular
+        if info != 0 or is_singular(J, X):  # rank by σ_min / σ_max (RANK_RTOL), whatever LAPACK did
             return 0.0, np.zeros(J.shape[1]), None
         H = float(chol[0, 0] * chol[1, 1] * chol[2, 2] * chol[3, 3] * chol[4, 4] * chol[5, 5])
         if not H > 1e-150:  # det(J Jᵀ) = H² at the edge of float64

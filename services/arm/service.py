@@ -23,9 +23,11 @@ race the sim's next state. `--nullspace posture` makes the target replace the
 manipulability gradient (α = 0 while a plan is fresh); `manip` (default) adds the two. A malformed plan is
 counted and dropped.
 
-A state that does not decode or is malformed (wrong sizes, NaN) is counted, logged once and dropped:
-no torque goes out for it, so the sim's watchdog holds the arm. A tick older than the last one seen
-means the sim restarted: the controller resets. Holds `irmpc/<robot>/arm/alive` and publishes
+A state is taken as services/bus/validate.py says (its encoding, 7 finite joints, finite values, a tick
+that continues the sim's run: `StateSequence`); one that is not is counted (`bad_input/<reason>@<key>`),
+logged once and dropped: no torque goes out for it. A new `header.run_id` means the sim restarted: the
+controller resets. A joint plan is checked likewise (lengths, finite, stamped at most 4 MPC periods
+after the newest state). Holds `irmpc/<robot>/arm/alive` and publishes
 `arm/status` with its counters and step-time figures.
 """
 
@@ -67,6 +69,13 @@ from services.bus import (
     watch_alive,
 )
 from services.bus.liveliness import alive_key
+from services.bus.validate import (
+    Rejected,
+    StateSequence,
+    check_encoding,
+    check_joint_plan,
+    check_robot_state,
+)
 from services.settings import add_settings_arguments, setting, settings_from_args
 from services.stats import SERIES_KEEP, append_bounded, percentiles_us
 from sim.scenario import load_scenario
@@ -109,6 +118,7 @@ class ArmService:
         }
         self._plans: list[JointPlanTrack] = []  # received, oldest first; the active one is the newest started
         self._plans_lock = threading.Lock()
+        self._sequence = StateSequence()  # states continue the sim's run; a new run_id is a restart
         self._last_tick = -1
         self._last_sim_time_ns = 0
         self._lock = threading.Lock()
@@ -131,7 +141,15 @@ class ArmService:
             )
 
     def _on_joint_plan(self, sample: zenoh.Sample) -> None:
-        plan = decode_checked(sample, pb.JointPlan, self.bad, joint_plan_from_msg, ArmControllerError)
+        now_ns = self._last_sim_time_ns if self._last_tick >= 0 else None
+        plan = decode_checked(
+            sample,
+            pb.JointPlan,
+            self.bad,
+            joint_plan_from_msg,
+            ArmControllerError,
+            check=lambda msg: check_joint_plan(msg, now_ns),
+        )
         if plan is None:
             return
         with self._plans_lock:
@@ -163,18 +181,28 @@ class ArmService:
             return
         with self._lock:  # one state at a time, in order
             msg = self._state
+            key = str(sample.key_expr)
             try:
-                msg.ParseFromString(sample.payload.to_bytes())
+                check_encoding(sample.encoding, pb.RobotState)
+                try:
+                    msg.ParseFromString(sample.payload.to_bytes())
+                except DecodeError as exc:
+                    raise Rejected("decode", f"not a RobotState: {exc}") from None
+                check_robot_state(msg)
                 meas = measurement_from_msg(msg)
-            except (DecodeError, ArmControllerError) as exc:
-                self.bad.record(str(sample.key_expr), f"bad RobotState: {exc}")
+                seen = self._sequence.check(int(msg.header.run_id), meas.tick)
+            except Rejected as exc:
+                self.bad.reject(key, exc)
+                return
+            except ArmControllerError as exc:
+                self.bad.reject(key, Rejected("bad_value", f"bad RobotState: {exc}"))
                 return
             counters = self.counters
             counters["states"] += 1
-            if meas.tick == self._last_tick:
+            if seen == "duplicate":
                 counters["duplicates"] += 1
                 return
-            if meas.tick < self._last_tick:  # the sim restarted
+            if seen == "restart":  # the sim announced a new run
                 self.controller.reset()
                 with self._plans_lock:
                     self._plans.clear()  # plans of the previous run

@@ -16,7 +16,10 @@ A service is a thin shell around a pure core:
         return 0
 
 Bad input (undecodable bytes, a wrong type on a key, an unknown key) is counted per key in a
-`BadInput`, logged once per key with the reason, and dropped: nothing crashes on it.
+`BadInput`, logged once per key with the reason, and dropped: nothing crashes on it. What a consumer takes
+off the bus is checked by services/bus/validate.py (`decode_put(sample, type, bad, check)`): the encoding
+names the type, lengths, finite values, ticks within a window of its own clock; rejections are counted
+as `bad_input/<reason>@<key>`.
 """
 
 from services.bus.config import DEFAULT_ROBOT, DEFAULT_ROUTER_ENDPOINT, MODES, BusConfig, add_bus_arguments

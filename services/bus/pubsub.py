@@ -26,12 +26,13 @@ from collections.abc import Callable
 from typing import TypeVar
 
 import zenoh
-from google.protobuf.message import DecodeError, Message
+from google.protobuf.message import Message
 from zenoh import ext as zext
 
 from schemas import codec
 from schemas.errors import SchemaError
 from services.bus.errors import BusError
+from services.bus.validate import Rejected, check_encoding, parse
 
 T = TypeVar("T")
 
@@ -112,6 +113,10 @@ class BadInput:
         if first:
             self._log.warning("dropping bad input on %s: %s (logged once per key)", key, reason)
 
+    def reject(self, key: str, rejected: Rejected) -> None:
+        """Count a sample a validator refused, as `<reason>@<key>` (services.bus.validate.REASONS)."""
+        self.record(f"{rejected.reason}@{key}", rejected.detail)
+
     def counts(self) -> dict[str, int]:
         with self._lock:
             return dict(self._counts)
@@ -134,16 +139,25 @@ BAD_INPUT = BadInput()
 """The process-wide default tracker used when none is passed."""
 
 
-def decode_put(sample: zenoh.Sample, msg_type: type[Message], bad: BadInput) -> Message | None:
-    """The message of a PUT sample, parsed as `msg_type` on a service's hot path (no encoding check);
-    None for a DELETE, and for bytes that do not parse (counted and logged once per key in `bad`)."""
+def decode_put(
+    sample: zenoh.Sample,
+    msg_type: type[Message],
+    bad: BadInput,
+    check: Callable[[Message], None] | None = None,
+) -> Message | None:
+    """The message of a PUT sample, taken as a consumer takes it (services.bus.validate): its encoding must
+    name `msg_type`, its bytes must parse, and `check(msg)` (one of validate's checks, or the consumer's
+    own with its clock) must not raise Rejected. None for a DELETE and for a rejected sample, counted in
+    `bad` as `<reason>@<key>` and logged once per reason and key."""
     if sample.kind != zenoh.SampleKind.PUT:
         return None
-    msg = msg_type()
     try:
-        msg.ParseFromString(sample.payload.to_bytes())
-    except DecodeError as exc:
-        bad.record(str(sample.key_expr), f"not a {msg_type.DESCRIPTOR.name}: {exc}")
+        check_encoding(sample.encoding, msg_type)
+        msg = parse(sample.payload.to_bytes(), msg_type)
+        if check is not None:
+            check(msg)
+    except Rejected as exc:
+        bad.reject(str(sample.key_expr), exc)
         return None
     return msg
 
@@ -154,16 +168,18 @@ def decode_checked(
     bad: BadInput,
     convert: Callable[[Message], T],
     errors: type[Exception] | tuple[type[Exception], ...] = ValueError,
+    check: Callable[[Message], None] | None = None,
 ) -> T | None:
-    """`convert` of the message of a PUT sample (as `decode_put`); None for a DELETE, bytes that do not
-    parse and a message `convert` refuses with one of `errors` (counted in `bad` as "bad <type>: why")."""
-    msg = decode_put(sample, msg_type, bad)
+    """`convert` of the message of a PUT sample (taken as `decode_put` takes it, with `check`); None for a
+    DELETE, a rejected sample and a message `convert` refuses with one of `errors` (counted in `bad` as
+    `bad_value@<key>`)."""
+    msg = decode_put(sample, msg_type, bad, check)
     if msg is None:
         return None
     try:
         return convert(msg)
     except errors as exc:
-        bad.record(str(sample.key_expr), f"bad {msg_type.DESCRIPTOR.name}: {exc}")
+        bad.reject(str(sample.key_expr), Rejected("bad_value", f"bad {msg_type.DESCRIPTOR.name}: {exc}"))
         return None
 
 

@@ -23,6 +23,7 @@ from schemas.errors import SchemaError
 from schemas.registry import topic_for_key
 from services.bus.errors import BusError
 from services.bus.pubsub import BAD_INPUT, BadInput, Publisher, zenoh_encoding
+from services.bus.validate import Rejected, check_encoding, parse
 
 log = logging.getLogger("irmpc.bus")
 
@@ -38,8 +39,9 @@ def serve(
 ) -> zenoh.Queryable:
     """Declare a queryable on a registry key (request and reply types come from the registry).
 
-    `handler(request) -> reply` runs on Zenoh's thread, one query at a time. A request that does not
-    decode is counted in `bad_input`, logged once per key, and answered with an error reply; so is a
+    `handler(request) -> reply` runs on Zenoh's thread, one query at a time. A request whose encoding
+    does not name the request type or that does not decode (services.bus.validate) is counted in
+    `bad_input` as `<reason>@<key>`, logged once per key, and answered with an error reply; so is a
     handler that raises. Each good reply is also `publish_to.put(reply)` when given, and each request
     that decodes is published to `publish_requests_to` as it came (so a recording holds what was asked).
     """
@@ -53,11 +55,12 @@ def serve(
         key = str(q.key_expr)
         try:
             payload = q.payload.to_bytes() if q.payload is not None else b""
-            encoding = q.encoding if q.payload is not None else codec.encoding_for(topic.msg_type)
-            request = codec.decode(str(key_expr), payload, encoding)
-        except SchemaError as exc:
-            bad.record(key, exc.reason)
-            q.reply_err(f"bad request: {exc}")
+            if q.payload is not None:
+                check_encoding(q.encoding, topic.msg_type)
+            request = parse(payload, topic.msg_type)
+        except Rejected as exc:
+            bad.reject(key, exc)
+            q.reply_err(f"bad request on {key}: {exc}")
             return
         if publish_requests_to is not None:
             publish_requests_to.put_bytes(payload)  # as it came: its header.seq is the asker's

@@ -53,6 +53,9 @@ from sim.scenario import load_scenario
 PLANNERS: tuple[str, ...] = ("irm-grid", "irm-learned", "wholebody", "offset", "fixed")
 BUSES: tuple[str, ...] = ("peer", "router")
 CLOCKS: tuple[str, ...] = ("lockstep", "realtime")
+LOCKSTEP_STALL_S = 120.0
+"""Lockstep: a live service silent this long [s] fails the run (the sim's --tick-timeout-ms, the planners'
+--lockstep-stall-s); shorter waits never step on without it."""
 SCENARIOS: tuple[str, ...] = ("linear", "spray", "inspection")
 SERVICE_MODULE = "services.registry"
 SIM_CHECKPOINT = "sim.ckpt.npz"
@@ -156,8 +159,11 @@ def service_commands(
     if settings.fidelity_off:
         sim += ["--fidelity-off", ",".join(settings.fidelity_off)]
     sim += ["--wait-for", f"arm,recorder,{base_planner}"]
-    # a live but silent service is waited for 1 s per tick (a dead one not at all): load never breaks lockstep
-    sim += ["--start-timeout-s", str(settings.start_timeout_s), "--tick-timeout-ms", "1000"]
+    # lockstep: a live service is waited for as long as it is alive (a dead one not at all), and one silent
+    # for LOCKSTEP_STALL_S fails the run: load never changes a lockstep run, a hung service ends it loudly
+    stall = ["--lockstep-stall-s", str(LOCKSTEP_STALL_S)] if settings.clock == "lockstep" else []
+    sim += ["--start-timeout-s", str(settings.start_timeout_s)]
+    sim += ["--tick-timeout-ms", str(int(LOCKSTEP_STALL_S * 1000))]
     if settings.duration_s is not None:
         sim += ["--duration-s", str(settings.duration_s)]
     if settings.sim_checkpoint:
@@ -186,13 +192,13 @@ def service_commands(
         # lockstep runs wait for the IRM's answer (a wall-clock timeout would make them differ under load);
         # the sim still goes on if the MPC itself dies (its liveliness), and realtime runs use the defaults
         mpc = [*svc, "mpc", *peer, "--scenario", scenario, *period, "--irm-timeout-ms", "800"]
-        mpc += ["--horizon-wait-ms", "500", "--wait-for-peers", "arm,irm", *delay]
+        mpc += ["--horizon-wait-ms", "500", "--wait-for-peers", "arm,irm", *delay, *stall]
         if settings.irm_map:
             mpc += ["--fallback-map", str(settings.irm_map)]
         cmds["mpc"] = mpc
     else:
         cmds["planner"] = [*svc, "planner", *peer, "--planner", planner, "--scenario", scenario, *period]
-        cmds["planner"] += ["--horizon-wait-ms", "500", *delay]
+        cmds["planner"] += ["--horizon-wait-ms", "500", *delay, *stall]
     return cmds
 
 

@@ -66,12 +66,24 @@ class MapSpec:
 
 
 @dataclass(frozen=True)
+class QueryLimits:
+    """The most a query may ask for; beyond, an error answer names the field, its value and the limit
+    (counted as `errors` and `limit/<field>`). The MPC asks for 20 steps, sigma 0.3 m and a 1 m map."""
+
+    max_steps: int = 200  # horizon length = EE poses = base poses per query
+    max_map_radius_m: float = 3.0  # half-size of the map window (want_map)
+    max_map_cells: int = 10_000  # cells of that window at the map's resolution ((2r / res)², 3600 at 3 m)
+    max_sigma_m: float = 5.0  # Gaussian width around the predicted base
+    max_abs_position_m: float = 1.0e4  # EE and base positions in the world
+
+
+@dataclass(frozen=True)
 class CoreConfig:
     latency_budget_ms: float = 100.0  # one 10 Hz MPC period: a slower learned answer is a strike against it
     latency_strikes: int = 3  # strikes in a row before falling back to the grid
     centroid: CentroidSpec = field(default_factory=CentroidSpec)
     map: MapSpec = field(default_factory=MapSpec)
-    max_steps: int = 1000  # longest horizon accepted
+    limits: QueryLimits = field(default_factory=QueryLimits)
 
 
 @dataclass
@@ -279,6 +291,9 @@ class IrmServiceCore:
     ) -> IrmResult:
         """Answer one query (see the module docstring); never raises on bad input: an error result."""
         t0 = self._clock()
+        over = self.over_limit(len(base_xy_yaw), sigma_m, map_radius_m if want_map else 0.0)
+        if over is not None:
+            return self.refuse_over_limit(over, 1e3 * (self._clock() - t0))
         try:
             T, b = self._check(T_world_ee, base_xy_yaw, sigma_m)
         except IrmError as exc:
@@ -326,6 +341,37 @@ class IrmServiceCore:
             self._count(f"answers/{name}")
         return result
 
+    def refuse_over_limit(self, over: tuple[str, str], compute_ms: float = 0.0) -> IrmResult:
+        """The error result for a query beyond a limit (`over_limit`'s answer), counted."""
+        field_name, text = over
+        with self._lock:
+            self._count("errors")
+            self._count(f"limit/{field_name}")
+        return IrmResult.error(f"query beyond limits: {text}", compute_ms)
+
+    def over_limit(self, n_steps: int, sigma_m: float, map_radius_m: float) -> tuple[str, str] | None:
+        """(field, "field = value exceeds the limit") for the first query field beyond QueryLimits, else
+        None. Positions are checked with the query's poses (`_check`)."""
+        lim = self.config.limits
+        res = self.config.map.resolution_m
+        if n_steps > lim.max_steps:
+            return "steps", f"steps = {n_steps} (EE and base poses) exceeds the limit {lim.max_steps}"
+        if np.isfinite(sigma_m) and sigma_m > lim.max_sigma_m:
+            return "sigma_m", f"sigma_m = {sigma_m:g} m exceeds the limit {lim.max_sigma_m:g} m"
+        if not np.isfinite(map_radius_m) or map_radius_m > lim.max_map_radius_m:
+            return (
+                "map_radius_m",
+                f"map_radius_m = {map_radius_m:g} m exceeds the limit {lim.max_map_radius_m:g} m",
+            )
+        cells = int(round(2 * max(map_radius_m, 0.0) / res)) ** 2
+        if cells > lim.max_map_cells:
+            return (
+                "map_cells",
+                f"map of {cells} cells (map_radius_m = {map_radius_m:g} m at resolution {res:g} m) exceeds "
+                f"the limit {lim.max_map_cells} cells",
+            )
+        return None
+
     def _check(
         self, T_world_ee: np.ndarray, base_xy_yaw: np.ndarray, sigma_m: float
     ) -> tuple[np.ndarray, np.ndarray]:
@@ -337,8 +383,6 @@ class IrmServiceCore:
             )
         if len(b) == 0:
             raise IrmError("empty horizon (K = 0)")
-        if len(b) > self.config.max_steps:
-            raise IrmError(f"horizon of {len(b)} steps; at most {self.config.max_steps}")
         bad_T = ~np.all(np.isfinite(T.reshape(len(T), -1)), axis=1) if T.shape[1:] == (4, 4) else None
         bad_b = ~np.all(np.isfinite(b), axis=1) if b.shape[1:] == (3,) else None
         if bad_T is not None and bad_b is not None and (bad_T.any() or bad_b.any()):
@@ -349,7 +393,13 @@ class IrmServiceCore:
             )
         if not (np.isfinite(sigma_m) and sigma_m > 0):
             raise IrmError(f"sigma_m must be finite and > 0 m, got {sigma_m}")
+
         T, b = check_pairs(T, b)
+        far = max(float(np.abs(T[:, :3, 3]).max()), float(np.abs(b[:, :2]).max()))
+        if far > self.config.limits.max_abs_position_m:
+            raise IrmError(
+                f"a position of {far:g} m exceeds the limit {self.config.limits.max_abs_position_m:g} m"
+            )
         R = T[:, :3, :3]
         orth = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max()
         if orth > 1e-3:

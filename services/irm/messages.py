@@ -82,6 +82,10 @@ def answer_query(core: IrmServiceCore, query: pb.IrmQuery) -> pb.IrmAnswer:
             f"query for robot model {query.robot_hash}, this IRM service serves {core.robot_hash}"
         )
         return result_to_answer(result, query, core.robot_hash)
+    steps = max(len(query.T_world_ee), len(query.base_x), len(query.base_y), len(query.base_yaw))
+    over = core.over_limit(steps, query.sigma_m, query.map_radius_m if query.want_map else 0.0)
+    if over is not None:  # before the arrays are built: a query of 10^6 poses costs nothing
+        return result_to_answer(core.refuse_over_limit(over), query, core.robot_hash)
     try:
         T, b = query_arrays(query)
     except QueryError as exc:

@@ -62,7 +62,7 @@ from services.mpc.fallback import FallbackGrid
 from services.mpc.obstacles import ObstacleMap
 from services.planning.horizon import Horizon, horizon_from_msg, matrix_to_pose, pose_to_matrix
 from services.planning.irm_guide import IrmGuide
-from services.planning.shell import PlannerShell
+from services.planning.shell import PlannerShell, PlannerStall
 from services.settings import add_settings_arguments, comma_list, setting, settings_from_args
 from services.stats import percentiles_us
 from sim.robot import load_robot
@@ -217,6 +217,11 @@ class MpcServiceConfig:
         flag="--base-cmd-delay-periods",
         choices=(0, 1),
     )
+    lockstep_stall_s: float = setting(
+        0.0,
+        "the sim runs lockstep: wait for a live arm's EE horizon and a live irm's answer as long as they "
+        "are alive, up to this bound [s], then fail the run (0: realtime, the per-tick budgets above)",
+    )
     irm_map_every: int = setting(20, "ask for the IRM map slice every N MPC ticks (0: never)")
     irm_map_radius_m: float = setting(1.0, "radius of the IRM map slice asked for [m]")
 
@@ -254,6 +259,8 @@ class MpcService(PlannerShell):
             horizon_wait_s=cfg.horizon_wait_s,
             watch="*",
             log=log,
+            lockstep_stall_s=cfg.lockstep_stall_s,
+            horizon_source=cfg.horizon_source,
         )
         self.core, self.cfg = core, cfg
         self.fallbacks: Counter[str] = Counter()
@@ -313,6 +320,9 @@ class MpcService(PlannerShell):
         # a lossy link would block the tick for seconds while the base runs its last command (it wanders)
         first = first and (not ever or request.without_answer == "hold")
         timeout_s = self.cfg.irm_first_timeout_s if first else self.cfg.irm_timeout_s
+        lockstep = self.cfg.lockstep_stall_s > 0
+        if lockstep:  # a live irm's answer is waited for: a wall-clock budget would make runs differ
+            timeout_s = self.cfg.lockstep_stall_s
         t0 = time.perf_counter()
         try:
             answer = query(self.session, self.bus.key("irm/query"), q, timeout_s=timeout_s)
@@ -320,6 +330,11 @@ class MpcService(PlannerShell):
             ms = 1e3 * (time.perf_counter() - t0)
             text = str(exc)
             if "no reply" in text:
+                if lockstep and self.alive("irm"):
+                    raise PlannerStall(
+                        f"lockstep: irm is alive but did not answer query {q.header.seq} within "
+                        f"{timeout_s:g} s (--lockstep-stall-s); the run fails rather than planning without it"
+                    ) from None
                 return None, "irm_timeout", ms
             return None, f"irm_error:{text.partition('failed: ')[2][:80]}", ms
         ms = 1e3 * (time.perf_counter() - t0)
@@ -486,6 +501,9 @@ def main(args: argparse.Namespace) -> int:
         )
     print(json.dumps(svc.summary()), flush=True)
     sys.stdout.flush()
+    if svc.fatal is not None:
+        print(f"irmpc mpc: {svc.fatal}", file=sys.stderr, flush=True)
+        return 1
     return 0
 
 

@@ -68,6 +68,7 @@ class PlannerService(PlannerShell):
         stop: Shutdown,
         horizon_wait_s: float = 0.02,
         cmd_delay_periods: int = 1,
+        lockstep_stall_s: float = 0.0,
     ) -> None:
         super().__init__(
             session,
@@ -78,6 +79,7 @@ class PlannerService(PlannerShell):
             horizon_wait_s=horizon_wait_s,
             watch="arm",
             log=log,
+            lockstep_stall_s=lockstep_stall_s,
         )
         self.core = core
         self.cmd_delay_periods = cmd_delay_periods
@@ -179,6 +181,11 @@ class PlannerServiceConfig:
         flag="--base-cmd-delay-periods",
         choices=(0, 1),
     )
+    lockstep_stall_s: float = setting(
+        0.0,
+        "the sim runs lockstep: wait for a live arm's EE horizon as long as it is alive, up to this bound "
+        "[s], then fail the run (0: realtime, --horizon-wait-ms)",
+    )
 
     def __post_init__(self) -> None:
         if self.planner not in PLANNERS:
@@ -208,8 +215,12 @@ def main(args: argparse.Namespace) -> int:
             stop,
             cfg.horizon_wait_s,
             cfg.cmd_delay_periods,
+            cfg.lockstep_stall_s,
         )
         svc.serve(f"planner {cfg.planner}, scenario {scenario.name}, period {cfg.mpc_period_ticks} ticks")
     print(json.dumps(svc.summary()), flush=True)
     sys.stdout.flush()
+    if svc.fatal is not None:
+        print(f"irmpc planner: {svc.fatal}", file=sys.stderr, flush=True)
+        return 1
     return 0

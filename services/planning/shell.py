@@ -1,14 +1,19 @@
 """What every base planner's service shares (the MPC's and `irmpc service planner`'s): the bus plumbing
 around a planning core, so both obey one contract and the sim, the recorder and the ACL treat them alike.
 
-* `sim/state` in (Zenoh's thread): counted, the sim's restarts (tick 0 after a later tick) noticed, and
-  the states of MPC ticks (`tick % period_ticks == 0`) handed to one worker thread through a small
-  mailbox (a full one drops its oldest, counted as `mailbox_dropped`);
-* `arm/ee_horizon` in: kept by stamp (`HorizonBook`); `horizon_for(stamp)` waits for the horizon of a
-  tick, whatever liveliness says (right after start-up the arm's token may not have reached us yet, and
-  planning without it would make lockstep runs differ); the first tick, with no horizon yet, waits up
+* `sim/state` in (Zenoh's thread): taken as services/bus/validate.py says (encoding, lengths, finite
+  values, a tick that continues the sim's run; rejections counted as `bad_input/<reason>@<key>`), the
+  sim's restarts (a new `header.run_id`, which the sim announces) noticed, and the states of MPC ticks
+  (`tick % period_ticks == 0`) handed to one worker thread through a small mailbox (a full one drops its
+  oldest, counted as `mailbox_dropped`);
+* `arm/ee_horizon` in: checked (lengths, finite, stamped at most HORIZON_WINDOW_NS after the newest
+  state: a far-future one would settle every wait), kept by stamp (`HorizonBook`); `horizon_for(stamp)`
+  waits for the horizon of a tick, whatever liveliness says (right after start-up the arm's token may
+  not have reached us yet, and planning without it would make lockstep runs differ); the first tick, with no horizon yet, waits up
   to FIRST_HORIZON_WAIT_S (there is nothing older to fall back on, and a loaded machine delays the arm's
-  first one past the per-tick wait: the first plan was then refused with "no_ee_horizon");
+  first one past the per-tick wait: the first plan was then refused with "no_ee_horizon"); in lockstep
+  (`lockstep_stall_s` > 0) as long as the horizon's source is not known dead, up to that bound, after
+  which the service fails the run (PlannerStall: `fatal`, non-zero exit), never plans without it;
 * `mpc/cmd_vel` and `mpc/plan` out (the subclass fills them); the liveliness of `irmpc/<robot>/<watch>`;
 * the worker calls `reset_core()` after a sim restart and `handle(msg)` per MPC-tick state; an exception
   there is counted and logged once, never the end of the loop;
@@ -37,9 +42,18 @@ from services.bus import (
     declare_alive,
     decode_checked,
     decode_put,
+    service_of,
     watch_alive,
 )
+from services.bus.validate import Rejected, StateSequence, check_ee_horizon, check_robot_state
+from services.errors import ServicesError
 from services.planning.horizon import Horizon, HorizonBook, horizon_from_msg
+
+
+class PlannerStall(ServicesError):
+    """Lockstep: a live peer's input (the EE horizon, the IRM's answer) did not come within the stall
+    bound; the service fails the run (non-zero exit) rather than planning without it."""
+
 
 FIRST_HORIZON_WAIT_S = 2.0
 """How long a tick waits for the EE horizon while none has come yet (afterwards: horizon_wait_s)."""
@@ -88,11 +102,19 @@ class PlannerShell:
         watch: str,
         log: logging.Logger,
         mailbox_size: int = 3,
+        lockstep_stall_s: float = 0.0,
+        horizon_source: str = "arm",
     ) -> None:
         self.session, self.bus, self.stop = session, bus, stop
         self.service = service
         self.period_ticks = period_ticks
         self.horizon_wait_s = horizon_wait_s
+        # lockstep (> 0): wait for a live peer's input as long as it is alive, up to this bound, then fail
+        self.lockstep_stall_s = lockstep_stall_s
+        self.horizon_source = horizon_source
+        self._peers: set[str] = set()
+        self._peers_seen: set[str] = set()
+        self.fatal: str | None = None  # why the service failed the run (PlannerStall), None while fine
         self._waited_first = False
         self.log = log
         self.bad = BadInput(log)
@@ -100,7 +122,8 @@ class PlannerShell:
         self.statuses: Counter[str] = Counter()
         self._lock = threading.Lock()
         self._now_ns = 0
-        self._last_tick = -1
+        self._sequence = StateSequence()  # states continue the sim's run; a new run_id is a restart
+        self._seen_state = False
         self._reset_pending = False
         self._horizons = HorizonBook()
         self._horizon_cond = threading.Condition()
@@ -128,23 +151,34 @@ class PlannerShell:
     # ------------------------------------------------------------ Zenoh callbacks
 
     def _on_state(self, sample: zenoh.Sample) -> None:
-        msg = decode_put(sample, pb.RobotState, self.bad)
+        msg = decode_put(sample, pb.RobotState, self.bad, check_robot_state)
         if msg is None:
             return
         tick, stamp = int(msg.tick), int(msg.header.sim_time_ns)
         with self._lock:
+            try:
+                seen = self._sequence.check(int(msg.header.run_id), tick)
+            except Rejected as exc:
+                self.bad.reject(str(sample.key_expr), exc)
+                return
             self.counters["states"] += 1
-            if tick == 0 and self._last_tick > 0:  # the sim restarted: a new run
+            if seen == "duplicate":
+                return
+            if seen == "restart":  # the sim announced a new run
                 self.counters["restarts"] += 1
                 self._now_ns = stamp
                 self._reset_pending = True
-            self._last_tick = tick
+            self._seen_state = True
             self._now_ns = max(self._now_ns, stamp)
         if tick % self.period_ticks == 0:
             self._mailbox.put(msg)
 
     def _on_horizon(self, sample: zenoh.Sample) -> None:
-        horizon = decode_checked(sample, pb.EeHorizon, self.bad, horizon_from_msg)
+        with self._lock:
+            now_ns = self._now_ns if self._seen_state else None
+        horizon = decode_checked(
+            sample, pb.EeHorizon, self.bad, horizon_from_msg, check=lambda msg: check_ee_horizon(msg, now_ns)
+        )
         if horizon is None:
             return
         with self._horizon_cond:
@@ -162,8 +196,19 @@ class PlannerShell:
             self.session.declare_subscriber(self.bus.key("sim/state"), self._on_state),
             self.session.declare_subscriber(self.bus.key("arm/ee_horizon"), self._on_horizon),
         ]
-        self._watch = watch_alive(self.session, self._watch_key, self.on_alive)
+        self._watch = watch_alive(self.session, self._watch_key, self._on_alive)
         self._worker.start()
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        service = service_of(key)
+        with self._horizon_cond:
+            if alive:
+                self._peers.add(service)
+                self._peers_seen.add(service)
+            else:
+                self._peers.discard(service)
+            self._horizon_cond.notify_all()  # a horizon wait on a peer that went stops
+        self.on_alive(key, alive)
 
     def _run(self) -> None:
         while not self.stop.is_set():
@@ -176,6 +221,11 @@ class PlannerShell:
                 self.reset_core()
             try:
                 self.handle(msg)
+            except PlannerStall as exc:  # lockstep: fail the run loudly, never plan without the input
+                self.fatal = str(exc)
+                self.log.error("%s", exc)
+                self.stop.request()
+                return
             except Exception as exc:  # a bug must not stop the loop: counted, logged once
                 self.bad.record(self.bus.key("sim/state"), f"tick raised {type(exc).__name__}: {exc}")
                 self.log.debug("tick error", exc_info=True)
@@ -183,14 +233,24 @@ class PlannerShell:
     def horizon_for(self, stamp_ns: int) -> Horizon | None:
         """The EE horizon of this tick: waited for up to horizon_wait_s (see the module docstring), else
         the newest one before it (counted as `horizon_late`), or None when none came yet (the first call
-        waits up to FIRST_HORIZON_WAIT_S for it)."""
+        waits up to FIRST_HORIZON_WAIT_S for it). Lockstep (`lockstep_stall_s` > 0): waited for as long as
+        the horizon's source is not known dead, up to lockstep_stall_s, then PlannerStall."""
         with self._horizon_cond:
             first = self._horizons.newest is None and not self._waited_first
             self._waited_first = True  # the long wait once: a run without an arm must not pay it each tick
-            end = time.monotonic() + max(self.horizon_wait_s, FIRST_HORIZON_WAIT_S if first else 0.0)
+            lockstep = self.lockstep_stall_s > 0
+            wait_s = max(self.horizon_wait_s, FIRST_HORIZON_WAIT_S if first else 0.0)
+            end = time.monotonic() + (self.lockstep_stall_s if lockstep else wait_s)
             while not self._horizons.settled(stamp_ns):
+                gone = self.horizon_source in self._peers_seen and self.horizon_source not in self._peers
                 left = end - time.monotonic()
-                if left <= 0 or self.stop.is_set():
+                if left <= 0 and lockstep and not gone and not self.stop.is_set():
+                    raise PlannerStall(
+                        f"lockstep: {self.horizon_source} is alive but sent no EE horizon for "
+                        f"{stamp_ns} ns within {self.lockstep_stall_s:g} s (--lockstep-stall-s); the run fails "
+                        "rather than planning without it"
+                    )
+                if left <= 0 or self.stop.is_set() or (lockstep and gone):
                     if self._horizons.newest is not None:
                         with self._lock:
                             self.counters["horizon_late"] += 1

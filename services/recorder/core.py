@@ -27,6 +27,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
@@ -157,6 +158,8 @@ class McapRecorder:
         compression: one of COMPRESSIONS.
         bad_input: where rejected samples are counted (a new BadInput if None).
         metadata: written as an MCAP metadata record "irmpc.recording" at the start.
+        content_check: `check(key, msg) -> None | reason` for a sample that decodes (e.g.
+            services.bus.validate.ContentCheck): a reason keeps it raw as rejected, out of the figures.
 
     `history_from_ns` (wall clock [ns], 0: off) and `late_ns`: a sample whose header says it was
     published before the first, or more than the second before it came, is logged at its publication
@@ -171,6 +174,7 @@ class McapRecorder:
         compression: str = "zstd",
         bad_input: BadInput | None = None,
         metadata: dict[str, str] | None = None,
+        content_check: Callable[[str, object], str | None] | None = None,
     ) -> None:
         if compression not in COMPRESSIONS:
             raise BusError(f"unknown compression {compression!r}; valid: {', '.join(COMPRESSIONS)}")
@@ -191,6 +195,7 @@ class McapRecorder:
         self._channels: dict[tuple[str, str, bool], int] = {}
         self._channel_seq: dict[int, int] = {}
         self.bad_input = bad_input or BadInput(log)
+        self._content_check = content_check
         self.counts = RecordedCounts()
         self.seqs = SeqCoverage()  # the "missed" count: gaps in header.seq per key and source
         self.last_log_time_ns = 0
@@ -253,6 +258,8 @@ class McapRecorder:
                 seq = msg.header.seq
                 published_ns, source = msg.header.wall_time_ns, msg.header.source
             sim_time = codec.sim_time_ns(msg)
+            if self._content_check is not None:
+                reason = self._content_check(key, msg)  # what a consumer would reject: kept raw as rejected
         except SchemaError as exc:
             reason = exc.reason
         with self._lock:

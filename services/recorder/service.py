@@ -60,6 +60,7 @@ from services.bus import (
     fetch_history,
     open_session,
 )
+from services.bus.validate import ContentCheck
 from services.recorder.core import COMPRESSIONS, McapRecorder, next_segment
 from services.settings import add_settings_arguments, setting, settings_from_args
 
@@ -133,7 +134,11 @@ def record(cfg: BusConfig, settings: RecorderSettings, out: Path, stop: Shutdown
     }
     out = next_segment(out)  # never over what a recorder before this one wrote (see segments_of)
     recorder = McapRecorder(
-        out, chunk_size_bytes=settings.chunk_kb * 1024, compression=settings.compression, metadata=meta
+        out,
+        chunk_size_bytes=settings.chunk_kb * 1024,
+        compression=settings.compression,
+        metadata=meta,
+        content_check=ContentCheck(),  # what a consumer would reject is kept raw, out of the figures
     )
 
     def on_sample(sample: zenoh.Sample) -> None:

@@ -22,8 +22,11 @@ of tick k - delay. Only live services are waited for:
 * an answer to a later tick: the awaited one goes on without (`torque_skipped` / `base_cmd_skipped`: the
   answerer joined late or moved on, and it answers in order); the later one is kept for its tick;
 * an answer to an earlier tick, or a second one to a tick: dropped (`torque_stale` / `base_cmd_stale`);
+* its token vanishes while awaited: the tick goes on without (`lockstep_timeouts`);
 * none by the deadline (`tick_timeout_s`; `start_timeout_s` for a service's first answer after its token
-  appeared), or its token vanishes while awaited: the tick goes on without (`lockstep_timeouts`);
+  appeared) while its token stands: `LockstepStall` is raised and the run fails, loudly. A lockstep run
+  never steps on without a live service's answer, so its figures never depend on how loaded the machine
+  is; the deadline is a long bound for a hung service, not a pace;
 * a service without a token is not waited for: the newest answer it left is used if it is of the awaited
   tick (the rest are dropped).
 
@@ -40,6 +43,8 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+from services.errors import ServicesError
+
 CLOCK_COUNTERS: tuple[str, ...] = (
     "torque_stale",
     "base_cmd_stale",
@@ -52,6 +57,10 @@ CLOCK_COUNTERS: tuple[str, ...] = (
 """The counters a clock keeps (either clock keeps all, some stay 0), in the order the summary shows them."""
 
 RESYNC_TICKS = 20  # realtime: a lag of this many timesteps re-anchors the schedule
+
+
+class LockstepStall(ServicesError):
+    """A live service's answer did not come within the lockstep deadline: the run fails (never steps on)."""
 
 
 class Step(NamedTuple):
@@ -80,9 +89,11 @@ Decision = Step | Wait | Hold
 class _Input:
     """One input stream of the lockstep clock: what the published tick awaits, and what came early."""
 
-    __slots__ = ("deadline", "pending", "service", "skipped", "stale", "value", "want")
+    __slots__ = ("deadline", "name", "pending", "service", "skipped", "stale", "timeout_s", "value", "want")
 
     def __init__(self, name: str, service: str) -> None:
+        self.name = name
+        self.timeout_s = 0.0  # the wait that set the deadline [s]
         self.service = service  # whose liveliness says an answer is coming
         self.stale, self.skipped = f"{name}_stale", f"{name}_skipped"  # its counters
         self.pending: dict[int, object] = {}  # answers that came before their tick was awaited
@@ -175,10 +186,14 @@ class LockstepClock:
         return self.decide()
 
     def on_time(self, now: float) -> Decision:
-        """Time passed: an awaited input past its deadline is given up on."""
+        """Time passed: an input still awaited past its deadline (its service alive) raises LockstepStall."""
         for inp in self._inputs:
             if inp.want is not None and now >= inp.deadline:
-                self._go_without(inp, "lockstep_timeouts")
+                raise LockstepStall(
+                    f"lockstep: {inp.service} is alive but sent no {inp.name} for tick {inp.want} within "
+                    f"{inp.timeout_s:g} s (the sim's --tick-timeout-ms, --start-timeout-s for a first answer); "
+                    "the run fails rather than stepping on without it"
+                )
         return self.decide()
 
     def on_stepped(self, tick: int) -> Decision:
@@ -228,9 +243,10 @@ class LockstepClock:
         inp.want = want
         if inp.service in self._joined:
             self._joined.discard(inp.service)
-            inp.deadline = now + self.start_timeout_s
+            inp.timeout_s = self.start_timeout_s
         else:
-            inp.deadline = now + self.tick_timeout_s
+            inp.timeout_s = self.tick_timeout_s
+        inp.deadline = now + inp.timeout_s
 
     def _arrived(self, inp: _Input, for_tick: int, value: object) -> None:
         want = inp.want

@@ -62,9 +62,11 @@ class SimServiceConfig:
         "with --base-source mpc)",
         parse=comma_list,
     )
+    # lockstep never steps on without a live service's answer (its figures would depend on the load): this
+    # is the bound for a hung one, after which the run fails (LockstepStall)
     tick_timeout_s: float = setting(
-        0.05,
-        "lockstep: the longest wait for a live service's answer [ms]",
+        60.0,
+        "lockstep: a live service silent this long fails the run [ms]",
         flag="--tick-timeout-ms",
         scale=1e-3,
     )

@@ -12,11 +12,13 @@ Clocks:
   (k - 1 with `--torque-delay-ticks 1`), and, on MPC ticks (k % mpc_period_ticks == 0, with
   `--base-source mpc`), for the BaseCmd with `for_tick == k - base_cmd_delay_periods * mpc_period_ticks`;
   then steps. A run is reproducible
-  bit for bit (all but `header.wall_time_ns`). The wait is for services that are alive (liveliness): a
-  live but silent one is waited for at most `--tick-timeout-ms` (wall clock) per tick, after which the
-  tick goes on without its command (counted as `lockstep_timeouts`); a dead one is not waited for at
-  all. So a killed arm costs one timeout, then the sim runs on and the arm's watchdog holds it 5 ms of
-  sim time later; a restarted arm is waited for again from the tick its token appears. Before tick 0 the
+  bit for bit (all but `header.wall_time_ns` and `header.run_id`). The wait is for services that are
+  alive (liveliness), as long as they are: a live service silent past `--tick-timeout-ms` (a long bound,
+  60 s by default) fails the run (LockstepStall: non-zero exit, the wait named), it never steps on
+  without its answer, so a loaded machine cannot change a lockstep run. A dead one is not waited for at
+  all: a killed arm's token vanishes, the tick goes on without (`lockstep_timeouts`), the sim runs on and
+  the arm's watchdog holds it 5 ms of sim time later; a restarted arm is waited for again from the tick
+  its token appears. Before tick 0 the
   sim waits (`--start-timeout-s`) for the services of `--wait-for` (default: arm, plus the base service
   with `--base-source mpc`).
   No hand-off on the loop's critical path: the callback whose command completes a tick's inputs (Zenoh's
@@ -38,7 +40,11 @@ later than the lockstep's own delay (seeded, so lockstep runs still repeat).
 
 Base commands: `--base-source profile` (default) applies the scenario's scripted (v, ω) profile inside
 the sim each tick (no MPC); `mpc` takes `mpc/cmd_vel`; `none` leaves the base
-at rest. Commands are validated by the core: NaN / inf rejected, out of range clamped, both counted.
+at rest. Commands are taken as services/bus/validate.py says (the encoding names the type, 7 finite torques,
+finite speeds, `for_tick` no later than the last published state and at most COMMAND_BEHIND_PERIODS + the
+base delay MPC periods behind it; rejections counted as `bad_input/<reason>@<key>`), then the core clamps
+out-of-range values (counted). Every state carries `header.run_id` (this sim's start time [ns]): consumers
+take a new one as a restart.
 
 With `--checkpoint FILE` the core's snapshot goes to FILE every `--checkpoint-every-ticks` (sim/checkpoint.py);
 with `--resume` a (re)started sim continues from it, its state stream's seq included.
@@ -84,6 +90,12 @@ from services.bus import (
     watch_alive,
 )
 from services.bus.liveliness import alive_key
+from services.bus.validate import (
+    COMMAND_BEHIND_PERIODS,
+    check_arm_torque,
+    check_base_cmd,
+    check_tick_window,
+)
 from services.errors import ServicesError
 from services.settings import add_settings_arguments, settings_from_args
 from services.sim.clock import HOLD, Decision, LockstepClock, RealtimeClock, Step, Wait
@@ -206,6 +218,11 @@ class SimService:
         self._n: int | None = None
         self._state = self.core.state  # the state published last
         self._msg = pb.RobotState()
+        # a new run for the consumers (they reset on a new run_id, never on a tick that looks like one)
+        self.run_id = time.time_ns()
+        self._msg.header.run_id = self.run_id
+        self._published_tick = -1  # the commands' clock: none may answer a later tick than this
+        self._behind_ticks = (COMMAND_BEHIND_PERIODS + cfg.base_cmd_delay_periods) * cfg.mpc_period_ticks
         self._pub = Publisher(
             session, bus.key("sim/state"), pb.RobotState, source=SERVICE, first_seq=first_seq
         )
@@ -221,17 +238,29 @@ class SimService:
 
     # ------------------------------------------------------------ Zenoh callbacks (lean: no logging per tick)
 
+    def _check_for_tick(self, for_tick: int) -> None:
+        """A command answers a state this sim published: not a later tick, nor one long gone."""
+        check_tick_window("for_tick", for_tick, self._published_tick, behind=self._behind_ticks)
+
+    def _check_torque(self, msg: pb.ArmTorque) -> None:
+        check_arm_torque(msg)
+        self._check_for_tick(msg.for_tick)
+
+    def _check_cmd(self, msg: pb.BaseCmd) -> None:
+        check_base_cmd(msg)
+        self._check_for_tick(msg.for_tick)
+
     def _on_torque(self, sample: zenoh.Sample) -> None:
-        msg = decode_put(sample, pb.ArmTorque, self.bad)
+        msg = decode_put(sample, pb.ArmTorque, self.bad, self._check_torque)
         if msg is None:
             return
         self._torques_received += 1
         # echoed in every state: a restarted arm resumes the task from the newest torque's task time
         self._task_time_ns = max(0, int(msg.task_time_ns))
-        self._deliver((_TORQUE, int(msg.for_tick), list(msg.tau)))  # values are the core's to check
+        self._deliver((_TORQUE, int(msg.for_tick), list(msg.tau)))  # ranges are the core's to clamp
 
     def _on_cmd(self, sample: zenoh.Sample) -> None:
-        msg = decode_put(sample, pb.BaseCmd, self.bad)
+        msg = decode_put(sample, pb.BaseCmd, self.bad, self._check_cmd)
         if msg is None:
             return
         self._cmds_received += 1
@@ -352,6 +381,7 @@ class SimService:
         # a base the sim scripts itself (profile, none) runs on sim time: so does the task, and a restarted
         # arm picks the reference up where the base is, not where the killed arm left it
         msg.task_time_ns = self._task_time_ns if cfg.base_source == "mpc" else state.sim_time_ns
+        self._published_tick = state.tick  # before the put: an answer may come before put returns
         self._pub.put(msg)
         if state.tick % TF_EVERY_TICKS == 0:
             for tf in frame_transforms(msg, self._T_base_armbase):

@@ -306,15 +306,16 @@ def _cut_mid_run(net: netns.Network, robot_host: Proc) -> dict:
 
 @pytest.mark.slow
 def test_a_cut_planner_link_holds_the_base_and_the_run_resumes(netns_ok, certs, small_map, tmp_path):
-    # no loss here: the sim waits 1 s (not the manifest's 5 s) per tick for a cut MPC that the router still
-    # thinks alive, so that the base's watchdog (2 MPC periods) runs out within the cut
+    # no loss here: the sim waits for the cut MPC while its token stands (lockstep never steps on without a
+    # live service's answer); once the robot's side sees the token go, it steps on and the base's watchdog
+    # (2 MPC periods) runs out within the cut
     res = _run(
         certs,
         small_map,
         tmp_path / "cut",
         duration_s=CUT_DURATION_S,
         during=_cut_mid_run,
-        sim_args=("--tick-timeout-ms", "1000"),
+        sim_args=("--tick-timeout-ms", "60000"),
     )
     _check_completed(res, every_state=False)
     states, cmds = res["states"], res["cmds"]

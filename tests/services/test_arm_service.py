@@ -9,7 +9,7 @@ import zenoh
 
 from schemas import irmpc_pb2 as pb
 from services.arm.core import ArmController, measurement_from_sim
-from services.bus import open_session
+from services.bus import open_session, zenoh_encoding
 from services.sim.service import state_to_msg
 from sim.physics import SimCore
 from sim.scenario import load_scenario
@@ -49,7 +49,7 @@ def test_arm_process_answers_states_publishes_horizons_and_drops_bad_input():
             session.declare_subscriber(bus.key("arm/ee_horizon"), collect("horizon", pb.EeHorizon)),
             session.declare_subscriber(bus.key("arm/status"), collect("status", pb.ServiceStatus)),
         ]
-        pub = session.declare_publisher(bus.key("sim/state"))
+        pub = session.declare_publisher(bus.key("sim/state"), encoding=zenoh_encoding(pb.RobotState))
         with start(arm_cmd(bus, "--horizon-steps", "10"), ready="irmpc arm: ready", name="arm") as arm:
             core = SimCore(sc.build_model(), sc.base_start, sc.q_start)
             reference = ArmController(sc.trajectory, model=core.model)

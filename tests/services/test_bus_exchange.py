@@ -153,7 +153,7 @@ def test_bad_input_is_counted_logged_once_and_dropped_and_recorded_raw(tmp_path)
             line for line in answerer.stderr if re.search(f"dropping bad input on {re.escape(key)}:", line)
         ]
         assert len(logged) == 1, (key, answerer.stderr)
-    assert summary["bad_input"][registry.key(r, "irm/query")] == 1
+    assert summary["bad_input"]["decode@" + registry.key(r, "irm/query")] == 1  # services.bus.validate
     assert "does not decode" in summary["bad_reasons"][f"irmpc/{r}/sim/state"]
     assert "wrong type" in summary["bad_reasons"][f"irmpc/{r}/arm/torque"]
     assert "unknown topic" in summary["bad_reasons"][f"irmpc/{r}/foo/bar"]

@@ -13,7 +13,7 @@ from irm_model.network import IrmNet, NetConfig
 from irm_model.sampling import BuildConfig, build_grid
 from schemas import irmpc_pb2 as pb
 from services.errors import ServicesError
-from services.irm.core import CentroidSpec, CoreConfig, IrmServiceCore
+from services.irm.core import CentroidSpec, CoreConfig, IrmServiceCore, MapSpec
 from services.irm.messages import answer_query, poses_to_matrices
 from services.planning.irm_guide import BackendIrm
 from sim.robot import load_robot
@@ -325,3 +325,49 @@ def test_learned_loader_errors_other_than_irm_are_reasons_too(grid):
 
     core = core_with(grid, broken)
     assert core.active == "grid" and "weights for another net" in core.fallback_reason
+
+
+@pytest.mark.parametrize(
+    ("field", "K", "sigma_m", "radius_m", "text"),
+    [
+        ("map_radius_m", 6, 0.3, 20.0, "map_radius_m = 20 m exceeds the limit 3 m"),
+        ("map_radius_m", 6, 0.3, math.inf, "map_radius_m = inf m exceeds the limit 3 m"),
+        ("steps", 201, 0.3, 1.0, "steps = 201 (EE and base poses) exceeds the limit 200"),
+        ("sigma_m", 6, 50.0, 1.0, "sigma_m = 50 m exceeds the limit 5 m"),
+    ],
+)
+def test_a_query_beyond_a_limit_gets_an_error_naming_field_value_and_limit(
+    grid, field, K, sigma_m, radius_m, text
+):
+    core = core_with(grid, None, "grid")
+    T, b = horizon(K)
+    res = core.answer(T, b, sigma_m, want_map=True, map_radius_m=radius_m)
+    assert res.status == "error" and text in res.fallback_reason and res.map is None
+    assert core.counters()[f"limit/{field}"] == 1 and core.counters()["errors"] == 1
+    # the same through the message path, refused before its arrays are built
+    q = pb.IrmQuery(sigma_m=sigma_m, want_map=True, map_radius_m=radius_m, robot_hash=ROBOT.model_hash)
+    for k in range(K):
+        q.T_world_ee.add(x=float(T[k, 0, 3]), z=float(T[k, 2, 3]), qx=1.0)
+        q.base_x.append(float(b[k, 0]))
+        q.base_y.append(0.0)
+        q.base_yaw.append(0.0)
+    ans = answer_query(core, q)
+    assert ans.status == "error" and text in ans.fallback_reason and not ans.map.cells
+    assert core.counters()[f"limit/{field}"] == 2
+
+
+def test_a_map_finer_than_its_cell_limit_allows_is_refused_and_the_mpc_s_queries_are_within_limits(grid):
+    core = core_with(grid, None, "grid")
+    T, b = horizon(20)  # the MPC's horizon
+    assert core.answer(T, b, 0.3, want_map=True, map_radius_m=1.0).status == "ok"  # its defaults
+    big = core_with(grid, None, "grid", map=MapSpec(resolution_m=0.01))
+    res = big.answer(T, b, 0.3, want_map=True, map_radius_m=1.0)
+    assert (
+        res.status == "error"
+        and "map of 40000 cells" in res.fallback_reason
+        and "limit 10000" in res.fallback_reason
+    )
+    far = T.copy()
+    far[:, 0, 3] = 1e9
+    res = core.answer(far, b, 0.3)
+    assert res.status == "error" and "1e+09 m exceeds the limit 10000 m" in res.fallback_reason

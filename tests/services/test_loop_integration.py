@@ -62,7 +62,8 @@ def test_linear_path_over_zenoh_tracks_within_a_millimetre(tmp_path):
 def _stream(path, bus):
     out = []
     for m in states(path, bus):
-        m.header.wall_time_ns = 0  # the only field that is the wall clock's
+        m.header.wall_time_ns = 0  # the only fields that are the wall clock's
+        m.header.run_id = 0  # the sim's start time
         out.append(m.SerializeToString())
     return out
 

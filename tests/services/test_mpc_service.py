@@ -4,7 +4,8 @@
   within a millimetre, the base stays where the IRM scores well, nothing touches anything, and every MPC
   tick has its plan with a status and the fallback it used;
 * without the irm service the MPC's in-process grid answers, and every plan names it;
-* bad input (NaN horizons, a stale state, wrong-robot IRM answers, from a scripted participant) is
+* bad input (NaN horizons and a stale state, rejected by the shell; wrong-robot IRM answers, from a
+  scripted participant) is
   refused, the base is braked to a stop, and the MPC answers every tick and stays alive.
 
 A small voxel map is built once for the module (seeded, 3e5 samples, 5 cm, π/4, 32 azimuth bins); the
@@ -390,7 +391,8 @@ def test_bad_input_is_refused_the_base_is_held_and_the_mpc_stays_alive(tmp_path)
         rec = stack.enter_context(
             start([SVC, "recorder", "--out", str(out), *bus.connect_args()], ready="irmpc recorder: ready")
         )
-        mpc_args = (*MPC_SLACK, "--horizon-source", "script", "--horizon-wait-ms", "5000")
+        # each NaN horizon is rejected by the shell, so its tick waits this long before the last good one
+        mpc_args = (*MPC_SLACK, "--horizon-source", "script", "--horizon-wait-ms", "2000")
         mpc = stack.enter_context(start(_mpc(bus, *mpc_args), ready="irmpc mpc: ready", timeout_s=120))
         session = stack.enter_context(open_session(bus.config()))
         script = ScriptedPeers(session, bus)
@@ -410,10 +412,11 @@ def test_bad_input_is_refused_the_base_is_held_and_the_mpc_stays_alive(tmp_path)
         by_tick.setdefault(p.header.sim_time_ns // 1_000_000, []).append(p)
     assert sorted(by_tick) == list(range(0, n_ticks + 1, PERIOD))  # a plan for every MPC tick
     assert len(cmds) == len(plans)  # and a command with each, refused or not
-    # the stale state: refused, its answer a zero command (for an old tick)
-    stale = [p for p in by_tick[PERIOD] if p.status == "refused"]
-    assert len(stale) == 1 and stale[0].reason == "stale_state" and stale[0].fallback == "hold"
-    assert all(p.v[0] == 0 and p.omega[0] == 0 for p in stale)
+    # the stale state (tick 50 again, of the same run): rejected by the shell (services.bus.validate),
+    # counted, never planned for
+    c = mpc_summary["counters"]
+    assert c[f"bad_input/tick_behind@{bus.key('sim/state')}"] == 1
+    assert len(by_tick[PERIOD]) == 1 and by_tick[PERIOD][0].status == "solved"
 
     def phase(t0_s: float, t1_s: float) -> list[pb.MpcPlan]:
         ticks = [k for k in by_tick if t0_s * 1000 <= k < t1_s * 1000]
@@ -423,14 +426,12 @@ def test_bad_input_is_refused_the_base_is_held_and_the_mpc_stays_alive(tmp_path)
     assert {(p.status, p.fallback, p.irm_backend) for p in good} == {("solved", "", "analytic")}, [
         (p.header.sim_time_ns, p.status, p.reason) for p in good if p.status != "solved"
     ]
-    # NaN horizons: refused, the command brakes to zero (within the rate limits) and stays there
+    # NaN horizons: rejected by the shell and counted; those ticks plan from the last good horizon
     nan = phase(NAN_FROM_S, NAN_TO_S)
     assert len(nan) == 20
-    assert all(p.status == "refused" and p.reason.startswith("bad_ee_horizon:nan") for p in nan)
-    assert all(p.fallback == "hold" for p in nan)
-    v_cmd = [abs(p.v[0]) for p in nan]
-    assert all(b <= a for a, b in zip(v_cmd, v_cmd[1:], strict=False)) and v_cmd[-1] == 0.0
-    assert nan[-1].omega[0] == 0.0
+    assert c[f"bad_input/not_finite@{bus.key('arm/ee_horizon')}"] == 20
+    assert c["horizon_late"] > 0  # planned from the last good horizon instead
+    assert not any(p.reason.startswith("bad_ee_horizon") for p in plans)
     # wrong-robot answers: refused by name; the last good map for up to irm.max_age_s, then hold
     wrong = phase(WRONG_ROBOT_FROM_S, duration_s + 1)
     assert wrong and all(p.fallback.startswith("irm_refused:wrong_robot:0123456789abcdef") for p in wrong)
@@ -438,18 +439,11 @@ def test_bad_input_is_refused_the_base_is_held_and_the_mpc_stays_alive(tmp_path)
     held = [p for p in wrong if p.fallback.endswith("+hold")]
     assert held and all(p.irm_backend == "" for p in held)
 
-    def speed(t_s: float) -> float:
-        return abs(msgs[int(t_s * 1000)].base_v)
-
-    v_before = speed(NAN_FROM_S)
-    assert v_before > 0.02  # the base was moving when the bad horizons came
-    # braked to a stop within the sim's acceleration limit (1 m/s² at most: v_before / 1 m/s² + a tick)
-    assert speed(NAN_TO_S - 0.01) < 1e-3
     last_hold_s = min(p.header.sim_time_ns for p in held) * 1e-9
     x_hold = [m.base_x for m in msgs if m.header.sim_time_ns * 1e-9 >= last_hold_s + 1.0]
     assert max(x_hold) - min(x_hold) < 0.01  # holding position under "hold"
     print(
         f"\nbad input: {len(plans)} plans, statuses {dict(Counter(p.status for p in plans))}, fallbacks "
-        f"{dict(Counter(p.fallback for p in plans))}; base speed before the NaNs {v_before:.3f} m/s; "
+        f"{dict(Counter(p.fallback for p in plans))}; "
         f"IRM answers {dict(script.answers)}; mpc counters {mpc_summary['counters']}"
     )

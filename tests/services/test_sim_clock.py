@@ -5,7 +5,7 @@ misses and resyncs, fresh inputs)."""
 
 import pytest
 
-from services.sim.clock import CLOCK_COUNTERS, HOLD, LockstepClock, RealtimeClock, Step, Wait
+from services.sim.clock import CLOCK_COUNTERS, HOLD, LockstepClock, LockstepStall, RealtimeClock, Step, Wait
 
 TICK_S, START_S = 0.05, 30.0
 
@@ -91,15 +91,13 @@ def test_answers_to_earlier_ticks_and_second_answers_are_dropped_as_stale():
     assert c.counters == counts(torque_stale=4)
 
 
-def test_a_silent_service_is_waited_for_until_the_deadline_then_the_tick_goes_on_without():
+def test_a_live_silent_service_is_waited_for_until_the_deadline_then_the_run_fails_never_steps_on():
     c = running(lockstep())
     assert c.on_published(0, 10.0) == Wait(10.0 + TICK_S)
     assert c.on_time(10.0 + TICK_S / 2) == Wait(10.0 + TICK_S)
-    assert c.on_time(10.0 + TICK_S) == Step(0, None, None, ("lockstep_timeouts",))
-    assert c.counters == counts(lockstep_timeouts=1)
-    assert c.on_torque(0, "late", 10.06) == Step(0, None, None, ("lockstep_timeouts",))
-    assert step(c, 0, 10.07) == Wait(10.07 + TICK_S)  # the late one dropped
-    assert c.counters == counts(lockstep_timeouts=1, torque_stale=1)
+    with pytest.raises(LockstepStall, match=r"arm is alive but sent no torque for tick 0 within 0.05 s"):
+        c.on_time(10.0 + TICK_S)
+    assert c.counters == counts()  # nothing stepped without it
 
 
 def test_a_service_s_first_answer_after_its_token_appears_is_waited_for_start_timeout_s():
@@ -227,10 +225,9 @@ def test_base_commands_skipped_stale_timed_out_and_from_a_dead_planner_are_count
     assert c.on_published(20, 2.0) == Wait(2.0 + TICK_S)
     assert c.counters == counts(base_cmd_stale=2, base_cmd_skipped=1)
     assert c.on_torque(20, "tau20", 2.001) == Wait(2.0 + TICK_S)
-    assert c.on_time(2.0 + TICK_S) == Step(20, "tau20", None, ("lockstep_timeouts",))
+    assert c.on_peer("mpc", False, 2.0 + TICK_S / 2) == Step(20, "tau20", None, ("lockstep_timeouts",))
     assert c.counters == counts(base_cmd_stale=2, base_cmd_skipped=1, lockstep_timeouts=1)
     c.on_stepped(20)
-    c.on_peer("mpc", False, 2.1)
     for k in range(21, 25):
         c.on_published(k, 0.0)
         c.on_torque(k, "tau", 0.0)
@@ -247,8 +244,8 @@ def test_torque_and_base_command_are_awaited_together_until_the_earlier_deadline
     c.on_peer("mpc", True, 0.0)  # joined: its first command may take start_timeout_s
     assert c.on_published(5, 1.0) == Wait(1.0 + TICK_S)
     assert c.on_torque(5, "tau5", 1.01) == Wait(1.0 + START_S)
-    assert c.on_time(1.0 + START_S) == Step(5, "tau5", None, ("lockstep_timeouts",))
-    assert c.counters == counts(lockstep_timeouts=1)
+    with pytest.raises(LockstepStall, match=r"mpc is alive but sent no base_cmd for tick 0 within 30 s"):
+        c.on_time(1.0 + START_S)
 
 
 def test_without_base_commands_the_base_is_never_awaited():

@@ -13,7 +13,7 @@ from schemas import irmpc_pb2 as pb
 from services import registry
 from services.arm.closed_loop import run_closed_loop
 from services.arm.core import ArmController, measurement_from_sim
-from services.bus import BusConfig, declare_alive, open_session
+from services.bus import BusConfig, declare_alive, open_session, zenoh_encoding
 from services.bus.liveliness import alive_key
 from services.errors import ServicesError
 from services.sim.service import SimService, SimServiceConfig, state_to_msg
@@ -42,7 +42,7 @@ def test_flags_keep_their_names_units_and_defaults():
     """The flags the runner, the benches, the manifests and the tests give (services/experiments/runner.py,
     services/bench/loop.py, deploy/manifests/three_hosts_linear.toml)."""
     d = _flags()
-    assert d == SimServiceConfig() and d.duration_s is None and d.tick_timeout_s == 0.05
+    assert d == SimServiceConfig() and d.duration_s is None and d.tick_timeout_s == 60.0
     assert d.start_services() == ["arm"] and d.checkpoint is None and d.resume is False
     cfg = _flags(
         *("--scenario", "spray", "--clock", "realtime", "--seed", "3", "--q-noise-rad", "0.01"),
@@ -110,8 +110,8 @@ def test_bad_commands_over_the_bus_are_never_applied(tmp_path):
     seen: list[pb.RobotState] = []
     lock = threading.Lock()
     with open_session(bus.config()) as session:
-        tq = session.declare_publisher(bus.key("arm/torque"))
-        cq = session.declare_publisher(bus.key("mpc/cmd_vel"))
+        tq = session.declare_publisher(bus.key("arm/torque"), encoding=zenoh_encoding(pb.ArmTorque))
+        cq = session.declare_publisher(bus.key("mpc/cmd_vel"), encoding=zenoh_encoding(pb.BaseCmd))
 
         def on_state(sample: zenoh.Sample) -> None:
             m = pb.RobotState()
@@ -119,13 +119,18 @@ def test_bad_commands_over_the_bus_are_never_applied(tmp_path):
             with lock:
                 seen.append(m)
             k = m.tick
+            # each bad command followed by a good one (a live service that sent only a bad one would
+            # fail the lockstep run): the bad ones the validator rejects never reach the core, those it
+            # takes (out of range) the core clamps, and the good one after them is then a stale duplicate
             if k % 50 == 0:
                 cmd = bad_cmds[(k // 50) % len(bad_cmds)]
                 cq.put(pb.BaseCmd(v=cmd[0], omega=cmd[1], for_tick=k).SerializeToString())
+                cq.put(pb.BaseCmd(v=0.1, omega=0.0, for_tick=k).SerializeToString())
             if k % 97 == 5:
-                tq.put(b"\xff\x00 not protobuf")  # undecodable: counted, dropped; the tick times out
+                tq.put(b"\xff\x00 not protobuf")  # undecodable: counted, dropped
             tau = bad_taus[k % len(bad_taus)] if k % 3 else [0.5] * 7
             tq.put(pb.ArmTorque(tau=tau, for_tick=k).SerializeToString())
+            tq.put(pb.ArmTorque(tau=[0.5] * 7, for_tick=k).SerializeToString())
 
         sub = session.declare_subscriber(bus.key("sim/state"), on_state)
         tokens = [declare_alive(session, bus.robot, "arm"), declare_alive(session, bus.robot, "mpc")]
@@ -141,9 +146,11 @@ def test_bad_commands_over_the_bus_are_never_applied(tmp_path):
         sub.undeclare()
     c = summary["counters"]
     print("sim counters with bad input:", c)
-    assert c["torque_rejected"] > 0 and c["torque_clamped"] > 0
-    assert c["base_rejected"] > 0 and c["base_clamped"] > 0
-    assert any(k.startswith("bad_input/") for k in c)
+    assert c["torque_clamped"] > 0 and c["base_clamped"] > 0  # out of range: taken, clamped
+    torque_key, cmd_key = bus.key("arm/torque"), bus.key("mpc/cmd_vel")
+    for why in ("not_finite", "length", "huge", "decode"):  # never reach the core
+        assert c[f"bad_input/{why}@{torque_key}"] > 0, (why, c)
+    assert c[f"bad_input/not_finite@{cmd_key}"] > 0
     with lock:
         msgs = list(seen)
     assert msgs[-1].tick == 600
@@ -163,6 +170,7 @@ class _TorqueSample:
 
     kind = zenoh.SampleKind.PUT
     key_expr = "irmpc/test/arm/torque"
+    encoding = zenoh_encoding(pb.ArmTorque)
 
     def __init__(self, for_tick: int, tau: np.ndarray) -> None:
         payload = pb.ArmTorque(tau=tau.tolist(), for_tick=for_tick).SerializeToString()
@@ -194,10 +202,8 @@ def _play_arm(
             assert armed == k
             seen[state.tick] = state
             tau = arm.step(measurement_from_sim(seen[k])).tau
-            if k == skip_at:
-                svc._on_torque(_TorqueSample(k + 1, tau))  # the arm answers a later tick: k goes on
-                k += 2
-                continue
+            if k == skip_at:  # an answer to a tick not published yet: rejected (tick_ahead), k still awaited
+                svc._on_torque(_TorqueSample(k + 1, tau))
             svc._on_torque(_TorqueSample(k, tau))
             if k == 100:
                 svc._on_torque(_TorqueSample(k, tau))  # a duplicate: stale by now
@@ -210,7 +216,8 @@ def _play_arm(
 
 def test_lockstep_steps_in_the_torque_callback_as_the_pure_cores_do():
     """Torque delay 0: the torque callback steps the core itself. The run equals the pure-core loop bit for
-    bit; a stale answer is dropped and counted, an answer to a later tick makes the awaited one go on."""
+    bit; a stale answer is dropped and counted, an answer to a tick not yet published is rejected and counted
+    (it is nobody's answer: it must not make the awaited one go on)."""
     sc, n = load_scenario("linear"), 300
     bus = BusConfig(mode="peer", listen=[loopback(free_port())], robot=unique_robot("fast"))
     counters, final = _play_arm(bus, sc, n, delay=0)
@@ -219,8 +226,10 @@ def test_lockstep_steps_in_the_torque_callback_as_the_pure_cores_do():
     pure = run_closed_loop(sc, duration_s=n / 1000.0).final_state
     np.testing.assert_array_equal(final.q, pure.q)
     np.testing.assert_array_equal(final.qd, pure.qd)
-    counters, _ = _play_arm(bus, sc, n, delay=0, skip_at=200)
-    assert counters["ticks"] == n and counters["torque_skipped"] == 1 and counters["lockstep_timeouts"] == 0
+    counters, skipped = _play_arm(bus, sc, n, delay=0, skip_at=200)
+    assert counters["ticks"] == n and counters["torque_skipped"] == 0 and counters["lockstep_timeouts"] == 0
+    assert counters["bad_input/tick_ahead@irmpc/test/arm/torque"] == 1
+    np.testing.assert_array_equal(skipped.q, pure.q)  # the run as if it had never come
 
 
 def test_lockstep_with_torque_delay_applies_each_torque_one_tick_late_bit_for_bit():

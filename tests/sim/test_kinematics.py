@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from sim.batch_kinematics import BatchKinematics
-from sim.kinematics import ArmDynamics, ArmKinematics, T_world_base
+from sim.kinematics import RANK_RTOL, ArmDynamics, ArmKinematics, T_world_base
 from sim.model import EE_SITE, build_model, dof_index, qpos_index
 from sim.robot import load_robot
 
@@ -197,6 +197,34 @@ def test_a_singular_jacobian_has_zero_manipulability_and_no_pseudo_inverse(robot
     J[:, :5] = np.random.default_rng(1).normal(size=(6, 5))  # rank 5
     H, grad = kin.manipulability_and_grad(J, kin.hessian(J))
     assert H == 0.0 and np.all(grad == 0.0)
+
+
+def _with_singular_values(sv, seed=3):
+    rng = np.random.default_rng(seed)
+    U, _ = np.linalg.qr(rng.normal(size=(6, 6)))
+    V, _ = np.linalg.qr(rng.normal(size=(7, 7)))
+    return U @ np.diag(sv) @ V[:6]
+
+
+@pytest.mark.parametrize(
+    "ratio, singular",
+    [
+        (1e-9, True),  # the Cholesky of J Jᵀ succeeds here: the decision must not be its
+        (RANK_RTOL / 3, True),  # inside the band the Frobenius bound cannot decide: the SVD does
+        (RANK_RTOL * 3, False),
+        (1e-3, False),
+    ],
+)
+def test_singularity_is_decided_by_the_ratio_of_singular_values(robot, ratio, singular):
+    kin = ArmKinematics(robot)
+    sv = np.array([2.0, 1.5, 1.0, 0.8, 0.5, 2.0 * ratio])
+    J = _with_singular_values(sv)
+    _, _, H, grad, J_pinv = kin.differential(J)
+    if singular:
+        assert H == 0.0 and np.all(grad == 0.0) and J_pinv is None
+    else:
+        assert H == pytest.approx(np.prod(sv), rel=1e-6)
+        np.testing.assert_allclose(J_pinv, np.linalg.pinv(J), rtol=1e-6, atol=1e-9 / ratio)
 
 
 def test_mujoco_ee_kinematics_give_the_same_state_as_the_chain(robot, configs):

@@ -1,0 +1,50 @@
+"""A lockstep run's figures never depend on a wall-clock wait (issue #16): the same short run, once alone and
+once beside four busy-loop processes, gives the same figures bit for bit."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from services.experiments.runner import RunSettings, run_experiment
+from sim.robot import load_robot
+
+pytestmark = pytest.mark.slow
+
+ROBOT = load_robot()
+BUSY_LOOPS = 4
+TIMING = ("solve_ms_median", "solve_ms_p99")  # wall-clock figures: the only ones allowed to differ
+
+
+@pytest.fixture(scope="module")
+def small_map_path(tmp_path_factory) -> Path:
+    from irm_model.grid import GridMap
+    from irm_model.sampling import BuildConfig, build_grid
+    from irm_model.storage import save_grid
+
+    cfg = BuildConfig(samples=300_000, seed=0, angle_res_rad=math.pi / 4, azimuth_bins=32, compile=False)
+    path = tmp_path_factory.mktemp("irm") / "grid.npz"
+    save_grid(GridMap.from_build(build_grid(cfg, ROBOT), ROBOT.model_hash), path)
+    return path
+
+
+def _figures(out: Path, map_path: Path) -> dict:
+    res = run_experiment("linear", "irm-grid", out, RunSettings(duration_s=3.0, irm_map=map_path))
+    return {k: v for k, v in res.figures.as_dict().items() if k not in TIMING}
+
+
+def test_a_lockstep_run_beside_busy_loops_gives_the_same_figures(tmp_path, small_map_path):
+    alone = _figures(tmp_path / "alone", small_map_path)
+    loops = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(BUSY_LOOPS)]
+    try:
+        loaded = _figures(tmp_path / "loaded", small_map_path)
+    finally:
+        for p in loops:
+            p.kill()
+            p.wait()
+    assert alone["completed"] and alone["success"]
+    assert loaded == alone
