@@ -89,7 +89,9 @@ Decision = Step | Wait | Hold
 class _Input:
     """One input stream of the lockstep clock: what the published tick awaits, and what came early."""
 
-    __slots__ = ("deadline", "name", "pending", "service", "skipped", "stale", "timeout_s", "value", "want")
+    __slots__ = (
+        "deadline", "early", "name", "pending", "service", "skipped", "stale", "timeout_s", "value", "want",
+    )
 
     def __init__(self, name: str, service: str) -> None:
         self.name = name
@@ -100,6 +102,7 @@ class _Input:
         self.want: int | None = None  # the for_tick awaited; None: not awaited (not needed, or decided)
         self.deadline = math.inf  # when the awaited one is given up on
         self.value: object | None = None  # the answer the step takes (None: none)
+        self.early = False  # the awaited answer is for the next step: kept in pending, not taken now
 
 
 class LockstepClock:
@@ -131,6 +134,7 @@ class LockstepClock:
         self._joined: set[str] = set()  # came up and not awaited since: its first answer may be slow
         self._tick: int | None = None  # the published tick whose step is to be decided; None: HOLD
         self._without: list[str] = []
+        self._last = False  # the last state is out (on_last)
 
     # ------------------------------------------------------------ what the clock knows
 
@@ -158,7 +162,10 @@ class LockstepClock:
             self._alive.discard(service)
             for inp in self._inputs:
                 if inp.want is not None and inp.service == service:
-                    self._go_without(inp, "lockstep_timeouts")  # no answer is coming
+                    if inp.early:  # not this step's: the next step finds the service down (no count)
+                        inp.want, inp.early = None, False
+                    else:
+                        self._go_without(inp, "lockstep_timeouts")  # no answer is coming
         return self.decide()
 
     def on_published(self, tick: int, now: float) -> Decision:
@@ -170,6 +177,30 @@ class LockstepClock:
         delay = self.base_cmd_delay_ticks
         if self.base_cmds and tick % self.mpc_period_ticks == 0 and tick >= delay:
             self._await(self._base, tick - delay, now)
+        else:
+            self._await(self._base, None, now)
+            nxt = tick + 1
+            if self.base_cmds and delay > 0 and nxt % self.mpc_period_ticks == 0 and nxt >= delay:
+                # the state of MPC tick k + delay goes out only once the command of tick k is in: a
+                # planner publishes what the arm needs for that state (a whole-body joint plan) before
+                # the command, so the arm never races it; the command still steers from k + delay on
+                self._await_early(self._base, nxt - delay, now)
+        return self.decide()
+
+    def on_last(self, tick: int, now: float) -> Decision:
+        """The run's last state, of `tick`, is out: it is not stepped, but the run ends only once its
+        answers are in (its torque; on an MPC tick, its base command), as for every other state. So every
+        service has answered every state before any of them is stopped, and none sees another leave while
+        it still works on the run (the arm would pause the task for the last state). `Step` when they are
+        in (the shell ends the run, it does not step)."""
+        self._tick = tick
+        self._without = []
+        self._last = True
+        for inp in self._inputs:  # answers to states before it that no step needs any more: not stale
+            inp.pending = {t: v for t, v in inp.pending.items() if t >= tick}
+        self._await(self._torque, tick, now)
+        if self.base_cmds and tick % self.mpc_period_ticks == 0:
+            self._await(self._base, tick, now)
         else:
             self._await(self._base, None, now)
         return self.decide()
@@ -218,7 +249,7 @@ class LockstepClock:
     # ------------------------------------------------------------ the rules
 
     def _await(self, inp: _Input, want: int | None, now: float) -> None:
-        inp.value, inp.want = None, None
+        inp.value, inp.want, inp.early = None, None, False
         if want is None:
             return
         pending = inp.pending
@@ -248,8 +279,24 @@ class LockstepClock:
             inp.timeout_s = self.tick_timeout_s
         inp.deadline = now + inp.timeout_s
 
+    def _await_early(self, inp: _Input, want: int, now: float) -> None:
+        """Wait for `want`'s answer before this step, for the next one: once in, it waits in pending."""
+        if inp.service not in self._alive or any(t >= want for t in inp.pending):
+            return  # not waited for, or here (or passed over) already: the next step's _await decides
+        inp.want, inp.early = want, True
+        if inp.service in self._joined:
+            self._joined.discard(inp.service)
+            inp.timeout_s = self.start_timeout_s
+        else:
+            inp.timeout_s = self.tick_timeout_s
+        inp.deadline = now + inp.timeout_s
+
     def _arrived(self, inp: _Input, for_tick: int, value: object) -> None:
         want = inp.want
+        if want is not None and inp.early and for_tick >= want:
+            inp.want, inp.early = None, False  # the next step takes (or passes over) it
+            inp.pending[for_tick] = value
+            return
         if want is None:
             if for_tick in inp.pending:
                 self.counters[inp.stale] += 1  # a second answer to one tick: the first one counts
@@ -258,13 +305,14 @@ class LockstepClock:
         elif for_tick == want:
             inp.value, inp.want = value, None
         elif for_tick < want:
-            self.counters[inp.stale] += 1  # an answer to an earlier tick (after a timeout, or a duplicate)
+            if not self._last:  # (the last state's wait: the earlier states' last answers still come)
+                self.counters[inp.stale] += 1  # an answer to an earlier tick (after a timeout, or a duplicate)
         else:
             inp.pending[for_tick] = value
             self._go_without(inp, inp.skipped)
 
     def _go_without(self, inp: _Input, why: str) -> None:
-        inp.want = None
+        inp.want, inp.early = None, False
         self.counters[why] += 1
         self._without.append(why)
 

@@ -213,6 +213,8 @@ class SimService:
         self._lock = threading.Lock()  # over the clock, the core and the state publisher
         self._wake = threading.Event()  # an event to take, a service came or went, the run ended
         self._callbacks_step = False  # lockstep, once running: a callback may step the tick it completes
+        self._lockstep = cfg.clock == "lockstep"
+        self._last_out = False  # lockstep: the last state is out, its answers awaited
         self._done = False
         self._error: BaseException | None = None  # raised in a callback: the stepping thread raises it
         self._n: int | None = None
@@ -318,6 +320,10 @@ class SimService:
     def _step(self, d: Step) -> Decision:
         """Step the core from the published state with d's inputs, publish the new state; the clock's next
         decision (HOLD when the run is over: the last state is out)."""
+        if self._last_out:  # the last state's answers are in: the run is over
+            self._done = True
+            self._wake.set()
+            return HOLD
         base = d.base_cmd if self._base_from_bus else self._base_for(self._state)
         tau = d.tau
         if self._timing:
@@ -327,6 +333,9 @@ class SimService:
         self.clock.on_stepped(d.tick)
         self._state = state
         self._publish(state)
+        if self._n is not None and state.tick >= self._n and not self.stop.is_set() and self._lockstep:
+            self._last_out = True  # lockstep: the run ends once the services have answered this state
+            return self.clock.on_last(state.tick, self._now())
         if (self._n is not None and state.tick >= self._n) or self.stop.is_set():
             self._done = True
             self._wake.set()

@@ -32,16 +32,20 @@ def small_map_path(tmp_path_factory) -> Path:
     return path
 
 
-def _figures(out: Path, map_path: Path) -> dict:
-    res = run_experiment("linear", "irm-grid", out, RunSettings(duration_s=3.0, irm_map=map_path))
+def _figures(planner: str, out: Path, map_path: Path) -> dict:
+    res = run_experiment("linear", planner, out, RunSettings(duration_s=3.0, irm_map=map_path))
     return {k: v for k, v in res.figures.as_dict().items() if k not in TIMING}
 
 
-def test_a_lockstep_run_beside_busy_loops_gives_the_same_figures(tmp_path, small_map_path):
-    alone = _figures(tmp_path / "alone", small_map_path)
+# wholebody: its joint plan for MPC tick k steers the arm from k + P, so the state of k + P must not reach the
+# arm before that plan (the sim publishes it only once the planner's command of tick k, sent after the plan,
+# is in); the last state of a run is answered before any service stops (the arm would pause its task)
+@pytest.mark.parametrize("planner", ["irm-grid", "wholebody"])
+def test_a_lockstep_run_beside_busy_loops_gives_the_same_figures(planner, tmp_path, small_map_path):
+    alone = _figures(planner, tmp_path / "alone", small_map_path)
     loops = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(BUSY_LOOPS)]
     try:
-        loaded = _figures(tmp_path / "loaded", small_map_path)
+        loaded = _figures(planner, tmp_path / "loaded", small_map_path)
     finally:
         for p in loops:
             p.kill()

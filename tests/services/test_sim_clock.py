@@ -176,15 +176,53 @@ def test_base_commands_are_awaited_on_mpc_ticks_only_one_period_late():
     assert c.awaited("base_cmd") is None and c.awaited("torque") == 5
     assert c.on_torque(5, "tau5", 0.006) == Step(5, "tau5", (0.1, 0.0), ())
     c.on_stepped(5)
-    for k in range(6, 10):
+    for k in range(6, 9):
         c.on_published(k, 0.0)
         assert c.on_torque(k, f"tau{k}", 0.0) == Step(k, f"tau{k}", None, ())
         c.on_stepped(k)
+    # the state of MPC tick 10 goes out only once the command of tick 5 is in (what the planner sent
+    # before it, a whole-body joint plan, then reaches the arm before that state), yet it steers from 10
+    assert c.on_published(9, 0.9) == Wait(0.9 + TICK_S)
+    assert c.awaited("base_cmd") == 5 and c.awaited("torque") == 9
+    assert c.on_torque(9, "tau9", 0.901) == Wait(0.9 + TICK_S)  # the command of tick 5 is missing
+    assert c.on_base_cmd(5, (0.2, 0.1), 0.902) == Step(9, "tau9", None, ())
+    c.on_stepped(9)
     assert c.on_published(10, 1.0) == Wait(1.0 + TICK_S)
-    assert c.awaited("base_cmd") == 5 and c.awaited("torque") == 10
-    assert c.on_torque(10, "tau10", 1.001) == Wait(1.0 + TICK_S)  # the command of tick 5 is missing
-    assert c.on_base_cmd(5, (0.2, 0.1), 1.002) == Step(10, "tau10", (0.2, 0.1), ())
+    assert c.awaited("base_cmd") is None and c.awaited("torque") == 10
+    assert c.on_torque(10, "tau10", 1.001) == Step(10, "tau10", (0.2, 0.1), ())
     assert c.counters == counts()
+
+
+def test_a_base_command_awaited_early_is_not_counted_twice_when_its_planner_dies_or_skips():
+    c = running(lockstep(base_cmds=True, mpc_period_ticks=5, base_cmd_delay_periods=1), "arm", "mpc")
+    for k in range(9):
+        c.on_published(k, 0.0)
+        if k == 3:
+            c.on_base_cmd(0, (0.1, 0.0), 0.0)
+        c.on_torque(k, f"tau{k}", 0.0)
+        c.on_stepped(k)
+    c.on_published(9, 0.0)
+    assert c.awaited("base_cmd") == 5
+    c.on_base_cmd(6, (0.3, 0.0), 0.0)  # a later tick's answer: the one of tick 5 is not coming
+    assert c.on_torque(9, "tau9", 0.0) == Step(9, "tau9", None, ())
+    c.on_stepped(9)
+    assert c.counters == counts()  # counted where it is used, at tick 10
+    assert c.on_published(10, 0.0) == Wait(TICK_S)
+    assert c.on_torque(10, "tau10", 0.0) == Step(10, "tau10", None, ("base_cmd_skipped",))
+    c.on_stepped(10)
+    assert c.counters == counts(base_cmd_skipped=1)
+    for k in range(11, 14):
+        c.on_published(k, 0.0)
+        c.on_torque(k, f"tau{k}", 0.0)
+        c.on_stepped(k)
+    c.on_published(14, 0.0)
+    assert c.awaited("base_cmd") == 10
+    c.on_peer("mpc", False, 0.0)  # its planner dies while awaited early: no timeout for this step
+    assert c.on_torque(14, "tau14", 0.0) == Step(14, "tau14", None, ())
+    c.on_stepped(14)
+    assert c.on_published(15, 0.0) == Wait(TICK_S)
+    assert c.on_torque(15, "tau15", 0.0) == Step(15, "tau15", None, ())
+    assert c.counters == counts(base_cmd_skipped=1)
 
 
 def test_base_command_delay_0_awaits_the_command_of_the_mpc_tick_itself():
@@ -342,3 +380,16 @@ def test_realtime_base_commands_are_fresh_when_newer_than_the_last_applied():
     off = realtime(base_cmds=False)
     off.on_base_cmd(0, (0.1, 0.0), 0.0)
     assert _due(off, 0, 0.0)[1:] == (None, None, ())
+
+
+def test_the_last_state_is_answered_before_the_run_ends():
+    c = running(lockstep(base_cmds=True, mpc_period_ticks=5, base_cmd_delay_periods=1), "arm", "mpc")
+    assert c.on_last(10, 0.0) == Wait(TICK_S)
+    assert c.awaited("torque") == 10 and c.awaited("base_cmd") == 10  # an MPC tick: its command too
+    assert c.on_torque(10, "tau10", 0.0) == Wait(TICK_S)
+    assert c.on_base_cmd(10, (0.0, 0.0), 0.0) == Step(10, "tau10", (0.0, 0.0), ())
+    c2 = running(lockstep(torque_delay_ticks=1), "arm")
+    assert c2.on_last(7, 0.0) == Wait(TICK_S)
+    assert c2.awaited("torque") == 7  # its own torque, whatever the delay
+    c2.on_peer("arm", False, 0.0)  # a dead arm is not waited for
+    assert type(c2.decide()) is Step

@@ -193,21 +193,23 @@ def _play_arm(
         runner = threading.Thread(target=svc.run_lockstep)
         runner.start()
         k, deadline = 0, time.monotonic() + 60.0  # k: the tick whose torque the sim waits for
-        while k < n - delay and time.monotonic() < deadline:  # the last tick waits for torque n - 1 - delay
+        while k <= n and time.monotonic() < deadline:  # the run ends once the last state, n, is answered
             with svc._lock:
                 armed, state = svc.clock.awaited("torque"), svc._state
             if armed is None or armed < k:
                 time.sleep(1e-4)
                 continue
-            assert armed == k
             seen[state.tick] = state
-            tau = arm.step(measurement_from_sim(seen[k])).tau
-            if k == skip_at:  # an answer to a tick not published yet: rejected (tick_ahead), k still awaited
-                svc._on_torque(_TorqueSample(k + 1, tau))
-            svc._on_torque(_TorqueSample(k, tau))
-            if k == 100:
-                svc._on_torque(_TorqueSample(k, tau))  # a duplicate: stale by now
-            k += 1
+            # the last state waits for its own torque: the arm answers the states before it first
+            assert armed == k or (armed == n and state.tick == n), (armed, k)
+            while k <= armed:
+                tau = arm.step(measurement_from_sim(seen[k])).tau
+                if k == skip_at:  # an answer to a tick not published yet: rejected (tick_ahead), k awaited
+                    svc._on_torque(_TorqueSample(k + 1, tau))
+                svc._on_torque(_TorqueSample(k, tau))
+                if k == 100:
+                    svc._on_torque(_TorqueSample(k, tau))  # a duplicate: stale by now
+                k += 1
         runner.join(60.0)
         assert not runner.is_alive()
         svc.close()
