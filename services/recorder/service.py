@@ -71,6 +71,7 @@ SWEEP_TIMEOUT_S = 2.0  # the caches answer in well under a second; a longer wait
 DRAIN_TIMEOUT_S = 2.0  # at stop, writing what was already queued (a history burst's tail) [s]
 STOP_TIMEOUT_S = 15.0  # from the stop to the finished file; the steps above take at most ~8 s
 TEARDOWN_TIMEOUT_S = 5.0  # undeclare + session close, after the file is finished
+HUNG_LOOP_S = 30.0  # the recording loop flushes every --flush-ms: this long without is a hang
 log = logging.getLogger("irmpc.recorder")
 
 
@@ -182,11 +183,17 @@ def record(cfg: BusConfig, settings: RecorderSettings, out: Path, stop: Shutdown
             period_s = settings.flush_ms / 1000.0
             deadline = None if settings.duration_s is None else time.monotonic() + settings.duration_s
             while not stop.wait(period_s):
+                # a main loop stuck this long (a lock, or a native call that holds the GIL): every
+                # thread's stack to stderr, from faulthandler's own thread, which needs no GIL
+                faulthandler.dump_traceback_later(HUNG_LOOP_S, exit=False)
                 recorder.flush()
                 if deadline is not None and time.monotonic() >= deadline:
                     break
             # the stop: the sweep and the status thread end and what is queued is written, then the
-            # file is finished, then Zenoh is torn down; each step bounded, the guard bounds them all
+            # file is finished, then Zenoh is torn down; each step bounded, the guard bounds them all;
+            # the last resort needs no GIL (the guard's timer does): stacks, then exit 1 (an unfinished
+            # file is mended by its readers, services.replay)
+            faulthandler.dump_traceback_later(STOP_TIMEOUT_S + TEARDOWN_TIMEOUT_S - 2.0, exit=True)
             guard.arm(STOP_TIMEOUT_S, file_done=False)
             stop.request()  # (--duration) cancels the sweep too
             if sweeper is not None:
@@ -205,6 +212,7 @@ def record(cfg: BusConfig, settings: RecorderSettings, out: Path, stop: Shutdown
     finally:
         recorder.close()  # idempotent: a failure above still leaves a finished file
     guard.cancel()
+    faulthandler.cancel_dump_traceback_later()
     return 0
 
 
