@@ -70,6 +70,7 @@ from sim.scenario import Scenario, load_scenario
 
 SERVICE = "mpc"
 PHYSICS_TICK_NS = 1_000_000  # the sim's 1 kHz tick
+LOCKSTEP_REASK_S = 0.05  # lockstep: an IRM query that found no queryable is asked again this much later [s]
 log = logging.getLogger("irmpc.mpc")
 
 
@@ -324,19 +325,29 @@ class MpcService(PlannerShell):
         if lockstep:  # a live irm's answer is waited for: a wall-clock budget would make runs differ
             timeout_s = self.cfg.lockstep_stall_s
         t0 = time.perf_counter()
-        try:
-            answer = query(self.session, self.bus.key("irm/query"), q, timeout_s=timeout_s)
-        except BusError as exc:
-            ms = 1e3 * (time.perf_counter() - t0)
-            text = str(exc)
-            if "no reply" in text:
-                if lockstep and self.alive("irm"):
-                    raise PlannerStall(
-                        f"lockstep: irm is alive but did not answer query {q.header.seq} within "
-                        f"{timeout_s:g} s (--lockstep-stall-s); the run fails rather than planning without it"
-                    ) from None
-                return None, "irm_timeout", ms
-            return None, f"irm_error:{text.partition('failed: ')[2][:80]}", ms
+        while True:
+            left_s = timeout_s - (time.perf_counter() - t0)
+            try:
+                answer = query(self.session, self.bus.key("irm/query"), q, timeout_s=max(left_s, 1e-3))
+                break
+            except BusError as exc:
+                ms = 1e3 * (time.perf_counter() - t0)
+                text = str(exc)
+                if "no reply" not in text:
+                    return None, f"irm_error:{text.partition('failed: ')[2][:80]}", ms
+                if not lockstep:
+                    return None, "irm_timeout", ms
+                if ms < 1e3 * timeout_s:
+                    # no reply before the budget: no queryable (a killed irm whose token has not gone yet,
+                    # or a restarted one not declared yet); ask again while its token stands
+                    time.sleep(LOCKSTEP_REASK_S)
+                    if not self.alive("irm"):
+                        return None, "irm_absent", 1e3 * (time.perf_counter() - t0)
+                    continue
+                raise PlannerStall(
+                    f"lockstep: irm is alive but did not answer query {q.header.seq} within "
+                    f"{timeout_s:g} s (--lockstep-stall-s); the run fails rather than planning without it"
+                ) from None
         ms = 1e3 * (time.perf_counter() - t0)
         with self._lock:
             self._irm_answered = self._irm_ever_answered = True

@@ -234,15 +234,24 @@ class PlannerShell:
         """The EE horizon of this tick: waited for up to horizon_wait_s (see the module docstring), else
         the newest one before it (counted as `horizon_late`), or None when none came yet (the first call
         waits up to FIRST_HORIZON_WAIT_S for it). Lockstep (`lockstep_stall_s` > 0): waited for as long as
-        the horizon's source is not known dead, up to lockstep_stall_s, then PlannerStall."""
+        the horizon's source is not known dead, up to lockstep_stall_s, then PlannerStall. None while the
+        source is known dead (`horizon_source_down`): the task stands still until it is back."""
         with self._horizon_cond:
             first = self._horizons.newest is None and not self._waited_first
             self._waited_first = True  # the long wait once: a run without an arm must not pay it each tick
             lockstep = self.lockstep_stall_s > 0
             wait_s = max(self.horizon_wait_s, FIRST_HORIZON_WAIT_S if first else 0.0)
             end = time.monotonic() + (self.lockstep_stall_s if lockstep else wait_s)
-            while not self._horizons.settled(stamp_ns):
+            while True:
                 gone = self.horizon_source in self._peers_seen and self.horizon_source not in self._peers
+                if gone:
+                    # the task's owner is down, its task paused where it stood: a horizon it sent before
+                    # leads the base on without the arm (tens of mm at the EE). None: the core holds
+                    with self._lock:
+                        self.counters["horizon_source_down"] += 1
+                    return None
+                if self._horizons.settled(stamp_ns):
+                    break
                 left = end - time.monotonic()
                 if left <= 0 and lockstep and not gone and not self.stop.is_set():
                     raise PlannerStall(
@@ -250,7 +259,7 @@ class PlannerShell:
                         f"{stamp_ns} ns within {self.lockstep_stall_s:g} s (--lockstep-stall-s); the run fails "
                         "rather than planning without it"
                     )
-                if left <= 0 or self.stop.is_set() or (lockstep and gone):
+                if left <= 0 or self.stop.is_set():
                     if self._horizons.newest is not None:
                         with self._lock:
                             self.counters["horizon_late"] += 1
