@@ -90,7 +90,16 @@ class _Input:
     """One input stream of the lockstep clock: what the published tick awaits, and what came early."""
 
     __slots__ = (
-        "deadline", "early", "name", "pending", "service", "skipped", "stale", "timeout_s", "value", "want",
+        "deadline",
+        "early",
+        "name",
+        "pending",
+        "service",
+        "skipped",
+        "stale",
+        "timeout_s",
+        "value",
+        "want",
     )
 
     def __init__(self, name: str, service: str) -> None:
@@ -306,7 +315,9 @@ class LockstepClock:
             inp.value, inp.want = value, None
         elif for_tick < want:
             if not self._last:  # (the last state's wait: the earlier states' last answers still come)
-                self.counters[inp.stale] += 1  # an answer to an earlier tick (after a timeout, or a duplicate)
+                self.counters[inp.stale] += (
+                    1  # an answer to an earlier tick (after a timeout, or a duplicate)
+                )
         else:
             inp.pending[for_tick] = value
             self._go_without(inp, inp.skipped)

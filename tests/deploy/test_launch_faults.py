@@ -133,7 +133,9 @@ def _output_on_failure(proc):
     try:
         yield
     except BaseException as exc:
-        raise AssertionError(f"{exc}\n--- launch output (last 150 lines)\n" + "\n".join(proc.stdout[-150:])) from exc
+        raise AssertionError(
+            f"{exc}\n--- launch output (last 150 lines)\n" + "\n".join(proc.stdout[-150:])
+        ) from exc
 
 
 def _line_after(proc, after: int, pattern: str, timeout_s: float) -> tuple[int, str]:
