@@ -31,17 +31,26 @@ TABLE_COLUMNS: tuple[tuple[str, str, str], ...] = (
 _SCALE = {"ee_pos_rms_m": 1e6, "ee_pos_max_m": 1e6, "ee_rot_rms_rad": 1e6, "near_limit_fraction": 100.0}
 
 
-def markdown_table(figures: list[RunFigures]) -> str:
+# the realistic profile's errors are millimetres: the same columns in mm and mrad
+MM_COLUMNS: tuple[tuple[str, str, str], ...] = tuple(
+    (k, h.replace("[µm]", "[mm]").replace("[µrad]", "[mrad]"), "{:.3f}" if k.startswith("ee_") else fmt)
+    for k, h, fmt in TABLE_COLUMNS
+)
+_MM_SCALE = {**_SCALE, "ee_pos_rms_m": 1e3, "ee_pos_max_m": 1e3, "ee_rot_rms_rad": 1e3}
+
+
+def markdown_table(figures: list[RunFigures], *, millimetres: bool = False) -> str:
     """One row per planner. Only figures of the simulation: a lockstep run repeats them bit for bit (the
-    wall-clock solve times are in the JSON and CSV)."""
-    head = "| planner | " + " | ".join(h for _, h, _ in TABLE_COLUMNS) + " |"
-    rule = "|---" * (len(TABLE_COLUMNS) + 1) + "|"
+    wall-clock solve times are in the JSON and CSV). `millimetres`: errors in mm / mrad, not µm / µrad."""
+    columns, scale = (MM_COLUMNS, _MM_SCALE) if millimetres else (TABLE_COLUMNS, _SCALE)
+    head = "| planner | " + " | ".join(h for _, h, _ in columns) + " |"
+    rule = "|---" * (len(columns) + 1) + "|"
     rows = []
     for f in figures:
         d = f.as_dict()
         cells = [
-            "—" if d[k] is None else fmt.format(d[k] * _SCALE[k] if k in _SCALE else d[k])
-            for k, _, fmt in TABLE_COLUMNS
+            "—" if d[k] is None else fmt.format(d[k] * scale[k] if k in scale else d[k])
+            for k, _, fmt in columns
         ]
         rows.append(f"| {f.planner} | " + " | ".join(cells) + " |")
     return "\n".join([head, rule, *rows]) + "\n"
