@@ -16,7 +16,11 @@ No session, no locks, no threads, no clock: a test drives a clock event by event
 `LockstepClock` (reproducible runs): tick k waits for the torque computed from the state of tick
 k - torque_delay_ticks (none before that), and, with base commands, on MPC ticks (k % mpc_period_ticks == 0,
 k >= delay, delay = base_cmd_delay_periods * mpc_period_ticks) for the base command computed from the state
-of tick k - delay. Only live services are waited for:
+of tick k - delay. That command is also awaited before the step that publishes the state of tick k (one
+tick early, kept until its tick): a planner sends what the arm needs for that state (a whole-body joint
+plan) before its command, so the state never reaches the arm before the plan does. The run's last state
+is not stepped, but the run ends only once it is answered (`on_last`): no service stops, and none sees
+another leave, while one still works on the run. Only live services are waited for:
 
 * the answer for the awaited tick: used;
 * an answer to a later tick: the awaited one goes on without (`torque_skipped` / `base_cmd_skipped`: the
