@@ -2,9 +2,12 @@
 
 What it shows, on the `sim_time` timeline (seconds of simulation time; the only timeline: no log time):
 
-- `/world/robot/...`: the robot's geometry from its URDF (sim/robot/panda_scout.urdf), posed from the
-  recorded states: the base (world -> base_link) in `/world/robot/base_tf`, each arm joint in
-  `/world/robot/joints/<joint>` (Rerun's named-frame transforms);
+- `/world/robot/...`: the robot, posed from the recorded states: the base (world -> base_link) in
+  `/world/robot/base_tf`, each arm joint in `/world/robot/joints/<joint>` (Rerun's named-frame
+  transforms, from the kinematic URDF sim/robot/panda_scout.urdf); its geometry static, in each link's
+  frame: the Panda's real meshes (one Asset3D per link, services/display_robot, built by `make meshes`)
+  and the URDF's shapes for the Scout base, or the URDF's shapes throughout when the meshes are not built
+  (said once);
 - `/world/base/position` and the whole base path `/world/base/path`; the MPC plans `/world/mpc/plan`
   and their IRM references `/world/mpc/reference`;
 - the EE: `/world/ee/actual` (and path), `/world/ee/reference`, the horizons `/world/ee/horizon`;
@@ -23,6 +26,7 @@ from __future__ import annotations
 
 import json
 import logging
+import tempfile
 from collections import defaultdict
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -48,6 +52,7 @@ TIMELINE = "sim_time"
 ARM_JOINTS: tuple[str, ...] = tuple(f"panda_joint{i}" for i in range(1, 8))
 WORLD = "world"
 ROBOT_PREFIX = "world/robot"
+DEFAULT_DISPLAY: Path = Path("<default display dir>")  # sentinel: services.display_robot.default_dir()
 
 
 @dataclass
@@ -297,12 +302,19 @@ class _Logger:
     """Logs a Recording to the current Rerun stream, counting rows per entity."""
 
     def __init__(
-        self, rec: Recording, urdf: Path | None, robot_hz: float, figures: dict | None = None
+        self,
+        rec: Recording,
+        urdf: Path | None,
+        robot_hz: float,
+        figures: dict | None = None,
+        display_dir: Path | None = None,
     ) -> None:
         self.rec = rec
         self.figures = figures or {}
         self.urdf = urdf
         self.robot_hz = robot_hz
+        self.display_dir = display_dir
+        self.geometry = "none"  # how the robot was drawn: meshes, shapes (the URDF's) or none
         self.rows: dict[str, int] = defaultdict(int)
 
     def _columns(self, entity: str, times_s: np.ndarray, columns: object) -> None:
@@ -371,8 +383,7 @@ class _Logger:
             return
         from rerun.urdf import UrdfTree
 
-        rr.log_file_from_path(self.urdf, entity_path_prefix=ROBOT_PREFIX, static=True)
-        self.rows[f"{ROBOT_PREFIX}/geometry"] += 1
+        self.log_geometry()
         tree = UrdfTree.from_file_path(self.urdf, entity_path_prefix=ROBOT_PREFIX)
         root = tree.root_link().name
         half = base[:, 2] / 2
@@ -401,6 +412,37 @@ class _Logger:
                 ts,
                 joint.compute_transform_columns(q[:, j].tolist(), clamp=False),
             )
+
+    def log_geometry(self) -> None:
+        """The robot's geometry, static, each part in its link's frame: the Panda's meshes (the display
+        description's, services/display_robot) when they are built, else the URDF's shapes (said once)."""
+        import rerun as rr
+
+        from services.display_robot import display_urdf_text, load_description, missing_meshes
+
+        assert self.urdf is not None
+        urdf = self.urdf
+        with tempfile.TemporaryDirectory() as tmp:
+            if self.display_dir is not None:
+                desc = load_description()
+                missing = missing_meshes(desc, self.display_dir)
+                if not missing:
+                    urdf = Path(tmp) / self.urdf.name
+                    urdf.write_text(display_urdf_text(self.urdf.read_text(), desc, self.display_dir))
+                    self.geometry = "meshes"
+                else:
+                    log.warning(
+                        "no Panda meshes for %s in %s (`make meshes` builds them): drawing the robot "
+                        "with the URDF's shapes",
+                        ", ".join(missing),
+                        self.display_dir,
+                    )
+            if self.geometry != "meshes":
+                self.geometry = "shapes"
+            rr.log_file_from_path(
+                urdf, entity_path_prefix=ROBOT_PREFIX, static=True
+            )  # read before it returns
+        self.rows[f"{ROBOT_PREFIX}/geometry"] += 1
 
     # -- EE reference and error --------------------------------------------------------------------
 
@@ -583,6 +625,7 @@ class ReplaySummary:
     rows: dict[str, int]
     skipped: int
     output: str
+    robot_geometry: str = "none"  # meshes (the Panda's, services/display_robot), shapes (the URDF's) or none
 
 
 def replay(
@@ -595,10 +638,12 @@ def replay(
     robot: str | None = None,
     robot_hz: float = 100.0,
     figures: dict | None = None,
+    display_dir: Path | str | None = DEFAULT_DISPLAY,
 ) -> ReplaySummary:
     """Replay `path` into Rerun: to an .rrd file, a spawned viewer, or a viewer at `connect` (exactly
     one). `robot_hz` caps the rate of robot poses logged (0: every state). `figures`: the run's metrics
-    (default: `metrics.json` beside the recording, when there is one)."""
+    (default: `metrics.json` beside the recording, when there is one). `display_dir`: the built Panda
+    meshes (services/display_robot; None: the URDF's shapes)."""
     import rerun as rr
 
     chosen = [
@@ -625,7 +670,17 @@ def replay(
     else:
         rr.connect_grpc(connect, default_blueprint=bp)
         output = f"viewer at {connect}"
-    logger = _Logger(rec, Path(urdf) if urdf is not None else None, robot_hz, figures)
+    if display_dir is DEFAULT_DISPLAY:
+        from services.display_robot import default_dir
+
+        display_dir = default_dir()
+    logger = _Logger(
+        rec,
+        Path(urdf) if urdf is not None else None,
+        robot_hz,
+        figures,
+        Path(display_dir) if display_dir is not None else None,
+    )
     try:
         logger.log_all()
     finally:
@@ -637,4 +692,5 @@ def replay(
         rows=dict(sorted(logger.rows.items())),
         skipped=rec.skipped,
         output=output,
+        robot_geometry=logger.geometry,
     )

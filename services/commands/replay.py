@@ -8,7 +8,7 @@ from pathlib import Path
 
 
 def _run(args: argparse.Namespace) -> int:
-    from services.replay import replay
+    from services.replay import DEFAULT_DISPLAY, replay
 
     spawn = args.spawn or (args.rrd is None and args.connect is None)  # default: open the viewer
     summary = replay(
@@ -19,12 +19,16 @@ def _run(args: argparse.Namespace) -> int:
         urdf=None if args.no_robot else args.urdf,
         robot=args.robot,
         robot_hz=args.robot_hz,
+        display_dir=None if args.no_meshes else (args.display or DEFAULT_DISPLAY),
     )
     if args.json:
         print(json.dumps(summary.__dict__, indent=2, sort_keys=True))
     else:
         total = sum(summary.messages.values())
-        print(f"irmpc replay: {total} messages of robot {summary.robot!r} -> {summary.output}")
+        print(
+            f"irmpc replay: {total} messages of robot {summary.robot!r} -> {summary.output} "
+            f"(robot drawn with {summary.robot_geometry})"
+        )
     return 0
 
 
@@ -40,6 +44,14 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "--connect", metavar="URL", help="send to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy"
     )
     parser.add_argument("--urdf", type=Path, default=DEFAULT_URDF, help="robot description for the geometry")
+    parser.add_argument(
+        "--display",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="the built Panda meshes (default: build/display_robot, or $IRMPC_DISPLAY_DIR; `make meshes`)",
+    )
+    parser.add_argument("--no-meshes", action="store_true", help="draw the robot with the URDF's shapes")
     parser.add_argument("--no-robot", action="store_true", help="leave the robot's geometry out")
     parser.add_argument("--robot", default=None, help="which robot of the recording (default: the only one)")
     parser.add_argument("--robot-hz", type=float, default=100.0, help="robot poses per sim second (0: all)")

@@ -1,0 +1,5 @@
+import sys
+
+from services.display_robot.build import main
+
+sys.exit(main())

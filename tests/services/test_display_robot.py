@@ -1,0 +1,221 @@
+"""The replay's Panda meshes (services/display_robot): the display description agrees with the kinematic
+URDF, and a replay puts every link's mesh where the kinematics say, to within 1 mm at the EE.
+
+The tests that read built meshes skip when `make meshes` has not run (`make test` runs it first)."""
+
+import collections
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+
+from services.display_robot import (
+    default_dir,
+    display_urdf_text,
+    load_description,
+    missing_meshes,
+)
+from services.replay import ARM_JOINTS, DEFAULT_URDF, read_recording, replay
+from sim.kinematics import ArmKinematics, T_world_base
+from sim.robot import FLANGE_LINK, load_robot, make_transform
+
+PANDA_LINKS = [f"panda_link{i}" for i in range(8)]
+EE_TOL_M = 1e-3
+
+needs_meshes = pytest.mark.skipif(
+    bool(missing_meshes(load_description(), default_dir())),
+    reason=f"no built Panda meshes in {default_dir()} (make meshes)",
+)
+
+
+def _urdf_joints() -> dict[str, tuple[str, str, np.ndarray]]:
+    """name -> (parent, child, T_parent_child at zero angle) of the kinematic URDF."""
+    root = ET.parse(DEFAULT_URDF).getroot()
+    out = {}
+    for j in root.iter("joint"):
+        o = j.find("origin")
+        xyz = np.array([float(v) for v in (o.get("xyz", "0 0 0") if o is not None else "0 0 0").split()])
+        rpy = np.array([float(v) for v in (o.get("rpy", "0 0 0") if o is not None else "0 0 0").split()])
+        out[j.get("name")] = (
+            j.find("parent").get("link"),
+            j.find("child").get("link"),
+            make_transform(xyz, rpy),
+        )
+    return out
+
+
+def _Rz(a: float) -> np.ndarray:
+    T = np.eye(4)
+    T[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+    return T
+
+
+def test_the_description_covers_the_panda_links_with_the_urdfs_joint_frames():
+    desc = load_description()
+    root = ET.parse(DEFAULT_URDF).getroot()
+    urdf_links = {link.get("name") for link in root.iter("link")}
+    assert set(desc.links) == set(PANDA_LINKS) and set(desc.links) <= urdf_links
+    joints = _urdf_joints()
+    assert set(ARM_JOINTS) | {"panda_joint8"} == set(desc.joints)
+    for name, frame in desc.joints.items():
+        parent, child, T = joints[name]
+        assert (frame.parent, frame.child) == (parent, child), name
+        assert np.allclose(frame.T_parent_child, T, atol=1e-9), name  # the frames the meshes were drawn in
+    assert desc.joints["panda_joint8"].child == FLANGE_LINK
+    assert desc.source["license"] == "Apache-2.0"
+
+
+def test_the_mesh_drawn_links_and_ee_land_where_fk_says():
+    """At seeded random joint angles: each link's mesh frame, chained through the description's joint
+    frames and visual origins, against the kinematics the planner uses (sim.kinematics)."""
+    desc = load_description()
+    robot = load_robot()
+    kin = ArmKinematics(robot)
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        q = rng.uniform(robot.q_lower, robot.q_upper)
+        frames, T_ee = kin.joint_frames(q)  # (7, 4, 4) link1..7 in panda_link0, (4, 4)
+        T = np.eye(4)  # panda_link0
+        for i, name in enumerate(ARM_JOINTS):
+            T = T @ desc.joints[name].T_parent_child @ _Rz(q[i])
+            link = desc.joints[name].child
+            T_mesh = T @ desc.links[link].T_link_visual
+            T_mesh_want = frames[i] @ desc.links[link].T_link_visual
+            assert np.linalg.norm(T_mesh[:3, 3] - T_mesh_want[:3, 3]) < EE_TOL_M, link
+        T_drawn_ee = T @ desc.joints["panda_joint8"].T_parent_child
+        assert np.linalg.norm(T_drawn_ee[:3, 3] - T_ee[:3, 3]) < EE_TOL_M
+        assert np.allclose(T_drawn_ee[:3, :3], T_ee[:3, :3], atol=1e-6)
+
+
+def test_the_display_urdf_keeps_the_kinematics_and_the_base_shapes(tmp_path):
+    desc = load_description()
+    text = display_urdf_text(DEFAULT_URDF.read_text(), desc, tmp_path)
+    root = ET.fromstring(text)
+    kin = ET.parse(DEFAULT_URDF).getroot()
+    assert [ET.tostring(j) for j in root.iter("joint")] == [ET.tostring(j) for j in kin.iter("joint")]
+    links = {link.get("name"): link for link in root.iter("link")}
+    for name in PANDA_LINKS:
+        (visual,) = links[name].findall("visual")
+        assert visual.find("geometry/mesh").get("filename") == str((tmp_path / f"{name}.glb").resolve())
+        assert links[name].find("collision/geometry/cylinder") is not None  # collisions untouched
+    assert len(links["base_link"].findall("visual/geometry/box")) == 1  # the Scout keeps its shapes
+
+
+def _record(path, ticks: int = 300):
+    from tests.services.test_replay import _record as record
+
+    record(path, ticks=ticks)
+
+
+def _tf_rows(rrd) -> tuple[dict, dict, dict]:
+    """(static child -> (parent, T), per-time {entity: [(t_ns, child, parent, T)]}, mesh entities)."""
+    import pyarrow as pa
+    from rerun.chunk import RrdReader
+
+    static: dict[str, tuple[str, np.ndarray]] = {}
+    timed: dict[str, list] = collections.defaultdict(list)
+    meshes: dict[str, dict] = collections.defaultdict(dict)
+
+    def T_of(t, q):
+        x, y, z, w = q
+        R = np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+            ]
+        )
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, t
+        return T
+
+    for chunk in RrdReader(rrd).stream().to_chunks():
+        b = chunk.to_record_batch()
+        cols = b.schema.names
+        if "/visual_geometries/" in chunk.entity_path:
+            m = meshes[chunk.entity_path]
+            for name in cols:
+                m[name] = b.column(name)[0].as_py()
+        if "Transform3D:child_frame" not in cols:
+            continue
+        child = b.column("Transform3D:child_frame").to_pylist()
+        parent = b.column("Transform3D:parent_frame").to_pylist()
+        trans = b.column("Transform3D:translation").to_pylist()
+        quat = b.column("Transform3D:quaternion").to_pylist()
+        if chunk.is_static:
+            for c, p, t, q in zip(child, parent, trans, quat, strict=True):
+                static[c[0]] = (p[0], T_of(t[0], q[0]))
+        else:
+            times = b.column("sim_time").cast(pa.int64()).to_pylist()
+            for k, c, p, t, q in zip(times, child, parent, trans, quat, strict=True):
+                timed[chunk.entity_path].append((k, c[0], p[0], T_of(t[0], q[0])))
+    return static, timed, meshes
+
+
+@needs_meshes
+def test_a_replay_logs_every_links_mesh_where_fk_puts_it(tmp_path):
+    """A scripted recording replayed with the built meshes: one static Asset3D per Panda link in its
+    link's frame; the transforms the .rrd holds, composed from the world to panda_link7 and on through
+    the mesh's pose and the description's flange, land on FK of the recorded joints within 1 mm."""
+    desc = load_description()
+    mcap_path, rrd = tmp_path / "s.mcap", tmp_path / "s.rrd"
+    _record(mcap_path)
+    summary = replay(mcap_path, rrd=rrd)
+    assert summary.robot_geometry == "meshes"
+    static, timed, meshes = _tf_rows(rrd)
+    prefix = "/world/robot/panda_scout/visual_geometries"
+    for link in PANDA_LINKS:
+        m = meshes[f"{prefix}/{link}/visual_0"]
+        assert m.get("Asset3D:media_type") == ["model/gltf-binary"], (link, sorted(m))
+        assert m.get("CoordinateFrame:frame") == [link]
+    assert any(
+        "Boxes3D:half_sizes" in m for e, m in meshes.items() if "/base_link/" in e
+    )  # the base's shapes
+    assert not any("Asset3D:blob" in m for e, m in meshes.items() if "/base_link/" in e)
+    mesh7 = meshes[f"{prefix}/panda_link7/visual_0"]
+    T_link7_mesh = np.eye(4)
+    if "InstancePoses3D:translations" in mesh7:
+        from scipy.spatial.transform import Rotation
+
+        T_link7_mesh[:3, 3] = mesh7["InstancePoses3D:translations"][0]
+        T_link7_mesh[:3, :3] = Rotation.from_quat(mesh7["InstancePoses3D:quaternions"][0]).as_matrix()
+    assert np.allclose(T_link7_mesh, desc.links["panda_link7"].T_link_visual, atol=1e-6)
+    T_mesh_flange = (
+        np.linalg.inv(desc.links["panda_link7"].T_link_visual) @ desc.joints["panda_joint8"].T_parent_child
+    )
+
+    robot = load_robot()
+    kin = ArmKinematics(robot)
+    states = {s.header.sim_time_ns: s for s in read_recording(mcap_path).get("sim/state")}
+    entities = ["/world/robot/base_tf"] + [f"/world/robot/joints/{j}" for j in ARM_JOINTS]
+    n = len(timed[entities[0]])
+    assert n == 30 and all(len(timed[e]) == n for e in entities)
+    worst = 0.0
+    for i in range(n):
+        frames = dict(static)
+        t_ns = timed[entities[0]][i][0]
+        for e in entities:
+            k, c, p, T = timed[e][i]
+            assert k == t_ns
+            frames[c] = (p, T)
+        T, frame = np.eye(4), "panda_link7"
+        while frame in frames:  # up to the world (tf#/world, the /world entity's frame)
+            parent, T_pc = frames[frame]
+            T, frame = T_pc @ T, parent
+        assert frame == "tf#/world"
+        T_drawn_ee = T @ T_link7_mesh @ T_mesh_flange
+        s = states[t_ns]
+        T_fk = T_world_base(s.base_x, s.base_y, s.base_yaw) @ robot.T_base_armbase @ kin.fk(np.array(s.q))
+        worst = max(worst, float(np.linalg.norm(T_drawn_ee[:3, 3] - T_fk[:3, 3])))
+    assert worst < EE_TOL_M, worst
+
+
+def test_missing_meshes_fall_back_to_the_urdfs_shapes_and_say_so_once(tmp_path, caplog):
+    mcap_path = tmp_path / "s.mcap"
+    _record(mcap_path, ticks=100)
+    with caplog.at_level("WARNING", logger="irmpc.replay"):
+        summary = replay(mcap_path, rrd=tmp_path / "s.rrd", display_dir=tmp_path / "none")
+    assert summary.robot_geometry == "shapes"
+    said = [r.getMessage() for r in caplog.records if "Panda meshes" in r.getMessage()]
+    assert len(said) == 1 and "make meshes" in said[0], said
+    assert summary.rows["world/robot/geometry"] == 1 and summary.rows["world/robot/joints/panda_joint1"] == 10
