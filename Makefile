@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 CONSTRAINTS ?= constraints/cpu.txt
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint format install clean gpu-wheels browser debs
+.PHONY: demo test lint format install clean gpu-wheels browser debs meshes
 
 # Debian packages the tests need: Mesa's EGL (llvmpipe) for MuJoCo's offscreen renderer (MUJOCO_GL=egl,
 # the sweep's Fig. 3). Installed only when one is missing, so a machine that has them needs no root.
@@ -22,7 +22,7 @@ $(STAMP): pyproject.toml $(CONSTRAINTS) | $(PY)
 
 install: $(STAMP)
 
-demo: $(STAMP)
+demo: $(STAMP) meshes
 	$(VENV)/bin/irmpc demo
 
 lint: $(STAMP)
@@ -43,7 +43,18 @@ browser:
 	  apt-get update -qq && apt-get install -y -qq chromium tesseract-ocr; \
 	fi
 
-test: lint browser debs
+# the replay's Panda meshes (services/display_robot): franka_description's .dae (Apache-2.0) from
+# example-robot-data's wheel (pip download, no install), converted once to .glb in build/display_robot
+ERD := example-robot-data==6.0.0
+DISPLAY_DIR := build/display_robot
+$(DISPLAY_DIR)/manifest.json: services/display_robot/panda_scout.json services/display_robot/build.py | $(STAMP)
+	$(PY) -m pip install --quiet -c $(CONSTRAINTS) -e '.[meshes]'
+	$(PY) -m pip download --quiet --no-deps -d build/wheels $(ERD)
+	$(PY) -m services.display_robot --wheels build/wheels -o $(DISPLAY_DIR)
+
+meshes: $(DISPLAY_DIR)/manifest.json
+
+test: lint browser debs meshes
 	$(VENV)/bin/pytest -q -p no:cacheprovider $(PYTEST_ARGS)
 
 format: $(STAMP)
