@@ -198,6 +198,8 @@ def read_run(path: Path | str, robot: str | None = None) -> Recording:
     return read_segments(segments, robot)[0]
 
 
+FOLLOW = "world/base/follow"  # the camera's tracked entity (blueprint)
+FOLLOW_BOX = (np.array([-0.9, -0.9, 0.0]), np.array([0.9, 0.9, 1.2]))  # around the base [m]
 EE_ERROR = "metrics/ee_error_um"
 RUN_FIGURES = "metrics/run/figures"
 METRICS_FILE = "metrics.json"  # the run's figures beside its run.mcap (services/experiments/runner.py)
@@ -225,10 +227,13 @@ def blueprint(robot_name: str = ROBOT_NAME) -> object:
                 name="robot, plan and IRM map",
                 origin=f"/{WORLD}",
                 contents=[f"+ /{WORLD}/**", f"- {robot}/collision_geometries/**"],
+                # the camera follows the base's box (FOLLOW): its centre, from this direction and
+                # distance (Rerun keeps the eye's offset from the look target, or 1.5 x the box's
+                # bounding-sphere radius when the data is there first; both are ~2.1 m)
                 eye_controls=rrb.EyeControls3D(
-                    position=(-2.2, -2.6, 2.0),
-                    look_target=(0.0, 0.0, 0.5),
-                    tracking_entity=f"{robot}/visual_geometries/base_link",
+                    position=(-1.25, -1.48, 1.45),
+                    look_target=(0.0, 0.0, 0.6),
+                    tracking_entity=f"/{FOLLOW}",
                 ),
             ),
             rrb.Vertical(
@@ -298,6 +303,20 @@ def figures_markdown(figures: dict) -> str:
     return head + "\n\n" + "\n".join(rows) + "\n"
 
 
+def _visual_shapes(urdf_text: str) -> list[tuple[str, int, str]]:
+    """(link, index, geometry tag) of every <visual> in a URDF, in the order Rerun's loader names them
+    (`visual_geometries/<link>/visual_<index>`)."""
+    import xml.etree.ElementTree as ET
+
+    out = []
+    for link in ET.fromstring(urdf_text).iter("link"):
+        for i, visual in enumerate(link.findall("visual")):
+            geometry = visual.find("geometry")
+            kind = geometry[0].tag if geometry is not None and len(geometry) else ""
+            out.append((link.get("name", ""), i, kind))
+    return out
+
+
 class _Logger:
     """Logs a Recording to the current Rerun stream, counting rows per entity."""
 
@@ -364,6 +383,21 @@ class _Logger:
         base = np.array([true_base_pose(s) for s in states])[keep]  # (n, 3) the truth
         base_xyz = np.column_stack([base[:, 0], base[:, 1], np.zeros(len(base))])
         self._columns("world/base/position", ts, rr.Points3D.columns(positions=base_xyz))
+        # what the camera follows (the blueprint's tracking entity): two points at the corners of a box
+        # around the robot, all but transparent (Rerun tracks an entity's bounding-box centre, and
+        # bounds only what it draws: the base_link entity itself holds no data, and a fully
+        # transparent point is not drawn)
+        lo, hi = base_xyz + FOLLOW_BOX[0], base_xyz + FOLLOW_BOX[1]
+        n = len(ts)
+        self._columns(
+            FOLLOW,
+            ts,
+            rr.Points3D.columns(
+                positions=np.stack([lo, hi], axis=1).reshape(-1, 3),
+                colors=[(255, 255, 255, 1)] * 2 * n,
+                radii=[1e-3] * 2 * n,
+            ).partition([2] * n),
+        )
         self._static("world/base/path", rr.LineStrips3D([base_xyz], colors=[COLORS["base_path"]], radii=0.01))
         ee = _positions(true_ee_pose(s) for s in states)[keep]
         n = len(ts)
@@ -439,10 +473,16 @@ class _Logger:
                     )
             if self.geometry != "meshes":
                 self.geometry = "shapes"
-            rr.log_file_from_path(
-                urdf, entity_path_prefix=ROBOT_PREFIX, static=True
-            )  # read before it returns
+            # read before it returns, so the temporary copy may go
+            rr.log_file_from_path(urdf, entity_path_prefix=ROBOT_PREFIX, static=True)
+            shapes = _visual_shapes(urdf.read_text())
         self.rows[f"{ROBOT_PREFIX}/geometry"] += 1
+        # the loader draws boxes and cylinders as wireframes (the base looked like a cage): fill them
+        fill = {"box": rr.Boxes3D, "cylinder": rr.Cylinders3D}
+        for link, i, kind in shapes:
+            if kind in fill:
+                entity = f"{ROBOT_PREFIX}/{ROBOT_NAME}/visual_geometries/{link}/visual_{i}"
+                rr.log(entity, fill[kind].from_fields(fill_mode="solid"), static=True)
 
     # -- EE reference and error --------------------------------------------------------------------
 

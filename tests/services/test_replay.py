@@ -88,6 +88,7 @@ def test_entities_and_rows(replayed):
         "/world/irm/map": sent["irm/grid"],
         "/world/obstacles": sent["sim/scene"],
         "/metrics/run/ee_pos_err_rms_m": sent["run/metrics"],
+        "/world/base/follow": robot_rows,  # the camera's tracked entity
     }
     if DEFAULT_URDF.is_file():
         expected["/world/robot/base_tf"] = robot_rows
@@ -144,16 +145,49 @@ def test_blueprint_follows_the_base_hides_collisions_and_shows_sim_time():
     import rerun.blueprint as rrb
     from rerun.urdf import UrdfTree
 
-    from services.replay import ROBOT_NAME, TIMELINE, blueprint
+    from services.replay import FOLLOW, ROBOT_NAME, TIMELINE, blueprint
 
     assert UrdfTree.from_file_path(DEFAULT_URDF).name == ROBOT_NAME
     bp = blueprint()
     view = bp.root_container.contents[0]
     assert isinstance(view, rrb.Spatial3DView)
     props = repr(view.properties)
-    assert f"/world/robot/{ROBOT_NAME}/visual_geometries/base_link" in props  # the camera tracks the base
+    # the camera tracks the base's box: an entity that holds data (base_link's entity holds none, and
+    # the camera stood still while the base drove off)
+    assert f"/{FOLLOW}" in props
     assert f"- /world/robot/{ROBOT_NAME}/collision_geometries/**" in repr(view.contents)
     assert bp.time_panel.timeline == TIMELINE
+
+
+def test_the_tracked_box_encloses_the_robot_and_is_drawn(tmp_path):
+    """Rerun tracks the bounding-box centre of what it draws: the box's two corners move with the base,
+    are not fully transparent (those are not drawn, so not bounded) and enclose the robot."""
+    import numpy as np
+    from rerun.chunk import RrdReader
+
+    from services.replay import FOLLOW
+
+    mcap_path = tmp_path / "s.mcap"
+    _record(mcap_path, ticks=300)
+    replay(mcap_path, rrd=tmp_path / "s.rrd", urdf=None)
+    states = {s.header.sim_time_ns: s for s in read_recording(mcap_path).get("sim/state")}
+    (chunk,) = [
+        c for c in RrdReader(tmp_path / "s.rrd").stream().to_chunks() if c.entity_path == f"/{FOLLOW}"
+    ]
+    batch = chunk.to_record_batch()
+    t_ns = batch.column("sim_time").cast("int64").to_pylist()
+    for t, corners, colors in zip(
+        t_ns,
+        batch.column("Points3D:positions").to_pylist(),
+        batch.column("Points3D:colors").to_pylist(),
+        strict=True,
+    ):
+        s = states[t]
+        centre = np.mean(corners, axis=0)
+        assert np.allclose(centre[:2], [s.base_x, s.base_y], atol=1e-6)
+        lo, hi = np.array(corners)
+        assert np.all(hi - lo >= [1.5, 1.5, 1.1])  # the base (0.93 x 0.70 m) and the arm above it
+        assert all(c & 0xFF > 0 for c in colors)  # alpha > 0: drawn, so bounded
 
 
 def test_replay_without_robot_description_still_shows_the_rest(tmp_path):

@@ -1,9 +1,13 @@
 """Workflow 3 as a user sees it: a fresh run's run.rrd in Rerun's web viewer, in headless Chromium
 (Debian's package, driven by Playwright with the system browser; `make test` installs both it and
 tesseract). The checks are on the screenshot, taken once the data has loaded: the 3-D view shows the
-base path and the EE reference in their colours, and the time panel reads sim_time (OCR).
+base path and the EE reference in their colours, and the time panel reads sim_time (OCR). The camera
+follows the robot over the whole run: with the time cursor moved back to the start (typed into the
+time panel's field), the robot is drawn where it was at the end (before, the tracked entity held no
+data and the view stood still while the base drove off).
 
-IRMPC_SCREENSHOT=docs/replay.png keeps the screenshot (the README's)."""
+IRMPC_SCREENSHOT=docs/replay.png keeps the screenshot (the README's), IRMPC_SCREENSHOT_START the one
+at the start."""
 
 import os
 import re
@@ -37,6 +41,9 @@ CHROMIUM_ARGS = [
 ]
 MIN_COLOURFUL = 3000  # of the 3-D view's ~0.44 Mpx; a 6 s linear run gives ~10 000
 LOAD_TIMEOUT_S = 120.0  # the page needs ~25 s to load its data on a loaded 2-core machine
+TIME_FIELD = (390, 585)  # the time panel's time field in VIEWPORT (the cursor's time, editable)
+MIN_ROBOT = 500  # dark-grey pixels of the Scout's tyres and the Panda's dark parts; ~2400 drawn
+FOLLOW_TOL_PX = 20  # robot's shift on screen between start and end; ~0 when followed, ~40+ when not
 
 pytestmark = [
     pytest.mark.slow,
@@ -60,6 +67,32 @@ def view3d(rgb: np.ndarray) -> np.ndarray:
     """The 3-D view's part of the screenshot: the left two thirds, below the top bar, above the time panel."""
     h, w, _ = rgb.shape
     return rgb[int(h * 0.06) : int(h * 0.8), : int(w * 0.64)]
+
+
+def robot_pixels(rgb: np.ndarray) -> np.ndarray:
+    """Mask of the dark neutral grey the robot is drawn in (tyres, the Panda's dark parts); nothing
+    else in the scene is that dark and that grey."""
+    c = rgb.astype(int)
+    return (c.max(axis=2) < 90) & (c.max(axis=2) - c.min(axis=2) < 12)
+
+
+def robot_on_screen(png: Path) -> tuple[int, np.ndarray]:
+    """(pixels, centroid (x, y)) of the robot in the 3-D view, below its title bar."""
+    from PIL import Image
+
+    rgb = np.asarray(Image.open(png).convert("RGB"))
+    h, w, _ = rgb.shape
+    mask = robot_pixels(rgb[int(h * 0.1) : int(h * 0.8), : int(w * 0.64)])
+    ys, xs = np.nonzero(mask)
+    return int(mask.sum()), np.array([xs.mean(), ys.mean()]) if xs.size else np.full(2, np.nan)
+
+
+def seek(page: object, t_s: float) -> None:
+    """Move the time cursor to `t_s` by typing it into the time panel's field."""
+    page.mouse.dblclick(*TIME_FIELD)
+    page.keyboard.press("Control+A")
+    page.keyboard.type(f"{t_s:g}")
+    page.keyboard.press("Enter")
 
 
 def time_panel_text(png: Path) -> str:
@@ -113,7 +146,7 @@ def test_the_web_viewer_shows_the_run_on_sim_time(fresh_rrd, tmp_path):
         env={**os.environ, "BROWSER": "true"},  # rerun must not open a browser of its own
     )
     url = f"http://127.0.0.1:{web}?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy&renderer=webgl"
-    png = tmp_path / "replay.png"
+    png, start_png = tmp_path / "replay.png", tmp_path / "replay_start.png"
     found: dict[str, int] = {}
     try:
         with sync_playwright() as pw:
@@ -147,16 +180,27 @@ def test_the_web_viewer_shows_the_run_on_sim_time(fresh_rrd, tmp_path):
                     time.sleep(3.0)  # the panels settle
                     page.screenshot(path=str(png))
                     break
+            seek(page, 0.0)  # back to the start (playback goes on, slowly on a software rasterizer)
+            time.sleep(5.0)
+            page.screenshot(path=str(start_png))
             browser.close()
     finally:
         viewer.terminate()
         viewer.wait(timeout=30)
-    keep = os.environ.get("IRMPC_SCREENSHOT")
-    if keep:
-        shutil.copyfile(png, keep)
+    for src, env in ((png, "IRMPC_SCREENSHOT"), (start_png, "IRMPC_SCREENSHOT_START")):
+        if os.environ.get(env) and src.is_file():
+            shutil.copyfile(src, os.environ[env])
     # the 3-D view is not empty: the robot and the heat map in colour, the EE reference in its green
     assert found.get("colourful", 0) > MIN_COLOURFUL and found.get("ee_reference", 0) > 0, found
     # the time panel is on sim time (the only timeline; before, log time was there too)
     text = time_panel_text(png)
     assert re.search(r"sim.?time", text), text
     assert re.search(r"\+\d+(\.\d+)?\s?s", text), text  # a sim-time position such as "+6.000s"
+    # the camera follows the robot: at the start it is drawn where it is at the end
+    start_text = time_panel_text(start_png)
+    t_start = [float(x) for x in re.findall(r"\+(\d+\.\d+)\s?s", start_text)]
+    assert t_start and min(t_start) < 2.0, start_text  # the cursor went back (the run is 6 s)
+    (n_end, at_end), (n_start, at_start) = robot_on_screen(png), robot_on_screen(start_png)
+    assert n_end > MIN_ROBOT and n_start > MIN_ROBOT, (n_end, n_start)
+    shift = float(np.linalg.norm(at_end - at_start))
+    assert shift < FOLLOW_TOL_PX, (shift, at_start, at_end)
