@@ -213,3 +213,51 @@ def test_replay_errors_are_clear(tmp_path):
         read_recording(truncated)
     with pytest.raises(ServicesError, match="exactly one of"):
         replay(two, robot="a")
+
+
+def _hue_name(rgba: int) -> str:
+    """The colour name of a packed 0xRRGGBBAA, by hue."""
+    import colorsys
+
+    r, g, b = ((rgba >> s) & 0xFF for s in (24, 16, 8))
+    h = colorsys.rgb_to_hsv(r / 255, g / 255, b / 255)[0] * 360
+    for name, lo, hi in (
+        ("orange", 15, 45),
+        ("yellow", 45, 70),
+        ("green", 70, 170),
+        ("cyan", 170, 205),
+        ("blue", 205, 260),
+        ("magenta", 280, 340),
+    ):
+        if lo <= h < hi:
+            return name
+    return "red" if h >= 340 or h < 15 else "purple"
+
+
+def test_colours_are_as_the_readme_says(replayed):
+    """Each colour the README's replay section names is the one the .rrd holds (solve times: mpc
+    magenta, irm cyan; before, two near-identical blues)."""
+    from rerun.chunk import RrdReader
+
+    _, rrd, _ = replayed
+    readme = " ".join((ROOT / "README.md").read_text().split())
+    documented = {  # entity, colour component: the README's words for it
+        "/metrics/solve_ms/mpc": ("SeriesLines:colors", "magenta", "solve times (mpc magenta"),
+        "/metrics/solve_ms/irm": ("SeriesLines:colors", "cyan", "irm cyan)"),
+        "/world/base/path": ("LineStrips3D:colors", "blue", "the base path (blue)"),
+        "/world/mpc/plan": ("LineStrips3D:colors", "magenta", "MPC plan (magenta"),
+        "/world/mpc/reference": ("Points3D:colors", "yellow", "its IRM references yellow"),
+        "/world/ee/reference_path": ("LineStrips3D:colors", "green", "the EE reference (green line)"),
+        "/world/ee/actual_path": ("LineStrips3D:colors", "orange", "actual path (orange)"),
+    }
+    logged: dict[str, set[str]] = collections.defaultdict(set)
+    for chunk in RrdReader(rrd).stream().to_chunks():
+        if chunk.entity_path in documented:
+            column = documented[chunk.entity_path][0]
+            batch = chunk.to_record_batch()
+            if column in batch.schema.names:
+                for row in batch.column(column).to_pylist():
+                    logged[chunk.entity_path] |= {_hue_name(c) for c in row or []}
+    for entity, (_, colour, words) in documented.items():
+        assert words in readme, (entity, words)
+        assert logged[entity] == {colour}, (entity, logged[entity], colour)
