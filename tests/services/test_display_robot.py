@@ -219,3 +219,47 @@ def test_missing_meshes_fall_back_to_the_urdfs_shapes_and_say_so_once(tmp_path, 
     said = [r.getMessage() for r in caplog.records if "Panda meshes" in r.getMessage()]
     assert len(said) == 1 and "make meshes" in said[0], said
     assert summary.rows["world/robot/geometry"] == 1 and summary.rows["world/robot/joints/panda_joint1"] == 10
+
+
+@needs_meshes
+def test_the_built_meshes_are_what_the_manifest_says():
+    import hashlib
+    import json
+
+    mesh_dir = default_dir()
+    manifest = json.loads((mesh_dir / "manifest.json").read_text())
+    desc = load_description()
+    assert manifest["source"] == desc.source and set(manifest["links"]) == set(desc.links)
+    for link, entry in manifest["links"].items():
+        data = (mesh_dir / f"{link}.glb").read_bytes()
+        assert data[:4] == b"glTF" and hashlib.sha256(data).hexdigest() == entry["sha256"], link
+        assert entry["faces"] > 1000, link  # a real mesh, not a placeholder
+    assert "Apache License" in (mesh_dir / "LICENSE").read_text()
+
+
+def test_the_build_says_how_to_fetch_the_wheel_when_it_is_missing(tmp_path, capsys, monkeypatch):
+    from services.display_robot import build
+
+    monkeypatch.setattr(build, "installed_source", lambda desc: None)
+    assert build.main(["--wheels", str(tmp_path), "-o", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "pip download example-robot-data==6.0.0 --no-deps" in err, err
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_command_line_draws_shapes_on_request(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    from tests.procs import ROOT
+
+    mcap_path = tmp_path / "s.mcap"
+    _record(mcap_path, ticks=100)
+    argv = [sys.executable, "-m", "services.cli", "replay", str(mcap_path), "--rrd", str(tmp_path / "s.rrd")]
+    res = subprocess.run(
+        argv + ["--no-meshes", "--json"], capture_output=True, text=True, timeout=120, cwd=ROOT
+    )
+    assert res.returncode == 0, res.stderr
+    assert json.loads(res.stdout)["robot_geometry"] == "shapes"
+    assert "Panda meshes" not in res.stderr  # asked for: nothing to warn about
