@@ -8,7 +8,8 @@ What it shows, on the `sim_time` timeline (seconds of simulation time; the only 
   frame: the Panda's real meshes (one Asset3D per link, services/display_robot, built by `make meshes`)
   and the URDF's shapes for the Scout base, or the URDF's shapes throughout when the meshes are not built
   (said once);
-- `/world/base/position` and the whole base path `/world/base/path`; the MPC plans `/world/mpc/plan`
+- `/world/base/position` and the whole base path `/world/base/path`, and `/world/base/follow`, the
+  near-transparent box around the robot that the camera tracks; the MPC plans `/world/mpc/plan`
   and their IRM references `/world/mpc/reference`;
 - the EE: `/world/ee/actual` (and path), `/world/ee/reference`, the horizons `/world/ee/horizon`;
 - the IRM map as a heat map on the ground, `/world/irm/map`; obstacles, `/world/obstacles`;
