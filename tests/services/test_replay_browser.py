@@ -204,3 +204,27 @@ def test_the_web_viewer_shows_the_run_on_sim_time(fresh_rrd, tmp_path):
     assert n_end > MIN_ROBOT and n_start > MIN_ROBOT, (n_end, n_start)
     shift = float(np.linalg.norm(at_end - at_start))
     assert shift < FOLLOW_TOL_PX, (shift, at_start, at_end)
+
+
+def test_a_real_runs_rrd_draws_every_panda_link_with_its_mesh(fresh_rrd):
+    """The run.rrd that `irmpc run` wrote (a real 6 s run): one static glTF Asset3D per Panda link, in
+    that link's frame (when the meshes are built: `make test` builds them)."""
+    from rerun.chunk import RrdReader
+
+    from services.display_robot import default_dir, load_description, missing_meshes
+
+    desc = load_description()
+    if missing_meshes(desc, default_dir()):
+        pytest.skip(f"no built Panda meshes in {default_dir()} (make meshes)")
+    assets: dict[str, dict] = {}
+    for chunk in RrdReader(fresh_rrd).stream().to_chunks():
+        if "/visual_geometries/" in chunk.entity_path and chunk.is_static:
+            batch = chunk.to_record_batch()
+            row = assets.setdefault(chunk.entity_path, {})
+            for name in batch.schema.names:
+                row[name] = batch.column(name)[0].as_py()
+    prefix = "/world/robot/panda_scout/visual_geometries"
+    for link in desc.links:
+        row = assets.get(f"{prefix}/{link}/visual_0", {})
+        assert row.get("Asset3D:media_type") == ["model/gltf-binary"], (link, sorted(row))
+        assert row.get("CoordinateFrame:frame") == [link], link
