@@ -2,10 +2,14 @@
 
 What it shows, on the `sim_time` timeline (seconds of simulation time; the only timeline: no log time):
 
-- `/world/robot/...`: the robot's geometry from its URDF (sim/robot/panda_scout.urdf), posed from the
-  recorded states: the base (world -> base_link) in `/world/robot/base_tf`, each arm joint in
-  `/world/robot/joints/<joint>` (Rerun's named-frame transforms);
-- `/world/base/position` and the whole base path `/world/base/path`; the MPC plans `/world/mpc/plan`
+- `/world/robot/...`: the robot, posed from the recorded states: the base (world -> base_link) in
+  `/world/robot/base_tf`, each arm joint in `/world/robot/joints/<joint>` (Rerun's named-frame
+  transforms, from the kinematic URDF sim/robot/panda_scout.urdf); its geometry static, in each link's
+  frame: the Panda's real meshes (one Asset3D per link, services/display_robot, built by `make meshes`)
+  and the URDF's shapes for the Scout base, or the URDF's shapes throughout when the meshes are not built
+  (said once);
+- `/world/base/position` and the whole base path `/world/base/path`, and `/world/base/follow`, the
+  near-transparent box around the robot that the camera tracks; the MPC plans `/world/mpc/plan`
   and their IRM references `/world/mpc/reference`;
 - the EE: `/world/ee/actual` (and path), `/world/ee/reference`, the horizons `/world/ee/horizon`;
 - the IRM map as a heat map on the ground, `/world/irm/map`; obstacles, `/world/obstacles`;
@@ -23,6 +27,7 @@ from __future__ import annotations
 
 import json
 import logging
+import tempfile
 from collections import defaultdict
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -48,6 +53,7 @@ TIMELINE = "sim_time"
 ARM_JOINTS: tuple[str, ...] = tuple(f"panda_joint{i}" for i in range(1, 8))
 WORLD = "world"
 ROBOT_PREFIX = "world/robot"
+DEFAULT_DISPLAY: Path = Path("<default display dir>")  # sentinel: services.display_robot.default_dir()
 
 
 @dataclass
@@ -193,6 +199,8 @@ def read_run(path: Path | str, robot: str | None = None) -> Recording:
     return read_segments(segments, robot)[0]
 
 
+FOLLOW = "world/base/follow"  # the camera's tracked entity (blueprint)
+FOLLOW_BOX = (np.array([-0.9, -0.9, 0.0]), np.array([0.9, 0.9, 1.2]))  # around the base [m]
 EE_ERROR = "metrics/ee_error_um"
 RUN_FIGURES = "metrics/run/figures"
 METRICS_FILE = "metrics.json"  # the run's figures beside its run.mcap (services/experiments/runner.py)
@@ -220,10 +228,13 @@ def blueprint(robot_name: str = ROBOT_NAME) -> object:
                 name="robot, plan and IRM map",
                 origin=f"/{WORLD}",
                 contents=[f"+ /{WORLD}/**", f"- {robot}/collision_geometries/**"],
+                # the camera follows the base's box (FOLLOW): its centre, from this direction and
+                # distance (Rerun keeps the eye's offset from the look target, or 1.5 x the box's
+                # bounding-sphere radius when the data is there first; both are ~2.1 m)
                 eye_controls=rrb.EyeControls3D(
-                    position=(-2.2, -2.6, 2.0),
-                    look_target=(0.0, 0.0, 0.5),
-                    tracking_entity=f"{robot}/visual_geometries/base_link",
+                    position=(-1.25, -1.48, 1.45),
+                    look_target=(0.0, 0.0, 0.6),
+                    tracking_entity=f"/{FOLLOW}",
                 ),
             ),
             rrb.Vertical(
@@ -293,16 +304,37 @@ def figures_markdown(figures: dict) -> str:
     return head + "\n\n" + "\n".join(rows) + "\n"
 
 
+def _visual_shapes(urdf_text: str) -> list[tuple[str, int, str]]:
+    """(link, index, geometry tag) of every <visual> in a URDF, in the order Rerun's loader names them
+    (`visual_geometries/<link>/visual_<index>`)."""
+    import xml.etree.ElementTree as ET
+
+    out = []
+    for link in ET.fromstring(urdf_text).iter("link"):
+        for i, visual in enumerate(link.findall("visual")):
+            geometry = visual.find("geometry")
+            kind = geometry[0].tag if geometry is not None and len(geometry) else ""
+            out.append((link.get("name", ""), i, kind))
+    return out
+
+
 class _Logger:
     """Logs a Recording to the current Rerun stream, counting rows per entity."""
 
     def __init__(
-        self, rec: Recording, urdf: Path | None, robot_hz: float, figures: dict | None = None
+        self,
+        rec: Recording,
+        urdf: Path | None,
+        robot_hz: float,
+        figures: dict | None = None,
+        display_dir: Path | None = None,
     ) -> None:
         self.rec = rec
         self.figures = figures or {}
         self.urdf = urdf
         self.robot_hz = robot_hz
+        self.display_dir = display_dir
+        self.geometry = "none"  # how the robot was drawn: meshes, shapes (the URDF's) or none
         self.rows: dict[str, int] = defaultdict(int)
 
     def _columns(self, entity: str, times_s: np.ndarray, columns: object) -> None:
@@ -352,6 +384,21 @@ class _Logger:
         base = np.array([true_base_pose(s) for s in states])[keep]  # (n, 3) the truth
         base_xyz = np.column_stack([base[:, 0], base[:, 1], np.zeros(len(base))])
         self._columns("world/base/position", ts, rr.Points3D.columns(positions=base_xyz))
+        # what the camera follows (the blueprint's tracking entity): two points at the corners of a box
+        # around the robot, all but transparent (Rerun tracks an entity's bounding-box centre, and
+        # bounds only what it draws: the base_link entity itself holds no data, and a fully
+        # transparent point is not drawn)
+        lo, hi = base_xyz + FOLLOW_BOX[0], base_xyz + FOLLOW_BOX[1]
+        n = len(ts)
+        self._columns(
+            FOLLOW,
+            ts,
+            rr.Points3D.columns(
+                positions=np.stack([lo, hi], axis=1).reshape(-1, 3),
+                colors=[(255, 255, 255, 1)] * 2 * n,
+                radii=[1e-3] * 2 * n,
+            ).partition([2] * n),
+        )
         self._static("world/base/path", rr.LineStrips3D([base_xyz], colors=[COLORS["base_path"]], radii=0.01))
         ee = _positions(true_ee_pose(s) for s in states)[keep]
         n = len(ts)
@@ -371,8 +418,7 @@ class _Logger:
             return
         from rerun.urdf import UrdfTree
 
-        rr.log_file_from_path(self.urdf, entity_path_prefix=ROBOT_PREFIX, static=True)
-        self.rows[f"{ROBOT_PREFIX}/geometry"] += 1
+        self.log_geometry()
         tree = UrdfTree.from_file_path(self.urdf, entity_path_prefix=ROBOT_PREFIX)
         root = tree.root_link().name
         half = base[:, 2] / 2
@@ -401,6 +447,43 @@ class _Logger:
                 ts,
                 joint.compute_transform_columns(q[:, j].tolist(), clamp=False),
             )
+
+    def log_geometry(self) -> None:
+        """The robot's geometry, static, each part in its link's frame: the Panda's meshes (the display
+        description's, services/display_robot) when they are built, else the URDF's shapes (said once)."""
+        import rerun as rr
+
+        from services.display_robot import display_urdf_text, load_description, missing_meshes
+
+        assert self.urdf is not None
+        urdf = self.urdf
+        with tempfile.TemporaryDirectory() as tmp:
+            if self.display_dir is not None:
+                desc = load_description()
+                missing = missing_meshes(desc, self.display_dir)
+                if not missing:
+                    urdf = Path(tmp) / self.urdf.name
+                    urdf.write_text(display_urdf_text(self.urdf.read_text(), desc, self.display_dir))
+                    self.geometry = "meshes"
+                else:
+                    log.warning(
+                        "no Panda meshes for %s in %s (`make meshes` builds them): drawing the robot "
+                        "with the URDF's shapes",
+                        ", ".join(missing),
+                        self.display_dir,
+                    )
+            if self.geometry != "meshes":
+                self.geometry = "shapes"
+            # read before it returns, so the temporary copy may go
+            rr.log_file_from_path(urdf, entity_path_prefix=ROBOT_PREFIX, static=True)
+            shapes = _visual_shapes(urdf.read_text())
+        self.rows[f"{ROBOT_PREFIX}/geometry"] += 1
+        # the loader draws boxes and cylinders as wireframes (the base looked like a cage): fill them
+        fill = {"box": rr.Boxes3D, "cylinder": rr.Cylinders3D}
+        for link, i, kind in shapes:
+            if kind in fill:
+                entity = f"{ROBOT_PREFIX}/{ROBOT_NAME}/visual_geometries/{link}/visual_{i}"
+                rr.log(entity, fill[kind].from_fields(fill_mode="solid"), static=True)
 
     # -- EE reference and error --------------------------------------------------------------------
 
@@ -583,6 +666,7 @@ class ReplaySummary:
     rows: dict[str, int]
     skipped: int
     output: str
+    robot_geometry: str = "none"  # meshes (the Panda's, services/display_robot), shapes (the URDF's) or none
 
 
 def replay(
@@ -595,10 +679,12 @@ def replay(
     robot: str | None = None,
     robot_hz: float = 100.0,
     figures: dict | None = None,
+    display_dir: Path | str | None = DEFAULT_DISPLAY,
 ) -> ReplaySummary:
     """Replay `path` into Rerun: to an .rrd file, a spawned viewer, or a viewer at `connect` (exactly
     one). `robot_hz` caps the rate of robot poses logged (0: every state). `figures`: the run's metrics
-    (default: `metrics.json` beside the recording, when there is one)."""
+    (default: `metrics.json` beside the recording, when there is one). `display_dir`: the built Panda
+    meshes (services/display_robot; None: the URDF's shapes)."""
     import rerun as rr
 
     chosen = [
@@ -625,7 +711,17 @@ def replay(
     else:
         rr.connect_grpc(connect, default_blueprint=bp)
         output = f"viewer at {connect}"
-    logger = _Logger(rec, Path(urdf) if urdf is not None else None, robot_hz, figures)
+    if display_dir is DEFAULT_DISPLAY:
+        from services.display_robot import default_dir
+
+        display_dir = default_dir()
+    logger = _Logger(
+        rec,
+        Path(urdf) if urdf is not None else None,
+        robot_hz,
+        figures,
+        Path(display_dir) if display_dir is not None else None,
+    )
     try:
         logger.log_all()
     finally:
@@ -637,4 +733,5 @@ def replay(
         rows=dict(sorted(logger.rows.items())),
         skipped=rec.skipped,
         output=output,
+        robot_geometry=logger.geometry,
     )
