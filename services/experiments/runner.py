@@ -75,7 +75,7 @@ class RunSettings:
     base_cmd_delay_periods: int = 1
     irm_map: Path | None = None  # the voxel map (irm-* planners, and the MPC's in-process fallback)
     irm_weights: Path | None = None  # the network (irm-learned)
-    start_timeout_s: float = 120.0
+    start_timeout_s: float = 300.0  # a loaded machine starts six Python processes (torch, MuJoCo) slowly
     robot: str = "robot0"
     bus: str = "peer"  # one of BUSES: peer to peer (the sim listens), or clients of a router process
     clock: str = "lockstep"  # the sim's: lockstep (repeatable) or realtime (1 kHz wall clock)
