@@ -44,6 +44,7 @@ from typing import NamedTuple
 import mujoco
 import numpy as np
 
+from schemas import irmpc_pb2 as pb
 from services.errors import ServicesError
 from sim.kinematics import ArmDynamics, ArmKinematics
 from sim.robot import Robot, load_robot
@@ -524,6 +525,79 @@ class JointPlanTrack:
             return self.q[0].copy()
         x = (t_ns - self.start_ns) * 1e-9
         return np.array([np.interp(x, self._t_s, self.q[:, j]) for j in range(7)])
+
+
+class PostureBook:
+    """The joint plans a whole-body planner sent, as the controller's null-space posture target.
+
+    At most `keep` plans are kept, by start time. The target at a state (sim time t, tick k) is the newest
+    plan that started at least one MPC period (`mpc_period_ticks` ticks) before t, interpolated at t,
+    while it covers t (`JointPlanTrack.at`); the plans older than it are dropped (superseded). Pure: the
+    arm service guards it with its lock, the in-process runner calls it as it is.
+    """
+
+    def __init__(self, mpc_period_ticks: int, keep: int = 8) -> None:
+        if mpc_period_ticks < 1 or keep < 1:
+            raise ArmControllerError(
+                f"PostureBook needs mpc_period_ticks >= 1 and keep >= 1, got {mpc_period_ticks}, {keep}"
+            )
+        self.mpc_period_ticks, self.keep = mpc_period_ticks, keep
+        self._plans: list[JointPlanTrack] = []  # oldest first
+
+    def __len__(self) -> int:
+        return len(self._plans)
+
+    def add(self, plan: JointPlanTrack) -> None:
+        self._plans.append(plan)
+        self._plans.sort(key=lambda p: p.start_ns)
+        del self._plans[: -self.keep]  # a few in flight at most
+
+    def clear(self) -> None:
+        self._plans.clear()
+
+    def target(self, sim_time_ns: int, tick: int) -> np.ndarray | None:
+        """The posture target (7,) [rad] at a state's sim time and tick, or None."""
+        if tick <= 0 or not self._plans:
+            return None
+        delay_ns = (sim_time_ns // tick) * self.mpc_period_ticks  # one MPC period in sim time
+        active = None
+        for i, plan in enumerate(self._plans):
+            if plan.start_ns + delay_ns <= sim_time_ns:
+                active = i
+        if active is None:
+            return None
+        del self._plans[:active]  # older plans are superseded
+        return self._plans[0].at(sim_time_ns)
+
+
+class HorizonSampler:
+    """The EE reference over the MPC's horizon as the arm publishes it (`arm/ee_horizon`): `steps` poses and
+    twists of the trajectory `dt_s` [s] apart from the task time on, stamped in sim time."""
+
+    def __init__(self, trajectory: Trajectory, steps: int, dt_s: float) -> None:
+        self.trajectory, self.steps, self.dt_s = trajectory, steps, dt_s
+        self._offsets_ns = [int(round(k * dt_s * 1e9)) for k in range(steps)]
+
+    def message(self, sim_time_ns: int, task_ns: int | None = None, paused: bool = False) -> pb.EeHorizon:
+        """The EeHorizon of the state at `sim_time_ns`, from task time `task_ns` [ns] (None: sim time); a
+        paused task holds its pose, at rest, over the whole horizon."""
+        msg = pb.EeHorizon()
+        msg.header.sim_time_ns = sim_time_ns
+        t_s = (sim_time_ns if task_ns is None else task_ns) * 1e-9
+        sample = self.trajectory.sample_lists
+        poses, twist = msg.T_world_ee, []
+        for k in range(self.steps):
+            pos, quat, vel, omega, _, _ = sample(t_s if paused else t_s + k * self.dt_s)
+            if paused:
+                vel, omega = [0.0] * 3, [0.0] * 3
+            p = poses.add()
+            p.x, p.y, p.z = pos
+            p.qw, p.qx, p.qy, p.qz = quat
+            twist += vel
+            twist += omega
+        msg.sim_time_ns.extend([sim_time_ns + dt_ns for dt_ns in self._offsets_ns])
+        msg.twist.extend(twist)
+        return msg
 
 
 def joint_plan_from_msg(msg: object) -> JointPlanTrack:

@@ -50,7 +50,8 @@ from services.arm.core import (
     ArmControllerError,
     ArmGains,
     ArmMeasurement,
-    JointPlanTrack,
+    HorizonSampler,
+    PostureBook,
     TaskClock,
     joint_plan_from_msg,
     measurement_from_msg,
@@ -102,7 +103,7 @@ class ArmService:
         self.clock = TaskClock(task_needs)
         self.mpc_period_ticks = mpc_period_ticks
         self.horizon_steps, self.horizon_dt_s = horizon_steps, horizon_dt_s
-        self._horizon_offsets_ns = [int(round(k * horizon_dt_s * 1e9)) for k in range(horizon_steps)]
+        self.horizons = HorizonSampler(controller.trajectory, horizon_steps, horizon_dt_s)
         self.bad = BadInput(log)
         self.counters = {
             "states": 0,
@@ -116,7 +117,7 @@ class ArmService:
             "task_paused_ticks": 0,
             "task_pauses": 0,
         }
-        self._plans: list[JointPlanTrack] = []  # received, oldest first; the active one is the newest started
+        self._plans = PostureBook(mpc_period_ticks)  # the joint plans received; the newest started is active
         self._plans_lock = threading.Lock()
         self._sequence = StateSequence()  # states continue the sim's run; a new run_id is a restart
         self._last_tick = -1
@@ -153,28 +154,14 @@ class ArmService:
         if plan is None:
             return
         with self._plans_lock:
-            self._plans.append(plan)
-            self._plans.sort(key=lambda p: p.start_ns)
-            del self._plans[:-8]  # a few in flight at most
+            self._plans.add(plan)
             self.counters["joint_plans"] += 1
 
     def posture_target(self, sim_time_ns: int, tick: int) -> np.ndarray | None:
         """The posture target at a state's sim time: the newest plan made at least one MPC period before
         it (tick), if the plan still covers that time."""
-        if tick <= 0:
-            return None
-        delay_ns = (sim_time_ns // tick) * self.mpc_period_ticks  # one MPC period in sim time
         with self._plans_lock:
-            if not self._plans:
-                return None
-            active = None
-            for i, plan in enumerate(self._plans):
-                if plan.start_ns + delay_ns <= sim_time_ns:
-                    active = i
-            if active is None:
-                return None
-            del self._plans[:active]  # older plans are superseded
-            return self._plans[0].at(sim_time_ns)
+            return self._plans.target(sim_time_ns, tick)
 
     def _on_state(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
@@ -248,24 +235,8 @@ class ArmService:
 
     def _publish_horizon(self, sim_time_ns: int, task_ns: int | None = None, paused: bool = False) -> None:
         """The EE reference over the horizon, stamped in sim time, from the task time on (a paused task:
-        the pose it holds, at rest, over the whole horizon)."""
-        msg = pb.EeHorizon()
-        msg.header.sim_time_ns = sim_time_ns
-        t_s = (sim_time_ns if task_ns is None else task_ns) * 1e-9
-        sample = self.controller.trajectory.sample_lists
-        poses, twist = msg.T_world_ee, []
-        for k in range(self.horizon_steps):
-            pos, quat, vel, omega, _, _ = sample(t_s if paused else t_s + k * self.horizon_dt_s)
-            if paused:
-                vel, omega = [0.0] * 3, [0.0] * 3
-            p = poses.add()
-            p.x, p.y, p.z = pos
-            p.qw, p.qx, p.qy, p.qz = quat
-            twist += vel
-            twist += omega
-        msg.sim_time_ns.extend([sim_time_ns + dt_ns for dt_ns in self._horizon_offsets_ns])
-        msg.twist.extend(twist)
-        self._hpub.put(msg)
+        the pose it holds, at rest, over the whole horizon; services.arm.core.HorizonSampler)."""
+        self._hpub.put(self.horizons.message(sim_time_ns, task_ns, paused))
         self.counters["horizons"] += 1
 
     def all_counters(self) -> dict[str, int]:

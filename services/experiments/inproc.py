@@ -44,7 +44,8 @@ from irm_model.learned import DEFAULT_WEIGHTS_PATH, LearnedBackend
 from schemas import irmpc_pb2 as pb
 from services.arm.core import (
     ArmController,
-    JointPlanTrack,
+    HorizonSampler,
+    PostureBook,
     TaskClock,
     joint_plan_from_msg,
     measurement_from_msg,
@@ -57,17 +58,10 @@ from services.irm.core import CoreConfig, IrmServiceCore
 from services.irm.messages import answer_query
 from services.irm.service import IrmSettings
 from services.mpc.core import IrmRequest, MpcCore
-from services.mpc.service import (
-    MpcServiceConfig,
-    build_core,
-    build_query,
-    guide_from_answer,
-    plan_to_msg,
-    state_from_msg,
-)
+from services.mpc.messages import irm_guide, irm_query, plan_to_msg, state_from_msg, wants_map
+from services.mpc.service import MpcServiceConfig, build_core
 from services.planner.core import PHYSICS_TICK_NS, PlannerCore, joint_plan_message, plan_message
 from services.planner.service import PlannerServiceConfig
-from services.planning import dynamics
 from services.planning.horizon import Horizon, HorizonBook, horizon_from_msg
 from services.planning.irm_guide import BackendIrm, IrmGuide
 from services.sim.clock import LockstepClock, Step
@@ -100,7 +94,8 @@ class InprocResult:
 
 class _Arm:
     """What services/arm/service.py's ArmService does per state, without the bus: the posture target of
-    the joint plans, the controller's step, the EE horizon on MPC ticks."""
+    the joint plans (services.arm.core.PostureBook), the controller's step, the EE horizon on MPC ticks
+    (services.arm.core.HorizonSampler)."""
 
     def __init__(self, controller: ArmController, settings: ArmSettings) -> None:
         self.controller = controller
@@ -108,29 +103,11 @@ class _Arm:
         # is sim time bit for bit, as in a distributed run without faults)
         self.clock = TaskClock(tuple(n.strip() for n in settings.task_needs.split(",") if n.strip()))
         self.mpc_period_ticks = settings.mpc_period_ticks
-        self.horizon_steps, self.horizon_dt_s = settings.horizon_steps, settings.horizon_dt_s
-        self._offsets_ns = [
-            int(round(k * settings.horizon_dt_s * 1e9)) for k in range(settings.horizon_steps)
-        ]
-        self._plans: list[JointPlanTrack] = []
+        self.horizons = HorizonSampler(controller.trajectory, settings.horizon_steps, settings.horizon_dt_s)
+        self.postures = PostureBook(settings.mpc_period_ticks, KEEP_PLANS)
 
     def add_plan(self, msg: pb.JointPlan) -> None:
-        self._plans.append(joint_plan_from_msg(msg))
-        self._plans.sort(key=lambda p: p.start_ns)
-        del self._plans[:-KEEP_PLANS]
-
-    def _posture_target(self, sim_time_ns: int, tick: int) -> np.ndarray | None:
-        if tick <= 0 or not self._plans:
-            return None
-        delay_ns = (sim_time_ns // tick) * self.mpc_period_ticks
-        active = None
-        for i, plan in enumerate(self._plans):
-            if plan.start_ns + delay_ns <= sim_time_ns:
-                active = i
-        if active is None:
-            return None
-        del self._plans[:active]
-        return self._plans[0].at(sim_time_ns)
+        self.postures.add(joint_plan_from_msg(msg))
 
     def step(self, msg: pb.RobotState) -> tuple[list[float], int, Horizon | None]:
         """The torque (a list, as ArmTorque carries it) for a state, its task time [ns], and the EE horizon
@@ -139,38 +116,20 @@ class _Arm:
         if msg.task_time_ns > 0:  # as the service (a restarted arm); no effect after the first tick
             self.clock.start_at(meas.tick, meas.sim_time_ns, int(msg.task_time_ns))
         task_ns, paused = self.clock.at_tick(meas.tick, meas.sim_time_ns)
-        q_posture = self._posture_target(meas.sim_time_ns, meas.tick)
+        q_posture = self.postures.target(meas.sim_time_ns, meas.tick)
         cmd = self.controller.step(meas, task_ns * 1e-9, q_posture, hold=paused)
         horizon = None
         if meas.tick % self.mpc_period_ticks == 0:
-            horizon = horizon_from_msg(self._horizon_msg(meas.sim_time_ns, task_ns, paused))
+            horizon = horizon_from_msg(self.horizons.message(meas.sim_time_ns, task_ns, paused))
         return cmd.tau.tolist(), task_ns, horizon
-
-    def _horizon_msg(self, sim_time_ns: int, task_ns: int, paused: bool) -> pb.EeHorizon:
-        msg = pb.EeHorizon()
-        msg.header.sim_time_ns = sim_time_ns
-        t_s = task_ns * 1e-9
-        sample = self.controller.trajectory.sample_lists
-        poses, twist = msg.T_world_ee, []
-        for k in range(self.horizon_steps):
-            pos, quat, vel, omega, _, _ = sample(t_s if paused else t_s + k * self.horizon_dt_s)
-            if paused:
-                vel, omega = [0.0] * 3, [0.0] * 3
-            p = poses.add()
-            p.x, p.y, p.z = pos
-            p.qw, p.qx, p.qy, p.qz = quat
-            twist += vel
-            twist += omega
-        msg.sim_time_ns.extend([sim_time_ns + dt_ns for dt_ns in self._offsets_ns])
-        msg.twist.extend(twist)
-        return msg
 
 
 # ------------------------------------------------------------------------------------------ the planners
 
 
 class _Mpc:
-    """services/mpc/service.py's MpcService.tick without the bus: begin, ask the IRM core, finish."""
+    """services/mpc/service.py's MpcService.tick without the bus: the core's tick (`MpcCore.tick`) with
+    the IRM core answering the query."""
 
     def __init__(self, core: MpcCore, irm: IrmServiceCore, cfg: MpcServiceConfig) -> None:
         self.core, self.irm, self.cfg = core, irm, cfg
@@ -183,12 +142,9 @@ class _Mpc:
         measured = state_from_msg(msg)
         # the service's "now" is the newest state it saw, at most a period past this one: far inside the
         # state timeout, so the stale check never fires in lockstep and the stamp itself is as good
-        start = self.core.begin(measured, horizon, measured.stamp_ns)
-        if isinstance(start, IrmRequest):
-            guide, why = self._ask_irm(start, measured.stamp_ns)
-            plan = self.core.finish(guide, why)
-        else:
-            plan = start
+        plan = self.core.tick(
+            measured, horizon, measured.stamp_ns, lambda r: self._ask_irm(r, measured.stamp_ns)
+        )
         self._ticks += 1
         cmd = (float(plan.cmd[0]), float(plan.cmd[1]))
         out = plan_to_msg(plan)
@@ -198,53 +154,32 @@ class _Mpc:
     def _ask_irm(self, request: IrmRequest, asked_at_ns: int) -> tuple[IrmGuide | None, str]:
         """The service's `_ask_irm` with the IRM core answering: the query stamped at the state's tick."""
         self._query_seq += 1
-        every = self.cfg.irm_map_every
-        q = build_query(
+        want_map = wants_map(self._ticks, self.cfg.irm_map_every)
+        core = self.core
+        q = irm_query(
+            request,
             self._query_seq,
-            self.core.robot_hash,
+            core.robot_hash,
+            core.config.irm.sigma_m,
             asked_at_ns,
-            request.times_ns,
-            request.T_world_ee,
-            request.base_xy_yaw,
-            self.core.config.irm.sigma_m,
-            want_map=every > 0 and self._ticks % every == 0,
-            map_radius_m=self.cfg.irm_map_radius_m,
+            want_map,
+            self.cfg.irm_map_radius_m,
         )
-        answer = answer_query(self.irm, q)
-        return guide_from_answer(answer, q, request.base_xy_yaw, request.state.stamp_ns, self.core.dt_ns)
+        return irm_guide(answer_query(self.irm, q), q, request, core.dt_ns)
 
 
 class _Planner:
-    """services/planner/service.py's PlannerService.tick without the bus."""
+    """services/planner/service.py's PlannerService.tick without the bus (`PlannerCore.tick`)."""
 
     def __init__(self, core: PlannerCore, period_ticks: int, cmd_delay_periods: int) -> None:
         self.core = core
         self.delay_ns = cmd_delay_periods * period_ticks * PHYSICS_TICK_NS
-        self._last_cmd = np.zeros(2)
-        wb = core.wholebody
-        self._reach_ns = int(
-            round((wb.config.horizon_steps * wb.config.dt_s if wb is not None else 0.0) * 1e9)
-        )
 
     def tick(
         self, msg: pb.RobotState, horizon: Horizon | None
     ) -> tuple[tuple[float, float], pb.MpcPlan, pb.JointPlan | None]:
-        delay_ns = self.delay_ns
         measured_ns = int(msg.header.sim_time_ns)
-        stamp = measured_ns + delay_ns
-        base = np.array([msg.base_x, msg.base_y, msg.base_yaw])
-        twist = np.array([msg.base_v, msg.base_omega])
-        q = np.array(msg.q) if len(msg.q) == 7 else np.full(7, np.nan)
-        if delay_ns and np.all(np.isfinite(base)):
-            base = dynamics.step(base, self._last_cmd, delay_ns * 1e-9)
-            twist = self._last_cmd.copy()
-            if len(msg.qd) == 7:
-                q = q + np.array(msg.qd) * (delay_ns * 1e-9)
-        ee = None
-        if horizon is not None:
-            ee = horizon.extended(stamp + self._reach_ns, 100_000_000)
-        out = self.core.step(stamp, base, twist, q, ee)
-        self._last_cmd = np.array([float(out.v_mps), float(out.omega_radps)])
+        out = self.core.tick(msg, horizon, self.delay_ns)
         joint = joint_plan_message(out, measured_ns, self.core.name)
         return (float(out.v_mps), float(out.omega_radps)), plan_message(out, measured_ns), joint
 

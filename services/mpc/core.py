@@ -6,6 +6,9 @@ A tick on the bus is two calls around the IRM query, which is the shell's:
     start = core.begin(measured, horizon, now_ns)    # -> IrmRequest, or a refusal (a BasePlan)
     plan = core.finish(answer | None, missing)       # -> BasePlan (the fallbacks applied here)
 
+`tick(measured, horizon, now_ns, ask)` is the two with the query in between (`ask(request)` -> (answer or
+None, why it is missing)), as the service and the in-process runner both run it.
+
 In-process callers (tests, the bench) use `step(state, ee, irm)`, the same tick with the IRM given as a
 guide or a callable, from a state that is already the one to plan from.
 
@@ -416,6 +419,21 @@ class MpcCore:
         tick, self._tick = self._tick, None
         notes = (*tick.notes, missing) if missing else tick.notes
         return self._solve(tick, answer, notes)
+
+    def tick(
+        self,
+        measured: BaseState,
+        horizon: Horizon | None,
+        now_ns: int,
+        ask: Callable[[IrmRequest], tuple[IrmGuide | IrmSource | None, str]],
+    ) -> BasePlan:
+        """One whole tick of `measured` (see `begin`): `ask(request)` gives the IRM's answer to the request,
+        or None and why there is none; a refused state or horizon never asks."""
+        start = self.begin(measured, horizon, now_ns)
+        if not isinstance(start, IrmRequest):
+            return start  # refused
+        answer, missing = ask(start)
+        return self.finish(answer, missing)
 
     def step(
         self,

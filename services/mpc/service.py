@@ -34,7 +34,6 @@ import argparse
 import dataclasses
 import json
 import logging
-import math
 import sys
 import time
 from collections import Counter
@@ -57,10 +56,19 @@ from services.bus import (
     service_of,
 )
 from services.mpc.config import MpcConfig
-from services.mpc.core import BasePlan, BaseState, IrmRequest, IrmSource, MpcCore
+from services.mpc.core import BasePlan, IrmRequest, IrmSource, MpcCore
 from services.mpc.fallback import FallbackGrid
+from services.mpc.messages import (
+    build_query,
+    guide_from_answer,
+    irm_guide,
+    irm_query,
+    plan_to_msg,
+    state_from_msg,
+    wants_map,
+)
 from services.mpc.obstacles import ObstacleMap
-from services.planning.horizon import Horizon, horizon_from_msg, matrix_to_pose, pose_to_matrix
+from services.planning.horizon import Horizon, horizon_from_msg, pose_to_matrix
 from services.planning.irm_guide import IrmGuide
 from services.planning.shell import PlannerShell, PlannerStall
 from services.settings import add_settings_arguments, comma_list, setting, settings_from_args
@@ -72,111 +80,6 @@ SERVICE = "mpc"
 PHYSICS_TICK_NS = 1_000_000  # the sim's 1 kHz tick
 LOCKSTEP_REASK_S = 0.05  # lockstep: an IRM query that found no queryable is asked again this much later [s]
 log = logging.getLogger("irmpc.mpc")
-
-
-# ------------------------------------------------------------------------------------------ pure helpers
-
-
-def state_from_msg(msg: pb.RobotState) -> BaseState:
-    """The base state of a RobotState, stamped with its sim time."""
-    return BaseState(
-        int(msg.header.sim_time_ns),
-        float(msg.base_x),
-        float(msg.base_y),
-        float(msg.base_yaw),
-        float(msg.base_v),
-        float(msg.base_omega),
-    )
-
-
-def build_query(
-    seq: int,
-    robot_hash: str,
-    stamp_ns: int,
-    times_ns: np.ndarray,
-    T_world_ee: np.ndarray,
-    base_xy_yaw: np.ndarray,
-    sigma_m: float,
-    want_map: bool = False,
-    map_radius_m: float = 1.0,
-) -> pb.IrmQuery:
-    """The IrmQuery for K steps: EE poses (K, 4, 4) and predicted base poses (K, 3) at times (K,) [ns]."""
-    msg = pb.IrmQuery(robot_hash=robot_hash, sigma_m=sigma_m, want_map=want_map, map_radius_m=map_radius_m)
-    msg.header.seq = seq
-    msg.header.sim_time_ns = int(stamp_ns)
-    msg.header.source = SERVICE
-    for T in T_world_ee:
-        matrix_to_pose(T, msg.T_world_ee.add())
-    msg.base_x.extend(base_xy_yaw[:, 0].tolist())
-    msg.base_y.extend(base_xy_yaw[:, 1].tolist())
-    msg.base_yaw.extend(base_xy_yaw[:, 2].tolist())
-    msg.sim_time_ns.extend(int(t) for t in times_ns)
-    return msg
-
-
-def guide_from_answer(
-    answer: pb.IrmAnswer, query_msg: pb.IrmQuery, base_xy_yaw: np.ndarray, stamp_ns: int, dt_ns: int
-) -> tuple[IrmGuide | None, str]:
-    """(guide, "") for an answer the core may use, or (None, why) for one that carries no usable values.
-
-    The guide keeps the answer's robot hash and values as they came: the core refuses another robot's map
-    and non-finite or out-of-range values itself, and names them (`irm_refused:wrong_robot:<hash>`, ...).
-    """
-    if answer.status == "error":
-        return None, f"irm_error:{answer.fallback_reason[:80] or 'no reason given'}"
-    if answer.query_seq != query_msg.header.seq:
-        return None, f"irm_refused:query_seq:{answer.query_seq}!={query_msg.header.seq}"
-    K = len(base_xy_yaw)
-    lens = {
-        len(answer.score),
-        len(answer.grad_x),
-        len(answer.grad_y),
-        len(answer.grad_yaw),
-        len(answer.centroid_x),
-        len(answer.centroid_y),
-        len(answer.centroid_yaw),
-    }
-    if lens != {K}:
-        return None, f"irm_refused:shape:{sorted(lens)}!={K}"
-    guide = IrmGuide(
-        base_xy_yaw=np.array(base_xy_yaw, dtype=np.float64),
-        score=np.array(answer.score, dtype=np.float64),
-        grad=np.stack((answer.grad_x, answer.grad_y, answer.grad_yaw), axis=1).astype(np.float64),
-        centroid=np.stack((answer.centroid_x, answer.centroid_y, answer.centroid_yaw), axis=1).astype(
-            np.float64
-        ),
-        stamp_ns=int(stamp_ns),
-        dt_ns=int(dt_ns),
-        backend=answer.backend,
-        robot_hash=answer.robot_hash,
-    )
-    return guide, ""
-
-
-def plan_to_msg(plan: BasePlan) -> pb.MpcPlan:
-    """The MpcPlan of a core plan."""
-    msg = pb.MpcPlan(
-        status=plan.status,
-        solve_ms=float(plan.timing_ms.get("qp", 0.0)),
-        fallback=plan.fallback_name,
-        iterations=int(plan.iterations),
-        irm_backend=plan.irm_backend,
-        reason=plan.reason,
-    )
-    msg.header.sim_time_ns = int(plan.stamp_ns)
-    msg.x.extend(plan.states[:, 0].tolist())
-    msg.y.extend(plan.states[:, 1].tolist())
-    msg.yaw.extend(plan.states[:, 2].tolist())
-    msg.v.extend(plan.inputs[:, 0].tolist())
-    msg.omega.extend(plan.inputs[:, 1].tolist())
-    msg.sim_time_ns.extend(int(t) for t in plan.times_ns)
-    msg.ref_x.extend(plan.refs[:, 0].tolist())
-    msg.ref_y.extend(plan.refs[:, 1].tolist())
-    msg.ref_yaw.extend(plan.refs[:, 2].tolist())
-    for name, value in plan.cost_terms.items():
-        if math.isfinite(value):
-            msg.cost_terms[name] = float(value)
-    return msg
 
 
 # ------------------------------------------------------------------------------------------ the shell
@@ -302,17 +205,15 @@ class MpcService(PlannerShell):
         if not self.alive("irm"):
             return None, "irm_absent", 0.0
         self._query_seq += 1
-        every = self.cfg.irm_map_every
-        q = build_query(
+        want_map = wants_map(tick_index, self.cfg.irm_map_every)
+        q = irm_query(
+            request,
             self._query_seq,
             self.core.robot_hash,
-            asked_at_ns,
-            request.times_ns,
-            request.T_world_ee,
-            request.base_xy_yaw,
             self.core.config.irm.sigma_m,
-            want_map=every > 0 and tick_index % every == 0,
-            map_radius_m=self.cfg.irm_map_radius_m,
+            asked_at_ns,
+            want_map,
+            self.cfg.irm_map_radius_m,
         )
         with self._lock:
             first = not self._irm_answered
@@ -351,9 +252,7 @@ class MpcService(PlannerShell):
         ms = 1e3 * (time.perf_counter() - t0)
         with self._lock:
             self._irm_answered = self._irm_ever_answered = True
-        guide, why = guide_from_answer(
-            answer, q, request.base_xy_yaw, request.state.stamp_ns, self.core.dt_ns
-        )
+        guide, why = irm_guide(answer, q, request, self.core.dt_ns)
         return guide, why, ms
 
     def tick(self, msg: pb.RobotState) -> BasePlan:
@@ -363,19 +262,18 @@ class MpcService(PlannerShell):
         with self._lock:
             now_ns = self._now_ns
             tick_index = self.counters["ticks"]
-        guide: IrmGuide | None = None
-        query_ms = 0.0
+        asked: list[tuple[IrmGuide | None, float]] = []  # the query's guide and wall time [ms], if asked
+
+        def ask(request: IrmRequest) -> tuple[IrmGuide | None, str]:
+            guide, why, ms = self._ask_irm(request, tick_index, measured.stamp_ns)
+            asked.append((guide, ms))
+            return guide, why
+
+        horizon = self.horizon_for(measured.stamp_ns)
         t1 = time.perf_counter()
-        start = self.core.begin(measured, self.horizon_for(measured.stamp_ns), now_ns)
-        if isinstance(start, IrmRequest):
-            core_s = time.perf_counter() - t1
-            guide, why, query_ms = self._ask_irm(start, tick_index, measured.stamp_ns)
-            t1 = time.perf_counter()
-            plan = self.core.finish(guide, why)
-            core_s += time.perf_counter() - t1
-        else:
-            plan = start  # refused
-            core_s = time.perf_counter() - t1
+        plan = self.core.tick(measured, horizon, now_ns, ask)
+        guide, query_ms = asked[0] if asked else (None, 0.0)
+        core_s = time.perf_counter() - t1 - 1e-3 * query_ms
         cmd = pb.BaseCmd(v=float(plan.cmd[0]), omega=float(plan.cmd[1]), for_tick=int(msg.tick))
         cmd.header.sim_time_ns = measured.stamp_ns if measured.finite() else now_ns
         self._cmd_pub.put(cmd)

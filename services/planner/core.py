@@ -15,7 +15,8 @@ from schemas import irmpc_pb2 as pb
 from services.errors import ServicesError
 from services.planner import get_planner
 from services.planner.errors import PlannerError
-from services.planning.horizon import EeHorizon
+from services.planning import dynamics
+from services.planning.horizon import EeHorizon, Horizon
 
 SERVICE = "planner"
 PHYSICS_TICK_NS = 1_000_000  # the sim's 1 kHz tick
@@ -67,9 +68,17 @@ class PlannerCore:
             )
             self.wholebody = self.entry(config)
         self._prev = (0.0, 0.0)
+        self._last_cmd = np.zeros(2)  # (v, omega) the sim applies until a tick's command takes effect
+
+    @property
+    def reach_ns(self) -> int:
+        """How far ahead of its state a tick needs the EE reference [ns] (the wholebody horizon; 0 else)."""
+        wb = self.wholebody
+        return int(round((wb.config.horizon_steps * wb.config.dt_s if wb is not None else 0.0) * 1e9))
 
     def reset(self) -> None:
         self._prev = (0.0, 0.0)
+        self._last_cmd = np.zeros(2)
         if self.wholebody is not None:
             self.wholebody.reset()
 
@@ -114,6 +123,27 @@ class PlannerCore:
             out = self._wholebody(stamp_ns, base, twist, q, ee)
         self._prev = (out.v_mps, out.omega_radps)
         out.tick_ms = 1e3 * (time.perf_counter() - t0)
+        return out
+
+    def tick(self, msg: pb.RobotState, horizon: Horizon | None, delay_ns: int = 0) -> PlannerOutput:
+        """One MPC tick of the state `msg` with the EE horizon of its tick (None: none came): the sim applies
+        the command from `delay_ns` [ns] of sim time later (its --base-cmd-delay-periods), so the plan starts
+        from the state predicted then, under the command it applies until then (joints at their current
+        rates), toward the horizon extended over the planner's reach; `step` plans it."""
+        stamp = int(msg.header.sim_time_ns) + delay_ns
+        base = np.array([msg.base_x, msg.base_y, msg.base_yaw])
+        twist = np.array([msg.base_v, msg.base_omega])
+        q = np.array(msg.q) if len(msg.q) == 7 else np.full(7, np.nan)
+        if delay_ns and np.all(np.isfinite(base)):
+            base = dynamics.step(base, self._last_cmd, delay_ns * 1e-9)
+            twist = self._last_cmd.copy()
+            if len(msg.qd) == 7:
+                q = q + np.array(msg.qd) * (delay_ns * 1e-9)
+        ee = None
+        if horizon is not None:
+            ee = horizon.extended(stamp + self.reach_ns, 100_000_000)
+        out = self.step(stamp, base, twist, q, ee)
+        self._last_cmd = np.array([float(out.v_mps), float(out.omega_radps)])
         return out
 
     def _wholebody(

@@ -46,7 +46,6 @@ from services.planner.core import (
     joint_plan_message,
     plan_message,
 )
-from services.planning import dynamics
 from services.planning.horizon import Horizon
 from services.planning.shell import PlannerShell
 from services.settings import add_settings_arguments, setting, settings_from_args
@@ -83,37 +82,21 @@ class PlannerService(PlannerShell):
         )
         self.core = core
         self.cmd_delay_periods = cmd_delay_periods
-        self._last_cmd = np.zeros(2)  # (v, omega) the sim applies until this tick's command takes effect
         self.tick_ms: list[float] = []
         self.solve_ms: list[float] = []
         self._joint_pub = Publisher(session, bus.key("planner/joint_plan"), pb.JointPlan, source=SERVICE)
 
     def reset_core(self) -> None:
         self.core.reset()
-        self._last_cmd = np.zeros(2)
 
     def handle(self, msg: pb.RobotState) -> PlannerOutput:
         return self.tick(msg, self.horizon_for(int(msg.header.sim_time_ns)))
 
     def tick(self, msg: pb.RobotState, horizon: Horizon | None) -> PlannerOutput:
-        # the sim applies this command from tick + delay (its --base-cmd-delay-periods): plan from the
-        # state predicted then, under the command it applies until then (joints: at their current rates)
-        delay_ns = self.cmd_delay_periods * self.period_ticks * PHYSICS_TICK_NS
+        # the sim applies this command from tick + delay (its --base-cmd-delay-periods): the core plans
+        # from the state predicted then (PlannerCore.tick)
         measured_ns = int(msg.header.sim_time_ns)  # messages are stamped with the tick they were computed at
-        stamp = measured_ns + delay_ns
-        base = np.array([msg.base_x, msg.base_y, msg.base_yaw])
-        twist = np.array([msg.base_v, msg.base_omega])
-        q = np.array(msg.q) if len(msg.q) == 7 else np.full(7, np.nan)
-        if delay_ns and np.all(np.isfinite(base)):
-            base = dynamics.step(base, self._last_cmd, delay_ns * 1e-9)
-            twist = self._last_cmd.copy()
-            if len(msg.qd) == 7:
-                q = q + np.array(msg.qd) * (delay_ns * 1e-9)
-        ee = None
-        if horizon is not None:
-            ee = horizon.extended(stamp + int(round(self._reach_s() * 1e9)), 100_000_000)
-        out = self.core.step(stamp, base, twist, q, ee)
-        self._last_cmd = np.array([float(out.v_mps), float(out.omega_radps)])
+        out = self.core.tick(msg, horizon, self.cmd_delay_periods * self.period_ticks * PHYSICS_TICK_NS)
         joint = joint_plan_message(out, measured_ns, self.core.name)
         if joint is not None:  # before the command: the arm has it before the sim's next tick
             self._joint_pub.put(joint)
@@ -131,10 +114,6 @@ class PlannerService(PlannerShell):
             if len(self.tick_ms) > 100_000:
                 del self.tick_ms[:-10_000], self.solve_ms[:-10_000]
         return out
-
-    def _reach_s(self) -> float:
-        wb = self.core.wholebody
-        return wb.config.horizon_steps * wb.config.dt_s if wb is not None else 0.0
 
     def all_counters(self) -> dict[str, int]:
         with self._lock:
