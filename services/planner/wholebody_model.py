@@ -21,6 +21,7 @@ import numpy as np
 
 from sim.kinematics import ArmKinematics, T_world_base
 from sim.robot import Robot
+from sim.trajectory import matrix_to_quat
 
 NX = 10  # (x, y, yaw, q1..q7)
 NU = 9  # (v, ω, qd1..qd7)
@@ -95,32 +96,13 @@ def skew(w: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
 
 
-def quat_wxyz_from_matrix(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) of a rotation matrix (Shepperd's method), with w ≥ 0."""
-    t = np.trace(R)
-    if t > 0.0:
-        s = 2.0 * np.sqrt(1.0 + t)
-        qt = np.array([0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s])
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        qt = np.array([(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s])
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        qt = np.array([(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s])
-    else:
-        s = 2.0 * np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        qt = np.array([(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s])
-    qt /= np.linalg.norm(qt)
-    return qt if qt[0] >= 0.0 else -qt
-
-
 def orientation_error(R_world_ee: np.ndarray, R_world_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """OCS2's quaternion distance e = vec(q_ref ⊗ q_ee⁻¹) (3,) and ∂e/∂ω (3, 3).
 
     ω is a world-frame rotation of the EE, R_ee → exp([ω]×) R_ee. With p = q_ref ⊗ q_ee⁻¹ (the quaternion
     of R_ref R_eeᵀ, w ≥ 0): p ⊗ (1, −ω/2) gives ∂e/∂ω = −½ (p_w I + [p_vec]×).
     """
-    p = quat_wxyz_from_matrix(R_world_ref @ R_world_ee.T)
+    p = matrix_to_quat(R_world_ref @ R_world_ee.T)  # Shepperd's method, unit, w >= 0
     return p[1:].copy(), -0.5 * (p[0] * np.eye(3) + skew(p[1:]))
 
 

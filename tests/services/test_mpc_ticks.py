@@ -5,8 +5,10 @@ answer, in-process source, hold); the prediction under the command delay is the 
 import numpy as np
 import pytest
 
+from schemas import irmpc_pb2 as pb
 from services.mpc.core import BasePlan, BaseState, IrmRequest
 from services.mpc.errors import MpcError
+from services.mpc.messages import irm_guide, irm_query, wants_map
 from services.planning import dynamics as dyn
 from services.planning.horizon import Horizon
 from services.planning.irm_guide import BackendIrm, IrmGuide
@@ -124,3 +126,57 @@ def test_bus_ticks_equal_in_process_steps_from_the_predicted_state(core_src):
         assert p.fallback == ((missing,) if missing else ()) + q.fallback
         last = p.cmd.copy()
         x = dyn.step(x, last, DT_NS * 1e-9)
+
+
+def test_tick_is_begin_the_query_and_finish(core_src):
+    """`MpcCore.tick` (what the service and the in-process runner run) equals begin/finish by hand, asks
+    once per tick that is not refused, and hands the answer's absence and why to the fallback chain."""
+    core, src = core_src
+    ref, _ = make_core(["irm.max_age_s=0.25"])
+    ref.cmd_delay_ns = DELAY_NS
+    x = SCENARIO.base_start.copy()
+    for i in range(8):
+        t = i * DT_NS
+        missing = "irm_timeout" if i % 3 == 2 else ""
+        asked = []
+
+        def ask(request, missing=missing, asked=asked):
+            asked.append(request)
+            return (None, missing) if missing else (answer_for(request, src), "")
+
+        hz = i != 5  # tick 5 has no horizon: refused, nothing asked
+        p = core.tick(BaseState(t, *x), bus_horizon(t) if hz else None, t, ask)
+        req, q = tick(ref, BaseState(t, *x), src, missing=missing, hz=hz)
+        assert len(asked) == (0 if req is None else 1)
+        if req is not None:
+            np.testing.assert_array_equal(asked[0].base_xy_yaw, req.base_xy_yaw)
+        np.testing.assert_array_equal(p.states, q.states)
+        np.testing.assert_array_equal(p.cmd, q.cmd)
+        assert (p.status, p.fallback) == (q.status, q.fallback)
+        x = dyn.step(x, p.cmd, DT_NS * 1e-9)
+
+
+def test_the_query_and_guide_of_a_request_round_trip_through_the_messages(core_src):
+    core, src = core_src
+    req = core.begin(BaseState(0, *SCENARIO.base_start), bus_horizon(0), 0)
+    q = irm_query(req, 3, core.robot_hash, 0.3, 0, want_map=wants_map(40, 20), map_radius_m=0.5)
+    assert (q.header.seq, q.header.sim_time_ns, q.header.source, q.want_map, q.map_radius_m) == (
+        3,
+        0,
+        "mpc",
+        True,
+        0.5,
+    )
+    assert len(q.T_world_ee) == len(req.times_ns) and list(q.sim_time_ns) == req.times_ns.tolist()
+    assert not wants_map(41, 20) and not wants_map(0, 0)
+    g = answer_for(req, src)
+    answer = pb.IrmAnswer(query_seq=3, robot_hash=g.robot_hash, backend=g.backend, status="ok")
+    answer.score.extend(g.score.tolist())
+    for i, name in enumerate(("x", "y", "yaw")):
+        getattr(answer, f"grad_{name}").extend(g.grad[:, i].tolist())
+        getattr(answer, f"centroid_{name}").extend(g.centroid[:, i].tolist())
+    guide, why = irm_guide(answer, q, req, core.dt_ns)
+    assert why == "" and guide.stamp_ns == req.state.stamp_ns
+    np.testing.assert_array_equal(guide.centroid, g.centroid)
+    np.testing.assert_array_equal(guide.base_xy_yaw, req.base_xy_yaw)
+    core.finish(guide)

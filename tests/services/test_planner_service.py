@@ -20,12 +20,15 @@ from services.arm.core import (
     ArmController,
     ArmControllerError,
     ArmMeasurement,
+    HorizonSampler,
     JointPlanTrack,
+    PostureBook,
     joint_plan_from_msg,
 )
 from services.errors import ServicesError
 from services.planner.service import PlannerCore, PlannerServiceConfig, add_arguments, joint_plan_message
-from services.planning.horizon import EeHorizon
+from services.planning import dynamics
+from services.planning.horizon import EeHorizon, Horizon
 from services.settings import settings_from_args, settings_to_argv
 from sim.scenario import load_scenario
 from tests.procs import start
@@ -110,6 +113,89 @@ def test_planner_core_refuses_bad_input_and_holds_the_base(name):
         out = core.step(0, *args)
         assert (out.status, out.v_mps, out.omega_radps, out.joint_q) == ("refused", 0.0, 0.0, None)
         assert out.reason.startswith(why)
+
+
+def test_posture_book_gives_the_newest_plan_one_period_old_and_drops_the_older():
+    book = PostureBook(mpc_period_ticks=50, keep=3)
+    t = np.arange(11, dtype=np.int64) * 100_000_000
+    plans = [JointPlanTrack(t + k * 50_000_000, np.full((11, 7), float(k))) for k in range(3)]
+    for p in reversed(plans):  # arrival order does not matter: kept by start time
+        book.add(p)
+    assert len(book) == 3 and book.target(0, 0) is None  # tick 0: no period has passed
+    # at 75 ms a plan must have started by 25 ms: plan 0 (plan 1 started at 50 ms, too fresh)
+    np.testing.assert_array_equal(book.target(75_000_000, 75), plans[0].at(75_000_000))
+    assert len(book) == 3
+    np.testing.assert_array_equal(book.target(150_000_000, 150), plans[2].at(150_000_000))
+    assert len(book) == 1  # plans 0 and 1 are superseded
+    assert book.target(10_000_000_000, 10_000) is None  # past the plan's end: not fresh
+    for k in range(5):
+        book.add(JointPlanTrack(t + (k + 3) * 50_000_000, np.zeros((11, 7))))
+    assert len(book) == 3  # keep
+    book.clear()
+    assert not book and book.target(150_000_000, 150) is None
+
+
+def test_horizon_sampler_samples_the_trajectory_from_the_task_time_and_holds_a_paused_task():
+    sampler = HorizonSampler(SC.trajectory, steps=20, dt_s=0.05)
+    msg = sampler.message(2_000_000_000, task_ns=1_500_000_000)
+    assert msg.header.sim_time_ns == 2_000_000_000 and len(msg.T_world_ee) == 20 and len(msg.twist) == 120
+    assert list(msg.sim_time_ns) == [2_000_000_000 + k * 50_000_000 for k in range(20)]
+    for k in (0, 7, 19):
+        smp = SC.trajectory.sample(1.5 + k * 0.05)
+        p = msg.T_world_ee[k]
+        np.testing.assert_array_equal(
+            [p.x, p.y, p.z, p.qw, p.qx, p.qy, p.qz], np.r_[smp.pos_m, smp.quat_wxyz]
+        )
+        np.testing.assert_array_equal(msg.twist[6 * k : 6 * k + 6], np.r_[smp.vel_mps, smp.omega_radps])
+    assert sampler.message(1_500_000_000).T_world_ee == msg.T_world_ee  # no task time: the sim time
+    held = sampler.message(2_000_000_000, task_ns=1_500_000_000, paused=True)
+    assert all(p == held.T_world_ee[0] for p in held.T_world_ee) and held.T_world_ee[0] == msg.T_world_ee[0]
+    assert not any(held.twist)
+
+
+def _state_msg(tick: int, base, v_omega, q, qd) -> pb.RobotState:
+    msg = pb.RobotState(tick=tick, base_x=base[0], base_y=base[1], base_yaw=base[2])
+    msg.base_v, msg.base_omega = v_omega
+    msg.header.sim_time_ns = tick * 1_000_000
+    msg.q.extend(q)
+    msg.qd.extend(qd)
+    return msg
+
+
+@pytest.mark.parametrize("name", ["wholebody", "offset"])
+def test_planner_core_tick_plans_from_the_state_predicted_under_the_last_command(name):
+    """`tick` (what the service and the in-process runner run): the state rolled forward by the command
+    delay under the previous tick's command, the joints at their rates, the horizon extended; then `step`."""
+    delay_ns = 50_000_000
+    core, ref = PlannerCore(name, period_s=0.05), PlannerCore(name, period_s=0.05)
+    qd = np.full(7, 0.01)
+    first = core.tick(
+        _state_msg(0, SC.base_start, (0.0, 0.0), SC.q_start, qd),
+        Horizon(0, _horizon(0), np.zeros(3)),
+        delay_ns,
+    )
+    assert first.status == "solved"
+    base = np.asarray(SC.base_start) + [0.01, 0.0, 0.0]
+    msg = _state_msg(50, base, (0.3, 0.1), SC.q_start, qd)
+    out = core.tick(msg, Horizon(50_000_000, _horizon(50_000_000), np.zeros(3)), delay_ns)
+    # the same tick by hand, on a core that made the same first tick
+    ref.step(
+        delay_ns,
+        SC.base_start,
+        np.zeros(2),
+        SC.q_start + qd * 0.05,
+        Horizon(0, _horizon(0), np.zeros(3)).extended(delay_ns + core.reach_ns, 100_000_000),
+    )
+    last = np.array([first.v_mps, first.omega_radps])
+    stamp = 50_000_000 + delay_ns
+    ee = Horizon(50_000_000, _horizon(50_000_000), np.zeros(3)).extended(stamp + core.reach_ns, 100_000_000)
+    by_hand = ref.step(stamp, dynamics.step(base, last, 0.05), last, SC.q_start + qd * 0.05, ee)
+    assert (out.v_mps, out.omega_radps) == (by_hand.v_mps, by_hand.omega_radps)
+    np.testing.assert_array_equal(out.base_plan, by_hand.base_plan)
+    assert core.reach_ns == (1_000_000_000 if name == "wholebody" else 0)
+    # no horizon: refused, and the base held
+    held = core.tick(msg, None, delay_ns)
+    assert (held.status, held.reason, held.v_mps) == ("refused", "no_ee_horizon", 0.0)
 
 
 # ------------------------------------------------------------------------------------------ closed loops

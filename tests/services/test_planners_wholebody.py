@@ -24,7 +24,6 @@ from services.planner.wholebody_model import (
     NU,
     WholeBodyKinematics,
     orientation_error,
-    quat_wxyz_from_matrix,
     rollout,
     state_sensitivity,
     unicycle_jacobians,
@@ -32,6 +31,7 @@ from services.planner.wholebody_model import (
 )
 from services.planning.qp import ProxQpSolver, QpError, QpProblem, WarmStartMode
 from sim.robot import load_robot
+from sim.trajectory import matrix_to_quat
 
 SEED = 20260514
 H_FD = 1e-6
@@ -168,7 +168,7 @@ def test_quaternion_from_matrix_matches_scipy_in_every_branch():
     mats = [Rotation.random(random_state=rng).as_matrix() for _ in range(200)]
     mats += [Rotation.from_rotvec(np.pi * np.eye(3)[i]).as_matrix() for i in range(3)]  # trace = -1 cases
     for R in mats:
-        q = quat_wxyz_from_matrix(R)
+        q = matrix_to_quat(R)  # the planner's (orientation_error)
         ref = Rotation.from_matrix(R).as_quat()  # xyzw
         ref = np.roll(ref, 1)
         ref = ref if ref[0] >= 0 else -ref
