@@ -289,7 +289,7 @@ class LearnedBackend(IrmBackend):
     ) -> tuple[np.ndarray, np.ndarray]:
         """The two heads for EE poses in the arm-base frame: P(reachable) (B,), normalized score (B,)."""
         out_p, out_s = [], []
-        with torch.no_grad():
+        with torch.inference_mode():
             for i in range(0, len(p_armbase_ee_m), SLICE_CHUNK):
                 R = torch.as_tensor(R_armbase_ee[i : i + SLICE_CHUNK], dtype=self.dtype, device=self.device)
                 p = torch.as_tensor(p_armbase_ee_m[i : i + SLICE_CHUNK], dtype=self.dtype, device=self.device)
@@ -304,7 +304,7 @@ class LearnedBackend(IrmBackend):
         """(K,) P(reachable) of K (EE pose, base pose) pairs (the net says "reachable" where > τ)."""
         T, b = check_pairs(T_world_ee, base_xy_yaw)
         out = []
-        with torch.no_grad():
+        with torch.inference_mode():
             for i in range(0, len(b), SLICE_CHUNK):
                 R, p = armbase_pose(
                     self._tensor(T[i : i + SLICE_CHUNK]), self._tensor(b[i : i + SLICE_CHUNK]), self._T_ba
@@ -320,7 +320,7 @@ class LearnedBackend(IrmBackend):
     def score(self, T_world_ee: np.ndarray, base_xy_yaw: np.ndarray) -> np.ndarray:
         T, b = check_pairs(T_world_ee, base_xy_yaw)
         out = []
-        with torch.no_grad():
+        with torch.inference_mode():
             for i in range(0, len(b), SLICE_CHUNK):
                 out.append(
                     self._score_t(self._tensor(T[i : i + SLICE_CHUNK]), self._tensor(b[i : i + SLICE_CHUNK]))
@@ -358,7 +358,7 @@ class LearnedBackend(IrmBackend):
         poses = self._tensor(grid.poses())
         T_t = self._tensor(T)[None]
         out = []
-        with torch.no_grad():
+        with torch.inference_mode():
             for part in torch.split(poses, SLICE_CHUNK):
                 out.append(self._score_t(T_t.expand(len(part), 4, 4), part))
         return torch.cat(out).double().cpu().numpy().reshape(grid.nx, grid.ny, grid.nyaw)

@@ -8,6 +8,7 @@ contact episodes the sim reported (`RobotState.contacts`), so a planner can not 
 from __future__ import annotations
 
 import math
+import weakref
 from collections import Counter
 from dataclasses import asdict, dataclass, field
 
@@ -209,6 +210,25 @@ def _episodes(flags: np.ndarray) -> int:
     return int(flags[0]) + int(np.count_nonzero(flags[1:] & ~flags[:-1]))
 
 
+# The best score of the slice around a desired EE pose depends on the map and the pose alone, not on the
+# run: a process that measures several runs of one scenario (a sweep's worker) slices each pose once.
+_SLICE_BEST: weakref.WeakKeyDictionary[object, dict[bytes, float]] = weakref.WeakKeyDictionary()
+
+
+def _best_of_slice(grid: object, T: np.ndarray) -> float:
+    """The best score over the IRM-ratio slice (IRM_RATIO_SLICE_M square, IRM_RATIO_RES_M, IRM_RATIO_NYAW
+    yaws) around the EE pose T (4, 4), remembered per map object."""
+    try:
+        known = _SLICE_BEST.setdefault(grid, {})
+    except TypeError:  # not weakly referable: no memory
+        known = {}
+    key = np.asarray(T, dtype=np.float64).tobytes()
+    if key not in known:
+        lattice = BaseGrid.around(T[0, 3], T[1, 3], IRM_RATIO_SLICE_M, IRM_RATIO_RES_M, IRM_RATIO_NYAW)
+        known[key] = float(grid.slice(T, lattice).max())
+    return known[key]
+
+
 def irm_score_ratio(
     grid: object, scenario: Scenario, states: list[pb.RobotState], t_from_s: float = 0.0
 ) -> tuple[float, float, int]:
@@ -227,8 +247,7 @@ def irm_score_ratio(
             continue
         next_t_s = t_s + IRM_RATIO_EVERY_S
         T = scenario.trajectory.sample_world_T(t_s)
-        lattice = BaseGrid.around(T[0, 3], T[1, 3], IRM_RATIO_SLICE_M, IRM_RATIO_RES_M, IRM_RATIO_NYAW)
-        best = float(grid.slice(T, lattice).max())
+        best = _best_of_slice(grid, T)
         if best <= 0.0:
             continue
         score = float(grid.score(T[None], np.array([true_base_pose(m)]))[0])
@@ -236,6 +255,25 @@ def irm_score_ratio(
     if not ratios:
         raise ValueError(f"no state at t >= {t_from_s:.2f} s with a reachable EE pose: no IRM ratio")
     return float(np.mean(ratios)), float(np.min(ratios)), len(ratios)
+
+
+def _singular_values(kin: ArmKinematics, qs: list[np.ndarray]) -> list[np.ndarray | None]:
+    """The singular values (6,) of the Jacobian at each configuration, None where it has no SVD (LAPACK
+    fails, or gives a non-finite value). One batched call (LAPACK once per matrix, as matrix by matrix:
+    the same values to the bit); matrix by matrix only when the batch fails."""
+    if not qs:
+        return []
+    J = np.stack([kin.jacobian(q) for q in qs])  # (n, 6, 7)
+    try:
+        svs = list(np.linalg.svd(J, compute_uv=False))
+    except np.linalg.LinAlgError:
+        svs = []
+        for Ji in J:
+            try:
+                svs.append(np.linalg.svd(Ji, compute_uv=False))
+            except np.linalg.LinAlgError:
+                svs.append(None)
+    return [sv if sv is not None and np.all(np.isfinite(sv)) else None for sv in svs]
 
 
 def compute_figures(
@@ -271,18 +309,12 @@ def compute_figures(
     for reason, n in dropped.items():
         skip(f"state_{reason}", n)
     kin = ArmKinematics(robot)
-    svd_ok: list[tuple[pb.RobotState, np.ndarray]] = []
-    for s in states:
-        try:
-            sv = np.linalg.svd(kin.jacobian(true_q(s)), compute_uv=False)
-        except np.linalg.LinAlgError:
-            skip("state_no_svd")
-            continue
-        if not np.all(np.isfinite(sv)):
-            skip("state_no_svd")
-            continue
-        svd_ok.append((s, sv))
-    states = [s for s, _ in svd_ok]
+    qs = [true_q(s) for s in states]
+    svd_ok = [
+        (s, q, sv) for s, q, sv in zip(states, qs, _singular_values(kin, qs), strict=True) if sv is not None
+    ]
+    skip("state_no_svd", len(states) - len(svd_ok))
+    states = [s for s, _, _ in svd_ok]
     if not states:
         return no_figures(
             scenario.name,
@@ -304,22 +336,19 @@ def compute_figures(
     rot_err = np.empty(n)
     manip = np.empty(n)
     sigma_min = np.empty(n)
-    near = np.zeros(n, dtype=bool)
-    base_xy = np.empty((n, 2))
     lower, upper = robot.q_lower, robot.q_upper
     margin = NEAR_LIMIT_FRACTION * (upper - lower)
-    for i, (s, sv) in enumerate(svd_ok):
-        ref = scenario.trajectory.sample(t_task_s[i])
+    sample = scenario.trajectory.sample_lists
+    for i, (s, _, sv) in enumerate(svd_ok):
+        ref_pos, ref_quat = sample(t_task_s[i])[:2]
         T = true_ee_pose(s)  # the truth, whatever the controllers measured
-        p = np.array([T.x, T.y, T.z])
-        quat = np.array([T.qw, T.qx, T.qy, T.qz])
-        pos_err[i] = np.linalg.norm(ref.pos_m - p)
-        rot_err[i] = np.linalg.norm(rotation_error(ref.quat_wxyz, quat))
-        q = true_q(s)
+        pos_err[i] = np.linalg.norm(np.array(ref_pos) - np.array([T.x, T.y, T.z]))
+        rot_err[i] = np.linalg.norm(rotation_error(np.array(ref_quat), np.array([T.qw, T.qx, T.qy, T.qz])))
         manip[i] = float(np.prod(sv))  # = sqrt(det(J Jᵀ))
         sigma_min[i] = float(sv[-1])
-        near[i] = bool(np.any((q - lower < margin) | (upper - q < margin)))
-        base_xy[i] = true_base_pose(s)[:2]
+    Q = np.array([q for _, q, _ in svd_ok])  # (n, 7)
+    near = np.any((Q - lower < margin) | (upper - Q < margin), axis=1)
+    base_xy = np.array([true_base_pose(s)[:2] for s in states], dtype=np.float64)  # (n, 2)
     contacts = np.array([s.contacts > 0 for s in states])
     solve_stats = median_p99([p.solve_ms for p in plans or []])
     fallbacks: dict[str, int] = {}
