@@ -6,7 +6,9 @@ file) names one visual mesh per Panda link and its visual origin in the link's f
 frames the meshes were drawn for (franka_description's, which a test checks against the kinematic URDF).
 The meshes themselves are built, not committed: `make meshes` runs `python -m services.display_robot`,
 which takes franka_description's .dae files (Apache-2.0) from example-robot-data's wheel and writes
-one .glb per link to `build/display_robot/` (trimesh; Rerun's Asset3D does not read .dae).
+one .glb per link to `build/display_robot/` (trimesh; Rerun's Asset3D does not read .dae), and for
+MuJoCo's renders (services/experiments/render.py) one .obj per colour of each link, which the manifest
+lists with their colours (`obj_meshes` reads them).
 
 The replay (services/replay.py) calls `display_urdf_text` to swap the Panda links' shapes for the meshes
 in a copy of the kinematic URDF and logs that copy with Rerun's URDF loader: one static Asset3D per link
@@ -107,6 +109,31 @@ def missing_meshes(desc: DisplayDescription, mesh_dir: Path) -> list[str]:
     return [v.link for v in desc.links.values() if not (mesh_dir / v.glb).is_file()]
 
 
+@dataclass(frozen=True)
+class ObjPart:
+    """One of a link's .obj meshes (for MuJoCo, which reads no colours from it): `path` the file,
+    `rgba` its colour (0..1), its vertices in the link's mesh frame (the visual origin's)."""
+
+    path: Path
+    rgba: tuple[float, float, float, float]
+
+
+def obj_meshes(desc: DisplayDescription, mesh_dir: Path) -> dict[str, tuple[ObjPart, ...]]:
+    """Per described link, its .obj parts as the manifest in `mesh_dir` lists them; only the links whose
+    parts are all there (none without a manifest, or one built before the .obj files were)."""
+    try:
+        links = json.loads((mesh_dir / MANIFEST).read_text())["links"]
+    except (OSError, ValueError, KeyError):
+        return {}
+    out = {}
+    for name in desc.links:
+        entries = links.get(name, {}).get("obj") or []
+        parts = tuple(ObjPart(mesh_dir / e["file"], tuple(e["rgba"])) for e in entries)
+        if parts and all(p.path.is_file() for p in parts):
+            out[name] = parts
+    return out
+
+
 def display_urdf_text(urdf_text: str, desc: DisplayDescription, mesh_dir: Path) -> str:
     """The kinematic URDF with each described link's <visual> shapes replaced by its mesh (an absolute
     path into `mesh_dir`, at the link's visual origin). Joints, collisions and the links not described
@@ -135,8 +162,10 @@ __all__ = [
     "DisplayDescription",
     "JointFrame",
     "LinkVisual",
+    "ObjPart",
     "default_dir",
     "display_urdf_text",
     "load_description",
     "missing_meshes",
+    "obj_meshes",
 ]
