@@ -14,6 +14,7 @@ from services.display_robot import (
     display_urdf_text,
     load_description,
     missing_meshes,
+    obj_meshes,
 )
 from services.replay import ARM_JOINTS, DEFAULT_URDF, read_recording, replay
 from sim.kinematics import ArmKinematics, T_world_base
@@ -235,6 +236,75 @@ def test_the_built_meshes_are_what_the_manifest_says():
         assert data[:4] == b"glTF" and hashlib.sha256(data).hexdigest() == entry["sha256"], link
         assert entry["faces"] > 1000, link  # a real mesh, not a placeholder
     assert "Apache License" in (mesh_dir / "LICENSE").read_text()
+
+
+needs_obj_meshes = pytest.mark.skipif(
+    set(obj_meshes(load_description(), default_dir())) != set(PANDA_LINKS),
+    reason=f"no built Panda .obj meshes in {default_dir()} (make meshes)",
+)
+
+
+@needs_obj_meshes
+def test_the_obj_meshes_are_the_glbs_geometry_split_by_colour():
+    """Per link, the .obj parts (MuJoCo's) are what the manifest says, and together hold the .glb's
+    triangles where the .glb puts them (bounds to 1e-6 m), one part per colour."""
+    import hashlib
+    import json
+
+    import trimesh
+
+    mesh_dir = default_dir()
+    manifest = json.loads((mesh_dir / "manifest.json").read_text())
+    parts = obj_meshes(load_description(), mesh_dir)
+    for link, entry in manifest["links"].items():
+        objs = entry["obj"]
+        assert [p.path.name for p in parts[link]] == [o["file"] for o in objs] != []
+        assert [o["file"] for o in objs] == [f"{link}.{k}.obj" for k in range(len(objs))]
+        meshes = []
+        for o in objs:
+            data = (mesh_dir / o["file"]).read_bytes()
+            assert hashlib.sha256(data).hexdigest() == o["sha256"] and len(data) == o["bytes"], o["file"]
+            mesh = trimesh.load(mesh_dir / o["file"], force="mesh", process=False)
+            assert len(mesh.faces) == o["faces"] > 0, o["file"]
+            assert len(o["rgba"]) == 4 and all(0.0 <= c <= 1.0 for c in o["rgba"]), o
+            meshes.append(mesh)
+        assert len({tuple(o["rgba"]) for o in objs}) == len(objs), link  # one part per colour
+        assert [o["faces"] for o in objs] == sorted((o["faces"] for o in objs), reverse=True)
+        glb = trimesh.load(mesh_dir / f"{link}.glb", force="scene")
+        assert sum(o["faces"] for o in objs) == entry["faces"], link
+        lo = np.min([m.bounds[0] for m in meshes], axis=0)
+        hi = np.max([m.bounds[1] for m in meshes], axis=0)
+        assert np.allclose([lo, hi], glb.bounds, atol=1e-6), (link, lo, hi, glb.bounds)
+
+
+@needs_obj_meshes
+def test_mujoco_compiles_every_obj_mesh():
+    import mujoco
+
+    spec = mujoco.MjSpec()
+    for link, parts in obj_meshes(load_description(), default_dir()).items():
+        for k, part in enumerate(parts):
+            spec.add_mesh(name=f"{link}_{k}", file=str(part.path.resolve()))
+            spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"{link}_{k}")
+    model = spec.compile()
+    assert model.nmesh == sum(len(p) for p in obj_meshes(load_description(), default_dir()).values())
+    assert (model.mesh_facenum > 0).all()
+
+
+def test_obj_meshes_are_none_without_a_manifest_or_with_one_from_before_the_obj_files(tmp_path):
+    import json
+
+    desc = load_description()
+    assert obj_meshes(desc, tmp_path / "none") == {}
+    links = {name: {"from": v.mesh, "faces": 1} for name, v in desc.links.items()}  # a .glb-only build
+    (tmp_path / "manifest.json").write_text(json.dumps({"source": desc.source, "links": links}))
+    assert obj_meshes(desc, tmp_path) == {}
+    links["panda_link3"]["obj"] = [{"file": "panda_link3.0.obj", "rgba": [1, 1, 1, 1]}]
+    (tmp_path / "manifest.json").write_text(json.dumps({"source": desc.source, "links": links}))
+    assert obj_meshes(desc, tmp_path) == {}  # listed but not there
+    (tmp_path / "panda_link3.0.obj").write_text("v 0 0 0\n")
+    (part,) = obj_meshes(desc, tmp_path)["panda_link3"]
+    assert part.path == tmp_path / "panda_link3.0.obj" and part.rgba == (1, 1, 1, 1)
 
 
 def test_the_build_says_how_to_fetch_the_wheel_when_it_is_missing(tmp_path, capsys, monkeypatch):
