@@ -24,9 +24,12 @@ Components (the values are the `realistic` ones; sources in sim/fidelity/realist
   (`yaw_expansion` χ >= 1), forward speed reduced by `longitudinal_slip`, lateral speed −x_ICR ω
   (`icr_x_m`).
 * `localization` (sensing): the base pose estimate is wheel odometry (the wheels' speeds through the
-  nominal unicycle kinematics: it drifts with the slip), pulled toward a localization fix every
-  `fix_period_s` (noise `fix_noise_xy_m`, `fix_noise_yaw_rad`) with gain `fix_gain`. The base's speeds
-  the controllers see are the wheels' (no lateral speed: odometry does not see it).
+  nominal unicycle kinematics: it drifts with the slip) fused with a localization fix every
+  `fix_period_s` (noise `fix_noise_xy_m`, `fix_noise_yaw_rad`): `estimator = "kalman"`, an extended
+  Kalman filter (sim/estimator.py; process noise per metre and per radian, optionally the skid-steer's
+  slip as states), or `"complementary"`, the estimate pulled toward each fix with gain `fix_gain`. The
+  base's speeds the controllers see are the wheels' times the estimated slip (no lateral speed:
+  odometry does not see it).
 * `timing` (links): a torque (arm link) or a base command (planner link) is late by 1..max_extra whole
   ticks with probability `late_probability`, drawn per command; a late command is superseded by a newer
   one that is due first (a real link drops it).
@@ -109,15 +112,38 @@ class BaseDynamics:
     icr_x_m: float = 0.02  # ICRs' x in the base frame: lateral speed −x_ICR ω [m]
 
 
+ESTIMATORS: tuple[str, ...] = ("kalman", "complementary")
+
+
 @dataclass(frozen=True)
 class Localization:
-    """The base pose estimate: wheel odometry corrected by a periodic, noisy localization fix."""
+    """The base pose estimate: wheel odometry corrected by a periodic, noisy localization fix, fused by an
+    extended Kalman filter (sim/estimator.py) or, `estimator = "complementary"`, pulled toward each fix by
+    `fix_gain`. The filter's process noise is per metre travelled and per radian turned (1σ² of the slip
+    the odometry does not model); the values' derivation is in sim/fidelity/realistic.toml."""
 
     enabled: bool = False
     fix_period_s: float = 0.1  # 10 Hz, a lidar localizer's rate
     fix_noise_xy_m: float = 0.02  # 1σ per axis
     fix_noise_yaw_rad: float = math.radians(1.0)  # 1σ
-    fix_gain: float = 0.1  # estimate += gain (fix − estimate) at each fix, in (0, 1]
+    estimator: str = "kalman"  # one of ESTIMATORS
+    fix_gain: float = 0.1  # complementary: estimate += gain (fix − estimate) at each fix, in (0, 1]
+    # kalman: process noise
+    long_var_m2_per_m: float = 1.0e-5  # forward, per metre travelled [m²/m]
+    lat_var_m2_per_m: float = 1.0e-5  # sideways, per metre travelled [m²/m]
+    yaw_var_rad2_per_rad: float = 1.0e-4  # yaw, per radian turned [rad²/rad]
+    yaw_var_rad2_per_m: float = 1.0e-5  # yaw, per metre travelled [rad²/m]
+    # kalman: the skid-steer's slip as states (k_v, k_w, x_icr; 1, 1, 0: the nominal kinematics)
+    estimate_slip: bool = True
+    speed_scale_std: float = 0.05  # prior 1σ of k_v
+    yaw_rate_scale_std: float = 0.15  # prior 1σ of k_w
+    icr_x_std_m: float = 0.05  # prior 1σ of x_icr [m]
+    speed_scale_var_per_m: float = 1.0e-6  # k_v's random walk [1/m]
+    yaw_rate_scale_var_per_rad: float = 1.0e-5  # k_w's random walk [1/rad]
+    icr_x_var_m2_per_rad: float = 1.0e-6  # x_icr's random walk [m²/rad]
+    # kalman: the start (a localized start: the estimate is the true pose, this uncertain)
+    start_std_m: float = 0.002
+    start_std_rad: float = 0.0017453292519943296  # 0.1°
 
 
 @dataclass(frozen=True)
@@ -187,8 +213,16 @@ def _is_number(v: object) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool)
 
 
+_CHOICES: dict[str, tuple[str, ...]] = {"estimator": ESTIMATORS}  # the string fields' valid values
+
+
 def _check_value(where: str, key: str, value: object, default: object) -> object:
     """The TOML value as the field's type, or FidelityError naming the field and what is valid."""
+    if isinstance(default, str):
+        choices = _CHOICES[key]
+        if value not in choices:
+            raise FidelityError(f"{where}.{key} = {value!r}; valid: {', '.join(repr(c) for c in choices)}")
+        return value
     if isinstance(default, bool):
         if not isinstance(value, bool):
             raise FidelityError(f"{where}.{key} must be true or false, got {value!r}")
@@ -234,6 +268,16 @@ def _check_ranges(where: str, c: object) -> None:
     elif isinstance(c, Localization):
         need(c.fix_period_s > 0, "fix_period_s", "> 0 s")
         need(0 < c.fix_gain <= 1, "fix_gain", "in (0, 1]")
+        if c.estimator == "kalman":
+            # zero noise would make the filter certain of a wrong model: its gain falls to nothing
+            need(c.fix_noise_xy_m > 0, "fix_noise_xy_m", "> 0 m with estimator = 'kalman' (its R)")
+            need(c.fix_noise_yaw_rad > 0, "fix_noise_yaw_rad", "> 0 rad with estimator = 'kalman' (its R)")
+            need(c.start_std_m > 0, "start_std_m", "> 0 m")
+            need(c.start_std_rad > 0, "start_std_rad", "> 0 rad")
+            if c.estimate_slip:
+                need(0 < c.speed_scale_std < 1, "speed_scale_std", "in (0, 1)")
+                need(0 < c.yaw_rate_scale_std < 1, "yaw_rate_scale_std", "in (0, 1)")
+                need(c.icr_x_std_m > 0, "icr_x_std_m", "> 0 m")
     elif isinstance(c, Timing):
         need(c.arm_late_probability <= 1, "arm_late_probability", "in [0, 1]")
         need(c.base_late_probability <= 1, "base_late_probability", "in [0, 1]")

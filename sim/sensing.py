@@ -7,9 +7,11 @@
   (`franka::lowpassFilter`: y += g (x − y), g = dt / (dt + 1 / (2π f_c))). Off: q, q̇ are the truth.
 * `localization` on: the base pose is wheel odometry, x += v_w cos(yaw) dt, y += v_w sin(yaw) dt,
   yaw += ω_w dt from the wheels' speeds (v_w, ω_w) through the nominal unicycle kinematics (so slip makes
-  it drift), pulled toward a localization fix every `fix_period_s`: estimate += gain (fix − estimate),
-  fix = truth + N(0, σ²) per axis; the speeds are the wheels' (no lateral speed: odometry does not see
-  it), the accelerations their differences. Off: the base is the truth.
+  it drift), corrected by a localization fix every `fix_period_s`, fix = truth + N(0, σ²) per axis (yaw
+  wrapped to (−π, π], as a localizer reports it): `estimator = "kalman"`, the extended Kalman filter of
+  sim/estimator.py (which may also estimate the skid-steer's slip k_v, k_w, x_icr); `"complementary"`, estimate
+  += gain (fix − estimate). The speeds are the wheels' times the estimated slip factors (no lateral
+  speed: odometry does not see it), the accelerations their differences. Off: the base is the truth.
 * The EE pose is the forward kinematics of the measured q at the estimated base (what the controllers
   would compute); with both off it is the sim's own (never used: the sim publishes its truth then).
 
@@ -24,7 +26,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sim.fidelity import FidelityProfile, component_rng
+from sim.errors import SimError
+from sim.estimator import BaseKalman, KalmanParams
+from sim.fidelity import FidelityProfile, Localization, component_rng
 from sim.kinematics import ArmKinematics
 from sim.robot import Robot
 from sim.trajectory import matrix_to_quat
@@ -80,8 +84,11 @@ class Sensing:
         self._kin = ArmKinematics(robot)
         if self.encoders is not None:
             self._gain = lowpass_gain(dt_s, self.encoders.velocity_cutoff_hz)
+        self._kf: BaseKalman | None = None
         if self.localization is not None:
             self._fix_ticks = max(1, int(round(self.localization.fix_period_s / dt_s)))
+            if self.localization.estimator == "kalman":
+                self._kf = BaseKalman(kalman_params(self.localization))
         self.fixes = 0
         self._q_prev: np.ndarray | None = None
         self._qd = np.zeros(7)
@@ -99,6 +106,8 @@ class Sensing:
         self._pose = np.array(base_pose_true, dtype=float)
         self._speeds = (0.0, 0.0)
         self.fixes = 0
+        if self._kf is not None:
+            self._kf.reset(self._pose)
 
     def _measure_q(self, q_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         enc = self.encoders
@@ -108,7 +117,28 @@ class Sensing:
         self._q_prev = q
         return q, self._qd.copy()
 
+    def _estimate_base_kalman(self, tick: int, truth: TrueBase, wheel_v: float, wheel_w: float) -> tuple:
+        loc, dt, kf = self.localization, self.dt_s, self._kf
+        if tick > 0:
+            kf.predict(wheel_v * dt, wheel_w * dt)
+            if tick % self._fix_ticks == 0:
+                n = self._loc_rng.standard_normal(3)  # the same draws as the complementary filter's
+                sigma = np.array([loc.fix_noise_xy_m, loc.fix_noise_xy_m, loc.fix_noise_yaw_rad])
+                fix = np.asarray(truth.pose, dtype=float) + sigma * n
+                fix[2] = math.remainder(fix[2], 2.0 * math.pi)
+                kf.update(fix, loc.fix_noise_xy_m, loc.fix_noise_yaw_rad)
+                self.fixes += 1
+        kv, kw, _ = kf.slip  # the sideways speed stays 0: the controllers take odometry's
+        v, w = kv * wheel_v, kw * wheel_w
+        v_prev, w_prev = self._speeds
+        self._speeds = (v, w)
+        self._pose = kf.pose
+        acc_v, acc_w = ((v - v_prev) / dt, (w - w_prev) / dt) if tick > 0 else (0.0, 0.0)
+        return self._pose.copy(), v, w, acc_v, acc_w, 0.0, 0.0
+
     def _estimate_base(self, tick: int, truth: TrueBase, wheel_v: float, wheel_w: float) -> tuple:
+        if self._kf is not None:
+            return self._estimate_base_kalman(tick, truth, wheel_v, wheel_w)
         loc, dt = self.localization, self.dt_s
         x, y, yaw = (float(v) for v in self._pose)
         if tick > 0:
@@ -163,6 +193,7 @@ class Sensing:
             "fixes": self.fixes,
             "enc_rng": self._enc_rng.bit_generator.state,
             "loc_rng": self._loc_rng.bit_generator.state,
+            "kalman": None if self._kf is None else self._kf.state(),
         }
 
     def set_state(self, s: dict) -> None:
@@ -172,3 +203,14 @@ class Sensing:
         self.fixes = int(s["fixes"])
         self._enc_rng.bit_generator.state = s["enc_rng"]
         self._loc_rng.bit_generator.state = s["loc_rng"]
+        if self._kf is not None:
+            if s.get("kalman") is None:
+                raise SimError(
+                    "this sensing's base estimate is a Kalman filter; the state has none (its profile's estimator differs)"
+                )
+            self._kf.set_state(s["kalman"])
+
+
+def kalman_params(loc: Localization) -> KalmanParams:
+    """The filter's parameters from the profile's [localization] table."""
+    return KalmanParams(*(getattr(loc, f) for f in KalmanParams._fields))
