@@ -130,6 +130,34 @@ def test_friction_formula_at_a_few_velocities():
         (lambda d: d["encoders"].update(resolution_rad=True), r"resolution_rad must be a finite number"),
         (lambda d: d["localization"].update(fix_gain=0.0), r"fix_gain = 0.0; valid: in \(0, 1\]"),
         (lambda d: d["base"].update(yaw_expansion=0.9), r"yaw_expansion = 0.9; valid: >= 1"),
+        (
+            lambda d: d["localization"].update(estimator="ukf"),
+            r"localization\]\.estimator = 'ukf'; valid: 'kalman', 'complementary'",
+        ),
+        (lambda d: d["localization"].update(estimator=1), r"estimator = 1; valid: 'kalman'"),
+        (
+            lambda d: d["localization"].update(process_noise=1e-5),
+            r"\[localization\]: unknown key 'process_noise'; valid: .*estimator, fix_gain, long_var_m2_per_m",
+        ),
+        (
+            lambda d: d["localization"].update(long_var_m2_per_m=-1e-5),
+            r"long_var_m2_per_m must be a finite number >= 0",
+        ),
+        (
+            lambda d: d["localization"].update(yaw_var_rad2_per_rad=float("nan")),
+            r"yaw_var_rad2_per_rad must be a finite number >= 0",
+        ),
+        (lambda d: d["localization"].update(estimate_slip="yes"), r"estimate_slip must be true or false"),
+        (
+            lambda d: d["localization"].update(speed_scale_std=1.5),
+            r"speed_scale_std = 1.5; valid: in \(0, 1\)",
+        ),
+        (lambda d: d["localization"].update(icr_x_std_m=0.0), r"icr_x_std_m = 0.0; valid: > 0 m"),
+        (lambda d: d["localization"].update(start_std_rad=0.0), r"start_std_rad = 0.0; valid: > 0 rad"),
+        (
+            lambda d: d["localization"].update(fix_noise_xy_m=0.0),
+            r"fix_noise_xy_m = 0.0; valid: > 0 m with estimator = 'kalman'",
+        ),
         (lambda d: d.update(timing=3), r"\[timing\] must be a table"),
         (lambda d: d.update(name=""), r"name must be a non-empty string"),
     ],
@@ -139,6 +167,16 @@ def test_bad_profiles_name_the_field_and_what_is_valid(edit, match):
     edit(data)
     with pytest.raises(FidelityError, match=match):
         parse_profile(data, "bad.toml")
+
+
+def test_the_complementary_estimator_needs_no_kalman_values():
+    data = realistic_data()
+    data["localization"].update(estimator="complementary", fix_noise_xy_m=0.0, start_std_m=0.0)
+    loc = parse_profile(data, "ok.toml").localization  # exact fixes and no filter: nothing to refuse
+    assert loc.estimator == "complementary" and loc.fix_gain == 0.1
+    data = realistic_data()
+    data["localization"].update(estimate_slip=False, icr_x_std_m=0.0)
+    assert not parse_profile(data, "ok.toml").localization.estimate_slip  # the slip priors are unused
 
 
 def test_unknown_profile_and_bad_toml(tmp_path: Path):
