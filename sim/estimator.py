@@ -12,13 +12,15 @@ J. Field Robotics 2014).
 
 Predict, per tick, with the odometry increments ds = v_w dt, dθ = ω_w dt (the nominal unicycle):
 
-    dl = −x_icr k_w dθ (sideways),  x += k_v ds cos(yaw) − dl sin(yaw),  y += k_v ds sin(yaw) + dl cos(yaw),
-    yaw += k_w dθ;  P = F P Fᵀ + Q,  Q = R(yaw) diag(q_long |ds|, q_lat |ds|, q_yaw |dθ| + q_yaw_m |ds|)
-    R(yaw)ᵀ (+ the slip states' random walk q_kv |ds|, q_kw |dθ|, q_icr |dθ|)
+    dl = −x_icr k_w dθ (sideways),  x += k_v ds cos(yaw) − dl sin(yaw),
+    y += k_v ds sin(yaw) + dl cos(yaw),  yaw += k_w dθ;  P = F P Fᵀ + Q,
+    Q = R(yaw) diag(q_long |ds|, q_lat |ds|, q_yaw |dθ| + q_yaw_m |ds|) R(yaw)ᵀ
+        (+ the slip states' random walks q_kv |ds|, q_kw |dθ|, q_icr |dθ|)
 
 (the slip the odometry does not model as a variance per metre travelled and per radian turned, so it does
 not depend on the tick). Update with each fix z = (x, y, yaw) + N(0, diag(σ_xy², σ_xy², σ_yaw²)):
-H = [I₃ 0], the yaw innovation wrapped to (−π, π] (the estimate's yaw stays continuous), the Joseph form for P (it stays symmetric and positive).
+H = [I₃ 0], the yaw innovation wrapped to (−π, π] (the estimate's yaw stays continuous), the Joseph form
+for P (it stays symmetric and positive).
 """
 
 from __future__ import annotations
@@ -59,7 +61,7 @@ class BaseKalman:
         self.P = np.zeros((self.n, self.n))
 
     def reset(self, pose: np.ndarray) -> None:
-        """The estimate at `pose` (x m, y m, yaw rad) with the start's uncertainty; the nominal slip (none)."""
+        """The estimate at `pose` (x m, y m, yaw rad) with the start's uncertainty; the nominal slip."""
         p = self.params
         var = [p.start_std_m**2, p.start_std_m**2, p.start_std_rad**2]
         self.x = np.array(pose, dtype=float)

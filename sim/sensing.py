@@ -7,11 +7,12 @@
   (`franka::lowpassFilter`: y += g (x − y), g = dt / (dt + 1 / (2π f_c))). Off: q, q̇ are the truth.
 * `localization` on: the base pose is wheel odometry, x += v_w cos(yaw) dt, y += v_w sin(yaw) dt,
   yaw += ω_w dt from the wheels' speeds (v_w, ω_w) through the nominal unicycle kinematics (so slip makes
-  it drift), corrected by a localization fix every `fix_period_s`, fix = truth + N(0, σ²) per axis (yaw
-  wrapped to (−π, π], as a localizer reports it): `estimator = "kalman"`, the extended Kalman filter of
-  sim/estimator.py (which may also estimate the skid-steer's slip k_v, k_w, x_icr); `"complementary"`, estimate
-  += gain (fix − estimate). The speeds are the wheels' times the estimated slip factors (no lateral
-  speed: odometry does not see it), the accelerations their differences. Off: the base is the truth.
+  it drift), corrected by a localization fix every `fix_period_s`, fix = truth + N(0, σ²) per axis:
+  `estimator = "kalman"`, the extended Kalman filter of sim/estimator.py (which may also estimate the
+  skid-steer's slip k_v, k_w, x_icr; its fixes' yaw wrapped to (−π, π], as a localizer reports it), or
+  `"complementary"`, estimate += gain (fix − estimate). The speeds are the wheels' times the estimated
+  k_v, k_w (no lateral speed: odometry does not see it), the accelerations their differences. Off: the
+  base is the truth.
 * The EE pose is the forward kinematics of the measured q at the estimated base (what the controllers
   would compute); with both off it is the sim's own (never used: the sim publishes its truth then).
 
@@ -128,7 +129,7 @@ class Sensing:
                 fix[2] = math.remainder(fix[2], 2.0 * math.pi)
                 kf.update(fix, loc.fix_noise_xy_m, loc.fix_noise_yaw_rad)
                 self.fixes += 1
-        kv, kw, _ = kf.slip  # the sideways speed stays 0: the controllers take odometry's
+        kv, kw, _ = kf.slip  # x_icr moves the pose only: the sideways speed stays odometry's 0
         v, w = kv * wheel_v, kw * wheel_w
         v_prev, w_prev = self._speeds
         self._speeds = (v, w)
@@ -206,7 +207,8 @@ class Sensing:
         if self._kf is not None:
             if s.get("kalman") is None:
                 raise SimError(
-                    "this sensing's base estimate is a Kalman filter; the state has none (its profile's estimator differs)"
+                    "this sensing's base estimate is a Kalman filter; the state has none "
+                    "(a checkpoint of another estimator or of an older version)"
                 )
             self._kf.set_state(s["kalman"])
 
