@@ -148,6 +148,8 @@ class LockstepClock:
         self._tick: int | None = None  # the published tick whose step is to be decided; None: HOLD
         self._without: list[str] = []
         self._last = False  # the last state is out (on_last)
+        self._published = -1  # the newest tick published
+        self._joined_after: dict[str, int] = {}  # service -> the newest tick published when its token came
 
     # ------------------------------------------------------------ what the clock knows
 
@@ -171,6 +173,7 @@ class LockstepClock:
             if service not in self._alive:
                 self._joined.add(service)
                 self._alive.add(service)
+                self._joined_after[service] = self._published  # it may have missed the states up to it
         else:
             self._alive.discard(service)
             for inp in self._inputs:
@@ -183,7 +186,7 @@ class LockstepClock:
 
     def on_published(self, tick: int, now: float) -> Decision:
         """The state of `tick` is out: what its step waits for."""
-        self._tick = tick
+        self._tick = self._published = tick
         self._without = []
         want = tick - self.torque_delay_ticks
         self._await(self._torque, want if want >= 0 else None, now)
@@ -296,6 +299,10 @@ class LockstepClock:
         """Wait for `want`'s answer before this step, for the next one: once in, it waits in pending."""
         if inp.service not in self._alive or any(t >= want for t in inp.pending):
             return  # not waited for, or here (or passed over) already: the next step's _await decides
+        if self._joined_after.get(inp.service, -1) >= want:
+            # (re)joined after the state of `want` was out: it may never have seen it, and it sees the
+            # next state only once that is published; the next step's _await decides (skipped, if so)
+            return
         inp.want, inp.early = want, True
         if inp.service in self._joined:
             self._joined.discard(inp.service)

@@ -393,3 +393,35 @@ def test_the_last_state_is_answered_before_the_run_ends():
     assert c2.awaited("torque") == 7  # its own torque, whatever the delay
     c2.on_peer("arm", False, 0.0)  # a dead arm is not waited for
     assert type(c2.decide()) is Step
+
+
+def test_a_planner_that_came_back_after_an_mpc_tick_is_not_awaited_early_for_it():
+    """A restarted planner that joined after the state of MPC tick k went out never answers k: the state
+    of k + P must still go out (it answers that one), and k counts as skipped where it is used."""
+    c = running(lockstep(base_cmds=True, mpc_period_ticks=5, base_cmd_delay_periods=1), "arm", "mpc")
+    for k in range(5):
+        c.on_published(k, 0.0)
+        if k == 4:
+            c.on_base_cmd(0, (0.1, 0.0), 0.0)
+        c.on_torque(k, f"tau{k}", 0.0)
+        c.on_stepped(k)
+    c.on_published(5, 0.0)  # MPC tick 5: its command (of tick 0) is in
+    c.on_peer("mpc", False, 0.0)  # the planner dies before it answers the state of tick 5 ...
+    assert c.on_torque(5, "tau5", 0.0) == Step(5, "tau5", (0.1, 0.0), ())
+    c.on_stepped(5)
+    c.on_published(6, 0.0)
+    c.on_peer("mpc", True, 0.0)  # ... and is back at tick 6: it never saw tick 5
+    for k in range(6, 9):
+        if k > 6:
+            c.on_published(k, 0.0)
+        c.on_torque(k, f"tau{k}", 0.0)
+        c.on_stepped(k)
+    c.on_published(9, 0.0)
+    assert c.awaited("base_cmd") is None  # not awaited early: its answer to tick 5 is not coming
+    assert c.on_torque(9, "tau9", 0.0) == Step(9, "tau9", None, ())
+    c.on_stepped(9)
+    c.on_published(10, 0.0)
+    assert c.awaited("base_cmd") == 5  # awaited where it is used, as before the early wait
+    c.on_base_cmd(10, (0.2, 0.0), 0.0)  # it answers the state it saw: tick 5's is not coming
+    assert c.on_torque(10, "tau10", 0.0) == Step(10, "tau10", None, ("base_cmd_skipped",))
+    assert c.counters == counts(base_cmd_skipped=1)
