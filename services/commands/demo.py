@@ -84,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
     if (folder / "realistic.md").exists() and args.fidelity == IDEAL:
         print(f"realistic robot (sim/fidelity/realistic.toml; seed {args.seed}, in-process lockstep):")
         print((folder / "realistic.md").read_text())
-        print("  over many seeds, with intervals: irmpc sweep --fidelity realistic --seeds 0-19 (README)")
+        print("  over many seeds, with intervals: irmpc sweep --fidelity realistic --seeds 20 (README)")
     print(f"demo finished in {time.perf_counter() - t0:.0f} s. Files:")
     print(f"  comparison  {folder}/table.md, table.csv, compare.json, compare.png, realistic.md")
     for p in planners:
