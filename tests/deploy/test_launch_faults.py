@@ -36,9 +36,12 @@ pytestmark = pytest.mark.slow
 
 ROBOT = load_robot()
 DURATION_S = 30.0
-# (service, the sim tick at which it is killed); the arm last: without it the lockstep sim is not held
-# back by anyone's answers and runs the rest of the scenario in a few seconds
-KILLS = (("recorder", 2000), ("irm", 5000), ("mpc", 8000), ("sim", 11000), ("arm", 14000))
+# (service, the sim tick at which it is killed). The arm last and late: while it is down the lockstep sim
+# waits for nobody's torque and runs on (~1-5k ticks/s here) with the arm held, and the held EE stands
+# ~10 mm off the paused reference (the base runs on for up to two MPC periods of delayed commands before
+# the planner's hold applies); with the arm killed at 14 s that plateau lasted 8-16 s of sim time on a
+# loaded machine and the run's RMS reached 7-10 mm (issue #16's notes)
+KILLS = (("recorder", 2000), ("irm", 5000), ("mpc", 8000), ("sim", 11000), ("arm", 27000))
 
 MANIFEST = """
 [deployment]
