@@ -176,8 +176,10 @@ def task_times_s(states: list[pb.RobotState], torques: list[pb.ArmTorque] | None
     reference the arm tracked then: sim time less every pause, services/arm/core.TaskClock). A tick
     without a torque (the arm was down, or its states did not reach it) lies between two that have one,
     a and b: its task time runs on from a's with sim time but never past b's (when the task stood still
-    in between, it stands still there too); after the last torque it runs on with sim time (before the
-    first: sim time). Torques without the field (recordings from before it) count as none."""
+    in between, it stands still there too); after the last torque it runs on with sim time, but never past
+    the states' own `task_time_ns` (the sim's echo of the newest torque's: an arm down to the run's end
+    paused the task); before the first: sim time. Torques without the field (recordings from before it)
+    count as none."""
     by_tick: dict[int, int] = {}
     for m in torques or []:
         tick, task_ns = int(m.for_tick), int(m.task_time_ns)
@@ -199,6 +201,10 @@ def task_times_s(states: list[pb.RobotState], torques: list[pb.ArmTorque] | None
             out[i] = k * 1e-9
             continue
         run_on = sim_ns[i] if last is None else last[1] + (sim_ns[i] - last[0])
+        if k is None and last is not None and states[i].task_time_ns > 0:
+            # after the last torque (the arm down to the run's end): the task stands where the sim says,
+            # the newest torque's task time it echoes (what a restarted arm would go on from)
+            run_on = min(run_on, int(states[i].task_time_ns))
         out[i] = (run_on if k is None else min(run_on, -1 - k)) * 1e-9
     return out
 

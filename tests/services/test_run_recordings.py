@@ -191,3 +191,18 @@ def test_task_times_hold_over_ticks_without_a_torque_when_the_task_stood_still()
     got = np.round(task_times_s(states, torques) * 1e3, 9).tolist()
     assert got == [0, 1, 2, 3, 3, 3, 3, 3, 4, 5]  # runs on to 3 (b's), stands; after the last: on
     assert task_times_s(states, []).tolist() == [s.header.sim_time_ns * 1e-9 for s in states]
+
+
+def test_an_arm_down_to_the_end_of_the_run_leaves_the_task_where_the_sim_echoes_it():
+    """After the last torque the task runs on with sim time only up to the states' own task_time_ns (the
+    sim's echo of the newest torque's): an arm killed near the end paused the task (the EE error of the
+    held robot is against the paused reference, not one that drives off at the trajectory's speed)."""
+    from services.experiments.metrics import task_times_s
+
+    ms = 1_000_000
+    states = [_state(k) for k in range(10)]
+    for k, s in enumerate(states):
+        s.task_time_ns = min(k, 5) * ms if k >= 2 else 0  # the sim echoes torque 5's time from then on
+    torques = [pb.ArmTorque(for_tick=k, task_time_ns=k * ms) for k in range(6)]  # the arm dies after 5
+    got = np.round(task_times_s(states, torques) * 1e3, 9).tolist()
+    assert got == [0, 1, 2, 3, 4, 5, 5, 5, 5, 5]
