@@ -114,7 +114,6 @@ class PlannerShell:
         self.horizon_source = horizon_source
         self._peers: set[str] = set()
         self._peers_seen: set[str] = set()
-        self._joined_at_ns: dict[str, int] = {}  # service -> the newest state's sim time when it (re)joined
         self.fatal: str | None = None  # why the service failed the run (PlannerStall), None while fine
         self._waited_first = False
         self.log = log
@@ -204,10 +203,6 @@ class PlannerShell:
         service = service_of(key)
         with self._horizon_cond:
             if alive:
-                if service not in self._peers:  # (re)joined mid-run: it may have missed the states so far
-                    with self._lock:
-                        if self._seen_state:
-                            self._joined_at_ns[service] = self._now_ns
                 self._peers.add(service)
                 self._peers_seen.add(service)
             else:
@@ -257,12 +252,6 @@ class PlannerShell:
                     return None
                 if self._horizons.settled(stamp_ns):
                     break
-                if lockstep and self._seen_before_join(stamp_ns):
-                    # a restarted arm that came after this state's time never saw it, so it sends no
-                    # horizon for it (waiting would stall the run): hold this tick, as while it was down
-                    with self._lock:
-                        self.counters["horizon_source_down"] += 1
-                    return None
                 left = end - time.monotonic()
                 if left <= 0 and lockstep and not gone and not self.stop.is_set():
                     raise PlannerStall(
@@ -277,12 +266,6 @@ class PlannerShell:
                     break
                 self._horizon_cond.wait(min(left, 0.05))  # wakes to notice a stop request
             return self._horizons.for_stamp(stamp_ns)
-
-    def _seen_before_join(self, stamp_ns: int) -> bool:
-        """Whether the horizon's source (re)joined only after the state of `stamp_ns` had come here."""
-        with self._lock:
-            joined = self._joined_at_ns.get(self.horizon_source)
-        return joined is not None and joined >= stamp_ns and self.horizon_source in self._peers_seen
 
     # ------------------------------------------------------------ status and stop
 
