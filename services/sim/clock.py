@@ -288,12 +288,7 @@ class LockstepClock:
                 self._without.append(inp.skipped)
                 return
         inp.want = want
-        if inp.service in self._joined:
-            self._joined.discard(inp.service)
-            inp.timeout_s = self.start_timeout_s
-        else:
-            inp.timeout_s = self.tick_timeout_s
-        inp.deadline = now + inp.timeout_s
+        self._set_deadline(inp, now)
 
     def _await_early(self, inp: _Input, want: int, now: float) -> None:
         """Wait for `want`'s answer before this step, for the next one: once in, it waits in pending."""
@@ -304,6 +299,10 @@ class LockstepClock:
             # next state only once that is published; the next step's _await decides (skipped, if so)
             return
         inp.want, inp.early = want, True
+        self._set_deadline(inp, now)
+
+    def _set_deadline(self, inp: _Input, now: float) -> None:
+        """A service's first answer since it came up gets the start timeout, later ones the tick's."""
         if inp.service in self._joined:
             self._joined.discard(inp.service)
             inp.timeout_s = self.start_timeout_s
