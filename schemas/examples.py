@@ -63,7 +63,7 @@ def robot_state(seq: int = 1, sim_time_ns: int = 1_000_000) -> pb.RobotState:
 def _example(name: str, seq: int, t_ns: int) -> Message:
     steps = 5
     times = [t_ns + k * 100_000_000 for k in range(steps)]
-    if name == "sim/state":
+    if name in ("sim/state", "sim/state_resend"):
         return robot_state(seq, t_ns)
     if name == "sim/tf":
         return fg.state_transforms(robot_state(seq, t_ns))[0]

@@ -43,12 +43,15 @@ class Topic:
         msg_type: the protobuf class published (or, for a queryable, sent as the query payload).
         reply_type: for a queryable, the class of its replies; None for publications.
         doc: one line on what it is and its rate.
+        copies: the topic whose messages this one sends again as they were (their header.seq numbers
+            are that stream's, so a gap in them is no loss); None: its own stream.
     """
 
     name: str
     msg_type: type[Message]
     reply_type: type[Message] | None = None
     doc: str = ""
+    copies: str | None = None
 
     @property
     def is_query(self) -> bool:
@@ -65,6 +68,12 @@ def _topics(*entries: Topic) -> dict[str, Topic]:
 
 TOPICS: dict[str, Topic] = _topics(
     Topic("sim/state", pb.RobotState, doc="measured robot state, every physics tick (1 kHz)"),
+    Topic(
+        "sim/state_resend",
+        pb.RobotState,
+        doc="lockstep: the states a restarted arm owes answers to, sent again as they were published",
+        copies="sim/state",
+    ),
     Topic("sim/tf", FrameTransform, doc="foxglove: world->base_link and world->ee transforms"),
     Topic("sim/scene", SceneUpdate, doc="foxglove: obstacles as scene entities"),
     Topic("arm/torque", pb.ArmTorque, doc="arm torque command, one per tick"),

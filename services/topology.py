@@ -67,14 +67,14 @@ ROLES: dict[str, Role] = _roles(
     Role("router", doc="the Zenoh router (its own session is local: only status and alive)"),
     Role(
         "sim",
-        publishes=("sim/state", "sim/tf", "sim/scene"),
+        publishes=("sim/state", "sim/state_resend", "sim/tf", "sim/scene"),
         subscribes=("arm/torque", "mpc/cmd_vel"),
         doc="physics; applies torques and base commands, holds on stale ones",
     ),
     Role(
         "arm",
         publishes=("arm/torque", "arm/ee_horizon", "arm/ee_horizon_poses"),
-        subscribes=("sim/state", "mpc/plan", "planner/joint_plan"),
+        subscribes=("sim/state", "sim/state_resend", "mpc/plan", "planner/joint_plan"),
         doc="task-space computed torque; the only publisher of torques",
     ),
     Role(

@@ -116,6 +116,8 @@ class ArmService:
             "posture_ticks": 0,
             "task_paused_ticks": 0,
             "task_pauses": 0,
+            "states_resent": 0,
+            "answered_again": 0,
         }
         self._plans = PostureBook(mpc_period_ticks)  # the joint plans received; the newest started is active
         self._plans_lock = threading.Lock()
@@ -126,9 +128,11 @@ class ArmService:
         self._step_us: list[float] = []
         self._torque = pb.ArmTorque()
         self._state = pb.RobotState()
+        self._last_horizon: pb.EeHorizon | None = None
         self._pub = Publisher(session, bus.key("arm/torque"), pb.ArmTorque, source=SERVICE)
         self._hpub = Publisher(session, bus.key("arm/ee_horizon"), pb.EeHorizon, source=SERVICE)
         self._sub = session.declare_subscriber(bus.key("sim/state"), self._on_state)
+        self._resend_sub = session.declare_subscriber(bus.key("sim/state_resend"), self._on_resent)
         self._plan_sub = session.declare_subscriber(bus.key("planner/joint_plan"), self._on_joint_plan)
         self._watch = watch_alive(session, alive_key(bus.robot, "*"), self._on_alive) if task_needs else None
 
@@ -164,6 +168,15 @@ class ArmService:
             return self._plans.target(sim_time_ns, tick)
 
     def _on_state(self, sample: zenoh.Sample) -> None:
+        self._take_state(sample, resent=False)
+
+    def _on_resent(self, sample: zenoh.Sample) -> None:
+        """A state the lockstep sim sent again (`sim/state_resend`): this arm came back (restarted, or
+        its bus did) and owes it an answer. One it answered already is answered again with the same
+        torque (the first answer may have been lost with the bus); one before it is dropped."""
+        self._take_state(sample, resent=True)
+
+    def _take_state(self, sample: zenoh.Sample, *, resent: bool) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
             return
         with self._lock:  # one state at a time, in order
@@ -177,6 +190,11 @@ class ArmService:
                     raise Rejected("decode", f"not a RobotState: {exc}") from None
                 check_robot_state(msg)
                 meas = measurement_from_msg(msg)
+                if resent and self._sequence.run_id == msg.header.run_id and meas.tick <= self._last_tick:
+                    self.counters["states_resent"] += 1
+                    if meas.tick == self._last_tick:
+                        self._answer_again(meas.tick)
+                    return
                 seen = self._sequence.check(int(msg.header.run_id), meas.tick)
             except Rejected as exc:
                 self.bad.reject(key, exc)
@@ -186,6 +204,7 @@ class ArmService:
                 return
             counters = self.counters
             counters["states"] += 1
+            counters["states_resent"] += resent
             if seen == "duplicate":
                 counters["duplicates"] += 1
                 return
@@ -232,11 +251,24 @@ class ArmService:
                 counters["clamped"] += 1
             if meas.tick % self.mpc_period_ticks == 0:
                 self._publish_horizon(meas.sim_time_ns, task_ns, paused)
+            elif seen in ("first", "restart") and meas.tick > 0:
+                # joined mid-run (restarted): the MPC tick before may still wait for its horizon, which
+                # the killed arm may not have sent; the one this arm tracks from, stamped at that tick
+                back_ns = (meas.tick % self.mpc_period_ticks) * (meas.sim_time_ns // meas.tick)
+                self._publish_horizon(meas.sim_time_ns - back_ns, task_ns, paused)
+
+    def _answer_again(self, tick: int) -> None:
+        """The last torque (and, on an MPC tick, horizon) again, as they went out (under self._lock)."""
+        self._pub.put(self._torque)
+        self.counters["answered_again"] += 1
+        if tick % self.mpc_period_ticks == 0 and self._last_horizon is not None:
+            self._hpub.put(self._last_horizon)
 
     def _publish_horizon(self, sim_time_ns: int, task_ns: int | None = None, paused: bool = False) -> None:
         """The EE reference over the horizon, stamped in sim time, from the task time on (a paused task:
         the pose it holds, at rest, over the whole horizon; services.arm.core.HorizonSampler)."""
-        self._hpub.put(self.horizons.message(sim_time_ns, task_ns, paused))
+        self._last_horizon = self.horizons.message(sim_time_ns, task_ns, paused)
+        self._hpub.put(self._last_horizon)
         self.counters["horizons"] += 1
 
     def all_counters(self) -> dict[str, int]:
@@ -253,6 +285,7 @@ class ArmService:
         if self._watch is not None:
             self._watch.undeclare()
         self._sub.undeclare()
+        self._resend_sub.undeclare()
         self._plan_sub.undeclare()
 
 

@@ -29,11 +29,14 @@ the recorded `sim/state` stream:
 Injected (`INJECTED`):
 
 * `arm`, `planner`: on the runner's peer bus, lockstep (`--clock`, `--bus` change that). Torque delay:
-  the runner's (1). A restarted service answers the tick it first sees; the lockstep sim takes an answer
-  to a later tick than the one it waits for as "that one is skipped" and goes on (counted as
-  `torque_skipped` / `base_cmd_skipped`), and it stops waiting for a service the moment its liveliness
-  token goes, so the arm is held by the sim's watchdog (5 ms), not by a wait. Without the arm the sim
-  runs fast, so `--duration-s` must cover the dead time at that pace (the default does).
+  the runner's (1). The lockstep sim does not step without its arm (the sim's `--arm-outage wait`):
+  while the arm is down sim time stands still (`stood_wall_ms`: the longest wall-clock gap between two
+  recorded states after the kill), and when its token is back the sim sends the restarted arm the
+  states it owes answers to (`states_resent`), so nothing holds (`hold_ms` None) and the run's EE error
+  is that of an unmolested run. The arm's watchdog hold is the realtime clock's (the `router` row). A
+  restarted planner answers the tick it first sees; the lockstep sim takes an answer to a later tick
+  than the one it waits for as "that one is skipped" and goes on (`base_cmd_skipped`); the task pauses
+  while the planner is down (services/arm/core.TaskClock).
 * `recorder`: publishers keep their last seconds (`--history-s`, default 10 s; services/bus/pubsub.py)
   and the restarted recorder fetches them (Zenoh advanced pub/sub, and one sweep of every cache 1 s
   later for what Zenoh's history missed: a peer it had not discovered yet, replies dropped from a full
@@ -170,6 +173,15 @@ def _skipped(service: str, reason: str | None = None) -> dict:
     }
 
 
+def _stood_wall_ms(states: list, t_kill_ns: int) -> float | None:
+    """The longest wall-clock gap [ms] between two states recorded after the kill, in sim-time order:
+    how long the sim stood (lockstep, waiting for a service) or a stream stalled."""
+    walls = [int(s.header.wall_time_ns) for s in sorted(states, key=lambda s: s.header.sim_time_ns)]
+    walls = [w for w in walls if w >= t_kill_ns]
+    gaps = [b - a for a, b in zip(walls, walls[1:], strict=False)]
+    return round(max(gaps) / 1e6, 1) if gaps else None
+
+
 def run_fault(
     service: str,
     out_dir: Path,
@@ -301,6 +313,8 @@ def run_fault(
         "lockstep_timeouts": counters.get("lockstep_timeouts"),
         "sim_arm_hold_events": counters.get("arm_hold_events"),
         "sim_base_hold_events": counters.get("base_hold_events"),
+        "states_resent": counters.get("states_resent"),
+        "stood_wall_ms": _stood_wall_ms(states, t_kill),
         "recordings": [p.name for p in result.recordings],
         "wall_s": round(result.wall_s, 2),
         "timeline": timeline,

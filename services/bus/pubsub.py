@@ -259,7 +259,8 @@ class Publisher:
         """The seq the next message will get (= messages put so far)."""
         return self._seq
 
-    def put(self, msg: Message) -> None:
+    def put(self, msg: Message) -> bytes:
+        """Publish msg (its header stamped); returns the payload sent."""
         if not isinstance(msg, self.msg_type):
             raise BusError(
                 f"publisher on {self.key_expr} takes {codec.type_name(self.msg_type)}, "
@@ -274,7 +275,9 @@ class Publisher:
                 if not h.source:
                     h.source = self.source
             self._seq += 1
-            self._pub.put(msg.SerializeToString())
+            payload = msg.SerializeToString()
+            self._pub.put(payload)
+        return payload
 
     def put_bytes(self, payload: bytes) -> None:
         """Publish an already serialized message of this publisher's type (no header stamping)."""

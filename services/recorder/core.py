@@ -23,6 +23,7 @@ valid file from the complete chunks of a file without a footer.
 from __future__ import annotations
 
 import bisect
+import functools
 import logging
 import math
 import threading
@@ -38,6 +39,7 @@ from mcap.writer import CompressionType, Writer
 
 from schemas import codec
 from schemas.errors import SchemaError
+from schemas.registry import topic_for_key
 from services.bus.errors import BusError
 from services.bus.pubsub import BadInput
 
@@ -101,6 +103,15 @@ class RecordedCounts:
     @property
     def total(self) -> int:
         return sum(self.good.values()) + sum(self.rejected.values())
+
+
+@functools.cache
+def _copies(key: str) -> bool:
+    """Whether `key` sends another stream's messages again (their seq numbers are that stream's)."""
+    try:
+        return topic_for_key(key).copies is not None
+    except SchemaError:
+        return False
 
 
 class SeqCoverage:
@@ -296,7 +307,7 @@ class McapRecorder:
                 sequence=int(seq) & 0xFFFFFFFF,
             )
             self.last_log_time_ns = max(self.last_log_time_ns, log_time)
-            if reason is None and published_ns > 0 and seq is not None:
+            if reason is None and published_ns > 0 and seq is not None and not _copies(key):
                 self.seqs.add(key, source, int(seq))
             table = self.counts.good if reason is None else self.counts.rejected
             table[key] = table.get(key, 0) + 1

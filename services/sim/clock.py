@@ -32,7 +32,13 @@ another leave, while one still works on the run. Only live services are waited f
   never steps on without a live service's answer, so its figures never depend on how loaded the machine
   is; the deadline is a long bound for a hung service, not a pace;
 * a service without a token is not waited for: the newest answer it left is used if it is of the awaited
-  tick (the rest are dropped).
+  tick (the rest are dropped);
+* except a service of `wait_while_down` (the sim's arm) that was up once: a lockstep world does not step
+  without its arm (the PX4 SITL lockstep way: the simulator waits for its autopilot), whatever the restart
+  takes, so a killed arm changes what the run does by the restart only, never by how long it took. It is
+  waited for up to `start_timeout_s` from when it went (then `LockstepStall`), and when its token is back
+  the states it owes an answer to are to be sent again (`take_resend`): the restarted process never saw
+  them.
 
 `RealtimeClock` (paced, never waits for an input): tick slot k ends at start + k * timestep_s, start being
 when the first state was published. At the end of its slot a tick takes the newest torque and base command
@@ -132,8 +138,10 @@ class LockstepClock:
         base_cmd_delay_periods: int = 1,
         arm_service: str = "arm",
         base_service: str = "mpc",
+        wait_while_down: tuple[str, ...] = (),
     ) -> None:
-        """base_cmds: whether MPC ticks wait for a base command (the sim's `--base-source mpc`)."""
+        """base_cmds: whether MPC ticks wait for a base command (the sim's `--base-source mpc`);
+        wait_while_down: services waited for while their token is gone, once they were up (see above)."""
         self.tick_timeout_s, self.start_timeout_s = tick_timeout_s, start_timeout_s
         self.torque_delay_ticks = torque_delay_ticks
         self.base_cmds = base_cmds
@@ -150,6 +158,9 @@ class LockstepClock:
         self._last = False  # the last state is out (on_last)
         self._published = -1  # the newest tick published
         self._joined_after: dict[str, int] = {}  # service -> the newest tick published when its token came
+        self.wait_while_down = frozenset(wait_while_down)
+        self._seen: set[str] = set()  # services whose token was up once
+        self._resend: tuple[int, int] | None = None  # (first, last) ticks whose states are to go out again
 
     # ------------------------------------------------------------ what the clock knows
 
@@ -165,6 +176,15 @@ class LockstepClock:
     def alive(self, service: str) -> bool:
         return service in self._alive
 
+    def take_resend(self) -> tuple[int, int] | None:
+        """The ticks (first, last) whose states a service that came back owes answers to, once: the
+        shell sends them again, in order (None: none)."""
+        out, self._resend = self._resend, None
+        return out
+
+    def _waits_down(self, service: str) -> bool:
+        return service in self.wait_while_down and service in self._seen and service not in self._alive
+
     # ------------------------------------------------------------ events
 
     def on_peer(self, service: str, alive: bool, now: float) -> Decision:
@@ -173,13 +193,22 @@ class LockstepClock:
             if service not in self._alive:
                 self._joined.add(service)
                 self._alive.add(service)
+                self._seen.add(service)
                 self._joined_after[service] = self._published  # it may have missed the states up to it
+                for inp in self._inputs:
+                    if inp.want is not None and inp.service == service and service in self.wait_while_down:
+                        # waited for while down: back, it answers from the awaited state on, sent again
+                        self._set_deadline(inp, now)
+                        self._resend = (inp.want, self._published)
         else:
             self._alive.discard(service)
             for inp in self._inputs:
                 if inp.want is not None and inp.service == service:
                     if inp.early:  # not this step's: the next step finds the service down (no count)
                         inp.want, inp.early = None, False
+                    elif service in self.wait_while_down and service in self._seen:
+                        self._joined.add(service)  # the answer comes from its restart: start_timeout_s
+                        self._set_deadline(inp, now)
                     else:
                         self._go_without(inp, "lockstep_timeouts")  # no answer is coming
         return self.decide()
@@ -236,8 +265,9 @@ class LockstepClock:
         """Time passed: an input still awaited past its deadline (its service alive) raises LockstepStall."""
         for inp in self._inputs:
             if inp.want is not None and now >= inp.deadline:
+                what = "is alive but sent" if inp.service in self._alive else "went down and, not back, sent"
                 raise LockstepStall(
-                    f"lockstep: {inp.service} is alive but sent no {inp.name} for tick {inp.want} within "
+                    f"lockstep: {inp.service} {what} no {inp.name} for tick {inp.want} within "
                     f"{inp.timeout_s:g} s (the sim's --tick-timeout-ms, --start-timeout-s for a first answer); "
                     "the run fails rather than stepping on without it"
                 )
@@ -269,7 +299,10 @@ class LockstepClock:
         if want is None:
             return
         pending = inp.pending
-        if inp.service not in self._alive:  # not waited for: its newest answer, if it is this tick's
+        down_waited = self._waits_down(inp.service)  # as if alive: what it sent before it went counts
+        if (
+            not down_waited and inp.service not in self._alive
+        ):  # not waited for: its newest answer, if it is this tick's
             if pending:
                 newest = max(pending)
                 if newest == want:
@@ -288,6 +321,8 @@ class LockstepClock:
                 self._without.append(inp.skipped)
                 return
         inp.want = want
+        if down_waited:
+            self._joined.add(inp.service)  # the answer comes from its restart: start_timeout_s
         self._set_deadline(inp, now)
 
     def _await_early(self, inp: _Input, want: int, now: float) -> None:
@@ -358,6 +393,10 @@ class RealtimeClock:
     @property
     def tick(self) -> int | None:
         return self._tick
+
+    def take_resend(self) -> tuple[int, int] | None:
+        """Never: a realtime sim steps on, a service that comes back answers the states it sees."""
+        return None
 
     def on_peer(self, service: str, alive: bool, now: float) -> Decision:
         """Liveliness does not matter here: the realtime clock waits for no one."""

@@ -22,6 +22,7 @@ from sim.physics import SimState
 
 CLOCKS: tuple[str, ...] = ("lockstep", "realtime")
 BASE_SOURCES: tuple[str, ...] = ("profile", "mpc", "none")
+ARM_OUTAGES: tuple[str, ...] = ("wait", "hold")
 
 
 @dataclass
@@ -71,6 +72,13 @@ class SimServiceConfig:
         scale=1e-3,
     )
     start_timeout_s: float = setting(30.0, "the wait for --wait-for and for each service's first answer [s]")
+    # lockstep: a world without its arm controller does not step (wait), so a killed arm's restart time
+    # changes nothing; hold: it steps on with the arm held by the watchdog, as realtime always does
+    arm_outage: str = setting(
+        "wait",
+        "lockstep, the arm's token gone: wait for it (up to --start-timeout-s) or hold the arm and step on",
+        choices=ARM_OUTAGES,
+    )
     # every checkpoint_every_ticks the core's snapshot goes to `checkpoint` (atomically); with `resume` a
     # (re)started sim continues from that file when it is there: a SIGKILLed sim comes back where it was
     checkpoint: Path | None = setting(None, "write the sim's state here every --checkpoint-every-ticks")
@@ -101,6 +109,8 @@ class SimServiceConfig:
             raise ServicesError(f"unknown clock {self.clock!r}; valid: {', '.join(CLOCKS)}")
         if self.base_source not in BASE_SOURCES:
             raise ServicesError(f"unknown base source {self.base_source!r}; valid: {', '.join(BASE_SOURCES)}")
+        if self.arm_outage not in ARM_OUTAGES:
+            raise ServicesError(f"unknown arm outage {self.arm_outage!r}; valid: {', '.join(ARM_OUTAGES)}")
         if self.torque_delay_ticks not in (0, 1):
             raise ServicesError(f"torque_delay_ticks must be 0 or 1, got {self.torque_delay_ticks}")
         if self.base_cmd_delay_periods not in (0, 1):

@@ -120,6 +120,7 @@ _POLL_S = 0.05  # the stepping thread's longest sleep
 
 
 TF_EVERY_TICKS = 20
+RESEND_STATES = 4  # states kept to send again: the awaited torque is at most torque_delay_ticks (1) behind
 """sim/tf goes out with every 20th state (50 Hz at 1 kHz physics): enough for a 3-D view, a fiftieth
 of the state stream's load."""
 ARMBASE_FRAME = "panda_link0"
@@ -181,6 +182,7 @@ class SimService:
         )
         self.bad = BadInput(log)
         first_seq, self.resumed_from_tick = 0, None
+        self._task_time_ns = 0  # of the newest ArmTorque taken (RobotState.task_time_ns; a checkpoint's)
         if cfg.resume and cfg.checkpoint is not None and Path(cfg.checkpoint).exists():
             first_seq = self._resume(Path(cfg.checkpoint))
         self.counters: dict[str, int] = {"ticks": 0}
@@ -198,6 +200,7 @@ class SimService:
                 mpc_period_ticks=cfg.mpc_period_ticks,
                 base_cmd_delay_periods=cfg.base_cmd_delay_periods,
                 base_service=cfg.base_service,
+                wait_while_down=("arm",) if cfg.arm_outage == "wait" else (),
             )
         else:
             self.clock = RealtimeClock(
@@ -229,9 +232,12 @@ class SimService:
             session, bus.key("sim/state"), pb.RobotState, source=SERVICE, first_seq=first_seq
         )
         self._tf_pub = Publisher(session, bus.key("sim/tf"), FrameTransform, source=SERVICE)
+        # lockstep: the states a restarted arm owes answers to, sent again (their payloads as published)
+        self._resend_pub = Publisher(session, bus.key("sim/state_resend"), pb.RobotState, history_s=0)
+        self._recent: deque[tuple[int, bytes]] = deque(maxlen=RESEND_STATES)
+        self._resent = 0
         self._T_base_armbase = load_robot().T_base_armbase
         self._last_checkpoint_tick = -1
-        self._task_time_ns = 0  # of the newest ArmTorque taken (RobotState.task_time_ns)
         self._subs = [
             session.declare_subscriber(bus.key("arm/torque"), self._on_torque),
             session.declare_subscriber(bus.key("mpc/cmd_vel"), self._on_cmd),
@@ -315,7 +321,19 @@ class SimService:
                 else:
                     self._alive.discard(key)
                 clock.on_peer(key, value, now)
+                ticks = clock.take_resend()
+                if ticks is not None:
+                    self._send_again(*ticks)
         return clock.on_time(now)
+
+    def _send_again(self, first: int, last: int) -> None:
+        """The states of ticks first..last again, in order, on sim/state_resend (for an arm that came
+        back: it answers them as if it had seen them first)"""
+        for tick, payload in self._recent:
+            if first <= tick <= last:
+                self._resend_pub.put_bytes(payload)
+                self._resent += 1
+        log.info("%s back: the states of ticks %d-%d sent again", "arm", first, last)
 
     def _step(self, d: Step) -> Decision:
         """Step the core from the published state with d's inputs, publish the new state; the clock's next
@@ -362,6 +380,7 @@ class SimService:
             "published": self._pub.seq,
             "torque_received": self._torques_received,
             "base_cmd_received": self._cmds_received,
+            "states_resent": self._resent,
         }
         out.update(self.clock.counters)
         if self.cfg.checkpoint is not None:
@@ -382,7 +401,12 @@ class SimService:
             and state.tick != self._last_checkpoint_tick
         ):
             # the seq the state gets: a resumed sim's stream goes on from it
-            meta = {"scenario": self.scenario.name, "pub_seq": self._pub.seq}
+            # and the task time it echoes: a restarted arm takes the task up from it (before any torque)
+            meta = {
+                "scenario": self.scenario.name,
+                "pub_seq": self._pub.seq,
+                "task_time_ns": self._task_time_ns,
+            }
             write_checkpoint(self.core, cfg.checkpoint, meta)
             self._last_checkpoint_tick = state.tick
             self._checkpoints += 1
@@ -391,7 +415,7 @@ class SimService:
         # arm picks the reference up where the base is, not where the killed arm left it
         msg.task_time_ns = self._task_time_ns if cfg.base_source == "mpc" else state.sim_time_ns
         self._published_tick = state.tick  # before the put: an answer may come before put returns
-        self._pub.put(msg)
+        self._recent.append((state.tick, self._pub.put(msg)))
         if state.tick % TF_EVERY_TICKS == 0:
             for tf in frame_transforms(msg, self._T_base_armbase):
                 self._tf_pub.put(tf)
@@ -411,6 +435,7 @@ class SimService:
             )
         try:
             first_seq = int(ckpt.meta["pub_seq"])
+            self._task_time_ns = max(0, int(ckpt.meta.get("task_time_ns", 0)))
             state = restore_checkpoint(self.core, ckpt)
         except (KeyError, TypeError, ValueError) as exc:
             raise ServicesError(f"checkpoint {path}: no seq of the state stream ({exc})") from None

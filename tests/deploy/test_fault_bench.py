@@ -30,17 +30,16 @@ def _bench(
 
 
 @pytest.mark.slow
-def test_arm_kill_holds_within_the_watchdog_and_resumes(tmp_path):
-    # without an arm the lockstep sim runs far faster than real time: 30 s cover the restart
-    arm = _bench("arm", tmp_path, 120, "30", "0.5", "1.2")
+def test_arm_kill_stands_the_lockstep_sim_until_the_arm_is_back_and_the_run_tracks_as_unmolested(tmp_path):
+    arm = _bench("arm", tmp_path, 120, "8", "0.5", "1.2")
     assert KEYS <= set(arm) and arm["fault"] == "sigkill:arm"
-    # the sim holds the arm 5 ms (sim time) after its last torque
-    assert arm["hold_ms"] is not None and 0 < arm["hold_ms"] <= 10.0, arm
-    assert (
-        arm["resume_ms"] is not None and math.isfinite(arm["resume_ms"]) and arm["resume_ms"] > arm["hold_ms"]
-    )
+    # the sim stepped no tick without its arm: nothing held, sim time stood while the arm restarted
+    assert arm["hold_ms"] is None and arm["sim_arm_hold_events"] == 0, arm
+    assert arm["stood_wall_ms"] is not None and arm["stood_wall_ms"] >= 1000.0, arm  # restart after 1.2 s
+    assert arm["states_resent"] >= 1, arm  # the states the restarted arm owed answers to
     assert arm["messages_lost"] == 0
-    assert arm["ticks"] == 30001, arm  # the sim ran every tick
+    assert arm["ticks"] == 8001, arm  # the sim ran every tick
+    assert arm["success"] and arm["ee_pos_rms_m"] < 5e-3, arm
     assert arm["killed_exit_code"] == -9
     assert arm["exit_codes"] == {"sim": 0, "recorder": 0, "arm": 0, "planner": 0}, arm
 

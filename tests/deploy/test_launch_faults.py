@@ -1,13 +1,13 @@
-"""SIGKILL of the services of a lockstep `linear` run under `irmpc launch` (issue #16; the arm: see KILLS): the launcher restarts
+"""SIGKILL of the services of a lockstep `linear` run under `irmpc launch` (issue #16): the launcher restarts
 each one, and the run still succeeds with the EE error of a healthy run's order (< 5 mm), every state the
 sim published is in the recording (sequence numbers checked across the recorder's segments, read as one),
 and the sim resumed from its checkpoint.
 
 One launch of one host (router, sim, arm, irm, mpc, recorder; plain TCP on loopback), killed one service
 after another, each once the sim has reached a tick seen on the bus (never by a wall-clock sleep), the
-next once the restarted one's liveliness token is back. The router is not killed here: in lockstep its
-death takes every token, so the sim waits for nobody and runs out the scenario alone; the fault bench
-covers it in realtime (services/bench/faults.py)."""
+next once the restarted one's liveliness token is back. The arm and the router last: while either is
+down the lockstep sim does not step without its arm (the router's death takes the arm's token with
+every other), and when the arm's token is back the sim sends it the states it owes answers to."""
 
 from __future__ import annotations
 
@@ -36,12 +36,9 @@ pytestmark = pytest.mark.slow
 
 ROBOT = load_robot()
 DURATION_S = 30.0
-# (service, the sim tick at which it is killed). Not the arm: while it is down the lockstep sim waits for
-# nobody's torque and runs on with the arm held, and the held EE stands 10-22 mm off the paused reference
-# (the base runs on for its commands in flight, up to two MPC periods); the whole run's RMS then depends on
-# how long the restart takes against the sim's pace (measured 0.08-10 mm; issue #16's notes). The arm's
-# kill is the fault bench's row (tests/deploy/test_fault_bench.py).
-KILLS = (("recorder", 2000), ("irm", 5000), ("mpc", 8000), ("sim", 11000))
+# (service, the sim tick at which it is killed). The arm: the lockstep sim does not step without it
+# (services/sim/clock.py, `--arm-outage wait`) and sends the restarted arm the states it owes answers to.
+KILLS = (("recorder", 2000), ("irm", 5000), ("mpc", 8000), ("sim", 11000), ("arm", 14000), ("router", 17000))
 
 MANIFEST = """
 [deployment]

@@ -127,12 +127,13 @@ class _Watch:
 
 @pytest.mark.slow
 def test_killed_arm_is_held_within_5_ms_and_a_restarted_arm_resumes_tracking(tmp_path):
+    # the watchdog's hold, in lockstep: `--arm-outage hold` (the default, wait, stands the sim instead)
     sc = load_scenario("linear")
     bus, out = peer_bus(), tmp_path / "kill.mcap"
     with open_session(bus.config()) as session:
         watch = _Watch(session, bus)
         with start(
-            sim_cmd(bus, "--duration-s", "0", "--wait-for", "arm,recorder"),
+            sim_cmd(bus, "--duration-s", "0", "--wait-for", "arm,recorder", "--arm-outage", "hold"),
             ready="irmpc sim: ready",
             name="sim",
         ) as sim:

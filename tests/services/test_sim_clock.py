@@ -425,3 +425,64 @@ def test_a_planner_that_came_back_after_an_mpc_tick_is_not_awaited_early_for_it(
     c.on_base_cmd(10, (0.2, 0.0), 0.0)  # it answers the state it saw: tick 5's is not coming
     assert c.on_torque(10, "tau10", 0.0) == Step(10, "tau10", None, ("base_cmd_skipped",))
     assert c.counters == counts(base_cmd_skipped=1)
+
+
+# ------------------------------------------------------------ lockstep: an arm that goes down is waited for
+
+
+def test_an_arm_that_dies_while_awaited_is_waited_for_and_its_states_go_out_again_when_it_is_back():
+    c = running(lockstep(wait_while_down=("arm",)))
+    assert c.on_published(0, 0.0) == Wait(TICK_S)
+    assert c.on_peer("arm", False, 0.01) == Wait(0.01 + START_S)  # no step without it: its restart's wait
+    assert c.on_time(0.01 + START_S / 2) == Wait(0.01 + START_S)
+    assert c.take_resend() is None
+    assert c.on_peer("arm", True, 5.0) == Wait(5.0 + START_S)  # back: its first answer may be slow
+    assert c.take_resend() == (0, 0) and c.take_resend() is None  # once
+    assert c.on_torque(0, "tau0", 6.0) == Step(0, "tau0", None, ())
+    assert step(c, 0, 6.1) == Wait(6.1 + TICK_S)  # then the tick's timeout again
+    assert c.counters == counts()  # nothing went without
+
+
+def test_an_arm_that_died_after_its_answer_is_waited_for_at_the_next_state_and_fails_the_run_if_not_back():
+    c = running(lockstep(wait_while_down=("arm",)))
+    c.on_published(0, 0.0)
+    assert c.on_torque(0, "tau0", 0.001) == Step(0, "tau0", None, ())
+    c.on_peer("arm", False, 0.002)
+    assert step(c, 0, 0.003) == Wait(0.003 + START_S)
+    with pytest.raises(
+        LockstepStall, match=r"arm went down and, not back, sent no torque for tick 1 within 30 s"
+    ):
+        c.on_time(0.003 + START_S)
+
+
+def test_with_torque_delay_1_a_dead_arm_s_last_answer_is_used_and_both_owed_states_go_out_again():
+    c = running(lockstep(wait_while_down=("arm",), torque_delay_ticks=1))
+    assert c.on_published(0, 0.0) == Step(0, None, None, ())  # nothing to wait for at tick 0
+    c.on_torque(0, "tau0", 0.001)  # answered while the core stepped
+    c.on_peer("arm", False, 0.002)  # then killed, before it saw the state of tick 1
+    assert step(c, 0, 0.003) == Step(1, "tau0", None, ())  # its answer to tick 0 stands
+    assert step(c, 1, 0.004) == Wait(0.004 + START_S)  # tick 2 needs the answer to 1
+    c.on_peer("arm", True, 2.0)
+    assert c.take_resend() == (1, 2)  # the state it owes, and the newest: it answers both in order
+    assert c.on_torque(1, "tau1", 2.5) == Step(2, "tau1", None, ())
+    c.on_torque(2, "tau2", 2.6)
+    assert step(c, 2, 2.7) == Step(3, "tau2", None, ())
+    assert c.counters == counts()
+
+
+def test_an_arm_never_seen_is_not_waited_for_even_with_wait_while_down():
+    c = lockstep(wait_while_down=("arm",))  # no token yet: not a dead arm, an absent one
+    assert c.on_published(0, 0.0) == Step(0, None, None, ())
+    assert c.take_resend() is None
+
+
+def test_a_planner_that_dies_is_not_waited_for_when_only_the_arm_is():
+    c = running(
+        lockstep(wait_while_down=("arm",), base_cmds=True, mpc_period_ticks=10, base_cmd_delay_periods=0),
+        "arm",
+        "mpc",
+    )
+    assert c.on_published(0, 0.0) == Wait(TICK_S)
+    c.on_torque(0, "tau0", 0.001)
+    assert c.on_peer("mpc", False, 0.002) == Step(0, "tau0", None, ("lockstep_timeouts",))
+    assert c.take_resend() is None

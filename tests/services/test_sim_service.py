@@ -17,6 +17,7 @@ from services.bus import BusConfig, declare_alive, open_session, zenoh_encoding
 from services.bus.liveliness import alive_key
 from services.errors import ServicesError
 from services.sim.service import SimService, SimServiceConfig, state_to_msg
+from sim.checkpoint import write_checkpoint
 from sim.physics import SimCore, SimState
 from sim.robot import load_robot
 from sim.scenario import load_scenario
@@ -261,6 +262,12 @@ def test_a_resumed_sim_continues_from_its_last_checkpoint_and_refuses_another_sc
         svc = SimService(session, bus, cfg, threading.Event())
         assert svc.resumed_from_tick == 200 and svc.core.state.tick == 200
         assert svc.all_counters()["published"] == 200  # the state of tick 200 gets seq 200 again
+        svc.close()
+        # the task time it echoes comes back too: an arm restarted before any torque takes it up
+        core = SimCore(sc.build_model(), sc.base_start, sc.q_start)
+        write_checkpoint(core, ckpt, {"scenario": "linear", "pub_seq": 7, "task_time_ns": 8_012_000_000})
+        svc = SimService(session, bus, SimServiceConfig(checkpoint=ckpt, resume=True), threading.Event())
+        assert svc._task_time_ns == 8_012_000_000 and svc.all_counters()["published"] == 7
         svc.close()
         with pytest.raises(ServicesError, match="of scenario 'linear'"):
             SimService(session, bus, SimServiceConfig(scenario="spray", checkpoint=ckpt, resume=True), None)
