@@ -4,7 +4,6 @@ fault per run, short runs)."""
 from __future__ import annotations
 
 import json
-import math
 import subprocess
 import sys
 
@@ -105,29 +104,15 @@ def test_sim_kill_resumes_from_its_checkpoint_and_loses_nothing(tmp_path):
     assert sim["resume_ms"] is not None, sim
 
 
-@pytest.fixture(scope="module")
-def small_map(tmp_path_factory):
-    """A small voxel IRM (seconds to build), as tests/services/test_experiments.py makes it."""
-    from irm_model.grid import GridMap
-    from irm_model.sampling import BuildConfig, build_grid
-    from irm_model.storage import save_grid
-    from sim.robot import load_robot
-
-    robot = load_robot()
-    cfg = BuildConfig(samples=300_000, seed=0, angle_res_rad=math.pi / 4, azimuth_bins=32, compile=False)
-    path = tmp_path_factory.mktemp("irm") / "grid.npz"
-    save_grid(GridMap.from_build(build_grid(cfg, robot), robot.model_hash), path)
-    return path
-
-
 @pytest.mark.slow
-def test_mpc_kill_pauses_the_task_and_the_run_still_succeeds(tmp_path, small_map):
+def test_mpc_kill_pauses_the_task_and_the_run_still_succeeds(tmp_path, small_map_path):
     """A killed MPC pauses the task (the arm holds the reference, the base stops) until the restarted
     one is back; the run's EE error stays that of an unmolested run, nothing recorded is lost."""
     from services.replay import read_run
 
     argv = [sys.executable, "-m", "services.cli", "bench", "faults", "--json", "--faults", "mpc"]
-    argv += ["--duration-s", "40", "--kill-after-s", "2", "--restart-after-s", "1", "--map", str(small_map)]
+    argv += ["--duration-s", "40", "--kill-after-s", "2", "--restart-after-s", "1"]
+    argv += ["--map", str(small_map_path)]
     proc = subprocess.run(
         [*argv, "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=900
     )

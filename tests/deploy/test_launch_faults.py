@@ -11,14 +11,12 @@ every other), and when the arm's token is back the sim sends it the states it ow
 
 from __future__ import annotations
 
-import math
 import os
 import re
 import signal
 import threading
 import time
 from contextlib import contextmanager
-from pathlib import Path
 
 import pytest
 import zenoh
@@ -86,18 +84,6 @@ start_timeout_s = 120.0
 alive_timeout_s = 10.0
 stop_timeout_s = 20.0
 """
-
-
-@pytest.fixture(scope="module")
-def small_map_path(tmp_path_factory) -> Path:
-    from irm_model.grid import GridMap
-    from irm_model.sampling import BuildConfig, build_grid
-    from irm_model.storage import save_grid
-
-    cfg = BuildConfig(samples=300_000, seed=0, angle_res_rad=math.pi / 4, azimuth_bins=32, compile=False)
-    path = tmp_path_factory.mktemp("irm") / "grid.npz"
-    save_grid(GridMap.from_build(build_grid(cfg, ROBOT), ROBOT.model_hash), path)
-    return path
 
 
 class TickWatch:

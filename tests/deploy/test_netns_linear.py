@@ -21,7 +21,6 @@ too). The IRM is a small voxel map built here. No assertion is on a duration.
 from __future__ import annotations
 
 import json
-import math
 import os
 import re
 import shutil
@@ -55,18 +54,9 @@ CLEAN_EE_MAX_M = 3e-3
 
 
 @pytest.fixture(scope="module")
-def small_map(tmp_path_factory) -> Path:
-    """A small voxel IRM (seconds to build), as tests/services/test_experiments.py makes it."""
-    netns.require()  # nothing is built where the test cannot run
-    from irm_model.grid import GridMap
-    from irm_model.sampling import BuildConfig, build_grid
-    from irm_model.storage import save_grid
-
-    robot = load_robot()
-    cfg = BuildConfig(samples=300_000, seed=0, angle_res_rad=math.pi / 4, azimuth_bins=32, compile=False)
-    path = tmp_path_factory.mktemp("irm") / "grid.npz"
-    save_grid(GridMap.from_build(build_grid(cfg, robot), robot.model_hash), path)
-    return path
+def small_map(small_map_path) -> Path:
+    netns.require()  # the shared map (tests/conftest.py), where the test can run
+    return small_map_path
 
 
 def _toml_value(v: object) -> str:

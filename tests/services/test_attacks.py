@@ -48,18 +48,6 @@ EE_FIGURES = (
 )
 
 
-@pytest.fixture(scope="module")
-def small_map_path(tmp_path_factory) -> Path:
-    from irm_model.grid import GridMap
-    from irm_model.sampling import BuildConfig, build_grid
-    from irm_model.storage import save_grid
-
-    cfg = BuildConfig(samples=300_000, seed=0, angle_res_rad=math.pi / 4, azimuth_bins=32, compile=False)
-    path = tmp_path_factory.mktemp("irm") / "grid.npz"
-    save_grid(GridMap.from_build(build_grid(cfg, ROBOT), ROBOT.model_hash), path)
-    return path
-
-
 class Attack:
     """Injects `inject(att)` once the sim's state of INJECT_AT_TICK (or a later one) is on the bus; counts
     what it sent per key (`sent[topic]`), for the services' counters to be checked against."""

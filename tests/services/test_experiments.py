@@ -92,18 +92,6 @@ def _compare(out: Path, map_path: Path) -> subprocess.CompletedProcess:
     return subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=600)
 
 
-@pytest.fixture(scope="module")
-def small_map_path(tmp_path_factory) -> Path:
-    from irm_model.grid import GridMap
-    from irm_model.sampling import BuildConfig, build_grid
-    from irm_model.storage import save_grid
-
-    cfg = BuildConfig(samples=300_000, seed=0, angle_res_rad=math.pi / 4, azimuth_bins=32, compile=False)
-    path = tmp_path_factory.mktemp("irm") / "grid.npz"
-    save_grid(GridMap.from_build(build_grid(cfg, ROBOT), ROBOT.model_hash), path)
-    return path
-
-
 @pytest.mark.slow
 def test_compare_twice_gives_the_same_table_and_files(tmp_path, small_map_path):
     runs = []

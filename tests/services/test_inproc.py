@@ -21,18 +21,6 @@ FIDELITIES = ("ideal", "realistic")
 WALL_CLOCK = {"solve_ms_median", "solve_ms_p99"}
 
 
-@pytest.fixture(scope="module")
-def small_map_path(tmp_path_factory) -> Path:
-    from irm_model.grid import GridMap
-    from irm_model.sampling import BuildConfig, build_grid
-    from irm_model.storage import save_grid
-
-    cfg = BuildConfig(samples=300_000, seed=0, angle_res_rad=math.pi / 4, azimuth_bins=32, compile=False)
-    path = tmp_path_factory.mktemp("irm") / "grid.npz"
-    save_grid(GridMap.from_build(build_grid(cfg, ROBOT), ROBOT.model_hash), path)
-    return path
-
-
 def _settings(map_path: Path, **kw) -> RunSettings:
     return RunSettings(seed=SEED, duration_s=DURATION_S, irm_map=map_path, **kw)
 

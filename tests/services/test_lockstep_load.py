@@ -3,7 +3,6 @@ once beside four busy-loop processes, gives the same figures bit for bit."""
 
 from __future__ import annotations
 
-import math
 import subprocess
 import sys
 from pathlib import Path
@@ -18,18 +17,6 @@ pytestmark = pytest.mark.slow
 ROBOT = load_robot()
 BUSY_LOOPS = 4
 TIMING = ("solve_ms_median", "solve_ms_p99")  # wall-clock figures: the only ones allowed to differ
-
-
-@pytest.fixture(scope="module")
-def small_map_path(tmp_path_factory) -> Path:
-    from irm_model.grid import GridMap
-    from irm_model.sampling import BuildConfig, build_grid
-    from irm_model.storage import save_grid
-
-    cfg = BuildConfig(samples=300_000, seed=0, angle_res_rad=math.pi / 4, azimuth_bins=32, compile=False)
-    path = tmp_path_factory.mktemp("irm") / "grid.npz"
-    save_grid(GridMap.from_build(build_grid(cfg, ROBOT), ROBOT.model_hash), path)
-    return path
 
 
 def _figures(planner: str, out: Path, map_path: Path) -> dict:
