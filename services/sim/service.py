@@ -15,10 +15,14 @@ Clocks:
   bit for bit (all but `header.wall_time_ns` and `header.run_id`). The wait is for services that are
   alive (liveliness), as long as they are: a live service silent past `--tick-timeout-ms` (a long bound,
   60 s by default) fails the run (LockstepStall: non-zero exit, the wait named), it never steps on
-  without its answer, so a loaded machine cannot change a lockstep run. A dead one is not waited for at
-  all: a killed arm's token vanishes, the tick goes on without (`lockstep_timeouts`), the sim runs on and
-  the arm's watchdog holds it 5 ms of sim time later; a restarted arm is waited for again from the tick
-  its token appears. Before tick 0 the
+  without its answer, so a loaded machine cannot change a lockstep run. A dead planner is not waited
+  for: its token vanishes, the tick goes on without (`lockstep_timeouts`). The arm is (`--arm-outage
+  wait`, the default): a lockstep world does not step without its arm, so sim time stands while the arm
+  is down (up to `--start-timeout-s`, then LockstepStall), and when its token is back the states it owes
+  answers to go out again on `sim/state_resend` (the last RESEND_STATES kept, as published). With
+  `--arm-outage hold` a killed arm is not waited for: the sim runs on and the arm's watchdog holds it
+  5 ms of sim time later; a restarted arm is waited for again from the tick its token appears (the
+  realtime clock always steps on so). Before tick 0 the
   sim waits (`--start-timeout-s`) for the services of `--wait-for` (default: arm, plus the base service
   with `--base-source mpc`).
   No hand-off on the loop's critical path: the callback whose command completes a tick's inputs (Zenoh's
@@ -53,7 +57,7 @@ Frames: with every TF_EVERY_TICKS-th state (50 Hz) the sim publishes `sim/tf`, t
 FrameTransforms stamped with the state's sim time: world -> base_link, base_link -> panda_link0 (the
 arm's mount) and panda_link0 -> ee (`frame_transforms`), so Foxglove's 3-D panel shows the robot's frames
 from any recording. Every state carries `task_time_ns`, the task time of the newest ArmTorque taken: a
-restarted arm resumes the task from it (services/arm/core.TaskClock). With a base the sim scripts itself
+restarted arm resumes the task from it (services/arm/core.TaskClock); a checkpoint keeps it. With a base the sim scripts itself
 (`--base-source profile|none`) the task runs on sim time, as that base does, and `task_time_ns` is the
 state's sim time.
 """
