@@ -51,9 +51,9 @@ Injected (`INJECTED`):
   its 5 ms watchdog and the base on its 100 ms one; the restarted router is back in 1-2 s, the clients
   reconnect by themselves, the sim waits for them again and tracking resumes; the states published in
   between are fetched from the sim's cache (gap recovery; measured: hold 5-7 ms, resume 1.0-1.7 s after
-  the kill with `--restart-after-s` 0.5-1, 0 lost). In lockstep the free-running sim (~10-20k
-  ticks/s) finishes the run before the router is back, so nothing after the kill is recorded or
-  resumed (measured: 26978 of 30001 states lost, no hold seen): realtime is the default there.
+  the kill with `--restart-after-s` 0.5-1, 0 lost). In lockstep (`--clock lockstep`) the sim does not
+  step without the arm's token (the router took it) and sends the arm the states it owes when it is back
+  (measured: EE RMS 0.0024 mm, success, 0 lost); realtime stays the default, as the watchdogs' test.
 
 * `irm`, `mpc` (`IRM_PLANNED`): on an `irm-grid` run (`--map`; skipped, with the reason, without a
   map). A killed irm service: the MPC's fallback chain answers (its last answer, then its in-process
