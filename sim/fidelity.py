@@ -9,8 +9,8 @@ Components (the values are the `realistic` ones; sources in sim/fidelity/realist
 * `friction` (plant only): the Panda's identified joint friction, Gaz et al., "Dynamic Identification of
   the Franka Emika Panda Robot With Retrieval of Feasible Parameters Using Penalty-Based Optimization",
   RA-L 2019: τ_f,i(q̇) = φ1,i / (1 + exp(−φ2,i (q̇i + φ3,i))) − φ1,i / (1 + exp(−φ2,i φ3,i)) [N·m], applied
-  as −τ_f(q̇) through `qfrc_applied` each step. The arm controller does not compensate it: its model is
-  the rigid-body model alone (what a task-space controller on libfranka gets without a friction observer).
+  as −τ_f(q̇) through `qfrc_applied` each step. The arm controller's model is the rigid-body model alone,
+  without friction; with `arm_compensation` (below) its disturbance observer takes the friction too.
 * `model_error` (plant only): the arm links' masses (1σ `mass_rel_std` relative), centres of mass
   (1σ `com_std_m` per axis) and principal inertias (1σ `inertia_rel_std` relative) perturbed per seed,
   kept physically valid (positive, triangle inequality); with `unmodelled_tool` the scenario's tool
@@ -33,6 +33,14 @@ Components (the values are the `realistic` ones; sources in sim/fidelity/realist
 * `timing` (links): a torque (arm link) or a base command (planner link) is late by 1..max_extra whole
   ticks with probability `late_probability`, drawn per command; a late command is superseded by a newer
   one that is due first (a real link drops it).
+
+The arm controller's side, `[arm_compensation]` (not a component: nothing of the plant or the sensing
+changes, and `without` leaves it as it is): what the arm controller does about the plant it does not know,
+from what a real one reads (its measurements and the torques it commanded; never the truth). With
+`enabled`, a generalized-momentum disturbance observer (De Luca & Mattone, ICRA 2003 and 2005; the
+residual of Haddadin, De Luca & Albu-Schäffer's survey of collision handling, T-RO 2017) with gain `observer_gain_per_s` estimates the joint
+torque the controller's model does not explain (friction, the perturbed links, an unmodelled tool) and
+the controller subtracts it, within ±`observer_max_nm`. Off (`ideal`): today's controller, bit for bit.
 
 Randomness: every component draws from its own Generator, `component_rng(seed, name)`, so switching one
 off does not change the others' draws. `FidelityProfile.without("friction", ...)` is the profile less
@@ -157,6 +165,18 @@ class Timing:
     base_max_extra_ticks: int = 5
 
 
+@dataclass(frozen=True)
+class ArmCompensation:
+    """What the arm controller compensates of the plant it does not model (services/arm/core.py,
+    MomentumObserver): the generalized-momentum residual r, a first-order estimate (bandwidth
+    `observer_gain_per_s` K_O [1/s]) of the unmodelled joint torque, subtracted from the computed torque
+    after clipping to ±`observer_max_nm` [N·m] per joint (the observer itself runs unclipped: no windup)."""
+
+    enabled: bool = False
+    observer_gain_per_s: float = 50.0  # K_O: r follows the unmodelled torque with time constant 1/K_O
+    observer_max_nm: float = 10.0  # the most it adds to a joint's torque
+
+
 COMPONENTS: dict[str, type] = {
     "friction": Friction,
     "model_error": ModelError,
@@ -179,6 +199,7 @@ class FidelityProfile:
     base: BaseDynamics = BaseDynamics()
     localization: Localization = Localization()
     timing: Timing = Timing()
+    arm_compensation: ArmCompensation = ArmCompensation()  # the arm controller's side, not a component
 
     @property
     def enabled_components(self) -> tuple[str, ...]:
@@ -278,6 +299,12 @@ def _check_ranges(where: str, c: object) -> None:
                 need(0 < c.speed_scale_std < 1, "speed_scale_std", "in (0, 1)")
                 need(0 < c.yaw_rate_scale_std < 1, "yaw_rate_scale_std", "in (0, 1)")
                 need(c.icr_x_std_m > 0, "icr_x_std_m", "> 0 m")
+    elif isinstance(c, ArmCompensation):
+        # the discrete observer r_k = (1 - K_O dt) r_k-1 + K_O dt τ_d is smooth only while K_O dt < 1
+        need(
+            0 < c.observer_gain_per_s < 1000, "observer_gain_per_s", "in (0, 1000) 1/s (K_O dt < 1 at 1 kHz)"
+        )
+        need(c.observer_max_nm > 0, "observer_max_nm", "> 0 N·m")
     elif isinstance(c, Timing):
         need(c.arm_late_probability <= 1, "arm_late_probability", "in [0, 1]")
         need(c.base_late_probability <= 1, "base_late_probability", "in [0, 1]")
@@ -286,8 +313,10 @@ def _check_ranges(where: str, c: object) -> None:
 
 
 def parse_profile(data: dict, source: str = "<data>") -> FidelityProfile:
-    """A FidelityProfile from parsed TOML (tables named as COMPONENTS; a missing table is off)."""
-    top = {"name", *COMPONENTS}
+    """A FidelityProfile from parsed TOML (tables named as COMPONENTS, and `arm_compensation`; a missing
+    table is off)."""
+    tables = {**COMPONENTS, "arm_compensation": ArmCompensation}
+    top = {"name", *tables}
     for key in data:
         if key not in top:
             raise FidelityError(f"{source}: unknown key {key!r}; valid: {', '.join(sorted(top))}")
@@ -295,7 +324,7 @@ def parse_profile(data: dict, source: str = "<data>") -> FidelityProfile:
     if not isinstance(name, str) or not name:
         raise FidelityError(f"{source}: name must be a non-empty string, got {name!r}")
     parts = {}
-    for comp, cls in COMPONENTS.items():
+    for comp, cls in tables.items():
         table = data.get(comp, {})
         where = f"{source} [{comp}]"
         if not isinstance(table, dict):

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from services.arm.service import ArmSettings
 from services.errors import ServicesError
 from services.experiments.runner import RunSettings
 from services.sim.core import SimServiceConfig
@@ -19,7 +20,9 @@ from sim.fidelity import (
     GAZ_PHI1,
     GAZ_PHI2,
     GAZ_PHI3,
+    ArmCompensation,
     FidelityError,
+    FidelityProfile,
     Friction,
     component_rng,
     load_profile,
@@ -35,7 +38,21 @@ def realistic_data() -> dict:
 def test_ideal_has_every_component_off():
     p = load_profile("ideal")
     assert p.name == "ideal" and p.is_ideal and p.enabled_components == ()
-    assert set(tomllib.loads((FIDELITY_DIR / "ideal.toml").read_text())) == {"name", *COMPONENTS}
+    assert set(tomllib.loads((FIDELITY_DIR / "ideal.toml").read_text())) == {
+        "name",
+        *COMPONENTS,
+        "arm_compensation",
+    }
+    assert not p.arm_compensation.enabled  # the arm controller as it always was
+
+
+def test_realistic_switches_the_arm_s_compensation_on_and_ablations_keep_it():
+    p = load_profile("realistic")
+    assert p.arm_compensation == ArmCompensation(enabled=True, observer_gain_per_s=50.0, observer_max_nm=10.0)
+    assert "arm_compensation" not in p.enabled_components  # the controller's side, not the plant's
+    # an ablation changes the plant, not the controller
+    assert load_profile("realistic", ["model_error", "friction"]).arm_compensation == p.arm_compensation
+    assert FidelityProfile().arm_compensation == ArmCompensation(enabled=False)
 
 
 def test_realistic_has_every_component_on_with_gaz_friction():
@@ -159,6 +176,31 @@ def test_friction_formula_at_a_few_velocities():
             r"fix_noise_xy_m = 0.0; valid: > 0 m with estimator = 'kalman'",
         ),
         (lambda d: d.update(timing=3), r"\[timing\] must be a table"),
+        (
+            lambda d: d["arm_compensation"].update(observer_gain_per_s=0.0),
+            r"\[arm_compensation\]\.observer_gain_per_s = 0.0; valid: in \(0, 1000\) 1/s",
+        ),
+        (
+            lambda d: d["arm_compensation"].update(observer_gain_per_s=2000.0),
+            r"observer_gain_per_s = 2000.0; valid: in \(0, 1000\) 1/s \(K_O dt < 1 at 1 kHz\)",
+        ),
+        (
+            lambda d: d["arm_compensation"].update(observer_max_nm=-1.0),
+            r"\[arm_compensation\]\.observer_max_nm must be a finite number >= 0",
+        ),
+        (
+            lambda d: d["arm_compensation"].update(observer_max_nm=0.0),
+            r"observer_max_nm = 0.0; valid: > 0 N·m",
+        ),
+        (
+            lambda d: d["arm_compensation"].update(enabled="on"),
+            r"arm_compensation\]\.enabled must be true or false",
+        ),
+        (
+            lambda d: d["arm_compensation"].update(friction_model="gaz"),
+            r"\[arm_compensation\]: unknown key 'friction_model'; valid: enabled, observer_gain_per_s",
+        ),
+        (lambda d: d.update(arm_compensation=1), r"\[arm_compensation\] must be a table"),
         (lambda d: d.update(name=""), r"name must be a non-empty string"),
     ],
 )
@@ -201,6 +243,15 @@ def test_services_refuse_a_bad_profile_before_running(tmp_path: Path):
         SimServiceConfig(fidelity="realistic", fidelity_off=["timing"]).profile().name
         == "realistic-no-timing"
     )
+    # the arm takes the profile's arm_compensation, and refuses a bad one as the sim does
+    gain = tmp_path / "gain.toml"
+    gain.write_text("[arm_compensation]\nenabled = true\nobserver_gain_per_s = 5000.0\n")
+    with pytest.raises(ServicesError, match=r"arm_compensation\]\.observer_gain_per_s = 5000.0; valid"):
+        ArmSettings(fidelity=str(gain))
+    with pytest.raises(ServicesError, match="unknown fidelity profile 'nope'"):
+        ArmSettings(fidelity="nope")
+    assert ArmSettings(fidelity="realistic").compensation().enabled
+    assert not ArmSettings().compensation().enabled
 
 
 def test_component_generators_depend_on_seed_and_name_only():
