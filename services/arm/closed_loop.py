@@ -70,7 +70,7 @@ def run_closed_loop(
 ) -> LoopResult:
     """Run sim + arm cores in lockstep for `duration_s` of sim time (default: the scenario's), the sim under
     the fidelity `profile` (default ideal; its timing links are not modelled here: no delays). The arm
-    reads what the sim's sensing measured; the errors are the truth's."""
+    reads what the sim's sensing measured, with the profile's `arm_compensation`; the errors are the truth's."""
     cfg = sim_config or SimConfig()
     sim = SimCore(
         scenario.build_model(timestep_s=cfg.timestep_s),
@@ -80,7 +80,9 @@ def run_closed_loop(
         profile=profile,
         tool=scenario.tool,
     )
-    arm = ArmController(scenario.trajectory, gains, model=sim.nominal_model)  # the nominal, not the plant
+    comp = profile.arm_compensation if profile is not None else None
+    # the nominal model, not the plant's; the profile's compensation (off in ideal)
+    arm = ArmController(scenario.trajectory, gains, model=sim.nominal_model, compensation=comp)
     n = int(round((duration_s if duration_s is not None else scenario.duration_s) / cfg.timestep_s))
     pos_err, rot_err, manip, step_us, cpu_us = (np.empty(n) for _ in range(5))
     clamped = 0

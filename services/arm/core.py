@@ -27,8 +27,12 @@ the one Cholesky factor of J Jᵀ that gives H also gives J⁺ (undamped) for st
 in Python: scalar work is done in plain floats, vectors in as few numpy calls as the algebra allows.
 
 The controller's model is the nominal one (the URDF's rigid-body dynamics): under a fidelity profile
-(sim/fidelity.py) it does not compensate the plant's joint friction, nor know its perturbed inertials or an
-unmodelled tool, and it reads the measurements (encoders, the base estimate), never the sim's truth.
+(sim/fidelity.py) it does not know the plant's joint friction, its perturbed inertials or an unmodelled
+tool, and it reads the measurements (encoders, the base estimate), never the sim's truth. With the
+profile's `arm_compensation` on, step 4 becomes `tau = M qdd_ref + c + M_arm,base a_base - clip(r)`, r the
+generalized-momentum residual (MomentumObserver) of the torque the model does not explain, computed from
+the measured state and the torque the state says was applied (what the controller commanded, as it
+reached the joints: a real arm reports it, libfranka's `tau_J_d`). Off: the exact code path of before.
 
 The base's acceleration is not in the state: the core differentiates the measured unicycle speeds
 (first-order filter, `base_acc_tau_s`). Everything depends only on the sequence of states given, so a
@@ -46,7 +50,9 @@ import numpy as np
 
 from schemas import irmpc_pb2 as pb
 from services.errors import ServicesError
+from sim.fidelity import ArmCompensation
 from sim.kinematics import ArmDynamics, ArmKinematics
+from sim.model import dof_index, index_slice
 from sim.robot import Robot, load_robot
 from sim.trajectory import Trajectory, TrajectorySample, quat_to_matrix, shepperd_wxyz
 
@@ -112,6 +118,9 @@ class ArmMeasurement(NamedTuple):
     base_acc: tuple[float, float] | None = None
     # the base's sideways speed (base frame y) [m/s] and its rate [m/s²]: the slip of a turning base
     base_lateral: tuple[float, float] = (0.0, 0.0)
+    # (7,) N·m the arm's motors applied over the step that led to this state (the controller's own
+    # command as it reached the joints, clamped or held); None: not reported
+    tau_applied: np.ndarray | None = None
 
 
 class ArmCommand(NamedTuple):
@@ -223,6 +232,63 @@ class TaskClock:
         return sim_time_ns - self._lag_ns, paused
 
 
+class MomentumObserver:
+    """The generalized-momentum residual (De Luca & Mattone, ICRA 2003): an estimate of the joint torque
+    τ_d that the controller's model does not explain, from the measured state and the applied torque only.
+
+    The plant obeys, in the model's terms, M ν̇ + c(q, ν) = τ + τ_d over the arm's rows (ν the full
+    velocity, base and arm; c MuJoCo's bias). The arm rows' momentum p = (M ν)_arm then changes as
+    ṗ = τ + τ_d - c + (Ṁ ν)_arm, so with s(t) = p(0) + ∫ (τ - c + Ṁ ν + r) dt the residual
+    r = K_O (p - s) obeys ṙ = K_O (τ_d - r): a first-order filter of τ_d, without q̈ (the encoders'
+    velocities are differenced once, never twice). Discretized per step (trapezoid on c, Ṁ ν dt as the
+    change of M times the mean velocity); the integrator takes r unclipped, so the clipped output
+    (±max_nm, what the controller subtracts) never winds it up. A gap in time (a restart, a sim resumed
+    from its checkpoint, or no applied torque reported) starts it again from r = 0.
+
+    Args:
+        gain_per_s: K_O [1/s].
+        max_nm: the output's clip per joint [N·m].
+    """
+
+    MAX_GAP_S = 0.05  # a longer step (or a backward one) restarts the observer
+
+    def __init__(self, gain_per_s: float, max_nm: float) -> None:
+        if not (0 < gain_per_s < 1000 and max_nm > 0):
+            raise ArmControllerError(
+                f"momentum observer needs gain_per_s in (0, 1000) 1/s and max_nm > 0, got {gain_per_s}, {max_nm}"
+            )
+        self.gain_per_s, self.max_nm = float(gain_per_s), float(max_nm)
+        self.reset()
+
+    def reset(self) -> None:
+        self._t_s: float | None = None
+        self._M: np.ndarray | None = None  # (7, nv) the arm rows of M at the last update
+        self._nu: np.ndarray | None = None  # (nv,)
+        self._c: np.ndarray | None = None  # (7,)
+        self._s = np.zeros(7)  # p(0) + ∫ (τ - c + Ṁ ν + r) dt
+        self.residual = np.zeros(7)  # r, unclipped [N·m]
+
+    def update(
+        self, t_s: float, M_arm: np.ndarray, nu: np.ndarray, c_arm: np.ndarray, tau_applied: np.ndarray | None
+    ) -> np.ndarray:
+        """r (7,) [N·m], clipped to ±max_nm, at the state of time t_s [s]: M_arm (7, nv) the arm's rows of
+        M, nu (nv,) the full velocity, c_arm (7,) the arm's bias, tau_applied (7,) the torque applied over
+        the step that led here (None: not known, the observer starts again)."""
+        p = M_arm @ nu
+        dt = None if self._t_s is None else t_s - self._t_s
+        if tau_applied is None or dt is None or not 0 < dt <= self.MAX_GAP_S:
+            self._s = p.copy()  # start again: r = 0 here
+            self.residual = np.zeros(7)
+        else:
+            # Δs = (τ - c̄ + r) dt + ΔM ν̄: the change of M over the step carries Ṁ ν dt
+            self._s += (tau_applied - 0.5 * (c_arm + self._c) + self.residual) * dt
+            self._s += (M_arm - self._M) @ (0.5 * (nu + self._nu))
+            self.residual = self.gain_per_s * (p - self._s)
+        self._t_s = t_s
+        self._M, self._nu, self._c = M_arm.copy(), nu.copy(), c_arm.copy()
+        return np.clip(self.residual, -self.max_nm, self.max_nm)
+
+
 class ArmController:
     """Task-space computed-torque tracking of a world-frame EE trajectory from a moving base.
 
@@ -232,6 +298,8 @@ class ArmController:
         robot: the robot (limits, mount).
         model: a MuJoCo model for the dynamics (default: the robot on a floor); obstacles do not matter.
         nullspace: one of NULLSPACE_MODES.
+        compensation: the fidelity profile's `arm_compensation` (sim.fidelity.ArmCompensation); None or
+            not enabled: none (the exact torques of a controller without it).
     """
 
     def __init__(
@@ -241,7 +309,12 @@ class ArmController:
         robot: Robot | None = None,
         model: mujoco.MjModel | None = None,
         nullspace: str = "manip",
+        compensation: ArmCompensation | None = None,
     ) -> None:
+        if compensation is not None and not isinstance(compensation, ArmCompensation):
+            raise ArmControllerError(
+                f"compensation must be a sim.fidelity.ArmCompensation, got {compensation!r}"
+            )
         if nullspace not in NULLSPACE_MODES:
             raise ArmControllerError(
                 f"unknown null-space mode {nullspace!r}; valid: {', '.join(NULLSPACE_MODES)}"
@@ -270,6 +343,13 @@ class ArmController:
         self._base_qacc = np.zeros(3)
         self._quat_key: list | None = None  # the last reference quaternion and its matrix (cache)
         self._R_world_d_cache = np.eye(3)
+        self.compensation = compensation if compensation is not None else ArmCompensation()
+        self.observer: MomentumObserver | None = None
+        if self.compensation.enabled:
+            c = self.compensation
+            self.observer = MomentumObserver(c.observer_gain_per_s, c.observer_max_nm)
+            self._M_full = np.zeros((self.dyn.model.nv, self.dyn.model.nv))
+            self._vs_arm = index_slice(dof_index(self.dyn.model)[1])
         self.reset()
 
     def reset(self) -> None:
@@ -279,6 +359,8 @@ class ArmController:
         self._prev_w = 0.0
         self._acc_v = 0.0
         self._acc_w = 0.0
+        if self.observer is not None:
+            self.observer.reset()
 
     # ------------------------------------------------------------ pieces (public for tests)
 
@@ -473,12 +555,26 @@ class ArmController:
         a_fwd, a_side = acc[0] - w_b * u_b, ud_b + w_b * v_b  # base-frame acceleration of the origin
         ba[0], ba[1], ba[2] = a_fwd * c - a_side * s, a_fwd * s + a_side * c, acc[1]
         tau = dyn.torque_now(qdd, ba)
+        if self.observer is not None:
+            tau = tau - self._disturbance(meas)
         clamped = bool((np.abs(tau) > self._tau_max).any())
         if clamped:
             tau = np.clip(tau, -self._tau_max, self._tau_max)
         pos_err = math.sqrt(dx * dx + dy * dy + dz * dz)
         rot_err = math.sqrt(rx * rx + ry * ry + rz * rz)
         return ArmCommand(tau, np.array(smp[0]), np.array(smp[1]), H, pos_err, rot_err, clamped)
+
+    def _disturbance(self, meas: ArmMeasurement) -> np.ndarray:
+        """The observer's clipped estimate (7,) [N·m] at the state of the last `dyn.forward` (this tick's)."""
+        m, d = self.dyn.model, self.dyn.data
+        mujoco.mj_fullM(m, d, self._M_full)
+        tau = meas.tau_applied
+        if tau is not None:
+            tau = np.asarray(tau, dtype=np.float64)
+            if tau.shape != (7,) or not np.all(np.isfinite(tau)):
+                tau = None  # not reported (or malformed): the observer starts again
+        c_arm = d.qfrc_bias[self._vs_arm]
+        return self.observer.update(meas.sim_time_ns * 1e-9, self._M_full[self._vs_arm], d.qvel, c_arm, tau)
 
     def horizon(self, t_s: float, n_steps: int, dt_s: float) -> list[tuple[float, np.ndarray, np.ndarray]]:
         """The EE reference over a horizon: [(t, pos_m (3,), quat_wxyz (4,)) for t = t_s + k dt_s, k < n]."""
@@ -627,6 +723,7 @@ def measurement_from_sim(state: object) -> ArmMeasurement:
             m.qd,
             (m.base_acc_v_mps2, m.base_acc_omega_radps2),
             (m.base_v_lateral_mps, m.base_acc_lateral_mps2),
+            state.tau,
         )
     return ArmMeasurement(
         state.tick,
@@ -638,6 +735,7 @@ def measurement_from_sim(state: object) -> ArmMeasurement:
         state.qd,
         (state.base_acc_v_mps2, state.base_acc_omega_radps2),
         (state.base_v_lateral_mps, state.base_acc_lateral_mps2),
+        state.tau,
     )
 
 
@@ -657,6 +755,7 @@ def measurement_from_msg(msg: object) -> ArmMeasurement:
         qd,
         (float(msg.base_acc_v), float(msg.base_acc_omega)),
         (float(msg.base_v_lateral), float(msg.base_acc_lateral)),
+        np.array(msg.tau[:], dtype=np.float64) if len(msg.tau) == 7 else None,
     )
 
 
