@@ -79,6 +79,8 @@ from services.bus.validate import (
 )
 from services.settings import add_settings_arguments, setting, settings_from_args
 from services.stats import SERIES_KEEP, append_bounded, percentiles_us
+from sim.errors import SimError
+from sim.fidelity import ArmCompensation, load_profile
 from sim.scenario import load_scenario
 
 SERVICE = "arm"
@@ -291,6 +293,20 @@ class ArmSettings:
         "services the task needs, comma-separated: while one of them that was alive is gone, the task "
         "pauses (the reference holds still) and it resumes when the service is back; empty: never pauses",
     )
+    # the sim's profile: the controller takes only its `arm_compensation` (what it does about a real plant)
+    fidelity: str = setting(
+        "ideal", "the sim's fidelity profile (ideal | realistic | FILE.toml): its [arm_compensation] table"
+    )
+
+    def __post_init__(self) -> None:
+        try:
+            self.compensation()  # a bad profile fails here, before anything runs
+        except SimError as exc:
+            raise ArmControllerError(str(exc)) from None
+
+    def compensation(self) -> ArmCompensation:
+        """The profile's `arm_compensation` (sim.fidelity.FidelityError when the profile is bad)."""
+        return load_profile(self.fidelity).arm_compensation
 
     def gains(self) -> ArmGains:
         return ArmGains(
@@ -315,7 +331,9 @@ def main(args: argparse.Namespace) -> int:
     settings = settings_from_args(ArmSettings, args)
     scenario = load_scenario(settings.scenario)
     gains = settings.gains()
-    controller = ArmController(scenario.trajectory, gains, nullspace=settings.nullspace)
+    controller = ArmController(
+        scenario.trajectory, gains, nullspace=settings.nullspace, compensation=settings.compensation()
+    )
     warm_up(controller, scenario)
     stop = Shutdown.install()
     with open_session(bus) as session:
@@ -332,7 +350,7 @@ def main(args: argparse.Namespace) -> int:
         status = StatusReporter(session, bus, SERVICE, counters=svc.all_counters, sim_time_ns=svc.sim_time_ns)
         status.detail = (
             f"scenario {scenario.name}, alpha {gains.alpha}, beta {gains.beta}, nullspace {settings.nullspace}, "
-            f"k_posture {gains.k_posture}"
+            f"k_posture {gains.k_posture}, compensation {controller.compensation}"
         )
         status.start()
         announce_ready(SERVICE)

@@ -242,9 +242,12 @@ def build_arm(scenario: str, planner: str, settings: RunSettings) -> _Arm:
         scenario=scenario,
         nullspace="posture" if planner == "wholebody" else "manip",
         mpc_period_ticks=settings.mpc_period_ticks,
+        fidelity=settings.fidelity,
     )
     sc = load_scenario(arm.scenario)
-    controller = ArmController(sc.trajectory, arm.gains(), nullspace=arm.nullspace)
+    controller = ArmController(
+        sc.trajectory, arm.gains(), nullspace=arm.nullspace, compensation=arm.compensation()
+    )
     warm_up(controller, sc)
     return _Arm(controller, arm)
 

@@ -179,6 +179,8 @@ def service_commands(
         arm += ["--task-needs", f"{base_planner},irm"]  # the arm's default: the base planner alone
     if planner == "wholebody":
         arm += ["--nullspace", "posture"]
+    if settings.fidelity != "ideal":  # the profile's [arm_compensation] (an ideal run's argv as it was)
+        arm += ["--fidelity", settings.fidelity]
     # the arm before the planners: they then know it is alive (and wait for its EE horizon) from tick 0
     cmds["arm"] = arm
     map_args = ["--map", str(settings.irm_map)] if settings.irm_map else []
