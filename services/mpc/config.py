@@ -62,6 +62,43 @@ class IrmConfig:
 
 
 @dataclass(frozen=True)
+class EstimateConfig:
+    """What the MPC knows of its base estimate: the odometry's scale errors its estimator has not (yet)
+    calibrated, 1σ. A base pose estimate is odometry between localization fixes, so a step's motion turns
+    a scale error into an estimate error: σ_v·v·dt along the heading, σ_ω·ω·dt in yaw (L·σ_ω·ω·dt at an
+    EE L metres from the base) and σ_icr·ω·dt sideways. The arm tracks the EE in the world through that
+    estimate, so the error shows at the EE. The cost ee_error_weight·E[|EE error|²] per step is an input
+    cost r_k = w·dt²·(σ_v², L_k²·σ_ω² + σ_icr²) (L_k: the EE reference's horizontal distance from x̄_k):
+    moving, and turning most, costs tracking while the estimate is uncertain. All 0 (the default): an
+    exact estimate (the `ideal` profile), no term. `estimate_overrides` gives a localization's values."""
+
+    speed_scale_std: float = 0.0  # 1σ of the forward speed scale k_v [-]
+    yaw_rate_scale_std: float = 0.0  # 1σ of the yaw rate scale k_w [-]
+    icr_x_std_m: float = 0.0  # 1σ of the ICRs' x (sideways speed −x_icr·ω) [m]
+    # w on the expected EE error² [1/m²]: (0.5 mm)² costs 1, a third of w_irm·φ at the worst IRM score.
+    # Chosen on `inspection` under `realistic` (seeds 0-2): 1e6 left seed 0 at 4.7 mm EE RMS, 4e6 4.1 mm
+    ee_error_weight: float = 4.0e6
+
+    @property
+    def active(self) -> bool:
+        stds = (self.speed_scale_std, self.yaw_rate_scale_std, self.icr_x_std_m)
+        return self.ee_error_weight > 0 and max(stds) > 0
+
+
+def estimate_overrides(localization: Any) -> list[str]:
+    """The `[estimate]` overrides ("table.key=value") for a base estimate made by `localization` (a
+    sim.fidelity.Localization): its estimator's priors on the slip (what its odometry has not calibrated);
+    none when it is off (the estimate is exact). Not the slip itself: the MPC never sees the truth."""
+    if not getattr(localization, "enabled", False):
+        return []
+    return [
+        f"estimate.speed_scale_std={float(localization.speed_scale_std)!r}",
+        f"estimate.yaw_rate_scale_std={float(localization.yaw_rate_scale_std)!r}",
+        f"estimate.icr_x_std_m={float(localization.icr_x_std_m)!r}",
+    ]
+
+
+@dataclass(frozen=True)
 class LimitsConfig:
     """Input limits; None = the robot's BaseSpec value. The reverse speed limit defaults to −v_max."""
 
@@ -102,6 +139,7 @@ class MpcConfig:
     horizon: HorizonConfig = field(default_factory=HorizonConfig)
     weights: WeightsConfig = field(default_factory=WeightsConfig)
     irm: IrmConfig = field(default_factory=IrmConfig)
+    estimate: EstimateConfig = field(default_factory=EstimateConfig)
     limits: LimitsConfig = field(default_factory=LimitsConfig)
     obstacles: ObstaclesConfig = field(default_factory=ObstaclesConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
@@ -121,6 +159,11 @@ class MpcConfig:
                 raise MpcError(f"weights.{f.name} must be finite and ≥ 0, got {v}")
         if min(w.r_v, w.r_omega) + w.trust <= 0:
             raise MpcError("weights: r_v, r_omega or trust must be > 0 so the QP is strictly convex")
+        e = self.estimate
+        for f in dataclasses.fields(e):
+            v = getattr(e, f.name)
+            if not (math.isfinite(v) and v >= 0):
+                raise MpcError(f"estimate.{f.name} must be finite and ≥ 0, got {v}")
         if irm.yaw_reference not in ("centroid", "free"):
             raise MpcError(f"irm.yaw_reference {irm.yaw_reference!r}; valid: 'centroid', 'free'")
         if irm.sigma_m <= 0 or irm.sigma_yaw_rad <= 0 or irm.centroid_n_xy < 1 or irm.centroid_n_yaw < 1:
@@ -186,6 +229,7 @@ _TABLE_TYPES = {
     "horizon": HorizonConfig,
     "weights": WeightsConfig,
     "irm": IrmConfig,
+    "estimate": EstimateConfig,
     "limits": LimitsConfig,
     "obstacles": ObstaclesConfig,
     "solver": SolverConfig,

@@ -30,6 +30,8 @@ guide or a callable, from a state that is already the one to plan from.
    and named ("irm_refused:<why>") before falling back; why the answer is missing comes first
    (`finish(None, "irm_timeout")`).
 5. One QP (condensed + ProxSuite dense, or sparse for long horizons), warm-started from the last result.
+   With an uncertain base estimate (`[estimate]`, config.EstimateConfig) its input cost carries what the
+   motion costs the EE through that estimate, per step from the EE reference's lever (`_estimate_r`).
    Solved: u = ū + δu is the plan. Infeasible, unconverged or failed: the shifted previous plan is
    followed ("shifted_plan") for up to `safety.max_fallback_steps` ticks (default N) while it lasts, then
    "stop" (brake to zero).
@@ -39,6 +41,7 @@ Every fallback in use is listed in `BasePlan.fallback` (the service joins it wit
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -201,6 +204,7 @@ class MpcCore:
         )
         self._hold_weights = Weights(q, w.terminal_factor * q, self.weights.r, self.weights.s, 0.0, w.trust)
         self._curv = np.array([w.irm_curvature_xy, w.irm_curvature_xy, w.irm_curvature_yaw])
+        self.estimate = c.estimate
         if obstacles is None:
             obstacles = ObstacleMap.from_records(c.obstacles.map)
         self.obstacles = obstacles
@@ -275,6 +279,19 @@ class MpcCore:
         Wd = np.einsum("kij,kj->ki", curv, d)
         phi = 1.0 - guide.score - np.einsum("ki,ki->k", guide.grad, d) + 0.5 * np.einsum("ki,ki->k", d, Wd)
         return phi, Wd - guide.grad
+
+    def _estimate_r(self, x_bar: np.ndarray, T_ee: np.ndarray) -> np.ndarray | None:
+        """The input cost (N, 2) of motion to the base estimate (config.EstimateConfig): w·dt²·(σ_v²,
+        L_k²·σ_ω² + σ_icr²), L_k the EE reference's horizontal distance from x̄_k; None when inactive."""
+        e = self.estimate
+        if not e.active:
+            return None
+        lever_m = np.hypot(T_ee[:-1, 0, 3] - x_bar[:-1, 0], T_ee[:-1, 1, 3] - x_bar[:-1, 1])  # (N,)
+        scale = e.ee_error_weight * self.dt_s**2
+        r = np.empty((self.n_steps, 2))
+        r[:, 0] = scale * e.speed_scale_std**2
+        r[:, 1] = scale * (lever_m**2 * e.yaw_rate_scale_std**2 + e.icr_x_std_m**2)
+        return r
 
     def _brake(self, u_prev: np.ndarray) -> np.ndarray:
         """Inputs (N, 2) that bring u_prev to zero within the rate limits."""
@@ -514,6 +531,9 @@ class MpcCore:
             x_ref = np.tile(x0, (K, 1))
             phi, phi_grad, curv = np.zeros(K), np.zeros((K, 3)), np.zeros((K, 3, 3))
             weights, backend = self._hold_weights, ""
+        r_est = self._estimate_r(x_bar, T_ee)
+        if r_est is not None:  # only with an uncertain estimate: the exact one keeps its QP bit for bit
+            weights = dataclasses.replace(weights, r_estimate=r_est)
         A, B = dyn.jacobians(x_bar[:-1], u_bar, self.dt_s)
         slack, jac, active = self._obstacle_terms(x_bar)
         lin = BaseLinearization(

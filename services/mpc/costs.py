@@ -17,7 +17,8 @@ Cost (DESIGN §3, paper eq. 5), per step k = 1..N (Q_N = terminal_factor·Q at k
 with φ_k(x̄_k + δx) ≈ φ̄_k + ∇φ̄_kᵀδx + ½ δxᵀW_kδx, ∇φ = −∇score. W_k is positive semidefinite by
 construction: the IRM's Hessian of −score projected onto the PSD cone (when the IRM gives one) plus a
 constant diagonal (`irm_curvature_*`), which keeps the SQP step inside the region where the linear model
-of the score holds. Δu_0 = u_0 − u_prev (the last command). ρ is a small prox (trust) weight.
+of the score holds. Δu_0 = u_0 − u_prev (the last command). ρ is a small prox (trust) weight. R may
+carry a per-step part, the cost of motion to an uncertain base estimate (`Weights.r_estimate`).
 
 Constraints: |u| within the base's limits (v_min ≤ v ≤ v_max, |ω| ≤ ω_max) as the box; |Δu_k| ≤ (a_max,
 α_max)·dt; per step and footprint circle, the linearized signed distance to the nearest obstacle
@@ -46,6 +47,13 @@ class Weights:
     s: np.ndarray  # (2,) on Δu_k
     w_irm: float
     trust: float  # ρ
+    # (N, 2) more on u_k, per step: the estimate's cost of motion (config.EstimateConfig); None: none
+    r_estimate: np.ndarray | None = None
+
+    def r_steps(self, n_steps: int) -> np.ndarray:
+        """The input weights (2N,) of every step, u_0..u_{N−1}."""
+        r = np.tile(self.r, n_steps)
+        return r if self.r_estimate is None else r + self.r_estimate.ravel()
 
 
 @dataclass(frozen=True)
@@ -123,7 +131,7 @@ def _input_terms(lin: BaseLinearization, w: Weights) -> tuple[np.ndarray, np.nda
     n = NU * N
     D = np.eye(n) - np.eye(n, k=-NU)
     du_bar = lin.u_bar - np.vstack((lin.u_prev[None], lin.u_bar[:-1]))  # (N, 2)
-    Rb, Sb = np.tile(w.r, N), np.tile(w.s, N)
+    Rb, Sb = w.r_steps(N), np.tile(w.s, N)
     ub = lin.u_bar.ravel()
     Hu = 2.0 * np.diag(Rb) + 2.0 * (D.T * Sb) @ D + 2.0 * w.trust * np.eye(n)
     gu = 2.0 * Rb * ub + 2.0 * D.T @ (Sb * du_bar.ravel())
@@ -260,7 +268,7 @@ def cost_terms(lin: BaseLinearization, w: Weights, du: np.ndarray) -> dict[str, 
         + np.einsum("ka,ka->k", lin.phi_grad[1:], dx)
         + 0.5 * np.einsum("ka,kab,kb->k", dx, lin.phi_curv[1:], dx)
     )
-    return {
+    terms = {
         "tracking": float(np.sum(Q[:-1] * e[:-1] ** 2)),
         "terminal": float(np.sum(w.q_terminal * e[-1] ** 2)),
         "input": float(np.sum(w.r * u * u)),
@@ -268,3 +276,6 @@ def cost_terms(lin: BaseLinearization, w: Weights, du: np.ndarray) -> dict[str, 
         "irm": float(w.w_irm * np.sum(phi)),
         "trust": float(w.trust * np.sum(du * du)),
     }
+    if w.r_estimate is not None:
+        terms["estimate"] = float(np.sum(w.r_estimate * u * u))
+    return terms
