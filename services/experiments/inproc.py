@@ -53,7 +53,7 @@ from services.arm.core import (
 from services.arm.service import ArmSettings, warm_up
 from services.errors import ServicesError
 from services.experiments.metrics import RunFigures, TimeSeries, compute_figures
-from services.experiments.runner import PLANNERS, SCENARIOS, RunSettings
+from services.experiments.runner import PLANNERS, SCENARIOS, RunSettings, mpc_overrides
 from services.irm.core import CoreConfig, IrmServiceCore
 from services.irm.messages import answer_query
 from services.irm.service import IrmSettings
@@ -267,7 +267,7 @@ def build_planner(scenario: str, planner: str, settings: RunSettings) -> _Mpc | 
             fallback_map=settings.irm_map,
             cmd_delay_periods=settings.base_cmd_delay_periods,
         )
-        core, config, _ = build_core(cfg, [])
+        core, config, _ = build_core(cfg, mpc_overrides(settings))  # as the runner's --set
         if cfg.fallback_map is not None:
             # services.mpc.fallback.FallbackGrid of the map, loaded: the same BackendIrm on the same map
             try:

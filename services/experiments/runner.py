@@ -42,6 +42,7 @@ from typing import TextIO
 from services.bus.sessions import SESSION_FILE, announce
 from services.errors import ServicesError
 from services.experiments.metrics import RunFigures, TimeSeries, compute_figures
+from services.mpc.config import estimate_overrides
 from services.procs import Proc, free_port, loopback
 from services.recorder.core import segments_of
 from services.replay import Recording, read_segments
@@ -125,6 +126,13 @@ def _check(scenario: str, planner: str, bus: str = "peer", clock: str = "lockste
         raise ServicesError(f"unknown scenario {scenario!r}; valid: {', '.join(SCENARIOS)} or a .toml file")
 
 
+def mpc_overrides(settings: RunSettings) -> list[str]:
+    """The MPC's settings a run's fidelity profile implies (`--set` items): what its base estimate has not
+    calibrated (services.mpc.config.estimate_overrides; none under `ideal`, whose estimate is exact)."""
+    profile = load_profile(settings.fidelity, tuple(settings.fidelity_off))
+    return estimate_overrides(profile.localization)
+
+
 def service_commands(
     scenario: str, planner: str, settings: RunSettings, endpoint: str, recording: Path
 ) -> dict:
@@ -195,6 +203,8 @@ def service_commands(
         mpc += ["--horizon-wait-ms", "500", "--wait-for-peers", "arm,irm", *delay, *stall]
         if settings.irm_map:
             mpc += ["--fallback-map", str(settings.irm_map)]
+        for item in mpc_overrides(settings):
+            mpc += ["--set", item]
         cmds["mpc"] = mpc
     else:
         cmds["planner"] = [*svc, "planner", *peer, "--planner", planner, "--scenario", scenario, *period]
