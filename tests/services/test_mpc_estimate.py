@@ -97,3 +97,20 @@ def test_overrides_of_a_profile_are_its_estimators_priors_and_none_when_exact():
         loc.icr_x_std_m,
     )
     assert estimate_overrides(Localization(enabled=False)) == []
+
+
+def test_the_runner_hands_the_mpc_its_estimates_uncertainty_only_under_a_profile_that_has_one():
+    from pathlib import Path
+
+    from services.experiments.runner import RunSettings, mpc_overrides, service_commands
+
+    def mpc_argv(settings):
+        return service_commands("linear", "irm-grid", settings, "tcp/127.0.0.1:1", Path("r.mcap"))["mpc"]
+
+    ideal = RunSettings(irm_map=Path("m.npz"))
+    assert "--set" not in mpc_argv(ideal) and mpc_overrides(ideal) == []  # the ideal run's argv as it was
+    real = RunSettings(irm_map=Path("m.npz"), fidelity="realistic")
+    argv = mpc_argv(real)
+    items = [argv[i + 1] for i, a in enumerate(argv) if a == "--set"]
+    assert items == mpc_overrides(real) == estimate_overrides(load_profile("realistic").localization)
+    assert mpc_overrides(RunSettings(fidelity="realistic", fidelity_off=("localization",))) == []
