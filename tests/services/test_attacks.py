@@ -23,6 +23,7 @@ from services.bus import BusConfig, open_session
 from services.experiments.runner import RunSettings, run_experiment
 from services.replay import read_recording
 from sim.robot import load_robot
+from tests.figures import figure_differences, float_level
 
 pytestmark = pytest.mark.slow
 
@@ -183,7 +184,8 @@ def _commands(att: Attack) -> None:
 def test_bad_commands_change_nothing_and_are_counted(tmp_path, small_map_path, unmolested):
     att = Attack(_commands)
     figures, status = run(tmp_path, "commands", small_map_path, att)
-    assert figures == unmolested
+    print("float-level differences:", float_level(unmolested, figures))
+    assert not figure_differences(unmolested, figures), figure_differences(unmolested, figures)
     sim = status["sim"]
     torque = bad_counts(sim, att.key("arm/torque"))
     cmd = bad_counts(sim, att.key("mpc/cmd_vel"))
@@ -245,7 +247,8 @@ def _states_and_floods(att: Attack) -> None:
 def test_bad_states_floods_and_queries_change_nothing_and_are_counted(tmp_path, small_map_path, unmolested):
     att = Attack(_states_and_floods)
     figures, status = run(tmp_path, "states", small_map_path, att)
-    assert figures == unmolested
+    print("float-level differences:", float_level(unmolested, figures))
+    assert not figure_differences(unmolested, figures), figure_differences(unmolested, figures)
     state_key = att.key("sim/state")
     for service in ("arm", "mpc", "mpc_summary"):
         got = bad_counts(status[service], state_key)

@@ -4,7 +4,6 @@ recording read back) figure for figure, and a changed delay shows."""
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import pytest
@@ -12,6 +11,7 @@ import pytest
 from services.experiments.inproc import run_inproc
 from services.experiments.runner import RunSettings, run_experiment
 from sim.robot import load_robot
+from tests.figures import figure_differences
 
 ROBOT = load_robot()
 DURATION_S = 2.0
@@ -39,18 +39,7 @@ def distributed(tmp_path_factory, small_map_path) -> dict[tuple[str, str], dict]
 
 def _differences(a: dict, b: dict, rel: float = 1e-9) -> list[str]:
     """The figures of two metrics.json dicts that differ by more than `rel` (wall-clock figures left out)."""
-    assert a.keys() == b.keys()
-    bad = []
-    for key in a:
-        if key in WALL_CLOCK:
-            continue
-        x, y = a[key], b[key]
-        if isinstance(x, float) and isinstance(y, float):
-            if not math.isclose(x, y, rel_tol=rel, abs_tol=0.0):
-                bad.append(f"{key}: {x!r} != {y!r}")
-        elif x != y:
-            bad.append(f"{key}: {x!r} != {y!r}")
-    return bad
+    return figure_differences(a, b, rel, skip=WALL_CLOCK)
 
 
 @pytest.mark.slow

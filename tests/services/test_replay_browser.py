@@ -9,9 +9,11 @@ data and the view stood still while the base drove off).
 IRMPC_SCREENSHOT=docs/replay.png keeps the screenshot (the README's), IRMPC_SCREENSHOT_START the one
 at the start."""
 
+import contextlib
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -144,6 +146,7 @@ def test_the_web_viewer_shows_the_run_on_sim_time(fresh_rrd, tmp_path):
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         env={**os.environ, "BROWSER": "true"},  # rerun must not open a browser of its own
+        start_new_session=True,  # the venv's `rerun` is a wrapper: its viewer child must go with it
     )
     url = f"http://127.0.0.1:{web}?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy&renderer=webgl"
     png, start_png = tmp_path / "replay.png", tmp_path / "replay_start.png"
@@ -185,8 +188,12 @@ def test_the_web_viewer_shows_the_run_on_sim_time(fresh_rrd, tmp_path):
             page.screenshot(path=str(start_png))
             browser.close()
     finally:
-        viewer.terminate()
-        viewer.wait(timeout=30)
+        os.killpg(viewer.pid, signal.SIGTERM)  # the group: a terminated wrapper orphans the viewer
+        try:
+            viewer.wait(timeout=30)
+        finally:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(viewer.pid, signal.SIGKILL)
     for src, env in ((png, "IRMPC_SCREENSHOT"), (start_png, "IRMPC_SCREENSHOT_START")):
         if os.environ.get(env) and src.is_file():
             shutil.copyfile(src, os.environ[env])
