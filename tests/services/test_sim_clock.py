@@ -28,6 +28,17 @@ def running(clock: LockstepClock, *services: str) -> LockstepClock:
     return clock
 
 
+def play_with_early_command(clock: LockstepClock, n_ticks: int, command_at: int) -> None:
+    """Ticks 0..n_ticks-1 each answered by its torque; the base command of MPC tick 0 arrives while tick
+    `command_at` waits."""
+    for k in range(n_ticks):
+        clock.on_published(k, 0.0)
+        if k == command_at:
+            clock.on_base_cmd(0, (0.1, 0.0), 0.0)
+        clock.on_torque(k, f"tau{k}", 0.0)
+        clock.on_stepped(k)
+
+
 def step(clock, tick: int, now: float):
     """The core stepped tick; the state of tick + 1 published: the decision for it."""
     assert clock.on_stepped(tick) == HOLD
@@ -195,12 +206,7 @@ def test_base_commands_are_awaited_on_mpc_ticks_only_one_period_late():
 
 def test_a_base_command_awaited_early_is_not_counted_twice_when_its_planner_dies_or_skips():
     c = running(lockstep(base_cmds=True, mpc_period_ticks=5, base_cmd_delay_periods=1), "arm", "mpc")
-    for k in range(9):
-        c.on_published(k, 0.0)
-        if k == 3:
-            c.on_base_cmd(0, (0.1, 0.0), 0.0)
-        c.on_torque(k, f"tau{k}", 0.0)
-        c.on_stepped(k)
+    play_with_early_command(c, 9, command_at=3)
     c.on_published(9, 0.0)
     assert c.awaited("base_cmd") == 5
     c.on_base_cmd(6, (0.3, 0.0), 0.0)  # a later tick's answer: the one of tick 5 is not coming
@@ -399,12 +405,7 @@ def test_a_planner_that_came_back_after_an_mpc_tick_is_not_awaited_early_for_it(
     """A restarted planner that joined after the state of MPC tick k went out never answers k: the state
     of k + P must still go out (it answers that one), and k counts as skipped where it is used."""
     c = running(lockstep(base_cmds=True, mpc_period_ticks=5, base_cmd_delay_periods=1), "arm", "mpc")
-    for k in range(5):
-        c.on_published(k, 0.0)
-        if k == 4:
-            c.on_base_cmd(0, (0.1, 0.0), 0.0)
-        c.on_torque(k, f"tau{k}", 0.0)
-        c.on_stepped(k)
+    play_with_early_command(c, 5, command_at=4)
     c.on_published(5, 0.0)  # MPC tick 5: its command (of tick 0) is in
     c.on_peer("mpc", False, 0.0)  # the planner dies before it answers the state of tick 5 ...
     assert c.on_torque(5, "tau5", 0.0) == Step(5, "tau5", (0.1, 0.0), ())
