@@ -174,10 +174,13 @@ def _skipped(service: str, reason: str | None = None) -> dict:
 
 
 def _stood_wall_ms(states: list, t_kill_ns: int) -> float | None:
-    """The longest wall-clock gap [ms] between two states recorded after the kill, in sim-time order:
-    how long the sim stood (lockstep, waiting for a service) or a stream stalled."""
+    """The longest wall-clock gap [ms] between two states in sim-time order, from the last state
+    recorded before the kill on: how long the sim stood (lockstep, waiting for a service) or a stream
+    stalled. The last one before the kill counts: a sim that stands from the very state it published
+    just before the kill stands in the gap that begins there."""
     walls = [int(s.header.wall_time_ns) for s in sorted(states, key=lambda s: s.header.sim_time_ns)]
-    walls = [w for w in walls if w >= t_kill_ns]
+    first = max((i for i, w in enumerate(walls) if w < t_kill_ns), default=0)
+    walls = walls[first:]
     gaps = [b - a for a, b in zip(walls, walls[1:], strict=False)]
     return round(max(gaps) / 1e6, 1) if gaps else None
 

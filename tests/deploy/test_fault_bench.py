@@ -31,16 +31,17 @@ def _bench(
 @pytest.mark.slow
 def test_arm_kill_stands_the_lockstep_sim_until_the_arm_is_back_and_the_run_tracks_as_unmolested(tmp_path):
     arm = _bench("arm", tmp_path, 120, "8", "0.5", "1.2")
+    why = json.dumps(arm, indent=1)  # the whole row: pytest cuts a dict short
     assert KEYS <= set(arm) and arm["fault"] == "sigkill:arm"
     # the sim stepped no tick without its arm: nothing held, sim time stood while the arm restarted
-    assert arm["hold_ms"] is None and arm["sim_arm_hold_events"] == 0, arm
-    assert arm["stood_wall_ms"] is not None and arm["stood_wall_ms"] >= 1000.0, arm  # restart after 1.2 s
-    assert arm["states_resent"] >= 1, arm  # the states the restarted arm owed answers to
+    assert arm["hold_ms"] is None and arm["sim_arm_hold_events"] == 0, why
+    assert arm["stood_wall_ms"] is not None and arm["stood_wall_ms"] >= 1000.0, why  # restart after 1.2 s
+    assert arm["states_resent"] >= 1, why  # the states the restarted arm owed answers to
     assert arm["messages_lost"] == 0
-    assert arm["ticks"] == 8001, arm  # the sim ran every tick
-    assert arm["success"] and arm["ee_pos_rms_m"] < 5e-3, arm
+    assert arm["ticks"] == 8001, why  # the sim ran every tick
+    assert arm["success"] and arm["ee_pos_rms_m"] < 5e-3, why
     assert arm["killed_exit_code"] == -9
-    assert arm["exit_codes"] == {"sim": 0, "recorder": 0, "arm": 0, "planner": 0}, arm
+    assert arm["exit_codes"] == {"sim": 0, "recorder": 0, "arm": 0, "planner": 0}, why
 
 
 @pytest.mark.slow

@@ -73,3 +73,22 @@ def test_run_matrix_kills_each_service_once_at_its_time():
     assert [r.fault for r in reports] == [f"sigkill:{s}" for s in killed]
     assert reports[1].hold_ms == 30.0 and reports[1].resume_ms == 300.0
     assert reports[1].detail["events"] == [{"service": "arm", "what": "restarted"}]
+
+
+def test_stood_counts_the_gap_that_begins_at_the_last_state_before_the_kill():
+    """The sim published tick 2 just before the kill and stood from there until the restarted arm
+    answered: that gap straddles the kill and is the one the bench reports."""
+    from types import SimpleNamespace
+
+    from services.bench.faults import _stood_wall_ms
+
+    def state(sim_ms, wall_ms):
+        return SimpleNamespace(header=SimpleNamespace(sim_time_ns=sim_ms * MS, wall_time_ns=wall_ms * MS))
+
+    walls = [(0, 0), (1, 1), (2, 2), (3, 1500), (4, 1501), (5, 1510)]
+    states = [state(s, w) for s, w in reversed(walls)]  # recorded order need not be sim order
+    assert _stood_wall_ms(states, t_kill_ns=3 * MS) == 1498.0
+    # a sim that stepped on after the kill: the stand is found among the later states too
+    walls = [(0, 0), (1, 1), (2, 5), (3, 6), (4, 1300), (5, 1301)]
+    assert _stood_wall_ms([state(s, w) for s, w in walls], t_kill_ns=3 * MS) == 1294.0
+    assert _stood_wall_ms([state(0, 0)], t_kill_ns=3 * MS) is None
