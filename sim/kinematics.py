@@ -1,6 +1,6 @@
 """Kinematics of the arm: one model, two faces.
 
-* `ArmKinematics`: one configuration, numpy float64, for control at 1 kHz. EE pose, the 6x7 geometric
+* `ArmKinematics`: one configuration, numpy float64, for control at 1 kHz. EE pose, the 6xn geometric
   Jacobian (linear rows first, arm-base frame, at the EE point), the kinematic Hessian built from Jacobian
   columns (Haviland & Corke, "Manipulator Differential Kinematics", part II), J̇·q̇, Yoshikawa
   manipulability H = sqrt(det(J Jᵀ)) and its analytic gradient dH/dq_i = H · tr(J⁺ ∂J/∂q_i): one
@@ -10,6 +10,8 @@
 * `BatchKinematics` (sim/batch_kinematics.py): B configurations in torch for the IRM.
 
 Both walk the same chain parsed from the URDF: T_armbase_ee = Π_i (T_parent_joint_i · Rz(q_i)) · T_link7_ee.
+`ArmKinematics` takes its joint count n from the robot (7 on the Panda, 6 on the UR5); shape comments say 7
+where they were written for the Panda. `BatchKinematics` and the IRM still assume the Panda's 7.
 `ArmDynamics` gives M(q), the bias forces C(q, q̇), the inverse dynamics and the EE site's pose and Jacobian from
 MuJoCo on a model copy of its own.
 """
@@ -55,12 +57,12 @@ class KinState(NamedTuple):
     """Kinematics of one configuration; frames: arm base (panda_link0) unless named."""
 
     T_armbase_ee: np.ndarray  # (4, 4)
-    jacobian: np.ndarray  # (6, 7) linear rows first
-    hessian: np.ndarray  # (7, 6, 7): hessian[j, :, i] = ∂J[:, i]/∂q_j
+    jacobian: np.ndarray  # (6, n) linear rows first
+    hessian: np.ndarray  # (n, 6, n): hessian[j, :, i] = ∂J[:, i]/∂q_j
     jdot_qd: np.ndarray  # (6,) J̇ q̇, linear first (zeros when qd is None)
     manipulability: float  # sqrt(det(J Jᵀ))
-    manipulability_grad: np.ndarray  # (7,) dH/dq
-    J_pinv: np.ndarray | None = None  # (7, 6) Jᵀ (J Jᵀ)⁻¹ (undamped); None at a numerical singularity
+    manipulability_grad: np.ndarray  # (n,) dH/dq
+    J_pinv: np.ndarray | None = None  # (n, 6) Jᵀ (J Jᵀ)⁻¹ (undamped); None at a numerical singularity
 
 
 def T_world_base(x_m: float, y_m: float, yaw_rad: float) -> np.ndarray:
@@ -77,17 +79,17 @@ _SKEW_T = np.zeros((3, 9))
 _SKEW_T[2, 1], _SKEW_T[1, 2], _SKEW_T[2, 3], _SKEW_T[0, 5], _SKEW_T[1, 6], _SKEW_T[0, 7] = -1, 1, 1, -1, -1, 1
 
 
-def _hessian_index() -> np.ndarray:
-    """Flat indices into [w_j × v_i (7, 3, 7); w_j × w_i (7, 3, 7); 0] that assemble the Hessian (7, 6, 7):
+def _hessian_index(n: int = 7) -> np.ndarray:
+    """Flat indices into [w_j × v_i (n, 3, n); w_j × w_i (n, 3, n); 0] that assemble the Hessian (n, 6, n):
     [j, :3, i] = w_j × v_i for j < i, w_i × v_j for j >= i; [j, 3:, i] = w_j × w_i for j < i, else 0."""
-    idx = np.empty((7, 6, 7), dtype=np.intp)
-    zero = 2 * 7 * 3 * 7
-    for j in range(7):
-        for i in range(7):
+    idx = np.empty((n, 6, n), dtype=np.intp)
+    zero = 2 * n * 3 * n
+    for j in range(n):
+        for i in range(n):
             for a in range(3):
                 lin_j, lin_i = (j, i) if j < i else (i, j)
-                idx[j, a, i] = (lin_j * 3 + a) * 7 + lin_i
-                idx[j, 3 + a, i] = 7 * 3 * 7 + (j * 3 + a) * 7 + i if j < i else zero
+                idx[j, a, i] = (lin_j * 3 + a) * n + lin_i
+                idx[j, 3 + a, i] = n * 3 * n + (j * 3 + a) * n + i if j < i else zero
     return idx
 
 
@@ -100,18 +102,19 @@ class ArmKinematics:
 
     def __init__(self, robot: Robot | None = None) -> None:
         self.robot = robot or load_robot()
-        self._T_fixed = np.stack([j.T_parent_joint for j in self.robot.joints])  # (7, 4, 4)
+        n = self.n_joints = self.robot.n_joints
+        self._T_fixed = np.stack([j.T_parent_joint for j in self.robot.joints])  # (n, 4, 4)
         self._T_link7_ee = self.robot.T_link7_ee
-        self._Rz = np.zeros((7, 4, 4))
+        self._Rz = np.zeros((n, 4, 4))
         self._Rz[:, 2, 2] = self._Rz[:, 3, 3] = 1.0
-        self._local = np.empty((7, 4, 4))  # T_parent_joint_i · Rz(q_i)
-        self._frames = np.empty((7, 4, 4))  # joint frames in the arm base
+        self._local = np.empty((n, 4, 4))  # T_parent_joint_i · Rz(q_i)
+        self._frames = np.empty((n, 4, 4))  # joint frames in the arm base
         self._local_i = list(self._local)  # per-joint views, made once: indexing costs in the hot loop
         self._frames_i = list(self._frames)
-        self._cross = np.empty(2 * 7 * 3 * 7 + 1)  # [w_j × v_i; w_j × w_i; 0], flat
+        self._cross = np.empty(2 * n * 3 * n + 1)  # [w_j × v_i; w_j × w_i; 0], flat
         self._cross[-1] = 0.0
-        self._cross_out = self._cross[:-1].reshape(2, 7, 3, 7)
-        self._hess_idx = _hessian_index()
+        self._cross_out = self._cross[:-1].reshape(2, n, 3, n)
+        self._hess_idx = _hessian_index(n)
 
     def _chain(self, q: np.ndarray) -> np.ndarray:
         """Fill the joint-frame buffer for q; returns the EE pose (fresh 4x4)."""
@@ -124,12 +127,12 @@ class ArmKinematics:
         np.matmul(self._T_fixed, Rz, out=self._local)
         loc, fr = self._local_i, self._frames_i
         fr[0][...] = loc[0]
-        for i in range(1, 7):
+        for i in range(1, self.n_joints):
             np.matmul(fr[i - 1], loc[i], out=fr[i])
-        return fr[6] @ self._T_link7_ee
+        return fr[-1] @ self._T_link7_ee
 
     def joint_frames(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Joint frames after rotation, (7, 4, 4), and the EE pose (4, 4), in the arm-base frame."""
+        """Joint frames after rotation, (n, 4, 4), and the EE pose (4, 4), in the arm-base frame."""
         T_ee = self._chain(np.asarray(q, dtype=np.float64))
         return self._frames.copy(), T_ee
 
@@ -138,39 +141,40 @@ class ArmKinematics:
         return self._chain(np.asarray(q, dtype=np.float64))
 
     def jacobian(self, q: np.ndarray) -> np.ndarray:
-        """Geometric Jacobian (6x7) at the EE point, linear rows first, arm-base frame."""
+        """Geometric Jacobian (6xn) at the EE point, linear rows first, arm-base frame."""
         T_ee = self._chain(np.asarray(q, dtype=np.float64))
         return self._jacobian_and_skew(T_ee)[0]
 
     def _jacobian_and_skew(self, T_ee: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """J (6, 7) from the frame buffer, and skew(z_i) (7, 3, 3) of the joint axes (the Hessian's too)."""
+        """J (6, n) from the frame buffer, and skew(z_i) (n, 3, 3) of the joint axes (the Hessian's too)."""
         return self._jacobian_skew_from(self._frames, T_ee)
 
     @staticmethod
     def _jacobian_skew_from(frames: np.ndarray, T_ee: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        z = frames[:, :3, 2]  # (7, 3) joint axes
-        S = (z @ _SKEW_T).reshape(7, 3, 3)
-        r = T_ee[:3, 3] - frames[:, :3, 3]  # (7, 3) joint origin -> EE point
-        J = np.empty((6, 7))
+        n = frames.shape[0]
+        z = frames[:, :3, 2]  # (n, 3) joint axes
+        S = (z @ _SKEW_T).reshape(n, 3, 3)
+        r = T_ee[:3, 3] - frames[:, :3, 3]  # (n, 3) joint origin -> EE point
+        J = np.empty((6, n))
         J[:3] = (S @ r[:, :, None])[:, :, 0].T  # z_i × r_i
         J[3:] = z.T
         return J, S
 
     @staticmethod
     def _jacobian_from(frames: np.ndarray, T_ee: np.ndarray) -> np.ndarray:
-        """J (6, 7) from joint frames (7, 4, 4) and the EE pose of `joint_frames` (the planner's model uses it)."""
+        """J (6, n) from joint frames (n, 4, 4) and the EE pose of `joint_frames` (the planner's model uses it)."""
         return ArmKinematics._jacobian_skew_from(frames, T_ee)[0]
 
     def _hessian_from(self, J: np.ndarray, S: np.ndarray) -> np.ndarray:
-        np.matmul(S, J.reshape(2, 1, 3, 7), out=self._cross_out)  # [w_j × v_i ; w_j × w_i]
+        np.matmul(S, J.reshape(2, 1, 3, self.n_joints), out=self._cross_out)  # [w_j × v_i ; w_j × w_i]
         return self._cross.take(self._hess_idx)
 
     def hessian(self, J: np.ndarray) -> np.ndarray:
-        """Kinematic Hessian (7, 6, 7) from the Jacobian's columns; [j, :, i] = ∂J_i/∂q_j.
+        """Kinematic Hessian (n, 6, n) from the Jacobian's columns; [j, :, i] = ∂J_i/∂q_j.
 
         For revolute joints: j < i -> [w_j × v_i ; w_j × w_i]; j >= i -> [w_i × v_j ; 0].
         """
-        S = (np.ascontiguousarray(J[3:].T) @ _SKEW_T).reshape(7, 3, 3)
+        S = (np.ascontiguousarray(J[3:].T) @ _SKEW_T).reshape(self.n_joints, 3, 3)
         return self._hessian_from(np.ascontiguousarray(J, dtype=np.float64), S)
 
     @staticmethod
@@ -183,7 +187,8 @@ class ArmKinematics:
         if not H > 1e-150:  # det(J Jᵀ) = H² at the edge of float64
             return 0.0, np.zeros(J.shape[1]), None
         # dH/dq_j = H tr(J⁺ ∂J/∂q_j) = H Σ_{a,i} X[a, i] hessian[j, a, i]
-        grad = H * (hessian.reshape(7, 42) @ X.ravel())
+        n = hessian.shape[0]
+        grad = H * (hessian.reshape(n, 6 * n) @ X.ravel())
         return H, grad, X.T
 
     @staticmethod
@@ -201,16 +206,16 @@ class ArmKinematics:
     def compute_from_jacobian(
         self, T_ee: np.ndarray, J: np.ndarray, qd: np.ndarray | None = None
     ) -> KinState:
-        """`compute` for a pose T_ee (4, 4) and Jacobian J (6, 7) found elsewhere (e.g. by MuJoCo, see
+        """`compute` for a pose T_ee (4, 4) and Jacobian J (6, n) found elsewhere (e.g. by MuJoCo, see
         ArmDynamics.ee_kinematics), in any one frame: the Hessian, J̇q̇, H and ∇H from them."""
         return KinState(T_ee, J, *self.differential(J, qd))
 
     def differential(
         self, J: np.ndarray, qd: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray, np.ndarray | None]:
-        """(hessian, J̇q̇, H, ∇H, J⁺ or None) of a Jacobian J (6, 7) in any frame (those of KinState)."""
+        """(hessian, J̇q̇, H, ∇H, J⁺ or None) of a Jacobian J (6, n) in any frame (those of KinState)."""
         J = np.ascontiguousarray(J, dtype=np.float64)
-        S = (J[3:].T @ _SKEW_T).reshape(7, 3, 3)
+        S = (J[3:].T @ _SKEW_T).reshape(self.n_joints, 3, 3)
         return self._differential(J, S, qd)
 
     def _state_from(self, T_ee: np.ndarray, J: np.ndarray, S: np.ndarray, qd: np.ndarray | None) -> KinState:
@@ -224,7 +229,8 @@ class ArmKinematics:
             jdot_qd = np.zeros(6)
         else:
             qd = np.asarray(qd, dtype=np.float64)
-            jdot_qd = (qd @ Hs.reshape(7, 42)).reshape(6, 7) @ qd  # Σ_j Σ_i q̇_j q̇_i ∂J_i/∂q_j
+            n = self.n_joints
+            jdot_qd = (qd @ Hs.reshape(n, 6 * n)).reshape(6, n) @ qd  # Σ_j Σ_i q̇_j q̇_i ∂J_i/∂q_j
         H, grad, J_pinv = self._manipulability(J, Hs)
         return Hs, jdot_qd, H, grad, J_pinv
 

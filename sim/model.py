@@ -3,7 +3,9 @@
 The URDF gives links, inertias, collision shapes and arm joints; MjSpec adds what a URDF cannot say:
 the base's planar joints (x, y slides and a yaw hinge, in that order, so the base pose is
 T(x, y) Rz(yaw)), the EE site on the flange (with the tool frame), the arm's torque motors, the base's
-velocity actuators, the floor and the physics options. qpos = [base_x, base_y, base_yaw, q1..q7].
+velocity actuators, the floor and the physics options. qpos = [base_x, base_y, base_yaw, q1..q7] on the
+Panda-Scout; any robot's link names come from its `Robot` (robot file), and `qpos_index` / `dof_index` take
+the robot whose arm joints they look up (default: the Panda's).
 
 Contact bits: robot links have contype 1 / conaffinity 2 and the base contype 2 / conaffinity 1, so the
 arm touches the base but not itself (adjacent Panda links overlap by design); obstacles added by scenes
@@ -15,7 +17,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from sim.robot import ARM_JOINTS, BASE_LINK, FLANGE_LINK, Robot, load_robot
+from sim.robot import ARM_JOINTS, Robot, load_robot
 
 BASE_JOINTS: tuple[str, ...] = ("base_x", "base_y", "base_yaw")
 EE_SITE = "ee"
@@ -51,29 +53,29 @@ def build_spec(robot: Robot | None = None, timestep_s: float = PHYSICS_DT_S) -> 
     spec.option.timestep = timestep_s
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
 
-    base = spec.body(BASE_LINK)
+    base = spec.body(robot.base_link)
     base.add_joint(name="base_x", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[1, 0, 0])
     base.add_joint(name="base_y", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 1, 0])
     base.add_joint(name="base_yaw", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 0, 1])
 
     T_ee = robot.T_flange_tool
-    flange = spec.body(FLANGE_LINK)
+    flange = spec.body(robot.flange_link)
     flange.add_site(name=EE_SITE, pos=T_ee[:3, 3].tolist(), quat=_matrix_to_quat_wxyz(T_ee[:3, :3]).tolist())
 
     for body in spec.bodies:
         for geom in body.geoms:
-            if body.name == BASE_LINK:
+            if body.name == robot.base_link:
                 geom.contype, geom.conaffinity = BASE_CONTYPE, BASE_CONAFFINITY
             else:
                 geom.contype, geom.conaffinity = ARM_CONTYPE, ARM_CONAFFINITY
-    # link0 and link1 sit on the base's top plate: not a collision
-    for link in ("panda_link0", "panda_link1"):
-        spec.add_exclude(bodyname1=BASE_LINK, bodyname2=link)
+    # the arm base and the first arm link (link0 and link1 on the Panda) sit on the base's top plate: not a collision
+    for link in (robot.arm_base_link, robot.arm_links[0]):
+        spec.add_exclude(bodyname1=robot.base_link, bodyname2=link)
 
-    for joint, spec_joint in zip(ARM_JOINTS, robot.joints, strict=True):
+    for spec_joint in robot.joints:
         spec.add_actuator(
-            name=f"tau_{joint}",
-            target=joint,
+            name=f"tau_{spec_joint.name}",
+            target=spec_joint.name,
             trntype=mujoco.mjtTrn.mjTRN_JOINT,
             ctrlrange=[-spec_joint.effort_nm, spec_joint.effort_nm],
             ctrllimited=True,
@@ -103,17 +105,17 @@ def build_model(robot: Robot | None = None, timestep_s: float = PHYSICS_DT_S) ->
     return build_spec(robot, timestep_s).compile()
 
 
-def qpos_index(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
-    """qpos addresses of (base_x, base_y, base_yaw) and of the 7 arm joints."""
+def qpos_index(model: mujoco.MjModel, robot: Robot | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """qpos addresses of (base_x, base_y, base_yaw) and of the robot's arm joints (default: the Panda's 7)."""
     base = np.array([model.joint(n).qposadr[0] for n in BASE_JOINTS])
-    arm = np.array([model.joint(n).qposadr[0] for n in ARM_JOINTS])
+    arm = np.array([model.joint(n).qposadr[0] for n in (robot.arm_joint_names if robot else ARM_JOINTS)])
     return base, arm
 
 
-def dof_index(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
-    """qvel addresses of (base_x, base_y, base_yaw) and of the 7 arm joints."""
+def dof_index(model: mujoco.MjModel, robot: Robot | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """qvel addresses of (base_x, base_y, base_yaw) and of the robot's arm joints (default: the Panda's 7)."""
     base = np.array([model.joint(n).dofadr[0] for n in BASE_JOINTS])
-    arm = np.array([model.joint(n).dofadr[0] for n in ARM_JOINTS])
+    arm = np.array([model.joint(n).dofadr[0] for n in (robot.arm_joint_names if robot else ARM_JOINTS)])
     return base, arm
 
 

@@ -1,4 +1,9 @@
-"""`irmpc kin --q q1,...,q7 [--base x,y,yaw] [--json]`: kinematics of one configuration."""
+"""`irmpc kin [--robot NAME|FILE] --q q1,...,qn [--base x,y,yaw] [--json]`: kinematics of one configuration.
+
+`--robot` names the robot description here (a shipped robot's NAME or a robot file, see `irmpc info
+--robots`). On `run`, `service`, `launch` and `replay` the flag `--robot` is still the bus namespace (default
+robot0): that one must be renamed before those commands get the robot-description flag.
+"""
 
 from __future__ import annotations
 
@@ -7,13 +12,16 @@ import json
 
 import numpy as np
 
-from services.commands.parsing import parse_floats
+from services.commands.parsing import parse_floats, robot_from_flag
 from sim.kinematics import ArmKinematics, T_world_base
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser("kin", help="EE pose, Jacobian and manipulability of one configuration")
-    p.add_argument("--q", required=True, help="7 joint angles in rad, comma-separated")
+    p.add_argument(
+        "--robot", default=None, metavar="NAME|FILE", help="robot: a shipped name or a robot file (default: panda_scout)"
+    )
+    p.add_argument("--q", required=True, help="the arm's joint angles in rad, comma-separated (7 on the Panda)")
     p.add_argument("--base", default="0,0,0", help="base pose on the ground: x [m], y [m], yaw [rad]")
     p.add_argument("--json", action="store_true", help="print as JSON")
     p.set_defaults(func=run)
@@ -21,13 +29,14 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    kin = ArmKinematics()
+    kin = ArmKinematics(robot_from_flag(args.robot))
     robot = kin.robot
-    q = parse_floats(args.q, 7, "--q")
+    n = robot.n_joints
+    q = parse_floats(args.q, n, "--q")
     base = parse_floats(args.base, 3, "--base")
     outside = [
         f"q{i + 1}={q[i]:.4f} not in [{robot.q_lower[i]}, {robot.q_upper[i]}]"
-        for i in range(7)
+        for i in range(n)
         if not robot.q_lower[i] <= q[i] <= robot.q_upper[i]
     ]
     state = kin.compute(q)
@@ -38,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
         "T_armbase_ee": state.T_armbase_ee.tolist(),
         "T_world_ee": T_world_ee.tolist(),
         "jacobian": state.jacobian.tolist(),
-        "jacobian_frame": "arm base (panda_link0), linear rows first, at the EE point",
+        "jacobian_frame": f"arm base ({robot.arm_base_link}), linear rows first, at the EE point",
         "manipulability": state.manipulability,
         "manipulability_grad": state.manipulability_grad.tolist(),
         "outside_joint_limits": outside,

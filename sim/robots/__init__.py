@@ -1,0 +1,22 @@
+"""The shipped robot files (TOML): sim/robots/<name>.toml, loaded by `sim.robot.load_robot(name)`.
+
+A robot file has these keys (sim/robot/files.py checks them; an unknown key is an error):
+
+* `name`, `description`: strings.
+* `[urdf]`: `file` (a path relative to the robot file) or `wheel` ("distribution==version", e.g.
+  "example-robot-data==6.0.0") and `member` (the URDF's path inside the wheel; `make robots`, i.e.
+  `python -m sim.robots.extract`, takes it out into build/robots).
+* `[arm]`: `joints` (the arm's joint names from the arm base out: the movable joints of the chain from
+  `base_link` to `flange_link`), `base_link` (the arm base link: the IRM's and the Jacobian's frame),
+  `flange_link` (the EE frame; a link of the URDF), `home_rad` (the home posture, one angle per joint,
+  inside the limits) and optional `[arm.limits.<joint>]` with `lower_rad`, `upper_rad`, `velocity_radps`,
+  `effort_nm` for joints whose URDF <limit> lacks them (or to override it).
+* `[base]`: `link` (the base link, the URDF's root: MuJoCo's planar base joints go on it), `kind`
+  (`skid_steer` | `diff_drive` | `omni`), `model` (a line for `irmpc info`), `length_m`, `width_m`,
+  `height_m`, `mass_kg`, `v_max_mps`, `omega_max_radps`, `a_max_mps2`, `alpha_max_radps2`.
+* `[mount]` (optional; for an arm URDF without a base): `xyz` [m], `rpy` [rad] of the URDF's root link on
+  a box base made from `[base]` and named `base.link`.
+* `[tool]` (optional): `xyz`, `rpy` of the tool frame on the flange (default: none, EE = flange).
+* `[fixed_joints]` (optional): `<joint> = value` (rad or m) holds a movable non-arm joint (a torso lift);
+  any other movable non-arm joint is held at 0.
+"""
