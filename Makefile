@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 CONSTRAINTS ?= constraints/cpu.txt
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint format install clean gpu-wheels browser debs meshes
+.PHONY: demo test lint format install clean gpu-wheels browser debs meshes robots
 
 # Debian packages the tests need: Mesa's EGL (llvmpipe) for MuJoCo's offscreen renderer (MUJOCO_GL=egl,
 # the sweep's Fig. 3). Installed only when one is missing, so a machine that has them needs no root.
@@ -22,7 +22,7 @@ $(STAMP): pyproject.toml $(CONSTRAINTS) | $(PY)
 
 install: $(STAMP)
 
-demo: $(STAMP) meshes
+demo: $(STAMP) meshes robots
 	$(VENV)/bin/irmpc demo
 
 lint: $(STAMP)
@@ -54,7 +54,16 @@ $(DISPLAY_DIR)/manifest.json: services/display_robot/panda_scout.json services/d
 
 meshes: $(DISPLAY_DIR)/manifest.json
 
-test: lint browser debs meshes
+# the URDFs of the shipped robots that a wheel holds (sim/robots/ur5_omni.toml, tiago.toml): taken out of
+# example-robot-data's wheel (pip download, no install) into build/robots; the Panda-Scout needs none
+ROBOTS_DIR := build/robots
+$(ROBOTS_DIR)/manifest.json: $(wildcard sim/robots/*.toml) sim/robots/extract.py | $(STAMP)
+	$(PY) -m pip download --quiet --no-deps -d build/wheels $(ERD)
+	$(PY) -m sim.robots.extract --wheels build/wheels -o $(ROBOTS_DIR)
+
+robots: $(ROBOTS_DIR)/manifest.json
+
+test: lint browser debs meshes robots
 	$(VENV)/bin/pytest -q -p no:cacheprovider $(PYTEST_ARGS)
 
 format: $(STAMP)

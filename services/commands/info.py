@@ -22,7 +22,10 @@ from sim.robot import load_robot, shipped_robots
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser("info", help="the robot: joints, limits, EE frame, base and mount")
     p.add_argument(
-        "--robot", default=None, metavar="NAME|FILE", help="robot: a shipped name or a robot file (default: panda_scout)"
+        "--robot",
+        default=None,
+        metavar="NAME|FILE",
+        help="robot: a shipped name or a robot file (default: panda_scout)",
     )
     p.add_argument("--robots", action="store_true", help="list the shipped robots instead")
     p.add_argument("--json", action="store_true", help="print as JSON")
@@ -57,7 +60,9 @@ def run(args: argparse.Namespace) -> int:
             if "error" in r:
                 print(f"{r['name']:12s}  {r['file']}\n              cannot load: {r['error']}")
             else:
-                print(f"{r['name']:12s}  {r['n_joints']} joints  {r['base_kind']:10s}  {r['model_hash']}  {r['file']}")
+                print(
+                    f"{r['name']:12s}  {r['n_joints']} joints  {r['base_kind']:10s}  {r['model_hash']}  {r['file']}"
+                )
         return 0
     robot = robot_from_flag(args.robot)
     summary = robot.summary()

@@ -19,9 +19,14 @@ from sim.kinematics import ArmKinematics, T_world_base
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser("kin", help="EE pose, Jacobian and manipulability of one configuration")
     p.add_argument(
-        "--robot", default=None, metavar="NAME|FILE", help="robot: a shipped name or a robot file (default: panda_scout)"
+        "--robot",
+        default=None,
+        metavar="NAME|FILE",
+        help="robot: a shipped name or a robot file (default: panda_scout)",
     )
-    p.add_argument("--q", required=True, help="the arm's joint angles in rad, comma-separated (7 on the Panda)")
+    p.add_argument(
+        "--q", required=True, help="the arm's joint angles in rad, comma-separated (7 on the Panda)"
+    )
     p.add_argument("--base", default="0,0,0", help="base pose on the ground: x [m], y [m], yaw [rad]")
     p.add_argument("--json", action="store_true", help="print as JSON")
     p.set_defaults(func=run)

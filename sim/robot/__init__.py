@@ -296,8 +296,10 @@ def joint_motion(joint: ET.Element, value: float) -> np.ndarray:
     elif kind == "prismatic":
         M[:3, 3] = value * axis
     else:
-        raise SimError(f"joint {joint.get('name')}: type {kind!r} cannot be held at a value; valid: "
-                       f"fixed, {', '.join(MOVABLE_JOINT_TYPES)}")
+        raise SimError(
+            f"joint {joint.get('name')}: type {kind!r} cannot be held at a value; valid: "
+            f"fixed, {', '.join(MOVABLE_JOINT_TYPES)}"
+        )
     return T @ M
 
 
@@ -392,12 +394,13 @@ def robot_from_urdf(
         override = limits.get(jname, {})
         values = {}
         for attr, key in _LIMIT_ATTRS:
+            from_urdf = None if lim_elem is None else lim_elem.get(attr)
+            if j.get("type") == "continuous" and attr in ("lower", "upper"):
+                from_urdf = None  # a continuous joint's <limit> bounds no angle
             if key in override:
                 values[key] = float(override[key])
-            elif lim_elem is not None and lim_elem.get(attr) is not None and j.get("type") == "revolute":
-                values[key] = float(lim_elem.get(attr))
-            elif lim_elem is not None and attr in ("velocity", "effort") and lim_elem.get(attr) is not None:
-                values[key] = float(lim_elem.get(attr))
+            elif from_urdf is not None:
+                values[key] = float(from_urdf)
             else:
                 raise SimError(
                     f"{where}: arm joint {jname!r} has no {attr} limit in the URDF; give arm.limits.{jname}.{key}"
@@ -428,7 +431,9 @@ def robot_from_urdf(
     if home_rad is not None:
         home = np.asarray(home_rad, dtype=np.float64)
         if home.shape != (len(specs),):
-            raise SimError(f"{where}: arm.home_rad must have {len(specs)} joint angles (rad), got {home.size}")
+            raise SimError(
+                f"{where}: arm.home_rad must have {len(specs)} joint angles (rad), got {home.size}"
+            )
         bad = [
             f"{s.name}={h} not in [{s.lower_rad}, {s.upper_rad}]"
             for s, h in zip(specs, home, strict=True)

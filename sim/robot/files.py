@@ -69,7 +69,12 @@ REQUIRED: dict[str, tuple[str, ...]] = {
     "mount": ("xyz", "rpy"),
     "tool": ("xyz", "rpy"),
 }
-MUJOCO_COMPILER = {"fusestatic": "false", "discardvisual": "true", "balanceinertia": "true", "angle": "radian"}
+MUJOCO_COMPILER = {
+    "fusestatic": "false",
+    "discardvisual": "true",
+    "balanceinertia": "true",
+    "angle": "radian",
+}
 
 
 def extracted_dir() -> Path:
@@ -93,7 +98,9 @@ def resolve_robot_file(spec: str | Path | None) -> Path:
         return shipped[text]
     p = Path(text)
     if p.suffix != ".toml" and os.sep not in text:
-        raise SimError(f"robot {text!r} is not a shipped robot ({', '.join(shipped)}) nor a robot file (.toml)")
+        raise SimError(
+            f"robot {text!r} is not a shipped robot ({', '.join(shipped)}) nor a robot file (.toml)"
+        )
     if not p.is_file():
         raise SimError(f"robot file {p} not found (shipped robots: {', '.join(shipped)})")
     return p
@@ -108,7 +115,9 @@ def wheel_urdf_path(wheel: str, member: str) -> Path:
 def split_requirement(wheel: str) -> tuple[str, str]:
     dist, sep, version = wheel.partition("==")
     if not sep or not dist or not version:
-        raise SimError(f"urdf.wheel must be 'distribution==version' (e.g. example-robot-data==6.0.0), got {wheel!r}")
+        raise SimError(
+            f"urdf.wheel must be 'distribution==version' (e.g. example-robot-data==6.0.0), got {wheel!r}"
+        )
     return dist, version
 
 
@@ -203,7 +212,8 @@ def needs_composing(root: ET.Element, arm_joints: tuple[str, ...], data: dict) -
     if any(link.get("name") == "world" for link in root.findall("link")):
         return True
     return any(
-        j.get("type") in MOVABLE_JOINT_TYPES and j.get("name") not in arm_joints for j in root.findall("joint")
+        j.get("type") in MOVABLE_JOINT_TYPES and j.get("name") not in arm_joints
+        for j in root.findall("joint")
     )
 
 
@@ -266,8 +276,10 @@ def compose_urdf(
     if mount is not None:
         links = [link.get("name") for link in root.findall("link")]
         if base_link in links:
-            raise SimError(f"{where}: base.link {base_link!r} is already a link of the URDF; with [mount] "
-                           f"the base link is made from [base], so name it otherwise")
+            raise SimError(
+                f"{where}: base.link {base_link!r} is already a link of the URDF; with [mount] "
+                f"the base link is made from [base], so name it otherwise"
+            )
         children = {j.find("child").get("link") for j in root.findall("joint")}
         roots = [n for n in links if n not in children]
         if len(roots) != 1:
@@ -277,7 +289,9 @@ def compose_urdf(
     return ET.tostring(root, encoding="unicode") + "\n"
 
 
-def _add_base(root: ET.Element, base: BaseSpec, base_link: str, arm_root: str, T_base_armroot: np.ndarray) -> None:
+def _add_base(
+    root: ET.Element, base: BaseSpec, base_link: str, arm_root: str, T_base_armroot: np.ndarray
+) -> None:
     """A box base of the footprint (origin: footprint centre on the ground) carrying the arm's root link."""
     l, w, h, m = base.length_m, base.width_m, base.height_m, base.mass_kg
     link = ET.Element("link", name=base_link)
@@ -334,7 +348,9 @@ def load_robot_file(path: Path, T_flange_tool: np.ndarray | None = None) -> Robo
             raise SimError(f"{where}: arm.limits.{jname} must be a table of {', '.join(LIMIT_KEYS)}")
         for key, value in lim.items():
             if key not in LIMIT_KEYS:
-                raise SimError(f"{where}: unknown key {key!r} in arm.limits.{jname}; valid: {', '.join(LIMIT_KEYS)}")
+                raise SimError(
+                    f"{where}: unknown key {key!r} in arm.limits.{jname}; valid: {', '.join(LIMIT_KEYS)}"
+                )
             _number(value, f"arm.limits.{jname}.{key}", where)
     fixed_joints = data.get("fixed_joints", {})
     if not isinstance(fixed_joints, dict):
