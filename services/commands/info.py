@@ -78,8 +78,11 @@ def run(args: argparse.Namespace) -> int:
             f"  {j['velocity_radps']:10.4f}  {j['effort_nm']:11.1f}"
         )
     offset = robot.T_link7_flange[:3, 3]
+    on_axis = (
+        "along" if offset[0] == offset[1] == 0.0 else "from"
+    )  # the Panda's flange: 0.107 m along joint 7
     print(
-        f"  EE frame     {summary['ee_frame']['link']} ({float(np.linalg.norm(offset)):.3g} m along joint "
+        f"  EE frame     {summary['ee_frame']['link']} ({float(np.linalg.norm(offset)):.3g} m {on_axis} joint "
         f"{robot.n_joints}) x tool"
     )
     b = summary["base"]

@@ -188,8 +188,9 @@ def _set_origin(elem: ET.Element, T: np.ndarray) -> None:
     origin = elem.find("origin")
     if origin is None:
         origin = ET.SubElement(elem, "origin")
-    origin.set("xyz", " ".join(repr(float(v)) for v in T[:3, 3]))
-    origin.set("rpy", " ".join(repr(v) for v in _matrix_to_rpy(T[:3, :3])))
+    # + 0.0: no "-0.0" in the text (it would print as -0. and change nothing else)
+    origin.set("xyz", " ".join(repr(float(v) + 0.0) for v in T[:3, 3]))
+    origin.set("rpy", " ".join(repr(v + 0.0) for v in _matrix_to_rpy(T[:3, :3])))
 
 
 def _positive_definite(inertial: ET.Element) -> bool:
