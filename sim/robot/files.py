@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from sim.errors import SimError
-from sim.robot import (
+from sim.robot.urdf import (
     BASE_KINDS,
     MOVABLE_JOINT_TYPES,
     BaseSpec,
