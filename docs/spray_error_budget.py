@@ -34,7 +34,12 @@ def _rms(x: np.ndarray) -> float:
 
 
 def budget(
-    seed: int, planner: str, off: tuple[str, ...], fidelity: str = "realistic", art: Path = ART
+    seed: int,
+    planner: str,
+    off: tuple[str, ...],
+    fidelity: str = "realistic",
+    art: Path = ART,
+    scenario: str = "spray",
 ) -> tuple:
     P_of_tick: list[np.ndarray] = []  # the EKF's covariance after each tick
     odo: list[list[float]] = []  # per tick: wheel v, ω, the true pose, the estimate, its slip states
@@ -54,14 +59,14 @@ def budget(
             seed=seed, irm_map=art / "demo-grid.npz", irm_weights=art / "demo-learned.safetensors",
             fidelity=fidelity, fidelity_off=off,
         )  # fmt: skip
-        res = run_inproc("spray", planner, settings)
+        res = run_inproc(scenario, planner, settings)
     finally:
         sensing.Sensing._estimate_base_kalman = orig
     states = res.states
     # no pauses in a lockstep run: the task time is the sim time
     t_task = [st.header.sim_time_ns * 1e-9 for st in states]
     kin = ArmKinematics(load_robot())
-    sc = load_scenario("spray")
+    sc = load_scenario(scenario)
     rows = []
     for i in range(0, len(states), EVERY):
         s = states[i]
@@ -114,12 +119,13 @@ def main() -> None:
     ap.add_argument("--tag", default="main")
     ap.add_argument("--fidelity", default="realistic")
     ap.add_argument("--artifacts", type=Path, default=ART)
+    ap.add_argument("--scenario", default="spray")
     args = ap.parse_args()
     off = tuple(x for x in args.off.split(",") if x)
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     for seed in (int(x) for x in args.seeds.split(",")):
-        row, a, odo = budget(seed, args.planner, off, args.fidelity, args.artifacts)
+        row, a, odo = budget(seed, args.planner, off, args.fidelity, args.artifacts, args.scenario)
         row["tag"] = args.tag
         name = f"{args.tag}_{args.planner}_s{seed}" + (f"_off-{'-'.join(off)}" if off else "")
         np.save(out_dir / f"{name}.npy", a)
