@@ -147,14 +147,6 @@ def test_a_copy_of_the_panda_file_loads_with_the_same_hash(tmp_path):
     assert load_robot(_panda_file(tmp_path)).model_hash == PANDA_SCOUT_HASH
 
 
-def test_a_missing_ee_frame_is_refused_naming_the_field(tmp_path):
-    path = _panda_file(
-        tmp_path, lambda t: t.replace('flange_link = "panda_flange"', 'flange_link = "panda_hand"')
-    )
-    with pytest.raises(SimError, match=r"arm\.flange_link \(the EE frame\) 'panda_hand' is not a link"):
-        load_robot(path)
-
-
 def test_a_joint_without_limits_is_refused_unless_the_file_gives_them(tmp_path):
     root = ET.fromstring(urdf_path().read_text())
     joint = next(j for j in root.findall("joint") if j.get("name") == "panda_joint4")
@@ -176,31 +168,42 @@ def test_a_joint_without_limits_is_refused_unless_the_file_gives_them(tmp_path):
     np.testing.assert_array_equal(model.joint("panda_joint4").range, [-3.0718, -0.0698])
 
 
-def test_an_unknown_base_kind_is_refused_with_the_valid_ones(tmp_path):
-    path = _panda_file(tmp_path, lambda t: t.replace('kind = "skid_steer"', 'kind = "tracked"'))
-    with pytest.raises(
-        SimError, match=r"base\.kind 'tracked' is not a base kind; valid: skid_steer, diff_drive, omni"
-    ):
-        load_robot(path)
+# one edit of the Panda's robot file per row, and the error that names the field and what is valid
+BAD_FILES = {
+    "missing EE frame": (
+        lambda t: t.replace('flange_link = "panda_flange"', 'flange_link = "panda_hand"'),
+        r"arm\.flange_link \(the EE frame\) 'panda_hand' is not a link",
+    ),
+    "unknown base kind": (
+        lambda t: t.replace('kind = "skid_steer"', 'kind = "tracked"'),
+        r"base\.kind 'tracked' is not a base kind; valid: skid_steer, diff_drive, omni",
+    ),
+    "unknown key in a table": (
+        lambda t: t.replace("mass_kg = 62.0", "mass_kg = 62.0\ncolour = 'yellow'"),
+        r"unknown key 'colour' in \[base\]; valid: link, kind",
+    ),
+    "unknown key at the top": (
+        lambda t: "robot_name = 'x'\n" + t,
+        r"unknown key 'robot_name' in the top level; valid: name, description",
+    ),
+    "home posture too short": (
+        lambda t: t.replace("home_rad = [0.0, ", "home_rad = ["),
+        r"arm\.home_rad must have 7 joint angles",
+    ),
+    "home posture outside the limits": (
+        lambda t: t.replace("home_rad = [0.0, -0.785", "home_rad = [3.0, -0.785"),
+        r"arm\.home_rad outside the joint limits: panda_joint1=3.0",
+    ),
+}
 
 
-def test_unknown_keys_are_refused_with_the_valid_ones(tmp_path):
-    path = _panda_file(tmp_path, lambda t: t.replace("mass_kg = 62.0", "mass_kg = 62.0\ncolour = 'yellow'"))
-    with pytest.raises(SimError, match=r"unknown key 'colour' in \[base\]; valid: link, kind"):
-        load_robot(path)
-    path = _panda_file(tmp_path, lambda t: "robot_name = 'x'\n" + t)
-    with pytest.raises(
-        SimError, match=r"unknown key 'robot_name' in the top level; valid: name, description"
-    ):
-        load_robot(path)
-
-
-def test_a_home_posture_of_the_wrong_length_or_outside_the_limits_is_refused(tmp_path):
-    path = _panda_file(tmp_path, lambda t: t.replace("home_rad = [0.0, ", "home_rad = ["))
-    with pytest.raises(SimError, match=r"arm\.home_rad must have 7 joint angles"):
-        load_robot(path)
-    path = _panda_file(tmp_path, lambda t: t.replace("home_rad = [0.0, -0.785", "home_rad = [3.0, -0.785"))
-    with pytest.raises(SimError, match=r"arm\.home_rad outside the joint limits: panda_joint1=3.0"):
+@pytest.mark.parametrize("case", BAD_FILES)
+def test_a_bad_robot_file_is_refused_naming_the_field(tmp_path, case):
+    edit, message = BAD_FILES[case]
+    original = _panda_file(tmp_path).read_text()
+    path = _panda_file(tmp_path, edit)
+    assert path.read_text() != original, "the edit matched nothing in the robot file"
+    with pytest.raises(SimError, match=message):
         load_robot(path)
 
 
