@@ -108,7 +108,7 @@ def ik_pairs_near_boundary(
     robot = robot or load_robot()
     rng = np.random.default_rng(seed)
     kin = BatchKinematics(robot, dtype=torch.float64)
-    q = rng.uniform(robot.q_lower, robot.q_upper, size=(n, 7))
+    q = rng.uniform(robot.q_lower, robot.q_upper, size=(n, robot.n_joints))
     R, p = kin.fk(torch.as_tensor(q))
     T_ae = np.tile(np.eye(4), (n, 1, 1))
     T_ae[:, :3, :3], T_ae[:, :3, 3] = R.numpy(), p.numpy()
@@ -155,6 +155,21 @@ def ik_agreement(backends: dict[str, IrmBackend], pairs: IkPairs) -> dict:
     if len(cases) > 1:
         out["by_case"] = {c: figures(pairs.case == c) for c in cases}
     return out
+
+
+def grid_ik_agreement(
+    grid_backend: IrmBackend, robot: Robot, n: int = 1000, seed: int = 0, device: str = "cpu"
+) -> dict:
+    """The map alone against IK, for any robot: `fixed_ee` (the grid issue's protocol, `ik_pairs`) and
+    `near_boundary` (`ik_pairs_near_boundary`, EE poses of the robot's own random joint angles), each with
+    `grid_ik_in_reachable` (the issue asks >= 0.95) and `grid_ik_in_unreachable` (<= 0.05)."""
+    backends = {"grid": grid_backend}
+    return {
+        "fixed_ee": ik_agreement(backends, ik_pairs(n, robot=robot, device=device)),
+        "near_boundary": ik_agreement(
+            backends, ik_pairs_near_boundary(n, seed=seed, robot=robot, device=device)
+        ),
+    }
 
 
 def _best_of(fn, reps: int) -> float:  # noqa: ANN001

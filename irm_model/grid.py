@@ -31,15 +31,25 @@ import torch
 
 from irm_model.backend import BaseGrid, IrmBackend, check_pairs, register
 from irm_model.errors import IrmError
-from irm_model.grid_map import GridMap
+from irm_model.grid_map import GridMap, robot_label
 from irm_model.ik import IkConfig, IkSolver
 from irm_model.storage import load_grid
 from irm_model.voxel import quat_from_matrix_unnormalized
 from sim.robot import Robot, load_robot
+from sim.robot.files import DEFAULT_ROBOT
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_MAP_DIR = REPO_ROOT / "artifacts" / "irm"
 DEFAULT_MAP_PATH = DEFAULT_MAP_DIR / "grid.npz"  # what `irmpc irm build` writes and the grid backend loads
+
+
+def default_map_path(robot: Robot | None = None) -> Path:
+    """Where `irmpc irm build --robot R` writes R's map: DEFAULT_MAP_PATH for the Panda-Scout (the default
+    robot), artifacts/irm/grid-<name>.npz for the others, so no robot's build overwrites another's."""
+    if robot is None or robot.name == DEFAULT_ROBOT:
+        return DEFAULT_MAP_PATH
+    return DEFAULT_MAP_DIR / f"grid-{robot.name}.npz"
+
 
 # the gradient stencil's box: its 8 corners, in units of the step h (see the module docstring)
 _GRAD_CORNERS = np.array([[sx, sy, sw] for sx in (-0.5, 0.5) for sy in (-0.5, 0.5) for sw in (-0.5, 0.5)])
@@ -74,8 +84,8 @@ class GridBackend(IrmBackend):
         robot = robot or load_robot()
         if grid_map.robot_hash != robot.model_hash:
             raise IrmError(
-                f"map built for robot model {grid_map.robot_hash}, this robot is {robot.model_hash}: "
-                "rebuild it with `irmpc irm build`"
+                f"map built for {grid_map.robot_label()}, this robot is {robot_label(robot)}: "
+                f"rebuild it with `irmpc irm build --robot {robot.name}`"
             )
         T_ba = robot.T_base_armbase
         beta = math.atan2(T_ba[1, 0], T_ba[0, 0])
@@ -86,6 +96,8 @@ class GridBackend(IrmBackend):
         self.robot = robot
         self.robot_hash = robot.model_hash
         self._t_ba = T_ba[:3, 3].copy()
+        if grid_map.spec.has_axis_offset:  # (r, z, φ) are about joint 1's axis (the Tiago's), not t_ba
+            self._t_ba = self._t_ba + T_ba[:3, :3] @ grid_map.spec.axis_point()
         self._beta = beta
         self.grad_step = np.array(
             [grid_map.spec.position_res_m, grid_map.spec.position_res_m, 0.5 * grid_map.spec.angle_res_rad]
@@ -95,9 +107,9 @@ class GridBackend(IrmBackend):
     def from_file(
         cls, path: str | Path | None = None, robot: Robot | None = None, **expect: object
     ) -> GridBackend:
-        """Load a map file (default DEFAULT_MAP_PATH); `expect` as for irm_model.storage.load_grid."""
+        """Load a map file (default `default_map_path(robot)`); `expect` as for irm_model.storage.load_grid."""
         robot = robot or load_robot()
-        return cls(load_grid(path or DEFAULT_MAP_PATH, robot_hash=robot.model_hash, **expect), robot)
+        return cls(load_grid(path or default_map_path(robot), robot=robot, **expect), robot)
 
     # -- the core: (EE position, EE quaternion) × base poses -> scores ---------------------------------
     def _score_t(

@@ -22,6 +22,18 @@ from irm_model.voxel import (
 )
 
 
+def robot_label(robot: object) -> str:
+    """'robot NAME (model HASH)' of a sim.robot.Robot, for messages that name robots."""
+    return f"robot {getattr(robot, 'name', '?')} (model {getattr(robot, 'model_hash', '?')})"
+
+
+def map_robot_label(meta: dict, robot_hash: str | None = None) -> str:
+    """The robot a map or network file names: 'robot NAME (model HASH)'; maps from before robot files
+    carry only the hash."""
+    name = meta.get("robot") or "of unrecorded name"
+    return f"robot {name} (model {robot_hash or meta.get('robot_hash')})"
+
+
 class GridMap:
     """The built map: occupied (r, z, R_rel) cells, each with a row of scores over the arm-base azimuth.
 
@@ -100,6 +112,8 @@ class GridMap:
             "samples_per_s": result.samples_per_s,
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }
+        if result.robot_name:
+            m["robot"] = result.robot_name
         m.update(meta or {})
         return GridMap(
             result.spec,
@@ -111,6 +125,10 @@ class GridMap:
             result.extent,
             m,
         )
+
+    def robot_label(self) -> str:
+        """'robot NAME (model HASH)': the robot the map was built for."""
+        return map_robot_label(self.meta, self.robot_hash)
 
     @property
     def n_occupied_voxels(self) -> int:

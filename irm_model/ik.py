@@ -5,7 +5,8 @@ Step: dq = Jᵀ (J Jᵀ + λ² I)⁻¹ e, e = [p_target - p ; axis·angle of R_t
 the error clamped per step (`max_step_pos_m`, `max_step_rot_rad`), q clamped to the limits after each step.
 Every target gets `n_seeds` seeds uniform within the limits (plus `q_init` rows when given); it succeeds
 when any seed ends within `tol_pos_m` and `tol_rot_rad`. Converged seeds stop; so does the whole batch.
-Targets whose link-7 origin lies beyond the arm's reach bound (the sum of the link offsets from joint 2)
+Targets whose last-joint origin (link 7's on the Panda) lies beyond the arm's reach bound (the sum of the
+link offsets from joint 2's origin, which circles joint 1's axis when it is off it: the UR5's, the Tiago's)
 fail at once, with `pos_err_m` a lower bound of their distance to the reach.
 """
 
@@ -39,7 +40,7 @@ class IkConfig:
 
 
 class IkResult(NamedTuple):
-    """Per target: the best seed's joint angles (K, 7) rad, success (K,), its errors (K,) m and rad."""
+    """Per target: the best seed's joint angles (K, n) rad, success (K,), its errors (K,) m and rad."""
 
     q: np.ndarray
     success: np.ndarray
@@ -74,15 +75,18 @@ class IkSolver:
         self.config = config or IkConfig()
         self.kin = BatchKinematics(self.robot, dtype=torch.float64, device=device)
         self.device = self.kin.device
-        # reach bound: link 7's origin is at most Σ|offsets of joints 3..7| from joint 2's origin
+        self.n_joints = self.robot.n_joints
+        # reach bound: the last joint's origin is at most Σ|offsets of joints 3..n| from joint 2's origin
         joints = self.robot.joints
-        self._shoulder = (
-            joints[0].T_parent_joint[:3, 3]
-            + joints[0].T_parent_joint[:3, :3] @ joints[1].T_parent_joint[:3, 3]
-        )
+        T_j1 = joints[0].T_parent_joint  # joint 1's frame at q1 = 0 (its z: joint 1's axis)
+        self._shoulder = T_j1[:3, 3] + T_j1[:3, :3] @ joints[1].T_parent_joint[:3, 3]
+        # joint 2's origin circles joint 1's axis at this radius (0 on the Panda: a fixed point)
+        self._shoulder_radius_m = float(np.hypot(*joints[1].T_parent_joint[:2, 3]))
+        self._T_j1 = T_j1
+        self._shoulder_j1 = joints[1].T_parent_joint[:3, 3].copy()  # joint 2's origin in joint 1's frame
         self._reach_m = sum(float(np.linalg.norm(j.T_parent_joint[:3, 3])) for j in joints[2:])
         T_l7_ee = self.robot.T_link7_ee
-        self._ref_ee = -T_l7_ee[:3, :3].T @ T_l7_ee[:3, 3]  # link 7's origin in the EE frame
+        self._ref_ee = -T_l7_ee[:3, :3].T @ T_l7_ee[:3, 3]  # the last joint's origin in the EE frame
 
     def solve(
         self,
@@ -91,7 +95,7 @@ class IkSolver:
         q_init: np.ndarray | None = None,
         progress: bool = False,
     ) -> IkResult:
-        """IK for K targets T_armbase_ee (K, 4, 4) in the arm-base frame; `q_init` (K, 7) adds a seed."""
+        """IK for K targets T_armbase_ee (K, 4, 4) in the arm-base frame; `q_init` (K, n) adds a seed."""
         T = np.asarray(T_armbase_ee, dtype=np.float64).reshape(-1, 4, 4)
         if not np.all(np.isfinite(T)):
             raise IrmError("IK targets must be finite")
@@ -99,40 +103,51 @@ class IkSolver:
         cfg = self.config
         # targets out of the arm's reach bound (by more than the tolerance) fail without iterating
         c = T[:, :3, 3] + T[:, :3, :3] @ self._ref_ee
-        hopeless = np.linalg.norm(c - self._shoulder, axis=1) > self._reach_m + 2 * cfg.tol_pos_m
+        dist_m = self._shoulder_distance(c)
+        hopeless = dist_m > self._reach_m + 2 * cfg.tol_pos_m
         n_seeds = cfg.n_seeds + (0 if q_init is None else 1)
         if n_seeds < 1:
             raise IrmError("IK needs at least one seed (n_seeds >= 1 or q_init)")
         generator = torch.Generator(device=self.device).manual_seed(seed)
         per_batch = max(1, cfg.chunk // n_seeds)
-        out_q = np.zeros((K, 7))
+        nj = self.n_joints
+        out_q = np.zeros((K, nj))
         out_ok = np.zeros(K, dtype=bool)
         out_ep = np.full(K, np.inf)
         out_er = np.full(K, np.inf)
         todo = np.flatnonzero(~hopeless)
-        out_ep[hopeless] = (
-            np.linalg.norm(c - self._shoulder, axis=1)[hopeless] - self._reach_m
-        )  # a lower bound
+        out_ep[hopeless] = dist_m[hopeless] - self._reach_m  # a lower bound
         for start in tqdm(range(0, len(todo), per_batch), disable=not progress, desc="ik", unit="batch"):
             sl = todo[start : start + per_batch]
             Tt = torch.as_tensor(T[sl], device=self.device)
             n = len(Tt)
-            q0 = self.kin.sample(n * cfg.n_seeds, generator).view(n, cfg.n_seeds, 7)
+            q0 = self.kin.sample(n * cfg.n_seeds, generator).view(n, cfg.n_seeds, nj)
             if q_init is not None:
                 qi = torch.as_tensor(np.asarray(q_init, dtype=np.float64)[sl], device=self.device)
                 q0 = torch.cat((qi[:, None], q0), dim=1)
-            q, ep, er = self._iterate(Tt.repeat_interleave(n_seeds, 0), q0.reshape(-1, 7))
+            q, ep, er = self._iterate(Tt.repeat_interleave(n_seeds, 0), q0.reshape(-1, nj))
             ep, er = ep.view(n, n_seeds), er.view(n, n_seeds)
             ok = (ep < cfg.tol_pos_m) & (er < cfg.tol_rot_rad)
             # best seed: a successful one if any, else the smallest normalized error
             badness = torch.where(ok, 0.0, 1.0) + ep / cfg.tol_pos_m + er / cfg.tol_rot_rad
             best = torch.argmin(badness, dim=1)
             ar = torch.arange(n, device=self.device)
-            out_q[sl] = q.view(n, n_seeds, 7)[ar, best].cpu().numpy()
+            out_q[sl] = q.view(n, n_seeds, nj)[ar, best].cpu().numpy()
             out_ok[sl] = ok.any(dim=1).cpu().numpy()
             out_ep[sl] = ep[ar, best].cpu().numpy()
             out_er[sl] = er[ar, best].cpu().numpy()
         return IkResult(out_q, out_ok, out_ep, out_er)
+
+    def _shoulder_distance(self, c: np.ndarray) -> np.ndarray:
+        """(K,) distance [m] of points c (K, 3) in the arm-base frame to joint 2's origin, over every q1.
+
+        Joint 2's origin lies on a circle about joint 1's axis; on it (the Panda) the circle is one point."""
+        if self._shoulder_radius_m == 0.0:
+            return np.linalg.norm(c - self._shoulder, axis=1)
+        T = self._T_j1
+        local = (c - T[:3, 3]) @ T[:3, :3]  # in joint 1's frame
+        h = local[:, 2] - self._shoulder_j1[2]  # height above the circle's plane
+        return np.hypot(np.hypot(local[:, 0], local[:, 1]) - self._shoulder_radius_m, h)
 
     def _iterate(self, T: torch.Tensor, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         cfg = self.config

@@ -66,6 +66,7 @@ class BuildResult:
     build_time_s: float  # wall time of the whole build, compile included
     compile_time_s: float  # first chunk's time (compilation when compiled)
     samples_per_s: float  # throughput after the first chunk, voxelization included
+    robot_name: str = ""  # the robot built for (sim.robot.Robot.name)
 
 
 def resolve_device(device: str) -> torch.device:
@@ -228,4 +229,5 @@ def build_grid(config: BuildConfig, robot: Robot | None = None) -> BuildResult:
         build_time_s=time.perf_counter() - t_start,
         compile_time_s=first_chunk_s,
         samples_per_s=rate,
+        robot_name=robot.name,
     )

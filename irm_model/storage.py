@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from irm_model.errors import IrmError
-from irm_model.grid_map import GridMap
+from irm_model.grid_map import GridMap, map_robot_label, robot_label
 from irm_model.voxel import VoxelSpec
 
 FORMAT_NAME = "irmpc-irm-grid"
@@ -82,8 +82,11 @@ def load_grid(
     position_res_m: float | None = None,
     angle_res_rad: float | None = None,
     azimuth_bins: int | None = None,
+    robot: object | None = None,
 ) -> GridMap:
-    """Load a map, refusing another format version, robot model (hash) or the resolutions asked for."""
+    """Load a map, refusing another format version, robot model (hash) or the resolutions asked for.
+
+    `robot` (a sim.robot.Robot): expect its model hash, and name it when the map is another robot's."""
     path = Path(path)
     meta = read_meta(path)
     if meta.get("format_version") != FORMAT_VERSION:
@@ -91,10 +94,14 @@ def load_grid(
             f"{path}: map format version {meta.get('format_version')}, this code reads version "
             f"{FORMAT_VERSION}; rebuild it with `irmpc irm build`"
         )
+    if robot is not None:
+        robot_hash = robot_hash or robot.model_hash
     if robot_hash is not None and meta.get("robot_hash") != robot_hash:
+        asked = robot_label(robot) if robot is not None else f"robot model {robot_hash}"
+        rebuild = f" --robot {robot.name}" if robot is not None else ""
         raise IrmError(
-            f"{path}: map built for robot model {meta.get('robot_hash')}, expected {robot_hash}; "
-            "rebuild it with `irmpc irm build`"
+            f"{path}: map built for {map_robot_label(meta)}, asked for {asked}; "
+            f"rebuild it with `irmpc irm build{rebuild}`"
         )
     spec = VoxelSpec.from_dict(meta["spec"])
     wrong = []

@@ -1,9 +1,10 @@
 """The voxelization of EE poses in the arm-base frame, shared by the build (torch) and the queries.
 
-Representation (the choice, and why). The Panda's first joint turns the whole arm about the arm base's
-vertical axis, so the reachable set and the manipulability are invariant under rotations about that axis
-(up to joint 1's limits). An EE pose (p, R) in the arm-base frame is written through its reference point
-c = p + R v (v = `ref_point_ee_m`, fixed in the EE frame: the link-7 origin, on joint 7's axis), whose
+Representation (the choice, and why). The arm's first joint turns the whole arm about a vertical axis
+(the arm base's z axis on the Panda and the UR5; parallel to it, at `axis_xy_m`, on the Tiago), so the
+reachable set and the manipulability are invariant under rotations about that axis (up to joint 1's
+limits). Positions and azimuths below are about that axis: c is taken relative to (axis_xy_m, 0). An EE pose (p, R) in the arm-base frame is written through its reference point
+c = p + R v (v = `ref_point_ee_m`, fixed in the EE frame: the last joint's origin, on its axis: link 7's on the Panda), whose
 reach does not depend on the EE orientation, so an orientation bin does not blur the position boundary:
 
 * `r = hypot(c_x, c_y)`, `z = c_z`           (cylindrical position, binned at `position_res_m`),
@@ -57,6 +58,8 @@ class VoxelSpec:
     q1_lower_rad: float
     q1_upper_rad: float
     ref_point_ee_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    axis_xy_m: tuple[float, float] = (0.0, 0.0)
+    """where joint 1's (vertical) axis crosses the arm base's xy plane, in the arm-base frame"""
 
     def __post_init__(self) -> None:
         if not self.position_res_m > 0:
@@ -75,18 +78,24 @@ class VoxelSpec:
         angle_res_rad: float = math.pi / 8,
         azimuth_bins: int = 64,
     ) -> VoxelSpec:
-        """The lattice covering the arm's reach: a conservative bound (sum of link offsets) around joint 2."""
+        """The lattice covering the arm's reach: a conservative bound (sum of link offsets) around joint 1.
+
+        Joint 1's axis must be vertical (parallel to the arm base's z); it may sit off the arm base's
+        origin (`axis_xy_m`) and its zero may point anywhere (that only shifts φ0 by a constant)."""
         j1 = robot.joints[0].T_parent_joint
-        if not (np.allclose(j1[:3, :3], np.eye(3)) and np.allclose(j1[:2, 3], 0.0)):
+        if not np.allclose(j1[:3, 2], [0.0, 0.0, 1.0], atol=1e-9):
             raise IrmError(
-                "the IRM's azimuth symmetry needs joint 1 on the arm base's z axis (T_parent_joint of "
-                f"joint 1 = a pure z offset), got {j1.tolist()}"
+                f"the IRM's azimuth symmetry needs joint 1 ({robot.joints[0].name}) of {robot.name} to turn "
+                f"about the arm base's vertical (its axis {np.round(j1[:3, 2], 6).tolist()} in "
+                f"{robot.arm_base_link}, valid: [0, 0, 1])"
             )
         # the reference point: link 7's origin, in the EE frame; its reach is bounded by the link offsets
         T_l7_ee = robot.T_link7_ee
         ref = -T_l7_ee[:3, :3].T @ T_l7_ee[:3, 3]
         reach = sum(float(np.linalg.norm(j.T_parent_joint[:3, 3])) for j in robot.joints[1:])
         z_shoulder = float(j1[2, 3])
+        # exactly zero on the Panda and the UR5 (their joint 1 sits on the arm base's z axis)
+        axis_xy = (float(j1[0, 3]), float(j1[1, 3])) if np.any(j1[:2, 3] != 0.0) else (0.0, 0.0)
         n_orient = max(1, int(round(math.pi / angle_res_rad)))
         return VoxelSpec(
             position_res_m=float(position_res_m),
@@ -98,6 +107,7 @@ class VoxelSpec:
             q1_lower_rad=float(robot.q_lower[0]),
             q1_upper_rad=float(robot.q_upper[0]),
             ref_point_ee_m=tuple(float(v) for v in ref),
+            axis_xy_m=axis_xy,
         )
 
     # -- sizes ------------------------------------------------------------------------------------
@@ -135,13 +145,27 @@ class VoxelSpec:
         """JSON-ready fields (the reference point as a list)."""
         d = asdict(self)
         d["ref_point_ee_m"] = list(self.ref_point_ee_m)
+        if self.has_axis_offset:
+            d["axis_xy_m"] = list(self.axis_xy_m)
+        else:  # the files of arms with joint 1 on the arm base's z axis read as before
+            del d["axis_xy_m"]
         return d
 
     @staticmethod
     def from_dict(d: dict) -> VoxelSpec:
         d = dict(d)
         d["ref_point_ee_m"] = tuple(d.get("ref_point_ee_m", (0.0, 0.0, 0.0)))
+        d["axis_xy_m"] = tuple(d.get("axis_xy_m", (0.0, 0.0)))
         return VoxelSpec(**d)
+
+    @property
+    def has_axis_offset(self) -> bool:
+        """Joint 1's axis is off the arm base's z axis (the Tiago's)."""
+        return self.axis_xy_m != (0.0, 0.0)
+
+    def axis_point(self) -> np.ndarray:
+        """(3,) the point (axis_xy_m, 0) of joint 1's axis in the arm-base frame: the origin of (r, z, φ)."""
+        return np.array([self.axis_xy_m[0], self.axis_xy_m[1], 0.0])
 
     def ref_point(self, R: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
         """The reference point c = p + R v (B, 3) of EE poses R (B, 3, 3), p (B, 3)."""
@@ -251,6 +275,8 @@ def voxel_centre_poses(spec: VoxelSpec, cells: np.ndarray, k: np.ndarray) -> tup
     Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -s, s, c, 1.0
     R = Rz @ R_rel
     c_pt = np.stack((r * c, r * s, z), axis=1)
+    if spec.has_axis_offset:
+        c_pt = c_pt + spec.axis_point()
     return R, c_pt - R @ np.asarray(spec.ref_point_ee_m)
 
 
@@ -291,8 +317,11 @@ def azimuth_bin(spec: VoxelSpec, phi: torch.Tensor) -> torch.Tensor:
 def relative_pose(
     spec: VoxelSpec, R_armbase_ee: torch.Tensor, p_armbase_ee: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(r, z, φ of the reference point c, R_rel = Rz(-φ) R) of EE poses (arm-base frame) R (B,3,3), p (B,3)."""
+    """(r, z, φ of the reference point c about joint 1's axis, R_rel = Rz(-φ) R) of EE poses (arm-base
+    frame) R (B,3,3), p (B,3)."""
     c_pt = spec.ref_point(R_armbase_ee, p_armbase_ee)
+    if spec.has_axis_offset:  # about joint 1's axis
+        c_pt = c_pt - torch.as_tensor(spec.axis_point(), dtype=c_pt.dtype, device=c_pt.device)
     px, py = c_pt[:, 0], c_pt[:, 1]
     r = torch.hypot(px, py)
     phi = torch.atan2(py, px)

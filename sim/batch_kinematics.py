@@ -22,7 +22,7 @@ DEFAULT_CHUNK = 10000
 
 
 class BatchKinState(NamedTuple):
-    """Batched kinematics in the arm-base frame: R (B,3,3), p (B,3), J (B,6,7) linear rows first, H (B,)."""
+    """Batched kinematics in the arm-base frame: R (B,3,3), p (B,3), J (B,6,n) linear rows first, H (B,)."""
 
     R_armbase_ee: torch.Tensor
     p_armbase_ee: torch.Tensor
@@ -56,7 +56,8 @@ def _det_spd(A: torch.Tensor) -> torch.Tensor:
 
 
 class BatchKinematics:
-    """FK, Jacobian and manipulability for batches of joint configurations q (B, 7) in rad."""
+    """FK, Jacobian and manipulability for batches of joint configurations q (B, n) in rad, n the robot's
+    joint count (7 on the Panda, 6 on the UR5)."""
 
     def __init__(
         self,
@@ -67,6 +68,7 @@ class BatchKinematics:
         chunk: int = DEFAULT_CHUNK,
     ) -> None:
         self.robot = robot or load_robot()
+        self.n_joints = self.robot.n_joints
         self.dtype, self.device, self.chunk = dtype, torch.device(device), int(chunk)
         as_t = lambda a: torch.as_tensor(a, dtype=dtype, device=self.device)  # noqa: E731
         self._R_fixed = [as_t(j.T_parent_joint[:3, :3].copy()) for j in self.robot.joints]
@@ -85,7 +87,7 @@ class BatchKinematics:
         c, s = torch.cos(q), torch.sin(q)
         axes, origins = [], []
         R = p = None
-        for i in range(7):
+        for i in range(self.n_joints):
             if R is None:
                 R, p = self._R_fixed[0].expand(B, 3, 3), self._p_fixed[0].expand(B, 3)
             else:
@@ -101,19 +103,23 @@ class BatchKinematics:
 
     def _compute(self, q: torch.Tensor) -> BatchKinState:
         R_ee, p_ee, Z, P = self._chain(q)
-        Jv = torch.linalg.cross(Z, p_ee[:, None, :] - P, dim=-1)  # (B, 7, 3)
-        J = torch.cat((Jv, Z), dim=-1).transpose(1, 2)  # (B, 6, 7)
+        Jv = torch.linalg.cross(Z, p_ee[:, None, :] - P, dim=-1)  # (B, n, 3)
+        J = torch.cat((Jv, Z), dim=-1).transpose(1, 2)  # (B, 6, n)
         H = torch.sqrt(_det_spd(J @ J.transpose(1, 2)))
         return BatchKinState(R_ee, p_ee, J, H)
 
     def _check(self, q: torch.Tensor) -> torch.Tensor:
         q = torch.as_tensor(q, dtype=self.dtype, device=self.device)
-        if q.ndim != 2 or q.shape[1] != 7:
-            raise SimError(f"q must be (B, 7) joint angles in rad, got shape {tuple(q.shape)}")
+        n = self.n_joints
+        if q.ndim != 2 or q.shape[1] != n:
+            raise SimError(
+                f"q must be (B, {n}) joint angles in rad ({self.robot.name} has {n} arm joints), "
+                f"got shape {tuple(q.shape)}"
+            )
         return q
 
     def compute(self, q: torch.Tensor) -> BatchKinState:
-        """FK (R, p), Jacobian and manipulability for q (B, 7); chunked for large B."""
+        """FK (R, p), Jacobian and manipulability for q (B, n); chunked for large B."""
         q = self._check(q)
         if q.shape[0] <= self.chunk and not self._compiled:
             return self._fn(q)
@@ -122,18 +128,18 @@ class BatchKinematics:
             n = part.shape[0]
             if self._compiled and n < self.chunk:
                 # one static shape: pad the tail instead of compiling again for its size
-                part = torch.cat((part, part.new_zeros(self.chunk - n, 7)))
+                part = torch.cat((part, part.new_zeros(self.chunk - n, self.n_joints)))
             parts.append(tuple(t[:n] for t in self._fn(part)))
         if len(parts) == 1:
             return BatchKinState(*parts[0])
         return BatchKinState(*(torch.cat(t) for t in zip(*parts, strict=True)))
 
     def fk(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(R_armbase_ee (B,3,3), p_armbase_ee (B,3)) for q (B, 7)."""
+        """(R_armbase_ee (B,3,3), p_armbase_ee (B,3)) for q (B, n)."""
         R, p, _, _ = self._chain(self._check(q))
         return R, p
 
     def sample(self, n: int, generator: torch.Generator) -> torch.Tensor:
         """n joint configurations uniform within the joint limits (seeded by `generator`)."""
-        u = torch.rand((n, 7), generator=generator, dtype=self.dtype, device=self.device)
+        u = torch.rand((n, self.n_joints), generator=generator, dtype=self.dtype, device=self.device)
         return self.q_lower + u * (self.q_upper - self.q_lower)

@@ -10,8 +10,8 @@
 * `BatchKinematics` (sim/batch_kinematics.py): B configurations in torch for the IRM.
 
 Both walk the same chain parsed from the URDF: T_armbase_ee = Π_i (T_parent_joint_i · Rz(q_i)) · T_link7_ee.
-`ArmKinematics` takes its joint count n from the robot (7 on the Panda, 6 on the UR5); shape comments say 7
-where they were written for the Panda. `BatchKinematics` and the IRM still assume the Panda's 7.
+`ArmKinematics` and `BatchKinematics` take their joint count n from the robot (7 on the Panda, 6 on the UR5);
+shape comments say 7 where they were written for the Panda.
 `ArmDynamics` gives M(q), the bias forces C(q, q̇), the inverse dynamics and the EE site's pose and Jacobian from
 MuJoCo on a model copy of its own.
 """

@@ -1,7 +1,8 @@
 """`irmpc irm SUBCOMMAND`: the inverse reachability map.
 
-* `irmpc irm build [--samples 1e8] [--out artifacts/irm/grid.npz]`: sample, voxelize, store the grid map.
-* `irmpc irm show --ee x,y,z,roll,pitch,yaw --png OUT.png [--npz OUT.npz] [--backend grid|learned]`:
+* `irmpc irm build [--robot NAME|FILE] [--samples 1e8] [--out artifacts/irm/grid.npz]`: sample, voxelize,
+  store the grid map of the robot (default: the Panda-Scout; another robot's map goes to grid-<name>.npz).
+* `irmpc irm show [--robot NAME|FILE] --ee x,y,z,roll,pitch,yaw --png OUT.png [--npz OUT.npz] [--backend grid|learned]`:
   the base map of one EE pose as a picture (and its arrays).
 
 Sub-subcommands are entries of `SUBCOMMANDS` (name -> function adding its parser); each parser sets
@@ -24,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from irm_model.errors import IrmError
-from services.commands.parsing import parse_floats
+from services.commands.parsing import parse_floats, robot_from_flag
 from services.errors import ServicesError
 
 
@@ -59,11 +60,22 @@ def _peak_rss_bytes() -> int:
 # -- build --------------------------------------------------------------------------------------------
 
 
+def add_robot_arg(p: argparse.ArgumentParser) -> None:
+    """`--robot NAME|FILE`: the robot description the map (or network) is for (as `irmpc kin --robot`)."""
+    p.add_argument(
+        "--robot",
+        default=None,
+        metavar="NAME|FILE",
+        help="robot: a shipped name or a robot file (default: panda_scout; see `irmpc info --robots`)",
+    )
+
+
 def _add_build(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     from irm_model.grid import DEFAULT_MAP_PATH
     from irm_model.sampling import DEFAULT_CHUNK
 
     p = sub.add_parser("build", help="sample the arm, voxelize, store the grid map")
+    add_robot_arg(p)
     p.add_argument("--samples", type=_count, default=100_000_000, help="joint samples (default 1e8)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--position-res", type=float, default=0.05, help="position bin [m] (default 0.05)")
@@ -76,12 +88,23 @@ def _add_build(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "--threads", type=int, help="torch CPU threads (default: torch's; 1 is faster on a busy machine)"
     )
     p.add_argument(
-        "--out", type=Path, default=DEFAULT_MAP_PATH, help=f"map file (default {DEFAULT_MAP_PATH})"
+        "--out",
+        type=Path,
+        default=None,
+        help=f"map file (default {DEFAULT_MAP_PATH}; grid-<robot>.npz beside it for another robot)",
     )
     p.add_argument(
         "--ik-check", action="store_true", help="confirm each occupied cell's centre by IK, drop the others"
     )
     p.add_argument("--ik-seeds", type=int, default=8, help="IK seeds per cell centre (with --ik-check)")
+    p.add_argument(
+        "--ik-agreement",
+        type=_count,
+        default=None,
+        metavar="N",
+        help="after the build, check the map against IK on N base poses per protocol (irm_model.evaluate."
+        "grid_ik_agreement: of the poses it calls reachable IK should reach >= 95%%, of the others <= 5%%)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_guarded(run_build))
@@ -89,12 +112,12 @@ def _add_build(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run_build(args: argparse.Namespace) -> int:
-    from irm_model.grid import GridMap, ik_check_cells
+    from irm_model.grid import GridMap, default_map_path, ik_check_cells
     from irm_model.sampling import BuildConfig, build_grid
     from irm_model.storage import save_grid
-    from sim.robot import load_robot
 
-    robot = load_robot()
+    robot = robot_from_flag(args.robot)
+    out = args.out or default_map_path(robot)
     config = BuildConfig(
         samples=args.samples,
         seed=args.seed,
@@ -114,10 +137,21 @@ def run_build(args: argparse.Namespace) -> int:
         grid_map, summary["ik_check"] = ik_check_cells(
             grid_map, robot, n_seeds=args.ik_seeds, seed=args.seed, progress=not args.no_progress
         )
+    if args.ik_agreement:
+        from irm_model.evaluate import grid_ik_agreement
+        from irm_model.grid import GridBackend
+
+        t = time.perf_counter()
+        agreement = grid_ik_agreement(
+            GridBackend(grid_map, robot), robot, n=args.ik_agreement, seed=args.seed
+        )
+        summary["ik_agreement"] = dict(agreement, seconds=time.perf_counter() - t)
     t = time.perf_counter()
-    path = save_grid(grid_map, args.out)
+    path = save_grid(grid_map, out)
     summary.update(
         {
+            "robot": robot.name,
+            "robot_hash": robot.model_hash,
             "out": str(path),
             "file_bytes": path.stat().st_size,
             "save_s": time.perf_counter() - t,
@@ -139,12 +173,19 @@ def run_build(args: argparse.Namespace) -> int:
         print(json.dumps(summary, indent=2))
     else:
         print(
-            f"built {result.samples:.3g} samples in {result.build_time_s:.1f} s "
+            f"{robot.name}: built {result.samples:.3g} samples in {result.build_time_s:.1f} s "
             f"({result.samples_per_s / 1e6:.2f} M samples/s after the first chunk, "
             f"{'compiled' if result.compiled else 'eager'}, {result.device}); "
             f"{len(grid_map.cells)} cells / {grid_map.n_occupied_voxels} voxels occupied; "
             f"peak RSS {summary['peak_rss_bytes'] / 2**30:.2f} GiB; wrote {path} ({summary['file_bytes'] / 1e6:.1f} MB)"
         )
+        for protocol, a in summary.get("ik_agreement", {}).items():
+            if isinstance(a, dict):
+                print(
+                    f"IK agreement ({protocol}, {a['n']} base poses, {a['ik_reachable_fraction']:.0%} reachable "
+                    f"by IK): IK reaches {a['grid_ik_in_reachable']:.1%} of those the map calls reachable "
+                    f"(>= 95% asked), {a['grid_ik_in_unreachable']:.1%} of the others (<= 5% asked)"
+                )
     return 0
 
 
@@ -162,6 +203,7 @@ def _add_show(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "verdict) and probability (P(reachable); the grid's verdict as 0/1)",
     )
     p.add_argument("--backend", default="grid", help="grid (default) or learned")
+    add_robot_arg(p)
     p.add_argument("--map", type=Path, help="backend file (default: the backend's default path)")
     p.add_argument("--size", type=float, default=3.0, help="side of the square lattice [m] (default 3)")
     p.add_argument("--res", type=float, default=0.05, help="lattice resolution [m] (default 0.05)")
@@ -183,7 +225,7 @@ def run_show(args: argparse.Namespace) -> int:
             f"--size and --res must be > 0 and --nyaw >= 1, got {args.size}, {args.res}, {args.nyaw}"
         )
     T_world_ee = make_transform(ee[:3], ee[3:])
-    backend = load_backend(args.backend, args.map)
+    backend = load_backend(args.backend, args.map, robot=robot_from_flag(args.robot))
     grid = BaseGrid.around(float(ee[0]), float(ee[1]), args.size, args.res, args.nyaw)
     t = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
