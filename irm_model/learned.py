@@ -29,13 +29,25 @@ import torch
 
 from irm_model.backend import BaseGrid, IrmBackend, check_pairs, register
 from irm_model.errors import IrmError
+from irm_model.grid_map import robot_label
 from irm_model.network import IrmNet, NetConfig
 from sim.robot import Robot, load_robot
+from sim.robot.files import DEFAULT_ROBOT
 
 WEIGHTS_FORMAT = "irmpc.irm-net"
 WEIGHTS_VERSION = "1"
 DEFAULT_WEIGHTS_PATH = Path(__file__).resolve().parents[1] / "artifacts" / "irm" / "learned.safetensors"
 """Where `irmpc irm train` writes the weights and the backend looks for them (next to the grid's map)."""
+
+
+def default_weights_path(robot: Robot | None = None) -> Path:
+    """DEFAULT_WEIGHTS_PATH for the Panda-Scout (the default robot), learned-<name>.safetensors beside it
+    for the others (as irm_model.grid.default_map_path)."""
+    if robot is None or robot.name == DEFAULT_ROBOT:
+        return DEFAULT_WEIGHTS_PATH
+    return DEFAULT_WEIGHTS_PATH.with_name(f"learned-{robot.name}.safetensors")
+
+
 SLICE_CHUNK = 65536  # poses per forward pass when slicing
 DEFAULT_REACH_THRESHOLD = 0.5
 """The verdict threshold of weights (or a net in memory) that carry no calibrated one."""
@@ -66,6 +78,7 @@ class WeightsInfo:
     reach_threshold: float = DEFAULT_REACH_THRESHOLD  # τ: "reachable" where P(reachable) > τ
     threshold_calibrated: bool = False  # False: the file holds no τ (trained before calibration): 0.5
     calibration: dict = field(default_factory=dict)  # how τ was chosen (irm_model.calibrate)
+    robot_name: str = ""  # the robot trained for (sim.robot.Robot.name); "" in files from before robot files
 
 
 def save_weights(
@@ -78,6 +91,7 @@ def save_weights(
     dtype: torch.dtype = torch.float16,
     reach_threshold: float | None = None,
     calibration: dict | None = None,
+    robot_name: str | None = None,
 ) -> int:
     """Write the net's weights with their metadata (atomically: temp file, then rename); returns bytes.
 
@@ -96,6 +110,8 @@ def save_weights(
         "train_config": json.dumps(train_config or {}, sort_keys=True, default=str),
         "metrics": json.dumps(metrics or {}, sort_keys=True),
     }
+    if robot_name:
+        meta["robot"] = robot_name
     if reach_threshold is not None:
         meta["reach_threshold"] = repr(check_threshold(reach_threshold))
         meta["calibration"] = json.dumps(calibration or {}, sort_keys=True)
@@ -149,24 +165,35 @@ def read_info(path: str | os.PathLike) -> WeightsInfo:
         reach_threshold=tau,
         threshold_calibrated=calibrated,
         calibration=calibration,
+        robot_name=meta.get("robot", ""),
     )
 
 
 def load_weights(
-    path: str | os.PathLike, *, robot_hash: str | None = None, device: str | torch.device = "cpu"
+    path: str | os.PathLike,
+    *,
+    robot_hash: str | None = None,
+    device: str | torch.device = "cpu",
+    robot: Robot | None = None,
 ) -> tuple[IrmNet, WeightsInfo]:
     """The network (float32, eval mode, on `device`) and its metadata.
 
     Raises IrmError when the file is missing or corrupt, of another format or version, built for another
-    robot (when `robot_hash` is given), or holds non-finite weights.
+    robot (when `robot_hash` or `robot` is given: the message names both robots), or holds non-finite
+    weights.
     """
     from safetensors.torch import load_file
 
     info = read_info(path)
+    if robot is not None:
+        robot_hash = robot_hash or robot.model_hash
     if robot_hash is not None and info.robot_hash != robot_hash:
+        trained = f"robot {info.robot_name or 'of unrecorded name'} (model {info.robot_hash})"
+        asked = robot_label(robot) if robot is not None else f"robot model {robot_hash}"
+        retrain = f" --robot {robot.name}" if robot is not None else ""
         raise IrmError(
-            f"learned IRM weights {path} are for robot model {info.robot_hash!r}, "
-            f"this robot is {robot_hash!r}; retrain with `irmpc irm train`"
+            f"learned IRM weights {path} are for {trained}, asked for {asked}; "
+            f"retrain with `irmpc irm train{retrain}`"
         )
     try:
         tensors = load_file(str(path), device="cpu")
@@ -257,7 +284,7 @@ class LearnedBackend(IrmBackend):
             )
         else:
             net, self.info = load_weights(
-                weights if weights is not None else DEFAULT_WEIGHTS_PATH, robot_hash=self.robot_hash
+                weights if weights is not None else default_weights_path(self.robot), robot=self.robot
             )
         self.threshold_given = reach_threshold is not None  # True: τ overrides the file's
         self.reach_threshold = (

@@ -141,7 +141,9 @@ def _loss(  # noqa: ANN202
 
 def reach_bound_m(dataset: VoxelDataset) -> float:
     """The net's reach gate: the farthest reachable training pose's reference point from the shoulder,
-    plus one cell (the map has nothing reachable beyond it), and never beyond the lattice's own bound."""
+    plus one cell (the map has nothing reachable beyond it), and never beyond the lattice's own bound (about
+    joint 1's axis; the shoulder point here is on the arm base's z axis, so an axis off it (the Tiago's)
+    widens the bound by its offset)."""
     spec = dataset.spec
     s = dataset.train
     R, p = s.R_armbase_ee[s.reachable].astype(np.float64), s.p_armbase_ee_m[s.reachable].astype(np.float64)
@@ -150,7 +152,7 @@ def reach_bound_m(dataset: VoxelDataset) -> float:
     c = p + R @ np.asarray(spec.ref_point_ee_m)
     shoulder = np.array([0.0, 0.0, 0.5 * (spec.z_min_m + spec.z_max_m)])
     d = float(np.linalg.norm(c - shoulder, axis=1).max())
-    return min(d + spec.position_res_m, float(spec.r_max_m))
+    return min(d + spec.position_res_m, float(spec.r_max_m) + math.hypot(*spec.axis_xy_m))
 
 
 def _lr_at(config: TrainConfig, progress: float) -> float:
@@ -348,6 +350,7 @@ def train(
             net,
             out,
             robot_hash=robot_hash,
+            robot_name=robot.name if robot is not None else None,
             train_config=meta_train,
             metrics=_json_safe(metrics),
             dtype=store_dtype,

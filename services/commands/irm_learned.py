@@ -21,9 +21,14 @@ from irm_model.train import TrainConfig
 
 def _map_args(p: argparse.ArgumentParser) -> None:
     from irm_model.grid import DEFAULT_MAP_PATH
+    from services.commands.irm import add_robot_arg
 
+    add_robot_arg(p)
     p.add_argument(
-        "--map", type=Path, default=DEFAULT_MAP_PATH, help=f"voxel map (default: {DEFAULT_MAP_PATH})"
+        "--map",
+        type=Path,
+        default=None,
+        help=f"voxel map (default: {DEFAULT_MAP_PATH}; grid-<robot>.npz beside it for another robot)",
     )
 
 
@@ -39,8 +44,8 @@ def add_train_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
     p.add_argument(
         "--out",
         type=Path,
-        default=DEFAULT_WEIGHTS_PATH,
-        help=f"weights file (default: {DEFAULT_WEIGHTS_PATH})",
+        default=None,
+        help=f"weights file (default: {DEFAULT_WEIGHTS_PATH}; learned-<robot>.safetensors for another robot)",
     )
     p.add_argument(
         "--checkpoint-dir",
@@ -122,7 +127,10 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     )
     _map_args(p)
     p.add_argument(
-        "--weights", type=Path, default=DEFAULT_WEIGHTS_PATH, help=f"(default: {DEFAULT_WEIGHTS_PATH})"
+        "--weights",
+        type=Path,
+        default=None,
+        help=f"(default: {DEFAULT_WEIGHTS_PATH}; learned-<robot>.safetensors for another robot)",
     )
     p.add_argument("--ik-pairs", type=int, default=1000, help="random base poses checked against IK")
     p.add_argument("--seed", type=int, default=0)
@@ -138,13 +146,15 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def run_train(args: argparse.Namespace) -> int:
     from irm_model.errors import IrmError
-    from irm_model.grid import GridBackend
+    from irm_model.grid import GridBackend, default_map_path
+    from irm_model.learned import default_weights_path
     from irm_model.train import train_from_map
+    from services.commands.parsing import robot_from_flag
     from services.errors import ServicesError
-    from sim.robot import load_robot
 
     try:
-        robot = load_robot()
+        robot = robot_from_flag(args.robot)
+        out_path = args.out or default_weights_path(robot)
         grid = GridBackend.from_file(args.map, robot)
         k = args.data_scale
         data = DatasetConfig(
@@ -173,7 +183,8 @@ def run_train(args: argparse.Namespace) -> int:
         )
         meta = grid.map.meta
         map_info = {k: meta[k] for k in ("samples", "seed", "n_cells_occupied", "created_utc") if k in meta}
-        map_info["path"] = str(args.map)
+        map_info["path"] = str(args.map or default_map_path(robot))
+        map_info["robot"] = robot.name
         t0 = time.perf_counter()
         res = train_from_map(
             grid.map,
@@ -181,8 +192,8 @@ def run_train(args: argparse.Namespace) -> int:
             data_config=data,
             net_config=net,
             config=cfg,
-            out=args.out,
-            checkpoint_dir=args.checkpoint_dir or args.out.with_name(args.out.name + ".ckpt"),
+            out=out_path,
+            checkpoint_dir=args.checkpoint_dir or out_path.with_name(out_path.name + ".ckpt"),
             resume=args.resume,
             extra_meta={"map": map_info},
             robot=robot,
@@ -200,7 +211,8 @@ def run_train(args: argparse.Namespace) -> int:
         "reach_threshold": res.reach_threshold,
         "calibration": cal,
         "test": test,
-        "weights": str(args.out),
+        "robot": robot.name,
+        "weights": str(out_path),
         "file_bytes": res.file_bytes,
         "grid_file_bytes": grid_bytes,
         "size_ratio": grid_bytes / res.file_bytes if res.file_bytes else None,
@@ -220,7 +232,7 @@ def run_train(args: argparse.Namespace) -> int:
         print(
             f"trained in {res.train_time_s:.0f} s ({len(res.history)} epochs, {res.stopped}, best epoch "
             f"{res.best_epoch}); held-out F1 {test['f1']:.4f}, score MAE {test['score_mae']:.4f}; "
-            f"{res.file_bytes} bytes ({out['size_ratio'] or 0:.0f}x smaller than the grid) -> {args.out}",
+            f"{res.file_bytes} bytes ({out['size_ratio'] or 0:.0f}x smaller than the grid) -> {out_path}",
             file=sys.stderr,
         )
         if cal:
@@ -241,15 +253,15 @@ def run_eval(args: argparse.Namespace) -> int:
     from irm_model.evaluate import evaluate
     from irm_model.grid import GridBackend
     from irm_model.learned import LearnedBackend
+    from services.commands.parsing import robot_from_flag
     from services.errors import ServicesError
-    from sim.robot import load_robot
 
     if args.threads > 0:
         import torch
 
         torch.set_num_threads(args.threads)
     try:
-        robot = load_robot()
+        robot = robot_from_flag(args.robot)
         grid = GridBackend.from_file(args.map, robot)
         learned = LearnedBackend(args.weights, robot=robot, device=args.device)
         out = evaluate(
