@@ -84,7 +84,7 @@ class GridBackend(IrmBackend):
         robot = robot or load_robot()
         if grid_map.robot_hash != robot.model_hash:
             raise IrmError(
-                f"map built for {grid_map.robot_label()}, this robot is {robot_label(robot)}: "
+                f"map built for robot model {grid_map.robot_label()}, this robot is {robot_label(robot)}: "
                 f"rebuild it with `irmpc irm build --robot {robot.name}`"
             )
         T_ba = robot.T_base_armbase

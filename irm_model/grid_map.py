@@ -23,15 +23,13 @@ from irm_model.voxel import (
 
 
 def robot_label(robot: object) -> str:
-    """'robot NAME (model HASH)' of a sim.robot.Robot, for messages that name robots."""
-    return f"robot {getattr(robot, 'name', '?')} (model {getattr(robot, 'model_hash', '?')})"
+    """'HASH (NAME)' of a sim.robot.Robot, for messages that name robots ("robot model HASH (NAME)")."""
+    return f"{getattr(robot, 'model_hash', '?')} ({getattr(robot, 'name', '?')})"
 
 
 def map_robot_label(meta: dict, robot_hash: str | None = None) -> str:
-    """The robot a map or network file names: 'robot NAME (model HASH)'; maps from before robot files
-    carry only the hash."""
-    name = meta.get("robot") or "of unrecorded name"
-    return f"robot {name} (model {robot_hash or meta.get('robot_hash')})"
+    """'HASH (NAME)' of the robot a map file names; maps from before robot files carry only the hash."""
+    return f"{robot_hash or meta.get('robot_hash')} ({meta.get('robot') or 'robot of unrecorded name'})"
 
 
 class GridMap:
@@ -127,7 +125,7 @@ class GridMap:
         )
 
     def robot_label(self) -> str:
-        """'robot NAME (model HASH)': the robot the map was built for."""
+        """'HASH (NAME)': the robot model the map was built for."""
         return map_robot_label(self.meta, self.robot_hash)
 
     @property

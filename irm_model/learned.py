@@ -29,7 +29,6 @@ import torch
 
 from irm_model.backend import BaseGrid, IrmBackend, check_pairs, register
 from irm_model.errors import IrmError
-from irm_model.grid_map import robot_label
 from irm_model.network import IrmNet, NetConfig
 from sim.robot import Robot, load_robot
 from sim.robot.files import DEFAULT_ROBOT
@@ -188,11 +187,11 @@ def load_weights(
     if robot is not None:
         robot_hash = robot_hash or robot.model_hash
     if robot_hash is not None and info.robot_hash != robot_hash:
-        trained = f"robot {info.robot_name or 'of unrecorded name'} (model {info.robot_hash})"
-        asked = robot_label(robot) if robot is not None else f"robot model {robot_hash}"
+        trained = f"{info.robot_hash!r} ({info.robot_name or 'robot of unrecorded name'})"
+        asked = f"{robot_hash!r}" + (f" ({robot.name})" if robot is not None else "")
         retrain = f" --robot {robot.name}" if robot is not None else ""
         raise IrmError(
-            f"learned IRM weights {path} are for {trained}, asked for {asked}; "
+            f"learned IRM weights {path} are for robot model {trained}, this robot is {asked}; "
             f"retrain with `irmpc irm train{retrain}`"
         )
     try:

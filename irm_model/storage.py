@@ -97,10 +97,10 @@ def load_grid(
     if robot is not None:
         robot_hash = robot_hash or robot.model_hash
     if robot_hash is not None and meta.get("robot_hash") != robot_hash:
-        asked = robot_label(robot) if robot is not None else f"robot model {robot_hash}"
+        asked = robot_label(robot) if robot is not None else robot_hash
         rebuild = f" --robot {robot.name}" if robot is not None else ""
         raise IrmError(
-            f"{path}: map built for {map_robot_label(meta)}, asked for {asked}; "
+            f"{path}: map built for robot model {map_robot_label(meta)}, expected {asked}; "
             f"rebuild it with `irmpc irm build{rebuild}`"
         )
     spec = VoxelSpec.from_dict(meta["spec"])

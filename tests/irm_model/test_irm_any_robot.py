@@ -172,7 +172,8 @@ def test_a_map_of_one_robot_is_refused_for_another_naming_both(robots, tiny_maps
         pytest.skip("`make robots` has not run")
     path = save_grid(tiny_maps["ur5_omni"], tmp_path / "grid-ur5_omni.npz")
     assert load_grid(path, robot=robots["ur5_omni"]).meta["robot"] == "ur5_omni"
-    both = r"ur5_omni \(model [0-9a-f]{16}\).*tiago \(model [0-9a-f]{16}\).*--robot tiago"
+    ur5, tiago = robots["ur5_omni"].model_hash, robots["tiago"].model_hash
+    both = rf"robot model {ur5} \(ur5_omni\).* {tiago} \(tiago\).*--robot tiago"
     with pytest.raises(IrmError, match=both):
         load_grid(path, robot=robots["tiago"])
     with pytest.raises(IrmError, match=both):
@@ -191,7 +192,8 @@ def test_learned_weights_of_one_robot_are_refused_for_another_naming_both(robots
     ur5 = robots["ur5_omni"]
     save_weights(IrmNet(NetConfig(hidden=16, depth=1)), path, robot_hash=ur5.model_hash, robot_name=ur5.name)
     assert LearnedBackend(path, robot=ur5).info.robot_name == "ur5_omni"
-    with pytest.raises(IrmError, match=r"ur5_omni \(model .*\).*tiago \(model .*\)"):
+    both = rf"robot model '{ur5.model_hash}' \(ur5_omni\).*'{robots['tiago'].model_hash}' \(tiago\)"
+    with pytest.raises(IrmError, match=both + ".*--robot tiago"):
         LearnedBackend(path, robot=robots["tiago"])
 
 
