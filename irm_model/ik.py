@@ -141,7 +141,8 @@ class IkSolver:
     def _shoulder_distance(self, c: np.ndarray) -> np.ndarray:
         """(K,) distance [m] of points c (K, 3) in the arm-base frame to joint 2's origin, over every q1.
 
-        Joint 2's origin lies on a circle about joint 1's axis; on it (the Panda) the circle is one point."""
+        Joint 2's origin lies on a circle about joint 1's axis; where it sits on the axis (the Panda) the
+        circle is one point."""
         if self._shoulder_radius_m == 0.0:
             return np.linalg.norm(c - self._shoulder, axis=1)
         T = self._T_j1

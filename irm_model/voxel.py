@@ -89,7 +89,7 @@ class VoxelSpec:
                 f"about the arm base's vertical (its axis {np.round(j1[:3, 2], 6).tolist()} in "
                 f"{robot.arm_base_link}, valid: [0, 0, 1])"
             )
-        # the reference point: link 7's origin, in the EE frame; its reach is bounded by the link offsets
+        # the reference point: the last joint's origin (link 7's on the Panda), in the EE frame; its reach is bounded by the link offsets
         T_l7_ee = robot.T_link7_ee
         ref = -T_l7_ee[:3, :3].T @ T_l7_ee[:3, 3]
         reach = sum(float(np.linalg.norm(j.T_parent_joint[:3, 3])) for j in robot.joints[1:])
