@@ -22,6 +22,16 @@ from irm_model.voxel import (
 )
 
 
+def robot_label(robot: object) -> str:
+    """'HASH (NAME)' of a sim.robot.Robot, for messages that name robots ("robot model HASH (NAME)")."""
+    return f"{getattr(robot, 'model_hash', '?')} ({getattr(robot, 'name', '?')})"
+
+
+def map_robot_label(meta: dict, robot_hash: str | None = None) -> str:
+    """'HASH (NAME)' of the robot a map file names; maps from before robot files carry only the hash."""
+    return f"{robot_hash or meta.get('robot_hash')} ({meta.get('robot') or 'robot of unrecorded name'})"
+
+
 class GridMap:
     """The built map: occupied (r, z, R_rel) cells, each with a row of scores over the arm-base azimuth.
 
@@ -100,6 +110,8 @@ class GridMap:
             "samples_per_s": result.samples_per_s,
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }
+        if result.robot_name:
+            m["robot"] = result.robot_name
         m.update(meta or {})
         return GridMap(
             result.spec,
@@ -111,6 +123,10 @@ class GridMap:
             result.extent,
             m,
         )
+
+    def robot_label(self) -> str:
+        """'HASH (NAME)': the robot model the map was built for."""
+        return map_robot_label(self.meta, self.robot_hash)
 
     @property
     def n_occupied_voxels(self) -> int:
