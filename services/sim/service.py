@@ -53,7 +53,8 @@ take a new one as a restart.
 With `--checkpoint FILE` the core's snapshot goes to FILE every `--checkpoint-every-ticks` (sim/checkpoint.py);
 with `--resume` a (re)started sim continues from it, its state stream's seq included.
 
-Frames: with every TF_EVERY_TICKS-th state (50 Hz) the sim publishes `sim/tf`, three Foxglove
+Frames: with every TF_EVERY_TICKS-th state (50 Hz; from a thread of its own, `FramePublisher`, off the
+tick's critical path) the sim publishes `sim/tf`, three Foxglove
 FrameTransforms stamped with the state's sim time: world -> base_link, base_link -> panda_link0 (the
 arm's mount) and panda_link0 -> ee (`frame_transforms`), so Foxglove's 3-D panel shows the robot's frames
 from any recording. Every state carries `task_time_ns`, the task time of the newest ArmTorque taken: a
@@ -73,6 +74,7 @@ import threading
 import time
 from collections import deque
 from pathlib import Path
+from queue import SimpleQueue
 
 import numpy as np
 import zenoh
@@ -164,6 +166,38 @@ def frame_transforms(state: pb.RobotState, T_base_armbase: np.ndarray) -> list[F
     return out
 
 
+class FramePublisher:
+    """sim/tf off the tick's critical path: the stepping callback hands a copy of every TF_EVERY_TICKS-th
+    state to this thread, which computes `frame_transforms` and puts them. Three puts and a matrix inverse
+    in the callback held the next tick back by ~60 us a tick on average (thread CPU time, 5000 lockstep
+    ticks), and no controller reads sim/tf, so a lockstep run's figures cannot depend on when they go out.
+    `close()` publishes what is queued, then stops."""
+
+    def __init__(self, publisher: Publisher, T_base_armbase: np.ndarray) -> None:
+        self._pub = publisher
+        self._T_base_armbase = T_base_armbase
+        self._queue: SimpleQueue[pb.RobotState | None] = SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="sim-tf", daemon=True)
+        self._thread.start()
+
+    def submit(self, state: pb.RobotState) -> None:
+        snapshot = pb.RobotState()
+        snapshot.CopyFrom(state)  # the service reuses its message for the next tick
+        self._queue.put(snapshot)
+
+    def _run(self) -> None:
+        while (state := self._queue.get()) is not None:
+            try:
+                for tf in frame_transforms(state, self._T_base_armbase):
+                    self._pub.put(tf)
+            except Exception:  # a frame the view misses is no reason to stop the robot's stream
+                log.debug("sim/tf failed", exc_info=True)
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        self._queue.put(None)
+        self._thread.join(timeout_s)
+
+
 class SimService:
     """The shell: owns a SimCore, its clock, the publishers and the subscriptions; `run_lockstep()` /
     `run_realtime()` drive the core.
@@ -241,6 +275,7 @@ class SimService:
         self._recent: deque[tuple[int, bytes]] = deque(maxlen=RESEND_STATES)
         self._resent = 0
         self._T_base_armbase = load_robot().T_base_armbase
+        self._frames = FramePublisher(self._tf_pub, self._T_base_armbase)
         self._last_checkpoint_tick = -1
         self._subs = [
             session.declare_subscriber(bus.key("arm/torque"), self._on_torque),
@@ -421,8 +456,7 @@ class SimService:
         self._published_tick = state.tick  # before the put: an answer may come before put returns
         self._recent.append((state.tick, self._pub.put(msg)))
         if state.tick % TF_EVERY_TICKS == 0:
-            for tf in frame_transforms(msg, self._T_base_armbase):
-                self._tf_pub.put(tf)
+            self._frames.submit(msg)
 
     def _resume(self, path: Path) -> int:
         """Restore the core from a checkpoint file; returns the seq of its state. ServicesError when the
@@ -539,6 +573,7 @@ class SimService:
             time.sleep(max(d.until - self._now(), 0.0) if type(d) is Wait else self.core.config.timestep_s)
 
     def close(self) -> None:
+        self._frames.close()  # the last frames out before the run's end is announced
         for s in self._subs:
             s.undeclare()
         self._watch.undeclare()
