@@ -9,7 +9,6 @@ The issue's IK figures (>= 95 % / <= 5 %) need a map at the default resolution: 
 
 import dataclasses
 import importlib.util
-import math
 import subprocess
 import sys
 import tomllib
@@ -22,7 +21,7 @@ import torch
 from irm_model.errors import IrmError
 from irm_model.grid import GridBackend, GridMap
 from irm_model.ik import IkConfig, IkSolver
-from irm_model.sampling import BuildConfig, build_grid
+from irm_model.sampling import build_grid
 from irm_model.storage import load_grid, save_grid
 from irm_model.voxel import VoxelSpec
 from sim.batch_kinematics import BatchKinematics
@@ -30,19 +29,11 @@ from sim.errors import SimError
 from sim.kinematics import ArmKinematics, T_world_base
 from sim.robot import load_robot, shipped_robots
 from sim.robot.files import wheel_urdf_path
+from tests.maps import tiny_build_config
 
 ROBOTS = ("panda_scout", "ur5_omni", "tiago")
 N_JOINTS = {"panda_scout": 7, "ur5_omni": 6, "tiago": 7}
-TINY = BuildConfig(
-    samples=500_000,
-    seed=4,
-    position_res_m=0.1,
-    angle_res_rad=math.pi / 4,
-    azimuth_bins=32,
-    compile=False,
-    progress=False,
-    threads=1,
-)
+TINY = tiny_build_config(500_000, seed=4, azimuth_bins=32, threads=1)
 # main before the IRM took n joints: its BatchKinematics is the Panda's reference, bit for bit
 SEVEN_JOINT_COMMIT = "9c8197a"
 REPO = Path(__file__).resolve().parents[2]

@@ -2,7 +2,6 @@
 early stopping, and the `irmpc irm train` / `eval` commands on a tiny map."""
 
 import json
-import math
 import subprocess
 import sys
 
@@ -26,10 +25,11 @@ from irm_model.grid import GridMap
 from irm_model.learned import LearnedBackend, read_info
 from irm_model.metrics import classification_metrics
 from irm_model.network import NetConfig
-from irm_model.sampling import BuildConfig, build_grid
+from irm_model.sampling import build_grid
 from irm_model.storage import save_grid
 from irm_model.train import TrainConfig, train
 from sim.robot import load_robot
+from tests.maps import tiny_build_config
 
 ROBOT = load_robot()
 
@@ -45,14 +45,7 @@ TINY_NET = NetConfig(hidden=32, depth=2, n_freqs=2)
 
 @pytest.fixture(scope="module")
 def tiny_map() -> GridMap:
-    cfg = BuildConfig(
-        samples=300_000,
-        position_res_m=0.1,
-        angle_res_rad=math.pi / 4,
-        azimuth_bins=16,
-        compile=False,
-        progress=False,
-    )
+    cfg = tiny_build_config(300_000)
     return GridMap.from_build(build_grid(cfg, ROBOT), ROBOT.model_hash)
 
 

@@ -1,7 +1,6 @@
 """The IRM service as a process on a real Zenoh bus (loopback router, multicast off): answers, the copy
 published for the recorder, a live backend swap with no gap in answers, and bad input of every kind."""
 
-import math
 import subprocess
 import sys
 import threading
@@ -13,11 +12,12 @@ import torch
 from irm_model.grid import GridMap
 from irm_model.learned import save_weights
 from irm_model.network import IrmNet, NetConfig
-from irm_model.sampling import BuildConfig, build_grid
+from irm_model.sampling import build_grid
 from irm_model.storage import save_grid
 from schemas import irmpc_pb2 as pb
 from services.bus import BusError, Publisher, open_session, query, subscribe
 from sim.robot import load_robot
+from tests.maps import tiny_build_config
 from tests.procs import router, start
 
 ROBOT = load_robot()
@@ -33,14 +33,7 @@ READY = "irmpc irm: ready"
 def files(tmp_path_factory):
     d = tmp_path_factory.mktemp("irm_service")
     torch.manual_seed(0)
-    cfg = BuildConfig(
-        samples=200_000,
-        position_res_m=0.1,
-        angle_res_rad=math.pi / 4,
-        azimuth_bins=16,
-        compile=False,
-        progress=False,
-    )
+    cfg = tiny_build_config(200_000)
     grid_map = GridMap.from_build(build_grid(cfg), ROBOT.model_hash)
     save_grid(grid_map, d / "grid.npz")
     net = IrmNet(NetConfig(hidden=16, depth=1, n_freqs=2))

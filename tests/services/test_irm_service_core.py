@@ -10,13 +10,14 @@ from irm_model.errors import IrmError
 from irm_model.grid import GridBackend, GridMap
 from irm_model.learned import LearnedBackend, save_weights
 from irm_model.network import IrmNet, NetConfig
-from irm_model.sampling import BuildConfig, build_grid
+from irm_model.sampling import build_grid
 from schemas import irmpc_pb2 as pb
 from services.errors import ServicesError
 from services.irm.core import CentroidSpec, CoreConfig, IrmServiceCore, MapSpec
 from services.irm.messages import answer_query, poses_to_matrices
 from services.planning.irm_guide import BackendIrm
 from sim.robot import load_robot
+from tests.maps import tiny_build_config
 
 ROBOT = load_robot()
 
@@ -27,14 +28,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 @pytest.fixture(scope="module")
 def grid() -> GridBackend:
     torch.manual_seed(0)
-    cfg = BuildConfig(
-        samples=200_000,
-        position_res_m=0.1,
-        angle_res_rad=math.pi / 4,
-        azimuth_bins=16,
-        compile=False,
-        progress=False,
-    )
+    cfg = tiny_build_config(200_000)
     return GridBackend(GridMap.from_build(build_grid(cfg), ROBOT.model_hash), ROBOT)
 
 

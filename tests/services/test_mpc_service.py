@@ -15,7 +15,6 @@ irm service, the MPC's fallback and the checks of the IRM score all use it.
 from __future__ import annotations
 
 import json
-import math
 import threading
 from collections import Counter
 from contextlib import ExitStack
@@ -48,23 +47,9 @@ MPC_SLACK = ("--irm-timeout-ms", "1000", "--irm-first-timeout-ms", "5000")
 
 
 @pytest.fixture(scope="module")
-def grid_map(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from irm_model.grid import GridMap
-    from irm_model.sampling import BuildConfig, build_grid
-    from irm_model.storage import save_grid
-
-    cfg = BuildConfig(
-        samples=300_000,
-        seed=0,
-        angle_res_rad=math.pi / 4,
-        azimuth_bins=32,
-        device="cpu",
-        compile=False,
-        progress=False,
-    )
-    path = tmp_path_factory.mktemp("irm") / "grid.npz"
-    save_grid(GridMap.from_build(build_grid(cfg, ROBOT), ROBOT.model_hash), path)
-    return path
+def grid_map(small_map_path: Path) -> Path:
+    """The session's small map (tests/conftest.py): 300k samples, seed 0, 45-degree cells, 32 azimuth bins."""
+    return small_map_path
 
 
 def _sim_state(m: pb.RobotState) -> SimState:

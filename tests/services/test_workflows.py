@@ -3,7 +3,6 @@
 beside a running `irmpc run`, swap the backend and back."""
 
 import json
-import math
 import os
 import re
 import subprocess
@@ -18,12 +17,13 @@ import torch
 from irm_model.grid import GridMap
 from irm_model.learned import save_weights
 from irm_model.network import IrmNet, NetConfig
-from irm_model.sampling import BuildConfig, build_grid
+from irm_model.sampling import build_grid
 from irm_model.storage import save_grid
 from services.bus import BusConfig, open_session, subscribe
 from services.bus.sessions import SESSION_FILE, SessionInfo, announce, live_sessions
 from services.experiments.artifacts import choose_irm_artifacts
 from sim.robot import load_robot
+from tests.maps import tiny_build_config
 
 ROOT = Path(__file__).resolve().parents[2]
 README = ROOT / "README.md"
@@ -42,9 +42,7 @@ def irm_files(tmp_path_factory) -> Path:
     """A small map and a small network for it (what `irm build` / `irm train` would write)."""
     d = tmp_path_factory.mktemp("irm_files")
     torch.manual_seed(0)
-    cfg = BuildConfig(
-        samples=300_000, position_res_m=0.1, angle_res_rad=math.pi / 4, azimuth_bins=16, compile=False
-    )
+    cfg = tiny_build_config(300_000)
     save_grid(GridMap.from_build(build_grid(cfg, ROBOT), ROBOT.model_hash), d / "grid.npz")
     net = IrmNet(NetConfig(hidden=16, depth=1, n_freqs=2))
     with torch.no_grad():
