@@ -57,6 +57,8 @@ def robot_state(seq: int = 1, sim_time_ns: int = 1_000_000) -> pb.RobotState:
         T_world_ee_true=pose(),
         task_time_ns=sim_time_ns // 2,  # the task stood still half the time (paused)
         fidelity="realistic",
+        # an EKF's P: σ 4 mm along, 2.8 mm across, 2 mrad in yaw, the yaw correlated with the cross-track
+        base_pose_cov=[1.6e-5, 0.0, 0.0, 0.0, 7.8e-6, 1.5e-6, 0.0, 1.5e-6, 4.0e-6],
     )
 
 

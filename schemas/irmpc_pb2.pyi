@@ -39,7 +39,7 @@ class Pose(_message.Message):
     def __init__(self, x: _Optional[float] = ..., y: _Optional[float] = ..., z: _Optional[float] = ..., qw: _Optional[float] = ..., qx: _Optional[float] = ..., qy: _Optional[float] = ..., qz: _Optional[float] = ...) -> None: ...
 
 class RobotState(_message.Message):
-    __slots__ = ("header", "base_x", "base_y", "base_yaw", "base_v", "base_omega", "q", "qd", "tau", "T_world_ee", "arm_holding", "base_holding", "rejected_commands", "tick", "contacts", "base_acc_v", "base_acc_omega", "base_v_lateral", "base_acc_lateral", "q_true", "qd_true", "base_x_true", "base_y_true", "base_yaw_true", "base_v_true", "base_omega_true", "base_v_lateral_true", "T_world_ee_true", "fidelity", "task_time_ns")
+    __slots__ = ("header", "base_x", "base_y", "base_yaw", "base_v", "base_omega", "q", "qd", "tau", "T_world_ee", "arm_holding", "base_holding", "rejected_commands", "tick", "contacts", "base_acc_v", "base_acc_omega", "base_v_lateral", "base_acc_lateral", "q_true", "qd_true", "base_x_true", "base_y_true", "base_yaw_true", "base_v_true", "base_omega_true", "base_v_lateral_true", "T_world_ee_true", "fidelity", "task_time_ns", "base_pose_cov")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     BASE_X_FIELD_NUMBER: _ClassVar[int]
     BASE_Y_FIELD_NUMBER: _ClassVar[int]
@@ -70,6 +70,7 @@ class RobotState(_message.Message):
     T_WORLD_EE_TRUE_FIELD_NUMBER: _ClassVar[int]
     FIDELITY_FIELD_NUMBER: _ClassVar[int]
     TASK_TIME_NS_FIELD_NUMBER: _ClassVar[int]
+    BASE_POSE_COV_FIELD_NUMBER: _ClassVar[int]
     header: Header
     base_x: float
     base_y: float
@@ -100,7 +101,8 @@ class RobotState(_message.Message):
     T_world_ee_true: Pose
     fidelity: str
     task_time_ns: int
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., base_x: _Optional[float] = ..., base_y: _Optional[float] = ..., base_yaw: _Optional[float] = ..., base_v: _Optional[float] = ..., base_omega: _Optional[float] = ..., q: _Optional[_Iterable[float]] = ..., qd: _Optional[_Iterable[float]] = ..., tau: _Optional[_Iterable[float]] = ..., T_world_ee: _Optional[_Union[Pose, _Mapping]] = ..., arm_holding: _Optional[bool] = ..., base_holding: _Optional[bool] = ..., rejected_commands: _Optional[int] = ..., tick: _Optional[int] = ..., contacts: _Optional[int] = ..., base_acc_v: _Optional[float] = ..., base_acc_omega: _Optional[float] = ..., base_v_lateral: _Optional[float] = ..., base_acc_lateral: _Optional[float] = ..., q_true: _Optional[_Iterable[float]] = ..., qd_true: _Optional[_Iterable[float]] = ..., base_x_true: _Optional[float] = ..., base_y_true: _Optional[float] = ..., base_yaw_true: _Optional[float] = ..., base_v_true: _Optional[float] = ..., base_omega_true: _Optional[float] = ..., base_v_lateral_true: _Optional[float] = ..., T_world_ee_true: _Optional[_Union[Pose, _Mapping]] = ..., fidelity: _Optional[str] = ..., task_time_ns: _Optional[int] = ...) -> None: ...
+    base_pose_cov: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., base_x: _Optional[float] = ..., base_y: _Optional[float] = ..., base_yaw: _Optional[float] = ..., base_v: _Optional[float] = ..., base_omega: _Optional[float] = ..., q: _Optional[_Iterable[float]] = ..., qd: _Optional[_Iterable[float]] = ..., tau: _Optional[_Iterable[float]] = ..., T_world_ee: _Optional[_Union[Pose, _Mapping]] = ..., arm_holding: _Optional[bool] = ..., base_holding: _Optional[bool] = ..., rejected_commands: _Optional[int] = ..., tick: _Optional[int] = ..., contacts: _Optional[int] = ..., base_acc_v: _Optional[float] = ..., base_acc_omega: _Optional[float] = ..., base_v_lateral: _Optional[float] = ..., base_acc_lateral: _Optional[float] = ..., q_true: _Optional[_Iterable[float]] = ..., qd_true: _Optional[_Iterable[float]] = ..., base_x_true: _Optional[float] = ..., base_y_true: _Optional[float] = ..., base_yaw_true: _Optional[float] = ..., base_v_true: _Optional[float] = ..., base_omega_true: _Optional[float] = ..., base_v_lateral_true: _Optional[float] = ..., T_world_ee_true: _Optional[_Union[Pose, _Mapping]] = ..., fidelity: _Optional[str] = ..., task_time_ns: _Optional[int] = ..., base_pose_cov: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class ArmTorque(_message.Message):
     __slots__ = ("header", "tau", "for_tick", "T_world_ee_ref", "manipulability", "ee_pos_err_m", "ee_rot_err_rad", "task_time_ns", "task_paused")

@@ -129,6 +129,11 @@ class SimCounters:
 SNAPSHOT_VERSION = 1  # of SimCore.snapshot's layout
 
 
+def _meas_field(v: object) -> object:
+    """A SensedState field from its JSON form: an array, a float or None (no covariance)."""
+    return np.array(v) if isinstance(v, list) else None if v is None else float(v)
+
+
 class SimState(NamedTuple):
     """The measured state after a tick. World frame unless named; arrays are fresh copies."""
 
@@ -386,7 +391,7 @@ class SimCore:
                 if link is not None and st is not None:
                     link.set_state(st)
             if fs["meas"] is not None:
-                meas = SensedState(*(np.array(v) if isinstance(v, list) else float(v) for v in fs["meas"]))
+                meas = SensedState(*(_meas_field(v) for v in fs["meas"]))
         mujoco.mj_step1(self.model, self.data)  # the derived quantities, as after the step that led here
         self._base_speeds_prev = tuple(float(x) for x in snap["speeds_for_acc"])
         self._state = self._read_state(sense=False)

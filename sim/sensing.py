@@ -49,6 +49,7 @@ class SensedState(NamedTuple):
     base_acc_lateral_mps2: float
     ee_pos_m: np.ndarray  # (3,) FK of q at base_pose
     ee_quat_wxyz: np.ndarray  # (4,)
+    base_pose_cov: np.ndarray | None = None  # (3, 3) the estimator's covariance of base_pose; None: none
 
 
 class TrueBase(NamedTuple):
@@ -182,7 +183,8 @@ class Sensing:
             base = (truth.pose.copy(), truth.v_mps, truth.omega_radps, truth.acc_v_mps2,
                     truth.acc_omega_radps2, truth.v_lateral_mps, truth.acc_lateral_mps2)  # fmt: skip
         T = self._kin.T_world_ee(q, tuple(float(v) for v in base[0]))
-        return SensedState(q, qd, *base, T[:3, 3].copy(), matrix_to_quat(T[:3, :3]))
+        cov = self._kf.P[:3, :3].copy() if self.localization is not None and self._kf is not None else None
+        return SensedState(q, qd, *base, T[:3, 3].copy(), matrix_to_quat(T[:3, :3]), cov)
 
     def state(self) -> dict:
         """What decides the measurements to come (for checkpoints)."""

@@ -132,6 +132,25 @@ def check_base_cmd(msg: pb.BaseCmd) -> None:
     check_values("v, omega", (msg.v, msg.omega))
 
 
+def check_pose_cov(cov: object) -> None:
+    """A base pose covariance: none, or 3x3 row-major, finite, symmetric (to 1e-9 of its diagonal) and
+    with a non-negative diagonal (variances)."""
+    if len(cov) == 0:
+        return
+    if len(cov) != 9:
+        raise Rejected("length", f"base_pose_cov has {len(cov)} values, expected 9 (3x3 row-major) or none")
+    check_values("base_pose_cov", cov)
+    diag = (cov[0], cov[4], cov[8])
+    if min(diag) < 0.0:
+        raise Rejected("bad_value", f"base_pose_cov's diagonal {diag} has a negative variance")
+    tol = 1e-9 * max(diag) + 1e-300
+    for i, j in ((1, 3), (2, 6), (5, 7)):
+        if abs(cov[i] - cov[j]) > tol:
+            raise Rejected(
+                "bad_value", f"base_pose_cov is not symmetric: [{i}] = {cov[i]:g}, [{j}] = {cov[j]:g}"
+            )
+
+
 def check_robot_state(msg: pb.RobotState) -> None:
     check_length("q", msg.q, ARM_JOINTS)
     check_length("qd", msg.qd, ARM_JOINTS)
@@ -155,6 +174,7 @@ def check_robot_state(msg: pb.RobotState) -> None:
         ),
     )
     _pose("T_world_ee", msg.T_world_ee)
+    check_pose_cov(msg.base_pose_cov)
     if msg.header.sim_time_ns < 0:
         raise Rejected("bad_value", f"header.sim_time_ns = {msg.header.sim_time_ns}; must be >= 0")
 

@@ -78,6 +78,12 @@ class EstimateConfig:
     # w on the expected EE error² [1/m²]: (0.5 mm)² costs 1, a third of w_irm·φ at the worst IRM score.
     # Chosen on `inspection` under `realistic` (seeds 0-2): 1e6 left seed 0 at 4.7 mm EE RMS, 4e6 4.1 mm
     ee_error_weight: float = 4.0e6
+    # w on the expected EE error² the pose estimate's covariance gives at each step's base pose [1/m²]
+    # (costs.estimate_pose_terms): P from the state (RobotState.base_pose_cov), held over the horizon; no
+    # covariance (the `ideal` profile), no term. Chosen on `spray` under `realistic` (its six seeds over
+    # 5 mm, irm-grid): 3e5 / 1e6 left their EE RMS at 5.40 / 5.28 mm mean (5.45 without), manipulability
+    # as without; 2e6 and 4e6 pull the base under the EE and halve the manipulability (0.055, 0.050)
+    pose_error_weight: float = 1.0e6
 
     @property
     def active(self) -> bool:

@@ -31,7 +31,9 @@ guide or a callable, from a state that is already the one to plan from.
    (`finish(None, "irm_timeout")`).
 5. One QP (condensed + ProxSuite dense, or sparse for long horizons), warm-started from the last result.
    With an uncertain base estimate (`[estimate]`, config.EstimateConfig) its input cost carries what the
-   motion costs the EE through that estimate, per step from the EE reference's lever (`_estimate_r`).
+   motion costs the EE through that estimate, per step from the EE reference's lever (`_estimate_r`);
+   with the estimate's covariance in the state (`BaseState.pose_cov`) its state cost carries the EE
+   error² that covariance gives at each step's base pose (`_estimate_pose`, `estimate.pose_error_weight`).
    Solved: u = ū + δu is the plan. Infeasible, unconverged or failed: the shifted previous plan is
    followed ("shifted_plan") for up to `safety.max_fallback_steps` ticks (default N) while it lasts, then
    "stop" (brake to zero).
@@ -57,6 +59,7 @@ from services.mpc.costs import (
     build_dense,
     build_sparse,
     cost_terms,
+    estimate_pose_terms,
     input_correction,
     psd_curvature,
 )
@@ -81,6 +84,8 @@ class BaseState:
     yaw_rad: float
     v_mps: float = 0.0
     omega_radps: float = 0.0
+    # (3, 3) the estimate's covariance over (x, y, yaw) [m², m·rad, rad²]; None: none (an exact estimate)
+    pose_cov: np.ndarray | None = field(default=None, compare=False)
 
     @property
     def pose(self) -> np.ndarray:
@@ -293,6 +298,15 @@ class MpcCore:
         r[:, 1] = scale * (lever_m**2 * e.yaw_rate_scale_std**2 + e.icr_x_std_m**2)
         return r
 
+    def _estimate_pose(self, pose_cov: np.ndarray | None, T_ee: np.ndarray, x_bar: np.ndarray) -> dict:
+        """The pose estimate's expected EE error² at steps 1..N (costs.estimate_pose_terms) as
+        BaseLinearization fields; {} when the state has no covariance or the weight is 0."""
+        w = self.estimate.pose_error_weight
+        if pose_cov is None or w <= 0:
+            return {}
+        hess, grad, value = estimate_pose_terms(pose_cov, T_ee[1:, :2, 3], x_bar[1:, :2], w)
+        return {"est_hess": hess, "est_grad": grad, "est_value": value}
+
     def _brake(self, u_prev: np.ndarray) -> np.ndarray:
         """Inputs (N, 2) that bring u_prev to zero within the rate limits."""
         out = np.empty((self.n_steps, 2))
@@ -410,7 +424,13 @@ class MpcCore:
         x = dyn.step(measured.pose, u, self.cmd_delay_ns * 1e-9)
         v, omega = (float(c) for c in u)
         return BaseState(
-            measured.stamp_ns + self.cmd_delay_ns, float(x[0]), float(x[1]), float(x[2]), v, omega
+            measured.stamp_ns + self.cmd_delay_ns,
+            float(x[0]),
+            float(x[1]),
+            float(x[2]),
+            v,
+            omega,
+            measured.pose_cov,
         )
 
     def begin(self, measured: BaseState, horizon: Horizon | None, now_ns: int) -> IrmRequest | BasePlan:
@@ -536,9 +556,10 @@ class MpcCore:
             weights = dataclasses.replace(weights, r_estimate=r_est)
         A, B = dyn.jacobians(x_bar[:-1], u_bar, self.dt_s)
         slack, jac, active = self._obstacle_terms(x_bar)
+        est = self._estimate_pose(req.state.pose_cov, T_ee, x_bar) if guide is not None else {}
         lin = BaseLinearization(
             x0=x0, u_prev=u_prev, u_bar=u_bar, x_bar=x_bar, A=A, B=B, x_ref=x_ref,
-            phi=phi, phi_grad=phi_grad, phi_curv=curv, obs_slack=slack, obs_jac=jac, obs_active=active,
+            phi=phi, phi_grad=phi_grad, phi_curv=curv, obs_slack=slack, obs_jac=jac, obs_active=active, **est,
         )  # fmt: skip
         build = build_sparse if self.config.use_sparse else build_dense
         problem = build(lin, weights, self.bounds)

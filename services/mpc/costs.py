@@ -18,7 +18,8 @@ with φ_k(x̄_k + δx) ≈ φ̄_k + ∇φ̄_kᵀδx + ½ δxᵀW_kδx, ∇φ = �
 construction: the IRM's Hessian of −score projected onto the PSD cone (when the IRM gives one) plus a
 constant diagonal (`irm_curvature_*`), which keeps the SQP step inside the region where the linear model
 of the score holds. Δu_0 = u_0 − u_prev (the last command). ρ is a small prox (trust) weight. R may
-carry a per-step part, the cost of motion to an uncertain base estimate (`Weights.r_estimate`).
+carry a per-step part, the cost of motion to an uncertain base estimate (`Weights.r_estimate`), and the
+state cost one more term, the EE error² the estimate's covariance gives at x_k (`estimate_pose_terms`).
 
 Constraints: |u| within the base's limits (v_min ≤ v ≤ v_max, |ω| ≤ ω_max) as the box; |Δu_k| ≤ (a_max,
 α_max)·dt; per step and footprint circle, the linearized signed distance to the nearest obstacle
@@ -85,6 +86,11 @@ class BaseLinearization:
     )  # (N, m) d̄ − radius − margin at x̄_{k+1}
     obs_jac: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3)))  # (N, m, 3) ∂slack/∂x_{k+1}
     obs_active: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))  # (N, m)
+    # the expected EE error² from the pose estimate's covariance (`estimate_pose_terms`), per step 1..N, as a
+    # quadratic in δx: Hessian (N, 3, 3), gradient (N, 3), value at δx = 0 (N,); empty: no such term
+    est_hess: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
+    est_grad: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    est_value: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def n_steps(self) -> int:
@@ -112,6 +118,32 @@ def psd_curvature(hess_score: np.ndarray | None, diag: np.ndarray, n_rows: int) 
     return W
 
 
+def estimate_pose_terms(
+    pose_cov: np.ndarray, ee_xy_m: np.ndarray, base_xy_m: np.ndarray, weight: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """w·E[|EE error|²] of K base poses from the pose estimate's covariance P (3, 3) over (x, y, yaw), as a
+    quadratic in the base's δx: Hessian (K, 3, 3), gradient (K, 3) and value (K,) at δx = 0.
+
+    The arm holds the EE at its reference through the estimated base, so an estimate error (δp, δθ) moves
+    the true EE by δp + δθ·(−d_y, d_x), d = EE − base (horizontal, the lever). Its expected square is
+    tr P_pp + 2(d_x P_yθ − d_y P_xθ) + |d|² P_θθ: the yaw's uncertainty costs with the lever's length,
+    and the yaw-position correlation a filter builds while the base drives moves the best lever off zero.
+    Convex in the base position (P_θθ ≥ 0); the yaw does not enter (d is fixed by the EE reference)."""
+    P = np.asarray(pose_cov, dtype=np.float64)
+    d = np.asarray(ee_xy_m, dtype=np.float64) - np.asarray(base_xy_m, dtype=np.float64)  # (K, 2)
+    p_tt, p_xt, p_yt = P[2, 2], P[0, 2], P[1, 2]
+    K = len(d)
+    hess = np.zeros((K, 3, 3))
+    hess[:, 0, 0] = hess[:, 1, 1] = 2.0 * weight * p_tt
+    grad = np.zeros((K, 3))  # ∂/∂δp with d = d̄ − δp
+    grad[:, 0] = -2.0 * weight * (p_tt * d[:, 0] + p_yt)
+    grad[:, 1] = -2.0 * weight * (p_tt * d[:, 1] - p_xt)
+    value = weight * (
+        P[0, 0] + P[1, 1] + 2.0 * (d[:, 0] * p_yt - d[:, 1] * p_xt) + p_tt * np.sum(d * d, axis=1)
+    )
+    return hess, grad, value
+
+
 def _step_terms(lin: BaseLinearization, w: Weights) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-step state Hessian blocks Hb (N, 3, 3), gradients gx (N, 3) and the state terms' constant."""
     N = lin.n_steps
@@ -122,6 +154,10 @@ def _step_terms(lin: BaseLinearization, w: Weights) -> tuple[np.ndarray, np.ndar
     Hb[:, [0, 1, 2], [0, 1, 2]] += 2.0 * Q
     gx = 2.0 * Q * e + w.w_irm * lin.phi_grad[1:]
     const = float(np.sum(Q * e * e) + w.w_irm * np.sum(lin.phi[1:]))
+    if len(lin.est_value):  # only with a covariance: the exact estimate keeps its QP bit for bit
+        Hb += lin.est_hess
+        gx += lin.est_grad
+        const += float(np.sum(lin.est_value))
     return Hb, gx, const
 
 
@@ -278,4 +314,10 @@ def cost_terms(lin: BaseLinearization, w: Weights, du: np.ndarray) -> dict[str, 
     }
     if w.r_estimate is not None:
         terms["estimate"] = float(np.sum(w.r_estimate * u * u))
+    if len(lin.est_value):
+        terms["estimate_pose"] = float(
+            np.sum(lin.est_value)
+            + np.einsum("ka,ka->", lin.est_grad, dx)
+            + 0.5 * np.einsum("ka,kab,kb->", dx, lin.est_hess, dx)
+        )
     return terms

@@ -25,6 +25,7 @@ def state_from_msg(msg: pb.RobotState) -> BaseState:
         float(msg.base_yaw),
         float(msg.base_v),
         float(msg.base_omega),
+        np.array(msg.base_pose_cov, dtype=np.float64).reshape(3, 3) if len(msg.base_pose_cov) == 9 else None,
     )
 
 

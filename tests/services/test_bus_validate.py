@@ -97,6 +97,25 @@ def test_wrong_lengths_are_rejected():
     check_robot_state(good_state())
 
 
+@pytest.mark.parametrize(
+    "cov, want",
+    [
+        ([1e-5] * 8, "length"),  # not 3x3
+        ([1e-5, 0, 0, 0, 1e-5, 0, 0, 0, math.nan], "not_finite"),
+        ([1e-5, 0, 0, 0, -1e-5, 0, 0, 0, 1e-6], "bad_value"),  # a negative variance
+        ([1e-5, 2e-6, 0, 0, 1e-5, 0, 0, 0, 1e-6], "bad_value"),  # not symmetric
+    ],
+)
+def test_a_base_pose_covariance_must_be_a_3x3_covariance_or_none(cov, want):
+    state = good_state()
+    state.base_pose_cov[:] = cov
+    assert reason(check_robot_state, state) == want
+    good = good_state()
+    good.base_pose_cov[:] = [1.6e-5, 2e-6, 3e-6, 2e-6, 1.9e-5, 4e-6, 3e-6, 4e-6, 4e-6]
+    check_robot_state(good)
+    check_robot_state(good_state())  # none: an exact estimate
+
+
 def test_commands_far_ahead_or_behind_the_consumer_s_tick_are_rejected():
     behind = COMMAND_BEHIND_PERIODS * 50
     assert reason(check_tick_window, "for_tick", U64_MAX, 1000, behind) == "tick_ahead"

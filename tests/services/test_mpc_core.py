@@ -33,14 +33,15 @@ def make_core(overrides=(), obstacles=None, fallback_irm=None):
     return MpcCore(cfg, ROBOT.base, ROBOT.model_hash, obstacles=obstacles, fallback_irm=fallback_irm), cfg
 
 
-def closed_loop(core, cfg, seconds, irm, x0=None, traj=SCENARIO.trajectory, every=None):
-    """Perfect unicycle under the commands (20 substeps a tick); yields (tick, x, plan, EE horizon)."""
+def closed_loop(core, cfg, seconds, irm, x0=None, traj=SCENARIO.trajectory, every=None, pose_cov=None):
+    """Perfect unicycle under the commands (20 substeps a tick); yields (tick, x, plan, EE horizon).
+    `pose_cov`: the estimate's covariance the states carry (None: an exact estimate)."""
     x = SCENARIO.base_start.copy() if x0 is None else np.asarray(x0, float)
     u = np.zeros(2)
     for i in range(int(round(seconds / cfg.horizon.dt_s))):
         t_ns = i * DT_NS
         ee = horizon(t_ns, traj=traj)
-        plan = core.step(BaseState(t_ns, *x, *u), ee, irm)
+        plan = core.step(BaseState(t_ns, *x, *u, pose_cov), ee, irm)
         yield i, x.copy(), plan, ee
         u = plan.cmd
         for _ in range(20):

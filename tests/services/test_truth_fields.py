@@ -50,6 +50,18 @@ def test_ideal_messages_carry_the_truth_in_both():
         assert m.T_world_ee == m.T_world_ee_true and m.fidelity == "ideal"
 
 
+def test_the_estimate_s_covariance_is_published_under_realistic_and_none_under_ideal():
+    assert all(len(m.base_pose_cov) == 0 for m in run_messages("ideal", 20))
+    msgs = run_messages("realistic", 300)
+    covs = np.array([m.base_pose_cov for m in msgs]).reshape(-1, 3, 3)
+    assert np.all(np.linalg.eigvalsh(covs) > 0.0)  # a covariance: symmetric positive definite
+    np.testing.assert_allclose(covs, np.swapaxes(covs, 1, 2), rtol=1e-9, atol=0.0)
+    # it is the EKF's own P over the pose, which the fixes keep bounded: its xy σ about the fix noise's
+    loc = load_profile("realistic").localization
+    sigma_xy = np.sqrt(covs[-1, [0, 1], [0, 1]])
+    assert np.all(sigma_xy < 2.0 * loc.fix_noise_xy_m), (sigma_xy, loc.fix_noise_xy_m)
+
+
 def test_realistic_arm_inputs_differ_from_the_truth_and_metrics_use_the_truth():
     msgs = run_messages("realistic")
     last = msgs[-1]
