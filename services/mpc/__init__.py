@@ -9,7 +9,7 @@
 * `fallback`: `FallbackGrid`, the in-process grid IRM the core falls back to (a map file).
 * `service`: the Zenoh shell: decode, begin, ask the IRM, finish, encode and publish.
 
-Shared with the other base planners (services.planning): the unicycle (`dynamics`), the EE horizon
+Shared with the other base planners (services.planning): the base models (`dynamics`), the EE horizon
 (`horizon`), the IRM guide (`irm_guide`) and the QP as a value with its solvers (`qp`).
 """
 

@@ -42,6 +42,8 @@ class WeightsConfig:
     r_omega: float = 0.1  # [s²/rad²]
     s_v: float = 2.0  # on Δv per step [s²/m²]
     s_omega: float = 1.0  # on Δω per step [s²/rad²]
+    r_vy: float = 0.2  # on the sideways speed of an omni base [s²/m²] (as r_v); unused by the unicycle
+    s_vy: float = 2.0  # on its Δvy per step [s²/m²] (as s_v)
     w_irm: float = 3.0  # weight of φ_IRM = 1 − score
     irm_curvature_xy: float = 60.0  # PSD curvature of φ_IRM's model [1/m²] (qp.py): damps the RTI
     irm_curvature_yaw: float = 5.0  # [1/rad²]

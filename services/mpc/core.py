@@ -37,6 +37,12 @@ guide or a callable, from a state that is already the one to plan from.
    "stop" (brake to zero).
 
 Every fallback in use is listed in `BasePlan.fallback` (the service joins it with "+").
+
+The base model follows the robot's base kind (`MpcCore(..., base_kind=...)`, default `base.kind`;
+services.planning.dynamics.base_model): a skid-steer or differential base plans (v, ω) on the unicycle, an
+omni base (vx, vy, ω) on the holonomic model. Inputs, bounds and weights are per input of that model; ω is
+always the last input. The omni base's planar speed and acceleration limits (in any direction, BaseSpec)
+are kept as the square inscribed in their disc: |vx|, |vy| ≤ v_max/√2, and a_max/√2 per axis.
 """
 
 from __future__ import annotations
@@ -73,7 +79,8 @@ IrmSource = Callable[[np.ndarray, np.ndarray, int, int], IrmGuide]
 
 @dataclass(frozen=True)
 class BaseState:
-    """The measured base at sim time `stamp_ns`: pose (m, m, rad) in the world and twist (m/s, rad/s)."""
+    """The measured base at sim time `stamp_ns`: pose (m, m, rad) in the world and twist (m/s, rad/s):
+    forward speed v, yaw rate ω and sideways speed vy (base frame y; what an omni base commands)."""
 
     stamp_ns: int
     x_m: float
@@ -81,6 +88,7 @@ class BaseState:
     yaw_rad: float
     v_mps: float = 0.0
     omega_radps: float = 0.0
+    vy_mps: float = 0.0
 
     @property
     def pose(self) -> np.ndarray:
@@ -91,7 +99,7 @@ class BaseState:
         return np.array([self.v_mps, self.omega_radps], dtype=np.float64)
 
     def finite(self) -> bool:
-        return bool(np.all(np.isfinite(np.r_[self.pose, self.twist])))
+        return bool(np.all(np.isfinite(np.r_[self.pose, self.twist]))) and math.isfinite(self.vy_mps)
 
 
 @dataclass(frozen=True)
@@ -99,9 +107,9 @@ class BasePlan:
     """One tick's output: the command, the predicted trajectory and how it was obtained."""
 
     stamp_ns: int  # sim time of states[0] [ns]
-    cmd: np.ndarray  # (2,) (v m/s, ω rad/s) to send now
+    cmd: np.ndarray  # (nu,) to send now: (v m/s, ω rad/s), or (vx, vy m/s, ω rad/s) on an omni base
     states: np.ndarray  # (N+1, 3) predicted (x, y, yaw)
-    inputs: np.ndarray  # (N, 2) planned (v, ω)
+    inputs: np.ndarray  # (N, nu) planned inputs, as cmd
     refs: np.ndarray  # (N+1, 3) the IRM centroids used as x̂_k (the held pose under "hold")
     times_ns: np.ndarray  # (N+1,) sim time of each state [ns]
     status: str  # "solved" | "max_iter" | "primal_infeasible" | "dual_infeasible" | "failed" | "refused"
@@ -119,8 +127,29 @@ class BasePlan:
         return "+".join(self.fallback)
 
     @property
+    def cmd_twist(self) -> tuple[float, float, float]:
+        """The command as (v m/s, vy m/s, ω rad/s), base frame; vy = 0 from the unicycle."""
+        v, vy, w = _twists(self.cmd[None])[0]
+        return float(v), float(vy), float(w)
+
+    @property
+    def input_twists(self) -> np.ndarray:
+        """The planned inputs as (N, 3) (v, vy, ω) columns; vy = 0 from the unicycle."""
+        return _twists(self.inputs)
+
+    @property
     def ok(self) -> bool:
         return self.status == "solved"
+
+
+def _twists(inputs: np.ndarray) -> np.ndarray:
+    """(K, 3) (v, vy, ω) of base inputs (K, nu): nu = 2 is the unicycle's (v, ω), 3 the omni's (vx, vy, ω)."""
+    inputs = np.asarray(inputs, dtype=np.float64)
+    if inputs.shape[1] == 3:
+        return inputs.copy()
+    out = np.zeros((len(inputs), 3))
+    out[:, 0], out[:, 2] = inputs[:, 0], inputs[:, 1]
+    return out
 
 
 @dataclass(frozen=True)
@@ -141,8 +170,8 @@ class _Tick:
     """A tick between `begin` and `finish`: its linearization point."""
 
     request: IrmRequest
-    u_prev: np.ndarray  # (2,)
-    u_bar: np.ndarray  # (N, 2) the nominal, clipped and moved off standstill
+    u_prev: np.ndarray  # (nu,)
+    u_bar: np.ndarray  # (N, nu) the nominal, clipped and moved off standstill
     x_bar: np.ndarray  # (N+1, 3)
     plan_index: int
     notes: tuple[str, ...]
@@ -161,8 +190,10 @@ class MpcCore:
         obstacles: ObstacleMap | None = None,
         fallback_irm: IrmSource | None = None,
         cmd_delay_ns: int = 0,
+        base_kind: str | None = None,
     ) -> None:
         """`base`: the robot's BaseSpec (sim.robot), giving limits the config leaves out and the footprint.
+        `base_kind`: "skid_steer" | "diff_drive" (the unicycle) | "omni" (holonomic); None: `base.kind`.
         `fallback_irm`: the in-process IRM when the bus has no answer. `cmd_delay_ns`: sim time from a
         tick's state to its command taking effect (`begin` plans from the state predicted to then)."""
         if cmd_delay_ns < 0:
@@ -171,6 +202,8 @@ class MpcCore:
         self.robot_hash = robot_hash
         self.fallback_irm = fallback_irm
         self.cmd_delay_ns = int(cmd_delay_ns)
+        self.base_kind = base.kind if base_kind is None else base_kind
+        self.model = dyn.base_model(self.base_kind)
         c, lim = config, config.limits
         N = c.horizon.n_steps
         self.dt_s = c.horizon.dt_s
@@ -185,11 +218,18 @@ class MpcCore:
             raise MpcError(
                 f"limits need v_min < v_max and positive ω, a, α limits; got {v_min}, {v_max}, {w_max}, {a_max}, {al_max}"
             )
+        if self.model.holonomic:  # the square inscribed in the disc of planar speeds (accelerations)
+            s = 1.0 / math.sqrt(2.0)
+            u_min, u_max = np.array([s * v_min, -s * v_max, -w_max]), np.array([s * v_max, s * v_max, w_max])
+            rate = np.array([s * a_max, s * a_max, al_max])
+        else:
+            u_min, u_max = np.array([v_min, -w_max]), np.array([v_max, w_max])
+            rate = np.array([a_max, al_max])
         self.bounds = Bounds(
-            u_min=np.array([v_min, -w_max]),
-            u_max=np.array([v_max, w_max]),
-            du_max=np.array([a_max, al_max]) * self.dt_s,
-            du0_max=np.array([a_max, al_max]) * (c.horizon.command_period_s or self.dt_s),
+            u_min=u_min,
+            u_max=u_max,
+            du_max=rate * self.dt_s,
+            du0_max=rate * (c.horizon.command_period_s or self.dt_s),
         )
         w = c.weights
         q_yaw = w.q_yaw if c.irm.yaw_reference == "centroid" else 0.0
@@ -197,8 +237,8 @@ class MpcCore:
         self.weights = Weights(
             q,
             w.terminal_factor * q,
-            np.array([w.r_v, w.r_omega]),
-            np.array([w.s_v, w.s_omega]),
+            self.model.per_input(w.r_v, w.r_vy, w.r_omega),
+            self.model.per_input(w.s_v, w.s_vy, w.s_omega),
             w.w_irm,
             w.trust,
         )
@@ -240,11 +280,15 @@ class MpcCore:
         return stamp_ns + self.dt_ns * np.arange(self.n_steps + 1, dtype=np.int64)
 
     def _u_prev(self, state: BaseState) -> np.ndarray:
-        u = self._u_cmd if self._u_cmd is not None else state.twist
+        u = (
+            self._u_cmd
+            if self._u_cmd is not None
+            else self.model.input_from_twist(state.v_mps, state.vy_mps, state.omega_radps)
+        )
         return np.clip(u, self.bounds.u_min, self.bounds.u_max)
 
     def _shifted_inputs(self, stamp_ns: int, u_prev: np.ndarray) -> tuple[np.ndarray, int]:
-        """ū (N, 2): the last plan at times stamp + k·dt, and the index of now in it (N when none)."""
+        """ū (N, nu): the last plan at times stamp + k·dt, and the index of now in it (N when none)."""
         if self._plan is None:
             return np.tile(u_prev, (self.n_steps, 1)), self.n_steps
         offset = int(math.floor((stamp_ns - self._plan.stamp_ns) / self.dt_ns + 1e-6))
@@ -252,19 +296,20 @@ class MpcCore:
         return self._plan.inputs[idx].copy(), max(offset, 0)
 
     def nominal(self, state: BaseState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The linearization point for `state`: times (N+1,) [ns], ū (N, 2) and x̄ (N+1, 3). The service
+        """The linearization point for `state`: times (N+1,) [ns], ū (N, nu) and x̄ (N+1, 3). The service
         asks the IRM about x̄ (`begin` puts it in its `IrmRequest`; in-process callers of `step()` ask here)."""
         u_bar, _ = self._shifted_inputs(state.stamp_ns, self._u_prev(state))
-        return self._times(state.stamp_ns), u_bar, dyn.rollout(state.pose, u_bar, self.dt_s)
+        return self._times(state.stamp_ns), u_bar, self.model.rollout(state.pose, u_bar, self.dt_s)
 
     def _creep(self, u_bar: np.ndarray, x0: np.ndarray, T_ee: np.ndarray) -> np.ndarray:
         """Move the linearization point off standstill: steps with |v̄| < creep get v̄ = ±creep (toward the
         EE's end point along the heading). At v̄ = 0 the linearized unicycle has no yaw-to-position
         coupling (∂x⁺/∂yaw ∝ v̄), so the QP cannot see that turning lets it move: it stalls beside an
-        obstacle or a reference off its heading. Any linearization point is valid for the QP."""
+        obstacle or a reference off its heading. Any linearization point is valid for the QP. The omni
+        base moves sideways without turning: its linearization at standstill sees every direction."""
         creep = self.config.solver.creep_mps
         slow = np.abs(u_bar[:, 0]) < creep
-        if creep <= 0 or not slow.any():
+        if creep <= 0 or not slow.any() or self.model.holonomic:
             return u_bar
         ahead = float(np.dot(T_ee[-1, :2, 3] - x0[:2], [math.cos(x0[2]), math.sin(x0[2])]))
         out = u_bar.copy()
@@ -281,21 +326,22 @@ class MpcCore:
         return phi, Wd - guide.grad
 
     def _estimate_r(self, x_bar: np.ndarray, T_ee: np.ndarray) -> np.ndarray | None:
-        """The input cost (N, 2) of motion to the base estimate (config.EstimateConfig): w·dt²·(σ_v²,
-        L_k²·σ_ω² + σ_icr²), L_k the EE reference's horizontal distance from x̄_k; None when inactive."""
+        """The input cost (N, nu) of motion to the base estimate (config.EstimateConfig): w·dt²·(σ_v²,
+        L_k²·σ_ω² + σ_icr²), L_k the EE reference's horizontal distance from x̄_k; None when inactive.
+        On an omni base σ_v is taken for the sideways speed's scale as well: (σ_v², σ_v², ...)."""
         e = self.estimate
         if not e.active:
             return None
         lever_m = np.hypot(T_ee[:-1, 0, 3] - x_bar[:-1, 0], T_ee[:-1, 1, 3] - x_bar[:-1, 1])  # (N,)
         scale = e.ee_error_weight * self.dt_s**2
-        r = np.empty((self.n_steps, 2))
-        r[:, 0] = scale * e.speed_scale_std**2
-        r[:, 1] = scale * (lever_m**2 * e.yaw_rate_scale_std**2 + e.icr_x_std_m**2)
+        r = np.empty((self.n_steps, self.model.nu))
+        r[:, :-1] = scale * e.speed_scale_std**2
+        r[:, -1] = scale * (lever_m**2 * e.yaw_rate_scale_std**2 + e.icr_x_std_m**2)
         return r
 
     def _brake(self, u_prev: np.ndarray) -> np.ndarray:
-        """Inputs (N, 2) that bring u_prev to zero within the rate limits."""
-        out = np.empty((self.n_steps, 2))
+        """Inputs (N, nu) that bring u_prev to zero within the rate limits."""
+        out = np.empty((self.n_steps, self.model.nu))
         u = u_prev.copy()
         for k in range(self.n_steps):
             u = u - np.clip(u, -self.bounds.du_max, self.bounds.du_max)
@@ -305,7 +351,7 @@ class MpcCore:
     def _held(
         self, state: BaseState, status: str, reason: str, fallback: tuple[str, ...], t0: float
     ) -> BasePlan:
-        u_prev = self._u_cmd if self._u_cmd is not None else np.zeros(2)
+        u_prev = self._u_cmd if self._u_cmd is not None else np.zeros(self.model.nu)
         u_prev = np.where(np.isfinite(u_prev), u_prev, 0.0)
         inputs = self._brake(np.clip(u_prev, self.bounds.u_min, self.bounds.u_max))
         pose = (
@@ -313,7 +359,7 @@ class MpcCore:
             if state.finite()
             else (self._last_pose if self._last_pose is not None else np.zeros(3))
         )
-        states = dyn.rollout(pose, inputs, self.dt_s)
+        states = self.model.rollout(pose, inputs, self.dt_s)
         stamp = int(state.stamp_ns) if state.finite() else int(self._last_stamp_ns or 0)
         self._u_cmd = inputs[0].copy()
         return BasePlan(
@@ -406,11 +452,11 @@ class MpcCore:
         under the last command (the one the base applies until then; zero before the first)."""
         if self.cmd_delay_ns == 0 or not measured.finite():
             return measured
-        u = self._u_cmd if self._u_cmd is not None else np.zeros(2)
-        x = dyn.step(measured.pose, u, self.cmd_delay_ns * 1e-9)
-        v, omega = (float(c) for c in u)
+        u = self._u_cmd if self._u_cmd is not None else np.zeros(self.model.nu)
+        x = self.model.step(measured.pose, u, self.cmd_delay_ns * 1e-9)
+        v, vy, omega = self.model.twist_from_input(u)
         return BaseState(
-            measured.stamp_ns + self.cmd_delay_ns, float(x[0]), float(x[1]), float(x[2]), v, omega
+            measured.stamp_ns + self.cmd_delay_ns, float(x[0]), float(x[1]), float(x[2]), v, omega, vy
         )
 
     def begin(self, measured: BaseState, horizon: Horizon | None, now_ns: int) -> IrmRequest | BasePlan:
@@ -491,12 +537,16 @@ class MpcCore:
         u_shift, plan_index = self._shifted_inputs(stamp, u_prev)
         T_ee = ee.at(times)
         request = IrmRequest(
-            state, times, T_ee, dyn.rollout(state.pose, u_shift, self.dt_s), self.irm_fallback_at(stamp)
+            state,
+            times,
+            T_ee,
+            self.model.rollout(state.pose, u_shift, self.dt_s),
+            self.irm_fallback_at(stamp),
         )
         # the linearization point: within the limits and off standstill
         u_bar = np.clip(u_shift, self.bounds.u_min, self.bounds.u_max)
         u_bar = self._creep(u_bar, state.pose, T_ee)
-        x_bar = dyn.rollout(state.pose, u_bar, self.dt_s)
+        x_bar = self.model.rollout(state.pose, u_bar, self.dt_s)
         self._tick = _Tick(request, u_prev, u_bar, x_bar, plan_index, notes, t0, time.perf_counter() - t0)
         return request
 
@@ -534,7 +584,7 @@ class MpcCore:
         r_est = self._estimate_r(x_bar, T_ee)
         if r_est is not None:  # only with an uncertain estimate: the exact one keeps its QP bit for bit
             weights = dataclasses.replace(weights, r_estimate=r_est)
-        A, B = dyn.jacobians(x_bar[:-1], u_bar, self.dt_s)
+        A, B = self.model.jacobians(x_bar[:-1], u_bar, self.dt_s)
         slack, jac, active = self._obstacle_terms(x_bar)
         lin = BaseLinearization(
             x0=x0, u_prev=u_prev, u_bar=u_bar, x_bar=x_bar, A=A, B=B, x_ref=x_ref,
@@ -559,7 +609,7 @@ class MpcCore:
             plan = BasePlan(
                 stamp_ns=stamp,
                 cmd=inputs[0].copy(),
-                states=dyn.rollout(x0, inputs, self.dt_s),
+                states=self.model.rollout(x0, inputs, self.dt_s),
                 inputs=inputs,
                 refs=x_ref,
                 times_ns=times,
@@ -586,7 +636,7 @@ class MpcCore:
             plan = BasePlan(
                 stamp_ns=stamp,
                 cmd=inputs[0].copy(),
-                states=dyn.rollout(x0, inputs, self.dt_s),
+                states=self.model.rollout(x0, inputs, self.dt_s),
                 inputs=inputs,
                 refs=x_ref,
                 times_ns=times,

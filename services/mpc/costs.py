@@ -5,7 +5,10 @@ shifted to now, x̄ its rollout from the measured state. Variables are the input
 δu = 0 is the shifted plan, and ProxSuite's warm start with the previous result starts near it). Two forms
 of the same QP (a `services.planning.qp.QpProblem`):
 
-* condensed (`build_dense`, for ProxSuite dense): z = δu (2N). States are eliminated through the
+The inputs are the base model's (services.planning.dynamics.BaseModel): nu = 2, (v, ω), for the unicycle,
+nu = 3, (vx, vy, ω), for the omni base; every input block below is per input.
+
+* condensed (`build_dense`, for ProxSuite dense): z = δu (nu·N). States are eliminated through the
   linearized rollout δx_{k+1} = G_k δu; the cost couples all steps anyway (tracking, φ_IRM), so H is dense
   and small (40 × 40 at N = 20), which PrimalDualLDLT factorizes in microseconds.
 * sparse (`build_sparse`, for ProxSuite sparse, long horizons): z = (δx_1..δx_N, δu_0..δu_{N−1}) with the
@@ -20,8 +23,9 @@ constant diagonal (`irm_curvature_*`), which keeps the SQP step inside the regio
 of the score holds. Δu_0 = u_0 − u_prev (the last command). ρ is a small prox (trust) weight. R may
 carry a per-step part, the cost of motion to an uncertain base estimate (`Weights.r_estimate`).
 
-Constraints: |u| within the base's limits (v_min ≤ v ≤ v_max, |ω| ≤ ω_max) as the box; |Δu_k| ≤ (a_max,
-α_max)·dt; per step and footprint circle, the linearized signed distance to the nearest obstacle
+Constraints: |u| within the base's limits (v_min ≤ v ≤ v_max, |ω| ≤ ω_max; the omni base's planar speed
+limit as the square inscribed in its disc, |vx|, |vy| ≤ v_max/√2, MpcCore) as the box; |Δu_k| ≤ (a_max,
+α_max)·dt (omni: a_max/√2 per axis); per step and footprint circle, the linearized signed distance to the nearest obstacle
 d̄ + ∇dᵀ δp ≥ radius + margin (rows whose circle is farther than `activation_m` are switched off with
 l = −∞ so the QP keeps its size and its warm start).
 """
@@ -33,7 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from services.planning.dynamics import NU, NX, condensed_sensitivity, wrap_angle
+from services.planning.dynamics import NX, condensed_sensitivity, wrap_angle
 from services.planning.qp import QpProblem
 
 
@@ -43,27 +47,27 @@ class Weights:
 
     q: np.ndarray  # (3,) on x_k − x̂_k, k < N [1/m², 1/m², 1/rad²]
     q_terminal: np.ndarray  # (3,) at k = N
-    r: np.ndarray  # (2,) on u_k
-    s: np.ndarray  # (2,) on Δu_k
+    r: np.ndarray  # (nu,) on u_k: (v, ω) for the unicycle, (vx, vy, ω) for the omni base
+    s: np.ndarray  # (nu,) on Δu_k
     w_irm: float
     trust: float  # ρ
-    # (N, 2) more on u_k, per step: the estimate's cost of motion (config.EstimateConfig); None: none
+    # (N, nu) more on u_k, per step: the estimate's cost of motion (config.EstimateConfig); None: none
     r_estimate: np.ndarray | None = None
 
     def r_steps(self, n_steps: int) -> np.ndarray:
-        """The input weights (2N,) of every step, u_0..u_{N−1}."""
+        """The input weights (nu·N,) of every step, u_0..u_{N−1}."""
         r = np.tile(self.r, n_steps)
         return r if self.r_estimate is None else r + self.r_estimate.ravel()
 
 
 @dataclass(frozen=True)
 class Bounds:
-    """Per-step input limits and rate limits (the Scout's)."""
+    """Per-step input limits and rate limits (the robot base's), one entry per input of the base model."""
 
-    u_min: np.ndarray  # (2,) [m/s, rad/s]
-    u_max: np.ndarray  # (2,)
-    du_max: np.ndarray  # (2,) per step: (a_max, α_max)·dt [m/s, rad/s]
-    du0_max: np.ndarray | None = None  # (2,) the first step's, from the last command (None: du_max)
+    u_min: np.ndarray  # (nu,) [m/s, rad/s]
+    u_max: np.ndarray  # (nu,)
+    du_max: np.ndarray  # (nu,) per step: (a_max, α_max)·dt [m/s, rad/s]
+    du0_max: np.ndarray | None = None  # (nu,) the first step's, from the last command (None: du_max)
 
 
 @dataclass(frozen=True)
@@ -71,11 +75,11 @@ class BaseLinearization:
     """Everything one tick's QP is built from; arrays are indexed by step (states 0..N, inputs 0..N−1)."""
 
     x0: np.ndarray  # (3,) measured state
-    u_prev: np.ndarray  # (2,) last command (Δu_0 is taken against it)
-    u_bar: np.ndarray  # (N, 2) nominal inputs: the shifted previous plan
+    u_prev: np.ndarray  # (nu,) last command (Δu_0 is taken against it); nu inputs of the base model
+    u_bar: np.ndarray  # (N, nu) nominal inputs: the shifted previous plan
     x_bar: np.ndarray  # (N+1, 3) their rollout from x0
     A: np.ndarray  # (N, 3, 3) ∂x_{k+1}/∂x_k along (x̄, ū)
-    B: np.ndarray  # (N, 3, 2) ∂x_{k+1}/∂u_k
+    B: np.ndarray  # (N, 3, nu) ∂x_{k+1}/∂u_k
     x_ref: np.ndarray  # (N+1, 3) x̂_k, the IRM centroids
     phi: np.ndarray  # (N+1,) φ_IRM = 1 − score at x̄_k
     phi_grad: np.ndarray  # (N+1, 3) ∇φ at x̄_k
@@ -89,6 +93,11 @@ class BaseLinearization:
     @property
     def n_steps(self) -> int:
         return len(self.u_bar)
+
+    @property
+    def n_inputs(self) -> int:
+        """nu: inputs per step of the base model (2 for the unicycle, 3 for the omni base)."""
+        return self.u_bar.shape[1]
 
     @property
     def n_obs_rows(self) -> int:
@@ -126,11 +135,11 @@ def _step_terms(lin: BaseLinearization, w: Weights) -> tuple[np.ndarray, np.ndar
 
 
 def _input_terms(lin: BaseLinearization, w: Weights) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """D (2N, 2N) with Δu = D u − d0; the input block Hu (2N, 2N), gu (2N,) and its constant."""
-    N = lin.n_steps
-    n = NU * N
-    D = np.eye(n) - np.eye(n, k=-NU)
-    du_bar = lin.u_bar - np.vstack((lin.u_prev[None], lin.u_bar[:-1]))  # (N, 2)
+    """D (nu·N, nu·N) with Δu = D u − d0; the input block Hu, gu (nu·N,) and its constant."""
+    N, nu = lin.n_steps, lin.n_inputs
+    n = nu * N
+    D = np.eye(n) - np.eye(n, k=-nu)
+    du_bar = lin.u_bar - np.vstack((lin.u_prev[None], lin.u_bar[:-1]))  # (N, nu)
     Rb, Sb = w.r_steps(N), np.tile(w.s, N)
     ub = lin.u_bar.ravel()
     Hu = 2.0 * np.diag(Rb) + 2.0 * (D.T * Sb) @ D + 2.0 * w.trust * np.eye(n)
@@ -143,7 +152,7 @@ def _rate_bounds(lin: BaseLinearization, bnd: Bounds) -> tuple[np.ndarray, np.nd
     du_bar = (lin.u_bar - np.vstack((lin.u_prev[None], lin.u_bar[:-1]))).ravel()
     dmax = np.tile(bnd.du_max, lin.n_steps)
     if bnd.du0_max is not None:
-        dmax[:2] = bnd.du0_max
+        dmax[: lin.n_inputs] = bnd.du0_max
     return -dmax - du_bar, dmax - du_bar
 
 
@@ -153,12 +162,12 @@ def _obstacle_bounds(lin: BaseLinearization) -> tuple[np.ndarray, np.ndarray]:
 
 
 def build_dense(lin: BaseLinearization, w: Weights, bnd: Bounds) -> QpProblem:
-    """The condensed QP in z = δu (2N); see the module docstring."""
-    N = lin.n_steps
-    G = condensed_sensitivity(lin.A, lin.B).reshape(N, NX, NU * N)  # (N, 3, 2N): δx_{k+1} = G[k] δu
-    Gm = G.reshape(NX * N, NU * N)
+    """The condensed QP in z = δu (nu·N); see the module docstring."""
+    N, nu = lin.n_steps, lin.n_inputs
+    G = condensed_sensitivity(lin.A, lin.B).reshape(N, NX, nu * N)  # (N, 3, nu·N): δx_{k+1} = G[k] δu
+    Gm = G.reshape(NX * N, nu * N)
     Hb, gx, c_x = _step_terms(lin, w)
-    HG = np.einsum("kab,kbj->kaj", Hb, G).reshape(NX * N, NU * N)
+    HG = np.einsum("kab,kbj->kaj", Hb, G).reshape(NX * N, nu * N)
     D, Hu, gu, c_u = _input_terms(lin, w)
     H = Gm.T @ HG + Hu
     H = 0.5 * (H + H.T)
@@ -166,7 +175,7 @@ def build_dense(lin: BaseLinearization, w: Weights, bnd: Bounds) -> QpProblem:
     l_rate, u_rate = _rate_bounds(lin, bnd)
     C, l, u = [D], [l_rate], [u_rate]
     if lin.n_obs_rows:
-        C.append(np.einsum("kia,kaj->kij", lin.obs_jac, G).reshape(-1, NU * N))
+        C.append(np.einsum("kia,kaj->kij", lin.obs_jac, G).reshape(-1, nu * N))
         lo, hi = _obstacle_bounds(lin)
         l.append(lo)
         u.append(hi)
@@ -174,7 +183,7 @@ def build_dense(lin: BaseLinearization, w: Weights, bnd: Bounds) -> QpProblem:
     return QpProblem(
         H=H,
         g=g,
-        A=np.zeros((0, NU * N)),
+        A=np.zeros((0, nu * N)),
         b=np.zeros(0),
         C=np.vstack(C),
         l=np.concatenate(l),
@@ -187,8 +196,8 @@ def build_dense(lin: BaseLinearization, w: Weights, bnd: Bounds) -> QpProblem:
 
 
 def build_sparse(lin: BaseLinearization, w: Weights, bnd: Bounds) -> QpProblem:
-    """The sparse QP in z = (δx_1..δx_N, δu_0..δu_{N−1}) (5N), dynamics as equalities, box stacked in C."""
-    N = lin.n_steps
+    """The sparse QP in z = (δx_1..δx_N, δu_0..δu_{N−1}) ((3 + nu)·N), dynamics as equalities, box in C."""
+    N, NU = lin.n_steps, lin.n_inputs
     nx, nu = NX * N, NU * N
     n = nx + nu
     Hb, gx, c_x = _step_terms(lin, w)
@@ -249,15 +258,15 @@ def _bdiag(blocks: np.ndarray) -> sp.csc_matrix:
 
 
 def input_correction(problem: QpProblem, z: np.ndarray, n_steps: int) -> np.ndarray:
-    """δu (N, 2) out of a solution vector of either form."""
+    """δu (N, nu) out of a solution vector of either form."""
     du = z if problem.kind == "dense" else z[NX * n_steps :]
-    return np.asarray(du).reshape(n_steps, NU)
+    return np.asarray(du).reshape(n_steps, -1)
 
 
 def cost_terms(lin: BaseLinearization, w: Weights, du: np.ndarray) -> dict[str, float]:
-    """The QP's objective split into its terms at the correction du (N, 2), on the linearized prediction."""
+    """The QP's objective split into its terms at the correction du (N, nu), on the linearized prediction."""
     N = lin.n_steps
-    G = condensed_sensitivity(lin.A, lin.B).reshape(N, NX, NU * N)
+    G = condensed_sensitivity(lin.A, lin.B).reshape(N, NX, lin.n_inputs * N)
     dx = np.einsum("kaj,j->ka", G, du.ravel())  # (N, 3)
     e = lin.tracking_error()[1:] + dx
     Q = np.tile(w.q, (N, 1))

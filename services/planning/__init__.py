@@ -1,6 +1,7 @@
 """What every base planner service shares (the MPC and `irmpc service planner`), below both of them:
 
-* `dynamics`: the unicycle, discretized, and its Jacobians;
+* `dynamics`: the base models (the unicycle; the omni base, holonomic), discretized, their Jacobians, and
+  `base_model(kind)`, the one of a robot base kind;
 * `horizon`: the EE horizon (`EeHorizon`), its messages and the last few by stamp (`HorizonBook`);
 * `irm_guide`: `IrmGuide`, what the IRM tells a planner per tick, `BackendIrm` (an IRM backend → guide,
   with the Gaussian-weighted centroid; the irm service computes the same) and `AnalyticIrm`;

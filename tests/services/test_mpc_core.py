@@ -11,6 +11,7 @@ from services.mpc.config import MpcConfig
 from services.mpc.core import BaseState, MpcCore
 from services.mpc.obstacles import ObstacleMap
 from services.planning import dynamics as dyn
+from services.planning.errors import PlanningError
 from services.planning.horizon import EeHorizon
 from services.planning.irm_guide import AnalyticIrm, BackendIrm, IrmGuide
 from services.planning.qp import ProxQpSolver
@@ -310,3 +311,54 @@ def test_irm_model_is_centred_on_the_guides_poses_not_on_the_crept_linearization
     assert plan.status == "solved" and plan.fallback == ()
     assert np.allclose(plan.cmd, 0.0, atol=1e-6), plan.cmd
     assert np.allclose(plan.states[-1], x0, atol=1e-5)
+
+
+# ---------------------------------------------------------------------------------- the omni base
+
+
+def _held_reference(goal):
+    """An IRM source whose centroid is `goal` (3,) at every step, flat score (no gradient)."""
+
+    def source(T_ee, x_bar, stamp_ns, dt_ns):
+        K = len(x_bar)
+        return IrmGuide(
+            x_bar.copy(), np.full(K, 0.9), np.zeros((K, 3)), np.tile(goal, (K, 1)), stamp_ns, dt_ns,
+            "analytic", ROBOT.model_hash,
+        )  # fmt: skip
+
+    return source
+
+
+def test_omni_core_drives_the_holonomic_base_sideways_to_its_reference():
+    cfg = MpcConfig.load(None, [])
+    core = MpcCore(cfg, ROBOT.base, ROBOT.model_hash, base_kind="omni")
+    assert core.model is dyn.OMNI and core.bounds.u_max.shape == (3,)
+    x = np.array([1.0, -0.5, 0.3])
+    goal = x + [-0.6 * np.sin(0.3), 0.6 * np.cos(0.3), 0.0]  # 0.6 m to the base's left
+    src, u, cmds = _held_reference(goal), np.zeros(3), []
+    for i in range(130):  # 13 s: the unicycle's weights settle it with one overshoot of ~5 cm
+        t_ns = i * DT_NS
+        plan = core.step(BaseState(t_ns, *x, u[0], u[2], u[1]), horizon(t_ns), src)
+        assert plan.status == "solved" and plan.inputs.shape == (core.n_steps, 3), (i, plan.status)
+        np.testing.assert_allclose(plan.states, dyn.omni_rollout(plan.states[0], plan.inputs, 0.1))
+        assert plan.cmd_twist == tuple(float(c) for c in plan.cmd[[0, 1, 2]])
+        u = plan.cmd
+        cmds.append(u)
+        for _ in range(20):
+            x = dyn.omni_step(x, u, cfg.horizon.dt_s / 20)
+    cmds = np.array(cmds)
+    b = core.bounds
+    assert np.all(cmds >= b.u_min - 1e-9) and np.all(cmds <= b.u_max + 1e-9)
+    assert np.all(np.abs(np.diff(cmds, axis=0)) <= b.du_max + 1e-6)
+    assert np.max(cmds[:, 1]) > 0.1  # it went sideways ...
+    assert np.max(np.abs(cmds[:, [0, 2]])) < 0.01  # ... neither forward nor turning (a unicycle must)
+    np.testing.assert_allclose(x, goal, atol=0.01)
+
+
+def test_the_unicycle_core_follows_the_robot_base_kind_and_refuses_an_unknown_one():
+    core, _ = make_core()
+    assert core.base_kind == "skid_steer" and core.model is dyn.UNICYCLE and core.bounds.u_max.shape == (2,)
+    omni_base = dataclasses.replace(ROBOT.base, kind="omni")
+    assert MpcCore(MpcConfig(), omni_base, ROBOT.model_hash).model is dyn.OMNI
+    with pytest.raises(PlanningError, match="base kind 'legs'"):
+        MpcCore(MpcConfig(), ROBOT.base, ROBOT.model_hash, base_kind="legs")

@@ -1,9 +1,10 @@
-"""The unicycle model: Jacobians and the condensed sensitivity against finite differences."""
+"""The base models (unicycle, omni): Jacobians and the condensed sensitivity against finite differences."""
 
 import numpy as np
 import pytest
 
 from services.planning import dynamics as dyn
+from services.planning.errors import PlanningError
 
 DT = 0.1
 
@@ -84,3 +85,74 @@ def test_wrap_angle_range():
     w = dyn.wrap_angle(a)
     assert np.all(w >= -np.pi) and np.all(w < np.pi)
     np.testing.assert_allclose(np.cos(w), np.cos(a), atol=1e-12)
+
+
+# ---------------------------------------------------------------------------------- the omni base
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_omni_step_jacobians_match_finite_differences(seed):
+    rng = np.random.default_rng(50 + seed)
+    x = rng.uniform([-3, -3, -4], [3, 3, 4])
+    u = rng.uniform([-1.1, -1.1, -1.0], [1.1, 1.1, 1.0])
+    if seed == 0:
+        u[2] = 0.0  # no turn: no special case
+    if seed == 1:
+        u[:2] = 0.0  # turning on the spot
+    A, B = dyn.omni_jacobians(x, u, DT)
+    np.testing.assert_allclose(A, _fd(lambda xx: dyn.omni_step(xx, u, DT), x), atol=1e-8)
+    np.testing.assert_allclose(B, _fd(lambda uu: dyn.omni_step(x, uu, DT), u), atol=1e-8)
+
+
+def test_omni_batched_step_and_jacobians_equal_the_single_ones():
+    rng = np.random.default_rng(3)
+    x, u = rng.normal(size=(5, 3)), rng.normal(size=(5, 3))
+    A, B = dyn.omni_jacobians(x, u, DT)
+    for k in range(5):
+        a, b = dyn.omni_jacobians(x[k], u[k], DT)
+        np.testing.assert_allclose(A[k], a)
+        np.testing.assert_allclose(B[k], b)
+        np.testing.assert_allclose(dyn.omni_step(x, u, DT)[k], dyn.omni_step(x[k], u[k], DT))
+
+
+def test_omni_rollout_is_repeated_step_and_moves_sideways_in_the_base_frame():
+    rng = np.random.default_rng(4)
+    u = rng.uniform(-1, 1, size=(20, 3))
+    x0 = np.array([0.3, -0.2, 0.7])
+    xs = dyn.omni_rollout(x0, u, DT)
+    x = x0
+    for k in range(20):
+        x = dyn.omni_step(x, u[k], DT)
+        np.testing.assert_allclose(xs[k + 1], x, atol=1e-12)
+    # vy > 0 at yaw = π/2 (base y = world −x) moves to world −x, heading kept
+    side = dyn.omni_rollout(np.array([0.0, 0.0, np.pi / 2]), np.tile([0.0, 0.5, 0.0], (10, 1)), DT)
+    np.testing.assert_allclose(side[-1], [-0.5, 0.0, np.pi / 2], atol=1e-12)
+    # with vy = 0 it is the unicycle's step
+    uni = rng.uniform(-1, 1, size=(10, 2))
+    omni = np.column_stack((uni[:, 0], np.zeros(10), uni[:, 1]))
+    np.testing.assert_allclose(dyn.omni_rollout(x0, omni, DT), dyn.rollout(x0, uni, DT), atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_omni_condensed_sensitivity_matches_finite_differences_of_the_rollout(seed):
+    rng = np.random.default_rng(60 + seed)
+    N = 12
+    x0 = rng.normal(size=3)
+    u = rng.uniform([-1.1, -1.1, -1], [1.1, 1.1, 1], size=(N, 3))
+    xs = dyn.omni_rollout(x0, u, DT)
+    A, B = dyn.omni_jacobians(xs[:-1], u, DT)
+    G = dyn.condensed_sensitivity(A, B).reshape(3 * N, 3 * N)
+    fd = _fd(lambda uu: dyn.omni_rollout(x0, uu.reshape(N, 3), DT)[1:].ravel(), u.ravel())
+    np.testing.assert_allclose(G, fd, atol=1e-7)
+
+
+def test_base_model_by_kind_and_a_clear_error_for_an_unknown_kind():
+    assert dyn.base_model("skid_steer") is dyn.base_model("diff_drive") is dyn.UNICYCLE
+    assert dyn.base_model("omni") is dyn.OMNI
+    assert (dyn.UNICYCLE.nu, dyn.OMNI.nu) == (2, 3)
+    assert dyn.UNICYCLE.step is dyn.step and dyn.UNICYCLE.rollout is dyn.rollout  # the unicycle as it was
+    np.testing.assert_array_equal(dyn.OMNI.input_from_twist(0.1, 0.2, 0.3), [0.1, 0.2, 0.3])
+    np.testing.assert_array_equal(dyn.UNICYCLE.input_from_twist(0.1, 0.2, 0.3), [0.1, 0.3])
+    assert dyn.UNICYCLE.twist_from_input([0.1, 0.3]) == (0.1, 0.0, 0.3)
+    with pytest.raises(PlanningError, match="base kind 'mecanum'.*valid: skid_steer, diff_drive, omni"):
+        dyn.base_model("mecanum")

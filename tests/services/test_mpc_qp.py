@@ -169,3 +169,79 @@ def test_sparse_solver_sequence_keeps_its_pattern():
             solve_proxqp(build_dense(lin, WEIGHTS, BOUNDS)).x.reshape(-1, 2),
             atol=1e-6,
         )
+
+
+# ------------------------------------------------------------------- the omni base's QP: (vx, vy, ω)
+
+OMNI_WEIGHTS = Weights(
+    np.array([4, 4, 0.5]),
+    np.array([16, 16, 2]),
+    np.array([0.2, 0.2, 0.1]),
+    np.array([2, 2, 1]),
+    10.0,
+    1e-3,
+)
+OMNI_BOUNDS = Bounds(np.array([-0.78, -0.78, -1.0]), np.array([0.78, 0.78, 1.0]), np.array([0.07, 0.07, 0.2]))
+
+
+def random_omni_lin(seed, N=20, m=3):
+    rng = np.random.default_rng(200 + seed)
+    x0 = rng.normal(size=3)
+    steps = rng.uniform(-1, 1, (N, 3)) * 0.9 * OMNI_BOUNDS.du_max
+    u_bar = np.clip(
+        np.array([0.3, -0.2, 0.0]) + np.cumsum(steps, axis=0), OMNI_BOUNDS.u_min, OMNI_BOUNDS.u_max
+    )
+    x_bar = dyn.omni_rollout(x0, u_bar, DT)
+    A, B = dyn.omni_jacobians(x_bar[:-1], u_bar, DT)
+    return BaseLinearization(
+        x0=x0,
+        u_prev=u_bar[0] - steps[0],
+        u_bar=u_bar,
+        x_bar=x_bar,
+        A=A,
+        B=B,
+        x_ref=x_bar + rng.normal(scale=[0.3, 0.3, 0.5], size=x_bar.shape),
+        phi=rng.uniform(0, 1, N + 1),
+        phi_grad=rng.normal(size=(N + 1, 3)),
+        phi_curv=psd_curvature(rng.normal(size=(N + 1, 3, 3)), np.array([30.0, 30.0, 5.0]), N + 1),
+        obs_slack=rng.uniform(0.0, 1.5, (N, m)),
+        obs_jac=rng.normal(size=(N, m, 3)),
+        obs_active=rng.uniform(size=(N, m)) < 0.5,
+    )
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_omni_qp_is_its_cost_terms_and_both_forms_agree(seed):
+    lin = random_omni_lin(seed)
+    N = lin.n_steps
+    pd, ps = build_dense(lin, OMNI_WEIGHTS, OMNI_BOUNDS), build_sparse(lin, OMNI_WEIGHTS, OMNI_BOUNDS)
+    pd.check()
+    ps.check()
+    assert pd.H.shape == (3 * N, 3 * N) and ps.H.shape == (6 * N, 6 * N)
+    du = np.random.default_rng(seed).normal(scale=0.2, size=(N, 3))
+    assert pd.objective(du.ravel()) == pytest.approx(
+        sum(cost_terms(lin, OMNI_WEIGHTS, du).values()), rel=1e-10
+    )
+    G = dyn.condensed_sensitivity(lin.A, lin.B).reshape(3 * N, 3 * N)
+    z = np.concatenate((G @ du.ravel(), du.ravel()))
+    np.testing.assert_allclose(ps.A @ z, 0, atol=1e-12)
+    assert ps.objective(z) == pytest.approx(pd.objective(du.ravel()), rel=1e-10)
+    sd, ss = solve_proxqp(pd), solve_proxqp(ps)
+    assert sd.status == ss.status == "solved"
+    np.testing.assert_allclose(input_correction(pd, sd.x, N), input_correction(ps, ss.x, N), atol=1e-6)
+    u = lin.u_bar + input_correction(pd, sd.x, N)
+    assert np.all(u >= OMNI_BOUNDS.u_min - 1e-7) and np.all(u <= OMNI_BOUNDS.u_max + 1e-7)
+    assert np.all(np.abs(np.diff(np.vstack((lin.u_prev, u)), axis=0)) <= OMNI_BOUNDS.du_max + 1e-7)
+
+
+@pytest.mark.skipif(not CROSS, reason="no second QP solver in qpsolvers (install quadprog)")
+@pytest.mark.parametrize("solver", CROSS)
+@pytest.mark.parametrize("seed", range(4))
+def test_a_second_solver_finds_the_same_omni_optimum(solver, seed):
+    p = build_dense(random_omni_lin(seed), OMNI_WEIGHTS, OMNI_BOUNDS)
+    a, b = solve_proxqp(p), solve_qpsolvers(p, solver)
+    assert a.kkt_ok(1e-6) and b.kkt_ok(1e-6), (a.kkt_residuals(), b.kkt_residuals())
+    np.testing.assert_allclose(a.x, b.x, atol=1e-6)
+    assert a.problem.objective(a.x) == pytest.approx(b.problem.objective(b.x), abs=1e-8)
+    np.testing.assert_allclose(a.z, b.z, atol=1e-4)
+    np.testing.assert_allclose(a.z_box, b.z_box, atol=1e-4)
