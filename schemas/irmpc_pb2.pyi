@@ -125,16 +125,18 @@ class ArmTorque(_message.Message):
     def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., tau: _Optional[_Iterable[float]] = ..., for_tick: _Optional[int] = ..., T_world_ee_ref: _Optional[_Union[Pose, _Mapping]] = ..., manipulability: _Optional[float] = ..., ee_pos_err_m: _Optional[float] = ..., ee_rot_err_rad: _Optional[float] = ..., task_time_ns: _Optional[int] = ..., task_paused: _Optional[bool] = ...) -> None: ...
 
 class BaseCmd(_message.Message):
-    __slots__ = ("header", "v", "omega", "for_tick")
+    __slots__ = ("header", "v", "omega", "for_tick", "vy")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     V_FIELD_NUMBER: _ClassVar[int]
     OMEGA_FIELD_NUMBER: _ClassVar[int]
     FOR_TICK_FIELD_NUMBER: _ClassVar[int]
+    VY_FIELD_NUMBER: _ClassVar[int]
     header: Header
     v: float
     omega: float
     for_tick: int
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., v: _Optional[float] = ..., omega: _Optional[float] = ..., for_tick: _Optional[int] = ...) -> None: ...
+    vy: float
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., v: _Optional[float] = ..., omega: _Optional[float] = ..., for_tick: _Optional[int] = ..., vy: _Optional[float] = ...) -> None: ...
 
 class EeHorizon(_message.Message):
     __slots__ = ("header", "T_world_ee", "sim_time_ns", "twist")
@@ -237,7 +239,7 @@ class BackendSwitch(_message.Message):
     def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., backend: _Optional[str] = ...) -> None: ...
 
 class MpcPlan(_message.Message):
-    __slots__ = ("header", "x", "y", "yaw", "v", "omega", "cost_terms", "status", "solve_ms", "fallback", "sim_time_ns", "ref_x", "ref_y", "ref_yaw", "iterations", "irm_backend", "reason")
+    __slots__ = ("header", "x", "y", "yaw", "v", "omega", "cost_terms", "status", "solve_ms", "fallback", "sim_time_ns", "ref_x", "ref_y", "ref_yaw", "iterations", "irm_backend", "reason", "vy")
     class CostTermsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -262,6 +264,7 @@ class MpcPlan(_message.Message):
     ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     IRM_BACKEND_FIELD_NUMBER: _ClassVar[int]
     REASON_FIELD_NUMBER: _ClassVar[int]
+    VY_FIELD_NUMBER: _ClassVar[int]
     header: Header
     x: _containers.RepeatedScalarFieldContainer[float]
     y: _containers.RepeatedScalarFieldContainer[float]
@@ -279,7 +282,8 @@ class MpcPlan(_message.Message):
     iterations: int
     irm_backend: str
     reason: str
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., x: _Optional[_Iterable[float]] = ..., y: _Optional[_Iterable[float]] = ..., yaw: _Optional[_Iterable[float]] = ..., v: _Optional[_Iterable[float]] = ..., omega: _Optional[_Iterable[float]] = ..., cost_terms: _Optional[_Mapping[str, float]] = ..., status: _Optional[str] = ..., solve_ms: _Optional[float] = ..., fallback: _Optional[str] = ..., sim_time_ns: _Optional[_Iterable[int]] = ..., ref_x: _Optional[_Iterable[float]] = ..., ref_y: _Optional[_Iterable[float]] = ..., ref_yaw: _Optional[_Iterable[float]] = ..., iterations: _Optional[int] = ..., irm_backend: _Optional[str] = ..., reason: _Optional[str] = ...) -> None: ...
+    vy: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., x: _Optional[_Iterable[float]] = ..., y: _Optional[_Iterable[float]] = ..., yaw: _Optional[_Iterable[float]] = ..., v: _Optional[_Iterable[float]] = ..., omega: _Optional[_Iterable[float]] = ..., cost_terms: _Optional[_Mapping[str, float]] = ..., status: _Optional[str] = ..., solve_ms: _Optional[float] = ..., fallback: _Optional[str] = ..., sim_time_ns: _Optional[_Iterable[int]] = ..., ref_x: _Optional[_Iterable[float]] = ..., ref_y: _Optional[_Iterable[float]] = ..., ref_yaw: _Optional[_Iterable[float]] = ..., iterations: _Optional[int] = ..., irm_backend: _Optional[str] = ..., reason: _Optional[str] = ..., vy: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class JointPlan(_message.Message):
     __slots__ = ("header", "q", "qd", "sim_time_ns", "n_steps", "planner")

@@ -12,6 +12,14 @@ inputs are this tick's fresh commands, or None when none came:
   smoother does: a new command is reached linearly over the interval since the previous one (at most
   `base_cmd_interp_max_s`), so the speeds ramp between commands instead of jumping to each at the
   acceleration limit; commands every tick, and the watchdog's stop, go at the acceleration limits.
+  A command may carry a third value, the sideways speed vy [m/s] (base frame y): (v, ω, vy). A skid-steer
+  or diff-drive base refuses a non-zero (or non-finite) vy: the command is rejected (counted in
+  `base_rejected`), as a base that cannot move sideways must not drive as if it had.
+* omni base (`robot.base.kind == "omni"`): the base-frame speeds (v, vy) and ω follow (v, ω, vy) through
+  the same smoother; the planar speed is clamped to v_max and its change to a_max in any direction
+  (BaseSpec), and the world-frame actuators get (v cos yaw − vy sin yaw, v sin yaw + vy cos yaw, ω). Under
+  the fidelity `base` component the three speeds go through the velocity loop's lag, with no skid-steer
+  slip (an omni base has no ICR); `localization` (a unicycle's wheel odometry) is refused for it.
 
 Watchdogs, in sim time: with no fresh torque for `arm_timeout_s` (5 ms) the arm holds (bias compensation
 plus joint damping, `tau = c(q, q̇) - M q̇ / T_hold`, T_hold = 20 ms: the velocities decay, whatever
@@ -129,6 +137,14 @@ class SimCounters:
 SNAPSHOT_VERSION = 1  # of SimCore.snapshot's layout
 
 
+def base_command(v_mps: float, omega_radps: float, vy_mps: float = 0.0) -> tuple[float, ...]:
+    """The `SimCore.step` base command of a base twist: (v, ω) when vy = 0 (what every base takes), else
+    (v, ω, vy) (an omni base's; a skid-steer or diff-drive sim rejects it)."""
+    if vy_mps == 0.0:
+        return (float(v_mps), float(omega_radps))
+    return (float(v_mps), float(omega_radps), float(vy_mps))
+
+
 class SimState(NamedTuple):
     """The measured state after a tick. World frame unless named; arrays are fresh copies."""
 
@@ -164,12 +180,17 @@ class _Base:
     omega_radps: float = 0.0
     cmd: tuple[float, float] = (0.0, 0.0)
     last_cmd_tick: int = -(10**12)
-    # per-tick speed steps toward `cmd` (m/s, rad/s): the acceleration limits, or less while interpolating
+    # per-tick speed steps toward `cmd` (m/s, rad/s): the acceleration limits, or less while interpolating;
+    # on an omni base dv_step bounds the planar speed's change (v, vy) in any direction
     dv_step: float = 0.0
     dw_step: float = 0.0
     # the wheels' speeds behind the velocity loop's lag (fidelity `base` on), before the slip
     wheel_v: float = 0.0
     wheel_w: float = 0.0
+    # an omni base's sideways speed (base frame y) [m/s], its command and its lagged speed
+    vy_mps: float = 0.0
+    cmd_vy: float = 0.0
+    wheel_vy: float = 0.0
 
 
 @dataclass
@@ -233,6 +254,12 @@ class SimCore:
         self._hold_vec = np.zeros(self.model.nv)
         self._hold_out = np.zeros(self.model.nv)
         b = self.robot.base
+        self._omni = b.kind == "omni"
+        if self._omni and self.profile.localization.enabled:
+            raise SimError(
+                f"fidelity {self.profile.name!r}: localization (a unicycle's wheel odometry) is not modelled "
+                f"for an omni base ({self.robot.name}); use a profile without localization"
+            )
         self._v_max, self._w_max = b.v_max_mps, b.omega_max_radps
         self._dv_max = b.a_max_mps2 * self.config.timestep_s
         self._dw_max = b.alpha_max_radps2 * self.config.timestep_s
@@ -325,6 +352,7 @@ class SimCore:
             "applied": np.array(self._applied, dtype=np.float64),
             "speeds_for_acc": np.array(self._speeds_for_acc),
             "counters": np.array(astuple(self.counters), dtype=np.int64),
+            **({"base_omni": np.array([b.vy_mps, b.cmd_vy, b.wheel_vy])} if self._omni else {}),
             **(
                 {}
                 if self.profile.is_ideal
@@ -364,6 +392,10 @@ class SimCore:
         self.tick = int(snap["tick"])
         v, w, cv, cw, dv, dw = (float(x) for x in snap["base"])
         self._base = _Base(v, w, (cv, cw), int(snap["base_last_cmd_tick"]), dv, dw)
+        if self._omni != ("base_omni" in snap):
+            raise SimError("snapshot of another base kind (omni or not) than this core's")
+        if self._omni:
+            self._base.vy_mps, self._base.cmd_vy, self._base.wheel_vy = (float(x) for x in snap["base_omni"])
         self._arm = _Arm(np.array(snap["arm_tau"], dtype=np.float64), int(snap["arm_last_tau_tick"]))
         self._arm_holding, self._base_holding = (bool(x) for x in snap["holding"])
         self._applied = np.array(snap["applied"], dtype=np.float64)
@@ -422,10 +454,16 @@ class SimCore:
 
     def _accept_base(self, cmd: object) -> bool:
         try:
-            v, w = (float(x) for x in cmd)  # type: ignore[union-attr]
+            values = [float(x) for x in cmd]  # type: ignore[union-attr]
         except (TypeError, ValueError):
             self.counters.base_rejected += 1
             return False
+        if len(values) not in (2, 3) or (len(values) == 3 and not self._omni and values[2] != 0.0):
+            self.counters.base_rejected += 1  # not (v, ω[, vy]), or sideways for a base that cannot
+            return False
+        if self._omni:
+            return self._accept_omni(values[0], values[1], values[2] if len(values) == 3 else 0.0)
+        v, w = values[0], values[1]
         if not (math.isfinite(v) and math.isfinite(w)):
             self.counters.base_rejected += 1
             return False
@@ -444,16 +482,55 @@ class SimCore:
         b.last_cmd_tick = self.tick
         return True
 
+    def _accept_omni(self, v: float, w: float, vy: float) -> bool:
+        """`_accept_base` of an omni base: the planar speed (v, vy) clamped to v_max in any direction."""
+        if not (math.isfinite(v) and math.isfinite(w) and math.isfinite(vy)):
+            self.counters.base_rejected += 1
+            return False
+        speed = math.hypot(v, vy)
+        if speed > self._v_max or abs(w) > self._w_max:
+            self.counters.base_clamped += 1
+            if speed > self._v_max:
+                v, vy = v * self._v_max / speed, vy * self._v_max / speed
+            w = min(max(w, -self._w_max), self._w_max)
+        b = self._base
+        interval_ticks = self.tick - b.last_cmd_tick
+        if 2 <= interval_ticks <= self._interp_max_ticks:
+            b.dv_step = min(math.hypot(v - b.v_mps, vy - b.vy_mps) / interval_ticks, self._dv_max)
+            b.dw_step = min(abs(w - b.omega_radps) / interval_ticks, self._dw_max)
+        else:
+            b.dv_step, b.dw_step = self._dv_max, self._dw_max
+        b.cmd, b.cmd_vy = (v, w), vy
+        b.last_cmd_tick = self.tick
+        return True
+
+    def _omni_speeds(self, holding: bool) -> None:
+        """Move an omni base's (v, vy) toward the command (zero when holding) along the straight line, at
+        most dv per tick, and ω as the unicycle's."""
+        b = self._base
+        (tv, tw), tvy = ((0.0, 0.0), 0.0) if holding else (b.cmd, b.cmd_vy)
+        dv, dw = (self._dv_max, self._dw_max) if holding else (b.dv_step, b.dw_step)
+        ev, evy = tv - b.v_mps, tvy - b.vy_mps
+        gap = math.hypot(ev, evy)
+        if gap <= dv:
+            b.v_mps, b.vy_mps = tv, tvy
+        else:
+            b.v_mps += ev * dv / gap
+            b.vy_mps += evy * dv / gap
+        b.omega_radps += min(max(tw - b.omega_radps, -dw), dw)
+
     # ------------------------------------------------------------ the step
 
     def step(
-        self, arm_torque: np.ndarray | None = None, base_cmd: tuple[float, float] | None = None
+        self,
+        arm_torque: np.ndarray | None = None,
+        base_cmd: tuple[float, float] | tuple[float, float, float] | None = None,
     ) -> SimState:
         """Apply this tick's fresh commands (None: none came), integrate one physics step, return the state.
 
         Args:
             arm_torque: (7,) joint torques [N·m] for this tick, or None.
-            base_cmd: (v [m/s], ω [rad/s]) for this tick, or None.
+            base_cmd: (v [m/s], ω [rad/s]) or (v, ω, vy [m/s]) for this tick, or None.
         """
         cfg, c, d = self.config, self.counters, self.data
         if arm_torque is not None:
@@ -487,14 +564,29 @@ class SimCore:
             if not self._base_holding:
                 c.base_hold_events += 1
         self._base_holding = base_holding
-        dv, dw = (self._dv_max, self._dw_max) if base_holding else (b.dv_step, b.dw_step)
-        b.v_mps += min(max(v_target - b.v_mps, -dv), dv)
-        b.omega_radps += min(max(w_target - b.omega_radps, -dw), dw)
+        if self._omni:
+            self._omni_speeds(base_holding)
+        else:
+            dv, dw = (self._dv_max, self._dw_max) if base_holding else (b.dv_step, b.dw_step)
+            b.v_mps += min(max(v_target - b.v_mps, -dv), dv)
+            b.omega_radps += min(max(w_target - b.omega_radps, -dw), dw)
         yaw = float(d.qpos[self._yaw_adr])
         ctrl = d.ctrl
         ctrl[self._act_arm] = tau
         ax, ay, aw = self._act_base
-        if self._base_dyn is None:
+        if self._omni:
+            v, vy, w = b.v_mps, b.vy_mps, b.omega_radps
+            if self._base_dyn is not None:  # the velocity loop's lag; no ICR slip on an omni base
+                g = self._lag_gain
+                b.wheel_v += g * (v - b.wheel_v)
+                b.wheel_vy += g * (vy - b.wheel_vy)
+                b.wheel_w += g * (w - b.wheel_w)
+                v, vy, w = b.wheel_v, b.wheel_vy, b.wheel_w
+            cy, sy = math.cos(yaw), math.sin(yaw)
+            ctrl[ax] = v * cy - vy * sy
+            ctrl[ay] = v * sy + vy * cy
+            ctrl[aw] = w
+        elif self._base_dyn is None:
             ctrl[ax] = b.v_mps * math.cos(yaw)
             ctrl[ay] = b.v_mps * math.sin(yaw)
             ctrl[aw] = b.omega_radps

@@ -129,7 +129,7 @@ def check_arm_torque(msg: pb.ArmTorque) -> None:
 
 
 def check_base_cmd(msg: pb.BaseCmd) -> None:
-    check_values("v, omega", (msg.v, msg.omega))
+    check_values("v, omega, vy", (msg.v, msg.omega, msg.vy))
 
 
 def check_robot_state(msg: pb.RobotState) -> None:

@@ -66,7 +66,7 @@ from services.planning.horizon import Horizon, HorizonBook, horizon_from_msg
 from services.planning.irm_guide import BackendIrm, IrmGuide
 from services.sim.clock import LockstepClock, Step
 from services.sim.core import SimServiceConfig, state_to_msg
-from sim.physics import SimConfig, SimCore
+from sim.physics import SimConfig, SimCore, base_command
 from sim.robot import load_robot
 from sim.scenario import Scenario, load_scenario
 
@@ -136,9 +136,7 @@ class _Mpc:
         self._query_seq = 0
         self._ticks = 0
 
-    def tick(
-        self, msg: pb.RobotState, horizon: Horizon | None
-    ) -> tuple[tuple[float, float], pb.MpcPlan, None]:
+    def tick(self, msg: pb.RobotState, horizon: Horizon | None) -> tuple[tuple[float, ...], pb.MpcPlan, None]:
         measured = state_from_msg(msg)
         # the service's "now" is the newest state it saw, at most a period past this one: far inside the
         # state timeout, so the stale check never fires in lockstep and the stamp itself is as good
@@ -146,7 +144,8 @@ class _Mpc:
             measured, horizon, measured.stamp_ns, lambda r: self._ask_irm(r, measured.stamp_ns)
         )
         self._ticks += 1
-        cmd = (float(plan.cmd[0]), float(plan.cmd[1]))
+        v, vy, omega = plan.cmd_twist
+        cmd = base_command(v, omega, vy)
         out = plan_to_msg(plan)
         out.header.sim_time_ns = measured.stamp_ns if measured.finite() else msg.header.sim_time_ns
         return cmd, out, None

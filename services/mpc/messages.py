@@ -17,7 +17,7 @@ SOURCE = "mpc"  # the header.source of the MPC service's messages
 
 
 def state_from_msg(msg: pb.RobotState) -> BaseState:
-    """The base state of a RobotState, stamped with its sim time."""
+    """The base state of a RobotState, stamped with its sim time (its sideways speed: base_v_lateral)."""
     return BaseState(
         int(msg.header.sim_time_ns),
         float(msg.base_x),
@@ -25,6 +25,7 @@ def state_from_msg(msg: pb.RobotState) -> BaseState:
         float(msg.base_yaw),
         float(msg.base_v),
         float(msg.base_omega),
+        float(msg.base_v_lateral),
     )
 
 
@@ -106,8 +107,11 @@ def plan_to_msg(plan: BasePlan) -> pb.MpcPlan:
     msg.x.extend(plan.states[:, 0].tolist())
     msg.y.extend(plan.states[:, 1].tolist())
     msg.yaw.extend(plan.states[:, 2].tolist())
-    msg.v.extend(plan.inputs[:, 0].tolist())
-    msg.omega.extend(plan.inputs[:, 1].tolist())
+    twists = plan.input_twists  # (N, 3) (v, vy, ω)
+    msg.v.extend(twists[:, 0].tolist())
+    msg.omega.extend(twists[:, 2].tolist())
+    if plan.inputs.shape[1] == 3:  # an omni base's plan; a unicycle's has no vy
+        msg.vy.extend(twists[:, 1].tolist())
     msg.sim_time_ns.extend(int(t) for t in plan.times_ns)
     msg.ref_x.extend(plan.refs[:, 0].tolist())
     msg.ref_y.extend(plan.refs[:, 1].tolist())

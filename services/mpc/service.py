@@ -274,7 +274,8 @@ class MpcService(PlannerShell):
         plan = self.core.tick(measured, horizon, now_ns, ask)
         guide, query_ms = asked[0] if asked else (None, 0.0)
         core_s = time.perf_counter() - t1 - 1e-3 * query_ms
-        cmd = pb.BaseCmd(v=float(plan.cmd[0]), omega=float(plan.cmd[1]), for_tick=int(msg.tick))
+        v, vy, omega = plan.cmd_twist
+        cmd = pb.BaseCmd(v=v, omega=omega, vy=vy, for_tick=int(msg.tick))
         cmd.header.sim_time_ns = measured.stamp_ns if measured.finite() else now_ns
         self._cmd_pub.put(cmd)
         out = plan_to_msg(plan)

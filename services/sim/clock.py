@@ -78,7 +78,7 @@ class Step(NamedTuple):
 
     tick: int
     tau: object | None
-    base_cmd: tuple[float, float] | None
+    base_cmd: tuple[float, ...] | None  # (v, ω) or (v, ω, vy): sim.physics.base_command
     without: tuple[str, ...] = ()  # the counters that say why an awaited input is missing
 
 
@@ -255,7 +255,7 @@ class LockstepClock:
         self._arrived(self._torque, for_tick, tau)
         return self.decide()
 
-    def on_base_cmd(self, for_tick: int, cmd: tuple[float, float], now: float) -> Decision:
+    def on_base_cmd(self, for_tick: int, cmd: tuple[float, ...], now: float) -> Decision:
         """The base command computed from the state of `for_tick` arrived (ignored without base_cmds)."""
         if self.base_cmds:
             self._arrived(self._base, for_tick, cmd)
@@ -412,7 +412,7 @@ class RealtimeClock:
         self._torque = (for_tick, tau)
         return self.decide(now)
 
-    def on_base_cmd(self, for_tick: int, cmd: tuple[float, float], now: float) -> Decision:
+    def on_base_cmd(self, for_tick: int, cmd: tuple[float, ...], now: float) -> Decision:
         self._cmd = (for_tick, cmd)
         return self.decide(now)
 

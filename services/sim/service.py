@@ -98,6 +98,7 @@ from services.bus import (
 from services.bus.liveliness import alive_key
 from services.bus.validate import (
     COMMAND_BEHIND_PERIODS,
+    Rejected,
     check_arm_torque,
     check_base_cmd,
     check_tick_window,
@@ -108,7 +109,7 @@ from services.sim.clock import HOLD, Decision, LockstepClock, RealtimeClock, Ste
 from services.sim.core import SimServiceConfig, state_to_msg, true_base_pose, true_ee_pose
 from sim.checkpoint import read_checkpoint, restore_checkpoint, write_checkpoint
 from sim.errors import SimError
-from sim.physics import SimConfig, SimCore, SimState
+from sim.physics import SimConfig, SimCore, SimState, base_command
 from sim.robot import load_robot
 from sim.scenario import load_scenario
 from sim.trajectory import quat_to_matrix, shepperd_wxyz
@@ -295,6 +296,13 @@ class SimService:
 
     def _check_cmd(self, msg: pb.BaseCmd) -> None:
         check_base_cmd(msg)
+        base = self.core.robot.base
+        if msg.vy != 0.0 and base.kind != "omni":
+            raise Rejected(
+                "bad_value",
+                f"vy = {msg.vy} m/s for a {base.kind} base, which cannot move sideways (only an omni base "
+                "takes a non-zero vy)",
+            )
         self._check_for_tick(msg.for_tick)
 
     def _on_torque(self, sample: zenoh.Sample) -> None:
@@ -311,7 +319,7 @@ class SimService:
         if msg is None:
             return
         self._cmds_received += 1
-        self._deliver((_BASE_CMD, int(msg.for_tick), (msg.v, msg.omega)))
+        self._deliver((_BASE_CMD, int(msg.for_tick), base_command(msg.v, msg.omega, msg.vy)))
 
     def _on_alive(self, key: str, alive: bool) -> None:
         service = service_of(key)

@@ -79,6 +79,7 @@ def test_non_finite_and_huge_values_are_rejected(bad):
     want = "huge" if math.isfinite(bad) else "not_finite"
     assert reason(check_arm_torque, pb.ArmTorque(tau=tau)) == want
     assert reason(check_base_cmd, pb.BaseCmd(v=bad)) == want
+    assert reason(check_base_cmd, pb.BaseCmd(vy=bad)) == want  # an omni base's sideways speed
     state = good_state()
     state.qd[2] = bad
     assert reason(check_robot_state, state) == want

@@ -7,8 +7,10 @@ import numpy as np
 import pytest
 
 from irm_model.backend import BaseGrid
+from schemas import irmpc_pb2 as pb
 from services.mpc.config import MpcConfig
 from services.mpc.core import BaseState, MpcCore
+from services.mpc.messages import plan_to_msg, state_from_msg
 from services.mpc.obstacles import ObstacleMap
 from services.planning import dynamics as dyn
 from services.planning.errors import PlanningError
@@ -362,3 +364,22 @@ def test_the_unicycle_core_follows_the_robot_base_kind_and_refuses_an_unknown_on
     assert MpcCore(MpcConfig(), omni_base, ROBOT.model_hash).model is dyn.OMNI
     with pytest.raises(PlanningError, match="base kind 'legs'"):
         MpcCore(MpcConfig(), ROBOT.base, ROBOT.model_hash, base_kind="legs")
+
+
+def test_omni_plan_message_carries_vy_and_the_unicycle_one_none():
+    omni = MpcCore(MpcConfig(), ROBOT.base, ROBOT.model_hash, base_kind="omni")
+    goal = SCENARIO.base_start + [0.0, 0.4, 0.0]
+    plan = omni.step(BaseState(0, *SCENARIO.base_start), horizon(0), _held_reference(goal))
+    msg = plan_to_msg(plan)
+    np.testing.assert_array_equal(msg.v, plan.inputs[:, 0])
+    np.testing.assert_array_equal(msg.vy, plan.inputs[:, 1])
+    np.testing.assert_array_equal(msg.omega, plan.inputs[:, 2])
+    assert plan.cmd_twist == (plan.cmd[0], plan.cmd[1], plan.cmd[2]) and plan.cmd[1] > 0
+    core, _ = make_core()
+    plan = core.step(BaseState(0, *SCENARIO.base_start), horizon(0), IRM)
+    msg = plan_to_msg(plan)
+    assert len(msg.vy) == 0 and plan.cmd_twist == (plan.cmd[0], 0.0, plan.cmd[1])
+    np.testing.assert_array_equal(msg.omega, plan.inputs[:, 1])
+    # the measured sideways speed is the state's base_v_lateral, the omni base's vy
+    state = pb.RobotState(base_v=0.1, base_omega=0.2, base_v_lateral=0.3)
+    assert state_from_msg(state).vy_mps == 0.3

@@ -1,5 +1,6 @@
 """The physics core: watchdogs, bad-input handling, base limits, determinism, agreement with the kinematics."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -7,7 +8,7 @@ import pytest
 
 from sim.errors import SimError
 from sim.kinematics import ArmDynamics, ArmKinematics
-from sim.physics import SimConfig, SimCore
+from sim.physics import SimConfig, SimCore, base_command
 from sim.robot import load_robot
 
 
@@ -232,3 +233,65 @@ def test_a_restored_snapshot_continues_bit_for_bit():
             )
     with pytest.raises(SimError, match="snapshot"):
         SimCore().restore({**snap, "nq_nv": np.array([1, 1])})
+
+
+# ---------------------------------------------------------------------------------- the omni base
+
+
+def _omni(robot):
+    """The robot with its base driven as an omni base (the Panda's arm: the base path is what is tested)."""
+    return dataclasses.replace(robot, base=dataclasses.replace(robot.base, kind="omni"))
+
+
+def test_omni_base_follows_a_sideways_command_in_its_own_frame(robot):
+    yaw0 = 0.5
+    core = SimCore(robot=_omni(robot), base_start=np.array([0.0, 0.0, yaw0]))
+    for k in range(2000):
+        st = core.step(None, base_command(0.0, 0.0, 0.3) if k % 50 == 0 else None)
+    assert st.base_v_lateral_mps == pytest.approx(0.3, abs=1e-9) and abs(st.base_v_mps) < 1e-9
+    # 2 s at 0.3 m/s less the ramp at a_max = 1 m/s² (0.3 s: 0.045 m) along the base's y in the world
+    moved = st.base_pose[:2]
+    assert np.linalg.norm(moved) == pytest.approx(0.555, abs=3e-3)
+    np.testing.assert_allclose(moved / np.linalg.norm(moved), [-np.sin(yaw0), np.cos(yaw0)], atol=2e-3)
+    assert abs(st.base_pose[2] - yaw0) < 2e-3 and core.counters.base_rejected == 0
+
+
+def test_omni_base_clamps_the_planar_speed_in_any_direction_and_stops_when_stale(robot):
+    core = SimCore(robot=_omni(robot))
+    v_max = robot.base.v_max_mps
+    for k in range(3000):
+        st = core.step(None, (2.0, 0.0, 2.0) if k % 50 == 0 else None)
+    assert math.hypot(st.base_v_mps, st.base_v_lateral_mps) == pytest.approx(v_max, rel=1e-6)
+    assert st.base_v_mps == pytest.approx(st.base_v_lateral_mps, rel=1e-6)  # direction kept: 45°
+    assert core.counters.base_clamped == 60
+    for _ in range(2000):  # no command: the watchdog brakes it
+        st = core.step(None, None)
+    assert st.base_holding and abs(st.base_v_mps) < 1e-9 and abs(st.base_v_lateral_mps) < 1e-9
+
+
+def test_skid_steer_refuses_a_sideways_speed_and_takes_a_zero_one(robot):
+    core = SimCore(robot=robot)
+    for k in range(300):
+        st = core.step(None, (0.2, 0.0, 0.1) if k % 50 == 0 else None)
+    assert core.counters.base_rejected == 6 and st.base_holding and abs(st.base_v_mps) < 1e-9
+    core = SimCore(robot=robot)
+    for k in range(300):
+        st = core.step(None, (0.2, 0.0, 0.0) if k % 50 == 0 else None)
+    assert core.counters.base_rejected == 0 and st.base_v_mps == pytest.approx(0.2, abs=1e-4)
+    assert base_command(0.2, 0.1) == (0.2, 0.1) and base_command(0.2, 0.1, 0.3) == (0.2, 0.1, 0.3)
+
+
+def test_omni_snapshot_continues_bit_for_bit_and_is_refused_by_another_base_kind(robot):
+    a = SimCore(robot=_omni(robot))
+    for k in range(400):
+        a.step(None, (0.3, 0.2, -0.4) if k % 50 == 0 else None)
+    snap = a.snapshot()
+    b = SimCore(robot=_omni(robot))
+    b.restore(snap)
+    for k in range(300):
+        cmd = (-0.2, 0.4, 0.3) if k % 50 == 0 else None
+        sa, sb = a.step(None, cmd), b.step(None, cmd)
+    np.testing.assert_array_equal(sa.base_pose, sb.base_pose)
+    np.testing.assert_array_equal(sa.base_qvel, sb.base_qvel)
+    with pytest.raises(SimError, match="another base kind"):
+        SimCore(robot=robot).restore(snap)
