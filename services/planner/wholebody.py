@@ -24,6 +24,11 @@ the shifted previous primal and dual solution. `build_qp` makes the QP as a valu
 solves it; a failed solve returns a plan whose status says why, with the problem attached, and a safe
 command (the base decelerates at its limits, the joints hold).
 
+The base model follows the robot's base kind (`WholeBodyConfig.base_kind`, None: `robot.base.kind`): the
+unicycle (v, ω) for skid-steer and diff-drive bases, OCS2's wheel-based model; the holonomic (vx, vy, ω)
+for an omni base, with vy weighted by `r_base_vy` and its speed and acceleration limits (BaseSpec: in any
+direction) kept as the inscribed square, |vx|, |vy| ≤ v_max/√2 and a_max/√2 per step, as the base MPC's.
+
 Output and how the arm uses it: per tick, the base command (v, ω) for now and the planned joint
 trajectory (q over the horizon and q̇). The base command goes to the base as every planner's does. The arm
 is NOT driven by the joint plan directly: every planner shares the same task-space arm controller, which
@@ -46,7 +51,15 @@ from typing import Any
 import numpy as np
 
 from services.planner.errors import PlannerError
-from services.planner.wholebody_model import NU, NX, WholeBodyKinematics, rollout, state_sensitivity
+from services.planner.wholebody_model import (
+    N_ARM,
+    NX,
+    WholeBodyKinematics,
+    base_inputs,
+    rollout,
+    state_sensitivity,
+)
+from services.planning.errors import PlanningError
 from services.planning.qp import ProxQpSolver, QpProblem, QpSolution, QpSolveError, WarmStart, WarmStartMode
 from sim.robot import Robot, load_robot
 
@@ -99,6 +112,8 @@ class WholeBodyConfig:
     final_mu_orientation: float = OCS2_WEIGHTS["final_mu_orientation"]
     r_base: tuple[float, float] = OCS2_WEIGHTS["r_base"]  # input weights on (v [m/s], ω [rad/s])
     r_arm: tuple[float, ...] = OCS2_WEIGHTS["r_arm"]  # input weights on q̇ [rad/s], 7 joints
+    r_base_vy: float = OCS2_WEIGHTS["r_base"][0]  # on an omni base's vy [m/s] (as on v; OCS2 has no vy)
+    base_kind: str | None = None  # "skid_steer" | "diff_drive" (unicycle) | "omni"; None: the robot's
     v_max_mps: float | None = None
     omega_max_radps: float | None = None
     a_max_mps2: float | None = None
@@ -122,8 +137,15 @@ class WholeBodyConfig:
         object.__setattr__(self, "r_arm", tuple(float(r) for r in self.r_arm))
         if len(self.r_base) != 2 or len(self.r_arm) != 7:
             raise PlannerError(f"r_base needs 2 weights (v, ω) and r_arm 7, got {self.r_base}, {self.r_arm}")
-        if not all(r > 0 for r in (*self.r_base, *self.r_arm)):
-            raise PlannerError("every input weight in r_base and r_arm must be > 0 (the QP needs H > 0)")
+        if not all(r > 0 for r in (*self.r_base, *self.r_arm, self.r_base_vy)):
+            raise PlannerError(
+                "every input weight in r_base, r_base_vy and r_arm must be > 0 (the QP needs H > 0)"
+            )
+        if self.base_kind is not None:
+            try:
+                base_inputs(self.base_kind)
+            except PlanningError as exc:
+                raise PlannerError(f"wholebody base_kind: {exc}") from None
         for name in ("v_max_mps", "omega_max_radps", "a_max_mps2", "alpha_max_radps2"):
             val = getattr(self, name)
             if val is not None and not val > 0:
@@ -161,20 +183,27 @@ class WholeBodyConfig:
 class WholeBodyLimits:
     """Box and rate limits of the stacked QP, resolved from the config and the robot."""
 
-    u_lower: np.ndarray  # (9,) lower input bounds (v m/s, ω rad/s, q̇ rad/s)
-    u_upper: np.ndarray  # (9,)
+    u_lower: np.ndarray  # (nu,) lower input bounds (v m/s, ω rad/s, q̇ rad/s); omni: (vx, vy, ω, q̇)
+    u_upper: np.ndarray  # (nu,)
     q_lower: np.ndarray  # (7,) joint position bounds the plan keeps [rad], margins applied
     q_upper: np.ndarray  # (7,)
-    dvw_max: np.ndarray  # (2,) largest change of (v, ω) over one step: (a_max, α_max) · dt
+    dvw_max: np.ndarray  # (n_base,) largest change of the base inputs over one step: (a_max, α_max) · dt
 
     @classmethod
-    def resolve(cls, config: WholeBodyConfig, robot: Robot) -> WholeBodyLimits:
+    def resolve(cls, config: WholeBodyConfig, robot: Robot, n_base: int = 2) -> WholeBodyLimits:
+        """The limits of a base with `n_base` inputs (2: unicycle; 3: omni, planar limits as the square
+        inscribed in their disc)."""
         b = robot.base
         v_max = config.v_max_mps if config.v_max_mps is not None else b.v_max_mps
         w_max = config.omega_max_radps if config.omega_max_radps is not None else b.omega_max_radps
         a_max = config.a_max_mps2 if config.a_max_mps2 is not None else b.a_max_mps2
         al_max = config.alpha_max_radps2 if config.alpha_max_radps2 is not None else b.alpha_max_radps2
-        u_upper = np.concatenate(([v_max, w_max], config.qd_limit_scale * robot.qd_max))
+        if n_base == 3:
+            s = 1.0 / np.sqrt(2.0)
+            base_upper, base_rate = [s * v_max, s * v_max, w_max], [s * a_max, s * a_max, al_max]
+        else:
+            base_upper, base_rate = [v_max, w_max], [a_max, al_max]
+        u_upper = np.concatenate((base_upper, config.qd_limit_scale * robot.qd_max))
         margin = config.joint_limit_margin_rad
         q_lower, q_upper = robot.q_lower + margin, robot.q_upper - margin
         if np.any(q_lower >= q_upper):
@@ -184,7 +213,7 @@ class WholeBodyLimits:
             u_upper=u_upper,
             q_lower=q_lower,
             q_upper=q_upper,
-            dvw_max=np.array([a_max, al_max]) * config.dt_s,
+            dvw_max=np.array(base_rate) * config.dt_s,
         )
 
 
@@ -195,11 +224,16 @@ EeReference = Callable[[float], np.ndarray] | np.ndarray
 class WholeBodyLinearization:
     """The nominal trajectory a QP was built around, and the EE error model along it."""
 
-    inputs: np.ndarray  # (N, 9) nominal inputs Ū
+    inputs: np.ndarray  # (N, nu) nominal inputs Ū (nu = n_base + 7)
     base: np.ndarray  # (N+1, 3) nominal base rollout, row 0 measured
     q: np.ndarray  # (N+1, 7) nominal joint rollout, row 0 measured
     ee_error: np.ndarray  # (N+1, 6) EE errors along the nominal (position m, quaternion distance)
-    ee_error_jac: np.ndarray  # (N, 6, 9N) ∂e_{k+1}/∂U through the condensed rollout
+    ee_error_jac: np.ndarray  # (N, 6, nu·N) ∂e_{k+1}/∂U through the condensed rollout
+
+    @property
+    def n_base(self) -> int:
+        """Base inputs per step: 2 (v, ω) or 3 (vx, vy, ω)."""
+        return self.inputs.shape[1] - N_ARM
 
 
 @dataclass(frozen=True)
@@ -220,6 +254,7 @@ class WholeBodyPlan:
     problem: QpProblem | None = None  # the last QP of the tick
     solution: QpSolution | None = None
     linearization: WholeBodyLinearization | None = field(default=None, repr=False)
+    vy: float = 0.0  # base sideways speed command for now (base frame y) [m/s]: an omni base's; 0 otherwise
 
     @property
     def ok(self) -> bool:
@@ -237,8 +272,10 @@ def stage_weights(config: WholeBodyConfig) -> np.ndarray:
     return w
 
 
-def input_weights(config: WholeBodyConfig) -> np.ndarray:
-    """Diagonal of R (9,), (v, ω, q̇ × 7)."""
+def input_weights(config: WholeBodyConfig, n_base: int = 2) -> np.ndarray:
+    """Diagonal of R (nu,): (v, ω, q̇ × 7), or (vx, vy, ω, q̇ × 7) on an omni base (n_base = 3)."""
+    if n_base == 3:
+        return np.array([config.r_base[0], config.r_base_vy, config.r_base[1], *config.r_arm])
     return np.array([*config.r_base, *config.r_arm])
 
 
@@ -268,30 +305,34 @@ def linearize(
     inputs: np.ndarray,
     dt_s: float,
 ) -> WholeBodyLinearization:
-    """Roll the nominal inputs out from (base0, q0) and linearize the EE errors along it (pure)."""
-    n = len(inputs)
-    base, q = rollout(base0, q0, inputs, dt_s)
-    S = state_sensitivity(base, inputs, dt_s).reshape(n, NX, n * NU)  # (N, 10, 9N)
+    """Roll the nominal inputs (N, n_base + 7) out from (base0, q0) and linearize the EE errors along it."""
+    n, nu = inputs.shape
+    nb = nu - N_ARM
+    base, q = rollout(base0, q0, inputs, dt_s, nb)
+    S = state_sensitivity(base, inputs, dt_s, nb).reshape(n, NX, n * nu)  # (N, 10, nu·N)
     errors = np.empty((n + 1, 6))
     errors[0] = kin.ee_error(base[0], q[0], refs[0])
     E = np.empty((n, 6, NX))
     for k in range(n):
         errors[k + 1], E[k] = kin.ee_error_jacobian(base[k + 1], q[k + 1], refs[k + 1])
-    ES = np.einsum("kab,kbj->kaj", E, S)  # (N, 6, 9N)
+    ES = np.einsum("kab,kbj->kaj", E, S)  # (N, 6, nu·N)
     return WholeBodyLinearization(inputs=inputs, base=base, q=q, ee_error=errors, ee_error_jac=ES)
 
 
-def constraint_matrix(n_steps: int, dt_s: float) -> np.ndarray:
-    """C (9N, 9N): per step k, rows (v_k − v_{k−1}, ω_k − ω_{k−1}, q_{k+1} − q_0 = dt Σ_{j≤k} q̇_j)."""
-    n = n_steps
-    C = np.zeros((n, NU, n, NU))
+def constraint_matrix(n_steps: int, dt_s: float, n_base: int = 2) -> np.ndarray:
+    """C (nu·N, nu·N): per step k, rows (each base input's change from step k−1, e.g. v_k − v_{k−1},
+    ω_k − ω_{k−1}; then q_{k+1} − q_0 = dt Σ_{j≤k} q̇_j)."""
+    n, nb = n_steps, n_base
+    nu = nb + N_ARM
+    C = np.zeros((n, nu, n, nu))
     for k in range(n):
-        C[k, 0, k, 0] = C[k, 1, k, 1] = 1.0
-        if k > 0:
-            C[k, 0, k - 1, 0] = C[k, 1, k - 1, 1] = -1.0
+        for i in range(nb):
+            C[k, i, k, i] = 1.0
+            if k > 0:
+                C[k, i, k - 1, i] = -1.0
         for j in range(k + 1):
-            C[k, 2:, j, 2:] = dt_s * np.eye(7)
-    return C.reshape(n * NU, n * NU)
+            C[k, nb:, j, nb:] = dt_s * np.eye(N_ARM)
+    return C.reshape(n * nu, n * nu)
 
 
 def build_qp(
@@ -307,12 +348,14 @@ def build_qp(
 
     EE errors e_{k+1}(U) ≈ ē_{k+1} + ES_k (U − Ū); cost ½ Σ_k e_kᵀ W_k e_k + ½ dt Σ_k u_kᵀ R u_k, so
     H = Σ_k ES_kᵀ W_k ES_k + dt·diag(R) and g = Σ_k ES_kᵀ W_k (ē_k − ES_k Ū). Rows of C (per step): the
-    change of (v, ω) from the step before (from `v_omega_prev` at k = 0) within ±dvw_max, and q_{k+1}
+    change of the base inputs (v, ω) (omni: (vx, vy, ω)) from the step before (from `v_omega_prev` at
+    k = 0) within ±dvw_max, and q_{k+1}
     within the joint bounds (widened to contain q_0 when q_0 is outside, so holding still stays feasible).
     """
-    n = len(lin.inputs)
+    n, nu = lin.inputs.shape
+    nb = nu - N_ARM
     U_nom = lin.inputs.reshape(-1)
-    ES = lin.ee_error_jac  # (N, 6, 9N)
+    ES = lin.ee_error_jac  # (N, 6, nu·N)
     W = weights[1:]  # (N, 6): the k = 0 term does not depend on U
     WES = W[:, :, None] * ES
     H = np.einsum("kaj,kai->ji", ES, WES) + dt_s * np.diag(np.tile(r_diag, n))
@@ -323,17 +366,17 @@ def build_qp(
     q0 = lin.q[0]
     q_lo = np.minimum(limits.q_lower, q0) - q0
     q_hi = np.maximum(limits.q_upper, q0) - q0
-    vw_prev = np.clip(v_omega_prev, limits.u_lower[:2], limits.u_upper[:2])
-    lo = np.empty((n, NU))
-    hi = np.empty((n, NU))
-    lo[:, :2], hi[:, :2] = -limits.dvw_max, limits.dvw_max
-    lo[0, :2] += vw_prev
-    hi[0, :2] += vw_prev
-    lo[:, 2:], hi[:, 2:] = q_lo, q_hi
+    vw_prev = np.clip(v_omega_prev, limits.u_lower[:nb], limits.u_upper[:nb])
+    lo = np.empty((n, nu))
+    hi = np.empty((n, nu))
+    lo[:, :nb], hi[:, :nb] = -limits.dvw_max, limits.dvw_max
+    lo[0, :nb] += vw_prev
+    hi[0, :nb] += vw_prev
+    lo[:, nb:], hi[:, nb:] = q_lo, q_hi
     return QpProblem(
         H=H,
         g=g,
-        A=np.zeros((0, n * NU)),
+        A=np.zeros((0, n * nu)),
         b=np.zeros(0),
         C=C,
         l=lo.reshape(-1),
@@ -346,7 +389,7 @@ def build_qp(
 def evaluate_cost(
     lin_errors: np.ndarray, inputs: np.ndarray, weights: np.ndarray, r_diag: np.ndarray, dt_s: float
 ) -> dict[str, float]:
-    """OCS2's cost of a plan by term: EE errors (N+1, 6) along its rollout and its inputs (N, 9)."""
+    """OCS2's cost of a plan by term: EE errors (N+1, 6) along its rollout and its inputs (N, nu)."""
     pos = 0.5 * float(np.sum(weights[:, :3] * lin_errors[:, :3] ** 2))
     rot = 0.5 * float(np.sum(weights[:, 3:] * lin_errors[:, 3:] ** 2))
     inp = 0.5 * dt_s * float(np.sum(r_diag * inputs**2))
@@ -371,10 +414,13 @@ class WholeBodyMpc:
         self.config = config or WholeBodyConfig()
         self.robot = robot or load_robot()
         self.kin = WholeBodyKinematics(self.robot)
-        self.limits = WholeBodyLimits.resolve(self.config, self.robot)
+        self.base_kind = self.config.base_kind or self.robot.base.kind
+        self.n_base = base_inputs(self.base_kind)  # 2: (v, ω); 3: (vx, vy, ω)
+        self.nu = self.n_base + N_ARM
+        self.limits = WholeBodyLimits.resolve(self.config, self.robot, self.n_base)
         self.weights = stage_weights(self.config)
-        self.r_diag = input_weights(self.config)
-        self.C = constraint_matrix(self.config.horizon_steps, self.config.dt_s)
+        self.r_diag = input_weights(self.config, self.n_base)
+        self.C = constraint_matrix(self.config.horizon_steps, self.config.dt_s, self.n_base)
         self.solver = ProxQpSolver(
             eps_abs=self.config.eps_abs,
             max_iter=self.config.max_qp_iterations,
@@ -389,22 +435,22 @@ class WholeBodyMpc:
         self._prev_z: np.ndarray | None = None
         self._prev_z_box: np.ndarray | None = None
         self._prev_t_s: float | None = None
-        self._last_command = np.zeros(2)
+        self._last_command = np.zeros(self.n_base)
 
     def _nominal(self, t_s: float, v_omega_prev: np.ndarray) -> tuple[np.ndarray, WarmStart | None]:
-        n = self.config.horizon_steps
+        n, nu, nb = self.config.horizon_steps, self.nu, self.n_base
         idx = None
         if self._prev_inputs is not None and self._prev_t_s is not None:
             idx = shift_index(self._prev_t_s, t_s, n, self.config.dt_s)
         if idx is None:
-            U = np.zeros((n, NU))
-            U[:, :2] = np.clip(v_omega_prev, self.limits.u_lower[:2], self.limits.u_upper[:2])
+            U = np.zeros((n, nu))
+            U[:, :nb] = np.clip(v_omega_prev, self.limits.u_lower[:nb], self.limits.u_upper[:nb])
             return U, None
         U = np.clip(self._prev_inputs[idx], self.limits.u_lower, self.limits.u_upper)
         warm = WarmStart(
             x=U.reshape(-1),
-            z=self._prev_z.reshape(n, NU)[idx].reshape(-1),
-            z_box=self._prev_z_box.reshape(n, NU)[idx].reshape(-1),
+            z=self._prev_z.reshape(n, nu)[idx].reshape(-1),
+            z_box=self._prev_z_box.reshape(n, nu)[idx].reshape(-1),
         )
         return U, warm
 
@@ -419,7 +465,7 @@ class WholeBodyMpc:
         """One tick: plan from the measured base pose (x m, y m, yaw rad) and joint angles q (7,) rad.
 
         `ee_reference`: T_world_ee over time, a callable t [s] -> (4, 4) or an array (N+1, 4, 4) at
-        t_s + k dt. `base_velocity` (v m/s, ω rad/s), when measured, anchors the acceleration limit of the
+        t_s + k dt. `base_velocity` (v m/s, ω rad/s), or (vx, vy, ω) on an omni base, when measured, anchors the acceleration limit of the
         first step; otherwise the last command does.
         """
         t_start = time.perf_counter()
@@ -433,8 +479,11 @@ class WholeBodyMpc:
             v_omega_prev = self._last_command.copy()
         else:
             v_omega_prev = np.asarray(base_velocity, dtype=np.float64)
-            if v_omega_prev.shape != (2,) or not np.all(np.isfinite(v_omega_prev)):
-                raise PlannerError(f"base_velocity must be (v m/s, ω rad/s), got {v_omega_prev!r}")
+            if v_omega_prev.shape != (self.n_base,) or not np.all(np.isfinite(v_omega_prev)):
+                want = "(vx m/s, vy m/s, ω rad/s)" if self.n_base == 3 else "(v m/s, ω rad/s)"
+                raise PlannerError(
+                    f"base_velocity must be {want} on a {self.base_kind} base, got {v_omega_prev!r}"
+                )
         refs = reference_poses(ee_reference, float(t_s), n, dt)
 
         U, warm = self._nominal(float(t_s), v_omega_prev)
@@ -452,7 +501,7 @@ class WholeBodyMpc:
             solve_ms += solution.solve_ms
             if not solution.found:
                 break
-            U = solution.x.reshape(n, NU)
+            U = solution.x.reshape(n, self.nu)
             warm = WarmStart(x=solution.x, z=solution.z, z_box=solution.z_box)
 
         if solution is None or not solution.found:
@@ -460,18 +509,19 @@ class WholeBodyMpc:
                 base0, q0, refs, v_omega_prev, float(t_s), t_start, solve_ms, problem, solution
             )
 
-        base, qs = rollout(base0, q0, U, dt)
+        base, qs = rollout(base0, q0, U, dt, self.n_base)
         errors = np.stack([self.kin.ee_error(base[k], qs[k], refs[k]) for k in range(n + 1)])
         self._prev_inputs = U.copy()
         self._prev_z = solution.z.copy()
         self._prev_z_box = solution.z_box.copy()
         self._prev_t_s = float(t_s)
-        self._last_command = U[0, :2].copy()
+        self._last_command = U[0, : self.n_base].copy()
         return WholeBodyPlan(
             v=float(U[0, 0]),
-            omega=float(U[0, 1]),
+            omega=float(U[0, self.n_base - 1]),
+            vy=float(U[0, 1]) if self.n_base == 3 else 0.0,
             q_plan=qs[1:],
-            qd_plan=U[:, 2:].copy(),
+            qd_plan=U[:, self.n_base :].copy(),
             base_plan=base[1:],
             t_plan_s=float(t_s) + dt * np.arange(1, n + 1),
             status="solved",
@@ -498,21 +548,23 @@ class WholeBodyMpc:
     ) -> WholeBodyPlan:
         """A safe plan after a failed solve: the base brakes at its limits, the joints hold still."""
         n, dt = self.config.horizon_steps, self.config.dt_s
-        U = np.zeros((n, NU))
-        vw = np.clip(v_omega_prev, self.limits.u_lower[:2], self.limits.u_upper[:2])
+        nb = self.n_base
+        U = np.zeros((n, self.nu))
+        vw = np.clip(v_omega_prev, self.limits.u_lower[:nb], self.limits.u_upper[:nb])
         for k in range(n):
             vw = np.sign(vw) * np.maximum(np.abs(vw) - self.limits.dvw_max, 0.0)
-            U[k, :2] = vw
-        base, qs = rollout(base0, q0, U, dt)
+            U[k, :nb] = vw
+        base, qs = rollout(base0, q0, U, dt, self.n_base)
         errors = np.stack([self.kin.ee_error(base[k], qs[k], refs[k]) for k in range(n + 1)])
         self.reset()
-        self._last_command = U[0, :2].copy()
+        self._last_command = U[0, : self.n_base].copy()
         status = solution.status if solution is not None else "not_run"
         return WholeBodyPlan(
             v=float(U[0, 0]),
-            omega=float(U[0, 1]),
+            omega=float(U[0, self.n_base - 1]),
+            vy=float(U[0, 1]) if self.n_base == 3 else 0.0,
             q_plan=qs[1:],
-            qd_plan=U[:, 2:].copy(),
+            qd_plan=U[:, self.n_base :].copy(),
             base_plan=base[1:],
             t_plan_s=t_s + dt * np.arange(1, n + 1),
             status=status,

@@ -8,6 +8,10 @@ yaẇ = ω, q̇ = input). Discretized at the MPC step dt:
   yaw⁺ = yaw + ω dt (the rule `services/planning/dynamics.py` uses, so both planners predict the base alike);
 * joints: q⁺ = q + q̇ dt (exact for a zero-order hold on q̇).
 
+On an omni base (robot base kind "omni") the base input is (vx, vy, ω), base frame, and the base steps by the
+holonomic midpoint rule of services.planning.dynamics (`omni_step`): u = (vx, vy, ω, q̇_1..q̇_7) (10,). The
+functions below take `n_base` (base inputs: 2, the unicycle, by default; 3, the omni base; `base_inputs`).
+
 EE in the world: T_world_ee = T_world_base(x, y, yaw) · T_base_armbase · fk(q). Its error against a
 reference pose is OCS2's `EndEffectorConstraint`: position p_ee − p_ref (3,) and the quaternion distance
 vec(q_ref ⊗ q_ee⁻¹) (3,) (`ocs2_robotic_tools` `quaternionDistance`; ≈ half the rotation vector from the
@@ -19,13 +23,34 @@ from __future__ import annotations
 
 import numpy as np
 
+from services.planning.dynamics import OMNI, base_model
 from sim.kinematics import ArmKinematics, T_world_base
 from sim.robot import Robot
 from sim.trajectory import matrix_to_quat
 
 NX = 10  # (x, y, yaw, q1..q7)
-NU = 9  # (v, ω, qd1..qd7)
+NU = 9  # (v, ω, qd1..qd7) on the unicycle; (vx, vy, ω, qd1..qd7) = 10 on an omni base
 N_ARM = 7
+
+
+def base_inputs(kind: str) -> int:
+    """How many base inputs a robot base kind has: 2 (v, ω) for skid-steer and diff-drive, 3 (vx, vy, ω)
+    for omni; PlanningError naming the valid kinds otherwise."""
+    return base_model(kind).nu
+
+
+def base_step(base_xy_yaw: np.ndarray, u_base: np.ndarray, dt_s: float) -> np.ndarray:
+    """One base step (3,) under the base input (2,) (unicycle) or (3,) (omni)."""
+    if len(u_base) == 3:
+        return OMNI.step(base_xy_yaw, u_base, dt_s)
+    return unicycle_step(base_xy_yaw, u_base, dt_s)
+
+
+def base_jacobians(base_xy_yaw: np.ndarray, u_base: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """A (3, 3) and B (3, n_base) of `base_step`."""
+    if len(u_base) == 3:
+        return OMNI.jacobians(base_xy_yaw, u_base, dt_s)
+    return unicycle_jacobians(base_xy_yaw, u_base, dt_s)
 
 
 def unicycle_step(base_xy_yaw: np.ndarray, v_omega: np.ndarray, dt_s: float) -> np.ndarray:
@@ -57,37 +82,39 @@ def unicycle_jacobians(
 
 
 def rollout(
-    base0: np.ndarray, q0: np.ndarray, inputs: np.ndarray, dt_s: float
+    base0: np.ndarray, q0: np.ndarray, inputs: np.ndarray, dt_s: float, n_base: int = 2
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Base poses (N+1, 3) and joint angles (N+1, 7) from (base0, q0) under inputs (N, 9); row 0 is now."""
+    """Base poses (N+1, 3) and joint angles (N+1, 7) from (base0, q0) under inputs (N, n_base + 7); row 0
+    is now."""
     inputs = np.asarray(inputs, dtype=np.float64)
     n = len(inputs)
     base = np.empty((n + 1, 3))
     base[0] = base0
     for k in range(n):
-        base[k + 1] = unicycle_step(base[k], inputs[k, :2], dt_s)
+        base[k + 1] = base_step(base[k], inputs[k, :n_base], dt_s)
     q = np.empty((n + 1, N_ARM))
     q[0] = q0
-    q[1:] = q0 + dt_s * np.cumsum(inputs[:, 2:], axis=0)
+    q[1:] = q0 + dt_s * np.cumsum(inputs[:, n_base:], axis=0)
     return base, q
 
 
-def state_sensitivity(base: np.ndarray, inputs: np.ndarray, dt_s: float) -> np.ndarray:
-    """S (N, 10, N, 9): S[k, :, j] = ∂s_{k+1}/∂u_j of the rollout linearized along (base, inputs).
+def state_sensitivity(base: np.ndarray, inputs: np.ndarray, dt_s: float, n_base: int = 2) -> np.ndarray:
+    """S (N, 10, N, nu): S[k, :, j] = ∂s_{k+1}/∂u_j of the rollout linearized along (base, inputs).
 
-    `base` (N+1, 3) is the nominal base rollout of `inputs` (N, 9). S[k, :, j] = 0 for j > k (causality).
-    Base rows: G[k] = A_k G[k-1] with the new block B_k; joint rows: dt·I for every j ≤ k (exact).
+    `base` (N+1, 3) is the nominal base rollout of `inputs` (N, nu), nu = n_base + 7. S[k, :, j] = 0 for
+    j > k (causality). Base rows: G[k] = A_k G[k-1] with the new block B_k; joint rows: dt·I for every
+    j ≤ k (exact).
     """
-    n = len(inputs)
-    S = np.zeros((n, NX, n, NU))
+    n, nb = len(inputs), n_base
+    S = np.zeros((n, NX, n, nb + N_ARM))
     for k in range(n):
-        A, B = unicycle_jacobians(base[k], inputs[k, :2], dt_s)
+        A, B = base_jacobians(base[k], inputs[k, :nb], dt_s)
         if k > 0:
-            S[k, :3, :k, :2] = np.einsum("ab,bjc->ajc", A, S[k - 1, :3, :k, :2])
-        S[k, :3, k, :2] = B
+            S[k, :3, :k, :nb] = np.einsum("ab,bjc->ajc", A, S[k - 1, :3, :k, :nb])
+        S[k, :3, k, :nb] = B
     eye = dt_s * np.eye(N_ARM)
     for k in range(n):
-        S[k, 3:, : k + 1, 2:] = eye[:, None, :]
+        S[k, 3:, : k + 1, nb:] = eye[:, None, :]
     return S
 
 

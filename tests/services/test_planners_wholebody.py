@@ -29,6 +29,7 @@ from services.planner.wholebody_model import (
     unicycle_jacobians,
     unicycle_step,
 )
+from services.planning import dynamics as dyn
 from services.planning.qp import ProxQpSolver, QpError, QpProblem, WarmStartMode
 from sim.robot import load_robot
 from sim.trajectory import matrix_to_quat
@@ -504,3 +505,80 @@ def test_config_refuses_unknown_keys_and_bad_values(tmp_path):
     p.write_text("[wholebody]\nhorizon_steps = 20\ndt_s = 0.05\nr_base = [0.1, 0.1]\n")
     cfg = WholeBodyConfig.from_toml(p)
     assert dataclasses.replace(WholeBodyConfig(), horizon_steps=20, dt_s=0.05, r_base=(0.1, 0.1)) == cfg
+
+
+# ---------------------------------------------------------------- the omni base: (vx, vy, ω, q̇)
+
+
+def test_omni_state_sensitivity_matches_finite_differences_of_the_rollout(robot):
+    rng = np.random.default_rng(SEED + 40)
+    n, dt, nu = 8, 0.1, 3 + 7
+    base0, q0 = random_state(rng, robot)
+    U = rng.uniform(-1, 1, (n, nu))
+    base, _ = rollout(base0, q0, U, dt, 3)
+    S = state_sensitivity(base, U, dt, 3).reshape(n, 10, n * nu)
+
+    def states(flat):
+        b, q = rollout(base0, q0, flat.reshape(n, nu), dt, 3)
+        return np.concatenate((b[1:], q[1:]), axis=1)
+
+    np.testing.assert_allclose(S, central_diff(states, U.reshape(-1)), atol=1e-7)
+    for k in range(n):  # the base steps sideways in its own frame: the omni step of the MPC's model
+        np.testing.assert_allclose(base[k + 1], dyn.omni_step(base[k], U[k, :3], dt), atol=1e-15)
+
+
+def test_omni_linearized_ee_errors_match_finite_differences(robot, kin):
+    rng = np.random.default_rng(SEED + 41)
+    n, dt, nu = 5, 0.1, 10
+    base0, q0 = random_state(rng, robot)
+    refs = np.stack([perturbed_reference(rng, kin, base0, q0) for _ in range(n + 1)])
+    U = rng.uniform(-0.5, 0.5, (n, nu))
+    lin = linearize(kin, base0, q0, refs, U, dt)
+    assert lin.n_base == 3 and lin.ee_error_jac.shape == (n, 6, n * nu)
+
+    def errors(flat):
+        return linearize(kin, base0, q0, refs, flat.reshape(n, nu), dt).ee_error[1:]
+
+    np.testing.assert_allclose(lin.ee_error_jac, central_diff(errors, U.reshape(-1)), atol=1e-6)
+
+
+def omni_mpc(robot):
+    return WholeBodyMpc(WholeBodyConfig(base_kind="omni"), robot)
+
+
+@pytest.mark.skipif(
+    not OTHER_SOLVERS, reason="no qpsolvers backend besides proxqp (e.g. pip install quadprog)"
+)
+@pytest.mark.parametrize("solver", OTHER_SOLVERS)
+def test_omni_qp_second_solver_agrees_and_the_step_plans_sideways(robot, solver):
+    mpc = omni_mpc(robot)
+    assert mpc.n_base == 3 and mpc.limits.u_upper.shape == (10,) and mpc.r_diag[1] == 0.05
+    base0, q0 = np.array([0.3, -0.2, 0.4]), robot.q_home.copy()
+    T = mpc.kin.ee_pose(base0, q0)
+    refs = np.repeat(T[None], mpc.config.horizon_steps + 1, axis=0)
+    refs[:, :2, 3] += 1.2 * np.array([-np.sin(0.4), np.cos(0.4)])  # 1.2 m to the base's left
+    plan = mpc.step(base0, q0, refs, 0.0, base_velocity=np.zeros(3))
+    assert plan.ok and plan.vy > 0.05 and abs(plan.vy) > 3 * abs(plan.v) and plan.qd_plan.shape[1] == 7
+    problem, sol = plan.problem, plan.solution
+    other = qpsolvers.Problem(
+        P=problem.H,
+        q=problem.g,
+        G=np.vstack((problem.C, -problem.C)),
+        h=np.concatenate((problem.u, -problem.l)),
+        lb=problem.lb,
+        ub=problem.ub,
+    )
+    res = qpsolvers.solve_problem(other, solver=solver)
+    assert res.found
+    assert np.max(np.abs(res.x - sol.x)) < 1e-5
+    assert abs(problem.objective(res.x) - problem.objective(sol.x)) < 1e-7
+    with pytest.raises(PlannerError, match="base_velocity must be \\(vx m/s, vy m/s"):
+        mpc.step(base0, q0, refs, 0.1, base_velocity=np.zeros(2))
+
+
+def test_omni_base_kind_follows_the_robot_and_an_unknown_kind_is_refused(robot):
+    omni_robot = dataclasses.replace(robot, base=dataclasses.replace(robot.base, kind="omni"))
+    assert WholeBodyMpc(WholeBodyConfig(), omni_robot).n_base == 3
+    assert WholeBodyMpc(WholeBodyConfig(), robot).n_base == 2
+    with pytest.raises(PlannerError, match="base_kind.*'wheels'.*valid: skid_steer, diff_drive, omni"):
+        WholeBodyConfig(base_kind="wheels")
