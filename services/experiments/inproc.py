@@ -176,11 +176,11 @@ class _Planner:
 
     def tick(
         self, msg: pb.RobotState, horizon: Horizon | None
-    ) -> tuple[tuple[float, float], pb.MpcPlan, pb.JointPlan | None]:
+    ) -> tuple[tuple[float, ...], pb.MpcPlan, pb.JointPlan | None]:
         measured_ns = int(msg.header.sim_time_ns)
         out = self.core.tick(msg, horizon, self.delay_ns)
         joint = joint_plan_message(out, measured_ns, self.core.name)
-        return (float(out.v_mps), float(out.omega_radps)), plan_message(out, measured_ns), joint
+        return base_command(out.v_mps, out.omega_radps, out.vy_mps), plan_message(out, measured_ns), joint
 
 
 # ------------------------------------------------------------------------------------------ building

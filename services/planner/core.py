@@ -4,6 +4,7 @@ drives it synchronously; services/planner/service.py is its bus shell."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -39,6 +40,7 @@ class PlannerOutput:
     joint_times_ns: np.ndarray | None = None  # (M,) with joint_q (M, 7), joint_qd (M, 7): wholebody only
     joint_q: np.ndarray | None = None
     joint_qd: np.ndarray | None = None
+    vy_mps: float = 0.0  # sideways speed command (base frame y) [m/s]: the omni wholebody's; 0 otherwise
 
 
 class PlannerCore:
@@ -48,9 +50,17 @@ class PlannerCore:
         name: one of PLANNERS.
         period_s: the control period (the MPC period) [s]: the offset planner's rate limit uses it.
         wholebody_config: a WholeBodyConfig file (default deploy/wholebody.toml).
+        base_kind: the wholebody planner's base model ("skid_steer" | "diff_drive" | "omni"); None: the
+            config's `base_kind`, else the robot's. offset and fixed command (v, ω), which every base takes.
     """
 
-    def __init__(self, name: str, period_s: float, wholebody_config: Path | None = None) -> None:
+    def __init__(
+        self,
+        name: str,
+        period_s: float,
+        wholebody_config: Path | None = None,
+        base_kind: str | None = None,
+    ) -> None:
         if name not in PLANNERS:
             raise ServicesError(f"planner {name!r} is not served here; valid: {', '.join(PLANNERS)}")
         if not period_s > 0:
@@ -66,9 +76,16 @@ class PlannerCore:
                 if wholebody_config
                 else WholeBodyConfig.from_toml()
             )
+            if base_kind is not None:
+                config = dataclasses.replace(config, base_kind=base_kind)
             self.wholebody = self.entry(config)
+        # the base model of the commands: the wholebody's (unicycle or omni); (v, ω) for offset and fixed
+        self.model = (
+            dynamics.base_model(self.wholebody.base_kind) if self.wholebody is not None else dynamics.UNICYCLE
+        )
         self._prev = (0.0, 0.0)
-        self._last_cmd = np.zeros(2)  # (v, omega) the sim applies until a tick's command takes effect
+        # the base input (v, ω) or (vx, vy, ω) the sim applies until a tick's command takes effect
+        self._last_cmd = np.zeros(self.model.nu)
 
     @property
     def reach_ns(self) -> int:
@@ -78,7 +95,7 @@ class PlannerCore:
 
     def reset(self) -> None:
         self._prev = (0.0, 0.0)
-        self._last_cmd = np.zeros(2)
+        self._last_cmd = np.zeros(self.model.nu)
         if self.wholebody is not None:
             self.wholebody.reset()
 
@@ -94,13 +111,13 @@ class PlannerCore:
         q: np.ndarray,
         ee: EeHorizon | None,
     ) -> PlannerOutput:
-        """Plan from the base pose (x m, y m, yaw rad) and twist (v m/s, ω rad/s), the joint angles q (7,)
-        [rad], at sim time stamp_ns, toward the EE reference `ee`."""
+        """Plan from the base pose (x m, y m, yaw rad) and twist (v m/s, ω rad/s; (vx, vy, ω) for the omni
+        wholebody), the joint angles q (7,) [rad], at sim time stamp_ns, toward the EE reference `ee`."""
         t0 = time.perf_counter()
         base = np.asarray(base_xy_yaw, dtype=np.float64)
         twist = np.asarray(base_twist, dtype=np.float64)
         q = np.asarray(q, dtype=np.float64)
-        if base.shape != (3,) or twist.shape != (2,) or q.shape != (7,):
+        if base.shape != (3,) or twist.shape != (self.model.nu,) or q.shape != (7,):
             return self._held("refused", f"bad_state: shapes {base.shape}, {twist.shape}, {q.shape}", t0)
         if not (np.all(np.isfinite(base)) and np.all(np.isfinite(twist)) and np.all(np.isfinite(q))):
             return self._held("refused", "bad_state: not finite", t0)
@@ -132,10 +149,10 @@ class PlannerCore:
         rates), toward the horizon extended over the planner's reach; `step` plans it."""
         stamp = int(msg.header.sim_time_ns) + delay_ns
         base = np.array([msg.base_x, msg.base_y, msg.base_yaw])
-        twist = np.array([msg.base_v, msg.base_omega])
+        twist = self.model.input_from_twist(msg.base_v, msg.base_v_lateral, msg.base_omega)
         q = np.array(msg.q) if len(msg.q) == 7 else np.full(7, np.nan)
         if delay_ns and np.all(np.isfinite(base)):
-            base = dynamics.step(base, self._last_cmd, delay_ns * 1e-9)
+            base = self.model.step(base, self._last_cmd, delay_ns * 1e-9)
             twist = self._last_cmd.copy()
             if len(msg.qd) == 7:
                 q = q + np.array(msg.qd) * (delay_ns * 1e-9)
@@ -143,7 +160,7 @@ class PlannerCore:
         if horizon is not None:
             ee = horizon.extended(stamp + self.reach_ns, 100_000_000)
         out = self.step(stamp, base, twist, q, ee)
-        self._last_cmd = np.array([float(out.v_mps), float(out.omega_radps)])
+        self._last_cmd = self.model.input_from_twist(out.v_mps, out.vy_mps, out.omega_radps)
         return out
 
     def _wholebody(
@@ -165,6 +182,7 @@ class PlannerCore:
             "" if plan.ok else f"qp {plan.status}",
             solve_ms=plan.solve_ms,
             cost_terms=dict(plan.cost_terms),
+            vy_mps=plan.vy,
         )
         out.base_plan = np.vstack((base[None], plan.base_plan))
         out.base_times_ns = times
@@ -191,6 +209,8 @@ def plan_message(out: PlannerOutput, stamp_ns: int) -> pb.MpcPlan:
     msg.sim_time_ns.extend(int(t) for t in out.base_times_ns)
     msg.v.append(float(out.v_mps))
     msg.omega.append(float(out.omega_radps))
+    if out.vy_mps != 0.0:  # an omni base's command; a unicycle's plan has no vy
+        msg.vy.append(float(out.vy_mps))
     for name, value in out.cost_terms.items():
         if math.isfinite(value):
             msg.cost_terms[name] = float(value)

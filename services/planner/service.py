@@ -100,7 +100,9 @@ class PlannerService(PlannerShell):
         joint = joint_plan_message(out, measured_ns, self.core.name)
         if joint is not None:  # before the command: the arm has it before the sim's next tick
             self._joint_pub.put(joint)
-        cmd = pb.BaseCmd(v=float(out.v_mps), omega=float(out.omega_radps), for_tick=int(msg.tick))
+        cmd = pb.BaseCmd(
+            v=float(out.v_mps), omega=float(out.omega_radps), vy=float(out.vy_mps), for_tick=int(msg.tick)
+        )
         cmd.header.sim_time_ns = measured_ns
         self._cmd_pub.put(cmd)
         self._plan_pub.put(plan_message(out, measured_ns))

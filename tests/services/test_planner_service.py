@@ -26,6 +26,7 @@ from services.arm.core import (
     joint_plan_from_msg,
 )
 from services.errors import ServicesError
+from services.planner.core import plan_message
 from services.planner.service import PlannerCore, PlannerServiceConfig, add_arguments, joint_plan_message
 from services.planning import dynamics
 from services.planning.horizon import EeHorizon, Horizon
@@ -196,6 +197,38 @@ def test_planner_core_tick_plans_from_the_state_predicted_under_the_last_command
     # no horizon: refused, and the base held
     held = core.tick(msg, None, delay_ns)
     assert (held.status, held.reason, held.v_mps) == ("refused", "no_ee_horizon", 0.0)
+
+
+def test_omni_wholebody_core_ticks_with_the_sideways_speed_and_sends_it():
+    """base_kind="omni": the state's base_v_lateral is the measured vy, the delay is predicted under the
+    last (vx, vy, ω), and the command and its plan message carry vy."""
+    delay_ns = 50_000_000
+    core = PlannerCore("wholebody", period_s=0.05, base_kind="omni")
+    assert core.model is dynamics.OMNI and core.wholebody.n_base == 3
+    ee = _horizon(0)
+    T = ee.T_world_ee.copy()
+    T[:, 1, 3] += 0.8  # the EE reference 0.8 m to the base's left (world y; the Scout starts at yaw 0)
+    first = core.tick(
+        _state_msg(0, SC.base_start, (0.0, 0.0), SC.q_start, np.zeros(7)),
+        Horizon(0, EeHorizon(ee.sim_time_ns, T), np.zeros(3)),
+        delay_ns,
+    )
+    assert first.status == "solved" and first.vy_mps > 0.01
+    np.testing.assert_array_equal(core._last_cmd, [first.v_mps, first.vy_mps, first.omega_radps])
+    msg = plan_message(first, 0)
+    assert list(msg.vy) == [first.vy_mps] and list(msg.omega) == [first.omega_radps]
+    refused = core.step(0, SC.base_start, np.zeros(2), SC.q_start, ee)  # a (v, ω) twist for an omni base
+    assert refused.status == "refused" and refused.reason.startswith("bad_state: shapes")
+    # the sideways speed measured (base_v_lateral) anchors the first step's rate limit
+    core.reset()
+    state = _state_msg(0, SC.base_start, (0.0, 0.0), SC.q_start, np.zeros(7))
+    state.base_v_lateral = 0.3
+    out = core.tick(state, Horizon(0, ee, np.zeros(3)))
+    dv_max = core.wholebody.limits.dvw_max[1]
+    assert out.status == "solved" and abs(out.vy_mps - 0.3) <= dv_max + 1e-6  # QP tolerance 1e-6
+    unicycle = PlannerCore("wholebody", period_s=0.05)
+    assert unicycle.model is dynamics.UNICYCLE and len(plan_message(unicycle.step(
+        0, SC.base_start, np.zeros(2), SC.q_start, ee), 0).vy) == 0  # fmt: skip
 
 
 # ------------------------------------------------------------------------------------------ closed loops
