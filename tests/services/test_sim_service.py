@@ -107,7 +107,9 @@ def test_bad_commands_over_the_bus_are_never_applied(tmp_path):
         [0.0] * 5,
         [-1e9, 0, 0, 0, 0, 0, 0],
     ]
-    bad_cmds = [(float("nan"), 0.0), (50.0, 0.0), (0.0, float("-inf")), (0.1, 30.0)]
+    # (v, ω, vy): the last is sideways, refused by the Scout (skid-steer) with its base kind named
+    bad_cmds = [(float("nan"), 0.0, 0.0), (50.0, 0.0, 0.0), (0.0, float("-inf"), 0.0), (0.1, 30.0, 0.0)]
+    bad_cmds.append((0.1, 0.0, 0.2))
     seen: list[pb.RobotState] = []
     lock = threading.Lock()
     with open_session(bus.config()) as session:
@@ -125,7 +127,7 @@ def test_bad_commands_over_the_bus_are_never_applied(tmp_path):
             # takes (out of range) the core clamps, and the good one after them is then a stale duplicate
             if k % 50 == 0:
                 cmd = bad_cmds[(k // 50) % len(bad_cmds)]
-                cq.put(pb.BaseCmd(v=cmd[0], omega=cmd[1], for_tick=k).SerializeToString())
+                cq.put(pb.BaseCmd(v=cmd[0], omega=cmd[1], vy=cmd[2], for_tick=k).SerializeToString())
                 cq.put(pb.BaseCmd(v=0.1, omega=0.0, for_tick=k).SerializeToString())
             if k % 97 == 5:
                 tq.put(b"\xff\x00 not protobuf")  # undecodable: counted, dropped
@@ -152,6 +154,7 @@ def test_bad_commands_over_the_bus_are_never_applied(tmp_path):
     for why in ("not_finite", "length", "huge", "decode"):  # never reach the core
         assert c[f"bad_input/{why}@{torque_key}"] > 0, (why, c)
     assert c[f"bad_input/not_finite@{cmd_key}"] > 0
+    assert c[f"bad_input/bad_value@{cmd_key}"] > 0  # vy for a skid-steer base
     with lock:
         msgs = list(seen)
     assert msgs[-1].tick == 600
