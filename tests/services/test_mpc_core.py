@@ -17,6 +17,7 @@ from services.planning.errors import PlanningError
 from services.planning.horizon import EeHorizon
 from services.planning.irm_guide import AnalyticIrm, BackendIrm, IrmGuide
 from services.planning.qp import ProxQpSolver
+from sim.physics import SimCore, base_command
 from sim.robot import load_robot
 from sim.scenario import load_scenario
 
@@ -383,3 +384,26 @@ def test_omni_plan_message_carries_vy_and_the_unicycle_one_none():
     # the measured sideways speed is the state's base_v_lateral, the omni base's vy
     state = pb.RobotState(base_v=0.1, base_omega=0.2, base_v_lateral=0.3)
     assert state_from_msg(state).vy_mps == 0.3
+
+
+def test_omni_core_drives_the_sims_omni_base_sideways():
+    """The omni MPC in a loop with the MuJoCo base (SimCore, base kind omni; the arm holds), at 10 Hz."""
+    omni_robot = dataclasses.replace(ROBOT, base=dataclasses.replace(ROBOT.base, kind="omni"))
+    core = MpcCore(MpcConfig(), omni_robot.base, ROBOT.model_hash)
+    start = np.array([0.0, 0.0, 0.2])
+    sim = SimCore(robot=omni_robot, base_start=start)
+    goal = start + [-0.5 * np.sin(0.2), 0.5 * np.cos(0.2), 0.0]  # 0.5 m to the base's left
+    src, st = _held_reference(goal), sim.state
+    for k in range(12_000):
+        cmd = None
+        if k % 100 == 0:
+            measured = BaseState(
+                st.sim_time_ns, *st.base_pose, st.base_v_mps, st.base_omega_radps, st.base_v_lateral_mps
+            )
+            plan = core.step(measured, horizon(st.sim_time_ns), src)
+            assert plan.status == "solved", (k, plan.status)
+            v, vy, omega = plan.cmd_twist
+            cmd = base_command(v, omega, vy)
+        st = sim.step(None, cmd)
+    assert sim.counters.base_rejected == 0 and sim.counters.base_clamped == 0
+    np.testing.assert_allclose(st.base_pose, goal, atol=0.02)
