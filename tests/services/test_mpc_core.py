@@ -14,7 +14,7 @@ from services.mpc.messages import plan_to_msg, state_from_msg
 from services.mpc.obstacles import ObstacleMap
 from services.planning import dynamics as dyn
 from services.planning.errors import PlanningError
-from services.planning.horizon import EeHorizon
+from services.planning.horizon import EeHorizon, Horizon
 from services.planning.irm_guide import AnalyticIrm, BackendIrm, IrmGuide
 from services.planning.qp import ProxQpSolver
 from sim.physics import SimCore, base_command
@@ -407,3 +407,22 @@ def test_omni_core_drives_the_sims_omni_base_sideways():
         st = sim.step(None, cmd)
     assert sim.counters.base_rejected == 0 and sim.counters.base_clamped == 0
     np.testing.assert_allclose(st.base_pose, goal, atol=0.02)
+
+
+def test_omni_refusals_brake_all_three_inputs_and_the_delay_is_predicted_under_vy():
+    core = MpcCore(MpcConfig(), ROBOT.base, ROBOT.model_hash, base_kind="omni", cmd_delay_ns=50_000_000)
+    goal = SCENARIO.base_start + [0.0, 0.6, 0.0]
+    x0 = SCENARIO.base_start
+    start = core.begin(BaseState(0, *x0), Horizon(0, horizon(0), np.zeros(3)), 0)
+    plan = core.finish(_held_reference(goal))
+    assert plan.ok and plan.cmd[1] > 0
+    # the next tick plans from the state rolled forward 50 ms under that (vx, vy, ω)
+    start = core.begin(BaseState(100_000_000, *x0), Horizon(0, horizon(0), np.zeros(3)), 100_000_000)
+    np.testing.assert_allclose(start.state.pose, dyn.omni_step(x0, plan.cmd, 0.05))
+    assert (start.state.v_mps, start.state.vy_mps, start.state.omega_radps) == plan.cmd_twist
+    core.finish(_held_reference(goal))
+    held = core.step(BaseState(200_000_000, np.nan, 0.0, 0.0), horizon(0))
+    assert held.status == "refused" and held.reason == "bad_state" and held.inputs.shape == (core.n_steps, 3)
+    assert np.all(np.abs(held.inputs[-1]) == 0) and np.all(
+        np.abs(np.diff(held.inputs, axis=0)) <= core.bounds.du_max + 1e-12
+    )
