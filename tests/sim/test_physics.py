@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from sim.errors import SimError
+from sim.fidelity import BaseDynamics, FidelityProfile, Localization
 from sim.kinematics import ArmDynamics, ArmKinematics
 from sim.physics import SimConfig, SimCore, base_command
 from sim.robot import load_robot
@@ -295,3 +296,18 @@ def test_omni_snapshot_continues_bit_for_bit_and_is_refused_by_another_base_kind
     np.testing.assert_array_equal(sa.base_qvel, sb.base_qvel)
     with pytest.raises(SimError, match="another base kind"):
         SimCore(robot=robot).restore(snap)
+
+
+def test_omni_base_under_the_velocity_lag_reaches_the_command_without_slip_and_refuses_localization(robot):
+    lagged = FidelityProfile(name="lag", base=BaseDynamics(enabled=True, velocity_time_constant_s=0.1))
+    core = SimCore(robot=_omni(robot), profile=lagged)
+    for k in range(300):  # 0.3 s: the ramp (0.3 m/s at 1 m/s²) and three time constants behind it
+        st = core.step(None, (0.0, 0.0, 0.3) if k % 50 == 0 else None)
+    assert 0.0 < st.base_v_lateral_mps < 0.3 - 0.01  # the lag: still behind the command
+    for k in range(1500):
+        st = core.step(None, (0.0, 0.0, 0.3) if k % 50 == 0 else None)
+    assert st.base_v_lateral_mps == pytest.approx(0.3, abs=1e-6)  # no slip: the command is reached
+    assert abs(st.base_v_mps) < 1e-9 and abs(st.base_omega_radps) < 1e-9
+    located = FidelityProfile(name="loc", localization=Localization(enabled=True))
+    with pytest.raises(SimError, match="localization.*omni base"):
+        SimCore(robot=_omni(robot), profile=located)
