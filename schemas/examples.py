@@ -93,7 +93,9 @@ def _example(name: str, seq: int, t_ns: int) -> Message:
     if name == "arm/ee_horizon_poses":
         return fg.horizon_poses(_example("arm/ee_horizon", seq, t_ns))
     if name == "mpc/cmd_vel":
-        return pb.BaseCmd(header=header(seq, t_ns, "mpc"), v=0.3, omega=-0.1, for_tick=t_ns // 1_000_000)
+        return pb.BaseCmd(  # vy: an omni base's command (a skid-steer's is 0)
+            header=header(seq, t_ns, "mpc"), v=0.3, omega=-0.1, for_tick=t_ns // 1_000_000, vy=0.05
+        )
     if name == "mpc/plan":
         return pb.MpcPlan(
             header=header(seq, t_ns, "mpc"),
@@ -102,6 +104,7 @@ def _example(name: str, seq: int, t_ns: int) -> Message:
             yaw=[0.02 * k for k in range(steps + 1)],
             v=[0.3] * steps,
             omega=[0.05] * steps,
+            vy=[0.02] * steps,
             cost_terms={"tracking": 1.5, "input": 0.2, "rate": 0.1, "irm": 0.7},
             status="solved",
             solve_ms=1.7,

@@ -7,13 +7,17 @@ import numpy as np
 import pytest
 
 from irm_model.backend import BaseGrid
+from schemas import irmpc_pb2 as pb
 from services.mpc.config import MpcConfig
 from services.mpc.core import BaseState, MpcCore
+from services.mpc.messages import plan_to_msg, state_from_msg
 from services.mpc.obstacles import ObstacleMap
 from services.planning import dynamics as dyn
-from services.planning.horizon import EeHorizon
+from services.planning.errors import PlanningError
+from services.planning.horizon import EeHorizon, Horizon
 from services.planning.irm_guide import AnalyticIrm, BackendIrm, IrmGuide
 from services.planning.qp import ProxQpSolver
+from sim.physics import SimCore, base_command
 from sim.robot import load_robot
 from sim.scenario import load_scenario
 
@@ -41,7 +45,7 @@ def closed_loop(core, cfg, seconds, irm, x0=None, traj=SCENARIO.trajectory, ever
     for i in range(int(round(seconds / cfg.horizon.dt_s))):
         t_ns = i * DT_NS
         ee = horizon(t_ns, traj=traj)
-        plan = core.step(BaseState(t_ns, *x, *u, pose_cov), ee, irm)
+        plan = core.step(BaseState(t_ns, *x, *u, pose_cov=pose_cov), ee, irm)
         yield i, x.copy(), plan, ee
         u = plan.cmd
         for _ in range(20):
@@ -311,3 +315,115 @@ def test_irm_model_is_centred_on_the_guides_poses_not_on_the_crept_linearization
     assert plan.status == "solved" and plan.fallback == ()
     assert np.allclose(plan.cmd, 0.0, atol=1e-6), plan.cmd
     assert np.allclose(plan.states[-1], x0, atol=1e-5)
+
+
+# ---------------------------------------------------------------------------------- the omni base
+
+
+def _held_reference(goal):
+    """An IRM source whose centroid is `goal` (3,) at every step, flat score (no gradient)."""
+
+    def source(T_ee, x_bar, stamp_ns, dt_ns):
+        K = len(x_bar)
+        return IrmGuide(
+            x_bar.copy(), np.full(K, 0.9), np.zeros((K, 3)), np.tile(goal, (K, 1)), stamp_ns, dt_ns,
+            "analytic", ROBOT.model_hash,
+        )  # fmt: skip
+
+    return source
+
+
+def test_omni_core_drives_the_holonomic_base_sideways_to_its_reference():
+    cfg = MpcConfig.load(None, [])
+    core = MpcCore(cfg, ROBOT.base, ROBOT.model_hash, base_kind="omni")
+    assert core.model is dyn.OMNI and core.bounds.u_max.shape == (3,)
+    x = np.array([1.0, -0.5, 0.3])
+    goal = x + [-0.6 * np.sin(0.3), 0.6 * np.cos(0.3), 0.0]  # 0.6 m to the base's left
+    src, u, cmds = _held_reference(goal), np.zeros(3), []
+    for i in range(130):  # 13 s: the unicycle's weights settle it with one overshoot of ~5 cm
+        t_ns = i * DT_NS
+        plan = core.step(BaseState(t_ns, *x, u[0], u[2], u[1]), horizon(t_ns), src)
+        assert plan.status == "solved" and plan.inputs.shape == (core.n_steps, 3), (i, plan.status)
+        np.testing.assert_allclose(plan.states, dyn.omni_rollout(plan.states[0], plan.inputs, 0.1))
+        assert plan.cmd_twist == tuple(float(c) for c in plan.cmd[[0, 1, 2]])
+        u = plan.cmd
+        cmds.append(u)
+        for _ in range(20):
+            x = dyn.omni_step(x, u, cfg.horizon.dt_s / 20)
+    cmds = np.array(cmds)
+    b = core.bounds
+    assert np.all(cmds >= b.u_min - 1e-9) and np.all(cmds <= b.u_max + 1e-9)
+    assert np.all(np.abs(np.diff(cmds, axis=0)) <= b.du_max + 1e-6)
+    assert np.max(cmds[:, 1]) > 0.1  # it went sideways ...
+    assert np.max(np.abs(cmds[:, [0, 2]])) < 0.01  # ... neither forward nor turning (a unicycle must)
+    np.testing.assert_allclose(x, goal, atol=0.01)
+
+
+def test_the_unicycle_core_follows_the_robot_base_kind_and_refuses_an_unknown_one():
+    core, _ = make_core()
+    assert core.base_kind == "skid_steer" and core.model is dyn.UNICYCLE and core.bounds.u_max.shape == (2,)
+    omni_base = dataclasses.replace(ROBOT.base, kind="omni")
+    assert MpcCore(MpcConfig(), omni_base, ROBOT.model_hash).model is dyn.OMNI
+    with pytest.raises(PlanningError, match="base kind 'legs'"):
+        MpcCore(MpcConfig(), ROBOT.base, ROBOT.model_hash, base_kind="legs")
+
+
+def test_omni_plan_message_carries_vy_and_the_unicycle_one_none():
+    omni = MpcCore(MpcConfig(), ROBOT.base, ROBOT.model_hash, base_kind="omni")
+    goal = SCENARIO.base_start + [0.0, 0.4, 0.0]
+    plan = omni.step(BaseState(0, *SCENARIO.base_start), horizon(0), _held_reference(goal))
+    msg = plan_to_msg(plan)
+    np.testing.assert_array_equal(msg.v, plan.inputs[:, 0])
+    np.testing.assert_array_equal(msg.vy, plan.inputs[:, 1])
+    np.testing.assert_array_equal(msg.omega, plan.inputs[:, 2])
+    assert plan.cmd_twist == (plan.cmd[0], plan.cmd[1], plan.cmd[2]) and plan.cmd[1] > 0
+    core, _ = make_core()
+    plan = core.step(BaseState(0, *SCENARIO.base_start), horizon(0), IRM)
+    msg = plan_to_msg(plan)
+    assert len(msg.vy) == 0 and plan.cmd_twist == (plan.cmd[0], 0.0, plan.cmd[1])
+    np.testing.assert_array_equal(msg.omega, plan.inputs[:, 1])
+    # the measured sideways speed is the state's base_v_lateral, the omni base's vy
+    state = pb.RobotState(base_v=0.1, base_omega=0.2, base_v_lateral=0.3)
+    assert state_from_msg(state).vy_mps == 0.3
+
+
+def test_omni_core_drives_the_sims_omni_base_sideways():
+    """The omni MPC in a loop with the MuJoCo base (SimCore, base kind omni; the arm holds), at 10 Hz."""
+    omni_robot = dataclasses.replace(ROBOT, base=dataclasses.replace(ROBOT.base, kind="omni"))
+    core = MpcCore(MpcConfig(), omni_robot.base, ROBOT.model_hash)
+    start = np.array([0.0, 0.0, 0.2])
+    sim = SimCore(robot=omni_robot, base_start=start)
+    goal = start + [-0.5 * np.sin(0.2), 0.5 * np.cos(0.2), 0.0]  # 0.5 m to the base's left
+    src, st = _held_reference(goal), sim.state
+    for k in range(12_000):
+        cmd = None
+        if k % 100 == 0:
+            measured = BaseState(
+                st.sim_time_ns, *st.base_pose, st.base_v_mps, st.base_omega_radps, st.base_v_lateral_mps
+            )
+            plan = core.step(measured, horizon(st.sim_time_ns), src)
+            assert plan.status == "solved", (k, plan.status)
+            v, vy, omega = plan.cmd_twist
+            cmd = base_command(v, omega, vy)
+        st = sim.step(None, cmd)
+    assert sim.counters.base_rejected == 0 and sim.counters.base_clamped == 0
+    np.testing.assert_allclose(st.base_pose, goal, atol=0.02)
+
+
+def test_omni_refusals_brake_all_three_inputs_and_the_delay_is_predicted_under_vy():
+    core = MpcCore(MpcConfig(), ROBOT.base, ROBOT.model_hash, base_kind="omni", cmd_delay_ns=50_000_000)
+    goal = SCENARIO.base_start + [0.0, 0.6, 0.0]
+    x0 = SCENARIO.base_start
+    start = core.begin(BaseState(0, *x0), Horizon(0, horizon(0), np.zeros(3)), 0)
+    plan = core.finish(_held_reference(goal))
+    assert plan.ok and plan.cmd[1] > 0
+    # the next tick plans from the state rolled forward 50 ms under that (vx, vy, ω)
+    start = core.begin(BaseState(100_000_000, *x0), Horizon(0, horizon(0), np.zeros(3)), 100_000_000)
+    np.testing.assert_allclose(start.state.pose, dyn.omni_step(x0, plan.cmd, 0.05))
+    assert (start.state.v_mps, start.state.vy_mps, start.state.omega_radps) == plan.cmd_twist
+    core.finish(_held_reference(goal))
+    held = core.step(BaseState(200_000_000, np.nan, 0.0, 0.0), horizon(0))
+    assert held.status == "refused" and held.reason == "bad_state" and held.inputs.shape == (core.n_steps, 3)
+    assert np.all(np.abs(held.inputs[-1]) == 0) and np.all(
+        np.abs(np.diff(held.inputs, axis=0)) <= core.bounds.du_max + 1e-12
+    )
