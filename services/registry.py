@@ -27,6 +27,7 @@ SERVICES: dict[str, str] = {
     "irm": "services.irm.service",
     "mpc": "services.mpc.service",
     "planner": "services.planner.service",
+    "franka": "services.franka.service",
 }
 
 ENTRY_MODULE = "services.registry"

@@ -92,6 +92,13 @@ ROLES: dict[str, Role] = _roles(
         queries=("irm/query",),
         doc="base MPC; the only publisher of cmd_vel",
     ),
+    Role(
+        "franka",
+        # the real arm in the sim's place: its state on the sim's key, the torques taken from the arm
+        publishes=("sim/state",),
+        subscribes=("arm/torque",),
+        doc="a Panda or FR3 through libfranka (franky); publishes the arm's state, applies the torques",
+    ),
     Role("recorder", subscribes=(ALL,), doc="records every key to MCAP; reads everything, commands nothing"),
     Role("launch", subscribes=(STATUS_ALL,), doc="the supervisor (irmpc launch): health from liveliness"),
     Role(

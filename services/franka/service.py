@@ -1,0 +1,401 @@
+"""The franka service: `irmpc service franka --robot-ip IP` drives a real Panda or FR3 (or franky-sim).
+
+A thin shell around services/franka/core.py, through franky (franky-control, whose wheel bundles libfranka:
+no libfranka build, Python bindings of the whole torque interface, `SimpleTorqueMotion` with its signal
+watchdog and torque-rate guard). It connects, runs one `SimpleTorqueMotion` and, in the motion's callback
+at every robot cycle (1 kHz, the robot's clock): maps the robot state to a RobotState and publishes it on
+`sim/state` (the contract the sim's arm half keeps: q, q̇, measured τ, the EE from the robot's own O_T_EE,
+ticks and stamps from the robot's time), then sets the cycle's torque from the newest fresh `arm/torque`
+(core.TorquePath: the gravity the Franka adds taken off, rate-limited, refused beyond the joint limits,
+held by damping when stale). Holds `irmpc/<robot>/franka/alive`, publishes `franka/status` (the link's
+state: connecting, running, fault, disconnected, with the reason; the robot's mode and errors; counters:
+cycles, late_cycles, refused, holds, cycle and torque-age percentiles) at 1 Hz.
+
+The base: this service moves none; its states carry the base at `--base-pose` at rest (an arm on a table,
+or a base that stands). A torque motion that ends (a reflex, the franky signal timeout when this loop
+itself stalled) is a fault: after `--retry-ms` the automatic error recovery and a new motion; the
+connection lost (the server gone: libfranka's UDP timeout, ~1 s) is `disconnected`: the service says so,
+publishes nothing on sim/state (the arm controller's watchdog sees no state), and reconnects every
+`--reconnect-ms`; it never exits on it.
+
+Against franky-sim (a libfranka protocol server, MuJoCo inside, on loopback):
+`franky-sim -s mujoco --hostname 127.0.0.1` then `irmpc service franka --robot-ip 127.0.0.1
+--realtime-config ignore`. On a robot: the FCI's address, a PREEMPT_RT kernel, `--realtime-config
+enforce` (the default).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import threading
+import time
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+import zenoh
+
+from schemas import irmpc_pb2 as pb
+from services.bus import (
+    BadInput,
+    BusConfig,
+    Publisher,
+    Shutdown,
+    StatusReporter,
+    announce_ready,
+    declare_alive,
+    decode_put,
+    open_session,
+)
+from services.bus.validate import check_arm_torque
+from services.errors import ServicesError
+from services.franka.core import (
+    CYCLE_S,
+    FrankaError,
+    FrankaLimits,
+    FrankaState,
+    Mount,
+    Recovery,
+    Refused,
+    TorquePath,
+    fill_state_msg,
+    franka_state,
+)
+from services.settings import add_settings_arguments, setting, settings_from_args
+from services.stats import SERIES_KEEP, append_bounded, median_p99
+from sim.errors import SimError
+from sim.model import build_model, dof_index, qpos_index
+from sim.robot import Robot, load_robot
+
+try:  # optional: the service needs it, the rest of the project does not
+    import franky
+except ModuleNotFoundError:  # pragma: no cover - depends on the environment
+    franky = None
+
+SERVICE = "franka"
+log = logging.getLogger("irmpc.franka")
+REALTIME_CONFIGS: tuple[str, ...] = ("enforce", "ignore")
+_IDLE_PUBLISH_S = 0.01  # in a fault the robot's state goes out at 100 Hz (the arm controller sees it hold)
+
+
+def _floats(text: str) -> list[float]:
+    return [float(v) for v in text.split(",") if v.strip()]
+
+
+@dataclass(frozen=True)
+class FrankaSettings:
+    """The franka service's settings; its fields make the flags (services/settings.py)."""
+
+    robot_ip: str = setting("", "the robot's FCI address (franky-sim: the address it prints, 127.0.0.1)")
+    robot_file: str | None = setting(
+        None,
+        "the robot file the controller's model is (a shipped robot's name or a .toml; default the Panda)",
+    )
+    realtime_config: str = setting(
+        "enforce",
+        "libfranka's realtime check: enforce (a robot, PREEMPT_RT) | ignore (franky-sim)",
+        choices=REALTIME_CONFIGS,
+    )
+    # the sim's arm watchdog is 5 ms of sim time; a real bus and a Python controller on a shared host
+    # need a little more before the arm holds
+    arm_timeout_s: float = setting(
+        0.010, "a torque command older than this holds the arm [ms]", flag="--arm-timeout-ms", scale=1e-3
+    )
+    signal_timeout_s: float = setting(
+        0.05,
+        "franky's torque-signal watchdog: this loop stalled this long ends the motion [ms]",
+        flag="--signal-timeout-ms",
+        scale=1e-3,
+    )
+    retry_s: float = setting(
+        0.2, "after a fault, wait this long before recovering [ms]", flag="--retry-ms", scale=1e-3
+    )
+    reconnect_s: float = setting(
+        1.0, "while disconnected, try again this often [ms]", flag="--reconnect-ms", scale=1e-3
+    )
+    base_pose: list[float] = setting(
+        None,
+        "the base's pose in the world, x,y,yaw [m, m, rad] (this service moves no base)",
+        parse=_floats,
+        default_factory=lambda: [0.0, 0.0, 0.0],
+    )
+
+    def __post_init__(self) -> None:
+        if not self.robot_ip:
+            raise ServicesError("franka: --robot-ip is required (the robot's FCI address, or franky-sim's)")
+        if len(self.base_pose) != 3:
+            raise ServicesError(f"franka: --base-pose takes x,y,yaw, got {self.base_pose}")
+        if not self.arm_timeout_s >= CYCLE_S:
+            raise ServicesError(
+                f"franka: --arm-timeout-ms must be >= 1 (a robot cycle), got {self.arm_timeout_s * 1e3}"
+            )
+
+    def limits(self) -> FrankaLimits:
+        return FrankaLimits(arm_timeout_ticks=int(round(self.arm_timeout_s / CYCLE_S)))
+
+
+class ArmModel:
+    """The controller's model of the arm (the robot file's, in MuJoCo): g(q) and M(q) on the arm's joints,
+    with the base at rest. Called from the control callback only (one thread)."""
+
+    def __init__(self, robot: Robot) -> None:
+        self.model = build_model(robot)
+        self.data = mujoco.MjData(self.model)
+        self._qpos = qpos_index(self.model, robot)[1]
+        self._dofs = dof_index(self.model, robot)[1]
+        self._M = np.zeros((self.model.nv, self.model.nv))
+        self._q_at: np.ndarray | None = None
+
+    def _at(self, q: np.ndarray) -> None:
+        if self._q_at is not None and np.array_equal(self._q_at, q):
+            return
+        d = self.data
+        d.qpos[self._qpos] = q
+        d.qvel[:] = 0.0
+        mujoco.mj_forward(self.model, d)
+        mujoco.mj_fullM(self.model, d, self._M)
+        self._q_at = np.array(q)
+
+    def gravity(self, q: np.ndarray) -> np.ndarray:
+        self._at(q)
+        return self.data.qfrc_bias[self._dofs].copy()  # q̇ = 0: the bias is gravity alone
+
+    def mass(self, q: np.ndarray) -> np.ndarray:
+        self._at(q)
+        return self._M[np.ix_(self._dofs, self._dofs)].copy()
+
+
+class FrankaService:
+    """The shell: the bus side (sim/state out, arm/torque in) and the robot side (franky), one lock between."""
+
+    def __init__(self, session: zenoh.Session, bus: BusConfig, cfg: FrankaSettings, stop: Shutdown) -> None:
+        if franky is None:
+            raise ServicesError("the franka service needs franky (pip install franky-control==2.0.0)")
+        self.cfg, self.stop = cfg, stop
+        try:
+            robot = load_robot(cfg.robot_file)
+        except SimError as exc:
+            raise ServicesError(f"franka: --robot-file: {exc}") from None
+        self.arm_model = ArmModel(robot)
+        self.mount = Mount(robot.T_base_armbase, robot.T_flange_tool)
+        self.path = TorquePath(self.arm_model.gravity, self.arm_model.mass, cfg.limits())
+        self.recovery = Recovery(retry_s=cfg.retry_s, reconnect_s=cfg.reconnect_s)
+        self.bad = BadInput(log)
+        self.last_refusal = ""  # the newest refused command's reason, for the status
+        self._lock = threading.Lock()  # over the path, the tick origin, the message
+        self._robot: object | None = None
+        self._motion: object | None = None
+        self._msg = pb.RobotState()
+        self.run_id = time.time_ns()
+        self._msg.header.run_id = self.run_id
+        self._origin_ms: int | None = None  # the robot time of tick 0
+        self._last_tick = -1
+        self._last_state: FrankaState | None = None
+        self._last_sent = np.zeros(7)
+        self._cycle_us: list[float] = []
+        self._torque_age_ms: list[float] = []
+        self.counters = {"cycles": 0, "late_cycles": 0, "missed_cycles": 0, "published": 0, "motions": 0}
+        self._pub = Publisher(session, bus.key("sim/state"), pb.RobotState, source=SERVICE)
+        self._sub = session.declare_subscriber(bus.key("arm/torque"), self._on_torque)
+
+    # ------------------------------------------------------------ the bus side
+
+    def _on_torque(self, sample: zenoh.Sample) -> None:
+        msg = decode_put(sample, pb.ArmTorque, self.bad, check_arm_torque)
+        if msg is None:
+            return
+        with self._lock:
+            try:
+                self.path.command(msg.tau, int(msg.for_tick))
+            except Refused as exc:
+                self.last_refusal = str(exc)
+                self.bad.record(f"{exc.reason}@{sample.key_expr}", str(exc))
+
+    def _tick(self, time_ms: int) -> int:
+        """The bus tick of a robot time: ms since the first state; a robot clock that went back (the
+        robot or its simulator restarted) starts a new run (consumers reset on a new run_id)."""
+        if self._origin_ms is None or time_ms - self._origin_ms < self._last_tick:
+            if self._origin_ms is not None:
+                self.run_id = time.time_ns()
+                self._msg.header.run_id = self.run_id
+            self._origin_ms, self._last_tick = time_ms, -1
+        return time_ms - self._origin_ms
+
+    def _publish(self, fs: FrankaState, tick: int, holding: bool) -> None:
+        base = self.cfg.base_pose
+        fill_state_msg(
+            self._msg,
+            fs,
+            tick=tick,
+            base_pose=base,
+            mount=self.mount,
+            arm_holding=holding,
+            rejected_commands=self.path.counters["refused"],
+            task_time_ns=tick * 1_000_000,  # the base stands: the task runs on the robot's time
+        )
+        self._pub.put(self._msg)
+        self.counters["published"] += 1
+
+    # ------------------------------------------------------------ the robot side
+
+    def _on_cycle(self, state: object, *_: object) -> None:
+        """The motion's callback, once a robot cycle (libfranka's control thread): never raises into it."""
+        t0 = time.perf_counter()
+        try:
+            fs = franka_state(state)
+        except FrankaError as exc:
+            self.bad.record("robot/state", str(exc))
+            return
+        try:
+            with self._lock:
+                tick = self._tick(fs.time_ms)
+                if tick == self._last_tick:
+                    return
+                if self._last_tick >= 0 and tick - self._last_tick > 1:
+                    self.counters["missed_cycles"] += tick - self._last_tick - 1
+                cyc = self.path.cycle(tick, fs.q, fs.qd)
+                self._motion.set_torque(cyc.tau_sent_nm)
+                self._last_tick, self._last_state, self._last_sent = tick, fs, cyc.tau_sent_nm
+                self._publish(fs, tick, cyc.holding)
+                self.counters["cycles"] += 1
+                if cyc.torque_age_ticks is not None:
+                    append_bounded(self._torque_age_ms, cyc.torque_age_ticks * CYCLE_S * 1e3)
+                cycle_us = (time.perf_counter() - t0) * 1e6
+                append_bounded(self._cycle_us, cycle_us)
+                if cycle_us > CYCLE_S * 1e6:
+                    self.counters["late_cycles"] += 1
+        except Exception as exc:  # a failure here must not kill the robot's control loop: count, log, go on
+            self.bad.record("franka/cycle", f"{type(exc).__name__}: {exc}")
+
+    def _connect(self) -> None:
+        rt = (
+            franky.RealtimeConfig.Ignore
+            if self.cfg.realtime_config == "ignore"
+            else franky.RealtimeConfig.Enforce
+        )
+        self._robot = None
+        self._robot = franky.Robot(self.cfg.robot_ip, realtime_config=rt)
+        log.info("connected to %s", self.cfg.robot_ip)
+
+    def _start_motion(self) -> None:
+        motion = franky.SimpleTorqueMotion(signal_timeout=self.cfg.signal_timeout_s, max_delta_tau=1.0)
+        motion.register_callback(self._on_cycle)
+        with self._lock:
+            self.path.restart()
+            self._motion = motion
+        # cutoff 1000 Hz: libfranka's low-pass off; the core's ramp is the rate limit
+        self._robot.move(motion, asynchronous=True, cutoff_frequency=1000.0)
+        self.counters["motions"] += 1
+
+    def _ended(self, now: float, exc: BaseException) -> None:
+        self.recovery.ended(now, type(exc).__name__, str(exc))
+        log.warning("franka %s: %s", self.recovery.state, self.recovery.reason)
+
+    def step(self) -> None:
+        """One turn of the supervising loop (the main thread): connect, recover, watch the motion."""
+        now = time.monotonic()
+        action = self.recovery.action(now)
+        try:
+            if action == "reconnect":
+                self.recovery.tried(now)
+                self._connect()
+                self._start_motion()
+                self.recovery.running(time.monotonic())
+            elif action == "recover":
+                self.recovery.tried(now)
+                self._robot.recover_from_errors()
+                self._start_motion()
+                self.recovery.running(time.monotonic())
+            elif action == "none":
+                if self._robot.join_motion(timeout=0.05):  # a torque motion never finishes on its own
+                    self.recovery.ended(now, "MotionFinished", "the torque motion finished")
+                return
+            if self.recovery.state == "fault":
+                self._publish_idle()
+        except Exception as exc:  # franky raises its own types (Network, Control, Command, ...)
+            self._ended(now, exc)
+        self.stop.wait(_IDLE_PUBLISH_S if self.recovery.state == "fault" else 0.05)
+
+    def _publish_idle(self) -> None:
+        """In a fault the robot holds itself; its state still goes out (arm_holding), from robot.state."""
+        fs = franka_state(self._robot.state)
+        with self._lock:
+            tick = self._tick(fs.time_ms)
+            if tick > self._last_tick:
+                self._last_tick, self._last_state = tick, fs
+                self._publish(fs, tick, True)
+
+    def close(self) -> None:
+        robot = self._robot
+        if robot is not None and self.recovery.state == "running":
+            try:
+                robot.stop()
+                robot.join_motion(timeout=1.0)
+            except Exception as exc:  # stopping preempts the motion: libfranka says so with an exception
+                log.info("stopped: %s", exc)
+        self._sub.undeclare()
+
+    # ------------------------------------------------------------ status
+
+    def status_detail(self) -> str:
+        r, fs = self.recovery, self._last_state
+        robot = f"; robot {fs.robot_mode}, errors {list(fs.errors) or 'none'}" if fs is not None else ""
+        refused = f"; last refused: {self.last_refusal}" if self.last_refusal else ""
+        return f"{self.cfg.robot_ip}: {r.state}{' (' + r.reason + ')' if r.reason else ''}{robot}{refused}"
+
+    def all_counters(self) -> dict[str, int]:
+        with self._lock:
+            out = dict(self.counters)
+            out.update(self.path.counters)
+            cyc = median_p99(self._cycle_us[-SERIES_KEEP:])
+            age = median_p99(self._torque_age_ms[-SERIES_KEEP:])
+        out["faults"], out["disconnects"] = self.recovery.faults, self.recovery.disconnects
+        for name, stats in (("cycle_us", cyc), ("torque_age_us", {k: v * 1e3 for k, v in age.items()})):
+            for k, v in stats.items():
+                out[f"{name}_{k}"] = int(v)
+        out.update(self.bad.counters())
+        return out
+
+    def bench(self) -> dict:
+        """The 1 kHz loop's figures (`irmpc bench franka --json`)."""
+        with self._lock:
+            return {
+                "cycles": self.counters["cycles"],
+                "late_cycles": self.counters["late_cycles"],
+                "missed_cycles": self.counters["missed_cycles"],
+                "cycle_us": median_p99(self._cycle_us, digits=1, extra=("max",)),
+                "torque_age_ms": median_p99(self._torque_age_ms, digits=3, extra=("max",)),
+            }
+
+    def sim_time_ns(self) -> int:
+        return max(self._last_tick, 0) * 1_000_000
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    add_settings_arguments(parser, FrankaSettings)
+    return parser
+
+
+def main(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+    cfg = settings_from_args(FrankaSettings, args)
+    bus = BusConfig.from_args(args)
+    stop = Shutdown.install()
+    with open_session(bus) as session:
+        svc = FrankaService(session, bus, cfg, stop)
+        token = declare_alive(session, bus.robot, SERVICE)
+        status = StatusReporter(session, bus, SERVICE, counters=svc.all_counters, sim_time_ns=svc.sim_time_ns)
+        status.detail = svc.status_detail()
+        status.start("starting")
+        announce_ready(SERVICE)
+        while not stop.is_set():
+            svc.step()
+            status.state = svc.recovery.state
+            status.detail = svc.status_detail()
+        status.stop("stopping")
+        svc.close()
+        token.undeclare()
+    print(json.dumps({"service": SERVICE, **svc.bench(), "counters": svc.all_counters()}), flush=True)
+    return 0

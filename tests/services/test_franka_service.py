@@ -1,0 +1,216 @@
+"""The franka service against franky-sim (a libfranka protocol server, MuJoCo inside) on loopback: the test
+plays the arm controller over Zenoh. Torques move the arm, a torque step is ramped, a stale command holds,
+a command beyond the limits is refused with its reason, and the server going away is said and survived.
+
+franky-sim runs its 1 kHz loop in Python: on a loaded host its robot time runs slower than the wall clock,
+so every wait here is on the robot's ticks, with generous wall-clock bounds."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+
+import numpy as np
+import pytest
+import zenoh
+
+pytest.importorskip("franky", reason="the franka service needs franky-control")
+pytest.importorskip("franky_sim", reason="these tests need franky-sim")
+
+from schemas import irmpc_pb2 as pb  # noqa: E402
+from services.bus import Publisher, open_session  # noqa: E402
+from services.franka.service import ArmModel  # noqa: E402
+from sim.robot import load_robot  # noqa: E402
+from tests.procs import Proc, start  # noqa: E402
+from tests.services.loop_procs import PeerBus, peer_bus  # noqa: E402
+
+_hosts = itertools.count(1)
+
+
+def _loopback_host() -> str:
+    """A loopback address of this test process alone: franky-sim's port (1337) is fixed."""
+    n = next(_hosts)
+    return f"127.{100 + os.getpid() % 100}.{(os.getpid() // 100) % 250}.{n}"
+
+
+@contextmanager
+def franky_sim(host: str) -> Iterator[Proc]:
+    with start(
+        ["franky_sim.run_server", "-s", "mujoco", "--hostname", host],
+        ready="Connect to the server using",
+        timeout_s=60.0,
+        name="franky-sim",
+    ) as proc:
+        yield proc
+
+
+@contextmanager
+def franka(bus: PeerBus, host: str, *args: str) -> Iterator[Proc]:
+    cmd = [
+        "services.registry",
+        "franka",
+        *bus.listen_args(),
+        "--robot-ip",
+        host,
+        "--realtime-config",
+        "ignore",
+    ]
+    with start([*cmd, *args], ready="irmpc franka: ready", timeout_s=60.0, name="franka") as proc:
+        yield proc
+
+
+class Arm:
+    """The test's side of the bus: the newest states, the statuses, and a torque law answering each state."""
+
+    def __init__(self, session: zenoh.Session, bus: PeerBus) -> None:
+        self.states: list[pb.RobotState] = []
+        self.status: pb.ServiceStatus | None = None
+        self.law: Callable[[pb.RobotState], np.ndarray] | None = None
+        self._lock = threading.Lock()
+        self._new = threading.Condition(self._lock)
+        self._pub = Publisher(session, bus.key("arm/torque"), pb.ArmTorque, source="arm")
+        self._subs = [
+            session.declare_subscriber(bus.key("sim/state"), self._on_state),
+            session.declare_subscriber(bus.key("franka/status"), self._on_status),
+        ]
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        msg = pb.RobotState()
+        msg.ParseFromString(sample.payload.to_bytes())
+        law = self.law
+        if law is not None:
+            cmd = pb.ArmTorque(for_tick=msg.tick)
+            cmd.tau[:] = law(msg).tolist()
+            self._pub.put(cmd)
+        with self._new:
+            self.states.append(msg)
+            self._new.notify_all()
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        msg = pb.ServiceStatus()
+        msg.ParseFromString(sample.payload.to_bytes())
+        with self._new:
+            self.status = msg
+            self._new.notify_all()
+
+    def wait(self, what: Callable[[], bool], timeout_s: float, why: str) -> None:
+        with self._new:
+            if not self._new.wait_for(what, timeout_s):
+                last = self.states[-1] if self.states else None
+                raise AssertionError(
+                    f"{why}: not within {timeout_s} s; last tick {getattr(last, 'tick', None)}, "
+                    f"status {self.status.state if self.status else None}: {self.status.detail if self.status else ''}"
+                )
+
+    def ticks_after(self, tick: int, n: int, timeout_s: float = 60.0) -> list[pb.RobotState]:
+        """The states of the n robot cycles after `tick` (waits for them)."""
+        self.wait(lambda: bool(self.states) and self.states[-1].tick >= tick + n, timeout_s, f"{n} ticks")
+        with self._lock:
+            return [s for s in self.states if tick < s.tick <= tick + n]
+
+    def newest(self) -> pb.RobotState:
+        self.wait(lambda: bool(self.states), 60.0, "a state")
+        with self._lock:
+            return self.states[-1]
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+
+
+@pytest.fixture(scope="module")
+def model() -> ArmModel:
+    return ArmModel(load_robot())
+
+
+def test_torques_move_the_arm_are_ramped_held_when_stale_and_refused_beyond_limits(model):
+    bus, host = peer_bus(), _loopback_host()
+    with franky_sim(host), franka(bus, host), open_session(bus.config()) as session:
+        arm = Arm(session, bus)
+        try:
+            s0 = arm.newest()
+            q0 = np.array(s0.q)
+            assert len(s0.q) == 7 and s0.header.run_id != 0 and s0.fidelity == "franka"
+            assert s0.T_world_ee.z > 0.3  # the robot's own EE pose, composed onto the robot file's mount
+
+            def hold_plus(extra: np.ndarray) -> Callable[[pb.RobotState], np.ndarray]:
+                def law(s: pb.RobotState) -> np.ndarray:  # the controller adds gravity, as the arm's does
+                    q, qd = np.array(s.q), np.array(s.qd)
+                    return model.gravity(q) + 40.0 * (q0 - q) - 4.0 * qd + extra
+
+                return law
+
+            arm.law = hold_plus(np.zeros(7))
+            start_tick = arm.newest().tick
+            held = arm.ticks_after(start_tick, 300)
+            # fresh commands drive the arm (a loaded host may let one age past the watchdog now and then)
+            assert sum(s.arm_holding for s in held[-100:]) < 50, [s.arm_holding for s in held]
+            assert np.abs(np.array(held[-1].q) - q0).max() < 0.05
+
+            # a 10 N·m step on joint 1: the joints' torque rises by at most 1 N·m a robot cycle
+            step = np.zeros(7)
+            step[0] = 10.0
+            t_step = arm.newest().tick
+            arm.law = lambda s: model.gravity(np.array(s.q)) + step
+            after = arm.ticks_after(t_step, 400)
+            tau1 = np.array([s.tau[0] for s in after])
+            dtau = np.diff(tau1) / np.maximum(np.diff([s.tick for s in after]), 1)
+            assert dtau.max() <= 1.0 + 1e-6 and tau1.max() > 8.0, f"joint 1 torque {tau1[:20]}"
+            assert after[-1].q[0] - after[0].q[0] > 0.05, "joint 1 pushed: it turned"
+
+            # silence: the command goes stale, the arm holds (damped)
+            arm.law = None
+            t_stale = arm.newest().tick
+            stale = arm.ticks_after(t_stale, 600)
+            assert stale[-1].arm_holding
+            assert np.abs(np.array(stale[-1].qd)).max() < 0.05, f"held: q̇ {list(stale[-1].qd)}"
+
+            # a command beyond the limits: refused, with the joint and the limit named
+            bad = np.zeros(7)
+            bad[4] = 20.0
+            arm.law = lambda s: bad
+            arm.ticks_after(arm.newest().tick, 50)
+            arm.wait(
+                lambda: (
+                    arm.status is not None and "joint 5 at 20.0 N·m is beyond its limit" in arm.status.detail
+                ),
+                15.0,
+                "the refusal in the status",
+            )
+            counters = dict(arm.status.counters)
+            assert any(k.startswith("bad_input/beyond_limit@") for k in counters), counters
+            assert arm.newest().arm_holding and arm.newest().rejected_commands > 0
+            assert counters["cycles"] > 1000 and "cycle_us_p99" in counters
+        finally:
+            arm.law = None
+            arm.close()
+
+
+def test_the_server_going_away_is_said_and_the_service_reconnects():
+    bus, host = peer_bus(), _loopback_host()
+    with franka(bus, host, "--reconnect-ms", "300") as svc, open_session(bus.config()) as session:
+        arm = Arm(session, bus)
+        try:
+            with franky_sim(host):
+                first = arm.newest()
+            # the server killed (the context's exit): libfranka's UDP timeout, then `disconnected`
+            arm.wait(
+                lambda: arm.status is not None and arm.status.state == "disconnected",
+                30.0,
+                "disconnected in the status",
+            )
+            assert "Exception" in arm.status.detail and svc.running
+            n = len(arm.states)
+            time.sleep(1.0)
+            assert len(arm.states) == n, "no states while the robot is gone"
+            with franky_sim(host):
+                arm.wait(lambda: arm.states[-1].header.run_id != first.header.run_id, 60.0, "states again")
+                assert arm.status.state in ("running", "disconnected")
+                arm.wait(lambda: arm.status.state == "running", 15.0, "running again")
+            assert svc.running
+        finally:
+            arm.close()
