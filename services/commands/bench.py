@@ -10,7 +10,17 @@ import argparse
 import importlib
 import json
 
-BENCHES: tuple[str, ...] = ("kinematics", "bus", "loop", "irm", "mpc", "pipeline", "faults", "sweep")
+BENCHES: tuple[str, ...] = (
+    "kinematics",
+    "bus",
+    "loop",
+    "irm",
+    "mpc",
+    "pipeline",
+    "faults",
+    "sweep",
+    "franka",
+)
 
 
 def _available() -> dict[str, object]:

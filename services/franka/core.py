@@ -105,6 +105,14 @@ def _matrix(name: str, affine: object) -> np.ndarray:
     return T
 
 
+def _rigid_inverse(T: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    R = T[:3, :3].T
+    out[:3, :3] = R
+    out[:3, 3] = -R @ T[:3, 3]
+    return out
+
+
 def error_names(errors: object) -> tuple[str, ...]:
     """The names of the set errors of a libfranka `Errors` (its repr lists them: `[joint_..., ...]`)."""
     text = str(errors).strip()
@@ -126,7 +134,7 @@ def franka_state(state: object) -> FrankaState:
         q=_vector("q", state.q),
         qd=_vector("dq", state.dq),
         tau_measured_nm=_vector("tau_J", state.tau_J),
-        T_armbase_flange=T_o_ee @ np.linalg.inv(T_f_ee),
+        T_armbase_flange=T_o_ee @ _rigid_inverse(T_f_ee),
         robot_mode=mode.rsplit(".", 1)[-1],
         errors=error_names(state.current_errors),
     )

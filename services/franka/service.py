@@ -138,33 +138,46 @@ class FrankaSettings:
 
 class ArmModel:
     """The controller's model of the arm (the robot file's, in MuJoCo): g(q) and M(q) on the arm's joints,
-    with the base at rest. Called from the control callback only (one thread)."""
+    with the base at rest. Only what a cycle needs is computed: gravity (kinematics, com positions, RNE
+    without velocity or acceleration) for a fresh command, the mass matrix (composite rigid bodies) for a
+    hold. Called from the control callback only (one thread)."""
 
     def __init__(self, robot: Robot) -> None:
         self.model = build_model(robot)
         self.data = mujoco.MjData(self.model)
         self._qpos = qpos_index(self.model, robot)[1]
         self._dofs = dof_index(self.model, robot)[1]
+        self._ix = np.ix_(self._dofs, self._dofs)
         self._M = np.zeros((self.model.nv, self.model.nv))
-        self._q_at: np.ndarray | None = None
+        self._g = np.zeros(self.model.nv)
+        self._q_at: np.ndarray | None = None  # where the kinematics are
+        self._crb_at: np.ndarray | None = None  # where the composite inertias are
 
     def _at(self, q: np.ndarray) -> None:
         if self._q_at is not None and np.array_equal(self._q_at, q):
             return
-        d = self.data
+        m, d = self.model, self.data
         d.qpos[self._qpos] = q
         d.qvel[:] = 0.0
-        mujoco.mj_forward(self.model, d)
-        mujoco.mj_fullM(self.model, d, self._M)
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
         self._q_at = np.array(q)
+        self._crb_at = None
 
     def gravity(self, q: np.ndarray) -> np.ndarray:
+        """g(q) (7,) [N·m]: the bias forces at rest."""
         self._at(q)
-        return self.data.qfrc_bias[self._dofs].copy()  # q̇ = 0: the bias is gravity alone
+        mujoco.mj_rne(self.model, self.data, 0, self._g)
+        return self._g[self._dofs]
 
     def mass(self, q: np.ndarray) -> np.ndarray:
+        """M(q) (7, 7) [kg m²] of the arm's joints."""
         self._at(q)
-        return self._M[np.ix_(self._dofs, self._dofs)].copy()
+        if self._crb_at is None:
+            mujoco.mj_crb(self.model, self.data)
+            mujoco.mj_fullM(self.model, self.data, self._M)
+            self._crb_at = self._q_at
+        return self._M[self._ix]
 
 
 class FrankaService:

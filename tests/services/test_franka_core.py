@@ -180,3 +180,29 @@ def test_recovery_policy():
     r.ended(3.0, "NetworkException", "connection lost")
     r.ended(3.1, "NetworkException", "connection lost")
     assert r.state == "disconnected" and r.disconnects == 1 and r.faults == 1
+
+
+def test_the_service_model_is_the_robot_files_dynamics():
+    """ArmModel (services/franka/service.py): g(q) is MuJoCo's bias at rest, M(q) its mass matrix, on the arm's
+    joints, at seeded random configurations (and after moving away and back: no stale cache)."""
+    import mujoco
+
+    from services.franka.service import ArmModel
+    from sim.model import dof_index, qpos_index
+    from sim.robot import load_robot
+
+    robot = load_robot()
+    model = ArmModel(robot)
+    d = mujoco.MjData(model.model)
+    qadr, vadr = qpos_index(model.model, robot)[1], dof_index(model.model, robot)[1]
+    M = np.zeros((model.model.nv, model.model.nv))
+    rng = np.random.default_rng(0)
+    for q in [*rng.uniform(robot.q_lower, robot.q_upper, (3, 7)), np.zeros(7)]:
+        d.qpos[qadr] = q
+        d.qvel[:] = 0.0
+        mujoco.mj_forward(model.model, d)
+        mujoco.mj_fullM(model.model, d, M)
+        np.testing.assert_allclose(model.gravity(q), d.qfrc_bias[vadr], atol=1e-9)
+        np.testing.assert_allclose(model.mass(q), M[np.ix_(vadr, vadr)], atol=1e-9)
+        np.testing.assert_allclose(model.gravity(q), d.qfrc_bias[vadr], atol=1e-9)
+    assert np.abs(model.gravity(np.zeros(7))).max() > 1.0  # gravity loads the shoulder at the zero pose

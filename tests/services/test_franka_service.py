@@ -7,8 +7,6 @@ so every wait here is on the robot's ticks, with generous wall-clock bounds."""
 
 from __future__ import annotations
 
-import itertools
-import os
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -24,28 +22,10 @@ pytest.importorskip("franky_sim", reason="these tests need franky-sim")
 from schemas import irmpc_pb2 as pb  # noqa: E402
 from services.bus import Publisher, open_session  # noqa: E402
 from services.franka.service import ArmModel  # noqa: E402
+from services.franka.simulator import franky_sim, loopback_host  # noqa: E402
 from sim.robot import load_robot  # noqa: E402
 from tests.procs import Proc, start  # noqa: E402
 from tests.services.loop_procs import PeerBus, peer_bus  # noqa: E402
-
-_hosts = itertools.count(1)
-
-
-def _loopback_host() -> str:
-    """A loopback address of this test process alone: franky-sim's port (1337) is fixed."""
-    n = next(_hosts)
-    return f"127.{100 + os.getpid() % 100}.{(os.getpid() // 100) % 250}.{n}"
-
-
-@contextmanager
-def franky_sim(host: str) -> Iterator[Proc]:
-    with start(
-        ["franky_sim.run_server", "-s", "mujoco", "--hostname", host],
-        ready="Connect to the server using",
-        timeout_s=60.0,
-        name="franky-sim",
-    ) as proc:
-        yield proc
 
 
 @contextmanager
@@ -127,8 +107,8 @@ def model() -> ArmModel:
     return ArmModel(load_robot())
 
 
-def test_torques_move_the_arm_are_ramped_held_when_stale_and_refused_beyond_limits(model):
-    bus, host = peer_bus(), _loopback_host()
+def test_torques_move_the_arm_are_ramped_held_when_stale_resumed_and_refused_beyond_limits(model):
+    bus, host = peer_bus(), loopback_host()
     with franky_sim(host), franka(bus, host), open_session(bus.config()) as session:
         arm = Arm(session, bus)
         try:
@@ -137,14 +117,14 @@ def test_torques_move_the_arm_are_ramped_held_when_stale_and_refused_beyond_limi
             assert len(s0.q) == 7 and s0.header.run_id != 0 and s0.fidelity == "franka"
             assert s0.T_world_ee.z > 0.3  # the robot's own EE pose, composed onto the robot file's mount
 
-            def hold_plus(extra: np.ndarray) -> Callable[[pb.RobotState], np.ndarray]:
+            def hold_at(q_hold: np.ndarray) -> Callable[[pb.RobotState], np.ndarray]:
                 def law(s: pb.RobotState) -> np.ndarray:  # the controller adds gravity, as the arm's does
                     q, qd = np.array(s.q), np.array(s.qd)
-                    return model.gravity(q) + 40.0 * (q0 - q) - 4.0 * qd + extra
+                    return model.gravity(q) + 40.0 * (q_hold - q) - 4.0 * qd
 
                 return law
 
-            arm.law = hold_plus(np.zeros(7))
+            arm.law = hold_at(q0)
             start_tick = arm.newest().tick
             held = arm.ticks_after(start_tick, 300)
             # fresh commands drive the arm (a loaded host may let one age past the watchdog now and then)
@@ -169,6 +149,13 @@ def test_torques_move_the_arm_are_ramped_held_when_stale_and_refused_beyond_limi
             assert stale[-1].arm_holding
             assert np.abs(np.array(stale[-1].qd)).max() < 0.05, f"held: q̇ {list(stale[-1].qd)}"
 
+            # the controller back: driven again from its next command (holding where the arm is now)
+            arm.law = hold_at(np.array(arm.newest().q))
+            back = arm.ticks_after(arm.newest().tick, 300)
+            assert sum(s.arm_holding for s in back[-100:]) < 50, [s.arm_holding for s in back]
+            arm.law = None
+            arm.ticks_after(arm.newest().tick, 50)
+
             # a command beyond the limits: refused, with the joint and the limit named
             bad = np.zeros(7)
             bad[4] = 20.0
@@ -191,7 +178,7 @@ def test_torques_move_the_arm_are_ramped_held_when_stale_and_refused_beyond_limi
 
 
 def test_the_server_going_away_is_said_and_the_service_reconnects():
-    bus, host = peer_bus(), _loopback_host()
+    bus, host = peer_bus(), loopback_host()
     with franka(bus, host, "--reconnect-ms", "300") as svc, open_session(bus.config()) as session:
         arm = Arm(session, bus)
         try:
@@ -214,3 +201,26 @@ def test_the_server_going_away_is_said_and_the_service_reconnects():
             assert svc.running
         finally:
             arm.close()
+
+
+def test_bench_reports_the_loops_figures():
+    """`irmpc bench franka --json`: the figures the issue names, from one short run."""
+    import json
+    import subprocess
+    import sys
+
+    from tests.procs import ROOT
+
+    out = subprocess.run(
+        [sys.executable, "-m", "services.cli", "bench", "franka", "--json", "--duration-s", "1"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=True,
+    )
+    figures = json.loads(out.stdout)
+    assert figures["cycles"] >= 900 and figures["robot_time_s"] >= 1.0
+    assert figures["late_cycles"] >= 0 and figures["missed_cycles"] >= 0
+    assert 0 < figures["cycle_us"]["median"] <= figures["cycle_us"]["p99"]
+    assert 1.0 <= figures["torque_age_ms"]["median"] <= figures["torque_age_ms"]["p99"]
