@@ -32,6 +32,7 @@ state this service saw, sim_time_ns = tick × 1 ms, so the arm controller's tick
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -91,16 +92,18 @@ class FrankaState:
     errors: tuple[str, ...] = ()
 
 
+# one finiteness test per array, a sum (NaN and ±inf propagate): numpy's isfinite + all cost ~3 µs each,
+# and this runs 5 times in every 1 kHz cycle
 def _vector(name: str, values: object) -> np.ndarray:
     a = np.asarray(values, dtype=np.float64).reshape(-1)
-    if a.shape != (ARM_JOINTS,) or not np.all(np.isfinite(a)):
+    if a.shape != (ARM_JOINTS,) or not math.isfinite(a.sum()):
         raise FrankaError(f"robot state {name}: expected {ARM_JOINTS} finite values, got {a.tolist()}")
     return a
 
 
 def _matrix(name: str, affine: object) -> np.ndarray:
     T = np.asarray(getattr(affine, "matrix", affine), dtype=np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+    if T.shape != (4, 4) or not math.isfinite(T.sum()):
         raise FrankaError(f"robot state {name}: expected a finite 4x4 transform, got shape {T.shape}")
     return T
 
@@ -116,6 +119,8 @@ def _rigid_inverse(T: np.ndarray) -> np.ndarray:
 def error_names(errors: object) -> tuple[str, ...]:
     """The names of the set errors of a libfranka `Errors` (its repr lists them: `[joint_..., ...]`)."""
     text = str(errors).strip()
+    if text == "[]":
+        return ()
     if text.startswith("[") and text.endswith("]"):
         text = text[1:-1]
     return tuple(sorted(n.strip().strip("\"'") for n in text.split(",") if n.strip()))

@@ -202,3 +202,22 @@ def test_backoff_doubles_up_to_the_cap_and_resets_after_a_stable_run():
 def test_restart_policies():
     assert should_restart("on-failure", -9) and not should_restart("on-failure", 0)
     assert should_restart("always", 0) and not should_restart("never", 1)
+
+
+def test_real_arm_manifest_puts_the_franka_service_in_the_sims_place(tmp_path):
+    """deploy/manifests/real_arm.toml (#19): the franka service and the arm controller on the robot computer
+    (the 1 kHz loop on one host), no sim; every child's flags parse with its service's own parser."""
+    from services.registry import load, service_parser
+
+    m = load_manifest(MANIFESTS / "real_arm.toml", run_dir=tmp_path)
+    assert {h: set(x.services) for h, x in m.hosts.items()} == {
+        "robot": {"router", "franka", "arm"},
+        "workstation": {"recorder"},
+    }
+    franka = m.service_args["franka"]
+    assert franka[franka.index("--realtime-config") + 1] == "enforce" and "--robot-ip" in franka
+    assert m.supervise.restart == "never"
+    for host in m.hosts:
+        for child in make_plan(m, host).children:
+            args = service_parser(child.name, load(child.name)).parse_args(list(child.argv[5:]))
+            assert args.mode in ("router", "client")
