@@ -302,6 +302,12 @@ class TorquePath:
         self._sent = np.zeros(ARM_JOINTS)
         self._last_tick = None
 
+    def new_run(self) -> None:
+        """The robot's clock started again (a new robot or simulator): the command taken answered a tick of
+        the old run; it is dropped (the arm holds until a command of the new run comes)."""
+        self._tau_arm, self._for_tick = None, -1
+        self.restart()
+
     def cycle(self, tick: int, q: np.ndarray, qd: np.ndarray) -> Cycle:
         """The torque to send for the robot state of `tick` (robot cycles)."""
         lim = self.limits

@@ -227,14 +227,21 @@ class FrankaService:
                 self.bad.record(f"{exc.reason}@{sample.key_expr}", str(exc))
 
     def _tick(self, time_ms: int) -> int:
-        """The bus tick of a robot time: ms since the first state; a robot clock that went back (the
-        robot or its simulator restarted) starts a new run (consumers reset on a new run_id)."""
+        """The bus tick of a robot time: ms since the first state of this connection (or of this run: a
+        robot clock that went back starts one too)."""
         if self._origin_ms is None or time_ms - self._origin_ms < self._last_tick:
             if self._origin_ms is not None:
-                self.run_id = time.time_ns()
-                self._msg.header.run_id = self.run_id
+                self._new_run()
             self._origin_ms, self._last_tick = time_ms, -1
         return time_ms - self._origin_ms
+
+    def _new_run(self) -> None:
+        """A new connection (the robot or its simulator may have restarted; its clock with it) is a new run:
+        a new run_id (consumers reset on it), ticks from 0, the old run's command dropped."""
+        self.run_id = time.time_ns()
+        self._msg.header.run_id = self.run_id
+        self.path.new_run()
+        self._origin_ms, self._last_tick = None, -1
 
     def _publish(self, fs: FrankaState, tick: int, holding: bool) -> None:
         base = self.cfg.base_pose
@@ -290,6 +297,9 @@ class FrankaService:
         )
         self._robot = None
         self._robot = franky.Robot(self.cfg.robot_ip, realtime_config=rt)
+        with self._lock:
+            if self._origin_ms is not None:  # not the first connection
+                self._new_run()
         log.info("connected to %s", self.cfg.robot_ip)
 
     def _start_motion(self) -> None:
@@ -310,6 +320,8 @@ class FrankaService:
         """One turn of the supervising loop (the main thread): connect, recover, watch the motion."""
         now = time.monotonic()
         action = self.recovery.action(now)
+        if action == "recover" and self._robot is None:  # it failed before a connection was made
+            action = "reconnect"
         try:
             if action == "reconnect":
                 self.recovery.tried(now)

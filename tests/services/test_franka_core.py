@@ -155,6 +155,16 @@ def test_an_older_command_is_refused_and_a_restart_ramps_from_zero():
     np.testing.assert_allclose(tp.cycle(13, np.zeros(7), np.zeros(7)).tau_sent_nm, np.ones(7))
 
 
+def test_a_new_run_drops_the_old_runs_command():
+    tp = path()
+    tp.command(G, for_tick=5000)
+    assert not tp.cycle(5001, np.zeros(7), np.zeros(7)).holding
+    tp.new_run()  # the robot's clock started again: tick 3 of the new run
+    assert tp.cycle(3, np.zeros(7), np.zeros(7)).holding
+    tp.command(G, for_tick=3)  # not "older" than the old run's 5000
+    assert not tp.cycle(4, np.zeros(7), np.zeros(7)).holding
+
+
 def test_limits_are_checked():
     with pytest.raises(FrankaError, match="arm_timeout_ticks"):
         FrankaLimits(arm_timeout_ticks=0)

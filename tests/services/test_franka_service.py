@@ -40,7 +40,11 @@ def franka(bus: PeerBus, host: str, *args: str) -> Iterator[Proc]:
         "ignore",
     ]
     with start([*cmd, *args], ready="irmpc franka: ready", timeout_s=60.0, name="franka") as proc:
-        yield proc
+        try:
+            yield proc
+        except BaseException:
+            print(proc.output()[-4000:])  # the service's side of a failure, in pytest's captured output
+            raise
 
 
 class Arm:
@@ -177,7 +181,7 @@ def test_torques_move_the_arm_are_ramped_held_when_stale_resumed_and_refused_bey
             arm.close()
 
 
-def test_the_server_going_away_is_said_and_the_service_reconnects():
+def test_the_server_going_away_is_said_and_the_service_reconnects(model):
     bus, host = peer_bus(), loopback_host()
     with franka(bus, host, "--reconnect-ms", "300") as svc, open_session(bus.config()) as session:
         arm = Arm(session, bus)
@@ -198,6 +202,11 @@ def test_the_server_going_away_is_said_and_the_service_reconnects():
                 arm.wait(lambda: arm.states[-1].header.run_id != first.header.run_id, 60.0, "states again")
                 assert arm.status.state in ("running", "disconnected")
                 arm.wait(lambda: arm.status.state == "running", 15.0, "running again")
+                # the new run's torques are taken (the old run's ticks are forgotten)
+                arm.law = lambda s: model.gravity(np.array(s.q)) - 4.0 * np.array(s.qd)
+                driven = arm.ticks_after(arm.newest().tick, 300)
+                assert sum(s.arm_holding for s in driven[-100:]) < 50, [s.arm_holding for s in driven]
+                arm.law = None
             assert svc.running
         finally:
             arm.close()
