@@ -115,6 +115,13 @@ class FrankaSettings:
     reconnect_s: float = setting(
         1.0, "while disconnected, try again this often [ms]", flag="--reconnect-ms", scale=1e-3
     )
+    # on a robot, moving by itself at start is the operator's call: off unless asked for
+    home: bool = setting(
+        False, "move to the robot file's home pose (franky JointMotion) before the first torque motion"
+    )
+    home_dynamics_factor: float = setting(
+        0.1, "the home move's share of the robot's velocity/acceleration/jerk limits"
+    )
     base_pose: list[float] = setting(
         None,
         "the base's pose in the world, x,y,yaw [m, m, rad] (this service moves no base)",
@@ -127,6 +134,10 @@ class FrankaSettings:
             raise ServicesError("franka: --robot-ip is required (the robot's FCI address, or franky-sim's)")
         if len(self.base_pose) != 3:
             raise ServicesError(f"franka: --base-pose takes x,y,yaw, got {self.base_pose}")
+        if not 0.0 < self.home_dynamics_factor <= 1.0:
+            raise ServicesError(
+                f"franka: --home-dynamics-factor must be in (0, 1], got {self.home_dynamics_factor}"
+            )
         if not self.arm_timeout_s >= CYCLE_S:
             raise ServicesError(
                 f"franka: --arm-timeout-ms must be >= 1 (a robot cycle), got {self.arm_timeout_s * 1e3}"
@@ -191,6 +202,8 @@ class FrankaService:
             robot = load_robot(cfg.robot_file)
         except SimError as exc:
             raise ServicesError(f"franka: --robot-file: {exc}") from None
+        self.q_home = robot.q_home
+        self._homed = False
         self.arm_model = ArmModel(robot)
         self.mount = Mount(robot.T_base_armbase, robot.T_flange_tool)
         self.path = TorquePath(self.arm_model.gravity, self.arm_model.mass, cfg.limits())
@@ -302,6 +315,18 @@ class FrankaService:
                 self._new_run()
         log.info("connected to %s", self.cfg.robot_ip)
 
+    def _go_home(self) -> None:
+        """Once, before the first torque motion (with --home): the robot file's home pose, at a fraction of
+        the robot's limits, by the robot's own joint motion generator."""
+        if not self.cfg.home or self._homed:
+            return
+        log.info("moving home: %s rad", np.round(self.q_home, 4).tolist())
+        motion = franky.JointMotion(
+            self.q_home.tolist(), relative_dynamics_factor=self.cfg.home_dynamics_factor
+        )
+        self._robot.move(motion)
+        self._homed = True
+
     def _start_motion(self) -> None:
         motion = franky.SimpleTorqueMotion(signal_timeout=self.cfg.signal_timeout_s, max_delta_tau=1.0)
         motion.register_callback(self._on_cycle)
@@ -326,6 +351,7 @@ class FrankaService:
             if action == "reconnect":
                 self.recovery.tried(now)
                 self._connect()
+                self._go_home()
                 self._start_motion()
                 self.recovery.running(time.monotonic())
             elif action == "recover":

@@ -1,6 +1,7 @@
 """The franka service against franky-sim (a libfranka protocol server, MuJoCo inside) on loopback: the test
-plays the arm controller over Zenoh. Torques move the arm, a torque step is ramped, a stale command holds,
-a command beyond the limits is refused with its reason, and the server going away is said and survived.
+plays the arm controller over Zenoh. The service moves home first; torques move the arm, a torque step is
+ramped, a stale command holds, a command beyond the limits is refused with its reason, and the server going
+away is said and survived.
 
 franky-sim runs its 1 kHz loop in Python: on a loaded host its robot time runs slower than the wall clock,
 so every wait here is on the robot's ticks, with generous wall-clock bounds."""
@@ -113,11 +114,14 @@ def model() -> ArmModel:
 
 def test_torques_move_the_arm_are_ramped_held_when_stale_resumed_and_refused_beyond_limits(model):
     bus, host = peer_bus(), loopback_host()
-    with franky_sim(host), franka(bus, host), open_session(bus.config()) as session:
+    home = ("--home", "--home-dynamics-factor", "0.3")
+    with franky_sim(host), franka(bus, host, *home), open_session(bus.config()) as session:
         arm = Arm(session, bus)
         try:
             s0 = arm.newest()
             q0 = np.array(s0.q)
+            # moved home first (the first state comes as the joint motion ends: the arm still settling)
+            np.testing.assert_allclose(q0, load_robot().q_home, atol=0.05)
             assert len(s0.q) == 7 and s0.header.run_id != 0 and s0.fidelity == "franka"
             assert s0.T_world_ee.z > 0.3  # the robot's own EE pose, composed onto the robot file's mount
 
