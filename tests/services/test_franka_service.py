@@ -237,3 +237,91 @@ def test_bench_reports_the_loops_figures():
     assert figures["late_cycles"] >= 0 and figures["missed_cycles"] >= 0
     assert 0 < figures["cycle_us"]["median"] <= figures["cycle_us"]["p99"]
     assert 1.0 <= figures["torque_age_ms"]["median"] <= figures["torque_age_ms"]["p99"]
+
+
+STANDING_SCENARIO = """
+name = "standing"
+description = "a standing base: the EE 0.1 m along world x and back from the home pose"
+duration_s = 12.0
+
+[start]
+base = [0.0, 0.0, 0.0]
+q = {q}
+ik = false
+
+[trajectory]
+generator = "lspb"
+blend_s = 1.0
+waypoints = [
+  {{ t_s = 1.0, pos_m = {p0}, quat_wxyz = {quat} }},
+  {{ t_s = 6.0, pos_m = {p1}, quat_wxyz = {quat} }},
+  {{ t_s = 11.0, pos_m = {p0}, quat_wxyz = {quat} }},
+]
+
+[base_profile]
+knots = [[0.0, 0.0, 0.0], [12.0, 0.0, 0.0]]
+"""
+
+
+def test_the_arm_controller_tracks_through_the_franka_service(tmp_path):
+    """The arm service, unchanged, over Zenoh: 10 s of a 0.1 m EE path (a standing base: the base-only sim
+    is not there yet) on franky-sim through the franka service; the EE error from the robot's own state."""
+    from sim.kinematics import ArmKinematics
+    from sim.trajectory import shepperd_wxyz
+
+    robot = load_robot()
+    T = ArmKinematics(robot).T_world_ee(robot.q_home, (0.0, 0.0, 0.0))
+    p0 = T[:3, 3]
+    scenario = tmp_path / "standing.toml"
+    scenario.write_text(
+        STANDING_SCENARIO.format(
+            q=robot.q_home.tolist(),
+            p0=p0.tolist(),
+            p1=(p0 + [0.1, 0.0, 0.0]).tolist(),
+            quat=[float(v) for v in shepperd_wxyz(T[:3, :3])],
+        )
+    )
+    bus, host = peer_bus(), loopback_host()
+    home = ("--home", "--home-dynamics-factor", "0.3")
+    refs: dict[int, tuple[float, float, float]] = {}
+    lock = threading.Lock()
+
+    def on_torque(sample: zenoh.Sample) -> None:
+        msg = pb.ArmTorque()
+        msg.ParseFromString(sample.payload.to_bytes())
+        with lock:
+            r = msg.T_world_ee_ref
+            refs[msg.for_tick] = (r.x, r.y, r.z)
+
+    with franky_sim(host), franka(bus, host, *home), open_session(bus.config()) as session:
+        arm = Arm(session, bus)
+        sub = session.declare_subscriber(bus.key("arm/torque"), on_torque)
+        try:
+            arm_cmd = [
+                "services.registry",
+                "arm",
+                *bus.connect_args(),
+                *("--scenario", str(scenario), "--task-needs", ""),
+            ]
+            with start(arm_cmd, ready="irmpc arm: ready", timeout_s=60.0, name="arm"):
+                arm.wait(lambda: len(refs) > 0, 60.0, "the arm's first torque")
+                with lock:
+                    first = min(refs)
+                arm.ticks_after(first, 10_500, timeout_s=180.0)
+        finally:
+            sub.undeclare()
+            arm.close()
+    with lock:
+        by_tick = {s.tick: s for s in arm.states if s.header.run_id == arm.states[-1].header.run_id}
+        ticks = [t for t in sorted(refs) if t in by_tick]
+        err_m = np.array([np.linalg.norm(np.subtract(refs[t], _xyz(by_tick[t].T_world_ee))) for t in ticks])
+    assert ticks[-1] - ticks[0] >= 10_000
+    x = np.array([by_tick[t].T_world_ee.x for t in ticks])
+    assert x.max() - x.min() > 0.08, "the EE went along the path"
+    rms_mm = float(np.sqrt(np.mean(err_m**2)) * 1e3)
+    print(f"EE error from the robot's state: rms {rms_mm:.2f} mm, max {err_m.max() * 1e3:.2f} mm")
+    assert rms_mm < 15.0
+
+
+def _xyz(p: pb.Pose) -> tuple[float, float, float]:
+    return (p.x, p.y, p.z)
