@@ -53,6 +53,7 @@ from services.bus.validate import check_arm_torque
 from services.errors import ServicesError
 from services.franka.core import (
     CYCLE_S,
+    TORQUE_RATE_MAX_NMPS,
     FrankaError,
     FrankaLimits,
     FrankaState,
@@ -219,7 +220,6 @@ class FrankaService:
         self._origin_ms: int | None = None  # the robot time of tick 0
         self._last_tick = -1
         self._last_state: FrankaState | None = None
-        self._last_sent = np.zeros(7)
         self._cycle_us: list[float] = []
         self._torque_age_ms: list[float] = []
         self.counters = {"cycles": 0, "late_cycles": 0, "missed_cycles": 0, "published": 0, "motions": 0}
@@ -290,7 +290,7 @@ class FrankaService:
                     self.counters["missed_cycles"] += tick - self._last_tick - 1
                 cyc = self.path.cycle(tick, fs.q, fs.qd)
                 self._motion.set_torque(cyc.tau_sent_nm)
-                self._last_tick, self._last_state, self._last_sent = tick, fs, cyc.tau_sent_nm
+                self._last_tick, self._last_state = tick, fs
                 self._publish(fs, tick, cyc.holding)
                 self.counters["cycles"] += 1
                 if cyc.torque_age_ticks is not None:
@@ -328,7 +328,10 @@ class FrankaService:
         self._homed = True
 
     def _start_motion(self) -> None:
-        motion = franky.SimpleTorqueMotion(signal_timeout=self.cfg.signal_timeout_s, max_delta_tau=1.0)
+        # franky's own per-cycle guard at libfranka's rate limit: a second line behind the core's ramp
+        motion = franky.SimpleTorqueMotion(
+            signal_timeout=self.cfg.signal_timeout_s, max_delta_tau=TORQUE_RATE_MAX_NMPS * CYCLE_S
+        )
         motion.register_callback(self._on_cycle)
         with self._lock:
             self.path.restart()
