@@ -90,9 +90,11 @@ class FrankaSettings:
     """The franka service's settings; its fields make the flags (services/settings.py)."""
 
     robot_ip: str = setting("", "the robot's FCI address (franky-sim: the address it prints, 127.0.0.1)")
+    # the gravity taken off must be the one the arm controller added: its robot file, not the robot's
     robot_file: str | None = setting(
         None,
-        "the robot file the controller's model is (a shipped robot's name or a .toml; default the Panda)",
+        "the arm controller's robot file (a shipped name, e.g. fr3_scout, or a .toml; default the Panda-Scout): "
+        "the model whose gravity the controller added, and the arm's mount",
     )
     realtime_config: str = setting(
         "enforce",

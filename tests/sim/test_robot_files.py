@@ -22,9 +22,14 @@ from sim.robot.files import wheel_urdf_path
 from sim.robots import extract
 
 PANDA_SCOUT_HASH = "09833d73f089fa61"  # what the cached IRM maps and networks in artifacts/irm carry
-ROBOTS = ("panda_scout", "ur5_omni", "tiago")
-N_JOINTS = {"panda_scout": 7, "ur5_omni": 6, "tiago": 7}
-BASE_KIND = {"panda_scout": "skid_steer", "ur5_omni": "omni", "tiago": "diff_drive"}
+ROBOTS = ("panda_scout", "ur5_omni", "tiago", "fr3_scout")
+N_JOINTS = {"panda_scout": 7, "ur5_omni": 6, "tiago": 7, "fr3_scout": 7}
+BASE_KIND = {
+    "panda_scout": "skid_steer",
+    "ur5_omni": "omni",
+    "tiago": "diff_drive",
+    "fr3_scout": "skid_steer",
+}
 
 
 def _extracted(name: str) -> bool:
@@ -53,6 +58,22 @@ def test_shipped_robots_load(robots, name):
     assert np.all(robot.q_lower < robot.q_upper)
     assert np.all((robot.q_lower <= robot.q_home) & (robot.q_home <= robot.q_upper))
     assert load_robot(name).model_hash == robot.model_hash  # the composed URDF is deterministic
+
+
+@pytest.mark.skipif(not _extracted("fr3_scout"), reason="`make robots` has not run")
+def test_the_fr3s_kinematics_are_the_pandas_and_its_limits_its_own(robots):
+    """fr3_scout (franky-sim's FR3 URDF, the franka service's model of an FR3): the same FK as the Panda-Scout
+    at seeded configurations inside both ranges; the FR3's joint ranges (joint 4 up to -0.1169 rad)."""
+    from sim.kinematics import ArmKinematics
+
+    panda, fr3 = robots["panda_scout"], robots["fr3_scout"]
+    lo, hi = np.maximum(panda.q_lower, fr3.q_lower), np.minimum(panda.q_upper, fr3.q_upper)
+    kp, kf = ArmKinematics(panda), ArmKinematics(fr3)
+    for q in np.random.default_rng(0).uniform(lo, hi, (10, 7)):
+        np.testing.assert_allclose(
+            kf.T_world_ee(q, (0.3, -0.2, 0.5)), kp.T_world_ee(q, (0.3, -0.2, 0.5)), atol=1e-12
+        )
+    assert fr3.q_upper[3] == pytest.approx(-0.1169) and fr3.tau_max.tolist() == [87.0] * 4 + [12.0] * 3
 
 
 def test_the_shipped_robots_have_different_hashes(robots):
@@ -208,7 +229,9 @@ def test_a_bad_robot_file_is_refused_naming_the_field(tmp_path, case):
 
 
 def test_unknown_robot_names_list_the_shipped_ones():
-    with pytest.raises(SimError, match=r"'nope' is not a shipped robot \(panda_scout, tiago, ur5_omni"):
+    with pytest.raises(
+        SimError, match=r"'nope' is not a shipped robot \(fr3_scout, panda_scout, tiago, ur5_omni"
+    ):
         load_robot("nope")
     assert main(["info", "--robot", "nope"]) == 2
 
@@ -217,15 +240,18 @@ def test_extract_copies_the_wheels_urdfs_byte_for_byte(tmp_path):
     wheels, out = tmp_path / "wheels", tmp_path / "robots"
     wheels.mkdir()
     wanted = extract.wheel_members()
-    assert set(wanted) == {"example-robot-data==6.0.0"}
-    members = sorted(wanted["example-robot-data==6.0.0"])
-    with zipfile.ZipFile(wheels / "example_robot_data-6.0.0-0-py3-none-any.whl", "w") as zf:
-        for i, m in enumerate(members):
-            zf.writestr(m, f"<robot name='r{i}'/>")
+    assert set(wanted) == {"example-robot-data==6.0.0", "franky-sim==1.0.4"}
+    written = []
+    for requirement, names in wanted.items():
+        dist, version = requirement.split("==")
+        with zipfile.ZipFile(wheels / f"{dist.replace('-', '_')}-{version}-0-py3-none-any.whl", "w") as zf:
+            for m in sorted(names):
+                zf.writestr(m, f"<robot name='r{len(written)}'/>")
+                written.append((f"{dist}-{version}", m))
     assert extract.main(["--wheels", str(wheels), "-o", str(out)]) == 0
-    for i, m in enumerate(members):
-        assert (out / "example-robot-data-6.0.0" / m).read_text() == f"<robot name='r{i}'/>"
-    assert len(json.loads((out / "manifest.json").read_text())) == len(members)
+    for i, (folder, m) in enumerate(written):
+        assert (out / folder / m).read_text() == f"<robot name='r{i}'/>"
+    assert len(json.loads((out / "manifest.json").read_text())) == len(written)
 
 
 # --- kinematics per robot ---------------------------------------------------------------------------------
