@@ -107,6 +107,14 @@ class Arm:
             s.undeclare()
 
 
+def assert_driven(states: list[pb.RobotState]) -> None:
+    """Fresh commands drive the arm: most states are not held. A loaded host delays some answers past the
+    watchdog (bursts of a few hundred held ticks were seen at load 6 on 2 cores), so no state-by-state test."""
+    held = [int(s.arm_holding) for s in states]
+    per_100 = [sum(held[i : i + 100]) for i in range(0, len(held), 100)]
+    assert sum(held) < 0.5 * len(held), f"held per 100 ticks: {per_100}"
+
+
 @pytest.fixture(scope="module")
 def model() -> ArmModel:
     return ArmModel(load_robot())
@@ -134,9 +142,8 @@ def test_torques_move_the_arm_are_ramped_held_when_stale_resumed_and_refused_bey
 
             arm.law = hold_at(q0)
             start_tick = arm.newest().tick
-            held = arm.ticks_after(start_tick, 300)
-            # fresh commands drive the arm (a loaded host may let one age past the watchdog now and then)
-            assert sum(s.arm_holding for s in held[-100:]) < 50, [s.arm_holding for s in held]
+            held = arm.ticks_after(start_tick, 600)
+            assert_driven(held)
             assert np.abs(np.array(held[-1].q) - q0).max() < 0.05
 
             # a 10 N·m step on joint 1: the joints' torque rises by at most 1 N·m a robot cycle
@@ -159,8 +166,8 @@ def test_torques_move_the_arm_are_ramped_held_when_stale_resumed_and_refused_bey
 
             # the controller back: driven again from its next command (holding where the arm is now)
             arm.law = hold_at(np.array(arm.newest().q))
-            back = arm.ticks_after(arm.newest().tick, 300)
-            assert sum(s.arm_holding for s in back[-100:]) < 50, [s.arm_holding for s in back]
+            back = arm.ticks_after(arm.newest().tick, 600)
+            assert_driven(back)
             arm.law = None
             arm.ticks_after(arm.newest().tick, 50)
 
@@ -208,8 +215,8 @@ def test_the_server_going_away_is_said_and_the_service_reconnects(model):
                 arm.wait(lambda: arm.status.state == "running", 15.0, "running again")
                 # the new run's torques are taken (the old run's ticks are forgotten)
                 arm.law = lambda s: model.gravity(np.array(s.q)) - 4.0 * np.array(s.qd)
-                driven = arm.ticks_after(arm.newest().tick, 300)
-                assert sum(s.arm_holding for s in driven[-100:]) < 50, [s.arm_holding for s in driven]
+                driven = arm.ticks_after(arm.newest().tick, 600)
+                assert_driven(driven)
                 arm.law = None
             assert svc.running
         finally:
@@ -263,9 +270,10 @@ knots = [[0.0, 0.0, 0.0], [12.0, 0.0, 0.0]]
 """
 
 
-def test_the_arm_controller_tracks_through_the_franka_service(tmp_path):
+def test_the_arm_controller_tracks_through_the_franka_service_and_its_loss_holds_the_arm(tmp_path):
     """The arm service, unchanged, over Zenoh: 10 s of a 0.1 m EE path (a standing base: the base-only sim
-    is not there yet) on franky-sim through the franka service; the EE error from the robot's own state."""
+    is not there yet) on franky-sim through the franka service; the EE error from the robot's own state.
+    Then the arm controller is SIGKILLed: the arm holds; restarted, it drives the arm again."""
     from sim.kinematics import ArmKinematics
     from sim.trajectory import shepperd_wxyz
 
@@ -303,17 +311,27 @@ def test_the_arm_controller_tracks_through_the_franka_service(tmp_path):
                 *bus.connect_args(),
                 *("--scenario", str(scenario), "--task-needs", ""),
             ]
-            with start(arm_cmd, ready="irmpc arm: ready", timeout_s=60.0, name="arm"):
+            with start(arm_cmd, ready="irmpc arm: ready", timeout_s=60.0, name="arm") as arm_proc:
                 arm.wait(lambda: len(refs) > 0, 60.0, "the arm's first torque")
                 with lock:
                     first = min(refs)
                 arm.ticks_after(first, 10_500, timeout_s=180.0)
+                with lock:
+                    tracked = dict(refs)
+                # the arm controller killed: no torque comes, the franka service holds the arm (damped)
+                arm_proc.kill()
+                killed = arm.ticks_after(arm.newest().tick, 500)
+                assert killed[-1].arm_holding and np.abs(np.array(killed[-1].qd)).max() < 0.05
+            # and back: it takes the task up from the states' task time, and drives the arm again
+            with start(arm_cmd, ready="irmpc arm: ready", timeout_s=60.0, name="arm again"):
+                back = arm.ticks_after(arm.newest().tick, 1500, timeout_s=120.0)
+                assert_driven(back)
         finally:
             sub.undeclare()
             arm.close()
     with lock:
         by_tick = {s.tick: s for s in arm.states if s.header.run_id == arm.states[-1].header.run_id}
-        ticks = [t for t in sorted(refs) if t in by_tick]
+        ticks = [t for t in sorted(tracked) if t in by_tick]
         err_m = np.array([np.linalg.norm(np.subtract(refs[t], _xyz(by_tick[t].T_world_ee))) for t in ticks])
     assert ticks[-1] - ticks[0] >= 10_000
     x = np.array([by_tick[t].T_world_ee.x for t in ticks])
