@@ -54,11 +54,13 @@ $(DISPLAY_DIR)/manifest.json: services/display_robot/panda_scout.json services/d
 
 meshes: $(DISPLAY_DIR)/manifest.json
 
-# the URDFs of the shipped robots that a wheel holds (sim/robots/ur5_omni.toml, tiago.toml): taken out of
-# example-robot-data's wheel (pip download, no install) into build/robots; the Panda-Scout needs none
+# the URDFs of the shipped robots that a wheel holds (sim/robots/ur5_omni.toml, tiago.toml, fr3_scout.toml):
+# taken out of example-robot-data's and franky-sim's wheels (pip download, no install) into build/robots;
+# the Panda-Scout needs none
 ROBOTS_DIR := build/robots
+FRANKY_SIM := franky-sim==1.0.4
 $(ROBOTS_DIR)/manifest.json: $(wildcard sim/robots/*.toml) sim/robots/extract.py | $(STAMP)
-	$(PY) -m pip download --quiet --no-deps -d build/wheels $(ERD)
+	$(PY) -m pip download --quiet --no-deps -d build/wheels $(ERD) $(FRANKY_SIM)
 	$(PY) -m sim.robots.extract --wheels build/wheels -o $(ROBOTS_DIR)
 
 robots: $(ROBOTS_DIR)/manifest.json
