@@ -4,7 +4,7 @@
     plan.write_configs()                              # the Zenoh configs into run_dir/<host>/zenoh/
     Supervisor(plan).run(Shutdown.install())          # until SIGINT / SIGTERM
 
-Each service is a child process `python -m services.cli service NAME --config FILE --mode M --robot R
+Each service is a child process `python -m services.cli service NAME --config FILE --mode M --namespace R
 [args]` in its own session (a terminal's Ctrl-C reaches only the launcher, which then stops the children
 in order), killed by the kernel if the launcher dies (PR_SET_PDEATHSIG). Supervision:
 - exit -> restart per the policy, after an exponential backoff (`Backoff`);
@@ -89,7 +89,7 @@ class Plan:
     def describe(self) -> str:
         m = self.manifest
         lines = [
-            f"manifest {m.path} host {self.host} robot {m.robot} security {m.security} lease {m.lease_ms} ms"
+            f"manifest {m.path} host {self.host} robot {m.namespace} security {m.security} lease {m.lease_ms} ms"
             + (f" certs {m.certs.path}" if m.certs else " (plain TCP, no access control)"),
             f"router on {m.router_host}: listen {', '.join(m.router_listen)}; "
             f"clients connect {', '.join(m.router_connect)}",
@@ -125,7 +125,7 @@ def make_plan(manifest: Manifest, host: str, *, python: str = sys.executable) ->
     for name in order:
         if name == ROUTER:
             conf = router_config(
-                list(manifest.router_listen), certs, robot=manifest.robot, lease_ms=manifest.lease_ms
+                list(manifest.router_listen), certs, namespace=manifest.namespace, lease_ms=manifest.lease_ms
             )
             mode = "router"
         else:
@@ -142,8 +142,8 @@ def make_plan(manifest: Manifest, host: str, *, python: str = sys.executable) ->
             str(path),
             "--mode",
             mode,
-            "--robot",
-            manifest.robot,
+            "--namespace",
+            manifest.namespace,
             *manifest.service_args.get(name, ()),
         )
         if name == RECORDER and not {"--history", "--no-history"} & set(argv):
@@ -258,9 +258,9 @@ class HealthWatch:
     watching `irmpc/<robot>/*/alive`. `alive(name)` is True/False, or None while it cannot tell (no
     session yet, or the router's token is not visible)."""
 
-    def __init__(self, config_path: Path, robot: str, log: EventLog, *, retry_s: float = 1.0) -> None:
-        self.robot = robot
-        self._cfg = BusConfig(mode="client", config_file=config_path, robot=robot)
+    def __init__(self, config_path: Path, namespace: str, log: EventLog, *, retry_s: float = 1.0) -> None:
+        self.namespace = namespace
+        self._cfg = BusConfig(mode="client", config_file=config_path, namespace=namespace)
         self._log = log
         self._retry_s = retry_s
         self._lock = threading.Lock()
@@ -291,7 +291,7 @@ class HealthWatch:
                     session.close()
                     return
                 self._session = session
-            watch_alive(session, alive_key(self.robot, "*"), self._on_change, history=True)
+            watch_alive(session, alive_key(self.namespace, "*"), self._on_change, history=True)
             status = StatusReporter(session, self._cfg, LAUNCH, counters=self._counters)
             status.detail = f"host {self._log.host}"
             self._status = status.start()
@@ -457,7 +457,7 @@ class Supervisor:
         self.children = [Child(spec, self.sup, plan.manifest.run_dir, self.log) for spec in plan.children]
         use_health = self.sup.health if health is None else health
         self.health = (
-            HealthWatch(plan.launch_config_path, plan.manifest.robot, self.log) if use_health else None
+            HealthWatch(plan.launch_config_path, plan.manifest.namespace, self.log) if use_health else None
         )
         self._ready = False
 

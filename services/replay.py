@@ -58,7 +58,7 @@ DEFAULT_DISPLAY: Path = Path("<default display dir>")  # sentinel: services.disp
 
 @dataclass
 class Recording:
-    """The decoded messages of one robot from an MCAP file, by topic (`<module>/<topic>`), in log-time
+    """The decoded messages of one bus namespace (`robot`: the `<robot>` key chunk) from an MCAP file, by topic (`<module>/<topic>`), in log-time
     order."""
 
     path: Path
@@ -108,7 +108,9 @@ def read_recording(path: Path | str, robot: str | None = None) -> Recording:
     if robot is None:
         robots = sorted(rows)
         if len(robots) > 1:
-            raise ServicesError(f"{path} holds several robots; pick one with --robot: {', '.join(robots)}")
+            raise ServicesError(
+                f"{path} holds several robots; pick one with --namespace: {', '.join(robots)}"
+            )
         robot = robots[0] if robots else ""
     elif robot not in rows:
         raise ServicesError(
@@ -676,13 +678,13 @@ def replay(
     spawn: bool = False,
     connect: str | None = None,
     urdf: Path | str | None = DEFAULT_URDF,
-    robot: str | None = None,
+    namespace: str | None = None,
     robot_hz: float = 100.0,
     figures: dict | None = None,
     display_dir: Path | str | None = DEFAULT_DISPLAY,
 ) -> ReplaySummary:
     """Replay `path` into Rerun: to an .rrd file, a spawned viewer, or a viewer at `connect` (exactly
-    one). `robot_hz` caps the rate of robot poses logged (0: every state). `figures`: the run's metrics
+    one). `namespace`: the recording's bus namespace to replay (None: its only one). `robot_hz` caps the rate of robot poses logged (0: every state). `figures`: the run's metrics
     (default: `metrics.json` beside the recording, when there is one). `display_dir`: the built Panda
     meshes (services/display_robot; None: the URDF's shapes)."""
     import rerun as rr
@@ -694,7 +696,7 @@ def replay(
         raise ServicesError(
             f"replay needs exactly one of --rrd OUT.rrd, --spawn, --connect URL; got {chosen or 'none'}"
         )
-    rec = read_run(path, robot)  # with the run's later segments, if a recorder was restarted
+    rec = read_run(path, namespace)  # with the run's later segments, if a recorder was restarted
     if figures is None:
         beside = Path(path).with_name(METRICS_FILE)
         figures = json.loads(beside.read_text()) if beside.is_file() else {}

@@ -1,6 +1,6 @@
 """Start real processes for integration tests: readiness wait, kill on exit, free ports, unique keys.
 
-    from tests.procs import router, start, unique_robot
+    from tests.procs import router, start, unique_namespace
 
     with router() as bus:                                   # `irmpc service router` on a free port
         with start(["services.registry", "recorder", "--out", str(p), *bus.client_args()],
@@ -29,12 +29,12 @@ from dataclasses import dataclass
 from services.bus import BusConfig
 from services.procs import ROOT, Proc, free_port, loopback, start
 
-__all__ = ["ROOT", "BusEndpoints", "Proc", "free_port", "loopback", "router", "start", "unique_robot"]
+__all__ = ["ROOT", "BusEndpoints", "Proc", "free_port", "loopback", "router", "start", "unique_namespace"]
 
 _counter = itertools.count()
 
 
-def unique_robot(prefix: str = "t") -> str:
+def unique_namespace(prefix: str = "t") -> str:
     """A robot name (key chunk) unique to this test process and call."""
     return f"{prefix}{os.getpid()}x{next(_counter)}"
 
@@ -44,25 +44,25 @@ class BusEndpoints:
     """Where a test bus lives: a router endpoint and a robot name unique to the test."""
 
     endpoint: str
-    robot: str
+    namespace: str
 
     def client_args(self) -> list[str]:
-        return ["--mode", "client", "--connect", self.endpoint, "--robot", self.robot]
+        return ["--mode", "client", "--connect", self.endpoint, "--namespace", self.namespace]
 
     def peer_args(self) -> list[str]:
-        return ["--mode", "peer", "--connect", self.endpoint, "--robot", self.robot]
+        return ["--mode", "peer", "--connect", self.endpoint, "--namespace", self.namespace]
 
     def config(self, mode: str = "client") -> BusConfig:
-        return BusConfig(mode=mode, connect=[self.endpoint], robot=self.robot)
+        return BusConfig(mode=mode, connect=[self.endpoint], namespace=self.namespace)
 
 
 @contextmanager
 def router(robot: str | None = None, port: int | None = None) -> Iterator[BusEndpoints]:
     """A router service (`irmpc service router`) on a free loopback port; yields its endpoints."""
     port = port or free_port()
-    bus = BusEndpoints(loopback(port), robot or unique_robot())
+    bus = BusEndpoints(loopback(port), robot or unique_namespace())
     with start(
-        ["services.registry", "router", "--listen", bus.endpoint, "--robot", bus.robot],
+        ["services.registry", "router", "--listen", bus.endpoint, "--namespace", bus.namespace],
         ready="irmpc router: ready",
         name="router",
     ) as proc:

@@ -136,7 +136,9 @@ class ArmService:
         self._sub = session.declare_subscriber(bus.key("sim/state"), self._on_state)
         self._resend_sub = session.declare_subscriber(bus.key("sim/state_resend"), self._on_resent)
         self._plan_sub = session.declare_subscriber(bus.key("planner/joint_plan"), self._on_joint_plan)
-        self._watch = watch_alive(session, alive_key(bus.robot, "*"), self._on_alive) if task_needs else None
+        self._watch = (
+            watch_alive(session, alive_key(bus.namespace, "*"), self._on_alive) if task_needs else None
+        )
 
     def _on_alive(self, key: str, alive: bool) -> None:
         service = service_of(key)
@@ -379,7 +381,7 @@ def main(args: argparse.Namespace) -> int:
             horizon_dt_s=settings.horizon_dt_s,
             task_needs=tuple(n.strip() for n in settings.task_needs.split(",") if n.strip()),
         )
-        token = declare_alive(session, bus.robot, SERVICE)
+        token = declare_alive(session, bus.namespace, SERVICE)
         status = StatusReporter(session, bus, SERVICE, counters=svc.all_counters, sim_time_ns=svc.sim_time_ns)
         status.detail = (
             f"scenario {scenario.name}, alpha {gains.alpha}, beta {gains.beta}, nullspace {settings.nullspace}, "

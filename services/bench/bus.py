@@ -106,16 +106,16 @@ class _Child:
 
 def _latency(mode: str, count: int, hz: float) -> dict[str, float]:
     """One way latency [us] of `count` states at `hz`; mode "peer" (direct) or "router"."""
-    robot = f"bench{os.getpid()}{mode}"
+    namespace = f"bench{os.getpid()}{mode}"
     port = _free_port()
     ep = f"tcp/127.0.0.1:{port}"
     router = None
     if mode == "router":
-        router = _Child(["services.registry", "router", "--listen", ep, "--robot", robot], "ready")
-        mine = BusConfig(mode="client", connect=[ep], robot=robot)
+        router = _Child(["services.registry", "router", "--listen", ep, "--namespace", namespace], "ready")
+        mine = BusConfig(mode="client", connect=[ep], namespace=namespace)
         theirs = ["--mode", "client", "--connect", ep]
     else:
-        mine = BusConfig(mode="peer", listen=[ep], robot=robot)
+        mine = BusConfig(mode="peer", listen=[ep], namespace=namespace)
         theirs = ["--mode", "peer", "--connect", ep]
     lat_ns: list[int] = []
     try:
@@ -126,7 +126,16 @@ def _latency(mode: str, count: int, hz: float) -> dict[str, float]:
 
             sub = subscribe(session, mine.key("sim/state"), on_state)
             pub = _Child(
-                ["services.bus.probe", "pub-state", "--count", str(count), "--hz", str(hz), "--robot", robot]
+                [
+                    "services.bus.probe",
+                    "pub-state",
+                    "--count",
+                    str(count),
+                    "--hz",
+                    str(hz),
+                    "--namespace",
+                    namespace,
+                ]
                 + theirs
             )
             pub.wait()
@@ -163,16 +172,16 @@ def _recorder(pipeline_s: float, flood_s: float) -> dict[str, float]:
     import psutil
     from mcap.reader import make_reader
 
-    robot = f"bench{os.getpid()}rec"
-    flood_robot = robot + "flood"
+    namespace = f"bench{os.getpid()}rec"
+    flood_namespace = namespace + "flood"
     ep = f"tcp/127.0.0.1:{_free_port()}"
     client = ["--mode", "client", "--connect", ep]
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.mcap"
-        router = _Child(["services.registry", "router", "--listen", ep, "--robot", robot], "ready")
+        router = _Child(["services.registry", "router", "--listen", ep, "--namespace", namespace], "ready")
         try:
             rec = _Child(
-                ["services.registry", "recorder", "--out", str(out), "--robot", robot, *client],
+                ["services.registry", "recorder", "--out", str(out), "--namespace", namespace, *client],
                 "ready",
             )
             proc = psutil.Process(rec.popen.pid)
@@ -184,8 +193,8 @@ def _recorder(pipeline_s: float, flood_s: float) -> dict[str, float]:
                     "script",
                     "--duration",
                     str(pipeline_s),
-                    "--robot",
-                    robot,
+                    "--namespace",
+                    namespace,
                 ]
                 + client,
                 "ready",
@@ -202,8 +211,8 @@ def _recorder(pipeline_s: float, flood_s: float) -> dict[str, float]:
                     "flood",
                     "--duration",
                     str(flood_s),
-                    "--robot",
-                    flood_robot,
+                    "--namespace",
+                    flood_namespace,
                 ]
                 + client
             )
@@ -217,7 +226,7 @@ def _recorder(pipeline_s: float, flood_s: float) -> dict[str, float]:
         with open(out, "rb") as f:
             for _, channel, message in make_reader(f).iter_messages():
                 times[channel.topic.split("/")[1]].append(message.log_time)
-    flood_t = np.sort(np.asarray(times[flood_robot], dtype=np.int64))
+    flood_t = np.sort(np.asarray(times[flood_namespace], dtype=np.int64))
     span_s = (flood_t[-1] - flood_t[0]) / 1e9 if flood_t.size > 1 else float("nan")
     published = sum(pipeline["published"].values())
     return {
@@ -227,7 +236,7 @@ def _recorder(pipeline_s: float, flood_s: float) -> dict[str, float]:
         "flood_published": int(sum(flooded["published"].values())),
         "cpu_share": round((cpu1 - cpu0) / (t1 - t0), 3),
         "pipeline_msgs_per_s": round(published / pipeline["wall_s"], 0),
-        "pipeline_recorded": len(times[robot]),
+        "pipeline_recorded": len(times[namespace]),
     }
 
 

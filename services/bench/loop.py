@@ -73,8 +73,8 @@ def _wait_ready(proc: subprocess.Popen, name: str, timeout_s: float = 60.0) -> N
 def _run_pair(scenario: str, clock: str, duration_s: float, torque_delay_ticks: int = 0) -> dict:
     """Start sim + arm on a fresh peer bus; the sim's JSON summary."""
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    robot = f"bench{os.getpid()}{clock}"
-    common = ["--robot", robot, "--mode", "peer"]
+    namespace = f"bench{os.getpid()}{clock}"
+    common = ["--namespace", namespace, "--mode", "peer"]
     sim = _spawn(
         ["sim", *common, "--listen", endpoint, "--scenario", scenario, "--clock", clock]
         + ["--duration-s", f"{duration_s}", "--wait-for", "arm"]

@@ -8,7 +8,7 @@ A service is a thin shell around a pure core:
         cfg = BusConfig.from_args(args)
         stop = Shutdown.install()               # SIGINT / SIGTERM -> stop
         with open_session(cfg) as session:      # always closed, or the process hangs at exit
-            token = declare_alive(session, cfg.robot, "arm")
+            token = declare_alive(session, cfg.namespace, "arm")
             pub = Publisher(session, cfg.key("arm/torque"), ArmTorque, source="arm")
             sub = subscribe(session, cfg.key("sim/state"), lambda key, msg: pub.put(core.step(msg)))
             announce_ready("arm")
@@ -22,7 +22,13 @@ names the type, lengths, finite values, ticks within a window of its own clock; 
 as `bad_input/<reason>@<key>`.
 """
 
-from services.bus.config import DEFAULT_ROBOT, DEFAULT_ROUTER_ENDPOINT, MODES, BusConfig, add_bus_arguments
+from services.bus.config import (
+    DEFAULT_NAMESPACE,
+    DEFAULT_ROUTER_ENDPOINT,
+    MODES,
+    BusConfig,
+    add_bus_arguments,
+)
 from services.bus.errors import BusError
 from services.bus.liveliness import alive_key, alive_now, declare_alive, service_of, watch_alive
 from services.bus.pubsub import (
@@ -46,7 +52,7 @@ __all__ = [
     "decode_checked",
     "decode_put",
     "BAD_INPUT",
-    "DEFAULT_ROBOT",
+    "DEFAULT_NAMESPACE",
     "DEFAULT_ROUTER_ENDPOINT",
     "MODES",
     "READY_FMT",

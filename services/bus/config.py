@@ -2,7 +2,8 @@
 
 Shared flags (every service and tool): `--mode peer|client|router`, `--connect ENDPOINT` (repeat),
 `--listen ENDPOINT` (repeat), `--config FILE.json5` (a Zenoh config file, flags override it),
-`--cfg KEY:VALUE` (any Zenoh setting, VALUE in JSON5), `--robot NAME` (the `<robot>` key chunk),
+`--cfg KEY:VALUE` (any Zenoh setting, VALUE in JSON5), `--namespace NAME` (the `<robot>` key chunk: a
+bus namespace, not the robot file that `--robot` names on the commands that take one),
 `--multicast-scouting` (off unless asked), `--history-s SECONDS` (what each publisher keeps for late
 subscribers, see services/bus/pubsub.py; default $IRMPC_HISTORY_S or 10, 0: none).
 
@@ -25,7 +26,7 @@ from services.bus.errors import BusError
 
 MODES: tuple[str, ...] = ("peer", "client", "router")
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
-DEFAULT_ROBOT = "robot0"
+DEFAULT_NAMESPACE = "robot0"
 
 
 @dataclass
@@ -37,7 +38,7 @@ class BusConfig:
         connect: endpoints to connect to, e.g. ["tcp/127.0.0.1:7447"].
         listen: endpoints to listen on.
         config_file: a Zenoh JSON5 config loaded first; the fields here override it.
-        robot: the `<robot>` chunk of every key, `irmpc/<robot>/<module>/<topic>`.
+        namespace: the `<robot>` chunk of every key, `irmpc/<robot>/<module>/<topic>` (`--namespace`).
         multicast_scouting: enable Zenoh's multicast discovery (off: endpoints are explicit).
         overrides: extra (key, JSON5 value) Zenoh settings, applied last.
         history_s: seconds of samples each Publisher of the process caches for late subscribers
@@ -48,7 +49,7 @@ class BusConfig:
     connect: list[str] = field(default_factory=list)
     listen: list[str] = field(default_factory=list)
     config_file: Path | None = None
-    robot: str = DEFAULT_ROBOT
+    namespace: str = DEFAULT_NAMESPACE
     multicast_scouting: bool = False
     overrides: list[tuple[str, str]] = field(default_factory=list)
     history_s: float | None = None
@@ -59,7 +60,7 @@ class BusConfig:
         if self.history_s is not None and not 0 <= self.history_s < float("inf"):
             raise BusError(f"--history-s must be >= 0, got {self.history_s}")
         try:
-            check_name(self.robot, "robot")
+            check_name(self.namespace, "namespace")
         except SchemaError as exc:
             raise BusError(str(exc)) from None
         self.connect = list(self.connect)
@@ -87,7 +88,7 @@ class BusConfig:
             connect=connect,
             listen=listen,
             config_file=args.config,
-            robot=args.robot,
+            namespace=args.namespace,
             multicast_scouting=args.multicast_scouting,
             overrides=overrides,
             history_s=getattr(args, "history_s", None),
@@ -95,11 +96,11 @@ class BusConfig:
 
     def key(self, topic_name: str) -> str:
         """`irmpc/<robot>/<topic_name>` for a topic of the registry, e.g. key("sim/state")."""
-        return key(self.robot, topic_name)
+        return key(self.namespace, topic_name)
 
     def to_args(self) -> list[str]:
         """The shared flags that reproduce this config in a child process."""
-        out = ["--mode", self.mode, "--robot", self.robot]
+        out = ["--mode", self.mode, "--namespace", self.namespace]
         for ep in self.connect:
             out += ["--connect", ep]
         for ep in self.listen:
@@ -153,7 +154,9 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
     )
     g.add_argument("--cfg", action="append", metavar="KEY:VALUE", help="any Zenoh setting, VALUE in JSON5")
     g.add_argument(
-        "--robot", default=DEFAULT_ROBOT, help=f"robot name in the keys (default: {DEFAULT_ROBOT})"
+        "--namespace",
+        default=DEFAULT_NAMESPACE,
+        help=f"the robot's name in the keys, irmpc/<namespace>/... (default: {DEFAULT_NAMESPACE})",
     )
     g.add_argument(
         "--multicast-scouting", action="store_true", help="enable multicast discovery (off by default)"

@@ -144,7 +144,7 @@ def answer(session: object, cfg: BusConfig, args: argparse.Namespace, stop: Shut
         ans.header.source = args.name  # so our own subscriber can tell its copies apart
         return ans
 
-    sub = subscribe(session, f"irmpc/{cfg.robot}/**", on_msg, bad_input=bad)
+    sub = subscribe(session, f"irmpc/{cfg.namespace}/**", on_msg, bad_input=bad)
     ans_pub = Publisher(session, cfg.key("irm/answer"), pb.IrmAnswer, source=args.name)
     qbl = serve(session, cfg.key("irm/query"), on_query, publish_to=ans_pub, bad_input=bad)
     announce_ready(args.name)
@@ -404,7 +404,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = BusConfig.from_args(args)
     stop = Shutdown.install()
     with open_session(cfg) as session:
-        token = declare_alive(session, cfg.robot, args.name)
+        token = declare_alive(session, cfg.namespace, args.name)
         summary = ROLES[args.role](session, cfg, args, stop)
         time.sleep(0.1)  # let the last samples leave before the session closes
         token.undeclare()

@@ -23,10 +23,10 @@ ENV_DIR = "IRMPC_SESSIONS"
 
 @dataclass(frozen=True)
 class SessionInfo:
-    """One running session: its bus endpoint, robot name and the process that owns it."""
+    """One running session: its bus endpoint, bus namespace and the process that owns it."""
 
     endpoint: str  # e.g. "tcp/127.0.0.1:40123"
-    robot: str
+    namespace: str  # the `<robot>` chunk of its keys
     pid: int
     out_dir: str = ""
     started_unix_s: float = 0.0
@@ -62,9 +62,9 @@ def _alive(pid: int) -> bool:
 
 
 @contextmanager
-def announce(endpoint: str, robot: str, out_dir: Path, **extra: object) -> Iterator[SessionInfo]:
+def announce(endpoint: str, namespace: str, out_dir: Path, **extra: object) -> Iterator[SessionInfo]:
     """Write `<out_dir>/session.json` and register the session until the block ends."""
-    info = SessionInfo(endpoint, robot, os.getpid(), str(out_dir), time.time(), dict(extra))
+    info = SessionInfo(endpoint, namespace, os.getpid(), str(out_dir), time.time(), dict(extra))
     Path(out_dir).mkdir(parents=True, exist_ok=True)
     (Path(out_dir) / SESSION_FILE).write_text(info.to_json())
     folder = session_dir()

@@ -1,9 +1,7 @@
 """`irmpc info [--robot NAME|FILE] [--json]`: the robot summary; `irmpc info --robots [--json]`: the shipped robots.
 
 `--robot` names the robot description here (a shipped robot's NAME, see `--robots`, or a robot file). On
-`run`, `service`, `launch` and `replay` the flag `--robot` is still the bus namespace (default robot0; on
-`replay` the recording's robot): that one must be renamed before those commands get the robot-description
-flag.
+the bus (`run`, `service`, `launch`, `replay`) the `<robot>` key chunk is `--namespace` (default robot0).
 """
 
 from __future__ import annotations

@@ -42,7 +42,7 @@ def add_switch_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParse
 def bus_config(args: argparse.Namespace) -> tuple[object, str]:
     """The BusConfig to use and where it came from (for the user): the flags, a session, or the default."""
     from services.bus import BusConfig
-    from services.bus.config import DEFAULT_ROBOT
+    from services.bus.config import DEFAULT_NAMESPACE
     from services.bus.sessions import SessionInfo, live_sessions
 
     explicit = args.connect or args.listen or args.config is not None
@@ -56,9 +56,9 @@ def bus_config(args: argparse.Namespace) -> tuple[object, str]:
         cfg = BusConfig.from_args(args)
         return cfg, f"bus {', '.join(cfg.connect or cfg.listen) or args.config}"
     ns = argparse.Namespace(**{**vars(args), "connect": [info.endpoint], "listen": None, "mode": "peer"})
-    if args.robot == DEFAULT_ROBOT:  # the default: take the session's robot
-        ns.robot = info.robot
-    where = f"the run in {info.out_dir} (pid {info.pid}, bus {info.endpoint}, robot {ns.robot})"
+    if args.namespace == DEFAULT_NAMESPACE:  # the default: take the session's namespace
+        ns.namespace = info.namespace
+    where = f"the run in {info.out_dir} (pid {info.pid}, bus {info.endpoint}, namespace {ns.namespace})"
     return BusConfig.from_args(ns), where
 
 

@@ -1,8 +1,8 @@
 """`irmpc kin [--robot NAME|FILE] --q q1,...,qn [--base x,y,yaw] [--json]`: kinematics of one configuration.
 
 `--robot` names the robot description here (a shipped robot's NAME or a robot file, see `irmpc info
---robots`). On `run`, `service`, `launch` and `replay` the flag `--robot` is still the bus namespace (default
-robot0): that one must be renamed before those commands get the robot-description flag.
+--robots`), as on every command that touches a robot; the bus namespace (the `<robot>` key chunk) is
+`--namespace`.
 """
 
 from __future__ import annotations

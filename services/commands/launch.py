@@ -19,7 +19,7 @@ def _launch(args: argparse.Namespace) -> int:
             out = {
                 "manifest": str(manifest.path),
                 "host": plan.host,
-                "robot": manifest.robot,
+                "namespace": manifest.namespace,
                 "security": manifest.security,
                 "run_dir": str(manifest.run_dir),
                 "children": [

@@ -17,7 +17,7 @@ def _run(args: argparse.Namespace) -> int:
         spawn=spawn,
         connect=args.connect,
         urdf=None if args.no_robot else args.urdf,
-        robot=args.robot,
+        namespace=args.namespace,
         robot_hz=args.robot_hz,
         display_dir=None if args.no_meshes else (args.display or DEFAULT_DISPLAY),
     )
@@ -53,7 +53,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     )
     parser.add_argument("--no-meshes", action="store_true", help="draw the robot with the URDF's shapes")
     parser.add_argument("--no-robot", action="store_true", help="leave the robot's geometry out")
-    parser.add_argument("--robot", default=None, help="which robot of the recording (default: the only one)")
+    parser.add_argument(
+        "--namespace", default=None, help="which bus namespace of the recording (default: the only one)"
+    )
     parser.add_argument("--robot-hz", type=float, default=100.0, help="robot poses per sim second (0: all)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     parser.set_defaults(func=_run)

@@ -3,7 +3,7 @@
 A manifest is a TOML file (deploy/manifests/*.toml):
 
     [deployment]
-    robot = "robot0"                 # the <robot> key chunk
+    namespace = "robot0"             # the <robot> key chunk (a bus namespace, not a robot file)
     security = "tls"                 # "tls": mTLS + access control; "none": plain TCP (one machine)
     certs = "/etc/irmpc/certs"       # from deploy/certs.sh; relative to the manifest; --certs overrides
     run_dir = "/tmp/irmpc"           # rendered Zenoh configs, recordings; --run-dir overrides
@@ -41,7 +41,7 @@ from typing import Any
 
 from schemas.errors import SchemaError
 from schemas.registry import check_name
-from services.bus.config import DEFAULT_ROBOT
+from services.bus.config import DEFAULT_NAMESPACE
 from services.deploy.zenoh_config import DEFAULT_LEASE_MS, CertDir
 from services.errors import DeployError
 from services.registry import SERVICES
@@ -106,7 +106,7 @@ class Manifest:
     """A checked manifest; paths are absolute."""
 
     path: Path
-    robot: str
+    namespace: str
     security: str
     certs: CertDir | None
     run_dir: Path
@@ -140,7 +140,7 @@ class Manifest:
 
 
 _TOP_KEYS = {"deployment", "router", "hosts", "services", "supervise"}
-_DEPLOYMENT_KEYS = {"robot", "security", "certs", "run_dir", "lease_ms"}
+_DEPLOYMENT_KEYS = {"namespace", "security", "certs", "run_dir", "lease_ms"}
 _ROUTER_KEYS = {"listen", "connect"}
 _HOST_KEYS = {"services", "address"}
 _SERVICE_KEYS = {"args"}
@@ -196,9 +196,9 @@ def parse_manifest(
     where = path.name
     _keys(data, _TOP_KEYS, where)
     dep = _keys(data.get("deployment", {}), _DEPLOYMENT_KEYS, f"{where} [deployment]")
-    robot = str(dep.get("robot", DEFAULT_ROBOT))
+    namespace = str(dep.get("namespace", DEFAULT_NAMESPACE))
     try:
-        check_name(robot, "robot")
+        check_name(namespace, "namespace")
     except SchemaError as exc:
         raise DeployError(f"{where} [deployment] {exc}") from None
     security = dep.get("security", "tls")
@@ -263,7 +263,7 @@ def parse_manifest(
         t = _keys(table, _SERVICE_KEYS, f"{where} [services.{sname}]")
         args[sname] = _str_list(t.get("args", []), f"{where} [services.{sname}] args")
         for a in args[sname]:
-            if a in ("--mode", "--connect", "--listen", "--config", "--robot"):
+            if a in ("--mode", "--connect", "--listen", "--config", "--namespace"):
                 raise DeployError(
                     f"{where} [services.{sname}] args: {a} is set by launch from the manifest; remove it"
                 )
@@ -276,7 +276,7 @@ def parse_manifest(
         raise DeployError(f"{where} [supervise]: {exc}") from None
     return Manifest(
         path=path,
-        robot=robot,
+        namespace=namespace,
         security=security,
         certs=cert_dir,
         run_dir=run_path,

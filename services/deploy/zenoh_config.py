@@ -3,7 +3,7 @@
 Tests, `irmpc launch` and the reference files in `deploy/zenoh/` all come from these functions:
 
     certs = CertDir("/etc/irmpc/certs")                       # made by deploy/certs.sh
-    router = router_config(["tls/0.0.0.0:7447"], certs, robot="robot0")
+    router = router_config(["tls/0.0.0.0:7447"], certs, namespace="robot0")
     arm = client_config("arm", ["tls/192.168.1.10:7447"], certs)
     write_config(router, run_dir / "router.json5")            # then: irmpc service router --config ...
 
@@ -49,7 +49,7 @@ DEFAULT_KEEP_ALIVE = 4
 DEFAULT_PORT = 7447
 CONNECT_TIMEOUT_MS = 5000
 """How long a client waits for the router at start before failing (the supervisor then restarts it)."""
-ROBOT_ANY = "*"
+NAMESPACE_ANY = "*"
 
 
 def _name(name: str, what: str) -> str:
@@ -149,7 +149,7 @@ def router_config(
     listen: list[str],
     certs: CertDir | None = None,
     *,
-    robot: str = ROBOT_ANY,
+    namespace: str = NAMESPACE_ANY,
     lease_ms: int = DEFAULT_LEASE_MS,
     keep_alive: int = DEFAULT_KEEP_ALIVE,
     roles: dict[str, Role] | None = None,
@@ -159,7 +159,7 @@ def router_config(
     Args:
         listen: endpoints to listen on, e.g. ["tls/0.0.0.0:7447"].
         certs: the certificate directory; None for plain TCP without access control.
-        robot: the `<robot>` chunk the ACL grants (ROBOT_ANY: every robot).
+        namespace: the `<robot>` key chunk (the bus namespace) the ACL grants (NAMESPACE_ANY: any).
         lease_ms: session lease [ms]; keep_alive: keep-alives per lease.
         roles: the grants (default topology.ROLES).
     """
@@ -180,7 +180,7 @@ def router_config(
         }
     conf["transport"] = _transport(lease_ms, keep_alive, tls)
     if certs is not None:
-        conf["access_control"] = acl_config(robot, roles)
+        conf["access_control"] = acl_config(namespace, roles)
     return conf
 
 
@@ -230,10 +230,10 @@ def client_config(
 # ---- access control --------------------------------------------------------------------------------
 
 
-def _topic_key(robot: str, topic_name: str) -> str:
+def _topic_key(namespace: str, topic_name: str) -> str:
     if topic_name == ALL:
         return f"{KEY_ROOT}/**"  # a `**` subscription needs a rule that covers `**` itself
-    return f"{KEY_ROOT}/{robot}/{topic_name}"
+    return f"{KEY_ROOT}/{namespace}/{topic_name}"
 
 
 def _rule(rule_id: str, messages: list[str], flows: list[str], keys: list[str]) -> dict[str, Any]:
@@ -273,24 +273,27 @@ def shared_rules() -> list[dict[str, Any]]:
 ADV_ALL = f"{KEY_ROOT}/**/@adv/**"  # advanced pub/sub's keys: <key>/@adv/pub|sub/<zid>/<eid>/...
 
 
-def role_rules(r: Role, robot: str = ROBOT_ANY) -> list[dict[str, Any]]:
+def role_rules(r: Role, namespace: str = NAMESPACE_ANY) -> list[dict[str, Any]]:
     """The ACL rules (all `allow`) granting one role, besides the shared ones; ids are `<role>.<what>`.
 
     Flows are as the router sees them: `ingress` = from this participant, `egress` = to it.
     """
-    if robot != ROBOT_ANY:
-        _name(robot, "robot")
+    if namespace != NAMESPACE_ANY:
+        _name(namespace, "namespace")
     n = r.name
     rules = [
         _rule(
-            f"{n}.publish", ["put", "delete"], ["ingress"], [_topic_key(robot, t) for t in r.all_publishes()]
+            f"{n}.publish",
+            ["put", "delete"],
+            ["ingress"],
+            [_topic_key(namespace, t) for t in r.all_publishes()],
         ),
-        _rule(f"{n}.alive", ["liveliness_token"], ["ingress"], [f"{KEY_ROOT}/{robot}/{n}/alive"]),
+        _rule(f"{n}.alive", ["liveliness_token"], ["ingress"], [f"{KEY_ROOT}/{namespace}/{n}/alive"]),
     ]
     # Publishers' history (zenoh.ext advanced pub/sub, services.bus.Publisher): each role's caches on its
     # own topics only (queryable, detection token, heartbeats under <key>/@adv/**; a cache replies with
     # the data key itself), and history queries, which come on a wildcard, reach every cache
-    pubs = [_topic_key(robot, t) for t in r.all_publishes()]
+    pubs = [_topic_key(namespace, t) for t in r.all_publishes()]
     rules += [
         _rule(
             f"{n}.history",
@@ -320,23 +323,23 @@ def role_rules(r: Role, robot: str = ROBOT_ANY) -> list[dict[str, Any]]:
         ]
     if r.subscribes:
         keys = [
-            _topic_key(robot, t) if t != STATUS_ALL else f"{KEY_ROOT}/{robot}/{STATUS_ALL}"
+            _topic_key(namespace, t) if t != STATUS_ALL else f"{KEY_ROOT}/{namespace}/{STATUS_ALL}"
             for t in r.subscribes
         ]
         rules.append(_rule(f"{n}.subscribe", ["declare_subscriber"], ["ingress"], keys))
         rules.append(_rule(f"{n}.receive", ["put", "delete"], ["egress"], keys))
     if r.queries:
-        keys = [_topic_key(robot, t) for t in r.queries]
+        keys = [_topic_key(namespace, t) for t in r.queries]
         rules.append(_rule(f"{n}.query", ["query"], ["ingress"], keys))
         rules.append(_rule(f"{n}.answers", ["reply"], ["egress"], keys))
     if r.serves:
-        keys = [_topic_key(robot, t) for t in r.serves]
+        keys = [_topic_key(namespace, t) for t in r.serves]
         rules.append(_rule(f"{n}.serve", ["declare_queryable", "reply"], ["ingress"], keys))
         rules.append(_rule(f"{n}.asked", ["query"], ["egress"], keys))
     return rules
 
 
-def acl_config(robot: str = ROBOT_ANY, roles: dict[str, Role] | None = None) -> dict[str, Any]:
+def acl_config(namespace: str = NAMESPACE_ANY, roles: dict[str, Role] | None = None) -> dict[str, Any]:
     """The router's `access_control` section: default deny, one subject and policy per role (by CN)."""
     roles = ROLES if roles is None else roles
     check_roles(roles)
@@ -345,7 +348,7 @@ def acl_config(robot: str = ROBOT_ANY, roles: dict[str, Role] | None = None) -> 
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
     for r in roles.values():
-        mine = role_rules(r, robot)
+        mine = role_rules(r, namespace)
         rules += mine
         subjects.append({"id": r.name, "cert_common_names": [r.name]})
         ids = [x["id"] for x in shared + mine]
@@ -398,7 +401,7 @@ def write_config(conf: dict[str, Any], path: Path, header: str = "") -> Path:
 EXAMPLE_CERTS = Path("/etc/irmpc/certs")
 EXAMPLE_ROUTER_LISTEN = [f"tls/0.0.0.0:{DEFAULT_PORT}"]
 EXAMPLE_ROUTER_CONNECT = [f"tls/192.168.1.10:{DEFAULT_PORT}"]
-EXAMPLE_ROBOT = "robot0"
+EXAMPLE_NAMESPACE = "robot0"
 EXAMPLE_CLIENTS = ("sim", "arm", "irm", "mpc", "recorder", "launch")
 
 
@@ -412,7 +415,7 @@ def example_configs() -> dict[str, tuple[dict[str, Any], str]]:
     certs = _Unchecked(EXAMPLE_CERTS)
     out = {
         "router.json5": (
-            router_config(EXAMPLE_ROUTER_LISTEN, certs, robot=EXAMPLE_ROBOT),
+            router_config(EXAMPLE_ROUTER_LISTEN, certs, namespace=EXAMPLE_NAMESPACE),
             "The Zenoh router of a deployment: TLS + mTLS, access control by certificate CN (default deny).\n"
             "Generated by `python -m services.deploy.zenoh_config examples deploy/zenoh`; do not edit:\n"
             "the grants come from services/topology.py. `irmpc launch` renders the same for its\n"
@@ -448,7 +451,11 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--connect", action="append", required=True, metavar="ENDPOINT")
     for p in (r, c):
         p.add_argument("--certs", type=Path, help="directory from deploy/certs.sh (omit: plain TCP, no ACL)")
-        p.add_argument("--robot", default=ROBOT_ANY, help="robot name the ACL grants (default: any)")
+        p.add_argument(
+            "--namespace",
+            default=NAMESPACE_ANY,
+            help="the bus namespace (<robot> key chunk) the ACL grants (default: any)",
+        )
         p.add_argument("--lease-ms", type=int, default=DEFAULT_LEASE_MS)
         p.add_argument("--out", type=Path, help="file to write (default: stdout)")
     e = sub.add_parser("examples", help="write the reference files (deploy/zenoh)")
@@ -461,7 +468,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         certs = CertDir(args.certs) if args.certs else None
         if args.what == "router":
-            conf = router_config(args.listen, certs, robot=args.robot, lease_ms=args.lease_ms)
+            conf = router_config(args.listen, certs, namespace=args.namespace, lease_ms=args.lease_ms)
         else:
             conf = client_config(args.name, args.connect, certs, lease_ms=args.lease_ms)
         if args.out:

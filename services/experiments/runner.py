@@ -77,7 +77,7 @@ class RunSettings:
     irm_map: Path | None = None  # the voxel map (irm-* planners, and the MPC's in-process fallback)
     irm_weights: Path | None = None  # the network (irm-learned)
     start_timeout_s: float = 300.0  # a loaded machine starts six Python processes (torch, MuJoCo) slowly
-    robot: str = "robot0"
+    namespace: str = "robot0"  # the bus namespace, the `<robot>` chunk of every key (--namespace)
     bus: str = "peer"  # one of BUSES: peer to peer (the sim listens), or clients of a router process
     clock: str = "lockstep"  # the sim's: lockstep (repeatable) or realtime (1 kHz wall clock)
     # the sim checkpoints every 100 ticks to <out>/sim.ckpt.npz and a restarted one resumes from it
@@ -140,16 +140,16 @@ def service_commands(
     svc = [SERVICE_MODULE]
     cmds: dict[str, list[str]] = {}
     if settings.bus == "router":
-        cmds["router"] = [*svc, "router", "--listen", endpoint, "--robot", settings.robot]
-        client = ["--mode", "client", "--connect", endpoint, "--robot", settings.robot]
+        cmds["router"] = [*svc, "router", "--listen", endpoint, "--namespace", settings.namespace]
+        client = ["--mode", "client", "--connect", endpoint, "--namespace", settings.namespace]
         # wait for a router that is down instead of failing; after a restart, reconnect within ~2 s
         # (the retry schedule of deploy's client configs, services/deploy/zenoh_config.client_config)
         client += ["--cfg", "connect/timeout_ms:-1"]
         client += ["--cfg", "connect/retry:{period_init_ms:250,period_max_ms:2000,period_increase_factor:2}"]
         listen = peer = client
     else:
-        listen = ["--mode", "peer", "--listen", endpoint, "--robot", settings.robot]
-        peer = ["--mode", "peer", "--connect", endpoint, "--robot", settings.robot]
+        listen = ["--mode", "peer", "--listen", endpoint, "--namespace", settings.namespace]
+        peer = ["--mode", "peer", "--connect", endpoint, "--namespace", settings.namespace]
     period = ["--mpc-period-ticks", str(settings.mpc_period_ticks)]
     base_planner = "mpc" if planner.startswith("irm-") else "planner"
     sim = [*svc, "sim", *listen, "--scenario", scenario, "--clock", settings.clock]
@@ -310,7 +310,7 @@ def run_experiment(
         stack.enter_context(
             announce(
                 endpoint,
-                settings.robot,
+                settings.namespace,
                 out_dir,
                 scenario=scenario,
                 planner=planner,
@@ -320,7 +320,7 @@ def run_experiment(
         )
         if say is not None:
             say(
-                f"bus {endpoint} (robot {settings.robot}; in {out_dir / SESSION_FILE}, "
+                f"bus {endpoint} (namespace {settings.namespace}; in {out_dir / SESSION_FILE}, "
                 "found by `irmpc irm switch`)"
             )
         for name, argv in cmds.items():
@@ -360,7 +360,7 @@ def run_experiment(
     rec: Recording | None = None
     read: list[Path] = []
     if paths:
-        rec, read = read_recordings(paths, settings.robot, read_counts)
+        rec, read = read_recordings(paths, settings.namespace, read_counts)
     if rec is None or (failure is None and not rec.get("sim/state")):
         failure = failure or f"no recording at {recording}: the recorder wrote nothing"
     figures, series = compute_figures(

@@ -182,7 +182,7 @@ def main(args: argparse.Namespace) -> int:
             bad_input=bad,
         )
         sub = subscribe(session, cfg.key("irm/backend"), shell.request_switch, bad_input=bad)
-        token = declare_alive(session, cfg.robot, SERVICE)
+        token = declare_alive(session, cfg.namespace, SERVICE)
         status.start("running")
         shell.update_status(force=True)
         announce_ready(SERVICE)

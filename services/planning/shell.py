@@ -130,7 +130,7 @@ class PlannerShell:
         self._mailbox = _Mailbox(mailbox_size)
         self._cmd_pub = Publisher(session, bus.key("mpc/cmd_vel"), pb.BaseCmd, source=service)
         self._plan_pub = Publisher(session, bus.key("mpc/plan"), pb.MpcPlan, source=service)
-        self._watch_key = alive_key(bus.robot, watch)
+        self._watch_key = alive_key(bus.namespace, watch)
         self._subs: list = []
         self._watch = None
         self._worker = threading.Thread(target=self._run, name=f"{service}-worker", daemon=True)
@@ -288,7 +288,7 @@ class PlannerShell:
         status (`detail`, `state`), say ready (after `before_ready`, e.g. waiting for peers), run until
         stopped, then undeclare everything. The caller prints the summary after the session closes."""
         self.start()  # subscribed before the token: a lockstep sim waiting for it then sends tick 0
-        token = declare_alive(self.session, self.bus.robot, self.service)
+        token = declare_alive(self.session, self.bus.namespace, self.service)
         status = StatusReporter(
             self.session, self.bus, self.service, counters=self.all_counters, sim_time_ns=self.sim_time_ns
         )

@@ -128,7 +128,7 @@ def record(cfg: BusConfig, settings: RecorderSettings, out: Path, stop: Shutdown
     if settings.flush_ms <= 0:
         raise ValueError(f"--flush-ms must be > 0, got {settings.flush_ms}")
     meta = {
-        "robot": cfg.robot,
+        "robot": cfg.namespace,
         "keys": settings.keys,
         "started_wall_ns": str(time.time_ns()),
         "mode": cfg.mode,
@@ -177,7 +177,7 @@ def record(cfg: BusConfig, settings: RecorderSettings, out: Path, stop: Shutdown
                     daemon=True,
                 )
                 sweeper.start()
-            token = declare_alive(session, cfg.robot, SERVICE)
+            token = declare_alive(session, cfg.namespace, SERVICE)
             status = StatusReporter(session, cfg, SERVICE, counters=counters).start()
             announce_ready(SERVICE)
             period_s = settings.flush_ms / 1000.0

@@ -39,7 +39,7 @@ def main(args: argparse.Namespace) -> int:
     check_router_config(cfg)
     stop = Shutdown.install()
     with open_session(cfg) as session:
-        token = declare_alive(session, cfg.robot, SERVICE)
+        token = declare_alive(session, cfg.namespace, SERVICE)
         status = StatusReporter(session, cfg, SERVICE).start()
         status.detail = status_detail(session.info.zid(), cfg)
         announce_ready(SERVICE)

@@ -281,7 +281,7 @@ class SimService:
             session.declare_subscriber(bus.key("arm/torque"), self._on_torque),
             session.declare_subscriber(bus.key("mpc/cmd_vel"), self._on_cmd),
         ]
-        self._watch = watch_alive(session, alive_key(bus.robot, "*"), self._on_alive)
+        self._watch = watch_alive(session, alive_key(bus.namespace, "*"), self._on_alive)
 
     # ------------------------------------------------------------ Zenoh callbacks (lean: no logging per tick)
 
@@ -515,7 +515,7 @@ class SimService:
             if time.monotonic() > end:
                 raise ServicesError(
                     f"sim: services {missing} did not come up within {self.cfg.start_timeout_s} s "
-                    f"(their tokens {[alive_key(self.bus.robot, s) for s in missing]})"
+                    f"(their tokens {[alive_key(self.bus.namespace, s) for s in missing]})"
                 )
             self._wake.wait(0.05)
 
@@ -595,7 +595,7 @@ def main(args: argparse.Namespace) -> int:
     stop = Shutdown.install()
     with open_session(bus) as session:
         svc = SimService(session, bus, cfg, stop)
-        token = declare_alive(session, bus.robot, SERVICE)
+        token = declare_alive(session, bus.namespace, SERVICE)
         status = StatusReporter(
             session, bus, SERVICE, counters=svc.all_counters, sim_time_ns=lambda: svc.core.sim_time_ns
         )

@@ -64,8 +64,8 @@ def main(argv: list[str] | None = None) -> int:
             _say(f"received {n} seq {seq}")
 
     with open_session(cfg) as session:
-        token = declare_alive(session, cfg.robot, args.name)
-        watcher = watch_alive(session, alive_key(cfg.robot, "*"), on_alive)
+        token = declare_alive(session, cfg.namespace, args.name)
+        watcher = watch_alive(session, alive_key(cfg.namespace, "*"), on_alive)
         if args.role == "sub":
             sub = subscribe(session, cfg.key("sim/state"), on_state)
             announce_ready(args.name)

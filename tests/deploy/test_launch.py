@@ -9,11 +9,11 @@ import time
 
 import pytest
 
-from tests.procs import free_port, start, unique_robot
+from tests.procs import free_port, start, unique_namespace
 
 MANIFEST = """
 [deployment]
-robot = "{robot}"
+namespace = "{robot}"
 security = "tls"
 certs = "{certs}"
 run_dir = "{run_dir}"
@@ -64,7 +64,7 @@ def _wait_after(proc, after: str, line: str, timeout_s: float = 60.0) -> None:
 
 @pytest.fixture
 def launched(certs, tmp_path):
-    robot = unique_robot("ln")
+    robot = unique_namespace("ln")
     path = tmp_path / "m.toml"
     path.write_text(
         MANIFEST.format(robot=robot, certs=certs.path, run_dir=tmp_path / "run", port=free_port())

@@ -28,7 +28,7 @@ from services.experiments.runner import read_recordings
 from services.recorder.core import segments_of
 from sim.robot import load_robot
 from sim.scenario import load_scenario
-from tests.procs import free_port, start, unique_robot
+from tests.procs import free_port, start, unique_namespace
 
 pytestmark = pytest.mark.slow
 
@@ -40,7 +40,7 @@ KILLS = (("recorder", 2000), ("irm", 5000), ("mpc", 8000), ("sim", 11000), ("arm
 
 MANIFEST = """
 [deployment]
-robot = "{robot}"
+namespace = "{robot}"
 security = "none"
 run_dir = "{run_dir}"
 
@@ -139,12 +139,12 @@ def _line_after(proc, after: int, pattern: str, timeout_s: float) -> tuple[int, 
 def test_every_service_sigkilled_under_launch_the_run_succeeds_and_nothing_recorded_is_lost(
     tmp_path, small_map_path
 ):
-    robot, port, run_dir = unique_robot("lf"), free_port(), tmp_path / "run"
+    robot, port, run_dir = unique_namespace("lf"), free_port(), tmp_path / "run"
     manifest = tmp_path / "m.toml"
     manifest.write_text(
         MANIFEST.format(robot=robot, run_dir=run_dir, port=port, map=small_map_path, duration=DURATION_S)
     )
-    bus = BusConfig(mode="client", connect=[f"tcp/127.0.0.1:{port}"], robot=robot)
+    bus = BusConfig(mode="client", connect=[f"tcp/127.0.0.1:{port}"], namespace=robot)
     with start(
         ["services.cli", "launch", str(manifest), "--host", "local"],
         ready=r"irmpc launch: ready",

@@ -16,7 +16,7 @@ MANIFESTS = ROOT / "deploy" / "manifests"
 
 def _base(**over) -> dict:
     data = {
-        "deployment": {"robot": "r0", "security": "none", "run_dir": "run"},
+        "deployment": {"namespace": "r0", "security": "none", "run_dir": "run"},
         "router": {"listen": ["tcp/127.0.0.1:7447"], "connect": ["tcp/127.0.0.1:7447"]},
         "hosts": {"ops": {"services": ["router", "recorder"]}},
     }
@@ -92,7 +92,7 @@ def test_linear_manifest_runs_the_scenario_with_the_irm_and_mpc_pair(certs, tmp_
         (_base(router={"listen": ["tls/0.0.0.0:7447"], "connect": ["tcp/1.2.3.4:7447"]}), "must be tcp/"),
         (_base(extra={}), r"unknown key\(s\) extra .*valid: deployment, hosts, router, services, supervise"),
         (_base(supervise={"restart": "sometimes"}), "valid: on-failure, always, never"),
-        (_base(services={"recorder": {"args": ["--robot", "x"]}}), "--robot is set by launch"),
+        (_base(services={"recorder": {"args": ["--namespace", "x"]}}), "--namespace is set by launch"),
         (_base(deployment={"security": "tls"}), "needs .deployment. certs"),
         (_base(deployment={"security": "ssl"}), "valid: tls, none"),
         (_base(deployment={"security": "none", "lease_ms": 50}), "lease_ms must be an integer >= 100"),
@@ -122,7 +122,7 @@ def test_plan_runs_the_router_first_with_rendered_configs(tmp_path, certs):
         str(router.config_path),
         "--mode",
         "router",
-        "--robot",
+        "--namespace",
         "robot0",
     )
     # launch turns the recorder's history on: a restarted one fetches what its publishers cached

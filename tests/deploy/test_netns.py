@@ -13,7 +13,7 @@ import pytest
 
 from services.deploy.zenoh_config import client_config, router_config, write_config
 from tests.deploy import netns
-from tests.procs import unique_robot
+from tests.procs import unique_namespace
 
 PORT = 7447  # every namespace has its own stack: no collision with anything outside
 
@@ -54,22 +54,22 @@ def netns_ok():
 
 @pytest.fixture
 def three_hosts(netns_ok, certs, tmp_path):
-    robot = unique_robot("ns")
+    robot = unique_namespace("ns")
     endpoint = f"tls/{netns.ROUTER_ADDRESS}:{PORT}"
     router_cfg = write_config(
-        router_config([f"tls/0.0.0.0:{PORT}"], certs, robot=robot), tmp_path / "router.json5"
+        router_config([f"tls/0.0.0.0:{PORT}"], certs, namespace=robot), tmp_path / "router.json5"
     )
     cfg = {
         n: write_config(client_config(n, [endpoint], certs), tmp_path / f"{n}.json5") for n in ("sim", "mpc")
     }
 
     def flags(name: str) -> list[str]:
-        return ["--config", str(cfg[name]), "--mode", "client", "--robot", robot]
+        return ["--config", str(cfg[name]), "--mode", "client", "--namespace", robot]
 
     with netns.Network(("robot", "planner"), impairable=("planner",)) as net:
         with net.start(
             "ops",
-            ["services.cli", "service", "router", "--config", str(router_cfg), "--robot", robot],
+            ["services.cli", "service", "router", "--config", str(router_cfg), "--namespace", robot],
             ready="irmpc router: ready",
         ):
             with net.start(

@@ -122,7 +122,7 @@ def _run(
     run_dir.mkdir(parents=True)
     shutil.copy(small_map, run_dir / "grid.npz")  # the manifest's `--map grid.npz`, from run_dir
     manifest = _manifest(out / "three_hosts_linear.toml", duration_s, sim_args)
-    robot = tomllib.loads(manifest.read_text())["deployment"]["robot"]
+    robot = tomllib.loads(manifest.read_text())["deployment"]["namespace"]
     res: dict = {"impaired": impaired, "duration_s": duration_s}
     procs: list[Proc] = []
 

@@ -13,7 +13,7 @@ import pytest
 from schemas import irmpc_pb2 as pb
 from services.bus import BusConfig, BusError, Publisher, open_session, subscribe
 from services.deploy.zenoh_config import client_config, router_config, write_config
-from tests.procs import free_port, start, unique_robot
+from tests.procs import free_port, start, unique_namespace
 
 
 class Inbox:
@@ -40,18 +40,18 @@ class Inbox:
 def bus(certs, tmp_path_factory):
     """A TLS + ACL router on a free loopback port; yields a function: participant -> BusConfig."""
     d = tmp_path_factory.mktemp("tls")
-    robot = unique_robot("acl")
+    robot = unique_namespace("acl")
     endpoint = f"tls/127.0.0.1:{free_port()}"
-    router_path = write_config(router_config([endpoint], certs, robot=robot), d / "router.json5")
+    router_path = write_config(router_config([endpoint], certs, namespace=robot), d / "router.json5")
 
     def config(name: str) -> BusConfig:
         path = d / f"{name}.json5"
         if not path.exists():
             write_config(client_config(name, [endpoint], certs, connect_timeout_ms=3000), path)
-        return BusConfig(mode="client", config_file=path, robot=robot)
+        return BusConfig(mode="client", config_file=path, namespace=robot)
 
     with start(
-        ["services.cli", "service", "router", "--config", str(router_path), "--robot", robot],
+        ["services.cli", "service", "router", "--config", str(router_path), "--namespace", robot],
         ready="irmpc router: ready",
         name="router",
     ):
@@ -145,7 +145,9 @@ def test_a_late_recorder_gets_the_publishers_history_through_the_acl(bus):
     from services.bus import BadInput, HistorySubscriber, decode_put
 
     sim_cfg = bus("sim")
-    sim_cfg = BusConfig(mode="client", config_file=sim_cfg.config_file, robot=sim_cfg.robot, history_s=5.0)
+    sim_cfg = BusConfig(
+        mode="client", config_file=sim_cfg.config_file, namespace=sim_cfg.namespace, history_s=5.0
+    )
     with open_session(sim_cfg) as sim:
         pub = Publisher(sim, sim_cfg.key("sim/state"), pb.RobotState, source="sim")
         for _ in range(300):

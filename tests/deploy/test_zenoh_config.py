@@ -88,7 +88,7 @@ def test_roles_naming_unknown_topics_or_two_command_publishers_are_refused():
 
 
 def test_rendered_configs_are_accepted_by_zenoh(certs):
-    router = router_config(["tls/127.0.0.1:7447"], certs, robot="robot0")
+    router = router_config(["tls/127.0.0.1:7447"], certs, namespace="robot0")
     conf = to_zenoh(router)
     assert json.loads(conf.get_json("transport/link/tx/lease")) == 2000
     assert json.loads(conf.get_json("access_control"))["default_permission"] == "deny"

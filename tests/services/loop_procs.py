@@ -10,7 +10,7 @@ from pathlib import Path
 from mcap.reader import make_reader
 
 from schemas import irmpc_pb2 as pb
-from tests.procs import Proc, free_port, loopback, start, unique_robot
+from tests.procs import Proc, free_port, loopback, start, unique_namespace
 
 
 @dataclass
@@ -18,25 +18,25 @@ class PeerBus:
     """The sim listens on a free loopback port; every other process connects to it (multicast off)."""
 
     endpoint: str
-    robot: str
+    namespace: str
 
     def listen_args(self) -> list[str]:
-        return ["--mode", "peer", "--listen", self.endpoint, "--robot", self.robot]
+        return ["--mode", "peer", "--listen", self.endpoint, "--namespace", self.namespace]
 
     def connect_args(self) -> list[str]:
-        return ["--mode", "peer", "--connect", self.endpoint, "--robot", self.robot]
+        return ["--mode", "peer", "--connect", self.endpoint, "--namespace", self.namespace]
 
     def config(self) -> object:
         from services.bus import BusConfig
 
-        return BusConfig(mode="peer", connect=[self.endpoint], robot=self.robot)
+        return BusConfig(mode="peer", connect=[self.endpoint], namespace=self.namespace)
 
     def key(self, topic: str) -> str:
-        return f"irmpc/{self.robot}/{topic}"
+        return f"irmpc/{self.namespace}/{topic}"
 
 
 def peer_bus() -> PeerBus:
-    return PeerBus(loopback(free_port()), unique_robot("loop"))
+    return PeerBus(loopback(free_port()), unique_namespace("loop"))
 
 
 def sim_cmd(bus: PeerBus, *args: str) -> list[str]:

@@ -108,8 +108,8 @@ class Attack:
         def run(procs, cmds, out_dir) -> None:
             argv = cmds["sim"]
             endpoint = argv[argv.index("--listen") + 1]
-            self.robot = argv[argv.index("--robot") + 1]
-            cfg = BusConfig(mode="peer", connect=[endpoint], robot=self.robot)
+            self.robot = argv[argv.index("--namespace") + 1]
+            cfg = BusConfig(mode="peer", connect=[endpoint], namespace=self.robot)
             self.session = stack.enter_context(open_session(cfg))
             stack.callback(self.session.declare_subscriber(self.key("sim/state"), self._on_state).undeclare)
             self._wait_tick(INJECT_AT_TICK)

@@ -27,7 +27,7 @@ def test_defaults_connect_a_peer_to_the_local_router():
 def test_explicit_endpoints_and_overrides_reach_the_zenoh_config():
     cfg = parse(
         "--mode", "client", "--connect", "tcp/127.0.0.1:1234", "--connect", "tcp/127.0.0.1:1235",
-        "--robot", "scout7", "--cfg", "timestamping/enabled:true",
+        "--namespace", "scout7", "--cfg", "timestamping/enabled:true",
     )  # fmt: skip
     conf = cfg.zenoh_config()
     assert json.loads(conf.get_json("mode")) == "client"
@@ -38,7 +38,7 @@ def test_explicit_endpoints_and_overrides_reach_the_zenoh_config():
 
 
 def test_to_args_round_trips():
-    cfg = BusConfig(mode="client", connect=["tcp/127.0.0.1:9"], listen=["tcp/127.0.0.1:10"], robot="a",
+    cfg = BusConfig(mode="client", connect=["tcp/127.0.0.1:9"], listen=["tcp/127.0.0.1:10"], namespace="a",
                     multicast_scouting=True, overrides=[("x/y", "1")])  # fmt: skip
     assert parse(*cfg.to_args()) == cfg
 
@@ -55,8 +55,8 @@ def test_config_file_is_loaded_and_flags_override_it(tmp_path):
 def test_errors_name_the_valid_choices(tmp_path):
     with pytest.raises(BusError, match="peer, client, router"):
         BusConfig(mode="bridge")
-    with pytest.raises(BusError, match="robot"):
-        BusConfig(robot="a/b")
+    with pytest.raises(BusError, match="namespace"):
+        BusConfig(namespace="a/b")
     with pytest.raises(BusError, match="KEY:VALUE"):
         parse("--cfg", "novalue")
     with pytest.raises(BusError, match="not found"):

@@ -24,7 +24,7 @@ from services.bus import (
     subscribe,
     watch_alive,
 )
-from tests.procs import free_port, loopback, router, start, unique_robot
+from tests.procs import free_port, loopback, router, start, unique_namespace
 
 
 def _wait_matching(session, key: str, timeout_s: float = 10.0) -> zenoh.Publisher:
@@ -41,7 +41,7 @@ def test_router_and_two_processes_exchange_every_message_type(tmp_path):
     with router() as bus:
         with open_session(bus.config()) as session:
             copies: queue.Queue = queue.Queue()
-            subscribe(session, f"irmpc/{bus.robot}/irm/answer", lambda key, msg: copies.put(msg))
+            subscribe(session, f"irmpc/{bus.namespace}/irm/answer", lambda key, msg: copies.put(msg))
             with start(
                 [
                     "services.bus.probe",
@@ -66,9 +66,9 @@ def test_router_and_two_processes_exchange_every_message_type(tmp_path):
 
     assert talk["unmatched"] == [] and talk["query_error"] == ""
     published = [n for n in example_topics() if not registry.topic(n).is_query]
-    assert set(talk["published"]) == {registry.key(bus.robot, n) for n in published}
+    assert set(talk["published"]) == {registry.key(bus.namespace, n) for n in published}
     for name in published:
-        key = registry.key(bus.robot, name)
+        key = registry.key(bus.namespace, name)
         got = summary["received"][key]
         assert got["type"] == registry.topic(name).msg_type.DESCRIPTOR.full_name, name
         assert got["count"] == 1 and got["matches_example"], (name, got)
@@ -82,9 +82,9 @@ def test_sigkilled_publisher_liveliness_token_vanishes_within_1s():
     with router() as bus, open_session(bus.config()) as session:
         events: queue.Queue = queue.Queue()
         watch_alive(
-            session, alive_key(bus.robot, "*"), lambda k, alive: events.put((k, alive, time.monotonic()))
+            session, alive_key(bus.namespace, "*"), lambda k, alive: events.put((k, alive, time.monotonic()))
         )
-        victim_key = alive_key(bus.robot, "victim")
+        victim_key = alive_key(bus.namespace, "victim")
         with start(
             ["services.bus.probe", "session", "--name", "victim", "--duration", "120", "--wait-s", "0",
              *bus.client_args()],
@@ -95,7 +95,7 @@ def test_sigkilled_publisher_liveliness_token_vanishes_within_1s():
                 key, alive, _ = events.get(timeout=max(0.1, end - time.monotonic()))
                 if key == victim_key and alive:
                     break
-            assert victim_key in alive_now(session, alive_key(bus.robot, "*"))
+            assert victim_key in alive_now(session, alive_key(bus.namespace, "*"))
             t_kill = time.monotonic()
             victim.kill()
             while True:
@@ -103,7 +103,7 @@ def test_sigkilled_publisher_liveliness_token_vanishes_within_1s():
                 if key == victim_key and not alive:
                     break
         assert t_event - t_kill < 1.0, f"token went after {t_event - t_kill:.3f} s"
-        assert victim_key not in alive_now(session, alive_key(bus.robot, "*"))
+        assert victim_key not in alive_now(session, alive_key(bus.namespace, "*"))
 
 
 def test_bad_input_is_counted_logged_once_and_dropped_and_recorded_raw(tmp_path):
@@ -111,7 +111,7 @@ def test_bad_input_is_counted_logged_once_and_dropped_and_recorded_raw(tmp_path)
     mcap_path = tmp_path / "bad.mcap"
     garbage = b"\xff\xff\xff\xff\x01"
     with router() as bus:
-        r = bus.robot
+        r = bus.namespace
         bad = {
             f"irmpc/{r}/sim/state": (garbage, codec.encoding_for(pb.RobotState)),  # does not decode
             f"irmpc/{r}/arm/torque": codec.encode(example("mpc/cmd_vel")),  # wrong type on the key
@@ -173,8 +173,8 @@ def test_bad_input_is_counted_logged_once_and_dropped_and_recorded_raw(tmp_path)
 
 
 def _lone_peer() -> tuple[BusConfig, str]:
-    robot = unique_robot()
-    return BusConfig(mode="peer", listen=[loopback(free_port())], robot=robot), robot
+    robot = unique_namespace()
+    return BusConfig(mode="peer", listen=[loopback(free_port())], namespace=robot), robot
 
 
 def test_query_without_queryable_fails_clearly():

@@ -14,7 +14,7 @@ from services.bus.errors import BusError
 from services.bus.pubsub import DEFAULT_RATE_HZ, MIN_CACHE_SAMPLES, cache_samples, decode_put
 from services.experiments.runner import read_recordings
 from services.recorder.core import McapRecorder
-from tests.procs import free_port, unique_robot
+from tests.procs import free_port, unique_namespace
 
 
 def test_caches_are_sized_from_the_topic_rate():
@@ -47,10 +47,10 @@ class _Inbox:
 
 
 def test_a_late_subscriber_gets_the_cached_samples_once_and_in_order():
-    robot = unique_robot("hist")
+    robot = unique_namespace("hist")
     ep = f"tcp/127.0.0.1:{free_port()}"
-    pub_cfg = BusConfig(mode="peer", listen=[ep], robot=robot, history_s=5.0)
-    sub_cfg = BusConfig(mode="peer", connect=[ep], robot=robot, history_s=5.0)
+    pub_cfg = BusConfig(mode="peer", listen=[ep], namespace=robot, history_s=5.0)
+    sub_cfg = BusConfig(mode="peer", connect=[ep], namespace=robot, history_s=5.0)
     with open_session(pub_cfg) as pub_session:
         pub = Publisher(pub_session, pub_cfg.key("sim/state"), pb.RobotState, source="sim")
         assert pub.cache_samples == 5000
@@ -83,8 +83,8 @@ def test_a_late_subscriber_gets_the_cached_samples_once_and_in_order():
 
 
 def test_plain_publisher_without_history():
-    robot = unique_robot("nohist")
-    cfg = BusConfig(mode="peer", listen=[f"tcp/127.0.0.1:{free_port()}"], robot=robot)
+    robot = unique_namespace("nohist")
+    cfg = BusConfig(mode="peer", listen=[f"tcp/127.0.0.1:{free_port()}"], namespace=robot)
     with open_session(cfg) as session:
         pub = Publisher(session, cfg.key("sim/state"), pb.RobotState, source="sim", history_s=0)
         assert pub.cache_samples == 0 and not pub.matching()

@@ -306,7 +306,10 @@ class ScriptedPeers:
         self.state_pub = Publisher(session, bus.key("sim/state"), pb.RobotState, source="script")
         self.subs = [session.declare_subscriber(bus.key("sim/state"), self._on_state)]
         self.qbl = serve(session, bus.key("irm/query"), self._answer)
-        self.tokens = [declare_alive(session, bus.robot, "irm"), declare_alive(session, bus.robot, "script")]
+        self.tokens = [
+            declare_alive(session, bus.namespace, "irm"),
+            declare_alive(session, bus.namespace, "script"),
+        ]
 
     def _on_state(self, sample: zenoh.Sample) -> None:
         m = pb.RobotState()

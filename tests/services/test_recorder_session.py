@@ -52,7 +52,7 @@ def test_ten_second_session_is_recorded_whole_and_a_killed_recording_recovers(tm
         reader = make_reader(f)
         counts = collections.Counter(c.topic for _, c, _ in reader.iter_messages())
         stats = reader.get_summary().statistics
-    assert sum(published.values()) >= 22_000 and published[f"irmpc/{bus.robot}/sim/state"] == 10_000
+    assert sum(published.values()) >= 22_000 and published[f"irmpc/{bus.namespace}/sim/state"] == 10_000
     assert {k: counts[k] for k in published} == published
     with open(full, "rb") as f:
         non_seeking = collections.Counter(c.topic for _, c, _ in NonSeekingReader(f).iter_messages())
@@ -73,8 +73,8 @@ def test_ten_second_session_is_recorded_whole_and_a_killed_recording_recovers(tm
     for key in published:
         assert f"/{key}" in columns, (key, sorted(columns))
     # the Foxglove well-known messages arrive as Rerun archetypes, without this project's code
-    assert "Transform3D:translation" in columns[f"/irmpc/{bus.robot}/sim/tf"]
-    assert "InstancePoses3D:translations" in columns[f"/irmpc/{bus.robot}/mpc/plan_poses"]
+    assert "Transform3D:translation" in columns[f"/irmpc/{bus.namespace}/sim/tf"]
+    assert "InstancePoses3D:translations" in columns[f"/irmpc/{bus.namespace}/mpc/plan_poses"]
 
     # the killed recording: no footer; recover writes a valid file missing at most the last 100 ms
     rc = subprocess.run(

@@ -22,7 +22,7 @@ import time
 
 from mcap.reader import make_reader
 
-from tests.procs import free_port, loopback, start, unique_robot
+from tests.procs import free_port, loopback, start, unique_namespace
 
 MODULE = "tests.services.test_recorder_stop"
 EXIT_BOUND_S = 60.0  # generous: the hangs were for ever (a stop > 20 s was the symptom)
@@ -32,13 +32,13 @@ BURST = 3000  # samples of history delivered through a 1 ms callback: the delive
 
 
 def _net(endpoint: str, robot: str, listen: bool) -> list[str]:
-    return ["--mode", "peer", "--listen" if listen else "--connect", endpoint, "--robot", robot]
+    return ["--mode", "peer", "--listen" if listen else "--connect", endpoint, "--namespace", robot]
 
 
 def _child_beside_a_cache(child: str, cached: int) -> dict:
     """Run `child` (a mode of this module) against a peer caching `cached` samples; its JSON result once
     it exits (within EXIT_BOUND_S: the hangs were for ever)."""
-    robot, ep = unique_robot(child), loopback(free_port())
+    robot, ep = unique_namespace(child), loopback(free_port())
     with start([MODULE, "cache", *_net(ep, robot, True), "--count", str(cached)],
                ready="irmpc cache: ready", name="cache"):  # fmt: skip
         with start([MODULE, child, *_net(ep, robot, False)], ready=f"irmpc {child}: ready",
@@ -63,7 +63,7 @@ def test_a_recorder_with_history_stops_promptly_with_every_published_message(tmp
     """A recorder with history joins a publisher that has been sending for a second, and is
     stopped after it: every message is in the file once (the first second from the publisher's cache),
     the file is complete, and the stop takes no watchdog."""
-    robot, ep = unique_robot("recstop"), loopback(free_port())
+    robot, ep = unique_namespace("recstop"), loopback(free_port())
     out = tmp_path / "run.mcap"
     script = ["services.bus.probe", "session", "--name", "script", "--duration", "5", "--state-hz", "1000",
               "--wait-s", "0", *_net(ep, robot, True)]  # fmt: skip
@@ -125,7 +125,7 @@ def _self_sweep(cfg) -> None:
             own.put(pb.RobotState())
         time.sleep(1.0)  # the other peer's cache is discovered
         print("irmpc self-sweep: ready", flush=True)
-        n = fetch_history(session, f"irmpc/{cfg.robot}/**", lambda sample: None, timeout_s=3.0)
+        n = fetch_history(session, f"irmpc/{cfg.namespace}/**", lambda sample: None, timeout_s=3.0)
     print(json.dumps({"replies": n}), flush=True)
 
 
@@ -147,7 +147,7 @@ def _slow_history(cfg) -> None:
 
     with open_session(cfg) as session:
         pub = Publisher(session, cfg.key("extra/status"), pb.ServiceStatus, source="extra", history_s=10.0)
-        sub = HistorySubscriber(session, f"irmpc/{cfg.robot}/**", on_sample)
+        sub = HistorySubscriber(session, f"irmpc/{cfg.namespace}/**", on_sample)
         print("irmpc slow-history: ready", flush=True)
         end = time.monotonic() + 30.0
         while len(got) < 100 and time.monotonic() < end:

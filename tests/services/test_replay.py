@@ -204,7 +204,7 @@ def test_replay_errors_are_clear(tmp_path):
         for robot in ("a", "b"):
             for name, msg in scripted_tick(0):
                 rec.write(registry.key(robot, name), *codec.encode(msg))
-    with pytest.raises(ServicesError, match="pick one with --robot: a, b"):
+    with pytest.raises(ServicesError, match="pick one with --namespace: a, b"):
         read_recording(two)
     assert read_recording(two, "b").robot == "b"
     truncated = tmp_path / "cut.mcap"
@@ -212,7 +212,7 @@ def test_replay_errors_are_clear(tmp_path):
     with pytest.raises(ServicesError, match="irmpc record recover"):
         read_recording(truncated)
     with pytest.raises(ServicesError, match="exactly one of"):
-        replay(two, robot="a")
+        replay(two, namespace="a")
 
 
 def _hue_name(rgba: int) -> str:

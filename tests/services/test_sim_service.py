@@ -21,7 +21,7 @@ from sim.checkpoint import write_checkpoint
 from sim.physics import SimCore, SimState
 from sim.robot import load_robot
 from sim.scenario import load_scenario
-from tests.procs import free_port, loopback, start, unique_robot
+from tests.procs import free_port, loopback, start, unique_namespace
 from tests.services.loop_procs import peer_bus, sim_cmd
 
 
@@ -51,7 +51,7 @@ def test_flags_keep_their_names_units_and_defaults():
         *("--base-cmd-delay-periods", "0", "--torque-delay-ticks", "1", "--wait-for", "arm,recorder,planner"),
         *("--start-timeout-s", "300", "--tick-timeout-ms", "5000", "--duration-s", "3"),
         *("--checkpoint", "run/sim.ckpt.npz", "--checkpoint-every-ticks", "200", "--resume"),
-        *("--mode", "peer", "--robot", "r1"),  # the bus's flags beside them
+        *("--mode", "peer", "--namespace", "r1"),  # the bus's flags beside them
     )
     assert cfg == SimServiceConfig(
         scenario="spray",
@@ -134,7 +134,7 @@ def test_bad_commands_over_the_bus_are_never_applied(tmp_path):
             tq.put(pb.ArmTorque(tau=[0.5] * 7, for_tick=k).SerializeToString())
 
         sub = session.declare_subscriber(bus.key("sim/state"), on_state)
-        tokens = [declare_alive(session, bus.robot, "arm"), declare_alive(session, bus.robot, "mpc")]
+        tokens = [declare_alive(session, bus.namespace, "arm"), declare_alive(session, bus.namespace, "mpc")]
         with start(
             sim_cmd(bus, "--duration-s", "0.6", "--base-source", "mpc", "--tick-timeout-ms", "200"),
             ready="irmpc sim: ready",
@@ -188,7 +188,7 @@ def _play_arm(
         settings = {"tick_timeout_s": 5.0, **settings}
         cfg = SimServiceConfig(duration_s=n / 1000.0, torque_delay_ticks=delay, **settings)
         svc = SimService(session, bus, cfg, threading.Event())
-        svc._on_alive(alive_key(bus.robot, "arm"), True)
+        svc._on_alive(alive_key(bus.namespace, "arm"), True)
         arm = ArmController(sc.trajectory, model=svc.core.nominal_model)
         seen = {0: svc.core.state}  # the states by tick, as the arm would have them
         runner = threading.Thread(target=svc.run_lockstep)
@@ -222,7 +222,7 @@ def test_lockstep_steps_in_the_torque_callback_as_the_pure_cores_do():
     bit; a stale answer is dropped and counted, an answer to a tick not yet published is rejected and counted
     (it is nobody's answer: it must not make the awaited one go on)."""
     sc, n = load_scenario("linear"), 300
-    bus = BusConfig(mode="peer", listen=[loopback(free_port())], robot=unique_robot("fast"))
+    bus = BusConfig(mode="peer", listen=[loopback(free_port())], namespace=unique_namespace("fast"))
     counters, final = _play_arm(bus, sc, n, delay=0)
     assert counters["ticks"] == n and counters["published"] == n + 1
     assert counters["torque_stale"] == 1 and counters["lockstep_timeouts"] == 0
@@ -237,7 +237,7 @@ def test_lockstep_steps_in_the_torque_callback_as_the_pure_cores_do():
 
 def test_lockstep_with_torque_delay_applies_each_torque_one_tick_late_bit_for_bit():
     sc, n = load_scenario("linear"), 300
-    bus = BusConfig(mode="peer", listen=[loopback(free_port())], robot=unique_robot("fast1"))
+    bus = BusConfig(mode="peer", listen=[loopback(free_port())], namespace=unique_namespace("fast1"))
     counters, final = _play_arm(bus, sc, n, delay=1)
     assert counters["ticks"] == n and counters["lockstep_timeouts"] == 0 and counters["torque_stale"] == 1
     core = SimCore(sc.build_model(), sc.base_start, sc.q_start)
@@ -254,7 +254,7 @@ def test_a_resumed_sim_continues_from_its_last_checkpoint_and_refuses_another_sc
     """Checkpoints every 100 ticks; a sim started with resume continues from the last one (tick 200 of a
     250-tick run), its state stream's seq with it; a checkpoint of another scenario is refused."""
     sc, ckpt = load_scenario("linear"), tmp_path / "sim.ckpt.npz"
-    bus = BusConfig(mode="peer", listen=[loopback(free_port())], robot=unique_robot("ckpt"))
+    bus = BusConfig(mode="peer", listen=[loopback(free_port())], namespace=unique_namespace("ckpt"))
     counters, final = _play_arm(bus, sc, 250, delay=0, checkpoint=ckpt, checkpoint_every_ticks=100)
     assert counters["checkpoints"] == 3 and counters["ticks"] == 250  # ticks 0, 100, 200
     with open_session(bus) as session:
@@ -277,7 +277,7 @@ def test_lockstep_under_realistic_repeats_with_late_torques():
     """The timing component: some torques apply a tick late (seeded), in the callback's fast path too; two
     lockstep runs of one seed are equal bit for bit, and the states' truth is not what the arm read."""
     sc, n = load_scenario("linear"), 400
-    bus = BusConfig(mode="peer", listen=[loopback(free_port())], robot=unique_robot("late"))
+    bus = BusConfig(mode="peer", listen=[loopback(free_port())], namespace=unique_namespace("late"))
     (c1, f1), (c2, f2) = (_play_arm(bus, sc, n, delay=1, fidelity="realistic") for _ in range(2))
     assert c1["ticks"] == n and c1["lockstep_timeouts"] == 0
     assert c1["torque_late"] > 0 and c1["torque_late"] == c2["torque_late"]
