@@ -31,6 +31,8 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from services.errors import ServicesError
+from sim.errors import SimError
+from sim.robot import Robot, load_robot
 
 T = TypeVar("T")
 
@@ -74,6 +76,23 @@ def setting(
     if default_factory is not None:
         return dataclasses.field(default_factory=default_factory, metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
+
+
+ROBOT_HELP = "the robot: a shipped robot's NAME (`irmpc info --robots`) or a robot FILE.toml (default: the Panda on the Scout)"
+
+
+def robot_setting() -> Any:
+    """The `robot` field every service that touches the robot declares (`--robot NAME|FILE`)."""
+    return setting(None, ROBOT_HELP)
+
+
+def load_robot_setting(spec: str | None) -> Robot:
+    """The robot a `robot` setting names (None: the default); SettingsError naming the flag, the robot
+    file's field that is wrong and the shipped robots otherwise."""
+    try:
+        return load_robot(spec)
+    except SimError as exc:
+        raise SettingsError(f"--robot {spec}: {exc}") from None
 
 
 def comma_list(text: str) -> list[str]:

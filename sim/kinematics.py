@@ -244,16 +244,17 @@ class ArmKinematics:
 class ArmDynamics:
     """M(q) and bias forces C(q, q̇) (Coriolis, centrifugal, gravity) from MuJoCo, on a model copy of its own.
 
-    The full model includes the base joints; `compute` returns the arm's 7x7 block of M and the arm's part of
+    The full model includes the base joints; `compute` returns the arm's n×n block of M and the arm's part of
     the bias, given the base's measured velocity, so base motion enters the arm's dynamics. `torque` gives the
     inverse dynamics the controller needs in one go (M q̈ + c + M_arm,base q̈_base, no dense M).
     """
 
-    def __init__(self, model: mujoco.MjModel | None = None) -> None:
-        self.model = model if model is not None else build_model()
+    def __init__(self, model: mujoco.MjModel | None = None, robot: Robot | None = None) -> None:
+        """`model`: the robot's compiled model (default: built from `robot`, default the Panda-Scout)."""
+        self.model = model if model is not None else build_model(robot)
         self.data = mujoco.MjData(self.model)
-        self._qadr_base, self._qadr_arm = qpos_index(self.model)
-        self._vadr_base, self._vadr_arm = dof_index(self.model)
+        self._qadr_base, self._qadr_arm = qpos_index(self.model, robot)
+        self._vadr_base, self._vadr_arm = dof_index(self.model, robot)
         # slices where the addresses are contiguous (they are in the robot's model): cheaper than fancy indexing
         self._qs_base, self._qs_arm = index_slice(self._qadr_base), index_slice(self._qadr_arm)
         self._vs_base, self._vs_arm = index_slice(self._vadr_base), index_slice(self._vadr_arm)
@@ -287,7 +288,7 @@ class ArmDynamics:
         base_qpos: np.ndarray | None = None,
         base_qvel: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """(M_arm (7x7), bias_arm (7,)) at the arm state and the base's (x, y, yaw) pose and world velocity."""
+        """(M_arm (n, n), bias_arm (n,)) at the arm state and the base's (x, y, yaw) pose and world velocity."""
         self.forward(q, qd, base_qpos, base_qvel)
         mujoco.mj_fullM(self.model, self.data, self._M)
         return self._M[self._arm_ix], self.data.qfrc_bias[self._vs_arm].copy()

@@ -3,7 +3,7 @@
 `SimCore.step(arm_torque, base_cmd)` advances one physics tick and returns the new `SimState`. Its
 inputs are this tick's fresh commands, or None when none came:
 
-* arm torque (7,) [N·m]: non-finite or wrongly shaped -> rejected (counted, treated as none);
+* arm torque (n,) [N·m] (n: the robot's arm joints, 7 on the Panda): non-finite or wrongly shaped -> rejected (counted, treated as none);
   beyond ±tau_max -> clamped (counted). A fresh torque is held (zero-order) until the next one.
 * base command (v [m/s], ω [rad/s]): non-finite -> rejected; beyond the Scout's v / ω limits -> clamped.
   The base's unicycle speeds follow the command through its acceleration limits and drive the world-frame
@@ -60,7 +60,7 @@ from sim.model import (
     perturb_arm_inertials,
     qpos_index,
 )
-from sim.robot import FLANGE_LINK, Robot, load_robot
+from sim.robot import Robot, load_robot
 from sim.sensing import SensedState, Sensing, TrueBase
 
 
@@ -214,7 +214,9 @@ class SimCore:
             rng = component_rng(self.config.seed, "model_error")
             perturb_arm_inertials(self.model, rng, me.mass_rel_std, me.com_std_m, me.inertia_rel_std)
             if me.unmodelled_tool and tool is not None:
-                attach_payload(self.model, FLANGE_LINK, tool.mass_kg, tool.com_m, tool.inertia_kgm2)
+                attach_payload(
+                    self.model, self.robot.flange_link, tool.mass_kg, tool.com_m, tool.inertia_kgm2
+                )
         if abs(self.model.opt.timestep - self.config.timestep_s) > 1e-12:
             raise SimError(
                 f"model timestep {self.model.opt.timestep} s differs from SimConfig.timestep_s "
@@ -222,9 +224,9 @@ class SimCore:
             )
         self.data = mujoco.MjData(self.model)
         # slices where the addresses are contiguous (they are in the robot's model): cheaper per tick
-        self._qadr_base, self._qadr_arm = (index_slice(a) for a in qpos_index(self.model))
-        self._vadr_base, self._vadr_arm = (index_slice(a) for a in dof_index(self.model))
-        self._yaw_adr = int(qpos_index(self.model)[0][2])
+        self._qadr_base, self._qadr_arm = (index_slice(a) for a in qpos_index(self.model, self.robot))
+        self._vadr_base, self._vadr_arm = (index_slice(a) for a in dof_index(self.model, self.robot))
+        self._yaw_adr = int(qpos_index(self.model, self.robot)[0][2])
         self._site = self.model.site(EE_SITE).id
         names = [self.model.actuator(i).name for i in range(self.model.nu)]
         self._act_arm = index_slice(np.array([names.index(f"tau_{j.name}") for j in self.robot.joints]))
@@ -262,17 +264,19 @@ class SimCore:
         if self.config.q_noise_rad > 0:
             rng = np.random.default_rng(self.config.seed)
             q0 = np.clip(
-                q0 + rng.normal(0.0, self.config.q_noise_rad, 7), self.robot.q_lower, self.robot.q_upper
+                q0 + rng.normal(0.0, self.config.q_noise_rad, self.robot.n_joints),
+                self.robot.q_lower,
+                self.robot.q_upper,
             )
         d.qpos[self._qadr_base] = self._base_start
         d.qpos[self._qadr_arm] = q0
         self.tick = 0
         self.counters = SimCounters()
         self._base = _Base()
-        self._arm = _Arm()
+        self._arm = _Arm(tau=np.zeros(self.robot.n_joints))
         self._arm_holding = True
         self._base_holding = True
-        self._applied = np.zeros(7)
+        self._applied = np.zeros(self.robot.n_joints)
         self._new_fidelity_state(q0)
         mujoco.mj_step1(self.model, d)
         self._base_speeds_prev = (0.0, 0.0, 0.0)  # (v, ω, lateral) of the last state read: at rest
@@ -406,7 +410,7 @@ class SimCore:
         except (TypeError, ValueError):
             self.counters.torque_rejected += 1
             return False
-        if t.shape != (7,):
+        if t.shape != (self.robot.n_joints,):
             self.counters.torque_rejected += 1
             return False
         a = np.abs(t)

@@ -10,6 +10,11 @@ A scenario is a TOML file (`sim/scenarios/<name>.toml`, or any path):
     q = [0.0, -0.6, 0.0, -2.4, 0.0, 1.8, 0.785]   # arm joints [rad]; the IK seed when ik = true
     ik = true                              # solve q so the EE sits on the first waypoint
 
+    [robots.tiago.start]                   # optional, per robot (its `name`): its own start, same keys as
+    base = [-0.05, 0.0, 0.0]               # [start]; the EE path stays the scenario's (world frame), so
+    q = [2.08, 0.24, 1.14, 1.56, -1.55, -1.0, -0.5]   # every robot tracks the same path
+    ik = true
+
     [trajectory]                           # world frame
     generator = "lspb"                     # lspb | bspline | catmull_rom
     blend_s = 2.0                          # LSPB blend [s]
@@ -219,8 +224,28 @@ def parse_scenario(data: dict, source: str = "<data>", robot: Robot | None = Non
         if not isinstance(data.get(section), dict):
             raise ScenarioError(f"{where}: missing table [{section}]")
     start, traj = data["start"], data["trajectory"]
-    base = _vec(start, "base", 3, f"{where} [start]")
-    q_seed = _vec(start, "q", robot.n_joints, f"{where} [start]")
+    start_where = f"{where} [start]"
+    robots = data.get("robots", {})
+    if not isinstance(robots, dict) or not all(isinstance(v, dict) for v in robots.values()):
+        raise ScenarioError(f"{where}: [robots.<name>] must be tables, one per robot name")
+    own = robots.get(robot.name, {})
+    unknown = sorted(set(own) - {"start"})
+    if unknown:
+        raise ScenarioError(
+            f"{where} [robots.{robot.name}]: unknown key(s) {', '.join(unknown)}; valid: start"
+        )
+    if "start" in own:
+        if not isinstance(own["start"], dict):
+            raise ScenarioError(f"{where} [robots.{robot.name}.start] must be a table (base, q, ik)")
+        start, start_where = own["start"], f"{where} [robots.{robot.name}.start]"
+    elif robots and len(start.get("q", ())) != robot.n_joints:
+        raise ScenarioError(
+            f"{where}: [start] is for a {len(start.get('q', ()))}-joint arm and robot {robot.name} has "
+            f"{robot.n_joints}; this scenario gives starts for: {', '.join(sorted(robots))} "
+            f"(add [robots.{robot.name}.start])"
+        )
+    base = _vec(start, "base", 3, start_where)
+    q_seed = _vec(start, "q", robot.n_joints, start_where)
     generator = traj.get("generator", "lspb")
     if generator not in GENERATORS:
         raise ScenarioError(f"{where} [trajectory]: generator {generator!r}; valid: {', '.join(GENERATORS)}")

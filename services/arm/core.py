@@ -41,6 +41,7 @@ lockstep run is reproducible bit for bit. The core never reads a clock.
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -55,6 +56,8 @@ from sim.kinematics import ArmDynamics, ArmKinematics
 from sim.model import dof_index, index_slice
 from sim.robot import Robot, load_robot
 from sim.trajectory import Trajectory, TrajectorySample, quat_to_matrix, shepperd_wxyz
+
+log = logging.getLogger(__name__)
 
 
 class ArmControllerError(ServicesError):
@@ -112,13 +115,13 @@ class ArmMeasurement(NamedTuple):
     base_pose: np.ndarray  # (3,) x m, y m, yaw rad
     base_v_mps: float
     base_omega_radps: float
-    q: np.ndarray  # (7,) rad
-    qd: np.ndarray  # (7,) rad/s
+    q: np.ndarray  # (n,) rad
+    qd: np.ndarray  # (n,) rad/s
     # measured (v̇ m/s², ω̇ rad/s²) of the base when the state carries it; None: the controller estimates it
     base_acc: tuple[float, float] | None = None
     # the base's sideways speed (base frame y) [m/s] and its rate [m/s²]: the slip of a turning base
     base_lateral: tuple[float, float] = (0.0, 0.0)
-    # (7,) N·m the arm's motors applied over the step that led to this state (the controller's own
+    # (n,) N·m the arm's motors applied over the step that led to this state (the controller's own
     # command as it reached the joints, clamped or held); None: not reported
     tau_applied: np.ndarray | None = None
 
@@ -126,7 +129,7 @@ class ArmMeasurement(NamedTuple):
 class ArmCommand(NamedTuple):
     """The controller's output for one tick."""
 
-    tau: np.ndarray  # (7,) N·m, within ±tau_max
+    tau: np.ndarray  # (n,) N·m, within ±tau_max
     ref_pos_m: np.ndarray  # (3,) EE reference in the world
     ref_quat_wxyz: np.ndarray  # (4,)
     manipulability: float
@@ -252,33 +255,35 @@ class MomentumObserver:
 
     MAX_GAP_S = 0.05  # a longer step (or a backward one) restarts the observer
 
-    def __init__(self, gain_per_s: float, max_nm: float) -> None:
+    def __init__(self, gain_per_s: float, max_nm: float, n_joints: int = 7) -> None:
+        """`n_joints`: the arm's (7 on the Panda)."""
         if not (0 < gain_per_s < 1000 and max_nm > 0):
             raise ArmControllerError(
                 f"momentum observer needs gain_per_s in (0, 1000) 1/s and max_nm > 0, got {gain_per_s}, {max_nm}"
             )
         self.gain_per_s, self.max_nm = float(gain_per_s), float(max_nm)
+        self.n_joints = int(n_joints)
         self.reset()
 
     def reset(self) -> None:
         self._t_s: float | None = None
-        self._M: np.ndarray | None = None  # (7, nv) the arm rows of M at the last update
+        self._M: np.ndarray | None = None  # (n, nv) the arm rows of M at the last update
         self._nu: np.ndarray | None = None  # (nv,)
-        self._c: np.ndarray | None = None  # (7,)
-        self._s = np.zeros(7)  # p(0) + ∫ (τ - c + Ṁ ν + r) dt
-        self.residual = np.zeros(7)  # r, unclipped [N·m]
+        self._c: np.ndarray | None = None  # (n,)
+        self._s = np.zeros(self.n_joints)  # p(0) + ∫ (τ - c + Ṁ ν + r) dt
+        self.residual = np.zeros(self.n_joints)  # r, unclipped [N·m]
 
     def update(
         self, t_s: float, M_arm: np.ndarray, nu: np.ndarray, c_arm: np.ndarray, tau_applied: np.ndarray | None
     ) -> np.ndarray:
-        """r (7,) [N·m], clipped to ±max_nm, at the state of time t_s [s]: M_arm (7, nv) the arm's rows of
-        M, nu (nv,) the full velocity, c_arm (7,) the arm's bias, tau_applied (7,) the torque applied over
+        """r (n,) [N·m], clipped to ±max_nm, at the state of time t_s [s]: M_arm (n, nv) the arm's rows of
+        M, nu (nv,) the full velocity, c_arm (n,) the arm's bias, tau_applied (n,) the torque applied over
         the step that led here (None: not known, the observer starts again)."""
         p = M_arm @ nu
         dt = None if self._t_s is None else t_s - self._t_s
         if tau_applied is None or dt is None or not 0 < dt <= self.MAX_GAP_S:
             self._s = p.copy()  # start again: r = 0 here
-            self.residual = np.zeros(7)
+            self.residual = np.zeros(self.n_joints)
         else:
             # Δs = (τ - c̄ + r) dt + ΔM ν̄: the change of M over the step carries Ṁ ν dt
             self._s += (tau_applied - 0.5 * (c_arm + self._c) + self.residual) * dt
@@ -321,10 +326,20 @@ class ArmController:
             )
         self.nullspace = nullspace
         self.robot = robot or load_robot()
+        self.n_joints = self.robot.n_joints
+        # 6 joints (or fewer) have no null space: N = I - J⁺J vanishes, its term is skipped
+        self.redundant = self.n_joints > 6
+        if not self.redundant:
+            log.info(
+                "%s: %d arm joints, no redundancy: no null-space term (manipulability, posture, damping, "
+                "joint-limit push)",
+                self.robot.name,
+                self.n_joints,
+            )
         self.trajectory = trajectory
         self.gains = gains or ArmGains()
         self.kin = ArmKinematics(self.robot)
-        self.dyn = ArmDynamics(model)
+        self.dyn = ArmDynamics(model, self.robot)
         self._T_base_A = self.robot.T_base_armbase
         self._tau_max = self.robot.tau_max
         lo, hi = self.robot.q_lower, self.robot.q_upper
@@ -347,9 +362,9 @@ class ArmController:
         self.observer: MomentumObserver | None = None
         if self.compensation.enabled:
             c = self.compensation
-            self.observer = MomentumObserver(c.observer_gain_per_s, c.observer_max_nm)
+            self.observer = MomentumObserver(c.observer_gain_per_s, c.observer_max_nm, self.n_joints)
             self._M_full = np.zeros((self.dyn.model.nv, self.dyn.model.nv))
-            self._vs_arm = index_slice(dof_index(self.dyn.model)[1])
+            self._vs_arm = index_slice(dof_index(self.dyn.model, self.robot)[1])
         self.reset()
 
     def reset(self) -> None:
@@ -462,7 +477,7 @@ class ArmController:
         return p, R_d, v, om, a, al, TrajectorySample(*map(np.array, smp))
 
     def joint_limit_push(self, q: np.ndarray) -> np.ndarray:
-        """(7,) push away from the limits [rad/s²]: k_limit (depth / margin)², inside the margins only."""
+        """(n,) push away from the limits [rad/s²]: k_limit (depth / margin)², inside the margins only."""
         d = np.minimum(np.maximum(q, self._lim_lo), self._lim_hi) - q  # > 0 below the low margin, < 0 above
         return d * np.abs(d) * self._limit_gain
 
@@ -480,27 +495,28 @@ class ArmController:
         task time, TaskClock; default: meas.sim_time_ns). `hold`: the task is paused, the reference is
         the pose at t_s at rest (no feed-forward velocity or acceleration).
 
-        `q_posture` (7,) [rad]: a posture target for the null space (a whole-body planner's joint plan at
-        t_s), or None; ArmControllerError when it is not 7 finite values.
+        `q_posture` (n,) [rad]: a posture target for the null space (a whole-body planner's joint plan at
+        t_s), or None; ArmControllerError when it is not n finite values.
         """
+        n = self.n_joints
         if q_posture is not None:
             q_posture = np.asarray(q_posture, dtype=np.float64)
-            if q_posture.shape != (7,) or not np.all(np.isfinite(q_posture)):
-                raise ArmControllerError(f"posture target needs 7 finite values, got {q_posture.tolist()}")
+            if q_posture.shape != (n,) or not np.all(np.isfinite(q_posture)):
+                raise ArmControllerError(f"posture target needs {n} finite values, got {q_posture.tolist()}")
         if t_s is None:
             t_s = meas.sim_time_ns * 1e-9
         q = np.asarray(meas.q, dtype=np.float64)
         qd = np.asarray(meas.qd, dtype=np.float64)
         base_pose = np.asarray(meas.base_pose, dtype=np.float64)
         v_b, w_b = float(meas.base_v_mps), float(meas.base_omega_radps)
-        if q.shape != (7,) or qd.shape != (7,) or base_pose.shape != (3,):
+        if q.shape != (n,) or qd.shape != (n,) or base_pose.shape != (3,):
             checksum = math.nan
         else:
             x_b, y_b, yaw_b = base_pose.tolist()
             checksum = float((q + qd).sum()) + x_b + y_b + yaw_b + v_b + w_b  # nan/inf if any entry is
         if not math.isfinite(checksum):
             raise ArmControllerError(
-                f"state needs 7 q, 7 qd, 3 base pose values, all finite; got q={q.tolist()}, "
+                f"state needs {n} q, {n} qd, 3 base pose values, all finite; got q={q.tolist()}, "
                 f"qd={qd.tolist()}, base={base_pose.tolist()}, v={v_b}, omega={w_b}"
             )
         g = self.gains
@@ -524,7 +540,7 @@ class ArmController:
         p_world_ee, R_world_ee, J_world = dyn.ee_kinematics()
         # The law of the module docstring in world coordinates: it is R_world_A times the A-frame one (the
         # gains act per 3-D block, isotropically), so q̈ and the torque are the same without rotating into A.
-        J = J_world.reshape(6, 7)  # arm columns (a view of MuJoCo's buffer: valid this tick)
+        J = J_world.reshape(6, n)  # arm columns (a view of MuJoCo's buffer: valid this tick)
         _, jdot_qd, H, grad_H, J_pinv = self.kin.differential(J, qd)
         (px, py, pz), quat_d = smp[0], smp[1]
         ex, ey, ez = p_world_ee.tolist()
@@ -534,12 +550,15 @@ class ArmController:
         xd_d, xdd_d = np.array(rel[3:9]), np.array(rel[9:15])  # (v_d, ω_d), (a_d, α_d)
         xdd_ref = xdd_d + self._kd * (xd_d - J @ qd) + self._kp * e
 
-        alpha = 0.0 if (q_posture is not None and self.nullspace == "posture") else g.alpha
-        null = self.joint_limit_push(q) - g.beta * qd
-        if alpha != 0.0:
-            null += alpha * grad_H
-        if q_posture is not None:
-            null += g.k_posture * (q_posture - q)
+        if self.redundant:
+            alpha = 0.0 if (q_posture is not None and self.nullspace == "posture") else g.alpha
+            null = self.joint_limit_push(q) - g.beta * qd
+            if alpha != 0.0:
+                null += alpha * grad_H
+            if q_posture is not None:
+                null += g.k_posture * (q_posture - q)
+        else:
+            null = np.zeros(n)
         # q̈ = J⁺ (ẍ_ref - J̇q̇) + N null with N = I - J⁺J, as null + J⁺ (ẍ_ref - J̇q̇ - J null): one product
         task = xdd_ref - jdot_qd - J @ null
         if J_pinv is not None and not H < g.singular_manip:
@@ -565,13 +584,13 @@ class ArmController:
         return ArmCommand(tau, np.array(smp[0]), np.array(smp[1]), H, pos_err, rot_err, clamped)
 
     def _disturbance(self, meas: ArmMeasurement) -> np.ndarray:
-        """The observer's clipped estimate (7,) [N·m] at the state of the last `dyn.forward` (this tick's)."""
+        """The observer's clipped estimate (n,) [N·m] at the state of the last `dyn.forward` (this tick's)."""
         m, d = self.dyn.model, self.dyn.data
         mujoco.mj_fullM(m, d, self._M_full)
         tau = meas.tau_applied
         if tau is not None:
             tau = np.asarray(tau, dtype=np.float64)
-            if tau.shape != (7,) or not np.all(np.isfinite(tau)):
+            if tau.shape != (self.n_joints,) or not np.all(np.isfinite(tau)):
                 tau = None  # not reported (or malformed): the observer starts again
         c_arm = d.qfrc_bias[self._vs_arm]
         return self.observer.update(meas.sim_time_ns * 1e-9, self._M_full[self._vs_arm], d.qvel, c_arm, tau)
@@ -587,7 +606,7 @@ class ArmController:
 
 
 class JointPlanTrack:
-    """A joint plan as a posture target over time: rows q (M, 7) [rad] at increasing sim times (M,) [ns].
+    """A joint plan as a posture target over time: rows q (M, n) [rad] at increasing sim times (M,) [ns].
 
     `at(t_ns)` interpolates each joint linearly; outside [first time, last time] the plan is not fresh
     and gives None (the controller then has no posture target).
@@ -596,9 +615,9 @@ class JointPlanTrack:
     def __init__(self, sim_time_ns: np.ndarray, q: np.ndarray, planner: str = "") -> None:
         t = np.asarray(sim_time_ns, dtype=np.int64)
         qa = np.asarray(q, dtype=np.float64)
-        if t.ndim != 1 or len(t) < 1 or qa.shape != (len(t), 7):
+        if t.ndim != 1 or len(t) < 1 or qa.ndim != 2 or qa.shape[0] != len(t) or qa.shape[1] < 1:
             raise ArmControllerError(
-                f"joint plan needs M >= 1 times and (M, 7) joint angles, got {t.shape} and {qa.shape}"
+                f"joint plan needs M >= 1 times and (M, n) joint angles, got {t.shape} and {qa.shape}"
             )
         if not np.all(np.isfinite(qa)) or np.any(np.diff(t) <= 0):
             raise ArmControllerError("joint plan needs finite joint angles at strictly increasing times")
@@ -614,13 +633,13 @@ class JointPlanTrack:
         return int(self.sim_time_ns[-1])
 
     def at(self, t_ns: int) -> np.ndarray | None:
-        """The plan's joint angles (7,) at sim time t_ns, or None outside the plan's time span."""
+        """The plan's joint angles (n,) at sim time t_ns, or None outside the plan's time span."""
         if t_ns < self.start_ns or t_ns > self.end_ns:
             return None
         if len(self._t_s) == 1:
             return self.q[0].copy()
         x = (t_ns - self.start_ns) * 1e-9
-        return np.array([np.interp(x, self._t_s, self.q[:, j]) for j in range(7)])
+        return np.array([np.interp(x, self._t_s, self.q[:, j]) for j in range(self.q.shape[1])])
 
 
 class PostureBook:
@@ -652,7 +671,7 @@ class PostureBook:
         self._plans.clear()
 
     def target(self, sim_time_ns: int, tick: int) -> np.ndarray | None:
-        """The posture target (7,) [rad] at a state's sim time and tick, or None."""
+        """The posture target (n,) [rad] at a state's sim time and tick, or None."""
         if tick <= 0 or not self._plans:
             return None
         delay_ns = (sim_time_ns // tick) * self.mpc_period_ticks  # one MPC period in sim time
@@ -696,15 +715,16 @@ class HorizonSampler:
         return msg
 
 
-def joint_plan_from_msg(msg: object) -> JointPlanTrack:
-    """JointPlanTrack from an irmpc.v1.JointPlan message; ArmControllerError if it is malformed."""
-    n = int(msg.n_steps)
-    if len(msg.q) != 7 * n or len(msg.sim_time_ns) != n:
+def joint_plan_from_msg(msg: object, n_joints: int) -> JointPlanTrack:
+    """JointPlanTrack from an irmpc.v1.JointPlan message of an arm of `n_joints`; ArmControllerError if it
+    is malformed."""
+    n, j = int(msg.n_steps), int(n_joints)
+    if len(msg.q) != j * n or len(msg.sim_time_ns) != n:
         raise ArmControllerError(
-            f"JointPlan with n_steps {n} needs {7 * n} q values and {n} times, "
+            f"JointPlan with n_steps {n} needs {j * n} q values ({j} joints) and {n} times, "
             f"got {len(msg.q)} and {len(msg.sim_time_ns)}"
         )
-    q = np.fromiter(msg.q, dtype=np.float64, count=7 * n).reshape(n, 7)
+    q = np.fromiter(msg.q, dtype=np.float64, count=j * n).reshape(n, j)
     return JointPlanTrack(np.fromiter(msg.sim_time_ns, dtype=np.int64, count=n), q, msg.planner)
 
 
@@ -739,12 +759,15 @@ def measurement_from_sim(state: object) -> ArmMeasurement:
     )
 
 
-def measurement_from_msg(msg: object) -> ArmMeasurement:
-    """ArmMeasurement from an irmpc.v1.RobotState message; ArmControllerError if it is malformed."""
+def measurement_from_msg(msg: object, n_joints: int) -> ArmMeasurement:
+    """ArmMeasurement from an irmpc.v1.RobotState message of an arm of `n_joints`; ArmControllerError if it
+    is malformed."""
     q = np.array(msg.q[:], dtype=np.float64)  # a slice is a plain list: faster than iterating the field
     qd = np.array(msg.qd[:], dtype=np.float64)
-    if q.shape != (7,) or qd.shape != (7,):
-        raise ArmControllerError(f"RobotState needs 7 q and 7 qd, got {q.size} and {qd.size}")
+    if q.shape != (n_joints,) or qd.shape != (n_joints,):
+        raise ArmControllerError(
+            f"RobotState needs {n_joints} q and {n_joints} qd, got {q.size} and {qd.size}"
+        )
     return ArmMeasurement(
         int(msg.tick),
         int(msg.header.sim_time_ns),
@@ -755,7 +778,7 @@ def measurement_from_msg(msg: object) -> ArmMeasurement:
         qd,
         (float(msg.base_acc_v), float(msg.base_acc_omega)),
         (float(msg.base_v_lateral), float(msg.base_acc_lateral)),
-        np.array(msg.tau[:], dtype=np.float64) if len(msg.tau) == 7 else None,
+        np.array(msg.tau[:], dtype=np.float64) if len(msg.tau) == n_joints else None,
     )
 
 

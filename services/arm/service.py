@@ -77,7 +77,13 @@ from services.bus.validate import (
     check_joint_plan,
     check_robot_state,
 )
-from services.settings import add_settings_arguments, setting, settings_from_args
+from services.settings import (
+    add_settings_arguments,
+    load_robot_setting,
+    robot_setting,
+    setting,
+    settings_from_args,
+)
 from services.stats import SERIES_KEEP, append_bounded, percentiles_us
 from sim.errors import SimError
 from sim.fidelity import ArmCompensation, load_profile
@@ -102,6 +108,7 @@ class ArmService:
         task_needs: tuple[str, ...] = (),
     ) -> None:
         self.controller = controller
+        self._n_joints = controller.n_joints
         self.clock = TaskClock(task_needs)
         self.mpc_period_ticks = mpc_period_ticks
         self.horizon_steps, self.horizon_dt_s = horizon_steps, horizon_dt_s
@@ -155,9 +162,9 @@ class ArmService:
             sample,
             pb.JointPlan,
             self.bad,
-            joint_plan_from_msg,
+            lambda msg: joint_plan_from_msg(msg, self._n_joints),
             ArmControllerError,
-            check=lambda msg: check_joint_plan(msg, now_ns),
+            check=lambda msg: check_joint_plan(msg, self._n_joints, now_ns),
         )
         if plan is None:
             return
@@ -192,8 +199,8 @@ class ArmService:
                     msg.ParseFromString(sample.payload.to_bytes())
                 except DecodeError as exc:
                     raise Rejected("decode", f"not a RobotState: {exc}") from None
-                check_robot_state(msg)
-                meas = measurement_from_msg(msg)
+                check_robot_state(msg, self._n_joints)
+                meas = measurement_from_msg(msg, self._n_joints)
                 if resent and self._sequence.run_id == msg.header.run_id and meas.tick <= self._last_tick:
                     self.counters["states_resent"] += 1
                     if meas.tick == self._last_tick:
@@ -296,7 +303,8 @@ class ArmService:
 def warm_up(controller: ArmController, scenario: object) -> None:
     """One step on the scenario's start state (first calls are slow), then a reset: the first answer
     the sim waits for comes at the usual speed."""
-    meas = ArmMeasurement(0, 0, np.asarray(scenario.base_start), 0.0, 0.0, scenario.q_start, np.zeros(7))
+    n = controller.n_joints
+    meas = ArmMeasurement(0, 0, np.asarray(scenario.base_start), 0.0, 0.0, scenario.q_start, np.zeros(n))
     for _ in range(3):
         controller.step(meas)
     controller.reset()
@@ -306,6 +314,7 @@ def warm_up(controller: ArmController, scenario: object) -> None:
 class ArmSettings:
     """The arm service's settings: the controller's gains it exposes, the scenario, the EE horizon."""
 
+    robot: str | None = robot_setting()
     scenario: str = setting("linear", "linear | spray | inspection | FILE.toml")
     alpha: float = setting(ArmGains.alpha, "null-space manipulability gain")
     beta: float = setting(ArmGains.beta, "null-space damping [1/s]")
@@ -364,10 +373,15 @@ def main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     bus = BusConfig.from_args(args)
     settings = settings_from_args(ArmSettings, args)
-    scenario = load_scenario(settings.scenario)
+    robot = load_robot_setting(settings.robot)
+    scenario = load_scenario(settings.scenario, robot)
     gains = settings.gains()
     controller = ArmController(
-        scenario.trajectory, gains, nullspace=settings.nullspace, compensation=settings.compensation()
+        scenario.trajectory,
+        gains,
+        robot=robot,
+        nullspace=settings.nullspace,
+        compensation=settings.compensation(),
     )
     warm_up(controller, scenario)
     stop = Shutdown.install()

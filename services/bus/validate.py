@@ -9,7 +9,7 @@ In the order a consumer runs them:
    another type: "encoding". The recorder uses the same parse (`schemas.codec.parse_encoding`).
 2. `parse(payload, msg_type)`: bytes that do not parse: "decode".
 3. The message's own checks (`check_arm_torque`, `check_base_cmd`, `check_robot_state`, `check_ee_horizon`,
-   `check_joint_plan`): lengths ("length"), finite values ("not_finite"), magnitudes up to MAX_ABS_VALUE
+   `check_joint_plan`): lengths ("length": the arm's joint count is the consumer's robot's, `n_joints`), finite values ("not_finite"), magnitudes up to MAX_ABS_VALUE
    ("huge").
 4. Ticks against the consumer's own clock: `check_tick_window` for commands ("tick_ahead", "tick_behind"),
    `StateSequence` for states ("tick_ahead", "tick_behind": a state must continue the sim's stream; a
@@ -48,7 +48,6 @@ REASONS: tuple[str, ...] = (
 MAX_ABS_VALUE = 1e6
 """No quantity on this bus comes near it (positions [m], angles [rad], torques [N·m], speeds [m/s]); beyond
 it a value is garbage (1e308), not a command to clamp."""
-ARM_JOINTS = 7
 COMMAND_BEHIND_PERIODS = 4
 """A command older than this many MPC periods behind the sim's tick is rejected (`tick_behind`): the sim
 takes base commands one period late, torques at once or one tick late; 4 periods (200 ticks at the
@@ -123,8 +122,9 @@ def check_tick_window(name: str, tick: int, now_tick: int, behind: int, ahead: i
         )
 
 
-def check_arm_torque(msg: pb.ArmTorque) -> None:
-    check_length("tau", msg.tau, ARM_JOINTS)
+def check_arm_torque(msg: pb.ArmTorque, n_joints: int) -> None:
+    """`n_joints`: the consumer's robot's arm joints (7 on the Panda)."""
+    check_length("tau", msg.tau, n_joints)
     check_values("tau", msg.tau)
 
 
@@ -132,11 +132,12 @@ def check_base_cmd(msg: pb.BaseCmd) -> None:
     check_values("v, omega", (msg.v, msg.omega))
 
 
-def check_robot_state(msg: pb.RobotState) -> None:
-    check_length("q", msg.q, ARM_JOINTS)
-    check_length("qd", msg.qd, ARM_JOINTS)
-    if len(msg.tau) not in (0, ARM_JOINTS):
-        raise Rejected("length", f"tau has {len(msg.tau)} values, expected {ARM_JOINTS} (or none)")
+def check_robot_state(msg: pb.RobotState, n_joints: int) -> None:
+    """`n_joints`: the consumer's robot's arm joints (7 on the Panda)."""
+    check_length("q", msg.q, n_joints)
+    check_length("qd", msg.qd, n_joints)
+    if len(msg.tau) not in (0, n_joints):
+        raise Rejected("length", f"tau has {len(msg.tau)} values, expected {n_joints} (or none)")
     check_values("q", msg.q)
     check_values("qd", msg.qd)
     check_values("tau", msg.tau)
@@ -185,12 +186,13 @@ def check_ee_horizon(msg: pb.EeHorizon, now_ns: int | None = None) -> None:
     check_stamp("EeHorizon", int(msg.header.sim_time_ns), now_ns)
 
 
-def check_joint_plan(msg: pb.JointPlan, now_ns: int | None = None) -> None:
+def check_joint_plan(msg: pb.JointPlan, n_joints: int, now_ns: int | None = None) -> None:
+    """`n_joints`: the consumer's robot's arm joints (7 on the Panda), per row."""
     n = int(msg.n_steps)
     _stamped_rows("JointPlan", msg.sim_time_ns, n)
-    check_length("q", msg.q, ARM_JOINTS * n)
-    if len(msg.qd) not in (0, ARM_JOINTS * n):
-        raise Rejected("length", f"qd has {len(msg.qd)} values, expected {ARM_JOINTS * n} (or none)")
+    check_length("q", msg.q, n_joints * n)
+    if len(msg.qd) not in (0, n_joints * n):
+        raise Rejected("length", f"qd has {len(msg.qd)} values, expected {n_joints * n} (or none)")
     check_values("q", msg.q)
     check_values("qd", msg.qd)
     check_stamp("JointPlan", int(msg.header.sim_time_ns), now_ns)
@@ -260,7 +262,9 @@ class ContentCheck:
     run recorded already ("duplicate": a copy of an old state is no history). One recorder calls it from
     its Zenoh threads one sample at a time per key."""
 
-    def __init__(self) -> None:
+    def __init__(self, n_joints: int) -> None:
+        """`n_joints`: the recorded robot's arm joints (7 on the Panda)."""
+        self.n_joints = n_joints
         self._sequences: dict[str, StateSequence] = {}
         self._ticks: dict[tuple[str, int], set[int]] = {}  # the ticks taken, per key and run
 
@@ -268,7 +272,7 @@ class ContentCheck:
         topic = "/".join(key.split("/")[2:])
         try:
             if topic == "sim/state":
-                check_robot_state(msg)
+                check_robot_state(msg, self.n_joints)
                 run_id, tick = int(msg.header.run_id), int(msg.tick)
                 self._sequences.setdefault(key, StateSequence(allow_behind=True)).check(run_id, tick)
                 taken = self._ticks.setdefault((key, run_id), set())
@@ -276,13 +280,13 @@ class ContentCheck:
                     raise Rejected("duplicate", f"state tick {tick} of run {run_id} is recorded already")
                 taken.add(tick)
             elif topic == "arm/torque":
-                check_arm_torque(msg)
+                check_arm_torque(msg, self.n_joints)
             elif topic == "mpc/cmd_vel":
                 check_base_cmd(msg)
             elif topic == "arm/ee_horizon":
                 check_ee_horizon(msg)
             elif topic == "planner/joint_plan":
-                check_joint_plan(msg)
+                check_joint_plan(msg, self.n_joints)
         except Rejected as exc:
             return str(exc)
         return None

@@ -8,13 +8,14 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from services.experiments.artifacts import IrmArtifacts, choose_irm_artifacts
+from services.experiments.artifacts import IrmArtifacts, choose_irm_artifacts, choose_robot_artifacts
 from services.experiments.runner import (
     PLANNERS,
     REPLAY_FILE,
     SCENARIOS,
     RunResult,
     RunSettings,
+    load_run_robot,
     run_experiment,
 )
 
@@ -23,6 +24,13 @@ DEFAULT_OUT = Path("runs")
 
 def add_run_settings(p: argparse.ArgumentParser) -> None:
     """Flags shared by `run`, `compare` and `demo`."""
+    p.add_argument(
+        "--robot",
+        default=None,
+        metavar="NAME|FILE",
+        help="the robot: a shipped robot's NAME (`irmpc info --robots`) or a robot FILE.toml "
+        "(default: the Panda on the Scout); the bus namespace is --namespace",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the run (lockstep runs repeat bit for bit)")
     p.add_argument("--duration-s", type=float, default=None, help="sim time [s] (default: the scenario's)")
     p.add_argument("--mpc-period-ticks", type=int, default=50, help="MPC period in 1 kHz ticks (50: 20 Hz)")
@@ -49,14 +57,24 @@ def settings_from_args(
 ) -> tuple[RunSettings, IrmArtifacts]:
     """RunSettings, with the IRM files the planners in `needs` use (see choose_irm_artifacts), and those."""
     irm = needs & {"irm-grid", "irm-learned"}
-    files = choose_irm_artifacts(
-        args.map,
-        args.weights,
-        # the MPC's in-process fallback and the IRM ratio of every run use the map when there is one
-        need_map=bool(irm),
-        need_weights="irm-learned" in needs,
-        prefer_built=prefer_built,
-    )
+    robot_spec = getattr(args, "robot", None)
+    if robot_spec is None:
+        files = choose_irm_artifacts(
+            args.map,
+            args.weights,
+            # the MPC's in-process fallback and the IRM ratio of every run use the map when there is one
+            need_map=bool(irm),
+            need_weights="irm-learned" in needs,
+            prefer_built=prefer_built,
+        )
+    else:
+        files = choose_robot_artifacts(
+            load_run_robot(robot_spec),
+            args.map,
+            args.weights,
+            need_map=bool(irm),
+            need_weights="irm-learned" in needs,
+        )
     settings = RunSettings(
         seed=args.seed,
         duration_s=args.duration_s,
@@ -65,6 +83,7 @@ def settings_from_args(
         irm_weights=files.weights_path,
         fidelity=args.fidelity,
         fidelity_off=tuple(c.strip() for c in args.fidelity_off.split(",") if c.strip()),
+        robot=robot_spec,
     )
     return settings, files
 

@@ -16,7 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from irm_model.errors import IrmError
-from sim.robot import load_robot
+from services.errors import ServicesError
+from sim.robot import Robot, load_robot
 
 ARTIFACTS = Path(__file__).resolve().parents[2] / "artifacts" / "irm"
 DEMO_MAP = ARTIFACTS / "demo-grid.npz"
@@ -111,6 +112,36 @@ class IrmArtifacts:
         m = f"map {self.map_path} ({self.map_origin})" if self.map_path else "no IRM map"
         w = f"network {self.weights_path} ({self.weights_origin})" if self.weights_path else "no network"
         return f"IRM: {m}; {w}"
+
+
+def choose_robot_artifacts(
+    robot: Robot, map_path: Path | None, weights_path: Path | None, *, need_map: bool, need_weights: bool
+) -> IrmArtifacts:
+    """What a run of a robot other than the default uses: the given files, else the ones `irmpc irm build
+    --robot R` / `irm train --robot R` wrote for it; there are no demo files of other robots, so a missing
+    one is a ServicesError saying how to make it."""
+    from irm_model.grid import default_map_path
+    from irm_model.learned import default_weights_path
+
+    map_origin = "--map" if map_path is not None else ""
+    weights_origin = "--weights" if weights_path is not None else ""
+    if need_map and map_path is None:
+        built = default_map_path(robot)
+        if not _map_ok(built, robot.model_hash):
+            raise ServicesError(
+                f"no IRM map of robot {robot.name} at {built}: build one with `irmpc irm build --robot "
+                f"{robot.name}` or give --map"
+            )
+        map_path, map_origin = built, f"irmpc irm build --robot {robot.name}"
+    if need_weights and weights_path is None:
+        built = default_weights_path(robot)
+        if not _weights_ok(built, robot.model_hash):
+            raise ServicesError(
+                f"no IRM network of robot {robot.name} at {built}: train one with `irmpc irm train --robot "
+                f"{robot.name}` or give --weights"
+            )
+        weights_path, weights_origin = built, f"irmpc irm train --robot {robot.name}"
+    return IrmArtifacts(map_path, weights_path if need_weights else None, map_origin, weights_origin)
 
 
 def choose_irm_artifacts(

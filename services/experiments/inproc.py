@@ -107,12 +107,12 @@ class _Arm:
         self.postures = PostureBook(settings.mpc_period_ticks, KEEP_PLANS)
 
     def add_plan(self, msg: pb.JointPlan) -> None:
-        self.postures.add(joint_plan_from_msg(msg))
+        self.postures.add(joint_plan_from_msg(msg, self.controller.n_joints))
 
     def step(self, msg: pb.RobotState) -> tuple[list[float], int, Horizon | None]:
         """The torque (a list, as ArmTorque carries it) for a state, its task time [ns], and the EE horizon
         on MPC ticks."""
-        meas = measurement_from_msg(msg)
+        meas = measurement_from_msg(msg, self.controller.n_joints)
         if msg.task_time_ns > 0:  # as the service (a restarted arm); no effect after the first tick
             self.clock.start_at(meas.tick, meas.sim_time_ns, int(msg.task_time_ns))
         task_ns, paused = self.clock.at_tick(meas.tick, meas.sim_time_ns)

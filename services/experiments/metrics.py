@@ -91,7 +91,7 @@ def _finite(*values: float) -> bool:
 
 
 def clean_states(
-    states: list[pb.RobotState], n_joints: int = 7, max_tick: int | None = None
+    states: list[pb.RobotState], n_joints: int, max_tick: int | None = None
 ) -> tuple[list[pb.RobotState], dict[str, int]]:
     """The states a run's figures are computed from, in tick order, and how many were left out by
     reason: `q_length` (not `n_joints` true joint angles), `non_finite` (NaN or inf in the true q, base
@@ -269,7 +269,7 @@ def _singular_values(kin: ArmKinematics, qs: list[np.ndarray]) -> list[np.ndarra
     the same values to the bit); matrix by matrix only when the batch fails."""
     if not qs:
         return []
-    J = np.stack([kin.jacobian(q) for q in qs])  # (n, 6, 7)
+    J = np.stack([kin.jacobian(q) for q in qs])  # (states, 6, joints)
     try:
         svs = list(np.linalg.svd(J, compute_uv=False))
     except np.linalg.LinAlgError:
@@ -311,7 +311,7 @@ def compute_figures(
             skipped_samples[reason] = skipped_samples.get(reason, 0) + n
 
     max_tick = None if expected_ticks is None else expected_ticks  # ticks 0..N of an N-tick run
-    states, dropped = clean_states(list(states), len(robot.q_lower), max_tick)
+    states, dropped = clean_states(list(states), robot.n_joints, max_tick)
     for reason, n in dropped.items():
         skip(f"state_{reason}", n)
     kin = ArmKinematics(robot)
@@ -352,7 +352,7 @@ def compute_figures(
         rot_err[i] = np.linalg.norm(rotation_error(np.array(ref_quat), np.array([T.qw, T.qx, T.qy, T.qz])))
         manip[i] = float(np.prod(sv))  # = sqrt(det(J Jᵀ))
         sigma_min[i] = float(sv[-1])
-    Q = np.array([q for _, q, _ in svd_ok])  # (n, 7)
+    Q = np.array([q for _, q, _ in svd_ok])  # (states, joints)
     near = np.any((Q - lower < margin) | (upper - Q < margin), axis=1)
     base_xy = np.array([true_base_pose(s)[:2] for s in states], dtype=np.float64)  # (n, 2)
     contacts = np.array([s.contacts > 0 for s in states])

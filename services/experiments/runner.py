@@ -48,7 +48,7 @@ from services.recorder.core import segments_of
 from services.replay import Recording, read_segments
 from sim.errors import SimError
 from sim.fidelity import load_profile
-from sim.robot import load_robot
+from sim.robot import Robot, load_robot
 from sim.scenario import load_scenario
 
 PLANNERS: tuple[str, ...] = ("irm-grid", "irm-learned", "wholebody", "offset", "fixed")
@@ -87,6 +87,9 @@ class RunSettings:
     # it switched off (the ablation); metrics.json and the recording name the profile
     fidelity: str = "ideal"
     fidelity_off: tuple[str, ...] = ()
+    # the robot (--robot NAME|FILE: sim.robot.load_robot); None: the Panda on the Scout, whose runs' argv
+    # stay what they were (no --robot flag)
+    robot: str | None = None
 
     def __post_init__(self) -> None:
         try:
@@ -151,8 +154,10 @@ def service_commands(
         listen = ["--mode", "peer", "--listen", endpoint, "--namespace", settings.namespace]
         peer = ["--mode", "peer", "--connect", endpoint, "--namespace", settings.namespace]
     period = ["--mpc-period-ticks", str(settings.mpc_period_ticks)]
+    # every service that touches the robot loads the same one (the recorder and the router do not)
+    robot = [] if settings.robot is None else ["--robot", settings.robot]
     base_planner = "mpc" if planner.startswith("irm-") else "planner"
-    sim = [*svc, "sim", *listen, "--scenario", scenario, "--clock", settings.clock]
+    sim = [*svc, "sim", *listen, *robot, "--scenario", scenario, "--clock", settings.clock]
     sim += ["--seed", str(settings.seed)]
     sim += ["--base-source", "mpc", "--base-service", base_planner, *period]
     sim += ["--torque-delay-ticks", str(settings.torque_delay_ticks)]
@@ -177,10 +182,10 @@ def service_commands(
     if settings.sim_checkpoint:
         sim += ["--checkpoint", str(recording.with_name(SIM_CHECKPOINT)), "--resume"]
     cmds["sim"] = sim
-    cmds["recorder"] = [*svc, "recorder", *peer, "--out", str(recording)]
+    cmds["recorder"] = [*svc, "recorder", *peer, *robot, "--out", str(recording)]
     if settings.recorder_history:
         cmds["recorder"].append("--history")
-    arm = [*svc, "arm", *peer, "--scenario", scenario, *period]
+    arm = [*svc, "arm", *peer, *robot, "--scenario", scenario, *period]
     # the task pauses while its base planner is down (and the IRM, when the MPC has no map to fall
     # back on); a run without a fault never pauses (services/arm/core.TaskClock)
     if planner.startswith("irm-") and not settings.irm_map:
@@ -195,13 +200,13 @@ def service_commands(
     if planner.startswith("irm-"):
         backend = planner.removeprefix("irm-")
         # a generous latency budget: a wall-clock fallback would make lockstep runs differ under load
-        irm = [*svc, "irm", *peer, "--backend", backend, *map_args, "--latency-budget-ms", "1000"]
+        irm = [*svc, "irm", *peer, *robot, "--backend", backend, *map_args, "--latency-budget-ms", "1000"]
         if settings.irm_weights:
             irm += ["--weights", str(settings.irm_weights)]
         cmds["irm"] = irm
         # lockstep runs wait for the IRM's answer (a wall-clock timeout would make them differ under load);
         # the sim still goes on if the MPC itself dies (its liveliness), and realtime runs use the defaults
-        mpc = [*svc, "mpc", *peer, "--scenario", scenario, *period, "--irm-timeout-ms", "800"]
+        mpc = [*svc, "mpc", *peer, *robot, "--scenario", scenario, *period, "--irm-timeout-ms", "800"]
         mpc += ["--horizon-wait-ms", "500", "--wait-for-peers", "arm,irm", *delay, *stall]
         if settings.irm_map:
             mpc += ["--fallback-map", str(settings.irm_map)]
@@ -209,8 +214,8 @@ def service_commands(
             mpc += ["--set", item]
         cmds["mpc"] = mpc
     else:
-        cmds["planner"] = [*svc, "planner", *peer, "--planner", planner, "--scenario", scenario, *period]
-        cmds["planner"] += ["--horizon-wait-ms", "500", *delay, *stall]
+        cmds["planner"] = [*svc, "planner", *peer, *robot, "--planner", planner, "--scenario", scenario]
+        cmds["planner"] += [*period, "--horizon-wait-ms", "500", *delay, *stall]
     return cmds
 
 
@@ -253,13 +258,14 @@ def restart(
     return proc
 
 
-def reference_grid(path: Path | None) -> object | None:
-    """The voxel map the IRM ratio of a run is measured on (whatever planned it), or None without one."""
+def reference_grid(path: Path | None, robot: Robot | None = None) -> object | None:
+    """The voxel map (of `robot`, default the Panda's) the IRM ratio of a run is measured on (whatever
+    planned it), or None without one."""
     if path is None or not Path(path).exists():
         return None
     from irm_model.grid import GridBackend
 
-    return GridBackend.from_file(path)
+    return GridBackend.from_file(path, robot)
 
 
 def read_recordings(
@@ -267,6 +273,22 @@ def read_recordings(
 ) -> tuple[Recording, list[Path]]:
     """Every recording in `paths` as one (services.replay.read_segments: mended, duplicates dropped)."""
     return read_segments(paths, robot, counts)
+
+
+def robot_arg(spec: str | None) -> str | None:
+    """A `--robot` value for the services, which start in the repository root: a robot file's path made
+    absolute against the caller's directory; a shipped robot's name (or None) as it is."""
+    if spec is not None and Path(spec).suffix == ".toml":
+        return str(Path(spec).resolve())
+    return spec
+
+
+def load_run_robot(spec: str | None) -> Robot:
+    """The run's robot (sim.robot.load_robot); ServicesError naming the flag and what is valid."""
+    try:
+        return load_robot(spec)
+    except SimError as exc:
+        raise ServicesError(f"--robot {spec}: {exc}") from None
 
 
 def run_experiment(
@@ -292,7 +314,9 @@ def run_experiment(
         settings,
         irm_map=None if settings.irm_map is None else Path(settings.irm_map).resolve(),
         irm_weights=None if settings.irm_weights is None else Path(settings.irm_weights).resolve(),
+        robot=robot_arg(settings.robot),
     )
+    robot = load_run_robot(settings.robot)
     (out_dir / "logs").mkdir(parents=True, exist_ok=True)
     recording = out_dir / "run.mcap"
     (out_dir / SIM_CHECKPOINT).unlink(missing_ok=True)  # another run's: never resume from it
@@ -301,7 +325,7 @@ def run_experiment(
     (out_dir / REPLAY_FILE).unlink(missing_ok=True)  # another run's: never beside this run's recording
     endpoint = loopback(free_port())
     cmds = service_commands(scenario, planner, settings, endpoint, recording)
-    sc = load_scenario(scenario)
+    sc = load_scenario(scenario, robot)
     duration_s = settings.duration_s if settings.duration_s is not None else sc.duration_s
     t0 = time.perf_counter()
     procs = _Procs()
@@ -365,13 +389,13 @@ def run_experiment(
         failure = failure or f"no recording at {recording}: the recorder wrote nothing"
     figures, series = compute_figures(
         sc,
-        load_robot(),
+        robot,
         rec.get("sim/state") if rec is not None else [],
         rec.get("mpc/plan") if rec is not None else [],
         planner=planner,
         seed=settings.seed,
         expected_ticks=int(round(duration_s * 1000)),
-        irm_grid=reference_grid(settings.irm_map),
+        irm_grid=reference_grid(settings.irm_map, robot),
         skipped=rec.skipped_by_reason if rec is not None else {},
         torques=rec.get("arm/torque") if rec is not None else [],
     )

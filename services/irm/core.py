@@ -36,9 +36,10 @@ from irm_model.backend import BaseGrid, IrmBackend, check_pairs
 from irm_model.errors import IrmError
 from irm_model.grid import GridBackend, UnreachableWarning
 from irm_model.learned import LearnedBackend
+from irm_model.storage import read_meta
 from services.errors import ServicesError
 from services.planning.irm_guide import BackendIrm
-from sim.robot import load_robot
+from sim.robot import Robot, load_robot
 
 BACKENDS: tuple[str, ...] = ("learned", "grid")
 FALLBACK = "grid"
@@ -465,6 +466,16 @@ class IrmServiceCore:
         )
 
 
+def _of_another_robot(map_path: str | Path | None, robot: Robot) -> bool:
+    """Whether the map file exists, reads, and names another robot model than `robot`."""
+    if map_path is None or not Path(map_path).is_file():
+        return False
+    try:
+        return read_meta(Path(map_path)).get("robot_hash") != robot.model_hash
+    except Exception:  # noqa: BLE001 - unreadable: the usual grid_error path says why
+        return False
+
+
 def load_core(
     requested: str,
     *,
@@ -472,13 +483,18 @@ def load_core(
     weights_path: str | Path | None = None,
     device: str = "cpu",
     config: CoreConfig | None = None,
+    robot: Robot | None = None,
 ) -> IrmServiceCore:
-    """The core with the grid map and the learned weights from files (irm_model's defaults when None)."""
-    robot = load_robot()
+    """The core with the grid map and the learned weights from files (irm_model's defaults for `robot`
+    when None; robot default: the Panda on the Scout). A map of another robot is refused: ServicesError
+    naming both robots (irm_model's check), never a service answering with another arm's reach."""
+    robot = robot or load_robot()
     grid, grid_error = None, ""
     try:
         grid = GridBackend.from_file(map_path, robot)
     except IrmError as exc:
+        if _of_another_robot(map_path, robot):
+            raise ServicesError(str(exc)) from None
         grid_error = str(exc)
     warnings.simplefilter("ignore", UnreachableWarning)  # an all-zero slice is a valid answer here
 

@@ -24,8 +24,8 @@ from pathlib import Path
 import torch
 from foxglove_schemas_protobuf.Grid_pb2 import Grid
 
-from irm_model.grid import DEFAULT_MAP_PATH
-from irm_model.learned import DEFAULT_WEIGHTS_PATH
+from irm_model.grid import DEFAULT_MAP_PATH, default_map_path
+from irm_model.learned import DEFAULT_WEIGHTS_PATH, default_weights_path
 from schemas import foxglove as fg
 from schemas import irmpc_pb2 as pb
 from services.bus import (
@@ -43,7 +43,13 @@ from services.bus import (
 from services.errors import ServicesError
 from services.irm.core import BACKENDS, CoreConfig, IrmServiceCore, load_core
 from services.irm.messages import answer_query
-from services.settings import add_settings_arguments, setting, settings_from_args
+from services.settings import (
+    add_settings_arguments,
+    load_robot_setting,
+    robot_setting,
+    setting,
+    settings_from_args,
+)
 
 SERVICE = "irm"
 log = logging.getLogger("irmpc.irm")
@@ -53,9 +59,14 @@ log = logging.getLogger("irmpc.irm")
 class IrmSettings:
     """The irm service's settings: which backend answers, its files and its time budget."""
 
+    robot: str | None = robot_setting()
     backend: str = setting("learned", "backend to answer with", choices=BACKENDS)
-    weights_path: Path = setting(DEFAULT_WEIGHTS_PATH, "learned weights", flag="--weights")
-    map_path: Path = setting(DEFAULT_MAP_PATH, "grid map file", flag="--map")
+    weights_path: Path = setting(
+        DEFAULT_WEIGHTS_PATH, "learned weights (default: the robot's; the Panda's here)", flag="--weights"
+    )
+    map_path: Path = setting(
+        DEFAULT_MAP_PATH, "grid map file (default: the robot's; the Panda's here)", flag="--map"
+    )
     device: str = setting("cpu", "torch device of the learned backend: cpu, cuda, cuda:1")
     latency_budget_ms: float = setting(
         CoreConfig.latency_budget_ms, "answer time budget of the learned backend [ms]"
@@ -145,14 +156,20 @@ def main(args: argparse.Namespace) -> int:
         torch.set_num_threads(settings.torch_threads)
     if settings.latency_strikes < 1 or not settings.latency_budget_ms > 0:
         raise ServicesError("--latency-strikes must be >= 1 and --latency-budget-ms > 0")
+    robot = load_robot_setting(settings.robot)
+    # the defaults are the Panda's files: another robot's are its own (irm_model names them per robot)
+    map_path = default_map_path(robot) if settings.map_path == DEFAULT_MAP_PATH else settings.map_path
+    weights = settings.weights_path
+    weights_path = default_weights_path(robot) if weights == DEFAULT_WEIGHTS_PATH else weights
     core = load_core(
         settings.backend,
-        map_path=settings.map_path,
-        weights_path=settings.weights_path,
+        map_path=map_path,
+        weights_path=weights_path,
         device=settings.device,
         config=CoreConfig(
             latency_budget_ms=settings.latency_budget_ms, latency_strikes=settings.latency_strikes
         ),
+        robot=robot,
     )
     bad = BadInput(log)
     with open_session(cfg) as session:

@@ -11,6 +11,7 @@ import numpy as np
 
 from irm_model.grid import GridBackend
 from services.planning.irm_guide import BackendIrm, IrmGuide
+from sim.robot import Robot
 
 
 class FallbackGrid:
@@ -20,15 +21,17 @@ class FallbackGrid:
     and every call then raises, so the core's chain goes on to hold and names it.
     """
 
-    def __init__(self, path: Path, irm_config: object) -> None:
+    def __init__(self, path: Path, irm_config: object, robot: Robot | None = None) -> None:
+        """`robot`: the robot the map must be of (default: the Panda on the Scout)."""
         self.path = Path(path)
+        self.robot = robot
         self.irm_config = irm_config
         self.error = ""
         self._irm: BackendIrm | None = None
 
     def load(self) -> bool:
         try:
-            self._irm = BackendIrm.from_config(GridBackend.from_file(self.path), self.irm_config)
+            self._irm = BackendIrm.from_config(GridBackend.from_file(self.path, self.robot), self.irm_config)
             self.error = ""
             return True
         except Exception as exc:  # noqa: BLE001 - any failure: no fallback map, the chain ends at hold

@@ -71,9 +71,15 @@ from services.mpc.obstacles import ObstacleMap
 from services.planning.horizon import Horizon, horizon_from_msg, pose_to_matrix
 from services.planning.irm_guide import IrmGuide
 from services.planning.shell import PlannerShell, PlannerStall
-from services.settings import add_settings_arguments, comma_list, setting, settings_from_args
+from services.settings import (
+    add_settings_arguments,
+    comma_list,
+    load_robot_setting,
+    robot_setting,
+    setting,
+    settings_from_args,
+)
 from services.stats import percentiles_us
-from sim.robot import load_robot
 from sim.scenario import Scenario, load_scenario
 
 SERVICE = "mpc"
@@ -90,6 +96,7 @@ class MpcServiceConfig:
     """The service's settings, each also a flag (services.settings); the core's tuning is MpcConfig
     (deploy/mpc.toml, `--mpc-config`, `--set TABLE.KEY=VALUE`)."""
 
+    robot: str | None = robot_setting()
     scenario: str = setting("linear", "linear | spray | inspection | FILE.toml")
     mpc_config: Path | None = setting(None, "MPC settings (default: deploy/mpc.toml)")
     mpc_period_ticks: int = setting(50, "solve on ticks k %% N == 0")
@@ -165,6 +172,7 @@ class MpcService(PlannerShell):
             log=log,
             lockstep_stall_s=cfg.lockstep_stall_s,
             horizon_source=cfg.horizon_source,
+            n_joints=load_robot_setting(cfg.robot).n_joints,
         )
         self.core, self.cfg = core, cfg
         self.fallbacks: Counter[str] = Counter()
@@ -356,7 +364,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
 def build_core(cfg: MpcServiceConfig, overrides: list[str] = ()) -> tuple[MpcCore, MpcConfig, Scenario]:
     """The core from the settings: the MPC's config file and `overrides` (TABLE.KEY=VALUE), the robot, the
     scenario's obstacles."""
-    robot = load_robot()
+    robot = load_robot_setting(cfg.robot)
     scenario = load_scenario(cfg.scenario, robot)
     config = MpcConfig.load(cfg.mpc_config, list(overrides))
     if config.horizon.command_period_s is None:
@@ -379,7 +387,7 @@ def main(args: argparse.Namespace) -> int:
     core, config, scenario = build_core(cfg, args.set)
     fallback: FallbackGrid | None = None
     if cfg.fallback_map is not None:
-        fallback = FallbackGrid(cfg.fallback_map, config.irm)
+        fallback = FallbackGrid(cfg.fallback_map, config.irm, load_robot_setting(cfg.robot))
         if fallback.load():
             core.fallback_irm = fallback
             log.info("fallback IRM: grid map %s", cfg.fallback_map)

@@ -17,6 +17,7 @@ from services.planner import get_planner
 from services.planner.errors import PlannerError
 from services.planning import dynamics
 from services.planning.horizon import EeHorizon, Horizon
+from sim.robot import Robot, load_robot
 
 SERVICE = "planner"
 PHYSICS_TICK_NS = 1_000_000  # the sim's 1 kHz tick
@@ -36,7 +37,7 @@ class PlannerOutput:
     base_plan: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (M, 3) x m, y m, yaw rad
     base_times_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     cost_terms: dict[str, float] = field(default_factory=dict)
-    joint_times_ns: np.ndarray | None = None  # (M,) with joint_q (M, 7), joint_qd (M, 7): wholebody only
+    joint_times_ns: np.ndarray | None = None  # (M,) with joint_q (M, n), joint_qd (M, n): wholebody only
     joint_q: np.ndarray | None = None
     joint_qd: np.ndarray | None = None
 
@@ -48,14 +49,19 @@ class PlannerCore:
         name: one of PLANNERS.
         period_s: the control period (the MPC period) [s]: the offset planner's rate limit uses it.
         wholebody_config: a WholeBodyConfig file (default deploy/wholebody.toml).
+        robot: the robot (default: the Panda on the Scout): its joint count, the whole-body model's.
     """
 
-    def __init__(self, name: str, period_s: float, wholebody_config: Path | None = None) -> None:
+    def __init__(
+        self, name: str, period_s: float, wholebody_config: Path | None = None, robot: Robot | None = None
+    ) -> None:
         if name not in PLANNERS:
             raise ServicesError(f"planner {name!r} is not served here; valid: {', '.join(PLANNERS)}")
         if not period_s > 0:
             raise ServicesError(f"period_s must be > 0, got {period_s}")
         self.name, self.period_s = name, period_s
+        self.robot = robot or load_robot()
+        self.n_joints = self.robot.n_joints
         self.entry = get_planner(name).load()
         self.wholebody = None
         if name == "wholebody":
@@ -66,7 +72,7 @@ class PlannerCore:
                 if wholebody_config
                 else WholeBodyConfig.from_toml()
             )
-            self.wholebody = self.entry(config)
+            self.wholebody = self.entry(config, self.robot)
         self._prev = (0.0, 0.0)
         self._last_cmd = np.zeros(2)  # (v, omega) the sim applies until a tick's command takes effect
 
@@ -94,13 +100,13 @@ class PlannerCore:
         q: np.ndarray,
         ee: EeHorizon | None,
     ) -> PlannerOutput:
-        """Plan from the base pose (x m, y m, yaw rad) and twist (v m/s, ω rad/s), the joint angles q (7,)
+        """Plan from the base pose (x m, y m, yaw rad) and twist (v m/s, ω rad/s), the joint angles q (n,)
         [rad], at sim time stamp_ns, toward the EE reference `ee`."""
         t0 = time.perf_counter()
         base = np.asarray(base_xy_yaw, dtype=np.float64)
         twist = np.asarray(base_twist, dtype=np.float64)
         q = np.asarray(q, dtype=np.float64)
-        if base.shape != (3,) or twist.shape != (2,) or q.shape != (7,):
+        if base.shape != (3,) or twist.shape != (2,) or q.shape != (self.n_joints,):
             return self._held("refused", f"bad_state: shapes {base.shape}, {twist.shape}, {q.shape}", t0)
         if not (np.all(np.isfinite(base)) and np.all(np.isfinite(twist)) and np.all(np.isfinite(q))):
             return self._held("refused", "bad_state: not finite", t0)
@@ -133,11 +139,12 @@ class PlannerCore:
         stamp = int(msg.header.sim_time_ns) + delay_ns
         base = np.array([msg.base_x, msg.base_y, msg.base_yaw])
         twist = np.array([msg.base_v, msg.base_omega])
-        q = np.array(msg.q) if len(msg.q) == 7 else np.full(7, np.nan)
+        n = self.n_joints
+        q = np.array(msg.q) if len(msg.q) == n else np.full(n, np.nan)
         if delay_ns and np.all(np.isfinite(base)):
             base = dynamics.step(base, self._last_cmd, delay_ns * 1e-9)
             twist = self._last_cmd.copy()
-            if len(msg.qd) == 7:
+            if len(msg.qd) == n:
                 q = q + np.array(msg.qd) * (delay_ns * 1e-9)
         ee = None
         if horizon is not None:

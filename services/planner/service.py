@@ -48,7 +48,13 @@ from services.planner.core import (
 )
 from services.planning.horizon import Horizon
 from services.planning.shell import PlannerShell
-from services.settings import add_settings_arguments, setting, settings_from_args
+from services.settings import (
+    add_settings_arguments,
+    load_robot_setting,
+    robot_setting,
+    setting,
+    settings_from_args,
+)
 from services.stats import percentiles_us
 from sim.scenario import load_scenario
 
@@ -79,6 +85,7 @@ class PlannerService(PlannerShell):
             watch="arm",
             log=log,
             lockstep_stall_s=lockstep_stall_s,
+            n_joints=core.n_joints,
         )
         self.core = core
         self.cmd_delay_periods = cmd_delay_periods
@@ -147,6 +154,7 @@ class PlannerServiceConfig:
     """The planner service's settings, each also a flag (services.settings)."""
 
     planner: str = setting("", "the base planner to run (required)", choices=PLANNERS)
+    robot: str | None = robot_setting()
     scenario: str = setting("linear", "linear | spray | inspection | FILE.toml")
     mpc_period_ticks: int = setting(50, "plan on ticks k %% N == 0")
     tick_s: float = setting(0.001, "the sim's physics tick [s]")
@@ -181,8 +189,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
 def main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     cfg = settings_from_args(PlannerServiceConfig, args)
-    scenario = load_scenario(cfg.scenario)  # checks the name; the reference itself comes from the arm
-    core = PlannerCore(cfg.planner, cfg.mpc_period_ticks * cfg.tick_s, cfg.wholebody_config)
+    robot = load_robot_setting(cfg.robot)
+    scenario = load_scenario(cfg.scenario, robot)  # checks it; the reference itself comes from the arm
+    core = PlannerCore(cfg.planner, cfg.mpc_period_ticks * cfg.tick_s, cfg.wholebody_config, robot)
     bus = BusConfig.from_args(args)
     stop = Shutdown.install()
     with open_session(bus) as session:

@@ -104,8 +104,10 @@ class PlannerShell:
         mailbox_size: int = 3,
         lockstep_stall_s: float = 0.0,
         horizon_source: str = "arm",
+        n_joints: int,
     ) -> None:
         self.session, self.bus, self.stop = session, bus, stop
+        self.n_joints = n_joints  # the robot's arm joints: what a state must carry
         self.service = service
         self.period_ticks = period_ticks
         self.horizon_wait_s = horizon_wait_s
@@ -151,7 +153,7 @@ class PlannerShell:
     # ------------------------------------------------------------ Zenoh callbacks
 
     def _on_state(self, sample: zenoh.Sample) -> None:
-        msg = decode_put(sample, pb.RobotState, self.bad, check_robot_state)
+        msg = decode_put(sample, pb.RobotState, self.bad, lambda m: check_robot_state(m, self.n_joints))
         if msg is None:
             return
         tick, stamp = int(msg.tick), int(msg.header.sim_time_ns)

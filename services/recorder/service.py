@@ -62,7 +62,13 @@ from services.bus import (
 )
 from services.bus.validate import ContentCheck
 from services.recorder.core import COMPRESSIONS, McapRecorder, next_segment
-from services.settings import add_settings_arguments, setting, settings_from_args
+from services.settings import (
+    add_settings_arguments,
+    load_robot_setting,
+    robot_setting,
+    setting,
+    settings_from_args,
+)
 
 SERVICE = "recorder"
 SWEEPS_AFTER_S: tuple[float, ...] = (1.0,)
@@ -80,6 +86,8 @@ class RecorderSettings:
     """How the recorder records (where to: `--out`, not a setting)."""
 
     keys: str = setting(ALL_KEYS, "key expression to record")
+    # the robot whose messages it checks (its joint count) as their consumers do
+    robot: str | None = robot_setting()
     flush_ms: float = setting(50.0, "close a chunk at least this often [ms]")
     chunk_kb: int = setting(1024, "largest chunk [KiB]")
     compression: str = setting("zstd", "chunk compression", choices=sorted(COMPRESSIONS))
@@ -127,8 +135,10 @@ def record(cfg: BusConfig, settings: RecorderSettings, out: Path, stop: Shutdown
     """Record to `out` until `stop` (or the settings' duration); returns the exit code."""
     if settings.flush_ms <= 0:
         raise ValueError(f"--flush-ms must be > 0, got {settings.flush_ms}")
+    robot = load_robot_setting(settings.robot)
     meta = {
         "robot": cfg.namespace,
+        "robot_model": robot.name,
         "keys": settings.keys,
         "started_wall_ns": str(time.time_ns()),
         "mode": cfg.mode,
@@ -139,7 +149,9 @@ def record(cfg: BusConfig, settings: RecorderSettings, out: Path, stop: Shutdown
         chunk_size_bytes=settings.chunk_kb * 1024,
         compression=settings.compression,
         metadata=meta,
-        content_check=ContentCheck(),  # what a consumer would reject is kept raw, out of the figures
+        content_check=ContentCheck(
+            robot.n_joints
+        ),  # what a consumer would reject is kept raw, out of the figures
     )
 
     def on_sample(sample: zenoh.Sample) -> None:

@@ -15,7 +15,7 @@ import numpy as np
 
 from schemas import irmpc_pb2 as pb
 from services.errors import ServicesError
-from services.settings import comma_list, setting
+from services.settings import comma_list, robot_setting, setting
 from sim.errors import SimError
 from sim.fidelity import FidelityProfile, load_profile, parse_off
 from sim.physics import SimState
@@ -29,6 +29,7 @@ ARM_OUTAGES: tuple[str, ...] = ("wait", "hold")
 class SimServiceConfig:
     """The sim service's settings; its fields make the flags (services/settings.py)."""
 
+    robot: str | None = robot_setting()
     scenario: str = setting("linear", "linear | spray | inspection | FILE.toml")
     clock: str = setting(
         "lockstep", "lockstep: wait for the commands of each tick; realtime: 1 kHz wall clock", choices=CLOCKS
@@ -188,11 +189,11 @@ def state_to_msg(state: SimState, msg: pb.RobotState, fidelity: str = "ideal") -
 
 def has_truth(msg: pb.RobotState) -> bool:
     """Whether the message carries the truth fields (a recording of a sim before them does not)."""
-    return len(msg.q_true) == 7
+    return len(msg.q_true) == len(msg.q) > 0
 
 
 def true_q(msg: pb.RobotState) -> np.ndarray:
-    """The true arm joints (7,) [rad]."""
+    """The true arm joints (n,) [rad]."""
     return np.array(msg.q_true if has_truth(msg) else msg.q, dtype=np.float64)
 
 

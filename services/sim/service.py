@@ -103,13 +103,12 @@ from services.bus.validate import (
     check_tick_window,
 )
 from services.errors import ServicesError
-from services.settings import add_settings_arguments, settings_from_args
+from services.settings import add_settings_arguments, load_robot_setting, settings_from_args
 from services.sim.clock import HOLD, Decision, LockstepClock, RealtimeClock, Step, Wait
 from services.sim.core import SimServiceConfig, state_to_msg, true_base_pose, true_ee_pose
 from sim.checkpoint import read_checkpoint, restore_checkpoint, write_checkpoint
 from sim.errors import SimError
 from sim.physics import SimConfig, SimCore, SimState
-from sim.robot import load_robot
 from sim.scenario import load_scenario
 from sim.trajectory import quat_to_matrix, shepperd_wxyz
 
@@ -129,7 +128,7 @@ TF_EVERY_TICKS = 20
 RESEND_STATES = 4  # states kept to send again: the awaited torque is at most torque_delay_ticks (1) behind
 """sim/tf goes out with every 20th state (50 Hz at 1 kHz physics): enough for a 3-D view, a fiftieth
 of the state stream's load."""
-ARMBASE_FRAME = "panda_link0"
+ARMBASE_FRAME = "panda_link0"  # the default robot's; another robot's is its arm base link
 
 
 def _pose_of(T: np.ndarray) -> pb.Pose:
@@ -137,7 +136,9 @@ def _pose_of(T: np.ndarray) -> pb.Pose:
     return pb.Pose(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3]), qw=qw, qx=qx, qy=qy, qz=qz)
 
 
-def frame_transforms(state: pb.RobotState, T_base_armbase: np.ndarray) -> list[FrameTransform]:
+def frame_transforms(
+    state: pb.RobotState, T_base_armbase: np.ndarray, armbase_frame: str = ARMBASE_FRAME
+) -> list[FrameTransform]:
     """sim/tf of one state (Foxglove FrameTransforms, stamped with its sim time), of the sim's truth:
     world -> base_link (the base on the floor at its pose), base_link -> panda_link0 (the arm's mount) and
     panda_link0 -> ee (the EE in the arm base: T_world_armbase⁻¹ T_world_ee)."""
@@ -156,8 +157,8 @@ def frame_transforms(state: pb.RobotState, T_base_armbase: np.ndarray) -> list[F
     out = []
     for parent, child, pose in (
         (fg.WORLD_FRAME, fg.BASE_FRAME, base),
-        (fg.BASE_FRAME, ARMBASE_FRAME, _pose_of(T_base_armbase)),
-        (ARMBASE_FRAME, fg.EE_FRAME, _pose_of(T_armbase_ee)),
+        (fg.BASE_FRAME, armbase_frame, _pose_of(T_base_armbase)),
+        (armbase_frame, fg.EE_FRAME, _pose_of(T_armbase_ee)),
     ):
         tf = FrameTransform(parent_frame_id=parent, child_frame_id=child, timestamp=fg.timestamp(t_ns))
         tf.translation.x, tf.translation.y, tf.translation.z = pose.x, pose.y, pose.z
@@ -173,9 +174,12 @@ class FramePublisher:
     ticks), and no controller reads sim/tf, so a lockstep run's figures cannot depend on when they go out.
     `close()` publishes what is queued, then stops."""
 
-    def __init__(self, publisher: Publisher, T_base_armbase: np.ndarray) -> None:
+    def __init__(
+        self, publisher: Publisher, T_base_armbase: np.ndarray, armbase_frame: str = ARMBASE_FRAME
+    ) -> None:
         self._pub = publisher
         self._T_base_armbase = T_base_armbase
+        self._armbase_frame = armbase_frame
         self._queue: SimpleQueue[pb.RobotState | None] = SimpleQueue()
         self._thread = threading.Thread(target=self._run, name="sim-tf", daemon=True)
         self._thread.start()
@@ -188,7 +192,7 @@ class FramePublisher:
     def _run(self) -> None:
         while (state := self._queue.get()) is not None:
             try:
-                for tf in frame_transforms(state, self._T_base_armbase):
+                for tf in frame_transforms(state, self._T_base_armbase, self._armbase_frame):
                     self._pub.put(tf)
             except Exception:  # a frame the view misses is no reason to stop the robot's stream
                 log.debug("sim/tf failed", exc_info=True)
@@ -207,16 +211,18 @@ class SimService:
 
     def __init__(self, session: zenoh.Session, bus: BusConfig, cfg: SimServiceConfig, stop: Shutdown) -> None:
         self.bus, self.cfg, self.stop = bus, cfg, stop
-        self.scenario = load_scenario(cfg.scenario)
+        self.robot = load_robot_setting(cfg.robot)
+        self.scenario = load_scenario(cfg.scenario, self.robot)
         sim_cfg = SimConfig(seed=cfg.seed, q_noise_rad=cfg.q_noise_rad)
         self.profile = cfg.profile()
         self.core = SimCore(
-            self.scenario.build_model(timestep_s=sim_cfg.timestep_s),
+            self.scenario.build_model(self.robot, timestep_s=sim_cfg.timestep_s),
             self.scenario.base_start,
             self.scenario.q_start,
             sim_cfg,
             profile=self.profile,
             tool=self.scenario.tool,
+            robot=self.robot,
         )
         self.bad = BadInput(log)
         first_seq, self.resumed_from_tick = 0, None
@@ -274,8 +280,8 @@ class SimService:
         self._resend_pub = Publisher(session, bus.key("sim/state_resend"), pb.RobotState, history_s=0)
         self._recent: deque[tuple[int, bytes]] = deque(maxlen=RESEND_STATES)
         self._resent = 0
-        self._T_base_armbase = load_robot().T_base_armbase
-        self._frames = FramePublisher(self._tf_pub, self._T_base_armbase)
+        self._T_base_armbase = self.robot.T_base_armbase
+        self._frames = FramePublisher(self._tf_pub, self._T_base_armbase, self.robot.arm_base_link)
         self._last_checkpoint_tick = -1
         self._subs = [
             session.declare_subscriber(bus.key("arm/torque"), self._on_torque),
@@ -290,7 +296,7 @@ class SimService:
         check_tick_window("for_tick", for_tick, self._published_tick, behind=self._behind_ticks)
 
     def _check_torque(self, msg: pb.ArmTorque) -> None:
-        check_arm_torque(msg)
+        check_arm_torque(msg, self.robot.n_joints)
         self._check_for_tick(msg.for_tick)
 
     def _check_cmd(self, msg: pb.BaseCmd) -> None:

@@ -34,8 +34,8 @@ def reason(fn, *args) -> str:
     return info.value.reason
 
 
-def good_state(tick: int = 100) -> pb.RobotState:
-    msg = pb.RobotState(tick=tick, q=[0.1] * 7, qd=[0.0] * 7, tau=[1.0] * 7, base_x=1.0)
+def good_state(tick: int = 100, n_joints: int = 7) -> pb.RobotState:
+    msg = pb.RobotState(tick=tick, q=[0.1] * n_joints, qd=[0.0] * n_joints, tau=[1.0] * n_joints, base_x=1.0)
     msg.header.sim_time_ns = tick * 1_000_000
     msg.header.run_id = 42
     msg.T_world_ee.qw = 1.0
@@ -63,13 +63,13 @@ def test_random_bytes_either_do_not_parse_or_fail_the_message_checks():
         payload = rng.integers(0, 256, size=int(rng.integers(1, 200)), dtype=np.uint8).tobytes()
         for msg_type, check in ((pb.ArmTorque, check_arm_torque), (pb.RobotState, check_robot_state)):
             with pytest.raises(Rejected):
-                check(parse(payload, msg_type))
+                check(parse(payload, msg_type), 7)
 
 
 def test_a_valid_message_of_another_type_fails_the_checks_when_it_parses():
     other = pb.IrmQuery(sigma_m=0.3, base_x=[1.0, 2.0]).SerializeToString()
     with pytest.raises(Rejected):
-        check_arm_torque(parse(other, pb.ArmTorque))
+        check_arm_torque(parse(other, pb.ArmTorque), 7)
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf, 1e308])
@@ -77,24 +77,35 @@ def test_non_finite_and_huge_values_are_rejected(bad):
     tau = [0.0] * 7
     tau[3] = bad
     want = "huge" if math.isfinite(bad) else "not_finite"
-    assert reason(check_arm_torque, pb.ArmTorque(tau=tau)) == want
+    assert reason(check_arm_torque, pb.ArmTorque(tau=tau), 7) == want
     assert reason(check_base_cmd, pb.BaseCmd(v=bad)) == want
     state = good_state()
     state.qd[2] = bad
-    assert reason(check_robot_state, state) == want
+    assert reason(check_robot_state, state, 7) == want
     state = good_state()
     state.T_world_ee.z = bad
-    assert reason(check_robot_state, state) == want
+    assert reason(check_robot_state, state, 7) == want
 
 
 def test_wrong_lengths_are_rejected():
-    assert reason(check_arm_torque, pb.ArmTorque(tau=[0.0] * 6)) == "length"
-    assert reason(check_arm_torque, pb.ArmTorque(tau=[0.0] * 8)) == "length"
+    assert reason(check_arm_torque, pb.ArmTorque(tau=[0.0] * 6), 7) == "length"
+    assert reason(check_arm_torque, pb.ArmTorque(tau=[0.0] * 8), 7) == "length"
     state = good_state()
     del state.q[-1]
-    assert reason(check_robot_state, state) == "length"
-    check_arm_torque(pb.ArmTorque(tau=[0.0] * 7))
-    check_robot_state(good_state())
+    assert reason(check_robot_state, state, 7) == "length"
+    check_arm_torque(pb.ArmTorque(tau=[0.0] * 7), 7)
+    check_robot_state(good_state(), 7)
+
+
+def test_the_joint_count_is_the_consumer_s_robot_s():
+    # a 6-joint arm (the UR5): its own messages pass, a 7-joint one's are the wrong length
+    check_arm_torque(pb.ArmTorque(tau=[0.0] * 6), 6)
+    check_robot_state(good_state(n_joints=6), 6)
+    assert reason(check_arm_torque, pb.ArmTorque(tau=[0.0] * 7), 6) == "length"
+    assert reason(check_robot_state, good_state(), 6) == "length"
+    plan = pb.JointPlan(n_steps=2, q=[0.0] * 12, sim_time_ns=[0, 1])
+    check_joint_plan(plan, 6, 0)
+    assert reason(check_joint_plan, plan, 7, 0) == "length"
 
 
 def test_commands_far_ahead_or_behind_the_consumer_s_tick_are_rejected():
@@ -141,10 +152,12 @@ def test_horizons_and_plans_are_checked_for_lengths_values_and_stamps():
     assert reason(check_ee_horizon, short) == "length"
     assert reason(check_ee_horizon, pb.EeHorizon()) == "length"
     plan = pb.JointPlan(n_steps=2, q=[0.0] * 14, qd=[0.0] * 14, sim_time_ns=[0, 50_000_000])
-    check_joint_plan(plan, 0)
+    check_joint_plan(plan, 7, 0)
     plan.q[3] = math.inf
-    assert reason(check_joint_plan, plan, 0) == "not_finite"
-    assert reason(check_joint_plan, pb.JointPlan(n_steps=2, q=[0.0] * 13, sim_time_ns=[0, 1]), 0) == "length"
+    assert reason(check_joint_plan, plan, 7, 0) == "not_finite"
+    assert (
+        reason(check_joint_plan, pb.JointPlan(n_steps=2, q=[0.0] * 13, sim_time_ns=[0, 1]), 7, 0) == "length"
+    )
 
 
 def test_rejections_are_counted_per_reason_and_key():
@@ -159,7 +172,7 @@ def test_rejections_are_counted_per_reason_and_key():
 
 
 def test_a_recorder_keeps_history_but_not_far_ahead_copies_or_bad_states():
-    check = ContentCheck()
+    check = ContentCheck(7)
     key = "irmpc/r/sim/state"
     assert check(key, good_state(100)) is None
     assert check(key, good_state(101)) is None

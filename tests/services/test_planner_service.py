@@ -94,7 +94,7 @@ def test_wholebody_core_gives_a_joint_plan_that_round_trips_through_the_message(
     msg = joint_plan_message(out, 0, "wholebody")
     back = pb.JointPlan()
     back.ParseFromString(msg.SerializeToString())
-    track = joint_plan_from_msg(back)
+    track = joint_plan_from_msg(back, 7)
     np.testing.assert_array_equal(track.q, out.joint_q)
     assert track.planner == "wholebody" and track.end_ns == 1_000_000_000
 
@@ -257,7 +257,7 @@ def test_planner_closed_loop_over_zenoh(tmp_path, name):
         )  # plans start one delay (P) late, used from start + P
         q_err = []
         for m in msgs[2 * PERIOD - 1 :: PERIOD]:  # the last tick of each plan's turn, its target the oldest
-            target = joint_plan_from_msg(joint_plans[(m.tick - PERIOD) // PERIOD]).at(m.header.sim_time_ns)
+            target = joint_plan_from_msg(joint_plans[(m.tick - PERIOD) // PERIOD], 7).at(m.header.sim_time_ns)
             q_err.append(float(np.abs(np.array(m.q) - target).max()))
         extra = f", posture ticks {arm_status.counters['posture_ticks']}, max |q - q_plan| mean {np.mean(q_err):.2e} rad, max {np.max(q_err):.2e} rad"
         assert travel_m > 0.05

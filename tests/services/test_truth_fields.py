@@ -54,7 +54,7 @@ def test_realistic_arm_inputs_differ_from_the_truth_and_metrics_use_the_truth():
     msgs = run_messages("realistic")
     last = msgs[-1]
     assert last.fidelity == "realistic"
-    meas = measurement_from_msg(last)  # what the arm service's controller gets
+    meas = measurement_from_msg(last, 7)  # what the arm service's controller gets
     assert not np.array_equal(meas.q, np.array(last.q_true))
     assert not np.array_equal(meas.qd, np.array(last.qd_true))
     assert tuple(meas.base_pose) != (last.base_x_true, last.base_y_true, last.base_yaw_true)

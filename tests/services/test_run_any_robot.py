@@ -1,0 +1,70 @@
+"""`irmpc run --robot R` for robots other than the Panda (#18): the Tiago end to end over the bus, the
+6-joint arm's controller without a null space, a map of another robot refused by the IRM service."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from irm_model.grid import GridMap
+from irm_model.sampling import build_grid
+from irm_model.storage import save_grid
+from services.arm.core import ArmController, ArmMeasurement
+from services.cli import main
+from services.errors import ServicesError
+from services.irm.core import load_core
+from sim.robot import load_robot
+from sim.scenario import load_scenario
+from tests.maps import tiny_build_config
+
+
+@pytest.fixture(scope="module")
+def tiago_map(tmp_path_factory):
+    torch.manual_seed(0)
+    tiago = load_robot("tiago")
+    path = tmp_path_factory.mktemp("tiago") / "grid-tiago.npz"
+    save_grid(GridMap.from_build(build_grid(tiny_build_config(200_000), tiago), tiago.model_hash), path)
+    return path
+
+
+def test_irmpc_run_drives_the_tiago_through_every_service(tiago_map, tmp_path, capsys):
+    # lockstep, 2 s of the linear path: the sim, arm, IRM, MPC and recorder all load the Tiago
+    argv = ["run", "--robot", "tiago", "--scenario", "linear", "--planner", "irm-grid"]
+    argv += ["--map", str(tiago_map), "--duration-s", "2", "--no-rrd", "--json", "--out", str(tmp_path)]
+    assert main(argv) == 0
+    figures = json.loads(capsys.readouterr().out)
+    assert figures["success"] is True and figures["completed"] is True
+    assert figures["ticks"] == 2001
+    assert math.isfinite(figures["ee_pos_rms_m"]) and math.isfinite(figures["ee_pos_max_m"])
+    assert figures["ee_pos_max_m"] < 0.05  # it tracks: centimetres at worst, not a lost arm
+    assert figures["manip_min"] > 0
+
+
+def test_a_six_joint_arm_has_no_null_space_and_says_so_once(caplog):
+    ur5 = load_robot("ur5_omni")
+    tiago = load_robot("tiago")
+    sc = load_scenario("linear", tiago)  # any trajectory: the controller is what is checked
+    with caplog.at_level(logging.INFO, logger="services.arm.core"):
+        arm = ArmController(sc.trajectory, robot=ur5)
+    said = [r.getMessage() for r in caplog.records if "no null-space term" in r.getMessage()]
+    assert len(said) == 1 and "6 arm joints" in said[0]
+    assert not arm.redundant
+    meas = ArmMeasurement(0, 0, np.zeros(3), 0.0, 0.0, ur5.q_home, np.zeros(6))
+    cmd = arm.step(meas)
+    assert cmd.tau.shape == (6,) and np.all(np.isfinite(cmd.tau))
+    # the gains of the null space change nothing on a 6-joint arm: there is none
+    arm2 = ArmController(sc.trajectory, robot=ur5)
+    arm2.gains = type(arm.gains)(alpha=50.0, beta=20.0)
+    np.testing.assert_array_equal(arm2.step(meas).tau, arm.step(meas).tau)
+    assert ArmController(sc.trajectory, robot=tiago).redundant
+
+
+def test_the_irm_service_refuses_a_map_of_another_robot(tiago_map):
+    with pytest.raises(ServicesError, match=r"(?s)built for robot model .*tiago.*expected .*panda_scout"):
+        load_core("grid", map_path=tiago_map)
+    load_core("grid", map_path=tiago_map, robot=load_robot("tiago"))  # its own robot's: taken
