@@ -73,6 +73,11 @@ def build_spec(robot: Robot | None = None, timestep_s: float = PHYSICS_DT_S) -> 
         spec.add_exclude(bodyname1=robot.base_link, bodyname2=link)
 
     for spec_joint in robot.joints:
+        # a URDF's <dynamics> (the Tiago's: 1 N·m·s/rad damping, 1 N·m dry friction per arm joint) would be
+        # plant friction the controllers do not model: friction is the fidelity profiles' (sim/fidelity.py),
+        # so the ideal plant has none (the Panda's URDF has none either)
+        joint = spec.joint(spec_joint.name)
+        joint.damping, joint.frictionloss = np.zeros(3), 0.0  # (3,): MuJoCo 4 has polynomial damping
         spec.add_actuator(
             name=f"tau_{spec_joint.name}",
             target=spec_joint.name,

@@ -456,7 +456,7 @@ class SimCore:
         """Apply this tick's fresh commands (None: none came), integrate one physics step, return the state.
 
         Args:
-            arm_torque: (7,) joint torques [N·m] for this tick, or None.
+            arm_torque: (n,) joint torques [N·m] for this tick, or None.
             base_cmd: (v [m/s], ω [rad/s]) for this tick, or None.
         """
         cfg, c, d = self.config, self.counters, self.data

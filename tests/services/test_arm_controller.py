@@ -27,8 +27,11 @@ def linear_origin(tmp_path_factory):
     it moved back to the arm's well-conditioned 0.82 m): the null-space and slip tests need the EE close
     enough that a poor elbow, or a base turning off the path, still leaves it in reach."""
     text = scenario_path("linear").read_text()
-    text, n = re.subn(r"(?m)^base = \[[^\]]*\]", "base = [0.0, 0.0, 0.0]", text)
-    assert n == 1, "linear.toml has one [start] base"
+    # the first `base =` is [start]'s (the Panda's); [robots.<name>.start] tables follow it
+    text, n = re.subn(r"(?m)^base = \[[^\]]*\]", "base = [0.0, 0.0, 0.0]", text, count=1)
+    assert n == 1 and text.index("[start]") < text.index("base = [0.0, 0.0, 0.0]"), (
+        "linear.toml's [start] base"
+    )
     path = tmp_path_factory.mktemp("scenario") / "linear_origin.toml"
     path.write_text(text)
     return load_scenario(path)

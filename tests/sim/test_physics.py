@@ -232,3 +232,13 @@ def test_a_restored_snapshot_continues_bit_for_bit():
             )
     with pytest.raises(SimError, match="snapshot"):
         SimCore().restore({**snap, "nq_nv": np.array([1, 1])})
+
+
+def test_the_ideal_plant_has_no_urdf_friction():
+    # the Tiago's URDF gives every arm joint 1 N·m·s/rad damping and 1 N·m dry friction: computed torque
+    # does not model them, so they would be an unmodelled plant; friction is the fidelity profiles'
+    from sim.model import build_model
+    from sim.robot import load_robot
+
+    m = build_model(load_robot("tiago"))
+    assert not m.dof_damping.any() and not m.dof_frictionloss.any()

@@ -70,3 +70,29 @@ def test_bad_scenarios_name_the_problem(tmp_path):
     )
     with pytest.raises(ScenarioError, match="valid: box, cylinder"):
         load_scenario(bad)
+
+
+def test_a_robot_s_own_start_is_taken_and_the_ee_path_stays_the_world_one():
+    from sim.robot import load_robot
+
+    tiago, panda = load_robot("tiago"), load_scenario("linear")
+    sc = load_scenario("linear", tiago)  # [robots.tiago.start]
+    np.testing.assert_array_equal(sc.base_start, [-0.05, 0.0, 0.0])
+    assert sc.trajectory.waypoints[0].pos_m.tolist() == panda.trajectory.waypoints[0].pos_m.tolist()
+    T = ArmKinematics(tiago).T_world_ee(sc.q_start, tuple(sc.base_start))
+    assert np.linalg.norm(T[:3, 3] - sc.trajectory.sample(sc.trajectory.waypoints[0].t_s).pos_m) < 1e-6
+
+
+def test_a_robot_without_a_start_of_its_own_is_told_which_table_to_add(tmp_path):
+    from sim.robot import load_robot
+
+    with pytest.raises(ScenarioError, match=r"6.*\[robots\.ur5_omni\.start\]"):
+        load_scenario("linear", load_robot("ur5_omni"))
+    bad = tmp_path / "s.toml"
+    bad.write_text(
+        "[start]\nbase = [0, 0, 0]\nq = [0, 0, 0, -1.5, 0, 1.5, 0]\n[robots.tiago]\nbase = [0, 0, 0]\n"
+        "[trajectory]\nwaypoints = [{ t_s = 0.0, pos_m = [0.5, 0, 0.5], rpy_rad = [3.14, 0, 0] },"
+        " { t_s = 1.0, pos_m = [0.6, 0, 0.5], rpy_rad = [3.14, 0, 0] }]\n"
+    )
+    with pytest.raises(ScenarioError, match=r"\[robots\.tiago\]: unknown key\(s\) base; valid: start"):
+        load_scenario(bad, load_robot("tiago"))
