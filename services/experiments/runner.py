@@ -58,6 +58,9 @@ LOCKSTEP_STALL_S = 120.0
 """Lockstep: a live service silent this long [s] fails the run (the sim's --tick-timeout-ms, the planners'
 --lockstep-stall-s); shorter waits never step on without it."""
 SCENARIOS: tuple[str, ...] = ("linear", "spray", "inspection")
+MOVING_BASE_KINDS: tuple[str, ...] = ("skid_steer", "diff_drive")
+"""Base kinds the sim drives and the planners model (the unicycle); another robot's base stands still
+(`--planner fixed`) until its model lands (the omnidirectional one: #18)."""
 SERVICE_MODULE = "services.registry"
 SIM_CHECKPOINT = "sim.ckpt.npz"
 REPLAY_FILE = "run.rrd"  # the replay of run.mcap: removed when a run starts, written from the new one
@@ -317,6 +320,11 @@ def run_experiment(
         robot=robot_arg(settings.robot),
     )
     robot = load_run_robot(settings.robot)
+    if robot.base.kind not in MOVING_BASE_KINDS and planner != "fixed":
+        raise ServicesError(
+            f"robot {robot.name}: its base is {robot.base.kind!r}; the sim's base and the planners' models "
+            f"are the unicycle of {', '.join(MOVING_BASE_KINDS)} bases so far: run it with --planner fixed"
+        )
     (out_dir / "logs").mkdir(parents=True, exist_ok=True)
     recording = out_dir / "run.mcap"
     (out_dir / SIM_CHECKPOINT).unlink(missing_ok=True)  # another run's: never resume from it

@@ -1,11 +1,14 @@
-"""`irmpc run --robot R` for robots other than the Panda (#18): the Tiago end to end over the bus, the
-6-joint arm's controller without a null space, a map of another robot refused by the IRM service."""
+"""`irmpc run --robot R` for robots other than the Panda (#18): the Tiago end to end over the bus, the UR5
+(6 joints) with its base standing still (its omnidirectional base model is not in the sim and the MPC
+yet), the 6-joint arm's controller without a null space, a map of another robot refused by the IRM
+service."""
 
 from __future__ import annotations
 
 import json
 import logging
 import math
+import re
 
 import numpy as np
 import pytest
@@ -43,6 +46,24 @@ def test_irmpc_run_drives_the_tiago_through_every_service(tiago_map, tmp_path, c
     assert math.isfinite(figures["ee_pos_rms_m"]) and math.isfinite(figures["ee_pos_max_m"])
     assert figures["ee_pos_max_m"] < 0.05  # it tracks: centimetres at worst, not a lost arm
     assert figures["manip_min"] > 0
+
+
+def test_irmpc_run_drives_the_ur5_s_six_joints_with_its_base_standing(tmp_path, capsys):
+    argv = ["run", "--robot", "ur5_omni", "--scenario", "linear", "--planner", "fixed"]
+    argv += ["--duration-s", "2", "--no-rrd", "--json", "--out", str(tmp_path)]
+    assert main(argv) == 0
+    figures = json.loads(capsys.readouterr().out)
+    assert figures["success"] is True and figures["ticks"] == 2001
+    assert math.isfinite(figures["ee_pos_rms_m"]) and figures["ee_pos_max_m"] < 0.05
+    assert figures["base_path_m"] < 1e-3  # held by its velocity servo at zero: the arm's reaction, µm
+
+
+def test_a_base_the_planners_do_not_model_is_refused_before_anything_runs(tmp_path, capsys):
+    assert (
+        main(["run", "--robot", "ur5_omni", "--planner", "offset", "--no-rrd", "--out", str(tmp_path)]) == 2
+    )
+    assert re.search(r"ur5_omni: its base is 'omni'.*--planner fixed", capsys.readouterr().err)
+    assert not (tmp_path / "linear").exists()
 
 
 def test_a_six_joint_arm_has_no_null_space_and_says_so_once(caplog):

@@ -86,13 +86,16 @@ def test_a_robot_s_own_start_is_taken_and_the_ee_path_stays_the_world_one():
 def test_a_robot_without_a_start_of_its_own_is_told_which_table_to_add(tmp_path):
     from sim.robot import load_robot
 
-    with pytest.raises(ScenarioError, match=r"6.*\[robots\.ur5_omni\.start\]"):
-        load_scenario("linear", load_robot("ur5_omni"))
-    bad = tmp_path / "s.toml"
-    bad.write_text(
-        "[start]\nbase = [0, 0, 0]\nq = [0, 0, 0, -1.5, 0, 1.5, 0]\n[robots.tiago]\nbase = [0, 0, 0]\n"
+    text = (
+        "[start]\nbase = [0, 0, 0]\nq = [0, 0, 0, -1.5, 0, 1.5, 0]\n"
         "[trajectory]\nwaypoints = [{ t_s = 0.0, pos_m = [0.5, 0, 0.5], rpy_rad = [3.14, 0, 0] },"
         " { t_s = 1.0, pos_m = [0.6, 0, 0.5], rpy_rad = [3.14, 0, 0] }]\n"
     )
+    only_tiago = tmp_path / "only_tiago.toml"
+    only_tiago.write_text(text + "[robots.tiago.start]\nbase = [0, 0, 0]\nq = [0, 0, 0, 1, 0, 1, 0]\n")
+    with pytest.raises(ScenarioError, match=r"6.*starts for: tiago \(add \[robots\.ur5_omni\.start\]\)"):
+        load_scenario(only_tiago, load_robot("ur5_omni"))
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text + "[robots.tiago]\nbase = [0, 0, 0]\n")
     with pytest.raises(ScenarioError, match=r"\[robots\.tiago\]: unknown key\(s\) base; valid: start"):
         load_scenario(bad, load_robot("tiago"))
