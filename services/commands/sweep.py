@@ -15,9 +15,15 @@ from tqdm import tqdm
 
 from services.errors import ServicesError
 from services.experiments import sweep as sw
-from services.experiments.artifacts import ensure_irm_artifacts
+from services.experiments.artifacts import choose_robot_artifacts, ensure_irm_artifacts
 from services.experiments.render import fig3
-from services.experiments.runner import SCENARIOS, RunSettings
+from services.experiments.runner import (
+    SCENARIOS,
+    RunSettings,
+    check_base_kind,
+    load_run_robot,
+    robot_arg,
+)
 from sim.errors import SimError
 from sim.fidelity import PROFILES, load_profile, parse_off
 from sim.scenario import load_scenario
@@ -36,6 +42,13 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "--fidelity-off",
         default="",
         help="comma-separated components of the profile to switch off (ablation)",
+    )
+    p.add_argument(
+        "--robot",
+        default=None,
+        metavar="NAME|FILE",
+        help="the robot: a shipped robot's NAME or a robot FILE.toml (default: the Panda on the Scout; "
+        "Fig. 3 draws the Panda only, so another robot's sweep has none)",
     )
     p.add_argument("--seeds", default="20", help="a count N (seeds 0..N-1) or a list 0,3,7")
     p.add_argument(
@@ -77,14 +90,28 @@ def plan_sweep(args: argparse.Namespace) -> tuple[list[str], list[int], RunSetti
         raise ServicesError(f"--jobs must be >= 0 (0: every core), got {args.jobs}")
     if args.duration_s is not None and not args.duration_s > 0:
         raise ServicesError(f"--duration-s must be > 0, got {args.duration_s}")
-    scenario = load_scenario(args.scenario)  # a clear error for an unknown one
     irm_map, weights = args.map, args.weights
     needs = set(planners)
-    if needs & {"irm-grid", "irm-learned"} and (
-        irm_map is None or ("irm-learned" in needs and weights is None)
-    ):
-        built_map, built_weights = ensure_irm_artifacts(need_weights="irm-learned" in needs)
-        irm_map, weights = irm_map or built_map, weights or built_weights
+    if args.robot is None:
+        scenario = load_scenario(args.scenario)  # a clear error for an unknown one
+        if needs & {"irm-grid", "irm-learned"} and (
+            irm_map is None or ("irm-learned" in needs and weights is None)
+        ):
+            built_map, built_weights = ensure_irm_artifacts(need_weights="irm-learned" in needs)
+            irm_map, weights = irm_map or built_map, weights or built_weights
+    else:
+        robot = load_run_robot(args.robot)
+        for planner in planners:
+            check_base_kind(robot, planner)
+        scenario = load_scenario(args.scenario, robot)
+        files = choose_robot_artifacts(
+            robot,
+            irm_map,
+            weights,
+            need_map=bool(needs & {"irm-grid", "irm-learned"}),
+            need_weights="irm-learned" in needs,
+        )
+        irm_map, weights = files.map_path, files.weights_path
     settings = RunSettings(
         duration_s=args.duration_s,
         mpc_period_ticks=args.mpc_period_ticks,
@@ -92,6 +119,7 @@ def plan_sweep(args: argparse.Namespace) -> tuple[list[str], list[int], RunSetti
         irm_weights=weights,
         fidelity=args.fidelity,
         fidelity_off=off,
+        robot=robot_arg(args.robot),
     )
     duration_s = args.duration_s if args.duration_s is not None else scenario.duration_s
     return planners, seeds, settings, duration_s
@@ -108,7 +136,10 @@ def run(args: argparse.Namespace) -> int:
         else:
             results = sw.run_local(jobs, min(workers, len(jobs)), progress=bar.update)
     wall_s = time.perf_counter() - t0
-    out = write_outputs(args, planners, seeds, results, wall_s, fig3_too=not args.no_fig3)
+    # Fig. 3 renders the Panda's model: another robot's sweep has none
+    out = write_outputs(
+        args, planners, seeds, results, wall_s, fig3_too=not args.no_fig3 and args.robot is None
+    )
     if args.json:
         print(json.dumps(out, indent=2))
     else:

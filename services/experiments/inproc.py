@@ -53,7 +53,14 @@ from services.arm.core import (
 from services.arm.service import ArmSettings, warm_up
 from services.errors import ServicesError
 from services.experiments.metrics import RunFigures, TimeSeries, compute_figures
-from services.experiments.runner import PLANNERS, SCENARIOS, RunSettings, mpc_overrides
+from services.experiments.runner import (
+    PLANNERS,
+    SCENARIOS,
+    RunSettings,
+    check_base_kind,
+    load_run_robot,
+    mpc_overrides,
+)
 from services.irm.core import CoreConfig, IrmServiceCore
 from services.irm.messages import answer_query
 from services.irm.service import IrmSettings
@@ -64,10 +71,11 @@ from services.planner.core import PHYSICS_TICK_NS, PlannerCore, joint_plan_messa
 from services.planner.service import PlannerServiceConfig
 from services.planning.horizon import Horizon, HorizonBook, horizon_from_msg
 from services.planning.irm_guide import BackendIrm, IrmGuide
+from services.settings import load_robot_setting
 from services.sim.clock import LockstepClock, Step
 from services.sim.core import SimServiceConfig, state_to_msg
 from sim.physics import SimConfig, SimCore
-from sim.robot import load_robot
+from sim.robot import Robot
 from sim.scenario import Scenario, load_scenario
 
 # what the runner hands the services (services/experiments/runner.py, service_commands)
@@ -197,6 +205,7 @@ def _check(scenario: str, planner: str) -> None:
 def sim_config(scenario: str, planner: str, settings: RunSettings) -> SimServiceConfig:
     """The sim service's settings as the runner's argv gives them (services/experiments/runner.py)."""
     return SimServiceConfig(
+        robot=settings.robot,
         scenario=scenario,
         clock="lockstep",
         duration_s=settings.duration_s,
@@ -213,15 +222,17 @@ def sim_config(scenario: str, planner: str, settings: RunSettings) -> SimService
 
 def build_sim(cfg: SimServiceConfig) -> tuple[Scenario, SimCore]:
     """The scenario and the SimCore as services/sim/service.py's SimService builds them."""
-    scenario = load_scenario(cfg.scenario)
+    robot = load_robot_setting(cfg.robot)
+    scenario = load_scenario(cfg.scenario, robot)
     sim_cfg = SimConfig(seed=cfg.seed, q_noise_rad=cfg.q_noise_rad)
     core = SimCore(
-        scenario.build_model(timestep_s=sim_cfg.timestep_s),
+        scenario.build_model(robot, timestep_s=sim_cfg.timestep_s),
         scenario.base_start,
         scenario.q_start,
         sim_cfg,
         profile=cfg.profile(),
         tool=scenario.tool,
+        robot=robot,
     )
     return scenario, core
 
@@ -239,14 +250,16 @@ def _late(sim: SimCore, tick: int, tau: object | None, base: object | None) -> t
 
 def build_arm(scenario: str, planner: str, settings: RunSettings) -> _Arm:
     arm = ArmSettings(
+        robot=settings.robot,
         scenario=scenario,
         nullspace="posture" if planner == "wholebody" else "manip",
         mpc_period_ticks=settings.mpc_period_ticks,
         fidelity=settings.fidelity,
     )
-    sc = load_scenario(arm.scenario)
+    robot = load_robot_setting(arm.robot)
+    sc = load_scenario(arm.scenario, robot)
     controller = ArmController(
-        sc.trajectory, arm.gains(), nullspace=arm.nullspace, compensation=arm.compensation()
+        sc.trajectory, arm.gains(), robot=robot, nullspace=arm.nullspace, compensation=arm.compensation()
     )
     warm_up(controller, sc)
     return _Arm(controller, arm)
@@ -256,6 +269,7 @@ def build_planner(scenario: str, planner: str, settings: RunSettings) -> _Mpc | 
     """The base planner's core as its service builds it from the runner's argv."""
     if planner.startswith("irm-"):
         irm_settings = IrmSettings(
+            robot=settings.robot,
             backend=planner.removeprefix("irm-"),
             map_path=settings.irm_map or DEFAULT_MAP_PATH,
             weights_path=settings.irm_weights or DEFAULT_WEIGHTS_PATH,
@@ -265,6 +279,7 @@ def build_planner(scenario: str, planner: str, settings: RunSettings) -> _Mpc | 
             torch.set_num_threads(irm_settings.torch_threads)
         irm = _irm_core(irm_settings)
         cfg = MpcServiceConfig(
+            robot=settings.robot,
             scenario=scenario,
             mpc_period_ticks=settings.mpc_period_ticks,
             fallback_map=settings.irm_map,
@@ -274,17 +289,20 @@ def build_planner(scenario: str, planner: str, settings: RunSettings) -> _Mpc | 
         if cfg.fallback_map is not None:
             # services.mpc.fallback.FallbackGrid of the map, loaded: the same BackendIrm on the same map
             try:
-                core.fallback_irm = BackendIrm.from_config(cached_grid(cfg.fallback_map), config.irm)
+                fallback = cached_grid(cfg.fallback_map, load_robot_setting(cfg.robot))
+                core.fallback_irm = BackendIrm.from_config(fallback, config.irm)
             except IrmError:
                 pass  # as a map that does not load: the chain ends at hold
         return _Mpc(core, irm, cfg)
     cfg = PlannerServiceConfig(
         planner=planner,
+        robot=settings.robot,
         scenario=scenario,
         mpc_period_ticks=settings.mpc_period_ticks,
         cmd_delay_periods=settings.base_cmd_delay_periods,
     )
-    core = PlannerCore(cfg.planner, cfg.mpc_period_ticks * cfg.tick_s, cfg.wholebody_config)
+    robot = load_robot_setting(cfg.robot)
+    core = PlannerCore(cfg.planner, cfg.mpc_period_ticks * cfg.tick_s, cfg.wholebody_config, robot)
     return _Planner(core, cfg.mpc_period_ticks, cfg.cmd_delay_periods)
 
 
@@ -292,7 +310,7 @@ def build_planner(scenario: str, planner: str, settings: RunSettings) -> _Mpc | 
 
 # A map file takes seconds to read and every run of a sweep reads the same one: each process reads it once.
 # The backends keep no state between queries, so a shared one answers as a fresh one would.
-_GRIDS: dict[tuple[str, int], GridBackend] = {}
+_GRIDS: dict[tuple[str, int, str], GridBackend] = {}
 _LEARNED: dict[tuple[str, int, str], IrmBackend] = {}
 
 
@@ -301,23 +319,24 @@ def _key(path: Path) -> tuple[str, int]:
     return str(path), path.stat().st_mtime_ns
 
 
-def cached_grid(path: Path) -> GridBackend:
-    """GridBackend.from_file(path), read once per process (IrmError as from_file)."""
+def cached_grid(path: Path, robot: Robot | None = None) -> GridBackend:
+    """GridBackend.from_file(path, robot), read once per process (IrmError as from_file)."""
     try:
         key = _key(path)
     except OSError as exc:
         raise IrmError(f"map {path}: {exc}") from None
+    key = (*key, robot.model_hash if robot is not None else "")
     if key not in _GRIDS:
-        _GRIDS[key] = GridBackend.from_file(path)
+        _GRIDS[key] = GridBackend.from_file(path, robot)
     return _GRIDS[key]
 
 
 def _irm_core(s: IrmSettings) -> IrmServiceCore:
     """services.irm.core.load_core's core, its backends read once per process."""
-    robot = load_robot()
+    robot = load_robot_setting(s.robot)
     grid, grid_error = None, ""
     try:
-        grid = cached_grid(s.map_path)
+        grid = cached_grid(s.map_path, robot)
     except IrmError as exc:
         grid_error = str(exc)
     warnings.simplefilter("ignore", UnreachableWarning)  # as load_core: an all-zero slice is an answer
@@ -334,11 +353,11 @@ def _irm_core(s: IrmSettings) -> IrmServiceCore:
     )
 
 
-def reference_grid(path: Path | None) -> GridBackend | None:
+def reference_grid(path: Path | None, robot: Robot | None = None) -> GridBackend | None:
     """The runner's reference_grid (the map the IRM ratio is measured on), read once per process."""
     if path is None or not Path(path).exists():
         return None
-    return cached_grid(path)
+    return cached_grid(path, robot)
 
 
 # ------------------------------------------------------------------------------------------ the run
@@ -358,6 +377,7 @@ def run_inproc(
     result (a sweep's workers send back figures only)."""
     settings = settings or RunSettings()
     _check(scenario, planner)
+    check_base_kind(load_run_robot(settings.robot), planner)
     t0 = time.perf_counter()
     cfg = sim_config(scenario, planner, settings)
     sc, sim = build_sim(cfg)
@@ -430,13 +450,13 @@ def run_inproc(
         clock.on_stepped(d.tick)
     figures, series = compute_figures(
         sc,
-        load_robot(),
+        sim.robot,
         states,
         plans,
         planner=planner,
         seed=settings.seed,
         expected_ticks=int(round(duration_s * 1000)),
-        irm_grid=reference_grid(settings.irm_map),
+        irm_grid=reference_grid(settings.irm_map, sim.robot),
         torques=torque_msgs,
     )
     return InprocResult(

@@ -286,6 +286,15 @@ def robot_arg(spec: str | None) -> str | None:
     return spec
 
 
+def check_base_kind(robot: Robot, planner: str) -> None:
+    """ServicesError when `planner` would move a base whose kind the sim and the planners do not model."""
+    if robot.base.kind not in MOVING_BASE_KINDS and planner != "fixed":
+        raise ServicesError(
+            f"robot {robot.name}: its base is {robot.base.kind!r}; the sim's base and the planners' models "
+            f"are the unicycle of {', '.join(MOVING_BASE_KINDS)} bases so far: run it with --planner fixed"
+        )
+
+
 def load_run_robot(spec: str | None) -> Robot:
     """The run's robot (sim.robot.load_robot); ServicesError naming the flag and what is valid."""
     try:
@@ -320,11 +329,7 @@ def run_experiment(
         robot=robot_arg(settings.robot),
     )
     robot = load_run_robot(settings.robot)
-    if robot.base.kind not in MOVING_BASE_KINDS and planner != "fixed":
-        raise ServicesError(
-            f"robot {robot.name}: its base is {robot.base.kind!r}; the sim's base and the planners' models "
-            f"are the unicycle of {', '.join(MOVING_BASE_KINDS)} bases so far: run it with --planner fixed"
-        )
+    check_base_kind(robot, planner)
     (out_dir / "logs").mkdir(parents=True, exist_ok=True)
     recording = out_dir / "run.mcap"
     (out_dir / SIM_CHECKPOINT).unlink(missing_ok=True)  # another run's: never resume from it

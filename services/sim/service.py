@@ -44,7 +44,7 @@ later than the lockstep's own delay (seeded, so lockstep runs still repeat).
 
 Base commands: `--base-source profile` (default) applies the scenario's scripted (v, ω) profile inside
 the sim each tick (no MPC); `mpc` takes `mpc/cmd_vel`; `none` leaves the base
-at rest. Commands are taken as services/bus/validate.py says (the encoding names the type, 7 finite torques,
+at rest. Commands are taken as services/bus/validate.py says (the encoding names the type, one finite torque per joint of the robot,
 finite speeds, `for_tick` no later than the last published state and at most COMMAND_BEHIND_PERIODS + the
 base delay MPC periods behind it; rejections counted as `bad_input/<reason>@<key>`), then the core clamps
 out-of-range values (counted). Every state carries `header.run_id` (this sim's start time [ns]): consumers

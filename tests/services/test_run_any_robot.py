@@ -5,6 +5,8 @@ service."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import logging
 import math
@@ -20,9 +22,12 @@ from irm_model.storage import save_grid
 from services.arm.core import ArmController, ArmMeasurement
 from services.cli import main
 from services.errors import ServicesError
+from services.experiments.inproc import run_inproc
+from services.experiments.runner import RunSettings
 from services.irm.core import load_core
 from sim.robot import load_robot
 from sim.scenario import load_scenario
+from tests.figures import figure_differences
 from tests.maps import tiny_build_config
 
 
@@ -35,17 +40,31 @@ def tiago_map(tmp_path_factory):
     return path
 
 
-def test_irmpc_run_drives_the_tiago_through_every_service(tiago_map, tmp_path, capsys):
-    # lockstep, 2 s of the linear path: the sim, arm, IRM, MPC and recorder all load the Tiago
+@pytest.fixture(scope="module")
+def tiago_run(tiago_map, tmp_path_factory) -> dict:
+    """The figures `irmpc run --robot tiago --json` prints: lockstep, 2 s of the linear path; the sim, arm,
+    IRM, MPC and recorder processes all load the Tiago."""
+    out = tmp_path_factory.mktemp("tiago-run")
     argv = ["run", "--robot", "tiago", "--scenario", "linear", "--planner", "irm-grid"]
-    argv += ["--map", str(tiago_map), "--duration-s", "2", "--no-rrd", "--json", "--out", str(tmp_path)]
-    assert main(argv) == 0
-    figures = json.loads(capsys.readouterr().out)
-    assert figures["success"] is True and figures["completed"] is True
-    assert figures["ticks"] == 2001
-    assert math.isfinite(figures["ee_pos_rms_m"]) and math.isfinite(figures["ee_pos_max_m"])
-    assert figures["ee_pos_max_m"] < 0.05  # it tracks: centimetres at worst, not a lost arm
-    assert figures["manip_min"] > 0
+    argv += ["--map", str(tiago_map), "--duration-s", "2", "--no-rrd", "--json", "--out", str(out)]
+    stdout = io.StringIO()
+    with contextlib.redirect_stdout(stdout):
+        assert main(argv) == 0
+    return json.loads(stdout.getvalue())
+
+
+def test_irmpc_run_drives_the_tiago_through_every_service(tiago_run):
+    assert tiago_run["success"] is True and tiago_run["completed"] is True
+    assert tiago_run["ticks"] == 2001
+    assert math.isfinite(tiago_run["ee_pos_rms_m"]) and math.isfinite(tiago_run["ee_pos_max_m"])
+    assert tiago_run["ee_pos_max_m"] < 1e-4  # an ideal plant: computed torque tracks to micrometres
+    assert tiago_run["manip_min"] > 0 and tiago_run["plan_fallbacks"] == {"none": 41}
+
+
+def test_the_in_process_runner_equals_the_tiago_s_distributed_run(tiago_run, tiago_map):
+    settings = RunSettings(duration_s=2.0, irm_map=tiago_map, robot="tiago")
+    mine = run_inproc("linear", "irm-grid", settings, keep_messages=False).figures.as_dict()
+    assert figure_differences(mine, tiago_run, 1e-9, skip={"solve_ms_median", "solve_ms_p99"}) == []
 
 
 def test_irmpc_run_drives_the_ur5_s_six_joints_with_its_base_standing(tmp_path, capsys):
@@ -89,3 +108,14 @@ def test_the_irm_service_refuses_a_map_of_another_robot(tiago_map):
     with pytest.raises(ServicesError, match=r"(?s)built for robot model .*tiago.*expected .*panda_scout"):
         load_core("grid", map_path=tiago_map)
     load_core("grid", map_path=tiago_map, robot=load_robot("tiago"))  # its own robot's: taken
+
+
+def test_irmpc_sweep_takes_the_robot_too(tmp_path, capsys):
+    argv = ["sweep", "--robot", "ur5_omni", "--planners", "fixed", "--seeds", "1", "--duration-s", "0.5"]
+    assert main([*argv, "--jobs", "1", "--json", "--out", str(tmp_path)]) == 0
+    runs = json.loads((tmp_path / "linear" / "runs.json").read_text())
+    assert [r["success"] for r in runs] == [True] and runs[0]["ticks"] == 501
+    assert not (tmp_path / "linear" / "fig3.png").exists()  # Fig. 3 draws the Panda only
+    capsys.readouterr()
+    assert main(["sweep", "--robot", "ur5_omni", "--planners", "offset", "--out", str(tmp_path)]) == 2
+    assert "its base is 'omni'" in capsys.readouterr().err
