@@ -39,7 +39,7 @@ from services.bus.liveliness import alive_key, service_of, watch_alive
 from services.bus.runtime import StatusReporter
 from services.bus.session import open_session
 from services.bus.shutdown import Shutdown
-from services.deploy.manifest import ROUTER, Manifest, SuperviseConfig
+from services.deploy.manifest import ROBOT_SERVICES, ROUTER, Manifest, SuperviseConfig
 from services.deploy.zenoh_config import client_config, router_config, write_config
 from services.errors import DeployError
 from services.registry import SERVICES
@@ -144,6 +144,7 @@ def make_plan(manifest: Manifest, host: str, *, python: str = sys.executable) ->
             mode,
             "--namespace",
             manifest.namespace,
+            *(("--robot", manifest.robot) if manifest.robot is not None and name in ROBOT_SERVICES else ()),
             *manifest.service_args.get(name, ()),
         )
         if name == RECORDER and not {"--history", "--no-history"} & set(argv):

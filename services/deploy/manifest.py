@@ -4,6 +4,8 @@ A manifest is a TOML file (deploy/manifests/*.toml):
 
     [deployment]
     namespace = "robot0"             # the <robot> key chunk (a bus namespace, not a robot file)
+    robot = "tiago"                  # optional: the robot (a shipped NAME or a robot FILE.toml, relative
+                                     # to the manifest) every service that touches it loads; default Panda
     security = "tls"                 # "tls": mTLS + access control; "none": plain TCP (one machine)
     certs = "/etc/irmpc/certs"       # from deploy/certs.sh; relative to the manifest; --certs overrides
     run_dir = "/tmp/irmpc"           # rendered Zenoh configs, recordings; --run-dir overrides
@@ -45,10 +47,14 @@ from services.bus.config import DEFAULT_NAMESPACE
 from services.deploy.zenoh_config import DEFAULT_LEASE_MS, CertDir
 from services.errors import DeployError
 from services.registry import SERVICES
+from sim.errors import SimError
+from sim.robot import load_robot
 
 SECURITY_MODES: tuple[str, ...] = ("tls", "none")
 RESTART_POLICIES: tuple[str, ...] = ("on-failure", "always", "never")
 ROUTER = "router"
+ROBOT_SERVICES: tuple[str, ...] = ("sim", "arm", "irm", "mpc", "planner", "recorder")
+"""The services that load the robot (`--robot`); the router does not."""
 
 
 @dataclass(frozen=True)
@@ -116,6 +122,7 @@ class Manifest:
     service_args: dict[str, tuple[str, ...]] = field(default_factory=dict)
     supervise: SuperviseConfig = field(default_factory=SuperviseConfig)
     lease_ms: int = DEFAULT_LEASE_MS
+    robot: str | None = None  # [deployment] robot: a shipped NAME or an absolute robot file; None: the Panda
 
     @property
     def tls(self) -> bool:
@@ -140,7 +147,7 @@ class Manifest:
 
 
 _TOP_KEYS = {"deployment", "router", "hosts", "services", "supervise"}
-_DEPLOYMENT_KEYS = {"namespace", "security", "certs", "run_dir", "lease_ms"}
+_DEPLOYMENT_KEYS = {"namespace", "robot", "security", "certs", "run_dir", "lease_ms"}
 _ROUTER_KEYS = {"listen", "connect"}
 _HOST_KEYS = {"services", "address"}
 _SERVICE_KEYS = {"args"}
@@ -201,6 +208,20 @@ def parse_manifest(
         check_name(namespace, "namespace")
     except SchemaError as exc:
         raise DeployError(f"{where} [deployment] {exc}") from None
+    robot = dep.get("robot")
+    if robot is not None:
+        if not isinstance(robot, str) or not robot:
+            raise DeployError(
+                f"{where} [deployment] robot must be a robot's NAME or FILE.toml, got {robot!r}"
+            )
+        if robot.endswith(".toml"):
+            robot = str(_resolve(base, robot))
+        try:
+            load_robot(robot)  # a bad one fails here, on every host, before anything starts
+        except SimError as exc:
+            raise DeployError(
+                f"{where} [deployment] robot: {exc} (the bus namespace, once `robot`, is `namespace`)"
+            ) from None
     security = dep.get("security", "tls")
     if security not in SECURITY_MODES:
         raise DeployError(f"{where} [deployment] security {security!r}; valid: {', '.join(SECURITY_MODES)}")
@@ -263,7 +284,7 @@ def parse_manifest(
         t = _keys(table, _SERVICE_KEYS, f"{where} [services.{sname}]")
         args[sname] = _str_list(t.get("args", []), f"{where} [services.{sname}] args")
         for a in args[sname]:
-            if a in ("--mode", "--connect", "--listen", "--config", "--namespace"):
+            if a in ("--mode", "--connect", "--listen", "--config", "--namespace", "--robot"):
                 raise DeployError(
                     f"{where} [services.{sname}] args: {a} is set by launch from the manifest; remove it"
                 )
@@ -286,6 +307,7 @@ def parse_manifest(
         service_args=args,
         supervise=supervise,
         lease_ms=lease_ms,
+        robot=robot,
     )
 
 

@@ -93,6 +93,11 @@ def test_linear_manifest_runs_the_scenario_with_the_irm_and_mpc_pair(certs, tmp_
         (_base(extra={}), r"unknown key\(s\) extra .*valid: deployment, hosts, router, services, supervise"),
         (_base(supervise={"restart": "sometimes"}), "valid: on-failure, always, never"),
         (_base(services={"recorder": {"args": ["--namespace", "x"]}}), "--namespace is set by launch"),
+        (_base(services={"recorder": {"args": ["--robot", "tiago"]}}), "--robot is set by launch"),
+        (
+            _base(deployment={"security": "none", "robot": "robot0"}),
+            r"\[deployment\] robot: .*robot0.*the bus namespace, once `robot`, is `namespace`",
+        ),
         (_base(deployment={"security": "tls"}), "needs .deployment. certs"),
         (_base(deployment={"security": "ssl"}), "valid: tls, none"),
         (_base(deployment={"security": "none", "lease_ms": 50}), "lease_ms must be an integer >= 100"),
@@ -102,6 +107,23 @@ def test_linear_manifest_runs_the_scenario_with_the_irm_and_mpc_pair(certs, tmp_
 def test_bad_manifests_are_refused_with_the_valid_choices(tmp_path, data, match):
     with pytest.raises(DeployError, match=match):
         parse_manifest(data, tmp_path / "m.toml")
+
+
+def test_the_robot_of_the_manifest_reaches_every_service_that_loads_it(tmp_path):
+    hosts = {"ops": {"services": ["router", "recorder", "sim", "arm"]}}
+    m = parse_manifest(
+        _base(deployment={"namespace": "r0", "security": "none", "robot": "tiago"}, hosts=hosts),
+        tmp_path / "m",
+    )
+    argv = {c.name: c.argv for c in make_plan(m, "ops").children}
+    for name in ("recorder", "sim", "arm"):
+        i = argv[name].index("--robot")
+        assert argv[name][i + 1] == "tiago", name
+    assert "--robot" not in argv["router"]
+    # a robot file is relative to the manifest
+    (tmp_path / "mine.toml").write_text((ROOT / "sim" / "robots" / "tiago.toml").read_text())
+    m = parse_manifest(_base(deployment={"security": "none", "robot": "mine.toml"}), tmp_path / "m.toml")
+    assert m.robot == str(tmp_path / "mine.toml")
 
 
 def test_unknown_host_lists_the_valid_ones(tmp_path):
