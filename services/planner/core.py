@@ -15,6 +15,7 @@ from schemas import irmpc_pb2 as pb
 from services.errors import ServicesError
 from services.planner import get_planner
 from services.planner.errors import PlannerError
+from services.planner.simple import OffsetConfig
 from services.planning import dynamics
 from services.planning.horizon import EeHorizon, Horizon
 from sim.robot import Robot, load_robot
@@ -62,6 +63,13 @@ class PlannerCore:
         self.name, self.period_s = name, period_s
         self.robot = robot or load_robot()
         self.n_joints = self.robot.n_joints
+        b = self.robot.base  # the offset planner limits its commands to the robot's base
+        self._offset_config = OffsetConfig(
+            v_max_mps=b.v_max_mps,
+            omega_max_radps=b.omega_max_radps,
+            a_max_mps2=b.a_max_mps2,
+            alpha_max_radps2=b.alpha_max_radps2,
+        )
         self.entry = get_planner(name).load()
         self.wholebody = None
         if name == "wholebody":
@@ -121,7 +129,11 @@ class PlannerCore:
             out.base_plan, out.base_times_ns = base[None].copy(), np.array([stamp_ns], dtype=np.int64)
         elif self.name == "offset":
             cmd = self.entry(
-                base, ee.at(np.array([stamp_ns]))[0], v_omega_prev=self._prev, dt_s=self.period_s
+                base,
+                ee.at(np.array([stamp_ns]))[0],
+                config=self._offset_config,
+                v_omega_prev=self._prev,
+                dt_s=self.period_s,
             )
             out = PlannerOutput(cmd.v, cmd.omega, "solved")
             out.base_plan, out.base_times_ns = base[None].copy(), np.array([stamp_ns], dtype=np.int64)

@@ -25,6 +25,8 @@ from services.errors import ServicesError
 from services.experiments.inproc import run_inproc
 from services.experiments.runner import RunSettings
 from services.irm.core import load_core
+from services.planner.core import PlannerCore
+from services.planning.horizon import EeHorizon
 from sim.robot import load_robot
 from sim.scenario import load_scenario
 from tests.figures import figure_differences
@@ -119,3 +121,14 @@ def test_irmpc_sweep_takes_the_robot_too(tmp_path, capsys):
     capsys.readouterr()
     assert main(["sweep", "--robot", "ur5_omni", "--planners", "offset", "--out", str(tmp_path)]) == 2
     assert "its base is 'omni'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["panda_scout", "tiago"])
+def test_the_offset_planner_limits_its_commands_to_the_robot_s_base(name):
+    robot = load_robot(name)
+    core = PlannerCore("offset", 0.05, robot=robot)
+    T_far = np.eye(4)
+    T_far[0, 3] = 10.0  # far ahead: the command is rate-limited from rest, by the base's acceleration
+    ee = EeHorizon(np.array([0, 10**9]), np.stack([T_far, T_far]))
+    out = core.step(0, np.zeros(3), np.zeros(2), robot.q_home, ee)
+    assert out.v_mps == pytest.approx(robot.base.a_max_mps2 * 0.05, rel=1e-12)
