@@ -71,12 +71,12 @@ class _HoldingArm:
 def run(args: argparse.Namespace) -> dict:
     host = loopback_host()
     endpoint = loopback(free_port())
-    bus = BusConfig(mode="peer", connect=[endpoint], robot=f"bench{time.time_ns() % 10**9}")
+    bus = BusConfig(mode="peer", connect=[endpoint], namespace=f"bench{time.time_ns() % 10**9}")
     model = ArmModel(load_robot())
     svc_cmd = [
         "services.registry",
         "franka",
-        *("--mode", "peer", "--listen", endpoint, "--robot", bus.robot),
+        *("--mode", "peer", "--listen", endpoint, "--namespace", bus.namespace),
         *("--robot-ip", host, "--realtime-config", "ignore"),
     ]
     with franky_sim(host), start(svc_cmd, ready="irmpc franka: ready", timeout_s=60.0, name="franka") as svc:

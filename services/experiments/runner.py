@@ -48,7 +48,7 @@ from services.recorder.core import segments_of
 from services.replay import Recording, read_segments
 from sim.errors import SimError
 from sim.fidelity import load_profile
-from sim.robot import load_robot
+from sim.robot import Robot, load_robot
 from sim.scenario import load_scenario
 
 PLANNERS: tuple[str, ...] = ("irm-grid", "irm-learned", "wholebody", "offset", "fixed")
@@ -58,6 +58,9 @@ LOCKSTEP_STALL_S = 120.0
 """Lockstep: a live service silent this long [s] fails the run (the sim's --tick-timeout-ms, the planners'
 --lockstep-stall-s); shorter waits never step on without it."""
 SCENARIOS: tuple[str, ...] = ("linear", "spray", "inspection")
+MOVING_BASE_KINDS: tuple[str, ...] = ("skid_steer", "diff_drive")
+"""Base kinds the sim drives and the planners model (the unicycle); another robot's base stands still
+(`--planner fixed`) until its model lands (the omnidirectional one: #18)."""
 SERVICE_MODULE = "services.registry"
 SIM_CHECKPOINT = "sim.ckpt.npz"
 REPLAY_FILE = "run.rrd"  # the replay of run.mcap: removed when a run starts, written from the new one
@@ -77,7 +80,7 @@ class RunSettings:
     irm_map: Path | None = None  # the voxel map (irm-* planners, and the MPC's in-process fallback)
     irm_weights: Path | None = None  # the network (irm-learned)
     start_timeout_s: float = 300.0  # a loaded machine starts six Python processes (torch, MuJoCo) slowly
-    robot: str = "robot0"
+    namespace: str = "robot0"  # the bus namespace, the `<robot>` chunk of every key (--namespace)
     bus: str = "peer"  # one of BUSES: peer to peer (the sim listens), or clients of a router process
     clock: str = "lockstep"  # the sim's: lockstep (repeatable) or realtime (1 kHz wall clock)
     # the sim checkpoints every 100 ticks to <out>/sim.ckpt.npz and a restarted one resumes from it
@@ -87,6 +90,9 @@ class RunSettings:
     # it switched off (the ablation); metrics.json and the recording name the profile
     fidelity: str = "ideal"
     fidelity_off: tuple[str, ...] = ()
+    # the robot (--robot NAME|FILE: sim.robot.load_robot); None: the Panda on the Scout, whose runs' argv
+    # stay what they were (no --robot flag)
+    robot: str | None = None
 
     def __post_init__(self) -> None:
         try:
@@ -140,19 +146,21 @@ def service_commands(
     svc = [SERVICE_MODULE]
     cmds: dict[str, list[str]] = {}
     if settings.bus == "router":
-        cmds["router"] = [*svc, "router", "--listen", endpoint, "--robot", settings.robot]
-        client = ["--mode", "client", "--connect", endpoint, "--robot", settings.robot]
+        cmds["router"] = [*svc, "router", "--listen", endpoint, "--namespace", settings.namespace]
+        client = ["--mode", "client", "--connect", endpoint, "--namespace", settings.namespace]
         # wait for a router that is down instead of failing; after a restart, reconnect within ~2 s
         # (the retry schedule of deploy's client configs, services/deploy/zenoh_config.client_config)
         client += ["--cfg", "connect/timeout_ms:-1"]
         client += ["--cfg", "connect/retry:{period_init_ms:250,period_max_ms:2000,period_increase_factor:2}"]
         listen = peer = client
     else:
-        listen = ["--mode", "peer", "--listen", endpoint, "--robot", settings.robot]
-        peer = ["--mode", "peer", "--connect", endpoint, "--robot", settings.robot]
+        listen = ["--mode", "peer", "--listen", endpoint, "--namespace", settings.namespace]
+        peer = ["--mode", "peer", "--connect", endpoint, "--namespace", settings.namespace]
     period = ["--mpc-period-ticks", str(settings.mpc_period_ticks)]
+    # every service that touches the robot loads the same one (the recorder and the router do not)
+    robot = [] if settings.robot is None else ["--robot", settings.robot]
     base_planner = "mpc" if planner.startswith("irm-") else "planner"
-    sim = [*svc, "sim", *listen, "--scenario", scenario, "--clock", settings.clock]
+    sim = [*svc, "sim", *listen, *robot, "--scenario", scenario, "--clock", settings.clock]
     sim += ["--seed", str(settings.seed)]
     sim += ["--base-source", "mpc", "--base-service", base_planner, *period]
     sim += ["--torque-delay-ticks", str(settings.torque_delay_ticks)]
@@ -177,10 +185,10 @@ def service_commands(
     if settings.sim_checkpoint:
         sim += ["--checkpoint", str(recording.with_name(SIM_CHECKPOINT)), "--resume"]
     cmds["sim"] = sim
-    cmds["recorder"] = [*svc, "recorder", *peer, "--out", str(recording)]
+    cmds["recorder"] = [*svc, "recorder", *peer, *robot, "--out", str(recording)]
     if settings.recorder_history:
         cmds["recorder"].append("--history")
-    arm = [*svc, "arm", *peer, "--scenario", scenario, *period]
+    arm = [*svc, "arm", *peer, *robot, "--scenario", scenario, *period]
     # the task pauses while its base planner is down (and the IRM, when the MPC has no map to fall
     # back on); a run without a fault never pauses (services/arm/core.TaskClock)
     if planner.startswith("irm-") and not settings.irm_map:
@@ -195,13 +203,13 @@ def service_commands(
     if planner.startswith("irm-"):
         backend = planner.removeprefix("irm-")
         # a generous latency budget: a wall-clock fallback would make lockstep runs differ under load
-        irm = [*svc, "irm", *peer, "--backend", backend, *map_args, "--latency-budget-ms", "1000"]
+        irm = [*svc, "irm", *peer, *robot, "--backend", backend, *map_args, "--latency-budget-ms", "1000"]
         if settings.irm_weights:
             irm += ["--weights", str(settings.irm_weights)]
         cmds["irm"] = irm
         # lockstep runs wait for the IRM's answer (a wall-clock timeout would make them differ under load);
         # the sim still goes on if the MPC itself dies (its liveliness), and realtime runs use the defaults
-        mpc = [*svc, "mpc", *peer, "--scenario", scenario, *period, "--irm-timeout-ms", "800"]
+        mpc = [*svc, "mpc", *peer, *robot, "--scenario", scenario, *period, "--irm-timeout-ms", "800"]
         mpc += ["--horizon-wait-ms", "500", "--wait-for-peers", "arm,irm", *delay, *stall]
         if settings.irm_map:
             mpc += ["--fallback-map", str(settings.irm_map)]
@@ -209,8 +217,8 @@ def service_commands(
             mpc += ["--set", item]
         cmds["mpc"] = mpc
     else:
-        cmds["planner"] = [*svc, "planner", *peer, "--planner", planner, "--scenario", scenario, *period]
-        cmds["planner"] += ["--horizon-wait-ms", "500", *delay, *stall]
+        cmds["planner"] = [*svc, "planner", *peer, *robot, "--planner", planner, "--scenario", scenario]
+        cmds["planner"] += [*period, "--horizon-wait-ms", "500", *delay, *stall]
     return cmds
 
 
@@ -253,13 +261,14 @@ def restart(
     return proc
 
 
-def reference_grid(path: Path | None) -> object | None:
-    """The voxel map the IRM ratio of a run is measured on (whatever planned it), or None without one."""
+def reference_grid(path: Path | None, robot: Robot | None = None) -> object | None:
+    """The voxel map (of `robot`, default the Panda's) the IRM ratio of a run is measured on (whatever
+    planned it), or None without one."""
     if path is None or not Path(path).exists():
         return None
     from irm_model.grid import GridBackend
 
-    return GridBackend.from_file(path)
+    return GridBackend.from_file(path, robot)
 
 
 def read_recordings(
@@ -267,6 +276,31 @@ def read_recordings(
 ) -> tuple[Recording, list[Path]]:
     """Every recording in `paths` as one (services.replay.read_segments: mended, duplicates dropped)."""
     return read_segments(paths, robot, counts)
+
+
+def robot_arg(spec: str | None) -> str | None:
+    """A `--robot` value for the services, which start in the repository root: a robot file's path made
+    absolute against the caller's directory; a shipped robot's name (or None) as it is."""
+    if spec is not None and Path(spec).suffix == ".toml":
+        return str(Path(spec).resolve())
+    return spec
+
+
+def check_base_kind(robot: Robot, planner: str) -> None:
+    """ServicesError when `planner` would move a base whose kind the sim and the planners do not model."""
+    if robot.base.kind not in MOVING_BASE_KINDS and planner != "fixed":
+        raise ServicesError(
+            f"robot {robot.name}: its base is {robot.base.kind!r}; the sim's base and the planners' models "
+            f"are the unicycle of {', '.join(MOVING_BASE_KINDS)} bases so far: run it with --planner fixed"
+        )
+
+
+def load_run_robot(spec: str | None) -> Robot:
+    """The run's robot (sim.robot.load_robot); ServicesError naming the flag and what is valid."""
+    try:
+        return load_robot(spec)
+    except SimError as exc:
+        raise ServicesError(f"--robot {spec}: {exc}") from None
 
 
 def run_experiment(
@@ -292,7 +326,10 @@ def run_experiment(
         settings,
         irm_map=None if settings.irm_map is None else Path(settings.irm_map).resolve(),
         irm_weights=None if settings.irm_weights is None else Path(settings.irm_weights).resolve(),
+        robot=robot_arg(settings.robot),
     )
+    robot = load_run_robot(settings.robot)
+    check_base_kind(robot, planner)
     (out_dir / "logs").mkdir(parents=True, exist_ok=True)
     recording = out_dir / "run.mcap"
     (out_dir / SIM_CHECKPOINT).unlink(missing_ok=True)  # another run's: never resume from it
@@ -301,7 +338,7 @@ def run_experiment(
     (out_dir / REPLAY_FILE).unlink(missing_ok=True)  # another run's: never beside this run's recording
     endpoint = loopback(free_port())
     cmds = service_commands(scenario, planner, settings, endpoint, recording)
-    sc = load_scenario(scenario)
+    sc = load_scenario(scenario, robot)
     duration_s = settings.duration_s if settings.duration_s is not None else sc.duration_s
     t0 = time.perf_counter()
     procs = _Procs()
@@ -310,7 +347,7 @@ def run_experiment(
         stack.enter_context(
             announce(
                 endpoint,
-                settings.robot,
+                settings.namespace,
                 out_dir,
                 scenario=scenario,
                 planner=planner,
@@ -320,7 +357,7 @@ def run_experiment(
         )
         if say is not None:
             say(
-                f"bus {endpoint} (robot {settings.robot}; in {out_dir / SESSION_FILE}, "
+                f"bus {endpoint} (namespace {settings.namespace}; in {out_dir / SESSION_FILE}, "
                 "found by `irmpc irm switch`)"
             )
         for name, argv in cmds.items():
@@ -360,18 +397,18 @@ def run_experiment(
     rec: Recording | None = None
     read: list[Path] = []
     if paths:
-        rec, read = read_recordings(paths, settings.robot, read_counts)
+        rec, read = read_recordings(paths, settings.namespace, read_counts)
     if rec is None or (failure is None and not rec.get("sim/state")):
         failure = failure or f"no recording at {recording}: the recorder wrote nothing"
     figures, series = compute_figures(
         sc,
-        load_robot(),
+        robot,
         rec.get("sim/state") if rec is not None else [],
         rec.get("mpc/plan") if rec is not None else [],
         planner=planner,
         seed=settings.seed,
         expected_ticks=int(round(duration_s * 1000)),
-        irm_grid=reference_grid(settings.irm_map),
+        irm_grid=reference_grid(settings.irm_map, robot),
         skipped=rec.skipped_by_reason if rec is not None else {},
         torques=rec.get("arm/torque") if rec is not None else [],
     )

@@ -64,11 +64,16 @@ from services.franka.core import (
     fill_state_msg,
     franka_state,
 )
-from services.settings import add_settings_arguments, setting, settings_from_args
+from services.settings import (
+    add_settings_arguments,
+    load_robot_setting,
+    robot_setting,
+    setting,
+    settings_from_args,
+)
 from services.stats import SERIES_KEEP, append_bounded, median_p99
-from sim.errors import SimError
 from sim.model import build_model, dof_index, qpos_index
-from sim.robot import Robot, load_robot
+from sim.robot import Robot
 
 try:  # optional: the service needs it, the rest of the project does not
     import franky
@@ -91,11 +96,7 @@ class FrankaSettings:
 
     robot_ip: str = setting("", "the robot's FCI address (franky-sim: the address it prints, 127.0.0.1)")
     # the gravity taken off must be the one the arm controller added: its robot file, not the robot's
-    robot_file: str | None = setting(
-        None,
-        "the arm controller's robot file (a shipped name, e.g. fr3_scout, or a .toml; default the Panda-Scout): "
-        "the model whose gravity the controller added, and the arm's mount",
-    )
+    robot: str | None = robot_setting()
     realtime_config: str = setting(
         "enforce",
         "libfranka's realtime check: enforce (a robot, PREEMPT_RT) | ignore (franky-sim)",
@@ -201,11 +202,8 @@ class FrankaService:
         if franky is None:
             raise ServicesError("the franka service needs franky (pip install franky-control==2.0.0)")
         self.cfg, self.stop = cfg, stop
-        try:
-            robot = load_robot(cfg.robot_file)
-        except SimError as exc:
-            raise ServicesError(f"franka: --robot-file: {exc}") from None
-        self.q_home = robot.q_home
+        robot = load_robot_setting(cfg.robot)
+        self.q_home, self.n_joints = robot.q_home, robot.n_joints
         self._homed = False
         self.arm_model = ArmModel(robot)
         self.mount = Mount(robot.T_base_armbase, robot.T_flange_tool)
@@ -231,7 +229,7 @@ class FrankaService:
     # ------------------------------------------------------------ the bus side
 
     def _on_torque(self, sample: zenoh.Sample) -> None:
-        msg = decode_put(sample, pb.ArmTorque, self.bad, check_arm_torque)
+        msg = decode_put(sample, pb.ArmTorque, self.bad, lambda m: check_arm_torque(m, self.n_joints))
         if msg is None:
             return
         with self._lock:
@@ -441,7 +439,7 @@ def main(args: argparse.Namespace) -> int:
     stop = Shutdown.install()
     with open_session(bus) as session:
         svc = FrankaService(session, bus, cfg, stop)
-        token = declare_alive(session, bus.robot, SERVICE)
+        token = declare_alive(session, bus.namespace, SERVICE)
         status = StatusReporter(session, bus, SERVICE, counters=svc.all_counters, sim_time_ns=svc.sim_time_ns)
         status.detail = svc.status_detail()
         status.start("starting")

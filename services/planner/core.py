@@ -16,8 +16,10 @@ from schemas import irmpc_pb2 as pb
 from services.errors import ServicesError
 from services.planner import get_planner
 from services.planner.errors import PlannerError
+from services.planner.simple import OffsetConfig
 from services.planning import dynamics
 from services.planning.horizon import EeHorizon, Horizon
+from sim.robot import Robot, load_robot
 
 SERVICE = "planner"
 PHYSICS_TICK_NS = 1_000_000  # the sim's 1 kHz tick
@@ -37,7 +39,7 @@ class PlannerOutput:
     base_plan: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (M, 3) x m, y m, yaw rad
     base_times_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     cost_terms: dict[str, float] = field(default_factory=dict)
-    joint_times_ns: np.ndarray | None = None  # (M,) with joint_q (M, 7), joint_qd (M, 7): wholebody only
+    joint_times_ns: np.ndarray | None = None  # (M,) with joint_q (M, n), joint_qd (M, n): wholebody only
     joint_q: np.ndarray | None = None
     joint_qd: np.ndarray | None = None
     vy_mps: float = 0.0  # sideways speed command (base frame y) [m/s]: the omni wholebody's; 0 otherwise
@@ -50,6 +52,7 @@ class PlannerCore:
         name: one of PLANNERS.
         period_s: the control period (the MPC period) [s]: the offset planner's rate limit uses it.
         wholebody_config: a WholeBodyConfig file (default deploy/wholebody.toml).
+        robot: the robot (default: the Panda on the Scout): its joint count, the whole-body model's.
         base_kind: the wholebody planner's base model ("skid_steer" | "diff_drive" | "omni"); None: the
             config's `base_kind`, else the robot's. offset and fixed command (v, ω), which every base takes.
     """
@@ -59,6 +62,7 @@ class PlannerCore:
         name: str,
         period_s: float,
         wholebody_config: Path | None = None,
+        robot: Robot | None = None,
         base_kind: str | None = None,
     ) -> None:
         if name not in PLANNERS:
@@ -66,6 +70,15 @@ class PlannerCore:
         if not period_s > 0:
             raise ServicesError(f"period_s must be > 0, got {period_s}")
         self.name, self.period_s = name, period_s
+        self.robot = robot or load_robot()
+        self.n_joints = self.robot.n_joints
+        b = self.robot.base  # the offset planner limits its commands to the robot's base
+        self._offset_config = OffsetConfig(
+            v_max_mps=b.v_max_mps,
+            omega_max_radps=b.omega_max_radps,
+            a_max_mps2=b.a_max_mps2,
+            alpha_max_radps2=b.alpha_max_radps2,
+        )
         self.entry = get_planner(name).load()
         self.wholebody = None
         if name == "wholebody":
@@ -78,7 +91,7 @@ class PlannerCore:
             )
             if base_kind is not None:
                 config = dataclasses.replace(config, base_kind=base_kind)
-            self.wholebody = self.entry(config)
+            self.wholebody = self.entry(config, self.robot)
         # the base model of the commands: the wholebody's (unicycle or omni); (v, ω) for offset and fixed
         self.model = (
             dynamics.base_model(self.wholebody.base_kind) if self.wholebody is not None else dynamics.UNICYCLE
@@ -112,12 +125,12 @@ class PlannerCore:
         ee: EeHorizon | None,
     ) -> PlannerOutput:
         """Plan from the base pose (x m, y m, yaw rad) and twist (v m/s, ω rad/s; (vx, vy, ω) for the omni
-        wholebody), the joint angles q (7,) [rad], at sim time stamp_ns, toward the EE reference `ee`."""
+        wholebody), the joint angles q (n,) [rad], at sim time stamp_ns, toward the EE reference `ee`."""
         t0 = time.perf_counter()
         base = np.asarray(base_xy_yaw, dtype=np.float64)
         twist = np.asarray(base_twist, dtype=np.float64)
         q = np.asarray(q, dtype=np.float64)
-        if base.shape != (3,) or twist.shape != (self.model.nu,) or q.shape != (7,):
+        if base.shape != (3,) or twist.shape != (self.model.nu,) or q.shape != (self.n_joints,):
             return self._held("refused", f"bad_state: shapes {base.shape}, {twist.shape}, {q.shape}", t0)
         if not (np.all(np.isfinite(base)) and np.all(np.isfinite(twist)) and np.all(np.isfinite(q))):
             return self._held("refused", "bad_state: not finite", t0)
@@ -132,7 +145,11 @@ class PlannerCore:
             out.base_plan, out.base_times_ns = base[None].copy(), np.array([stamp_ns], dtype=np.int64)
         elif self.name == "offset":
             cmd = self.entry(
-                base, ee.at(np.array([stamp_ns]))[0], v_omega_prev=self._prev, dt_s=self.period_s
+                base,
+                ee.at(np.array([stamp_ns]))[0],
+                config=self._offset_config,
+                v_omega_prev=self._prev,
+                dt_s=self.period_s,
             )
             out = PlannerOutput(cmd.v, cmd.omega, "solved")
             out.base_plan, out.base_times_ns = base[None].copy(), np.array([stamp_ns], dtype=np.int64)
@@ -150,11 +167,12 @@ class PlannerCore:
         stamp = int(msg.header.sim_time_ns) + delay_ns
         base = np.array([msg.base_x, msg.base_y, msg.base_yaw])
         twist = self.model.input_from_twist(msg.base_v, msg.base_v_lateral, msg.base_omega)
-        q = np.array(msg.q) if len(msg.q) == 7 else np.full(7, np.nan)
+        n = self.n_joints
+        q = np.array(msg.q) if len(msg.q) == n else np.full(n, np.nan)
         if delay_ns and np.all(np.isfinite(base)):
             base = self.model.step(base, self._last_cmd, delay_ns * 1e-9)
             twist = self._last_cmd.copy()
-            if len(msg.qd) == 7:
+            if len(msg.qd) == n:
                 q = q + np.array(msg.qd) * (delay_ns * 1e-9)
         ee = None
         if horizon is not None:

@@ -104,8 +104,10 @@ class PlannerShell:
         mailbox_size: int = 3,
         lockstep_stall_s: float = 0.0,
         horizon_source: str = "arm",
+        n_joints: int,
     ) -> None:
         self.session, self.bus, self.stop = session, bus, stop
+        self.n_joints = n_joints  # the robot's arm joints: what a state must carry
         self.service = service
         self.period_ticks = period_ticks
         self.horizon_wait_s = horizon_wait_s
@@ -130,7 +132,7 @@ class PlannerShell:
         self._mailbox = _Mailbox(mailbox_size)
         self._cmd_pub = Publisher(session, bus.key("mpc/cmd_vel"), pb.BaseCmd, source=service)
         self._plan_pub = Publisher(session, bus.key("mpc/plan"), pb.MpcPlan, source=service)
-        self._watch_key = alive_key(bus.robot, watch)
+        self._watch_key = alive_key(bus.namespace, watch)
         self._subs: list = []
         self._watch = None
         self._worker = threading.Thread(target=self._run, name=f"{service}-worker", daemon=True)
@@ -151,7 +153,7 @@ class PlannerShell:
     # ------------------------------------------------------------ Zenoh callbacks
 
     def _on_state(self, sample: zenoh.Sample) -> None:
-        msg = decode_put(sample, pb.RobotState, self.bad, check_robot_state)
+        msg = decode_put(sample, pb.RobotState, self.bad, lambda m: check_robot_state(m, self.n_joints))
         if msg is None:
             return
         tick, stamp = int(msg.tick), int(msg.header.sim_time_ns)
@@ -288,7 +290,7 @@ class PlannerShell:
         status (`detail`, `state`), say ready (after `before_ready`, e.g. waiting for peers), run until
         stopped, then undeclare everything. The caller prints the summary after the session closes."""
         self.start()  # subscribed before the token: a lockstep sim waiting for it then sends tick 0
-        token = declare_alive(self.session, self.bus.robot, self.service)
+        token = declare_alive(self.session, self.bus.namespace, self.service)
         status = StatusReporter(
             self.session, self.bus, self.service, counters=self.all_counters, sim_time_ns=self.sim_time_ns
         )

@@ -19,8 +19,9 @@ from sim.scenario import load_scenario
 ROOT = Path(__file__).resolve().parents[2]
 TRUTH_FIELDS = {f.name for f in pb.RobotState.DESCRIPTOR.fields if f.name.endswith("_true")}
 TRUTH_READERS = {"true_q", "true_base_pose", "true_ee_pose", "has_truth"}
-# who may read the truth: the sim that fills it, the metrics, the replay that shows it
-ALLOWED = ("services/sim/", "services/experiments/metrics.py", "services/replay.py")
+# who may read the truth: the sim and the franka service that fill it (a real arm's state is its own
+# truth), the metrics, the replay that shows it
+ALLOWED = ("services/sim/", "services/franka/", "services/experiments/metrics.py", "services/replay.py")
 
 
 def run_messages(profile_name: str, n: int = 300) -> list[pb.RobotState]:
@@ -66,7 +67,7 @@ def test_realistic_arm_inputs_differ_from_the_truth_and_metrics_use_the_truth():
     msgs = run_messages("realistic")
     last = msgs[-1]
     assert last.fidelity == "realistic"
-    meas = measurement_from_msg(last)  # what the arm service's controller gets
+    meas = measurement_from_msg(last, 7)  # what the arm service's controller gets
     assert not np.array_equal(meas.q, np.array(last.q_true))
     assert not np.array_equal(meas.qd, np.array(last.qd_true))
     assert tuple(meas.base_pose) != (last.base_x_true, last.base_y_true, last.base_yaw_true)

@@ -311,3 +311,13 @@ def test_omni_base_under_the_velocity_lag_reaches_the_command_without_slip_and_r
     located = FidelityProfile(name="loc", localization=Localization(enabled=True))
     with pytest.raises(SimError, match="localization.*omni base"):
         SimCore(robot=_omni(robot), profile=located)
+
+
+def test_the_ideal_plant_has_no_urdf_friction():
+    # the Tiago's URDF gives every arm joint 1 N·m·s/rad damping and 1 N·m dry friction: computed torque
+    # does not model them, so they would be an unmodelled plant; friction is the fidelity profiles'
+    from sim.model import build_model
+    from sim.robot import load_robot
+
+    m = build_model(load_robot("tiago"))
+    assert not m.dof_damping.any() and not m.dof_frictionloss.any()
