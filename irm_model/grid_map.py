@@ -89,15 +89,20 @@ class GridMap:
         rz_occupied = np.zeros(spec.nr * spec.nz, dtype=bool)
         rz_occupied[cells // spec.n_orientations] = True
         self._rz_occupied = torch.from_numpy(rz_occupied)
+        # the same table with a False border: indices clamped onto it need no inside test
+        padded = np.zeros((spec.nr + 2, spec.nz + 2), dtype=bool)
+        padded[1:-1, 1:-1] = rz_occupied.reshape(spec.nr, spec.nz)
+        self._rz_padded = torch.from_numpy(padded.reshape(-1))
 
     def rz_occupied(self, r_m: torch.Tensor, z_m: torch.Tensor) -> torch.Tensor:
         """Whether any cell of the (r, z) column is occupied: False means a score of 0 at every R_rel, φ."""
         spec = self.spec
         ir = torch.floor(r_m / spec.position_res_m).long()  # as voxel.cell_index, to the bit
         iz = torch.floor((z_m - spec.z_min_m) / spec.position_res_m).long()
-        inside = (ir >= 0) & (ir < spec.nr) & (iz >= 0) & (iz < spec.nz)
-        col = torch.where(inside, ir * spec.nz + iz, torch.zeros_like(ir))
-        return inside & self._rz_occupied[col]
+        # outside the lattice lands on the border (False): 5 tensor ops instead of 11
+        ir.clamp_(-1, spec.nr).add_(1).mul_(spec.nz + 2)
+        ir += iz.clamp_(-1, spec.nz).add_(1)
+        return self._rz_padded[ir]
 
     @staticmethod
     def from_build(result: BuildResult, robot_hash: str, meta: dict | None = None) -> GridMap:

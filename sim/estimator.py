@@ -93,10 +93,9 @@ class BaseKalman:
         self.x[2] += kw * dtheta_rad
         ads, adt = abs(ds_m), abs(dtheta_rad)
         R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        q_base = np.diag(
-            [p.long_var_m2_per_m * ads, p.lat_var_m2_per_m * ads,
-             p.yaw_var_rad2_per_rad * adt + p.yaw_var_rad2_per_m * ads]
-        )  # fmt: skip
+        q_base = np.zeros((3, 3))  # the diagonal below, without np.diag's list round trip
+        q_base[0, 0], q_base[1, 1] = p.long_var_m2_per_m * ads, p.lat_var_m2_per_m * ads
+        q_base[2, 2] = p.yaw_var_rad2_per_rad * adt + p.yaw_var_rad2_per_m * ads
         Q = np.zeros((self.n, self.n))
         Q[:3, :3] = R @ q_base @ R.T
         if self.n == 6:

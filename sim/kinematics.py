@@ -145,6 +145,37 @@ class ArmKinematics:
         T_ee = self._chain(np.asarray(q, dtype=np.float64))
         return self._jacobian_and_skew(T_ee)[0]
 
+    def jacobians(self, Q: np.ndarray, chunk: int = 4096) -> np.ndarray:
+        """`jacobian` of each row of Q (B, n): (B, 6, n), the same values to the bit. The same matrix
+        products, stacked: numpy's matmul runs a stack matrix by matrix through the BLAS call the 2-D
+        product makes, so only the Python per configuration goes (a run's figures take one per state)."""
+        Q = np.asarray(Q, dtype=np.float64).reshape(-1, self.n_joints)
+        n = self.n_joints
+        out = np.empty((len(Q), 6, n))
+        for a in range(0, len(Q), chunk):
+            q = Q[a : a + chunk]
+            B = len(q)
+            c, s = np.cos(q), np.sin(q)
+            Rz = np.zeros((B, n, 4, 4))
+            Rz[..., 2, 2] = Rz[..., 3, 3] = 1.0
+            Rz[..., 0, 0] = c
+            Rz[..., 1, 1] = c
+            Rz[..., 1, 0] = s
+            np.negative(s, out=Rz[..., 0, 1])
+            local = np.matmul(self._T_fixed, Rz)  # (B, n, 4, 4)
+            frames = np.empty_like(local)
+            frames[:, 0] = local[:, 0]
+            for i in range(1, n):
+                np.matmul(frames[:, i - 1], local[:, i], out=frames[:, i])
+            T_ee = frames[:, -1] @ self._T_link7_ee  # (B, 4, 4)
+            z = frames[:, :, :3, 2]  # (B, n, 3)
+            S = (z.reshape(B * n, 3) @ _SKEW_T).reshape(B, n, 3, 3)
+            r = T_ee[:, None, :3, 3] - frames[:, :, :3, 3]  # (B, n, 3)
+            J = out[a : a + B]
+            J[:, :3] = np.swapaxes((S @ r[..., None])[..., 0], 1, 2)  # z_i × r_i
+            J[:, 3:] = np.swapaxes(z, 1, 2)
+        return out
+
     def _jacobian_and_skew(self, T_ee: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """J (6, n) from the frame buffer, and skew(z_i) (n, 3, 3) of the joint axes (the Hessian's too)."""
         return self._jacobian_skew_from(self._frames, T_ee)
@@ -183,7 +214,8 @@ class ArmKinematics:
         chol, X, info = _dposv(J @ J.T, J)  # X = (J Jᵀ)⁻¹ J = J⁺ᵀ
         if info != 0 or is_singular(J, X):  # rank by σ_min / σ_max (RANK_RTOL), whatever LAPACK did
             return 0.0, np.zeros(J.shape[1]), None
-        H = float(chol[0, 0] * chol[1, 1] * chol[2, 2] * chol[3, 3] * chol[4, 4] * chol[5, 5])
+        c0, c1, c2, c3, c4, c5 = chol.diagonal().tolist()  # plain floats: the same product, no numpy scalars
+        H = c0 * c1 * c2 * c3 * c4 * c5
         if not H > 1e-150:  # det(J Jᵀ) = H² at the edge of float64
             return 0.0, np.zeros(J.shape[1]), None
         # dH/dq_j = H tr(J⁺ ∂J/∂q_j) = H Σ_{a,i} X[a, i] hessian[j, a, i]

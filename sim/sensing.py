@@ -181,7 +181,7 @@ class Sensing:
         else:
             base = (truth.pose.copy(), truth.v_mps, truth.omega_radps, truth.acc_v_mps2,
                     truth.acc_omega_radps2, truth.v_lateral_mps, truth.acc_lateral_mps2)  # fmt: skip
-        T = self._kin.T_world_ee(q, tuple(float(v) for v in base[0]))
+        T = self._kin.T_world_ee(q, tuple(base[0].tolist()))
         return SensedState(q, qd, *base, T[:3, 3].copy(), matrix_to_quat(T[:3, :3]))
 
     def state(self) -> dict:

@@ -140,7 +140,7 @@ def shepperd_wxyz(R) -> tuple[float, float, float, float]:  # noqa: ANN001 - a (
 
 def matrix_to_quat(R: np.ndarray) -> np.ndarray:
     """Unit quaternion (wxyz, w >= 0) of a rotation matrix (Shepperd's method)."""
-    q = np.array(shepperd_wxyz(np.asarray(R, dtype=np.float64)))
+    q = np.array(shepperd_wxyz(np.asarray(R, dtype=np.float64).tolist()))  # plain floats: ~5x faster
     q /= math.sqrt(float(q @ q))
     return q if q[0] >= 0 else -q
 

@@ -286,7 +286,8 @@ class MomentumObserver:
             self.residual = self.gain_per_s * (p - self._s)
         self._t_s = t_s
         self._M, self._nu, self._c = M_arm.copy(), nu.copy(), c_arm.copy()
-        return np.clip(self.residual, -self.max_nm, self.max_nm)
+        # np.clip's values, without its Python-level dispatch (~10 us a tick)
+        return np.minimum(np.maximum(self.residual, -self.max_nm), self.max_nm)
 
 
 class ArmController:
@@ -571,7 +572,7 @@ class ArmController:
         tau = meas.tau_applied
         if tau is not None:
             tau = np.asarray(tau, dtype=np.float64)
-            if tau.shape != (7,) or not np.all(np.isfinite(tau)):
+            if tau.shape != (7,) or not np.isfinite(tau).all():
                 tau = None  # not reported (or malformed): the observer starts again
         c_arm = d.qfrc_bias[self._vs_arm]
         return self.observer.update(meas.sim_time_ns * 1e-9, self._M_full[self._vs_arm], d.qvel, c_arm, tau)

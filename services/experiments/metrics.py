@@ -269,7 +269,7 @@ def _singular_values(kin: ArmKinematics, qs: list[np.ndarray]) -> list[np.ndarra
     the same values to the bit); matrix by matrix only when the batch fails."""
     if not qs:
         return []
-    J = np.stack([kin.jacobian(q) for q in qs])  # (n, 6, 7)
+    J = kin.jacobians(np.array(qs))  # (n, 6, 7), kin.jacobian's values stacked
     try:
         svs = list(np.linalg.svd(J, compute_uv=False))
     except np.linalg.LinAlgError:
@@ -340,18 +340,17 @@ def compute_figures(
     t_task_s = task_times_s(states, torques) if torques else t_s
     pos_err = np.empty(n)
     rot_err = np.empty(n)
-    manip = np.empty(n)
-    sigma_min = np.empty(n)
     lower, upper = robot.q_lower, robot.q_upper
     margin = NEAR_LIMIT_FRACTION * (upper - lower)
     sample = scenario.trajectory.sample_lists
-    for i, (s, _, sv) in enumerate(svd_ok):
+    for i, s in enumerate(states):
         ref_pos, ref_quat = sample(t_task_s[i])[:2]
         T = true_ee_pose(s)  # the truth, whatever the controllers measured
         pos_err[i] = np.linalg.norm(np.array(ref_pos) - np.array([T.x, T.y, T.z]))
         rot_err[i] = np.linalg.norm(rotation_error(np.array(ref_quat), np.array([T.qw, T.qx, T.qy, T.qz])))
-        manip[i] = float(np.prod(sv))  # = sqrt(det(J Jᵀ))
-        sigma_min[i] = float(sv[-1])
+    SV = np.array([sv for _, _, sv in svd_ok])  # (n, 6)
+    manip = np.prod(SV, axis=1)  # = sqrt(det(J Jᵀ)); row by row as np.prod(sv)
+    sigma_min = SV[:, -1].copy()
     Q = np.array([q for _, q, _ in svd_ok])  # (n, 7)
     near = np.any((Q - lower < margin) | (upper - Q < margin), axis=1)
     base_xy = np.array([true_base_pose(s)[:2] for s in states], dtype=np.float64)  # (n, 2)

@@ -134,8 +134,8 @@ class SimServiceConfig:
 
 
 def _set_pose(T: pb.Pose, p: np.ndarray, qt: np.ndarray) -> None:
-    T.x, T.y, T.z = float(p[0]), float(p[1]), float(p[2])
-    T.qw, T.qx, T.qy, T.qz = float(qt[0]), float(qt[1]), float(qt[2]), float(qt[3])
+    T.x, T.y, T.z = np.asarray(p, dtype=np.float64).tolist()
+    T.qw, T.qx, T.qy, T.qz = np.asarray(qt, dtype=np.float64).tolist()
 
 
 def state_to_msg(state: SimState, msg: pb.RobotState, fidelity: str = "ideal") -> pb.RobotState:
@@ -146,7 +146,7 @@ def state_to_msg(state: SimState, msg: pb.RobotState, fidelity: str = "ideal") -
     msg.header.wall_time_ns = 0  # the publisher stamps it
     msg.tick = state.tick
     msg.fidelity = fidelity
-    x, y, yaw = (float(v) for v in state.base_pose)
+    x, y, yaw = np.asarray(state.base_pose, dtype=np.float64).tolist()
     msg.base_x_true, msg.base_y_true, msg.base_yaw_true = x, y, yaw
     msg.base_v_true = state.base_v_mps
     msg.base_omega_true = state.base_omega_radps
@@ -169,7 +169,7 @@ def state_to_msg(state: SimState, msg: pb.RobotState, fidelity: str = "ideal") -
         msg.base_v_lateral = state.base_v_lateral_mps
         msg.base_acc_lateral = state.base_acc_lateral_mps2
     else:
-        msg.base_x, msg.base_y, msg.base_yaw = (float(v) for v in m.base_pose)
+        msg.base_x, msg.base_y, msg.base_yaw = np.asarray(m.base_pose, dtype=np.float64).tolist()
         msg.base_v = m.base_v_mps
         msg.base_omega = m.base_omega_radps
         msg.q[:] = m.q.tolist()
@@ -193,7 +193,7 @@ def has_truth(msg: pb.RobotState) -> bool:
 
 def true_q(msg: pb.RobotState) -> np.ndarray:
     """The true arm joints (7,) [rad]."""
-    return np.array(msg.q_true if has_truth(msg) else msg.q, dtype=np.float64)
+    return np.array((msg.q_true if has_truth(msg) else msg.q)[:], dtype=np.float64)  # a slice: a plain list
 
 
 def true_base_pose(msg: pb.RobotState) -> tuple[float, float, float]:

@@ -180,6 +180,14 @@ def test_dynamics_match_the_simulation_model(robot, configs):
         assert np.all(np.linalg.eigvalsh(M) > 0)
 
 
+def test_stacked_jacobians_equal_the_single_ones_to_the_bit(robot, configs):
+    q, _ = configs
+    kin = ArmKinematics(robot)
+    single = np.stack([kin.jacobian(qn) for qn in q])
+    assert np.array_equal(kin.jacobians(q, chunk=300), single)  # chunks of unequal length too
+    assert kin.jacobians(q[:0]).shape == (0, 6, 7)
+
+
 def test_pseudo_inverse_from_the_cholesky_factor_is_the_moore_penrose_one(robot, configs):
     q, _ = configs
     kin = ArmKinematics(robot)
