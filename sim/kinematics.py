@@ -65,10 +65,13 @@ class KinState(NamedTuple):
     J_pinv: np.ndarray | None = None  # (n, 6) Jᵀ (J Jᵀ)⁻¹ (undamped); None at a numerical singularity
 
 
+_EYE4 = np.eye(4)
+
+
 def T_world_base(x_m: float, y_m: float, yaw_rad: float) -> np.ndarray:
     """The mobile base's pose on the ground (upright) as a 4x4 transform."""
     c, s = np.cos(yaw_rad), np.sin(yaw_rad)
-    T = np.eye(4)
+    T = _EYE4.copy()  # np.eye's values, without its Python overhead (twice a tick)
     T[0, 0], T[0, 1], T[1, 0], T[1, 1] = c, -s, s, c
     T[0, 3], T[1, 3] = x_m, y_m
     return T

@@ -605,6 +605,7 @@ class JointPlanTrack:
             raise ArmControllerError("joint plan needs finite joint angles at strictly increasing times")
         self.sim_time_ns, self.q, self.planner = t, qa, planner
         self._t_s = (t - t[0]) * 1e-9
+        self._cols = [np.ascontiguousarray(qa[:, j]) for j in range(7)]  # np.interp's fp, copied once
 
     @property
     def start_ns(self) -> int:
@@ -621,7 +622,7 @@ class JointPlanTrack:
         if len(self._t_s) == 1:
             return self.q[0].copy()
         x = (t_ns - self.start_ns) * 1e-9
-        return np.array([np.interp(x, self._t_s, self.q[:, j]) for j in range(7)])
+        return np.array([np.interp(x, self._t_s, col) for col in self._cols])
 
 
 class PostureBook:

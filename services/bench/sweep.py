@@ -1,7 +1,7 @@
 """The sweep's throughput: the in-process runner's real-time factor on one core, and runs per hour.
 
 * `inproc_real_time_factor`: one in-process run (services/experiments/inproc.py) of `--duration-s` of the
-  scenario with `--planner`, in this process on one core (torch on one thread), after a short warm-up run
+  scenario with `--planner` under `--fidelity` (default realistic, what the sweeps run), in this process on one core (torch on one thread), after a short warm-up run
   that reads the IRM files (a sweep's worker reads them once): sim seconds / wall seconds of the whole run,
   figures included (target >= 10).
 * `runs_per_hour`: `--jobs` runs (default: one per core) of the same length at once on local worker
@@ -33,6 +33,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="linear", help="scenario (default linear)")
     parser.add_argument("--planner", default="irm-grid", choices=PLANNERS, help="planner (default irm-grid)")
     parser.add_argument("--duration-s", type=float, default=5.0, help="sim time per run [s] (default 5)")
+    parser.add_argument(
+        "--fidelity",
+        default="realistic",
+        help="the sim's fidelity profile: ideal | realistic | FILE.toml (default realistic, as the sweeps)",
+    )
     parser.add_argument("--jobs", type=int, default=0, help="parallel runs for runs_per_hour (0: every core)")
     parser.add_argument("--map", type=Path, default=None, help="voxel IRM file (default: the demo's)")
     parser.add_argument(
@@ -47,7 +52,9 @@ def _settings(args: argparse.Namespace) -> RunSettings:
     ):
         built_map, built_weights = ensure_irm_artifacts(need_weights=args.planner == "irm-learned")
         irm_map, weights = irm_map or built_map, weights or built_weights
-    return RunSettings(duration_s=args.duration_s, irm_map=irm_map, irm_weights=weights)
+    return RunSettings(
+        duration_s=args.duration_s, irm_map=irm_map, irm_weights=weights, fidelity=args.fidelity
+    )
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -75,6 +82,7 @@ def run(args: argparse.Namespace) -> dict:
         "scenario": args.scenario,
         "planner": args.planner,
         "duration_s": args.duration_s,
+        "fidelity": settings.fidelity,
         "inproc_real_time_factor": rtf,
         "inproc_wall_s": wall_s,
         "inproc_real_time_factor_target": 10.0,
