@@ -486,7 +486,7 @@ class ArmController:
         """
         if q_posture is not None:
             q_posture = np.asarray(q_posture, dtype=np.float64)
-            if q_posture.shape != (7,) or not np.all(np.isfinite(q_posture)):
+            if q_posture.shape != (7,) or not np.isfinite(q_posture).all():
                 raise ArmControllerError(f"posture target needs 7 finite values, got {q_posture.tolist()}")
         if t_s is None:
             t_s = meas.sim_time_ns * 1e-9
