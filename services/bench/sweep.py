@@ -3,7 +3,8 @@
 * `inproc_real_time_factor`: one in-process run (services/experiments/inproc.py) of `--duration-s` of the
   scenario with `--planner` under `--fidelity` (default realistic, what the sweeps run), in this process on one core (torch on one thread), after a short warm-up run
   that reads the IRM files (a sweep's worker reads them once): sim seconds / wall seconds of the whole run,
-  figures included (target >= 10).
+  figures included (target >= 10); `inproc_real_time_factor_cpu` the same on the process's CPU time (a
+  shared machine's other work stretches the wall time, not the CPU time).
 * `runs_per_hour`: `--jobs` runs (default: one per core) of the same length at once on local worker
   processes, as `irmpc sweep` spreads them; runs / wall time, scaled to an hour, for runs of that length,
   and `runs_per_hour_full_scenario` scaled to the scenario's own duration (wall time grows with sim time).
@@ -65,9 +66,9 @@ def run(args: argparse.Namespace) -> dict:
     load0 = os.getloadavg()[0]
     # warm-up: the IRM files read, first calls compiled
     run_inproc(args.scenario, args.planner, replace(settings, duration_s=0.1))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = run_inproc(args.scenario, args.planner, settings, keep_messages=False)
-    wall_s = time.perf_counter() - t0
+    wall_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
     rtf = res.sim_time_s / wall_s
 
     workers = args.jobs or sw.default_jobs()
@@ -85,6 +86,9 @@ def run(args: argparse.Namespace) -> dict:
         "fidelity": settings.fidelity,
         "inproc_real_time_factor": rtf,
         "inproc_wall_s": wall_s,
+        # on this process's CPU time: what the run costs, whatever else loads the cores
+        "inproc_cpu_s": cpu_s,
+        "inproc_real_time_factor_cpu": res.sim_time_s / cpu_s,
         "inproc_real_time_factor_target": 10.0,
         "jobs": workers,
         "runs_per_hour": runs_per_hour,

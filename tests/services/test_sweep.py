@@ -177,5 +177,6 @@ def test_bench_sweep_reports_its_figures():
     assert res.returncode == 0, res.stderr[-2000:]
     data = json.loads(res.stdout)
     assert data["inproc_real_time_factor"] > 0 and data["runs_per_hour"] > 0
+    assert data["inproc_real_time_factor_cpu"] > 0 and data["inproc_cpu_s"] > 0
     assert data["jobs"] == 1 and data["planner"] == "fixed" and data["duration_s"] == 0.3
     assert data["fidelity"] == "realistic"  # the sweeps' profile by default
