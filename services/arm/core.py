@@ -291,7 +291,8 @@ class MomentumObserver:
             self.residual = self.gain_per_s * (p - self._s)
         self._t_s = t_s
         self._M, self._nu, self._c = M_arm.copy(), nu.copy(), c_arm.copy()
-        return np.clip(self.residual, -self.max_nm, self.max_nm)
+        # np.clip's values, without its Python-level dispatch (~10 us a tick)
+        return np.minimum(np.maximum(self.residual, -self.max_nm), self.max_nm)
 
 
 class ArmController:
@@ -501,7 +502,7 @@ class ArmController:
         n = self.n_joints
         if q_posture is not None:
             q_posture = np.asarray(q_posture, dtype=np.float64)
-            if q_posture.shape != (n,) or not np.all(np.isfinite(q_posture)):
+            if q_posture.shape != (n,) or not np.isfinite(q_posture).all():
                 raise ArmControllerError(f"posture target needs {n} finite values, got {q_posture.tolist()}")
         if t_s is None:
             t_s = meas.sim_time_ns * 1e-9
@@ -590,7 +591,7 @@ class ArmController:
         tau = meas.tau_applied
         if tau is not None:
             tau = np.asarray(tau, dtype=np.float64)
-            if tau.shape != (self.n_joints,) or not np.all(np.isfinite(tau)):
+            if tau.shape != (self.n_joints,) or not np.isfinite(tau).all():
                 tau = None  # not reported (or malformed): the observer starts again
         c_arm = d.qfrc_bias[self._vs_arm]
         return self.observer.update(meas.sim_time_ns * 1e-9, self._M_full[self._vs_arm], d.qvel, c_arm, tau)
@@ -623,6 +624,9 @@ class JointPlanTrack:
             raise ArmControllerError("joint plan needs finite joint angles at strictly increasing times")
         self.sim_time_ns, self.q, self.planner = t, qa, planner
         self._t_s = (t - t[0]) * 1e-9
+        self._cols = [
+            np.ascontiguousarray(qa[:, j]) for j in range(qa.shape[1])
+        ]  # np.interp's fp, copied once
 
     @property
     def start_ns(self) -> int:
@@ -639,7 +643,7 @@ class JointPlanTrack:
         if len(self._t_s) == 1:
             return self.q[0].copy()
         x = (t_ns - self.start_ns) * 1e-9
-        return np.array([np.interp(x, self._t_s, self.q[:, j]) for j in range(self.q.shape[1])])
+        return np.array([np.interp(x, self._t_s, col) for col in self._cols])
 
 
 class PostureBook:
