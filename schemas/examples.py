@@ -67,6 +67,33 @@ def _example(name: str, seq: int, t_ns: int) -> Message:
     times = [t_ns + k * 100_000_000 for k in range(steps)]
     if name in ("sim/state", "sim/state_resend"):
         return robot_state(seq, t_ns)
+    if name == "sim/base_state":
+        return pb.BaseState(
+            header=header(seq, t_ns, "sim"),
+            tick=t_ns // 1_000_000,
+            clock_run_id=1_700_000_000_000_000_001,
+            x=0.1,
+            y=-0.2,
+            yaw=0.05,
+            v=0.2,
+            omega=0.01,
+            v_lateral=0.0002,
+            acc_v=0.05,
+            acc_omega=-0.01,
+            acc_lateral=-0.001,
+            pose_cov=[1.6e-5, 0.0, 0.0, 0.0, 7.8e-6, 1.5e-6, 0.0, 1.5e-6, 4.0e-6],
+            x_true=0.102,
+            y_true=-0.199,
+            yaw_true=0.051,
+            v_true=0.198,
+            omega_true=0.0095,
+            v_lateral_true=0.0003,
+            holding=True,
+            rejected_commands=2,
+            contacts=1,
+            source="profile",
+            fidelity="realistic",
+        )
     if name == "sim/tf":
         return fg.state_transforms(robot_state(seq, t_ns))[0]
     if name == "sim/scene":

@@ -104,6 +104,58 @@ class RobotState(_message.Message):
     base_pose_cov: _containers.RepeatedScalarFieldContainer[float]
     def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., base_x: _Optional[float] = ..., base_y: _Optional[float] = ..., base_yaw: _Optional[float] = ..., base_v: _Optional[float] = ..., base_omega: _Optional[float] = ..., q: _Optional[_Iterable[float]] = ..., qd: _Optional[_Iterable[float]] = ..., tau: _Optional[_Iterable[float]] = ..., T_world_ee: _Optional[_Union[Pose, _Mapping]] = ..., arm_holding: _Optional[bool] = ..., base_holding: _Optional[bool] = ..., rejected_commands: _Optional[int] = ..., tick: _Optional[int] = ..., contacts: _Optional[int] = ..., base_acc_v: _Optional[float] = ..., base_acc_omega: _Optional[float] = ..., base_v_lateral: _Optional[float] = ..., base_acc_lateral: _Optional[float] = ..., q_true: _Optional[_Iterable[float]] = ..., qd_true: _Optional[_Iterable[float]] = ..., base_x_true: _Optional[float] = ..., base_y_true: _Optional[float] = ..., base_yaw_true: _Optional[float] = ..., base_v_true: _Optional[float] = ..., base_omega_true: _Optional[float] = ..., base_v_lateral_true: _Optional[float] = ..., T_world_ee_true: _Optional[_Union[Pose, _Mapping]] = ..., fidelity: _Optional[str] = ..., task_time_ns: _Optional[int] = ..., base_pose_cov: _Optional[_Iterable[float]] = ...) -> None: ...
 
+class BaseState(_message.Message):
+    __slots__ = ("header", "tick", "clock_run_id", "x", "y", "yaw", "v", "omega", "v_lateral", "acc_v", "acc_omega", "acc_lateral", "pose_cov", "x_true", "y_true", "yaw_true", "v_true", "omega_true", "v_lateral_true", "holding", "rejected_commands", "contacts", "source", "fidelity")
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    TICK_FIELD_NUMBER: _ClassVar[int]
+    CLOCK_RUN_ID_FIELD_NUMBER: _ClassVar[int]
+    X_FIELD_NUMBER: _ClassVar[int]
+    Y_FIELD_NUMBER: _ClassVar[int]
+    YAW_FIELD_NUMBER: _ClassVar[int]
+    V_FIELD_NUMBER: _ClassVar[int]
+    OMEGA_FIELD_NUMBER: _ClassVar[int]
+    V_LATERAL_FIELD_NUMBER: _ClassVar[int]
+    ACC_V_FIELD_NUMBER: _ClassVar[int]
+    ACC_OMEGA_FIELD_NUMBER: _ClassVar[int]
+    ACC_LATERAL_FIELD_NUMBER: _ClassVar[int]
+    POSE_COV_FIELD_NUMBER: _ClassVar[int]
+    X_TRUE_FIELD_NUMBER: _ClassVar[int]
+    Y_TRUE_FIELD_NUMBER: _ClassVar[int]
+    YAW_TRUE_FIELD_NUMBER: _ClassVar[int]
+    V_TRUE_FIELD_NUMBER: _ClassVar[int]
+    OMEGA_TRUE_FIELD_NUMBER: _ClassVar[int]
+    V_LATERAL_TRUE_FIELD_NUMBER: _ClassVar[int]
+    HOLDING_FIELD_NUMBER: _ClassVar[int]
+    REJECTED_COMMANDS_FIELD_NUMBER: _ClassVar[int]
+    CONTACTS_FIELD_NUMBER: _ClassVar[int]
+    SOURCE_FIELD_NUMBER: _ClassVar[int]
+    FIDELITY_FIELD_NUMBER: _ClassVar[int]
+    header: Header
+    tick: int
+    clock_run_id: int
+    x: float
+    y: float
+    yaw: float
+    v: float
+    omega: float
+    v_lateral: float
+    acc_v: float
+    acc_omega: float
+    acc_lateral: float
+    pose_cov: _containers.RepeatedScalarFieldContainer[float]
+    x_true: float
+    y_true: float
+    yaw_true: float
+    v_true: float
+    omega_true: float
+    v_lateral_true: float
+    holding: bool
+    rejected_commands: int
+    contacts: int
+    source: str
+    fidelity: str
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., tick: _Optional[int] = ..., clock_run_id: _Optional[int] = ..., x: _Optional[float] = ..., y: _Optional[float] = ..., yaw: _Optional[float] = ..., v: _Optional[float] = ..., omega: _Optional[float] = ..., v_lateral: _Optional[float] = ..., acc_v: _Optional[float] = ..., acc_omega: _Optional[float] = ..., acc_lateral: _Optional[float] = ..., pose_cov: _Optional[_Iterable[float]] = ..., x_true: _Optional[float] = ..., y_true: _Optional[float] = ..., yaw_true: _Optional[float] = ..., v_true: _Optional[float] = ..., omega_true: _Optional[float] = ..., v_lateral_true: _Optional[float] = ..., holding: _Optional[bool] = ..., rejected_commands: _Optional[int] = ..., contacts: _Optional[int] = ..., source: _Optional[str] = ..., fidelity: _Optional[str] = ...) -> None: ...
+
 class ArmTorque(_message.Message):
     __slots__ = ("header", "tau", "for_tick", "T_world_ee_ref", "manipulability", "ee_pos_err_m", "ee_rot_err_rad", "task_time_ns", "task_paused")
     HEADER_FIELD_NUMBER: _ClassVar[int]

@@ -74,6 +74,11 @@ TOPICS: dict[str, Topic] = _topics(
         doc="lockstep: the states a restarted arm owes answers to, sent again as they were published",
         copies="sim/state",
     ),
+    Topic(
+        "sim/base_state",
+        pb.BaseState,
+        doc="the base alone (a base-only sim beside a real arm), one per robot cycle seen on sim/state",
+    ),
     Topic("sim/tf", FrameTransform, doc="foxglove: world->base_link and world->ee transforms"),
     Topic("sim/scene", SceneUpdate, doc="foxglove: obstacles as scene entities"),
     Topic("arm/torque", pb.ArmTorque, doc="arm torque command, one per tick"),

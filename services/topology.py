@@ -67,8 +67,9 @@ ROLES: dict[str, Role] = _roles(
     Role("router", doc="the Zenoh router (its own session is local: only status and alive)"),
     Role(
         "sim",
-        publishes=("sim/state", "sim/state_resend", "sim/tf", "sim/scene"),
-        subscribes=("arm/torque", "mpc/cmd_vel"),
+        # base-only (`--arm external`): sim/base_state, paced by the robot's sim/state
+        publishes=("sim/state", "sim/state_resend", "sim/tf", "sim/scene", "sim/base_state"),
+        subscribes=("arm/torque", "mpc/cmd_vel", "sim/state"),
         doc="physics; applies torques and base commands, holds on stale ones",
     ),
     Role(
@@ -96,7 +97,7 @@ ROLES: dict[str, Role] = _roles(
         "franka",
         # the real arm in the sim's place: its state on the sim's key, the torques taken from the arm
         publishes=("sim/state",),
-        subscribes=("arm/torque",),
+        subscribes=("arm/torque", "sim/base_state"),
         doc="a Panda or FR3 through libfranka (franky); publishes the arm's state, applies the torques",
     ),
     Role("recorder", subscribes=(ALL,), doc="records every key to MCAP; reads everything, commands nothing"),

@@ -8,8 +8,8 @@ In the order a consumer runs them:
    (`application/protobuf;irmpc.v1.ArmTorque`); missing (`zenoh/bytes`), bare `application/protobuf` or
    another type: "encoding". The recorder uses the same parse (`schemas.codec.parse_encoding`).
 2. `parse(payload, msg_type)`: bytes that do not parse: "decode".
-3. The message's own checks (`check_arm_torque`, `check_base_cmd`, `check_robot_state`, `check_ee_horizon`,
-   `check_joint_plan`): lengths ("length"), finite values ("not_finite"), magnitudes up to MAX_ABS_VALUE
+3. The message's own checks (`check_arm_torque`, `check_base_cmd`, `check_robot_state`, `check_base_state`,
+   `check_ee_horizon`, `check_joint_plan`): lengths ("length"), finite values ("not_finite"), magnitudes up to MAX_ABS_VALUE
    ("huge").
 4. Ticks against the consumer's own clock: `check_tick_window` for commands ("tick_ahead", "tick_behind"),
    `StateSequence` for states ("tick_ahead", "tick_behind": a state must continue the sim's stream; a
@@ -179,6 +179,26 @@ def check_robot_state(msg: pb.RobotState) -> None:
         raise Rejected("bad_value", f"header.sim_time_ns = {msg.header.sim_time_ns}; must be >= 0")
 
 
+BASE_SOURCES: tuple[str, ...] = ("profile", "mpc", "none")
+"""What a BaseState's `source` may say (the sim's --base-source)."""
+
+
+def check_base_state(msg: pb.BaseState) -> None:
+    """A base-only sim's state: finite values, a covariance as RobotState's, a known source, a time >= 0."""
+    check_values(
+        "base",
+        (msg.x, msg.y, msg.yaw, msg.v, msg.omega, msg.v_lateral, msg.acc_v, msg.acc_omega, msg.acc_lateral),
+    )
+    check_values(
+        "base truth", (msg.x_true, msg.y_true, msg.yaw_true, msg.v_true, msg.omega_true, msg.v_lateral_true)
+    )
+    check_pose_cov(msg.pose_cov)
+    if msg.source not in BASE_SOURCES:
+        raise Rejected("bad_value", f"source {msg.source!r}; valid: {', '.join(BASE_SOURCES)}")
+    if msg.header.sim_time_ns < 0:
+        raise Rejected("bad_value", f"header.sim_time_ns = {msg.header.sim_time_ns}; must be >= 0")
+
+
 def _stamped_rows(name: str, times: object, n: int) -> None:
     if n == 0 or n > MAX_PLAN_STEPS:
         raise Rejected("length", f"{name} has {n} steps; 1 to {MAX_PLAN_STEPS}")
@@ -295,6 +315,8 @@ class ContentCheck:
                 if tick in taken:
                     raise Rejected("duplicate", f"state tick {tick} of run {run_id} is recorded already")
                 taken.add(tick)
+            elif topic == "sim/base_state":
+                check_base_state(msg)
             elif topic == "arm/torque":
                 check_arm_torque(msg)
             elif topic == "mpc/cmd_vel":

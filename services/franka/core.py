@@ -26,8 +26,10 @@ What differs from the sim, and what this core does about it:
   signal timeout, the connection lost) puts the link in `fault` or `disconnected`, and `Recovery` says
   when to try the automatic error recovery and a new torque motion, or to reconnect.
 
-The robot's time (`RobotState.time`, ms since the robot started) is the bus's: tick = ms since the first
-state this service saw, sim_time_ns = tick × 1 ms, so the arm controller's ticks are the robot's cycles.
+The robot's time (`RobotState.time`, ms since the robot started) is the bus's: tick = ms since the run's
+first state (the first robot state once the services the run waits for are there), sim_time_ns = tick × 1
+ms, so the arm controller's ticks are the robot's cycles. The base is a standing one, or a base-only sim's
+(`BaseTrack`), which steps on the same ticks.
 """
 
 from __future__ import annotations
@@ -169,37 +171,168 @@ def fill_state_msg(
     fs: FrankaState,
     *,
     tick: int,
-    base_pose: Sequence[float],
+    base: BaseAt,
     mount: Mount,
     arm_holding: bool,
     rejected_commands: int,
     task_time_ns: int,
 ) -> pb.RobotState:
-    """Fill a (reused) RobotState on the sim's contract: q, qd, the EE from the robot's own O_T_EE, the
-    torque at the joints, the base at `base_pose` (at rest: this service moves no base). The `*_true` fields
-    are the measurements too: on a robot nothing knows better. `tau` is the torque the joints carry as the
-    sim reports it (sent + the robot's gravity = the measured tau_J). header.seq and wall time are the
-    publisher's."""
+    """Fill a (reused) RobotState on the sim's contract: q, qd, the EE from the robot's own O_T_EE composed
+    onto the base (`base`: a standing one, or a base-only sim's at this tick), the torque at the joints.
+    The arm's `*_true` fields are the measurements too (on a robot nothing knows better); the base's are
+    the base sim's truth, and T_world_ee_true the arm through the true base. `tau` is the torque the joints
+    carry as the sim reports it (sent + the robot's gravity = the measured tau_J). header.seq and wall time
+    are the publisher's."""
     msg.header.sim_time_ns = tick * 1_000_000
     msg.header.wall_time_ns = 0
     msg.tick = tick
-    msg.fidelity = "franka"
-    x, y, yaw = (float(v) for v in base_pose)
-    msg.base_x = msg.base_x_true = x
-    msg.base_y = msg.base_y_true = y
-    msg.base_yaw = msg.base_yaw_true = yaw
+    msg.fidelity = base.fidelity
+    msg.base_x, msg.base_y, msg.base_yaw = base.pose
+    msg.base_x_true, msg.base_y_true, msg.base_yaw_true = base.pose_true
+    msg.base_v, msg.base_omega, msg.base_v_lateral = base.v_mps, base.omega_radps, base.v_lateral_mps
+    msg.base_v_true, msg.base_omega_true = base.v_true_mps, base.omega_true_radps
+    msg.base_v_lateral_true = base.v_lateral_true_mps
+    msg.base_acc_v, msg.base_acc_omega = base.acc_v_mps2, base.acc_omega_radps2
+    msg.base_acc_lateral = base.acc_lateral_mps2
+    msg.base_pose_cov[:] = base.pose_cov
+    msg.base_holding = base.holding
+    msg.contacts = base.contacts
     q, qd = fs.q.tolist(), fs.qd.tolist()
     msg.q[:] = q
     msg.qd[:] = qd
     msg.q_true[:] = q
     msg.qd_true[:] = qd
-    _set_pose(msg.T_world_ee, mount.T_world_ee(base_pose, fs.T_armbase_flange))
-    msg.T_world_ee_true.CopyFrom(msg.T_world_ee)
+    _set_pose(msg.T_world_ee, mount.T_world_ee(base.pose, fs.T_armbase_flange))
+    if base.pose_true == base.pose:
+        msg.T_world_ee_true.CopyFrom(msg.T_world_ee)
+    else:
+        _set_pose(msg.T_world_ee_true, mount.T_world_ee(base.pose_true, fs.T_armbase_flange))
     msg.tau[:] = fs.tau_measured_nm.tolist()
     msg.arm_holding = arm_holding
     msg.rejected_commands = rejected_commands
     msg.task_time_ns = task_time_ns
     return msg
+
+
+# ---------------------------------------------------------------- the base: standing, or a base-only sim's
+
+
+@dataclass(frozen=True)
+class BaseAt:
+    """The base at one robot tick, as the state carries it (world frame; RobotState's base fields).
+
+    Attributes:
+        pose, pose_true: (x [m], y [m], yaw [rad]): what the controllers read, and the truth.
+        v_mps, omega_radps, v_lateral_mps: forward, yaw and sideways speed (base frame); `*_true` the truth.
+        acc_*: their change over the base's last step [m/s², rad/s²].
+        pose_cov: the pose estimate's 3x3 covariance, row-major, or () (none).
+        holding: the base is stopped (its command stale, or its state is: `BaseTrack`).
+        contacts: the base sim's robot contacts; fidelity: RobotState.fidelity ("franka": the arm is real).
+    """
+
+    pose: tuple[float, float, float]
+    pose_true: tuple[float, float, float]
+    v_mps: float = 0.0
+    omega_radps: float = 0.0
+    v_lateral_mps: float = 0.0
+    v_true_mps: float = 0.0
+    omega_true_radps: float = 0.0
+    v_lateral_true_mps: float = 0.0
+    acc_v_mps2: float = 0.0
+    acc_omega_radps2: float = 0.0
+    acc_lateral_mps2: float = 0.0
+    pose_cov: tuple[float, ...] = ()
+    holding: bool = False
+    contacts: int = 0
+    fidelity: str = "franka"
+
+    @staticmethod
+    def standing(pose: Sequence[float]) -> BaseAt:
+        """A base at rest at `pose` (x, y, yaw), measured exactly (an arm on a table, or a base that stands)."""
+        p = tuple(float(v) for v in pose)
+        if len(p) != 3:
+            raise FrankaError(f"a base pose is x, y, yaw; got {list(pose)}")
+        return BaseAt(p, p)  # type: ignore[arg-type]
+
+
+def _advance(pose: tuple[float, float, float], v: float, v_lat: float, w: float, dt_s: float) -> tuple:
+    """The pose moved on by dt_s at the base-frame speeds (v, v_lat, ω), to first order (dt is a few ms)."""
+    x, y, yaw = pose
+    c, s = math.cos(yaw), math.sin(yaw)
+    return (x + (v * c - v_lat * s) * dt_s, y + (v * s + v_lat * c) * dt_s, yaw + w * dt_s)
+
+
+class BaseTrack:
+    """The newest state of a base-only sim (sim/base_state) and the base it gives at each robot tick.
+
+    The base sim steps its base to the robot states it sees, so its newest state is a tick or two behind
+    the robot's cycle: `at(tick)` moves it on to `tick` at its speeds (first order: at 0.1 m/s² the error
+    over 2 ms is 0.2 µm). A state of another robot run (in flight across a reconnect, or the base sim's
+    start state, which it sends before any robot state with clock_run_id 0) gives the base standing where it
+    says. A state older than `timeout_ticks` robot cycles is stale: the base standing at its last pose,
+    `holding` (the base sim is gone or stalled; counted in `stale_ticks`)."""
+
+    def __init__(self, timeout_ticks: int = 100) -> None:
+        if timeout_ticks < 1:
+            raise FrankaError(f"timeout_ticks must be >= 1, got {timeout_ticks}")
+        self.timeout_ticks = timeout_ticks
+        self._msg: pb.BaseState | None = None
+        self.counters = {"base_states": 0, "base_states_older": 0, "base_stale_ticks": 0}
+
+    @property
+    def has_state(self) -> bool:
+        return self._msg is not None
+
+    @property
+    def source(self) -> str:
+        """The base's commands ("profile", "mpc", "none"; "" before the first state)."""
+        return "" if self._msg is None else self._msg.source
+
+    def take(self, msg: pb.BaseState, run_id: int, robot_tick: int) -> bool:
+        """Take a (validated) base state, given the robot's run and newest tick; False (counted) when it is
+        older than the one held. FrankaError when it is of this run but ahead of the robot's tick."""
+        if int(msg.clock_run_id) == run_id and int(msg.tick) > robot_tick:
+            raise FrankaError(
+                f"BaseState tick {msg.tick} is ahead of the robot's tick {robot_tick} (run {run_id}): "
+                "a base sim steps to the robot states it has seen"
+            )
+        old = self._msg
+        if old is not None and old.clock_run_id == msg.clock_run_id and msg.tick < old.tick:
+            self.counters["base_states_older"] += 1
+            return False
+        self._msg = msg
+        self.counters["base_states"] += 1
+        return True
+
+    def at(self, tick: int, run_id: int) -> BaseAt | None:
+        """The base at the robot's `tick` of run `run_id`; None before the first base state."""
+        m = self._msg
+        if m is None:
+            return None
+        pose = (m.x, m.y, m.yaw)
+        pose_true = (m.x_true, m.y_true, m.yaw_true)
+        common = {"pose_cov": tuple(m.pose_cov), "contacts": int(m.contacts)}
+        ahead = tick - int(m.tick)
+        if int(m.clock_run_id) != run_id or ahead > self.timeout_ticks or ahead < 0:
+            stale = int(m.clock_run_id) == run_id and ahead > self.timeout_ticks
+            self.counters["base_stale_ticks"] += stale
+            return BaseAt(pose, pose_true, holding=stale or m.holding, **common)
+        dt_s = ahead * CYCLE_S
+        return BaseAt(
+            _advance(pose, m.v, m.v_lateral, m.omega, dt_s),
+            _advance(pose_true, m.v_true, m.v_lateral_true, m.omega_true, dt_s),
+            v_mps=m.v,
+            omega_radps=m.omega,
+            v_lateral_mps=m.v_lateral,
+            v_true_mps=m.v_true,
+            omega_true_radps=m.omega_true,
+            v_lateral_true_mps=m.v_lateral_true,
+            acc_v_mps2=m.acc_v,
+            acc_omega_radps2=m.acc_omega,
+            acc_lateral_mps2=m.acc_lateral,
+            holding=m.holding,
+            **common,
+        )
 
 
 # ---------------------------------------------------------------- the torque of each cycle
@@ -300,6 +433,11 @@ class TorquePath:
     def restart(self) -> None:
         """A new torque motion starts from zero torque (libfranka's rate limiter starts there too)."""
         self._sent = np.zeros(ARM_JOINTS)
+        self._last_tick = None
+
+    def new_clock(self) -> None:
+        """The bus's ticks start again (the run begins after a wait): the next cycle is one cycle after
+        the last, whatever the tick numbers say; the torque sent stays where it is."""
         self._last_tick = None
 
     def new_run(self) -> None:

@@ -11,8 +11,17 @@ held by damping when stale). Holds `irmpc/<robot>/franka/alive`, publishes `fran
 state: connecting, running, fault, disconnected, with the reason; the robot's mode and errors; counters:
 cycles, late_cycles, refused, holds, cycle and torque-age percentiles) at 1 Hz.
 
-The base: this service moves none; its states carry the base at `--base-pose` at rest (an arm on a table,
-or a base that stands). A torque motion that ends (a reflex, the franky signal timeout when this loop
+The base: this service moves none. With `--base standing` (default) its states carry the base at
+`--base-pose` at rest (an arm on a table, or a base that stands); with `--base sim` a base-only sim (`irmpc
+service sim --arm external --clock robot`) steps a base on this service's ticks and publishes
+`sim/base_state`, and each state carries its newest one moved on to the cycle's tick (core.BaseTrack: base
+fields, the EE in the world through that base; stale after `--base-timeout-ms`: held where it was). One
+clock: the robot's. Ticks and sim time are the robot's cycles, the base sim steps to them, and the task time
+in the states is that time (a scripted or standing base; with the MPC's base, the newest torque's task time,
+as the sim echoes it), so the base's script, the arm's reference and its physics stay in step even when
+franky-sim's robot time runs slower than the wall's. Tick 0 of a run waits for `--wait-for` (the arm
+controller, the base sim: their tokens) and, with `--base sim`, the base's first state: until then the
+robot is held and no state goes out. A torque motion that ends (a reflex, the franky signal timeout when this loop
 itself stalled) is a fault: after `--retry-ms` the automatic error recovery and a new motion; the
 connection lost (the server gone: libfranka's UDP timeout, ~1 s) is `disconnected`: the service says so,
 publishes nothing on sim/state (the arm controller's watchdog sees no state), and reconnects every
@@ -48,12 +57,18 @@ from services.bus import (
     declare_alive,
     decode_put,
     open_session,
+    service_of,
+    watch_alive,
 )
-from services.bus.validate import check_arm_torque
+from services.bus.liveliness import alive_key
+from services.bus.validate import Rejected, check_arm_torque, check_base_state
 from services.errors import ServicesError
 from services.franka.core import (
+    ARM_JOINTS,
     CYCLE_S,
     TORQUE_RATE_MAX_NMPS,
+    BaseAt,
+    BaseTrack,
     FrankaError,
     FrankaLimits,
     FrankaState,
@@ -64,7 +79,7 @@ from services.franka.core import (
     fill_state_msg,
     franka_state,
 )
-from services.settings import add_settings_arguments, setting, settings_from_args
+from services.settings import add_settings_arguments, comma_list, setting, settings_from_args
 from services.stats import SERIES_KEEP, append_bounded, median_p99
 from sim.errors import SimError
 from sim.model import build_model, dof_index, qpos_index
@@ -78,6 +93,7 @@ except ModuleNotFoundError:  # pragma: no cover - depends on the environment
 SERVICE = "franka"
 log = logging.getLogger("irmpc.franka")
 REALTIME_CONFIGS: tuple[str, ...] = ("enforce", "ignore")
+BASES: tuple[str, ...] = ("standing", "sim")
 _IDLE_PUBLISH_S = 0.01  # in a fault the robot's state goes out at 100 Hz (the arm controller sees it hold)
 
 
@@ -127,14 +143,50 @@ class FrankaSettings:
     )
     base_pose: list[float] = setting(
         None,
-        "the base's pose in the world, x,y,yaw [m, m, rad] (this service moves no base)",
+        "--base standing: the base's pose in the world, x,y,yaw [m, m, rad]",
         parse=_floats,
         default_factory=lambda: [0.0, 0.0, 0.0],
+    )
+    # sim: a base-only sim (`irmpc service sim --arm external --clock robot`) steps a base on this
+    # service's ticks and publishes sim/base_state; the states carry it, the EE in the world through it
+    base: str = setting(
+        "standing",
+        "the base in the states: standing (at --base-pose) | sim (a base-only sim's sim/base_state)",
+        choices=BASES,
+    )
+    base_timeout_s: float = setting(
+        0.1,
+        "--base sim: a base state this far behind the robot's tick is stale, the base held where it was [ms]",
+        flag="--base-timeout-ms",
+        scale=1e-3,
+    )
+    # tick 0 of a run waits for these (as the sim's --wait-for): the arm controller's reference starts at
+    # the run's start, and the base sim's script with it; with --base sim also for the base's first state
+    wait_for: list[str] = setting(
+        None,
+        "comma-separated services whose tokens tick 0 waits for (the robot held, no state out); with "
+        "--base sim also the base's first state",
+        parse=comma_list,
+        default_factory=list,
+    )
+    home_q: list[float] | None = setting(
+        None,
+        "--home: the joint angles to move to, 7 values [rad] (default the robot file's home; a scenario's "
+        "start, e.g. --home-q=0,-0.4,...: the = form for a leading minus)",
+        parse=_floats,
     )
 
     def __post_init__(self) -> None:
         if not self.robot_ip:
             raise ServicesError("franka: --robot-ip is required (the robot's FCI address, or franky-sim's)")
+        if self.base not in BASES:
+            raise ServicesError(f"franka: --base {self.base!r}; valid: {', '.join(BASES)}")
+        if not self.base_timeout_s >= CYCLE_S:
+            raise ServicesError(
+                f"franka: --base-timeout-ms must be >= 1 (a robot cycle), got {self.base_timeout_s * 1e3}"
+            )
+        if self.home_q is not None and len(self.home_q) != ARM_JOINTS:
+            raise ServicesError(f"franka: --home-q takes {ARM_JOINTS} joint angles, got {self.home_q}")
         if len(self.base_pose) != 3:
             raise ServicesError(f"franka: --base-pose takes x,y,yaw, got {self.base_pose}")
         if not 0.0 < self.home_dynamics_factor <= 1.0:
@@ -205,7 +257,10 @@ class FrankaService:
             robot = load_robot(cfg.robot_file)
         except SimError as exc:
             raise ServicesError(f"franka: --robot-file: {exc}") from None
-        self.q_home = robot.q_home
+        try:
+            self.q_home = robot.q_home if cfg.home_q is None else robot.check_q(cfg.home_q)
+        except SimError as exc:
+            raise ServicesError(f"franka: --home-q: {exc}") from None
         self._homed = False
         self.arm_model = ArmModel(robot)
         self.mount = Mount(robot.T_base_armbase, robot.T_flange_tool)
@@ -226,7 +281,14 @@ class FrankaService:
         self._torque_age_ms: list[float] = []
         self.counters = {"cycles": 0, "late_cycles": 0, "missed_cycles": 0, "published": 0, "motions": 0}
         self._pub = Publisher(session, bus.key("sim/state"), pb.RobotState, source=SERVICE)
-        self._sub = session.declare_subscriber(bus.key("arm/torque"), self._on_torque)
+        self._standing = BaseAt.standing(cfg.base_pose)
+        self.base_track = BaseTrack(timeout_ticks=int(round(cfg.base_timeout_s / CYCLE_S)))
+        self._task_time_ns = 0  # the newest ArmTorque's (echoed when the base takes the MPC's commands)
+        self._alive: set[str] = set()
+        self._subs = [session.declare_subscriber(bus.key("arm/torque"), self._on_torque)]
+        if cfg.base == "sim":
+            self._subs.append(session.declare_subscriber(bus.key("sim/base_state"), self._on_base_state))
+        self._watch = watch_alive(session, alive_key(bus.robot, "*"), self._on_alive)
 
     # ------------------------------------------------------------ the bus side
 
@@ -237,17 +299,43 @@ class FrankaService:
         with self._lock:
             try:
                 self.path.command(msg.tau, int(msg.for_tick))
+                self._task_time_ns = max(0, int(msg.task_time_ns))
             except Refused as exc:
                 self.last_refusal = str(exc)
                 self.bad.record(f"{exc.reason}@{sample.key_expr}", str(exc))
 
-    def _tick(self, time_ms: int) -> int:
-        """The bus tick of a robot time: ms since the first state of this connection (or of this run: a
-        robot clock that went back starts one too)."""
-        if self._origin_ms is None or time_ms - self._origin_ms < self._last_tick:
-            if self._origin_ms is not None:
-                self._new_run()
+    def _on_base_state(self, sample: zenoh.Sample) -> None:
+        msg = decode_put(sample, pb.BaseState, self.bad, check_base_state)
+        if msg is None:
+            return
+        with self._lock:
+            try:
+                self.base_track.take(msg, self.run_id, self._last_tick)
+            except FrankaError as exc:
+                self.bad.reject(str(sample.key_expr), Rejected("tick_ahead", str(exc)))
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        with self._lock:
+            (self._alive.add if alive else self._alive.discard)(service_of(key))
+
+    def waiting_for(self) -> list[str]:
+        """What tick 0 still waits for (with the lock held): services of --wait-for without a token, and
+        with --base sim the base's first state."""
+        missing = [s for s in self.cfg.wait_for if s not in self._alive]
+        if self.cfg.base == "sim" and not self.base_track.has_state:
+            missing.append("sim/base_state")
+        return missing
+
+    def _tick(self, time_ms: int) -> int | None:
+        """The bus tick of a robot time: ms since the run's first state (or None: the run waits for
+        `waiting_for()`). A new connection, or a robot clock that went back, starts a new run."""
+        if self._origin_ms is not None and time_ms - self._origin_ms < self._last_tick:
+            self._new_run()
+        if self._origin_ms is None:
+            if self.waiting_for():
+                return None
             self._origin_ms, self._last_tick = time_ms, -1
+            self.path.new_clock()
         return time_ms - self._origin_ms
 
     def _new_run(self) -> None:
@@ -259,16 +347,22 @@ class FrankaService:
         self._origin_ms, self._last_tick = None, -1
 
     def _publish(self, fs: FrankaState, tick: int, holding: bool) -> None:
-        base = self.cfg.base_pose
+        base = self._standing
+        if self.cfg.base == "sim":
+            base = self.base_track.at(tick, self.run_id) or base  # tick 0 waited for a base state
+        # a standing or scripted base runs on the robot's time, and so does the task (as the sim's profile
+        # base); a base on the MPC's commands waits for the task: a restarted arm resumes from the newest
+        # torque's task time (as the sim echoes it)
+        mpc = self.base_track.source == "mpc" and self.cfg.base == "sim"
         fill_state_msg(
             self._msg,
             fs,
             tick=tick,
-            base_pose=base,
+            base=base,
             mount=self.mount,
             arm_holding=holding,
             rejected_commands=self.path.counters["refused"],
-            task_time_ns=tick * 1_000_000,  # the base stands: the task runs on the robot's time
+            task_time_ns=self._task_time_ns if mpc else tick * 1_000_000,
         )
         self._pub.put(self._msg)
         self.counters["published"] += 1
@@ -286,6 +380,11 @@ class FrankaService:
         try:
             with self._lock:
                 tick = self._tick(fs.time_ms)
+                if tick is None:  # the run waits: the arm held, nothing out
+                    cyc = self.path.cycle(fs.time_ms, fs.q, fs.qd)
+                    self._motion.set_torque(cyc.tau_sent_nm)
+                    self._last_state = fs
+                    return
                 if tick == self._last_tick:
                     return
                 if self._last_tick >= 0 and tick - self._last_tick > 1:
@@ -379,7 +478,7 @@ class FrankaService:
         fs = franka_state(self._robot.state)
         with self._lock:
             tick = self._tick(fs.time_ms)
-            if tick > self._last_tick:
+            if tick is not None and tick > self._last_tick:
                 self._last_tick, self._last_state = tick, fs
                 self._publish(fs, tick, True)
 
@@ -391,7 +490,9 @@ class FrankaService:
                 robot.join_motion(timeout=1.0)
             except Exception as exc:  # stopping preempts the motion: libfranka says so with an exception
                 log.info("stopped: %s", exc)
-        self._sub.undeclare()
+        for sub in self._subs:
+            sub.undeclare()
+        self._watch.undeclare()
 
     # ------------------------------------------------------------ status
 
@@ -399,12 +500,17 @@ class FrankaService:
         r, fs = self.recovery, self._last_state
         robot = f"; robot {fs.robot_mode}, errors {list(fs.errors) or 'none'}" if fs is not None else ""
         refused = f"; last refused: {self.last_refusal}" if self.last_refusal else ""
-        return f"{self.cfg.robot_ip}: {r.state}{' (' + r.reason + ')' if r.reason else ''}{robot}{refused}"
+        with self._lock:
+            waiting = self.waiting_for() if self._origin_ms is None else []
+        wait = f"; tick 0 waits for {', '.join(waiting)}" if waiting else ""
+        state = f"{r.state}{' (' + r.reason + ')' if r.reason else ''}"
+        return f"{self.cfg.robot_ip}: {state}{robot}{refused}{wait}"
 
     def all_counters(self) -> dict[str, int]:
         with self._lock:
             out = dict(self.counters)
             out.update(self.path.counters)
+            out.update(self.base_track.counters)
             cyc = median_p99(self._cycle_us[-SERIES_KEEP:])
             age = median_p99(self._torque_age_ms[-SERIES_KEEP:])
         out["faults"], out["disconnects"] = self.recovery.faults, self.recovery.disconnects

@@ -8,20 +8,22 @@ before the truth fields existed (then the plain fields were the truth)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from schemas import irmpc_pb2 as pb
+from services.bus.validate import BASE_SOURCES
 from services.errors import ServicesError
 from services.settings import comma_list, setting
 from sim.errors import SimError
 from sim.fidelity import FidelityProfile, load_profile, parse_off
-from sim.physics import SimState
+from sim.physics import SimCore, SimState
 
-CLOCKS: tuple[str, ...] = ("lockstep", "realtime")
-BASE_SOURCES: tuple[str, ...] = ("profile", "mpc", "none")
+CLOCKS: tuple[str, ...] = ("lockstep", "realtime", "robot")
+ARMS: tuple[str, ...] = ("sim", "external")
 ARM_OUTAGES: tuple[str, ...] = ("wait", "hold")
 
 
@@ -31,7 +33,18 @@ class SimServiceConfig:
 
     scenario: str = setting("linear", "linear | spray | inspection | FILE.toml")
     clock: str = setting(
-        "lockstep", "lockstep: wait for the commands of each tick; realtime: 1 kHz wall clock", choices=CLOCKS
+        "lockstep",
+        "lockstep: wait for the commands of each tick; realtime: 1 kHz wall clock; robot (with --arm external): "
+        "one base step per robot cycle seen on sim/state",
+        choices=CLOCKS,
+    )
+    # external: a real arm (the franka service) publishes sim/state; this sim steps its base alone on the
+    # robot's cycles and publishes sim/base_state (services/sim/base_only.py)
+    arm: str = setting(
+        "sim",
+        "sim: the sim's own arm | external: another service has the arm (publishes sim/state); the sim runs "
+        "the base alone (needs --clock robot)",
+        choices=ARMS,
     )
     duration_s: float | None = setting(
         None, "sim time to run [s] (unset: the scenario's; <= 0: until stopped)"
@@ -102,11 +115,20 @@ class SimServiceConfig:
         when it sends the base commands)."""
         if self.wait_for is not None:
             return list(self.wait_for)
-        return ["arm"] + ([self.base_service] if self.base_source == "mpc" else [])
+        base = [self.base_service] if self.base_source == "mpc" else []
+        # an external arm's service defines tick 0 (it waits for this sim): nothing more to wait for here
+        return base if self.arm == "external" else ["arm", *base]
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
             raise ServicesError(f"unknown clock {self.clock!r}; valid: {', '.join(CLOCKS)}")
+        if self.arm not in ARMS:
+            raise ServicesError(f"unknown arm {self.arm!r}; valid: {', '.join(ARMS)}")
+        if (self.arm == "external") != (self.clock == "robot"):
+            raise ServicesError(
+                "--arm external steps the base on the robot's cycles and --clock robot needs an external arm: "
+                f"give both or neither (got --arm {self.arm} --clock {self.clock})"
+            )
         if self.base_source not in BASE_SOURCES:
             raise ServicesError(f"unknown base source {self.base_source!r}; valid: {', '.join(BASE_SOURCES)}")
         if self.arm_outage not in ARM_OUTAGES:
@@ -208,3 +230,119 @@ def true_base_pose(msg: pb.RobotState) -> tuple[float, float, float]:
 def true_ee_pose(msg: pb.RobotState) -> pb.Pose:
     """The true EE pose in the world."""
     return msg.T_world_ee_true if has_truth(msg) else msg.T_world_ee
+
+
+# ---------------------------------------------------------------- the base alone (--arm external)
+
+BASE_CATCH_UP_STEPS = 1000
+"""Base steps at most per robot state: a base sim that joined a robot run late catches up over a few
+states (~40 ms of stepping each) instead of holding the robot's state stream back for seconds."""
+
+
+class BaseFollower:
+    """The base-only sim's stepping, pure (no bus, no clock): the core's base stepped to each robot cycle
+    seen on sim/state, so the base runs on the robot's clock, the bus's one clock (franky-sim's robot time
+    runs slower than the wall's on a loaded host; the arm's physics and the base's stay in step).
+
+    The core's tick is the robot's tick of the current robot run (the franka service's, 0 at its run's
+    first state): `on_robot_state(run_id, tick)` steps the core up to `tick`, at most BASE_CATCH_UP_STEPS a
+    call, each step with `base_for(state)` (the scenario's profile at the state's sim time, as the sim's
+    `--base-source profile`; None for `none`) or, with `commanded`, the newest base command once (the core
+    holds it until its watchdog, as the sim's realtime clock applies one). A new robot run (another
+    run_id) starts the world again: the core back at the scenario's start. The core's arm is never driven:
+    it holds at the start pose (its hold law); nothing reads it, the robot's arm is the franka service's."""
+
+    def __init__(
+        self,
+        core: SimCore,
+        base_for: Callable[[SimState], tuple[float, ...] | None],
+        commanded: bool = False,
+        max_steps: int = BASE_CATCH_UP_STEPS,
+    ) -> None:
+        if max_steps < 1:
+            raise ServicesError(f"max_steps must be >= 1, got {max_steps}")
+        self.core, self._base_for, self.commanded, self.max_steps = core, base_for, commanded, max_steps
+        self.run_id: int | None = None
+        self._cmd: tuple[float, ...] | None = None  # the newest base command, not applied yet
+        self._cmd_for_tick = -1
+        self.counters = {
+            "robot_states": 0,
+            "robot_runs": 0,
+            "base_steps": 0,
+            "catching_up": 0,
+            "robot_states_behind": 0,
+            "base_cmd_stale": 0,
+        }
+
+    def on_base_cmd(self, for_tick: int, cmd: tuple[float, ...]) -> bool:
+        """A base command computed from the robot state of `for_tick`; False (counted) when it is not newer
+        than the one taken last."""
+        if for_tick <= self._cmd_for_tick:
+            self.counters["base_cmd_stale"] += 1
+            return False
+        self._cmd, self._cmd_for_tick = cmd, int(for_tick)
+        return True
+
+    def on_robot_state(self, run_id: int, tick: int) -> SimState | None:
+        """Step the base to the robot's `tick` of run `run_id`; the base's state then, or None when there
+        was nothing to step (a tick the base is at or past already)."""
+        c = self.counters
+        c["robot_states"] += 1
+        if run_id != self.run_id:
+            if self.run_id is not None:
+                self.core.reset()
+                self._cmd, self._cmd_for_tick = None, -1
+            self.run_id = run_id
+            c["robot_runs"] += 1
+        core = self.core
+        if tick <= core.tick:
+            if tick < core.tick:
+                c["robot_states_behind"] += 1
+            return None
+        n = min(tick - core.tick, self.max_steps)
+        if n < tick - core.tick:
+            c["catching_up"] += 1
+        state = core.state
+        for _ in range(n):
+            if self.commanded:
+                cmd, self._cmd = self._cmd, None
+            else:
+                cmd = self._base_for(state)
+            state = core.step(None, cmd)
+        c["base_steps"] += n
+        return state
+
+
+def base_state_msg(
+    state: SimState, msg: pb.BaseState, *, clock_run_id: int, source: str, fidelity: str = "ideal"
+) -> pb.BaseState:
+    """Fill a (reused) BaseState from a SimState of a BaseFollower's core (its tick is the robot's): what
+    the controllers read (`state.meas`, or the truth when the profile senses nothing) and the truth;
+    header.seq and wall time are the publisher's."""
+    msg.header.sim_time_ns = state.sim_time_ns
+    msg.header.wall_time_ns = 0
+    msg.tick = state.tick
+    msg.clock_run_id = clock_run_id
+    x, y, yaw = (float(v) for v in state.base_pose)
+    msg.x_true, msg.y_true, msg.yaw_true = x, y, yaw
+    msg.v_true, msg.omega_true = state.base_v_mps, state.base_omega_radps
+    msg.v_lateral_true = state.base_v_lateral_mps
+    m = state.meas
+    if m is None:
+        msg.x, msg.y, msg.yaw = x, y, yaw
+        msg.v, msg.omega, msg.v_lateral = state.base_v_mps, state.base_omega_radps, state.base_v_lateral_mps
+        msg.acc_v, msg.acc_omega = state.base_acc_v_mps2, state.base_acc_omega_radps2
+        msg.acc_lateral = state.base_acc_lateral_mps2
+        msg.pose_cov[:] = ()
+    else:
+        msg.x, msg.y, msg.yaw = (float(v) for v in m.base_pose)
+        msg.v, msg.omega, msg.v_lateral = m.base_v_mps, m.base_omega_radps, m.base_v_lateral_mps
+        msg.acc_v, msg.acc_omega = m.base_acc_v_mps2, m.base_acc_omega_radps2
+        msg.acc_lateral = m.base_acc_lateral_mps2
+        msg.pose_cov[:] = () if m.base_pose_cov is None else m.base_pose_cov.ravel().tolist()
+    msg.holding = state.base_holding
+    msg.rejected_commands = state.rejected_commands
+    msg.contacts = state.contacts
+    msg.source = source
+    msg.fidelity = fidelity
+    return msg

@@ -42,6 +42,9 @@ fields and the truth (`*_true`). With the `timing` component, every torque and b
 through the core's LateLink (`arm_link`, `base_link`) after the lockstep wait: it may apply a few ticks
 later than the lockstep's own delay (seeded, so lockstep runs still repeat).
 
+With `--arm external --clock robot` another service has the arm (the franka service publishes sim/state):
+the sim runs its base alone on the robot's cycles and publishes sim/base_state (services/sim/base_only.py).
+
 Base commands: `--base-source profile` (default) applies the scenario's scripted (v, ω) profile inside
 the sim each tick (no MPC); `mpc` takes `mpc/cmd_vel`; `none` leaves the base
 at rest. Commands are taken as services/bus/validate.py says (the encoding names the type, 7 finite torques,
@@ -105,6 +108,7 @@ from services.bus.validate import (
 )
 from services.errors import ServicesError
 from services.settings import add_settings_arguments, settings_from_args
+from services.sim import base_only
 from services.sim.clock import HOLD, Decision, LockstepClock, RealtimeClock, Step, Wait
 from services.sim.core import SimServiceConfig, state_to_msg, true_base_pose, true_ee_pose
 from sim.checkpoint import read_checkpoint, restore_checkpoint, write_checkpoint
@@ -600,6 +604,8 @@ def main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     cfg = config_from_args(args)
     bus = BusConfig.from_args(args)
+    if cfg.arm == "external":  # a real arm publishes sim/state: the base alone, on the robot's clock
+        return base_only.main(cfg, bus)
     stop = Shutdown.install()
     with open_session(bus) as session:
         svc = SimService(session, bus, cfg, stop)

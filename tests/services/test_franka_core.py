@@ -11,6 +11,8 @@ import pytest
 from schemas import irmpc_pb2 as pb
 from services.franka.core import (
     TAU_MAX_NM,
+    BaseAt,
+    BaseTrack,
     FrankaError,
     FrankaLimits,
     Mount,
@@ -60,7 +62,7 @@ def test_state_maps_to_the_bus_contract():
         pb.RobotState(),
         fs,
         tick=7,
-        base_pose=(1.0, 2.0, np.pi / 2),
+        base=BaseAt.standing((1.0, 2.0, np.pi / 2)),
         mount=mount,
         arm_holding=True,
         rejected_commands=3,
@@ -216,3 +218,70 @@ def test_the_service_model_is_the_robot_files_dynamics():
         np.testing.assert_allclose(model.mass(q), M[np.ix_(vadr, vadr)], atol=1e-9)
         np.testing.assert_allclose(model.gravity(q), d.qfrc_bias[vadr], atol=1e-9)
     assert np.abs(model.gravity(np.zeros(7))).max() > 1.0  # gravity loads the shoulder at the zero pose
+
+
+def _base_state(tick: int, run_id: int = 7, **kw) -> pb.BaseState:
+    fields = dict(
+        tick=tick,
+        clock_run_id=run_id,
+        x=1.0,
+        y=2.0,
+        yaw=np.pi / 2,
+        v=0.1,
+        omega=0.2,
+        v_lateral=0.01,
+        x_true=1.001,
+        y_true=2.0,
+        yaw_true=np.pi / 2,
+        v_true=0.1,
+        omega_true=0.2,
+        v_lateral_true=0.01,
+        source="profile",
+    )
+    fields.update(kw)
+    return pb.BaseState(**fields)
+
+
+def test_a_base_sims_state_is_moved_on_to_the_robots_tick_and_held_when_stale():
+    track = BaseTrack(timeout_ticks=100)
+    assert track.at(5, 7) is None and not track.has_state
+    assert track.take(_base_state(10), run_id=7, robot_tick=11)
+    b = track.at(12, 7)  # 2 ms on at v = 0.1 m/s forward (world +y at yaw 90°), 0.01 m/s sideways (-x)
+    np.testing.assert_allclose(b.pose, (1.0 - 0.01 * 0.002, 2.0 + 0.1 * 0.002, np.pi / 2 + 0.2 * 0.002))
+    np.testing.assert_allclose(b.pose_true[0], 1.001 - 0.01 * 0.002)
+    assert (b.v_mps, b.omega_radps, b.v_lateral_mps) == (0.1, 0.2, 0.01) and not b.holding
+    # older than the one held: not taken
+    assert not track.take(_base_state(9), run_id=7, robot_tick=12)
+    assert track.counters["base_states_older"] == 1
+    # ahead of the robot (of its run): refused with both ticks named
+    with pytest.raises(FrankaError, match="tick 20 is ahead of the robot's tick 12"):
+        track.take(_base_state(20), run_id=7, robot_tick=12)
+    # stale: standing where it was, holding
+    s = track.at(10 + 101, 7)
+    assert s.pose == (1.0, 2.0, np.pi / 2) and s.v_mps == 0.0 and s.holding
+    assert track.counters["base_stale_ticks"] == 1
+    # another robot run's state (a reconnect): the base standing there, not moved on, not stale
+    o = track.at(3, 8)
+    assert o.pose == (1.0, 2.0, np.pi / 2) and o.v_mps == 0.0 and not o.holding
+
+
+def test_the_state_carries_the_base_sims_base_and_the_ee_through_it():
+    fs = franka_state(fake_state())
+    track = BaseTrack()
+    track.take(_base_state(7), run_id=7, robot_tick=7)
+    msg = fill_state_msg(
+        pb.RobotState(),
+        fs,
+        tick=7,
+        base=track.at(7, 7),
+        mount=Mount(),
+        arm_holding=False,
+        rejected_commands=0,
+        task_time_ns=7_000_000,
+    )
+    assert (msg.base_x, msg.base_y, msg.base_v, msg.base_omega) == (1.0, 2.0, 0.1, 0.2)
+    assert msg.base_x_true == 1.001 and msg.base_v_lateral == 0.01
+    # the flange at (0.5, 0, 0.6) in the arm base; the base turned 90°: the EE 0.5 m along world +y
+    np.testing.assert_allclose((msg.T_world_ee.x, msg.T_world_ee.y), (1.0, 2.5), atol=1e-12)
+    np.testing.assert_allclose(msg.T_world_ee_true.x, 1.001, atol=1e-12)
+    assert BaseAt.standing((0.0, 0.0, 0.0)).fidelity == msg.fidelity == "franka"

@@ -343,3 +343,86 @@ def test_the_arm_controller_tracks_through_the_franka_service_and_its_loss_holds
 
 def _xyz(p: pb.Pose) -> tuple[float, float, float]:
     return (p.x, p.y, p.z)
+
+
+def test_the_arm_controller_tracks_linear_with_the_base_simulated_recorded_and_replayed(tmp_path):
+    """The acceptance run: franky-sim on loopback, the franka service (`--base sim`), the sim base-only
+    (`--arm external --clock robot`, the linear scenario's scripted base), the arm controller (`--scenario
+    linear`, unchanged) and the recorder, over Zenoh. 10 s of robot time along linear's EE path with the
+    base driving; the EE error from the robot's own state (O_T_EE through the simulated base); the run
+    recorded and replayed (`irmpc replay`'s function, to an .rrd)."""
+    from services.replay import read_recording, replay
+    from sim.scenario import load_scenario
+    from tests.services.loop_procs import recorder_cmd
+
+    sc = load_scenario("linear")
+    q_start = ",".join(repr(float(v)) for v in sc.q_start)
+    bus, host, out = peer_bus(), loopback_host(), tmp_path / "real_arm.mcap"
+    franka_args = (
+        *("--home", "--home-dynamics-factor", "0.3", f"--home-q={q_start}"),
+        *("--base", "sim", "--wait-for", "arm,sim,recorder"),
+    )
+    base_cmd = [
+        "services.registry",
+        "sim",
+        *bus.connect_args(),
+        *("--arm", "external", "--clock", "robot", "--scenario", "linear", "--duration-s", "0"),
+    ]
+    arm_cmd = ["services.registry", "arm", *bus.connect_args(), "--scenario", "linear", "--task-needs", ""]
+    with franky_sim(host), franka(bus, host, *franka_args), open_session(bus.config()) as session:
+        arm = Arm(session, bus)
+        try:
+            with (
+                start(base_cmd, ready="irmpc sim: ready", timeout_s=60.0, name="base sim") as base_proc,
+                start(recorder_cmd(bus, out), ready="irmpc recorder: ready", timeout_s=60.0) as rec,
+                start(arm_cmd, ready="irmpc arm: ready", timeout_s=60.0, name="arm"),
+            ):
+                first = arm.newest()
+                assert first.tick < 50, (
+                    f"tick 0 waited for the arm, the base sim and the recorder: {first.tick}"
+                )
+                arm.ticks_after(first.tick, 10_200, timeout_s=120.0)
+                rec.stop()
+                base_proc.stop()
+                base_summary = base_proc.json_out()
+        finally:
+            arm.close()
+    rec_ = read_recording(out)
+    states = [s for s in rec_.get("sim/state") if s.header.run_id == first.header.run_id]
+    torques = {t.for_tick: t for t in rec_.get("arm/torque")}
+    bases = rec_.get("sim/base_state")
+    # the base's start state (of no robot run yet, 0) until the run began, then one per robot state
+    assert {b.clock_run_id for b in bases} == {0, first.header.run_id}
+    bases = [b for b in bases if b.clock_run_id == first.header.run_id]
+    by_tick = {s.tick: s for s in states}
+    ticks = [t for t in sorted(torques) if t in by_tick and t <= 10_000]
+    assert ticks[-1] - ticks[0] >= 9_900, (ticks[0], ticks[-1])
+    ref = np.array(
+        [
+            [torques[t].T_world_ee_ref.x, torques[t].T_world_ee_ref.y, torques[t].T_world_ee_ref.z]
+            for t in ticks
+        ]
+    )
+    ee = np.array([_xyz(by_tick[t].T_world_ee) for t in ticks])
+    err_m = np.linalg.norm(ref - ee, axis=1)
+    # the base drove: linear's profile, 0.1 m/s from 4 s, 0.7 m by 10 s; its state on the robot's ticks
+    s_end = by_tick[ticks[-1]]
+    assert s_end.base_x - states[0].base_x > 0.5 and abs(s_end.base_v - 0.1) < 0.01
+    assert all(s.task_time_ns == s.header.sim_time_ns for s in states)
+    assert ee[:, 0].max() - ee[:, 0].min() > 0.5, "the EE went along the path"
+    rms_mm = float(np.sqrt(np.mean(err_m**2)) * 1e3)
+    held = sum(s.arm_holding for s in states if ticks[0] <= s.tick <= ticks[-1])
+    a, z = states[0], states[-1]
+    pace = (z.header.sim_time_ns - a.header.sim_time_ns) / max(
+        z.header.wall_time_ns - a.header.wall_time_ns, 1
+    )
+    print(
+        f"EE error from the robot's state, base moving ({s_end.base_x - states[0].base_x:.3f} m): rms "
+        f"{rms_mm:.2f} mm, max {err_m.max() * 1e3:.2f} mm, p99 {np.percentile(err_m, 99) * 1e3:.2f} mm over "
+        f"{len(ticks)} ticks ({held} held); robot time {pace:.2f}x the wall's; base sim counters "
+        f"{base_summary['counters']}"
+    )
+    assert rms_mm < 15.0
+    summary = replay(out, rrd=tmp_path / "real_arm.rrd", urdf=None)
+    assert summary.messages["sim/state"] >= 10_000 and summary.messages["sim/base_state"] >= len(bases)
+    assert (tmp_path / "real_arm.rrd").stat().st_size > 0
