@@ -17,6 +17,7 @@ from services.bus.validate import (
     StateSequence,
     check_arm_torque,
     check_base_cmd,
+    check_base_state,
     check_ee_horizon,
     check_encoding,
     check_joint_plan,
@@ -212,3 +213,27 @@ def test_a_consumer_cut_off_for_a_while_takes_the_stream_again_but_one_stray_sta
     assert seq.check(42, 3104) == "resync"
     assert seq.check(42, 3105) == "next"
     assert reason(seq.check, 42, 102) == "tick_behind"
+
+
+def test_base_state_from_a_base_only_sim():
+    from schemas.examples import example
+
+    check_base_state(example("sim/base_state"))
+    cases = [
+        ({"v": math.nan}, "not_finite", "base[3]"),
+        ({"x_true": math.inf}, "not_finite", "base truth[0]"),
+        ({"yaw": 1e300}, "huge", "base[2]"),
+        ({"source": "wheels"}, "bad_value", "valid: profile, mpc, none"),
+    ]
+    for change, reason, named in cases:
+        msg = example("sim/base_state")
+        for k, v in change.items():
+            setattr(msg, k, v)
+        with pytest.raises(Rejected) as err:
+            check_base_state(msg)
+        assert err.value.reason == reason and named in err.value.detail, (change, err.value.detail)
+    msg = example("sim/base_state")
+    msg.pose_cov[:] = [1.0, 0.0]
+    with pytest.raises(Rejected, match="base_pose_cov has 2 values"):
+        check_base_state(msg)
+    assert ContentCheck()("irmpc/r/sim/base_state", msg).startswith("length")
