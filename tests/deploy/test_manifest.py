@@ -205,17 +205,21 @@ def test_restart_policies():
 
 
 def test_real_arm_manifest_puts_the_franka_service_in_the_sims_place(tmp_path):
-    """deploy/manifests/real_arm.toml (#19): the franka service and the arm controller on the robot computer
-    (the 1 kHz loop on one host), no sim; every child's flags parse with its service's own parser."""
+    """deploy/manifests/real_arm.toml (#19): the franka service (the arm), the base-only sim (the base) and the
+    arm controller on the robot computer (the 1 kHz loop on one host); every child's flags parse with its
+    service's own parser."""
     from services.registry import load, service_parser
 
     m = load_manifest(MANIFESTS / "real_arm.toml", run_dir=tmp_path)
     assert {h: set(x.services) for h, x in m.hosts.items()} == {
-        "robot": {"router", "franka", "arm"},
+        "robot": {"router", "franka", "sim", "arm"},
         "workstation": {"recorder"},
     }
     franka = m.service_args["franka"]
     assert franka[franka.index("--realtime-config") + 1] == "enforce" and "--robot-ip" in franka
+    assert franka[franka.index("--base") + 1] == "sim"
+    sim = m.service_args["sim"]
+    assert sim[sim.index("--arm") + 1] == "external" and sim[sim.index("--clock") + 1] == "robot"
     assert m.supervise.restart == "never"
     for host in m.hosts:
         for child in make_plan(m, host).children:

@@ -411,7 +411,9 @@ def test_the_arm_controller_tracks_linear_with_the_base_simulated_recorded_and_r
     assert all(s.task_time_ns == s.header.sim_time_ns for s in states)
     assert ee[:, 0].max() - ee[:, 0].min() > 0.5, "the EE went along the path"
     rms_mm = float(np.sqrt(np.mean(err_m**2)) * 1e3)
-    held = sum(s.arm_holding for s in states if ticks[0] <= s.tick <= ticks[-1])
+    driven = np.array([not by_tick[t].arm_holding for t in ticks])
+    driven_rms_mm = float(np.sqrt(np.mean(err_m[driven] ** 2)) * 1e3)
+    held = int((~driven).sum())
     a, z = states[0], states[-1]
     pace = (z.header.sim_time_ns - a.header.sim_time_ns) / max(
         z.header.wall_time_ns - a.header.wall_time_ns, 1
@@ -419,9 +421,13 @@ def test_the_arm_controller_tracks_linear_with_the_base_simulated_recorded_and_r
     print(
         f"EE error from the robot's state, base moving ({s_end.base_x - states[0].base_x:.3f} m): rms "
         f"{rms_mm:.2f} mm, max {err_m.max() * 1e3:.2f} mm, p99 {np.percentile(err_m, 99) * 1e3:.2f} mm over "
-        f"{len(ticks)} ticks ({held} held); robot time {pace:.2f}x the wall's; base sim counters "
+        f"{len(ticks)} ticks ({held} held; rms {driven_rms_mm:.2f} mm over the driven ones); robot time {pace:.2f}x the wall's; base sim counters "
         f"{base_summary['counters']}"
     )
+    # the sim alone tracks linear within 1 mm (test_loop_integration); here the error is the arm watchdog's:
+    # on a loaded host (load 6 on 2 cores) torques come late for 10-20 % of the ticks, and each hold lets
+    # the EE fall behind the 0.1 m/s path by up to ~10 mm (a 100 ms burst). 15 mm RMS, as with a standing
+    # base, bounds that and fails a base out of step with the arm's time (1 s off: 100 mm)
     assert rms_mm < 15.0
     summary = replay(out, rrd=tmp_path / "real_arm.rrd", urdf=None)
     assert summary.messages["sim/state"] >= 10_000 and summary.messages["sim/base_state"] >= len(bases)
