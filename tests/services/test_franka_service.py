@@ -381,7 +381,16 @@ def test_the_arm_controller_tracks_linear_with_the_base_simulated_recorded_and_r
                 assert first.tick < 50, (
                     f"tick 0 waited for the arm, the base sim and the recorder: {first.tick}"
                 )
+                # a malformed base state mid-run: refused by the franka service, named, counted; the run goes on
+                bad = pb.BaseState(tick=first.tick, clock_run_id=first.header.run_id, v=float("nan"))
+                Publisher(session, bus.key("sim/base_state"), pb.BaseState, source="test").put(bad)
                 arm.ticks_after(first.tick, 10_200, timeout_s=120.0)
+                arm.wait(
+                    lambda: any(k.startswith("bad_input/not_finite@") for k in arm.status.counters),
+                    15.0,
+                    "the malformed base state counted",
+                )
+                franka_counters = dict(arm.status.counters)
                 rec.stop()
                 base_proc.stop()
                 base_summary = base_proc.json_out()
@@ -421,8 +430,9 @@ def test_the_arm_controller_tracks_linear_with_the_base_simulated_recorded_and_r
     print(
         f"EE error from the robot's state, base moving ({s_end.base_x - states[0].base_x:.3f} m): rms "
         f"{rms_mm:.2f} mm, max {err_m.max() * 1e3:.2f} mm, p99 {np.percentile(err_m, 99) * 1e3:.2f} mm over "
-        f"{len(ticks)} ticks ({held} held; rms {driven_rms_mm:.2f} mm over the driven ones); robot time {pace:.2f}x the wall's; base sim counters "
-        f"{base_summary['counters']}"
+        f"{len(ticks)} ticks ({held} held; rms {driven_rms_mm:.2f} mm over the driven ones); robot time {pace:.2f}x the wall's; "
+        f"franka: base_states {franka_counters['base_states']}, base_stale_ticks {franka_counters['base_stale_ticks']}; "
+        f"base sim: {base_summary['counters']}"
     )
     # the sim alone tracks linear within 1 mm (test_loop_integration); here the error is the arm watchdog's:
     # on a loaded host (load 6 on 2 cores) torques come late for 10-20 % of the ticks, and each hold lets
