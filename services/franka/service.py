@@ -340,10 +340,12 @@ class FrankaService:
 
     def _new_run(self) -> None:
         """A new connection (the robot or its simulator may have restarted; its clock with it) is a new run:
-        a new run_id (consumers reset on it), ticks from 0, the old run's command dropped."""
+        a new run_id (consumers reset on it), ticks from 0 (once `waiting_for()` is clear again), the old
+        run's command and its task time dropped (a base sim starts its base again on the new run_id)."""
         self.run_id = time.time_ns()
         self._msg.header.run_id = self.run_id
         self.path.new_run()
+        self._task_time_ns = 0
         self._origin_ms, self._last_tick = None, -1
 
     def _publish(self, fs: FrankaState, tick: int, holding: bool) -> None:
