@@ -16,6 +16,9 @@ What each service needs (DESIGN.md, "Processes and the bus"):
      │             └──ee_horizon──► irm ◄──query── mpc ──cmd_vel──► sim
      └──state──────────────────────────────────────► mpc
     recorder: everything
+
+    a real arm (deploy/manifests/real_arm.toml): franka in the sim's arm place, the sim base-only
+    franka ──state──► arm, mpc, irm, sim ──base_state──► franka ◄──torque── arm
 """
 
 from __future__ import annotations
