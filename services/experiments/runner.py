@@ -58,9 +58,10 @@ LOCKSTEP_STALL_S = 120.0
 """Lockstep: a live service silent this long [s] fails the run (the sim's --tick-timeout-ms, the planners'
 --lockstep-stall-s); shorter waits never step on without it."""
 SCENARIOS: tuple[str, ...] = ("linear", "spray", "inspection")
-MOVING_BASE_KINDS: tuple[str, ...] = ("skid_steer", "diff_drive")
-"""Base kinds the sim drives and the planners model (the unicycle); another robot's base stands still
-(`--planner fixed`) until its model lands (the omnidirectional one: #18)."""
+UNICYCLE_KINDS: tuple[str, ...] = ("skid_steer", "diff_drive")
+UNICYCLE_PLANNERS: tuple[str, ...] = ("offset",)
+"""Planners that are a unicycle's law (services/planner/simple.py): refused on another base kind. The MPC
+(irm-grid, irm-learned) and the whole-body baseline plan every base kind (services/planning/dynamics.py)."""
 SERVICE_MODULE = "services.registry"
 SIM_CHECKPOINT = "sim.ckpt.npz"
 REPLAY_FILE = "run.rrd"  # the replay of run.mcap: removed when a run starts, written from the new one
@@ -288,10 +289,10 @@ def robot_arg(spec: str | None) -> str | None:
 
 def check_base_kind(robot: Robot, planner: str) -> None:
     """ServicesError when `planner` would move a base whose kind the sim and the planners do not model."""
-    if robot.base.kind not in MOVING_BASE_KINDS and planner != "fixed":
+    if robot.base.kind not in UNICYCLE_KINDS and planner in UNICYCLE_PLANNERS:
         raise ServicesError(
-            f"robot {robot.name}: its base is {robot.base.kind!r}; the sim's base and the planners' models "
-            f"are the unicycle of {', '.join(MOVING_BASE_KINDS)} bases so far: run it with --planner fixed"
+            f"robot {robot.name}: its base is {robot.base.kind!r}; planner {planner!r} is a unicycle's law, for "
+            f"{', '.join(UNICYCLE_KINDS)} bases: run it with irm-grid, irm-learned, wholebody or fixed"
         )
 
 
