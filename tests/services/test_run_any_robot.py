@@ -1,7 +1,6 @@
 """`irmpc run --robot R` for robots other than the Panda (#18): the Tiago end to end over the bus, the UR5
-(6 joints) with its base standing still (its omnidirectional base model is not in the sim and the MPC
-yet), the 6-joint arm's controller without a null space, a map of another robot refused by the IRM
-service."""
+(6 joints) on its omnidirectional base with the IRM MPC and with its base standing still, the 6-joint
+arm's controller without a null space, a map of another robot refused by the IRM service."""
 
 from __future__ import annotations
 
@@ -15,10 +14,12 @@ import re
 import numpy as np
 import pytest
 import torch
+from mcap.reader import make_reader
 
 from irm_model.grid import GridMap
 from irm_model.sampling import build_grid
 from irm_model.storage import save_grid
+from schemas import irmpc_pb2 as pb
 from services.arm.core import ArmController, ArmMeasurement
 from services.cli import main
 from services.errors import ServicesError
@@ -69,6 +70,37 @@ def test_the_in_process_runner_equals_the_tiago_s_distributed_run(tiago_run, tia
     assert figure_differences(mine, tiago_run, 1e-9, skip={"solve_ms_median", "solve_ms_p99"}) == []
 
 
+@pytest.fixture(scope="module")
+def ur5_map(tmp_path_factory):
+    torch.manual_seed(0)
+    ur5 = load_robot("ur5_omni")
+    path = tmp_path_factory.mktemp("ur5") / "grid-ur5_omni.npz"
+    save_grid(GridMap.from_build(build_grid(tiny_build_config(200_000), ur5), ur5.model_hash), path)
+    return path
+
+
+def test_irmpc_run_drives_the_ur5_on_its_omni_base_with_the_irm_mpc(ur5_map, tmp_path, capsys):
+    """The MPC plans (vx, vy, ω) for the UR5's omnidirectional base and the sim's omni base follows it."""
+    argv = ["run", "--robot", "ur5_omni", "--scenario", "linear", "--planner", "irm-grid"]
+    argv += ["--map", str(ur5_map), "--duration-s", "2", "--no-rrd", "--json", "--out", str(tmp_path)]
+    assert main(argv) == 0
+    figures = json.loads(capsys.readouterr().out)
+    assert figures["success"] is True and figures["ticks"] == 2001
+    assert figures["ee_pos_max_m"] < 1e-4  # an ideal plant: micrometres, as the Panda's
+    assert figures["base_path_m"] > 0.05 and figures["plan_fallbacks"] == {"none": 41}
+    vy = []
+    with open(tmp_path / "linear" / "irm-grid" / "run.mcap", "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            if channel.topic.endswith("mpc/cmd_vel"):
+                cmd = pb.BaseCmd()
+                cmd.ParseFromString(message.data)
+                vy.append(cmd.vy)
+    assert len(vy) == 41 and max(abs(v) for v in vy) > 1e-3  # it drives sideways too
+    print(
+        f"UR5 omni, 2 s: EE RMS {figures['ee_pos_rms_m'] * 1e6:.2f} um, base path {figures['base_path_m']:.3f} m"
+    )
+
+
 def test_irmpc_run_drives_the_ur5_s_six_joints_with_its_base_standing(tmp_path, capsys):
     argv = ["run", "--robot", "ur5_omni", "--scenario", "linear", "--planner", "fixed"]
     argv += ["--duration-s", "2", "--no-rrd", "--json", "--out", str(tmp_path)]
@@ -79,11 +111,13 @@ def test_irmpc_run_drives_the_ur5_s_six_joints_with_its_base_standing(tmp_path, 
     assert figures["base_path_m"] < 1e-3  # held by its velocity servo at zero: the arm's reaction, µm
 
 
-def test_a_base_the_planners_do_not_model_is_refused_before_anything_runs(tmp_path, capsys):
+def test_a_unicycle_planner_on_an_omni_base_is_refused_before_anything_runs(tmp_path, capsys):
     assert (
         main(["run", "--robot", "ur5_omni", "--planner", "offset", "--no-rrd", "--out", str(tmp_path)]) == 2
     )
-    assert re.search(r"ur5_omni: its base is 'omni'.*--planner fixed", capsys.readouterr().err)
+    assert re.search(
+        r"ur5_omni: its base is 'omni'; planner 'offset' is a unicycle's law", capsys.readouterr().err
+    )
     assert not (tmp_path / "linear").exists()
 
 
