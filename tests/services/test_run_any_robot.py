@@ -34,13 +34,18 @@ from tests.figures import figure_differences
 from tests.maps import tiny_build_config
 
 
+def tiny_map(name: str, tmp_path_factory):
+    """A tiny map of robot `name` (200k samples, seeded): enough cells along linear's start for a run."""
+    torch.manual_seed(0)
+    robot = load_robot(name)
+    path = tmp_path_factory.mktemp(name) / f"grid-{name}.npz"
+    save_grid(GridMap.from_build(build_grid(tiny_build_config(200_000), robot), robot.model_hash), path)
+    return path
+
+
 @pytest.fixture(scope="module")
 def tiago_map(tmp_path_factory):
-    torch.manual_seed(0)
-    tiago = load_robot("tiago")
-    path = tmp_path_factory.mktemp("tiago") / "grid-tiago.npz"
-    save_grid(GridMap.from_build(build_grid(tiny_build_config(200_000), tiago), tiago.model_hash), path)
-    return path
+    return tiny_map("tiago", tmp_path_factory)
 
 
 @pytest.fixture(scope="module")
@@ -72,11 +77,7 @@ def test_the_in_process_runner_equals_the_tiago_s_distributed_run(tiago_run, tia
 
 @pytest.fixture(scope="module")
 def ur5_map(tmp_path_factory):
-    torch.manual_seed(0)
-    ur5 = load_robot("ur5_omni")
-    path = tmp_path_factory.mktemp("ur5") / "grid-ur5_omni.npz"
-    save_grid(GridMap.from_build(build_grid(tiny_build_config(200_000), ur5), ur5.model_hash), path)
-    return path
+    return tiny_map("ur5_omni", tmp_path_factory)
 
 
 def test_irmpc_run_drives_the_ur5_on_its_omni_base_with_the_irm_mpc(ur5_map, tmp_path, capsys):
