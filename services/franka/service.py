@@ -101,6 +101,7 @@ SERVICE = "franka"
 log = logging.getLogger("irmpc.franka")
 REALTIME_CONFIGS: tuple[str, ...] = ("enforce", "ignore")
 BASES: tuple[str, ...] = ("standing", "sim")
+HOME_TOLERANCE_RAD = 0.05  # the home move's end, per joint: further off, it stopped short (homed again)
 _IDLE_PUBLISH_S = 0.01  # in a fault the robot's state goes out at 100 Hz (the arm controller sees it hold)
 
 
@@ -429,6 +430,12 @@ class FrankaService:
             self.q_home.tolist(), relative_dynamics_factor=self.cfg.home_dynamics_factor
         )
         self._robot.move(motion)
+        q = np.asarray(self._robot.current_joint_positions, dtype=np.float64)
+        off = float(np.max(np.abs(q - self.q_home)))
+        if off > HOME_TOLERANCE_RAD:  # stopped short (a reflex, a fault): the recovery homes again
+            raise ServicesError(
+                f"franka: the home move ended {off:.3f} rad from home (at most {HOME_TOLERANCE_RAD})"
+            )
         self._homed = True
 
     def _start_motion(self) -> None:
@@ -464,6 +471,7 @@ class FrankaService:
             elif action == "recover":
                 self.recovery.tried(now)
                 self._robot.recover_from_errors()
+                self._go_home()  # a fault during the home move: home again before torque control
                 self._start_motion()
                 self.recovery.running(time.monotonic())
             elif action == "none":
