@@ -1,19 +1,21 @@
 """`wholebody`: the paper's baseline, a whole-body kinematic MPC after OCS2's mobile-manipulator example.
 
-The model (`wholebody_model.py`) is OCS2's wheel-based mobile manipulator: state (x, y, yaw, q_1..7),
-input (v, ω, q̇_1..7), a unicycle base carrying the 7-DoF arm. The cost is OCS2's, term for term
-(ocs2_robotic_examples/ocs2_mobile_manipulator, `MobileManipulatorInterface.cpp` and `config/*/task.info`):
+The model (`wholebody_model.py`) is OCS2's wheel-based mobile manipulator: state (x, y, yaw, q_1..n),
+input (v, ω, q̇_1..n), a unicycle base carrying the robot's arm of n joints (7 on the Panda, 6 on the UR5).
+The cost is OCS2's, term for term (ocs2_robotic_examples/ocs2_mobile_manipulator,
+`MobileManipulatorInterface.cpp` and `config/*/task.info`):
 
     J = Σ_{k=0}^{N-1} dt [½ μ_p ‖p_ee,k − p_ref,k‖² + ½ μ_o ‖e_rot,k‖² + ½ u_kᵀ R u_k]
         + ½ μ_p,f ‖p_ee,N − p_ref,N‖² + ½ μ_o,f ‖e_rot,N‖²
 
 (`QuadraticPenalty(μ)` is ½ μ h²; `QuadraticInputCost` is ½ uᵀRu; the `finalEndEffector` term is not
 scaled by dt). Weights (task.info, `endEffector`/`finalEndEffector` and `inputCost.R`): μ_p = 10,
-μ_o = 5, R = 1e-2 · diag(5, 5 | 1 × 7) for (v, ω | q̇). Constraints, hard in the QP: joint position
-limits (URDF, less a margin), joint velocity limits (URDF; OCS2's 2.175 / 2.61 rad/s are the same
-numbers), base |v| ≤ v_max and |ω| ≤ ω_max (the Scout's, `BaseSpec`) and per-step changes of v and ω
-bounded by the base's acceleration limits (the same as the base MPC's). Where this departs from OCS2 it
-says so in `WEIGHT_CHANGES` (weights) and `FORMULATION_CHANGES` (everything else).
+μ_o = 5, R = 1e-2 · diag(5, 5 | 1 × n) for (v, ω | q̇) (`r_arm`: one weight per joint of the robot; left
+out, 0.01 each). Constraints, hard in the QP: joint position limits (URDF, less a margin), joint velocity
+limits (URDF; on the Panda OCS2's 2.175 / 2.61 rad/s are the same numbers), base |v| ≤ v_max and
+|ω| ≤ ω_max (the Scout's, `BaseSpec`) and per-step changes of v and ω bounded by the base's acceleration
+limits (the same as the base MPC's). Where this departs from OCS2 it says so in `WEIGHT_CHANGES`
+(weights) and `FORMULATION_CHANGES` (everything else).
 
 Solver: sequential quadratic programming as a real-time iteration (RTI). Each tick takes the previous
 input plan shifted to the current time as the nominal, rolls the model out from the measured state,
@@ -52,8 +54,6 @@ import numpy as np
 
 from services.planner.errors import PlannerError
 from services.planner.wholebody_model import (
-    N_ARM,
-    NX,
     WholeBodyKinematics,
     base_inputs,
     rollout,
@@ -78,7 +78,7 @@ OCS2_WEIGHTS: dict[str, Any] = {
     "final_mu_position": 10.0,
     "final_mu_orientation": 5.0,
     "r_base": (0.05, 0.05),
-    "r_arm": (0.01,) * 7,
+    "r_arm": 0.01,  # per joint: OCS2's arm scaling 1e-2 x 1.0 for each joint, whatever the joint count
 }
 
 # Every weight that differs from OCS2's task.info, as (name, OCS2 value, ours, why). Empty: none changed.
@@ -111,7 +111,7 @@ class WholeBodyConfig:
     final_mu_position: float = OCS2_WEIGHTS["final_mu_position"]
     final_mu_orientation: float = OCS2_WEIGHTS["final_mu_orientation"]
     r_base: tuple[float, float] = OCS2_WEIGHTS["r_base"]  # input weights on (v [m/s], ω [rad/s])
-    r_arm: tuple[float, ...] = OCS2_WEIGHTS["r_arm"]  # input weights on q̇ [rad/s], 7 joints
+    r_arm: tuple[float, ...] | None = None  # input weights on q̇ [rad/s], one per joint; None: 0.01 each
     r_base_vy: float = OCS2_WEIGHTS["r_base"][0]  # on an omni base's vy [m/s] (as on v; OCS2 has no vy)
     base_kind: str | None = None  # "skid_steer" | "diff_drive" (unicycle) | "omni"; None: the robot's
     v_max_mps: float | None = None
@@ -134,10 +134,15 @@ class WholeBodyConfig:
             if not getattr(self, name) >= 0:
                 raise PlannerError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         object.__setattr__(self, "r_base", tuple(float(r) for r in self.r_base))
-        object.__setattr__(self, "r_arm", tuple(float(r) for r in self.r_arm))
-        if len(self.r_base) != 2 or len(self.r_arm) != 7:
-            raise PlannerError(f"r_base needs 2 weights (v, ω) and r_arm 7, got {self.r_base}, {self.r_arm}")
-        if not all(r > 0 for r in (*self.r_base, *self.r_arm, self.r_base_vy)):
+        if len(self.r_base) != 2:
+            raise PlannerError(f"r_base needs 2 weights (v, ω), got {self.r_base}")
+        if self.r_arm is not None:  # its length is checked against the robot's joints (`arm_weights`)
+            object.__setattr__(self, "r_arm", tuple(float(r) for r in self.r_arm))
+            if not self.r_arm:
+                raise PlannerError(
+                    "r_arm needs one weight per arm joint, got none; leave it out for 0.01 each"
+                )
+        if not all(r > 0 for r in (*self.r_base, *(self.r_arm or ()), self.r_base_vy)):
             raise PlannerError(
                 "every input weight in r_base, r_base_vy and r_arm must be > 0 (the QP needs H > 0)"
             )
@@ -185,8 +190,8 @@ class WholeBodyLimits:
 
     u_lower: np.ndarray  # (nu,) lower input bounds (v m/s, ω rad/s, q̇ rad/s); omni: (vx, vy, ω, q̇)
     u_upper: np.ndarray  # (nu,)
-    q_lower: np.ndarray  # (7,) joint position bounds the plan keeps [rad], margins applied
-    q_upper: np.ndarray  # (7,)
+    q_lower: np.ndarray  # (n,) joint position bounds the plan keeps [rad], margins applied
+    q_upper: np.ndarray  # (n,)
     dvw_max: np.ndarray  # (n_base,) largest change of the base inputs over one step: (a_max, α_max) · dt
 
     @classmethod
@@ -224,16 +229,16 @@ EeReference = Callable[[float], np.ndarray] | np.ndarray
 class WholeBodyLinearization:
     """The nominal trajectory a QP was built around, and the EE error model along it."""
 
-    inputs: np.ndarray  # (N, nu) nominal inputs Ū (nu = n_base + 7)
+    inputs: np.ndarray  # (N, nu) nominal inputs Ū (nu = n_base + n)
     base: np.ndarray  # (N+1, 3) nominal base rollout, row 0 measured
-    q: np.ndarray  # (N+1, 7) nominal joint rollout, row 0 measured
+    q: np.ndarray  # (N+1, n) nominal joint rollout, row 0 measured
     ee_error: np.ndarray  # (N+1, 6) EE errors along the nominal (position m, quaternion distance)
     ee_error_jac: np.ndarray  # (N, 6, nu·N) ∂e_{k+1}/∂U through the condensed rollout
 
     @property
     def n_base(self) -> int:
         """Base inputs per step: 2 (v, ω) or 3 (vx, vy, ω)."""
-        return self.inputs.shape[1] - N_ARM
+        return self.inputs.shape[1] - self.q.shape[1]
 
 
 @dataclass(frozen=True)
@@ -242,8 +247,8 @@ class WholeBodyPlan:
 
     v: float  # base forward velocity command for now [m/s]
     omega: float  # base yaw-rate command for now [rad/s]
-    q_plan: np.ndarray  # (N, 7) planned joint angles at t_plan_s [rad]: the arm's null-space posture target
-    qd_plan: np.ndarray  # (N, 7) planned joint velocities on [t_s + k dt, t_s + (k+1) dt) [rad/s]
+    q_plan: np.ndarray  # (N, n) planned joint angles at t_plan_s [rad]: the arm's null-space posture target
+    qd_plan: np.ndarray  # (N, n) planned joint velocities on [t_s + k dt, t_s + (k+1) dt) [rad/s]
     base_plan: np.ndarray  # (N, 3) planned base poses (x m, y m, yaw rad) at t_plan_s
     t_plan_s: np.ndarray  # (N,)
     status: str  # "solved", or why not (the QP solver's status; see `problem`)
@@ -272,11 +277,28 @@ def stage_weights(config: WholeBodyConfig) -> np.ndarray:
     return w
 
 
-def input_weights(config: WholeBodyConfig, n_base: int = 2) -> np.ndarray:
-    """Diagonal of R (nu,): (v, ω, q̇ × 7), or (vx, vy, ω, q̇ × 7) on an omni base (n_base = 3)."""
+def arm_weights(config: WholeBodyConfig, robot: Robot) -> tuple[float, ...]:
+    """The weights on q̇, one per joint of `robot`: the config's r_arm, or OCS2's 0.01 for each joint.
+
+    PlannerError when r_arm has another length than the robot has joints."""
+    n = robot.n_joints
+    if config.r_arm is None:
+        return (OCS2_WEIGHTS["r_arm"],) * n
+    if len(config.r_arm) != n:
+        raise PlannerError(
+            f"wholebody r_arm has {len(config.r_arm)} weights {list(config.r_arm)}, but robot {robot.name!r} "
+            f"has {n} arm joints ({', '.join(robot.arm_joint_names)}): give r_arm {n} weights, one per joint, "
+            f"or leave it out for {OCS2_WEIGHTS['r_arm']} each"
+        )
+    return config.r_arm
+
+
+def input_weights(config: WholeBodyConfig, robot: Robot, n_base: int = 2) -> np.ndarray:
+    """Diagonal of R (nu,): (v, ω, q̇ × n), or (vx, vy, ω, q̇ × n) on an omni base (n_base = 3)."""
+    r_arm = arm_weights(config, robot)
     if n_base == 3:
-        return np.array([config.r_base[0], config.r_base_vy, config.r_base[1], *config.r_arm])
-    return np.array([*config.r_base, *config.r_arm])
+        return np.array([config.r_base[0], config.r_base_vy, config.r_base[1], *r_arm])
+    return np.array([*config.r_base, *r_arm])
 
 
 def reference_poses(ee_reference: EeReference, t_s: float, n_steps: int, dt_s: float) -> np.ndarray:
@@ -305,25 +327,26 @@ def linearize(
     inputs: np.ndarray,
     dt_s: float,
 ) -> WholeBodyLinearization:
-    """Roll the nominal inputs (N, n_base + 7) out from (base0, q0) and linearize the EE errors along it."""
+    """Roll the nominal inputs (N, n_base + n) out from (base0, q0 (n,)) and linearize the EE errors along
+    it."""
     n, nu = inputs.shape
-    nb = nu - N_ARM
+    nb = nu - len(q0)
     base, q = rollout(base0, q0, inputs, dt_s, nb)
-    S = state_sensitivity(base, inputs, dt_s, nb).reshape(n, NX, n * nu)  # (N, 10, nu·N)
+    S = state_sensitivity(base, inputs, dt_s, nb).reshape(n, kin.nx, n * nu)  # (N, 3 + n, nu·N)
     errors = np.empty((n + 1, 6))
     errors[0] = kin.ee_error(base[0], q[0], refs[0])
-    E = np.empty((n, 6, NX))
+    E = np.empty((n, 6, kin.nx))
     for k in range(n):
         errors[k + 1], E[k] = kin.ee_error_jacobian(base[k + 1], q[k + 1], refs[k + 1])
     ES = np.einsum("kab,kbj->kaj", E, S)  # (N, 6, nu·N)
     return WholeBodyLinearization(inputs=inputs, base=base, q=q, ee_error=errors, ee_error_jac=ES)
 
 
-def constraint_matrix(n_steps: int, dt_s: float, n_base: int = 2) -> np.ndarray:
+def constraint_matrix(n_steps: int, dt_s: float, n_joints: int, n_base: int = 2) -> np.ndarray:
     """C (nu·N, nu·N): per step k, rows (each base input's change from step k−1, e.g. v_k − v_{k−1},
     ω_k − ω_{k−1}; then q_{k+1} − q_0 = dt Σ_{j≤k} q̇_j)."""
     n, nb = n_steps, n_base
-    nu = nb + N_ARM
+    nu = nb + n_joints
     C = np.zeros((n, nu, n, nu))
     for k in range(n):
         for i in range(nb):
@@ -331,7 +354,7 @@ def constraint_matrix(n_steps: int, dt_s: float, n_base: int = 2) -> np.ndarray:
             if k > 0:
                 C[k, i, k - 1, i] = -1.0
         for j in range(k + 1):
-            C[k, nb:, j, nb:] = dt_s * np.eye(N_ARM)
+            C[k, nb:, j, nb:] = dt_s * np.eye(n_joints)
     return C.reshape(n * nu, n * nu)
 
 
@@ -344,7 +367,7 @@ def build_qp(
     v_omega_prev: np.ndarray,
     dt_s: float,
 ) -> QpProblem:
-    """The Gauss-Newton QP in the stacked inputs U (9N,) around `lin` (pure).
+    """The Gauss-Newton QP in the stacked inputs U (nu·N,) around `lin` (pure).
 
     EE errors e_{k+1}(U) ≈ ē_{k+1} + ES_k (U − Ū); cost ½ Σ_k e_kᵀ W_k e_k + ½ dt Σ_k u_kᵀ R u_k, so
     H = Σ_k ES_kᵀ W_k ES_k + dt·diag(R) and g = Σ_k ES_kᵀ W_k (ē_k − ES_k Ū). Rows of C (per step): the
@@ -353,7 +376,7 @@ def build_qp(
     within the joint bounds (widened to contain q_0 when q_0 is outside, so holding still stays feasible).
     """
     n, nu = lin.inputs.shape
-    nb = nu - N_ARM
+    nb = lin.n_base
     U_nom = lin.inputs.reshape(-1)
     ES = lin.ee_error_jac  # (N, 6, nu·N)
     W = weights[1:]  # (N, 6): the k = 0 term does not depend on U
@@ -416,11 +439,12 @@ class WholeBodyMpc:
         self.kin = WholeBodyKinematics(self.robot)
         self.base_kind = self.config.base_kind or self.robot.base.kind
         self.n_base = base_inputs(self.base_kind)  # 2: (v, ω); 3: (vx, vy, ω)
-        self.nu = self.n_base + N_ARM
+        self.n_joints = self.robot.n_joints
+        self.nu = self.n_base + self.n_joints
         self.limits = WholeBodyLimits.resolve(self.config, self.robot, self.n_base)
         self.weights = stage_weights(self.config)
-        self.r_diag = input_weights(self.config, self.n_base)
-        self.C = constraint_matrix(self.config.horizon_steps, self.config.dt_s, self.n_base)
+        self.r_diag = input_weights(self.config, self.robot, self.n_base)
+        self.C = constraint_matrix(self.config.horizon_steps, self.config.dt_s, self.n_joints, self.n_base)
         self.solver = ProxQpSolver(
             eps_abs=self.config.eps_abs,
             max_iter=self.config.max_qp_iterations,
@@ -462,7 +486,7 @@ class WholeBodyMpc:
         t_s: float,
         base_velocity: np.ndarray | None = None,
     ) -> WholeBodyPlan:
-        """One tick: plan from the measured base pose (x m, y m, yaw rad) and joint angles q (7,) rad.
+        """One tick: plan from the measured base pose (x m, y m, yaw rad) and joint angles q (n,) rad.
 
         `ee_reference`: T_world_ee over time, a callable t [s] -> (4, 4) or an array (N+1, 4, 4) at
         t_s + k dt. `base_velocity` (v m/s, ω rad/s), or (vx, vy, ω) on an omni base, when measured, anchors the acceleration limit of the

@@ -1,7 +1,9 @@
-"""The wholebody planner: every linearization against finite differences, the QP as a value and its
-solution's KKT conditions, a second solver on the same QP, and a closed loop on the kinematic model."""
+"""The wholebody planner: every linearization against finite differences (the Panda's 7 joints and the
+UR5's 6), the QP as a value and its solution's KKT conditions, a second solver on the same QP, and a closed
+loop on the kinematic model."""
 
 import dataclasses
+import functools
 
 import numpy as np
 import pytest
@@ -15,13 +17,13 @@ from services.planner.wholebody import (
     WEIGHT_CHANGES,
     WholeBodyConfig,
     WholeBodyMpc,
+    arm_weights,
     build_qp,
     evaluate_cost,
     linearize,
     shift_index,
 )
 from services.planner.wholebody_model import (
-    NU,
     WholeBodyKinematics,
     orientation_error,
     rollout,
@@ -36,6 +38,14 @@ from sim.trajectory import matrix_to_quat
 
 SEED = 20260514
 H_FD = 1e-6
+NU = 9  # (v, ω, q̇_1..q̇_7): the Panda on its unicycle base, the `robot` fixture
+ROBOTS = ("panda_scout", "ur5_omni")  # 7 joints and 6: every linearization is checked on both
+
+
+@functools.cache
+def robot_and_kin(name):
+    robot = load_robot(name)
+    return robot, WholeBodyKinematics(robot)
 
 
 @pytest.fixture(scope="module")
@@ -46,6 +56,12 @@ def robot():
 @pytest.fixture(scope="module")
 def kin(robot):
     return WholeBodyKinematics(robot)
+
+
+@pytest.fixture(params=ROBOTS)
+def any_robot(request):
+    """(robot, its WholeBodyKinematics) for each of ROBOTS."""
+    return robot_and_kin(request.param)
 
 
 def random_state(rng, robot):
@@ -106,28 +122,33 @@ def test_unicycle_jacobians_match_finite_differences():
         )
 
 
-def test_state_sensitivity_matches_finite_differences_of_the_rollout(robot):
+def test_state_sensitivity_matches_finite_differences_of_the_rollout(any_robot):
+    robot, _ = any_robot
     rng = np.random.default_rng(SEED + 1)
     n, dt = 8, 0.1
+    nx, nu = 3 + robot.n_joints, 2 + robot.n_joints
     base0, q0 = random_state(rng, robot)
-    U = rng.uniform(-1, 1, (n, NU))
-    base, _ = rollout(base0, q0, U, dt)
-    S = state_sensitivity(base, U, dt).reshape(n, 10, n * NU)
+    U = rng.uniform(-1, 1, (n, nu))
+    base, q = rollout(base0, q0, U, dt)
+    assert q.shape == (n + 1, robot.n_joints)
+    S = state_sensitivity(base, U, dt).reshape(n, nx, n * nu)
 
     def states(flat):
-        b, q = rollout(base0, q0, flat.reshape(n, NU), dt)
-        return np.concatenate((b[1:], q[1:]), axis=1)  # (N, 10)
+        b, q = rollout(base0, q0, flat.reshape(n, nu), dt)
+        return np.concatenate((b[1:], q[1:]), axis=1)  # (N, 3 + n)
 
     np.testing.assert_allclose(S, central_diff(states, U.reshape(-1)), atol=1e-7)
-    assert np.all(S.reshape(n, 10, n, NU)[np.triu_indices(n, k=1)[0], :, np.triu_indices(n, k=1)[1]] == 0)
+    assert np.all(S.reshape(n, nx, n, nu)[np.triu_indices(n, k=1)[0], :, np.triu_indices(n, k=1)[1]] == 0)
 
 
-def test_world_ee_jacobian_matches_finite_differences(robot, kin):
+def test_world_ee_jacobian_matches_finite_differences(any_robot):
+    robot, kin = any_robot
     rng = np.random.default_rng(SEED + 2)
     for _ in range(20):
         base, q = random_state(rng, robot)
         s = np.concatenate((base, q))
         T, J = kin.ee_jacobian(base, q)
+        assert J.shape == (6, 3 + robot.n_joints)
         np.testing.assert_allclose(T, kin.ee_pose(base, q), atol=1e-12)
         J_pos = central_diff(lambda ss: kin.ee_pose(ss[:3], ss[3:])[:3, 3], s)
         np.testing.assert_allclose(J[:3], J_pos, atol=1e-7)
@@ -138,7 +159,8 @@ def test_world_ee_jacobian_matches_finite_differences(robot, kin):
         np.testing.assert_allclose(J[3:], central_diff(rot_log, s), atol=1e-7)
 
 
-def test_ee_error_jacobian_matches_finite_differences(robot, kin):
+def test_ee_error_jacobian_matches_finite_differences(any_robot):
+    robot, kin = any_robot
     rng = np.random.default_rng(SEED + 3)
     for _ in range(20):
         base, q = random_state(rng, robot)
@@ -177,17 +199,19 @@ def test_quaternion_from_matrix_matches_scipy_in_every_branch():
         assert q[0] >= 0
 
 
-def test_linearized_ee_errors_match_finite_differences_through_the_rollout(robot, kin):
+def test_linearized_ee_errors_match_finite_differences_through_the_rollout(any_robot):
     """ES_k = ∂e_{k+1}/∂U: the chain of the EE error Jacobian and the state sensitivity."""
+    robot, kin = any_robot
     rng = np.random.default_rng(SEED + 6)
-    n, dt = 6, 0.1
+    n, dt, nu = 6, 0.1, 2 + robot.n_joints
     base0, q0 = random_state(rng, robot)
     refs = np.stack([perturbed_reference(rng, kin, base0, q0, 0.5) for _ in range(n + 1)])
-    U = rng.uniform(-0.5, 0.5, (n, NU))
+    U = rng.uniform(-0.5, 0.5, (n, nu))
     lin = linearize(kin, base0, q0, refs, U, dt)
+    assert lin.n_base == 2 and lin.ee_error_jac.shape == (n, 6, n * nu)
 
     def errors(flat):
-        b, q = rollout(base0, q0, flat.reshape(n, NU), dt)
+        b, q = rollout(base0, q0, flat.reshape(n, nu), dt)
         return np.stack([kin.ee_error(b[k], q[k], refs[k]) for k in range(1, n + 1)])
 
     np.testing.assert_allclose(lin.ee_error[1:], errors(U.reshape(-1)), atol=1e-12)
@@ -487,15 +511,35 @@ def test_weights_are_ocs2s_unless_named_in_weight_changes():
     cfg = WholeBodyConfig()
     changed = {name for name, *_ in WEIGHT_CHANGES}
     for name, ocs2_value in OCS2_WEIGHTS.items():
-        if name not in changed:
+        if name not in changed and name != "r_arm":
             assert getattr(cfg, name) == ocs2_value, name
+    assert "r_arm" not in changed and OCS2_WEIGHTS["r_arm"] == 0.01  # OCS2's, per joint
+    for name in ROBOTS:  # left out, OCS2's weight for each joint of whatever robot
+        robot, _ = robot_and_kin(name)
+        assert arm_weights(cfg, robot) == (0.01,) * robot.n_joints
+
+
+def test_r_arm_gives_one_weight_per_joint_of_the_robot_and_another_count_is_refused():
+    panda, _ = robot_and_kin("panda_scout")
+    ur5, _ = robot_and_kin("ur5_omni")
+    six = WholeBodyConfig(r_arm=(0.02, 0.01, 0.01, 0.01, 0.01, 0.03))
+    assert arm_weights(six, ur5) == (0.02, 0.01, 0.01, 0.01, 0.01, 0.03)
+    np.testing.assert_array_equal(WholeBodyMpc(six, ur5).r_diag[3:], six.r_arm)  # after (vx, vy, ω)
+    with pytest.raises(PlannerError, match=r"r_arm has 6 weights.*'panda_scout' has 7 arm joints.*7 weights"):
+        WholeBodyMpc(six, panda)
+    seven = WholeBodyConfig(r_arm=(0.01,) * 7)
+    assert arm_weights(seven, panda) == arm_weights(WholeBodyConfig(), panda)
+    with pytest.raises(PlannerError, match=r"r_arm has 7 weights.*'ur5_omni' has 6 arm joints.*6 weights"):
+        WholeBodyMpc(seven, ur5)
+    with pytest.raises(PlannerError, match="r_arm needs one weight per arm joint"):
+        WholeBodyConfig(r_arm=())
+    with pytest.raises(PlannerError, match="r_arm must be > 0"):
+        WholeBodyConfig(r_arm=(0.01, 0.0, 0.01, 0.01, 0.01, 0.01))
 
 
 def test_config_refuses_unknown_keys_and_bad_values(tmp_path):
     with pytest.raises(PlannerError, match="valid: horizon_steps"):
         WholeBodyConfig.from_dict({"horizon": 10})
-    with pytest.raises(PlannerError, match="r_arm"):
-        WholeBodyConfig(r_arm=(0.01,) * 6)
     with pytest.raises(PlannerError, match="dt_s"):
         WholeBodyConfig(dt_s=0.0)
     p = tmp_path / "wb.toml"
@@ -510,13 +554,14 @@ def test_config_refuses_unknown_keys_and_bad_values(tmp_path):
 # ---------------------------------------------------------------- the omni base: (vx, vy, ω, q̇)
 
 
-def test_omni_state_sensitivity_matches_finite_differences_of_the_rollout(robot):
+def test_omni_state_sensitivity_matches_finite_differences_of_the_rollout(any_robot):
+    robot, _ = any_robot
     rng = np.random.default_rng(SEED + 40)
-    n, dt, nu = 8, 0.1, 3 + 7
+    n, dt, nu = 8, 0.1, 3 + robot.n_joints
     base0, q0 = random_state(rng, robot)
     U = rng.uniform(-1, 1, (n, nu))
     base, _ = rollout(base0, q0, U, dt, 3)
-    S = state_sensitivity(base, U, dt, 3).reshape(n, 10, n * nu)
+    S = state_sensitivity(base, U, dt, 3).reshape(n, 3 + robot.n_joints, n * nu)
 
     def states(flat):
         b, q = rollout(base0, q0, flat.reshape(n, nu), dt, 3)
@@ -527,9 +572,10 @@ def test_omni_state_sensitivity_matches_finite_differences_of_the_rollout(robot)
         np.testing.assert_allclose(base[k + 1], dyn.omni_step(base[k], U[k, :3], dt), atol=1e-15)
 
 
-def test_omni_linearized_ee_errors_match_finite_differences(robot, kin):
+def test_omni_linearized_ee_errors_match_finite_differences(any_robot):
+    robot, kin = any_robot
     rng = np.random.default_rng(SEED + 41)
-    n, dt, nu = 5, 0.1, 10
+    n, dt, nu = 5, 0.1, 3 + robot.n_joints
     base0, q0 = random_state(rng, robot)
     refs = np.stack([perturbed_reference(rng, kin, base0, q0) for _ in range(n + 1)])
     U = rng.uniform(-0.5, 0.5, (n, nu))
@@ -582,3 +628,35 @@ def test_omni_base_kind_follows_the_robot_and_an_unknown_kind_is_refused(robot):
     assert WholeBodyMpc(WholeBodyConfig(), robot).n_base == 2
     with pytest.raises(PlannerError, match="base_kind.*'wheels'.*valid: skid_steer, diff_drive, omni"):
         WholeBodyConfig(base_kind="wheels")
+
+
+# ---------------------------------------------------------------- a 6-joint arm: the UR5 on its omni base
+
+
+def test_a_six_joint_arm_plans_its_six_joints_within_its_limits():
+    ur5, kin = robot_and_kin("ur5_omni")
+    mpc = WholeBodyMpc(WholeBodyConfig(), ur5)
+    n, dt = mpc.config.horizon_steps, mpc.config.dt_s
+    assert (mpc.n_base, mpc.n_joints, mpc.nu) == (3, 6, 9) and mpc.C.shape == (9 * n, 9 * n)
+    base0, q0 = np.array([0.3, -0.2, 0.4]), ur5.q_home.copy()
+    refs = np.repeat(kin.ee_pose(base0, q0)[None], n + 1, axis=0)
+    refs[:, :3, 3] += [0.6, 0.4, -0.1]  # beyond a step of the arm alone: base and joints move
+    plan = mpc.step(base0, q0, refs, 0.0, base_velocity=np.zeros(3))
+    assert plan.ok, plan.status
+    assert plan.q_plan.shape == (n, 6) and plan.qd_plan.shape == (n, 6) and plan.base_plan.shape == (n, 3)
+    U = plan.solution.x.reshape(n, 9)
+    b, q = rollout(base0, q0, U, dt, 3)
+    np.testing.assert_allclose(plan.q_plan, q[1:])
+    np.testing.assert_allclose(plan.base_plan, b[1:])
+    rows = (mpc.C @ U.reshape(-1)).reshape(n, 9)  # per step: (Δvx, Δvy, Δω, q_{k+1} − q_0)
+    np.testing.assert_allclose(rows[:, 3:], q[1:] - q0, atol=1e-12)
+    lim = mpc.limits
+    assert np.all(U <= lim.u_upper + 1e-6) and np.all(U >= lim.u_lower - 1e-6)
+    assert np.all(q <= lim.q_upper + 1e-6) and np.all(q >= lim.q_lower - 1e-6)
+    # the plan beats holding still on OCS2's cost
+    hold = np.zeros((n, 9))
+    bh, qh = rollout(base0, q0, hold, dt, 3)
+    errs = np.stack([kin.ee_error(bh[k], qh[k], refs[k]) for k in range(n + 1)])
+    held = evaluate_cost(errs, hold, mpc.weights, mpc.r_diag, dt)["total"]
+    assert plan.cost_terms["total"] < 0.5 * held
+    assert np.abs(plan.qd_plan).max() > 1e-3 and np.hypot(plan.v, plan.vy) > 1e-3
