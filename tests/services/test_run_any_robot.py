@@ -1,7 +1,7 @@
 """`irmpc run --robot R` for robots other than the Panda (#18): the Tiago end to end over the bus, the UR5
-(6 joints) with its base standing still (its omnidirectional base model is not in the sim and the MPC
-yet), the 6-joint arm's controller without a null space, a map of another robot refused by the IRM
-service."""
+(6 joints) with its base standing still (the fixed planner) and driven by the whole-body baseline (its
+omni base and 6 joints in one QP), the 6-joint arm's controller without a null space, a map of another
+robot refused by the IRM service."""
 
 from __future__ import annotations
 
@@ -43,6 +43,15 @@ def tiago_map(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
+def ur5_map(tmp_path_factory):
+    torch.manual_seed(0)
+    ur5 = load_robot("ur5_omni")
+    path = tmp_path_factory.mktemp("ur5") / "grid-ur5_omni.npz"
+    save_grid(GridMap.from_build(build_grid(tiny_build_config(200_000), ur5), ur5.model_hash), path)
+    return path
+
+
+@pytest.fixture(scope="module")
 def tiago_run(tiago_map, tmp_path_factory) -> dict:
     """The figures `irmpc run --robot tiago --json` prints: lockstep, 2 s of the linear path; the sim, arm,
     IRM, MPC and recorder processes all load the Tiago."""
@@ -79,11 +88,29 @@ def test_irmpc_run_drives_the_ur5_s_six_joints_with_its_base_standing(tmp_path, 
     assert figures["base_path_m"] < 1e-3  # held by its velocity servo at zero: the arm's reaction, µm
 
 
+def test_irmpc_run_drives_the_ur5_s_omni_base_and_six_joints_with_the_wholebody_baseline(
+    ur5_map, tmp_path, capsys
+):
+    """Lockstep, 2 s of the linear path: every wholebody tick solves a QP in (vx, vy, ω, q̇_1..6)."""
+    argv = ["run", "--robot", "ur5_omni", "--scenario", "linear", "--planner", "wholebody"]
+    argv += ["--map", str(ur5_map), "--duration-s", "2", "--no-rrd", "--json", "--out", str(tmp_path)]
+    assert main(argv) == 0
+    figures = json.loads(capsys.readouterr().out)
+    assert figures["success"] is True and figures["completed"] is True and figures["ticks"] == 2001
+    assert math.isfinite(figures["ee_pos_rms_m"]) and math.isfinite(figures["ee_pos_max_m"])
+    assert figures["ee_pos_max_m"] < 1e-4  # an ideal plant: computed torque tracks to micrometres
+    assert figures["plan_fallbacks"] == {"none": 41}  # no tick dropped its state or failed its solve
+    assert figures["manip_min"] > 0
+
+
 def test_a_base_the_planners_do_not_model_is_refused_before_anything_runs(tmp_path, capsys):
     assert (
         main(["run", "--robot", "ur5_omni", "--planner", "offset", "--no-rrd", "--out", str(tmp_path)]) == 2
     )
-    assert re.search(r"ur5_omni: its base is 'omni'.*--planner fixed", capsys.readouterr().err)
+    said = capsys.readouterr().err
+    assert re.search(
+        r"ur5_omni: its base is 'omni'; planner 'offset'.*irm-grid, irm-learned, wholebody or fixed", said
+    )
     assert not (tmp_path / "linear").exists()
 
 
