@@ -361,6 +361,9 @@ def test_the_arm_controller_tracks_linear_with_the_base_simulated_recorded_and_r
     franka_args = (
         *("--home", "--home-dynamics-factor", "0.3", f"--home-q={q_start}"),
         *("--base", "sim", "--wait-for", "arm,sim,recorder"),
+        # franky-sim, four services and the test share two cores here: a torque a few robot ms late is the
+        # host's, not the loop's (a robot keeps the 10 ms default); at 10 ms a loaded host held half the run
+        *("--arm-timeout-ms", "25"),
     )
     base_cmd = [
         "services.registry",
