@@ -61,7 +61,7 @@ def test_irm_flags_and_defaults():
 def test_recorder_flags_and_defaults(tmp_path):
     s, args = _parse(recorder_arguments, RecorderSettings, ["--out", "x.mcap"])
     assert args.out == Path("x.mcap")
-    assert s == RecorderSettings("irmpc/**", 50.0, 1024, "zstd", None, False)
+    assert s == RecorderSettings("irmpc/**", None, 50.0, 1024, "zstd", None, False)
     s, _ = _parse(recorder_arguments, RecorderSettings, ["--out", "x", "--duration", "3", "--history"])
     assert (s.duration_s, s.history) == (3.0, True)
     with pytest.raises(SystemExit):  # --out is required of the service
