@@ -163,9 +163,15 @@ class TaskClock:
     The shell maps liveliness to `set_alive(service, alive)` as events come (any thread, any time); they
     take effect only at the next `at_tick`, the tick boundary: from one state to the next the task
     advances by the sim time in between, unless a needed service was down at that boundary or went down
-    since the last state, when the task's lag behind sim time grows by it instead. So the pause is a function of the ticks alone once
-    the events are in, and a run without faults has task time == sim time, bit for bit. Pure: no
-    clock, no I/O.
+    since the last state, when the task's lag behind sim time grows by it instead. So the pause is a
+    function of the ticks alone once the events are in, and a run without faults has task time == sim
+    time, bit for bit. Pure: no clock, no I/O.
+
+    Liveliness is only half the evidence. A service counts as down only if its token went after it was
+    seen, and, when the shell passes the service's plans (`on_plan`, their sim time), only once it has
+    sent none for `plan_window_ticks` ticks: a token lost while the plans keep coming is the bus's glitch
+    (a mesh link replaced, a foreign process of the same name), not a service down, and it must not stop
+    a run's task (`excused` counts them).
 
     A tick already seen (a sim resumed from its checkpoint simulates a few again) gets the task time it
     had (the last HISTORY_TICKS are kept). A restarted arm starts from the state's `task_time_ns` (what
@@ -174,10 +180,15 @@ class TaskClock:
 
     HISTORY_TICKS = 2048
 
-    def __init__(self, needs: tuple[str, ...] = ()) -> None:
+    def __init__(self, needs: tuple[str, ...] = (), plan_window_ticks: int = 150) -> None:
         self.needs = tuple(needs)
+        self.plan_window_ticks = plan_window_ticks
+        self._seen: set[str] = set()  # needed services whose token was up once
         self._down: set[str] = set()  # needed services whose token is gone (pending until a boundary)
-        self._went_down = False  # a needed service went down since the last state
+        self._went_down: set[str] = set()  # needed services that went down since the last state
+        self._plan_ns: dict[str, int] = {}  # service -> the sim time of its newest plan [ns]
+        self._excused: set[str] = set()  # down by liveliness, working by their plans (counted once)
+        self.excused = 0
         self._last: tuple[int, int] | None = None  # (tick, sim time [ns]) of the last state
         self._max_tick = -1  # the newest tick stepped (ticks up to it may come again)
         self._lag_ns = 0  # sim time - task time
@@ -191,10 +202,31 @@ class TaskClock:
         if service not in self.needs:
             return
         if alive:
+            self._seen.add(service)
             self._down.discard(service)
-        else:
+            self._excused.discard(service)
+        elif service in self._seen:  # never seen up: not this run's service going
             self._down.add(service)
-            self._went_down = True  # the time to the next state is a pause, even if it is back by then
+            self._went_down.add(service)  # the time to the next state is a pause, even if it is back by then
+
+    def on_plan(self, service: str, sim_time_ns: int) -> None:
+        """`service` sent a plan computed from the state at `sim_time_ns` [ns]: it works."""
+        if service in self.needs:
+            self._plan_ns[service] = max(self._plan_ns.get(service, -1), int(sim_time_ns))
+
+    def _really_down(self, services: set[str], tick: int, sim_time_ns: int) -> bool:
+        """Whether one of `services` (down by liveliness) sent no plan within the window before now."""
+        tick_ns = sim_time_ns // tick if tick > 0 else 0
+        down = False
+        for s in services:
+            newest = self._plan_ns.get(s)
+            if newest is not None and sim_time_ns - newest <= self.plan_window_ticks * tick_ns:
+                if s not in self._excused:
+                    self._excused.add(s)
+                    self.excused += 1
+            else:
+                down = True
+        return down
 
     @property
     def down(self) -> tuple[str, ...]:
@@ -212,19 +244,20 @@ class TaskClock:
         since the last state."""
         tick, sim_time_ns = int(tick), int(sim_time_ns)
         if tick in self._history and tick <= self._max_tick:
-            self._went_down = False  # (the sim itself went away and came back from its checkpoint)
+            self._went_down = set()  # (the sim itself went away and came back from its checkpoint)
             self._lag_ns, self.paused = self._history[tick]  # simulated again: as it was
             self._last = (tick, sim_time_ns)
             return sim_time_ns - self._lag_ns, self.paused
         self._max_tick = max(self._max_tick, tick)
-        paused = bool(self._down)
-        if self._last is not None and tick > self._last[0] and (paused or self._went_down):
+        paused = self._really_down(self._down, tick, sim_time_ns)
+        went_down = self._really_down(self._went_down, tick, sim_time_ns)
+        if self._last is not None and tick > self._last[0] and (paused or went_down):
             # the task stood still since the last state: a needed service was down at this boundary,
             # or went down in between (a router's death takes the states and the tokens at once, and
             # the tokens may be back before the first state is)
             self._lag_ns += sim_time_ns - self._last[1]
             self.paused_ticks += tick - self._last[0]
-        self._went_down = False
+        self._went_down = set()
         if paused and not self.paused:
             self.pauses += 1
         self.paused = paused

@@ -65,6 +65,7 @@ from services.bus import (
     announce_ready,
     declare_alive,
     decode_checked,
+    decode_put,
     open_session,
     service_of,
     watch_alive,
@@ -76,6 +77,7 @@ from services.bus.validate import (
     check_encoding,
     check_joint_plan,
     check_robot_state,
+    check_stamp,
 )
 from services.settings import (
     add_settings_arguments,
@@ -109,7 +111,8 @@ class ArmService:
     ) -> None:
         self.controller = controller
         self._n_joints = controller.n_joints
-        self.clock = TaskClock(task_needs)
+        # a service's plans within 3 MPC periods say it works, whatever its token says (TaskClock)
+        self.clock = TaskClock(task_needs, plan_window_ticks=3 * mpc_period_ticks)
         self.mpc_period_ticks = mpc_period_ticks
         self.horizon_steps, self.horizon_dt_s = horizon_steps, horizon_dt_s
         self.horizons = HorizonSampler(controller.trajectory, horizon_steps, horizon_dt_s)
@@ -125,6 +128,8 @@ class ArmService:
             "posture_ticks": 0,
             "task_paused_ticks": 0,
             "task_pauses": 0,
+            "plans": 0,
+            "liveliness_excused": 0,
             "states_resent": 0,
             "answered_again": 0,
         }
@@ -143,6 +148,10 @@ class ArmService:
         self._sub = session.declare_subscriber(bus.key("sim/state"), self._on_state)
         self._resend_sub = session.declare_subscriber(bus.key("sim/state_resend"), self._on_resent)
         self._plan_sub = session.declare_subscriber(bus.key("planner/joint_plan"), self._on_joint_plan)
+        # the base planner's plans: the evidence, beside its token, that the service the task needs works
+        self._mpc_plan_sub = (
+            session.declare_subscriber(bus.key("mpc/plan"), self._on_mpc_plan) if task_needs else None
+        )
         self._watch = (
             watch_alive(session, alive_key(bus.namespace, "*"), self._on_alive) if task_needs else None
         )
@@ -153,8 +162,25 @@ class ArmService:
             self.clock.set_alive(service, alive)
         if service in self.clock.needs:
             log.info(
-                "%s %s: the task %s", service, "back" if alive else "gone", "goes on" if alive else "pauses"
+                "%s %s: the task %s",
+                service,
+                "back" if alive else "gone",
+                "goes on" if alive else "pauses (unless its plans keep coming)",
             )
+
+    def _on_mpc_plan(self, sample: zenoh.Sample) -> None:
+        now_ns = self._last_sim_time_ns if self._last_tick >= 0 else None
+        msg = decode_put(
+            sample,
+            pb.MpcPlan,
+            self.bad,
+            lambda m: check_stamp("header.sim_time_ns", m.header.sim_time_ns, now_ns),
+        )
+        if msg is None:
+            return
+        with self._lock:  # read by the task clock at the next state's tick
+            self.clock.on_plan(msg.header.source, msg.header.sim_time_ns)
+            self.counters["plans"] += 1
 
     def _on_joint_plan(self, sample: zenoh.Sample) -> None:
         now_ns = self._last_sim_time_ns if self._last_tick >= 0 else None
@@ -233,6 +259,7 @@ class ArmService:
                 self.clock.paused_ticks,
                 self.clock.pauses,
             )
+            counters["liveliness_excused"] = self.clock.excused
             t0 = time.perf_counter()
             # no plan, no lock to take (one arriving now counts from the next state, as under the lock)
             q_posture = self.posture_target(meas.sim_time_ns, meas.tick) if self._plans else None
@@ -298,6 +325,8 @@ class ArmService:
         self._sub.undeclare()
         self._resend_sub.undeclare()
         self._plan_sub.undeclare()
+        if self._mpc_plan_sub is not None:
+            self._mpc_plan_sub.undeclare()
 
 
 def warm_up(controller: ArmController, scenario: object) -> None:

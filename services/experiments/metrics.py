@@ -78,6 +78,9 @@ class RunFigures:
     irm_ratio_mean: float | None = None  # see irm_score_ratio; None when no voxel map was given
     irm_ratio_min: float | None = None
     fidelity: str = "ideal"  # the sim's fidelity profile (sim/fidelity.py); the figures are of the truth
+    # states whose torque says the task was paused (a service it needs was down): 0 in a run without faults;
+    # a paused task holds the EE still, so its small EE error says nothing about tracking
+    task_paused_ticks: int = 0
     # samples left out, by reason (see clean_states; the recording's undecodable and rejected ones too)
     skipped_samples: dict[str, int] = field(default_factory=dict)
     no_data_reason: str | None = None  # why there are no figures (success false); None when there are
@@ -207,6 +210,12 @@ def task_times_s(states: list[pb.RobotState], torques: list[pb.ArmTorque] | None
             run_on = min(run_on, int(states[i].task_time_ns))
         out[i] = (run_on if k is None else min(run_on, -1 - k)) * 1e-9
     return out
+
+
+def _paused_ticks(states: list[pb.RobotState], torques: list[pb.ArmTorque] | None) -> int:
+    """How many of the states the arm answered with its task paused (ArmTorque.task_paused)."""
+    paused = {int(m.for_tick) for m in torques or [] if m.task_paused}
+    return sum(int(s.tick) in paused for s in states)
 
 
 def _episodes(flags: np.ndarray) -> int:
@@ -393,6 +402,7 @@ def compute_figures(
         success=bool(completed and collisions == 0 and ee_rms < SUCCESS_EE_RMS_M),
         skipped_samples=skipped_samples,
         fidelity=states[0].fidelity or "ideal",
+        task_paused_ticks=_paused_ticks(states, torques),
     )
     if irm_grid is not None:
         try:

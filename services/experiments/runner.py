@@ -262,6 +262,14 @@ def restart(
     return proc
 
 
+def _json_or_none(proc: Proc) -> dict | None:
+    """A stopped service's JSON summary line, None when it printed none (killed, or failed early)."""
+    try:
+        return proc.json_out()
+    except ValueError:
+        return None
+
+
 def reference_grid(path: Path | None, robot: Robot | None = None) -> object | None:
     """The voxel map (of `robot`, default the Panda's) the IRM ratio of a run is measured on (whatever
     planned it), or None without one."""
@@ -388,9 +396,21 @@ def run_experiment(
         failure = None if rc == 0 else f"sim exited with {rc}; see {out_dir / 'logs' / 'sim.log'}"
         exit_codes["sim"] = rc
         summary = sim.json_out() if rc == 0 else {}
+        # without faults every service runs to the sim's end: one that left early changed the run
+        gone = [n for n, p in procs.items() if n != "sim" and not p.running()] if during is None else []
         for name in reversed(list(procs)):
             if name != "sim":
                 exit_codes[name] = procs[name].stop(timeout_s=30)
+        summaries = {name: _json_or_none(proc) for name, proc in procs.items()}
+    (out_dir / "summaries.json").write_text(json.dumps(summaries, indent=2) + "\n")
+    if failure is None and gone:
+        failure = "; ".join(
+            f"{n} exited with {exit_codes[n]} before the run's end (see {out_dir / 'logs' / (n + '.log')})"
+            for n in gone
+        )
+    bad_exit = [n for n, code in exit_codes.items() if code != 0 and n not in gone]
+    if failure is None and during is None and bad_exit:
+        failure = "; ".join(f"{n} exited with {exit_codes[n]} when stopped" for n in bad_exit)
     wall_s = time.perf_counter() - t0
     # every segment the run's recorders wrote (a restarted one writes the next: segments_of)
     paths = segments_of(recording)
@@ -413,6 +433,11 @@ def run_experiment(
         skipped=rec.skipped_by_reason if rec is not None else {},
         torques=rec.get("arm/torque") if rec is not None else [],
     )
+    if failure is None and during is None and figures.task_paused_ticks:
+        failure = (
+            f"the arm paused the task for {figures.task_paused_ticks} ticks in a run without faults: it saw "
+            f"a service the task needs go down (see {out_dir / 'logs' / 'arm.log'})"
+        )
     if failure is not None and figures.no_data_reason is None:
         figures.no_data_reason, figures.success = failure, False
     result = RunResult(

@@ -92,6 +92,21 @@ def _compare(out: Path, map_path: Path) -> subprocess.CompletedProcess:
     return subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=600)
 
 
+def _why_runs_differ(runs: list[Path]) -> str:
+    """Each run's table, service summaries and service logs."""
+    out = []
+    for folder in runs:
+        out.append(f"== {folder}\n{(folder / 'table.md').read_text()}")
+        for planner_dir in sorted(p for p in folder.iterdir() if p.is_dir()):
+            summaries = planner_dir / "summaries.json"
+            if summaries.exists():
+                out.append(f"-- {planner_dir.name} summaries.json\n{summaries.read_text()}")
+            for log in sorted((planner_dir / "logs").glob("*.log")):
+                lines = [ln for ln in log.read_text().splitlines() if not ln.startswith("[out] {")]
+                out.append(f"-- {planner_dir.name} {log.name}\n" + "\n".join(lines[-30:]))
+    return "\n".join(out)
+
+
 @pytest.mark.slow
 def test_compare_twice_gives_the_same_table_and_files(tmp_path, small_map_path):
     runs = []
@@ -106,7 +121,8 @@ def test_compare_twice_gives_the_same_table_and_files(tmp_path, small_map_path):
             assert rrd.stat().st_mtime >= mcap.stat().st_mtime
         runs.append(folder)
     table = (runs[0] / "table.md").read_text()
-    assert table == (runs[1] / "table.md").read_text()  # lockstep: the same table, bit for bit
+    # lockstep: the same table, bit for bit (else what each run's services said, to find why)
+    assert table == (runs[1] / "table.md").read_text(), _why_runs_differ(runs)
     assert "| irm-grid |" in table and "| offset |" in table
     figures = json.loads((runs[0] / "compare.json").read_text())["planners"]
     for planner in ("irm-grid", "offset"):
@@ -114,6 +130,7 @@ def test_compare_twice_gives_the_same_table_and_files(tmp_path, small_map_path):
         assert f["completed"] and f["collisions"] == 0 and f["success"]
         assert f["ee_pos_rms_m"] < 1e-3 and f["ee_pos_max_m"] < 3e-3
         assert f["ticks"] == 2001
+        assert f["task_paused_ticks"] == 0  # no fault: the task never paused
     assert set(figures["irm-grid"]["irm_backends"]) == {"grid"}
     # the runner's recording reads back, and its states are the ones the metrics counted
     from services.replay import read_recording

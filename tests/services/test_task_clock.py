@@ -12,7 +12,10 @@ DT = 1_000_000  # 1 kHz [ns]
 
 
 def _run(clock: TaskClock, ticks, events=None) -> list[tuple[int, bool]]:
-    """at_tick for each tick; events[tick] = [(service, alive)] given just before that tick's state."""
+    """at_tick for each tick; events[tick] = [(service, alive)] given just before that tick's state. The
+    needed services' tokens are up before the first (the liveliness history replays them)."""
+    for service in clock.needs:
+        clock.set_alive(service, True)
     out = []
     for k in ticks:
         for service, alive in (events or {}).get(k, []):
@@ -92,9 +95,44 @@ def test_a_service_down_and_back_between_two_states_pauses_that_stretch():
     """A router's death takes the states and the tokens at once; the tokens may be back before the
     first state is: the stretch without states is a pause all the same."""
     clock = TaskClock(("planner",))
+    clock.set_alive("planner", True)
     assert clock.at_tick(100, 100 * DT) == (100 * DT, False)
     clock.set_alive("planner", False)
     clock.set_alive("planner", True)
     assert clock.at_tick(1900, 1900 * DT) == (100 * DT, False)  # 1.8 s without states: the task stood
     assert clock.at_tick(1901, 1901 * DT) == (101 * DT, False)
     assert clock.paused_ticks == 1800
+
+
+def test_a_token_never_seen_going_does_not_pause_the_task():
+    """A DELETE for a service whose token this arm never saw is not this run's service going."""
+    clock = TaskClock(("planner",))
+    clock.set_alive("planner", False)
+    assert [clock.at_tick(k, k * DT) for k in range(5)] == [(k * DT, False) for k in range(5)]
+    assert clock.pauses == 0
+
+
+def test_a_token_lost_while_the_plans_keep_coming_does_not_pause_the_task():
+    """The CI failure of session 9: the arm saw the planner's token go at the start while the planner
+    worked, and the whole run held still. Its plans say it works; once they stop, the task pauses."""
+    clock = TaskClock(("planner",), plan_window_ticks=150)
+    clock.set_alive("planner", True)
+    got = []
+    for k in range(600):
+        if k == 10:
+            clock.set_alive("planner", False)  # the glitch: the planner goes on planning
+        if k % 50 == 0 and k <= 300:
+            clock.on_plan("planner", k * DT)  # plans up to tick 300, then the planner is really gone
+        got.append(clock.at_tick(k, k * DT))
+    assert got[:451] == [(k * DT, False) for k in range(451)]  # tick 450: the last plan 150 ticks old
+    assert got[451] == (450 * DT, True) and got[599] == (450 * DT, True)
+    assert clock.excused == 1 and clock.pauses == 1 and clock.paused_ticks == 149
+
+
+def test_another_services_plans_do_not_excuse_a_needed_one():
+    clock = TaskClock(("mpc",))
+    clock.set_alive("mpc", True)
+    clock.at_tick(0, 0)
+    clock.on_plan("planner", 0)  # not needed: no evidence for the mpc
+    clock.set_alive("mpc", False)
+    assert clock.at_tick(1, DT) == (0, True)
