@@ -73,8 +73,8 @@ from services.planning.horizon import Horizon, HorizonBook, horizon_from_msg
 from services.planning.irm_guide import BackendIrm, IrmGuide
 from services.settings import load_robot_setting
 from services.sim.clock import LockstepClock, Step
-from services.sim.core import SimServiceConfig, state_to_msg
-from sim.physics import SimConfig, SimCore, base_command
+from services.sim.core import SimServiceConfig, build_world, state_to_msg
+from sim.physics import SimCore, base_command
 from sim.robot import Robot
 from sim.scenario import Scenario, load_scenario
 
@@ -220,20 +220,9 @@ def sim_config(scenario: str, planner: str, settings: RunSettings) -> SimService
 
 
 def build_sim(cfg: SimServiceConfig) -> tuple[Scenario, SimCore]:
-    """The scenario and the SimCore as services/sim/service.py's SimService builds them."""
-    robot = load_robot_setting(cfg.robot)
-    scenario = load_scenario(cfg.scenario, robot)
-    sim_cfg = SimConfig(seed=cfg.seed, q_noise_rad=cfg.q_noise_rad)
-    core = SimCore(
-        scenario.build_model(robot, timestep_s=sim_cfg.timestep_s),
-        scenario.base_start,
-        scenario.q_start,
-        sim_cfg,
-        profile=cfg.profile(),
-        tool=scenario.tool,
-        robot=robot,
-    )
-    return scenario, core
+    """The scenario and the SimCore as services/sim/service.py's SimService builds them (build_world)."""
+    world = build_world(cfg)
+    return world.scenario, world.core
 
 
 def _late(sim: SimCore, tick: int, tau: object | None, base: object | None) -> tuple:

@@ -18,49 +18,26 @@ back at the scenario's start. No torque is taken: the sim's own arm holds at the
 no robot state, no step (the base stands still with the robot's clock); before the first, its start state
 goes out at 10 Hz (clock_run_id 0), for the arm's service to begin its run with. Holds `irmpc/<robot>/sim/alive`,
 publishes `sim/status`, and prints one JSON summary line when it ends (the scenario's duration of robot
-time, or `--duration-s`; <= 0: until stopped).
+time, or `--duration-s`; <= 0: until stopped): services/sim/shell.serve runs it, as it runs the full sim.
 """
 
 from __future__ import annotations
 
-import json
 import logging
-import math
 import threading
 import time
 
 import zenoh
 
 from schemas import irmpc_pb2 as pb
-from services.bus import (
-    BadInput,
-    BusConfig,
-    Publisher,
-    Shutdown,
-    StatusReporter,
-    announce_ready,
-    declare_alive,
-    decode_put,
-    open_session,
-    service_of,
-    watch_alive,
-)
+from services.bus import BadInput, BusConfig, Publisher, Shutdown, decode_put, service_of, watch_alive
 from services.bus.liveliness import alive_key
-from services.bus.validate import (
-    COMMAND_BEHIND_PERIODS,
-    Rejected,
-    StateSequence,
-    check_base_cmd,
-    check_robot_state,
-    check_tick_window,
-)
+from services.bus.validate import StateSequence, check_robot_state
 from services.errors import ServicesError
-from services.settings import load_robot_setting
-from services.sim.core import BaseFollower, SimServiceConfig, base_state_msg
-from sim.physics import SimConfig, SimCore, base_command
-from sim.scenario import load_scenario
+from services.sim.core import BaseFollower, SimServiceConfig, base_state_msg, build_world, check_base_cmd_for
+from services.sim.shell import SERVICE, wait_for_services
+from sim.physics import base_command
 
-SERVICE = "sim"
 log = logging.getLogger("irmpc.sim")
 START_EVERY_S = 0.1  # the start state's period before the first robot state
 
@@ -72,19 +49,7 @@ class BaseOnlySim:
         if cfg.arm != "external":
             raise ServicesError(f"the base-only sim runs with --arm external, got --arm {cfg.arm}")
         self.bus, self.cfg, self.stop = bus, cfg, stop
-        self.robot = load_robot_setting(cfg.robot)
-        self.scenario = load_scenario(cfg.scenario, self.robot)
-        sim_cfg = SimConfig(seed=cfg.seed, q_noise_rad=cfg.q_noise_rad)
-        self.profile = cfg.profile()
-        self.core = SimCore(
-            self.scenario.build_model(self.robot, timestep_s=sim_cfg.timestep_s),
-            self.scenario.base_start,
-            self.scenario.q_start,
-            sim_cfg,
-            profile=self.profile,
-            tool=self.scenario.tool,
-            robot=self.robot,
-        )
+        self.robot, self.scenario, self.profile, self.core = build_world(cfg)
         profile = self.scenario.base_profile
         if cfg.base_source == "profile":
             base_for = lambda s: profile.command(s.sim_time_ns * 1e-9)  # noqa: E731
@@ -95,12 +60,9 @@ class BaseOnlySim:
         self._lock = threading.Lock()
         self._sequence = StateSequence()
         self._robot_tick = -1  # the newest robot state's tick: the commands' clock
-        self._behind_ticks = (COMMAND_BEHIND_PERIODS + cfg.base_cmd_delay_periods) * cfg.mpc_period_ticks
+        self._behind_ticks = cfg.behind_ticks()
         self._cmds_received = 0
-        d = cfg.duration_s if cfg.duration_s is not None else self.scenario.duration_s
-        self._n: int | None = (
-            int(round(d / sim_cfg.timestep_s)) if d is not None and d > 0 and math.isfinite(d) else None
-        )
+        self._n = cfg.run_ticks(self.scenario.duration_s, self.core.config.timestep_s)
         self.done = threading.Event()
         self._alive: set[str] = set()
         self._msg = pb.BaseState()
@@ -141,14 +103,7 @@ class BaseOnlySim:
                 self.done.set()
 
     def _check_cmd(self, msg: pb.BaseCmd) -> None:
-        check_base_cmd(msg)
-        if msg.vy != 0.0 and self.core.robot.base.kind != "omni":
-            raise Rejected(
-                "bad_value",
-                f"vy = {msg.vy} m/s for a {self.core.robot.base.kind} base, which cannot move sideways "
-                "(only an omni base takes a non-zero vy)",
-            )
-        check_tick_window("for_tick", msg.for_tick, self._robot_tick, behind=self._behind_ticks)
+        check_base_cmd_for(msg, self.core.robot.base.kind, self._robot_tick, self._behind_ticks)
 
     def _on_cmd(self, sample: zenoh.Sample) -> None:
         with self._lock:
@@ -164,24 +119,14 @@ class BaseOnlySim:
 
     # ------------------------------------------------------------ the run
 
+    def _missing(self, wanted: list[str]) -> list[str]:
+        with self._lock:
+            return [s for s in wanted if s not in self._alive]
+
     def wait_for_services(self) -> None:
         """Block until every service of cfg.start_services() holds its token (ServicesError after the
         timeout)."""
-        wanted = self.cfg.start_services()
-        end = time.monotonic() + self.cfg.start_timeout_s
-        while True:
-            with self._lock:
-                missing = [s for s in wanted if s not in self._alive]
-            if not missing:
-                return
-            if self.stop.is_set():
-                raise ServicesError("stopped while waiting for services")
-            if time.monotonic() > end:
-                raise ServicesError(
-                    f"sim: services {missing} did not come up within {self.cfg.start_timeout_s} s "
-                    f"(their tokens {[alive_key(self.bus.namespace, s) for s in missing]})"
-                )
-            self.stop.wait(0.05)
+        wait_for_services(self.cfg, self.bus.namespace, self.stop, self._missing, self.stop.wait)
 
     def run(self) -> None:
         """Until the base has run the duration (robot time) or the service is stopped: the stepping is the
@@ -215,41 +160,23 @@ class BaseOnlySim:
             s.undeclare()
         self._watch.undeclare()
 
+    def status_detail(self) -> str:
+        return f"scenario {self.scenario.name}, base only (arm external), base {self.cfg.base_source}"
 
-def main(cfg: SimServiceConfig, bus: BusConfig) -> int:
-    stop = Shutdown.install()
-    with open_session(bus) as session:
-        svc = BaseOnlySim(session, bus, cfg, stop)
-        token = declare_alive(session, bus.namespace, SERVICE)
-        status = StatusReporter(
-            session, bus, SERVICE, counters=svc.all_counters, sim_time_ns=lambda: svc.core.sim_time_ns
-        )
-        status.detail = f"scenario {svc.scenario.name}, base only (arm external), base {cfg.base_source}"
-        status.start("starting")
-        announce_ready(SERVICE)
-        svc.wait_for_services()
-        status.state = "running"
-        wall0 = time.perf_counter()
-        svc.run()
-        wall_s = time.perf_counter() - wall0
-        status.stop("stopping")
-        svc.close()
-        token.undeclare()
-    counters = svc.all_counters()
-    sim_time_s = svc.core.sim_time_ns * 1e-9
-    summary = {
-        "service": SERVICE,
-        "arm": "external",
-        "scenario": svc.scenario.name,
-        "clock": cfg.clock,
-        "base_source": cfg.base_source,
-        "fidelity": svc.profile.name,
-        "ticks": svc.core.tick,
-        "sim_time_s": sim_time_s,
-        "wall_s": wall_s,
-        "robot_time_per_wall_s": sim_time_s / wall_s if wall_s > 0 else 0.0,
-        "final_base": [round(float(v), 6) for v in svc.core.state.base_pose],
-        "counters": counters,
-    }
-    print(json.dumps(summary), flush=True)
-    return 0
+    def summary(self, wall_s: float) -> dict:
+        """The JSON line the service prints when it ends (services/sim/shell.serve)."""
+        sim_time_s = self.core.sim_time_ns * 1e-9
+        return {
+            "service": SERVICE,
+            "arm": "external",
+            "scenario": self.scenario.name,
+            "clock": self.cfg.clock,
+            "base_source": self.cfg.base_source,
+            "fidelity": self.profile.name,
+            "ticks": self.core.tick,
+            "sim_time_s": sim_time_s,
+            "wall_s": wall_s,
+            "robot_time_per_wall_s": sim_time_s / wall_s if wall_s > 0 else 0.0,
+            "final_base": [round(float(v), 6) for v in self.core.state.base_pose],
+            "counters": self.all_counters(),
+        }

@@ -1,5 +1,7 @@
-"""The sim service's pure parts: its settings and the RobotState message of a core state. The physics
-itself is `sim.physics.SimCore` (the `sim` package); services/sim/service.py is the bus shell.
+"""The sim service's pure parts: its settings, the world both sim shells build from them (`build_world`),
+the rule a base command passes (`check_base_cmd_for`) and the RobotState message of a core state. The
+physics itself is `sim.physics.SimCore` (the `sim` package); services/sim/service.py is the bus shell
+(services/sim/base_only.py the base-only one, services/sim/shell.py what the two share).
 
 RobotState carries what the controllers read (q, qd, base_*, T_world_ee: the measurements and estimates
 of the fidelity profile, sim/sensing.py) and the truth (`*_true`), for metrics and recordings only. Under
@@ -8,19 +10,29 @@ before the truth fields existed (then the plain fields were the truth)."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from schemas import irmpc_pb2 as pb
-from services.bus.validate import BASE_SOURCES
+from services.bus.validate import (
+    BASE_SOURCES,
+    COMMAND_BEHIND_PERIODS,
+    Rejected,
+    check_base_cmd,
+    check_tick_window,
+)
 from services.errors import ServicesError
-from services.settings import comma_list, robot_setting, setting
+from services.settings import comma_list, load_robot_setting, robot_setting, setting
 from sim.errors import SimError
 from sim.fidelity import FidelityProfile, load_profile, parse_off
-from sim.physics import SimCore, SimState
+from sim.physics import SimConfig, SimCore, SimState
+from sim.robot import Robot
+from sim.scenario import Scenario, load_scenario
 
 CLOCKS: tuple[str, ...] = ("lockstep", "realtime", "robot")
 ARMS: tuple[str, ...] = ("sim", "external")
@@ -154,6 +166,61 @@ class SimServiceConfig:
     def profile(self) -> FidelityProfile:
         """The fidelity profile these settings name (SimError when the file or a component is bad)."""
         return load_profile(self.fidelity, parse_off(",".join(self.fidelity_off)))
+
+    def behind_ticks(self) -> int:
+        """How far behind the newest state a base command's `for_tick` may be [ticks]:
+        COMMAND_BEHIND_PERIODS plus the base delay, in MPC periods."""
+        return (COMMAND_BEHIND_PERIODS + self.base_cmd_delay_periods) * self.mpc_period_ticks
+
+    def run_ticks(self, scenario_duration_s: float, timestep_s: float) -> int | None:
+        """The ticks a run lasts: duration_s (unset: the scenario's) in ticks of timestep_s [s]; None (until
+        stopped) for a duration <= 0 or not finite."""
+        d = self.duration_s if self.duration_s is not None else scenario_duration_s
+        if not (d > 0 and math.isfinite(d)):
+            return None
+        return int(round(d / timestep_s))
+
+
+class SimWorld(NamedTuple):
+    """What a sim shell runs: the robot, the scenario, the fidelity profile and the core built from them."""
+
+    robot: Robot
+    scenario: Scenario
+    profile: FidelityProfile
+    core: SimCore
+
+
+def build_world(cfg: SimServiceConfig) -> SimWorld:
+    """The robot, scenario, profile and SimCore these settings name, as every sim builds them (the full
+    sim, the base-only sim, the in-process runner)."""
+    robot = load_robot_setting(cfg.robot)
+    scenario = load_scenario(cfg.scenario, robot)
+    sim_cfg = SimConfig(seed=cfg.seed, q_noise_rad=cfg.q_noise_rad)
+    profile = cfg.profile()
+    core = SimCore(
+        scenario.build_model(robot, timestep_s=sim_cfg.timestep_s),
+        scenario.base_start,
+        scenario.q_start,
+        sim_cfg,
+        profile=profile,
+        tool=scenario.tool,
+        robot=robot,
+    )
+    return SimWorld(robot, scenario, profile, core)
+
+
+def check_base_cmd_for(msg: pb.BaseCmd, base_kind: str, newest_tick: int, behind_ticks: int) -> None:
+    """A base command as a sim takes it (Rejected otherwise): services/bus/validate.check_base_cmd (finite
+    speeds), no vy for a base that cannot move sideways (`base_kind` other than omni), and a `for_tick` no
+    later than `newest_tick` (the newest state: the commands' clock) and at most `behind_ticks` behind it."""
+    check_base_cmd(msg)
+    if msg.vy != 0.0 and base_kind != "omni":
+        raise Rejected(
+            "bad_value",
+            f"vy = {msg.vy} m/s for a {base_kind} base, which cannot move sideways (only an omni base "
+            "takes a non-zero vy)",
+        )
+    check_tick_window("for_tick", msg.for_tick, newest_tick, behind=behind_ticks)
 
 
 def _set_pose(T: pb.Pose, p: np.ndarray, qt: np.ndarray) -> None:

@@ -2,7 +2,8 @@
 
 A thin shell around `sim.physics.SimCore`: publishes `sim/state` (RobotState) every physics tick, takes
 `arm/torque` (ArmTorque) and `mpc/cmd_vel` (BaseCmd), and steps the core. Holds `irmpc/<robot>/sim/alive`,
-publishes `sim/status` (counters) at 1 Hz, and prints one JSON summary line on stdout when it ends. What
+publishes `sim/status` (counters) at 1 Hz, and prints one JSON summary line on stdout when it ends (the
+session, token, status and summary are services/sim/shell.serve's, shared with the base-only sim). What
 each tick waits for is the pure clock's to decide (services/sim/clock.py); the shell feeds it the Zenoh
 callbacks and the wall clock and acts on its decisions.
 
@@ -69,10 +70,7 @@ state's sim time.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
-import math
-import sys
 import threading
 import time
 from collections import deque
@@ -85,41 +83,29 @@ from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 
 from schemas import foxglove as fg
 from schemas import irmpc_pb2 as pb
-from services.bus import (
-    BadInput,
-    BusConfig,
-    Publisher,
-    Shutdown,
-    StatusReporter,
-    announce_ready,
-    declare_alive,
-    decode_put,
-    open_session,
-    service_of,
-    watch_alive,
-)
+from services.bus import BadInput, BusConfig, Publisher, Shutdown, decode_put, service_of, watch_alive
 from services.bus.liveliness import alive_key
-from services.bus.validate import (
-    COMMAND_BEHIND_PERIODS,
-    Rejected,
-    check_arm_torque,
-    check_base_cmd,
-    check_tick_window,
-)
+from services.bus.validate import check_arm_torque, check_tick_window
 from services.errors import ServicesError
-from services.settings import add_settings_arguments, load_robot_setting, settings_from_args
-from services.sim import base_only
+from services.settings import add_settings_arguments, settings_from_args
+from services.sim.base_only import BaseOnlySim
 from services.sim.clock import HOLD, Decision, LockstepClock, RealtimeClock, Step, Wait
-from services.sim.core import SimServiceConfig, state_to_msg, true_base_pose, true_ee_pose
+from services.sim.core import (
+    SimServiceConfig,
+    build_world,
+    check_base_cmd_for,
+    state_to_msg,
+    true_base_pose,
+    true_ee_pose,
+)
+from services.sim.shell import SERVICE, serve, wait_for_services
 from sim.checkpoint import read_checkpoint, restore_checkpoint, write_checkpoint
 from sim.errors import SimError
-from sim.physics import SimConfig, SimCore, SimState, base_command
-from sim.scenario import load_scenario
+from sim.physics import SimState, base_command
 from sim.trajectory import quat_to_matrix, shepperd_wxyz
 
 __all__ = ["SERVICE", "SimService", "SimServiceConfig", "add_arguments", "main", "state_to_msg"]
 
-SERVICE = "sim"
 log = logging.getLogger("irmpc.sim")
 
 _TORQUE, _BASE_CMD, _PEER = 0, 1, 2  # the kinds of event the callbacks queue
@@ -216,19 +202,7 @@ class SimService:
 
     def __init__(self, session: zenoh.Session, bus: BusConfig, cfg: SimServiceConfig, stop: Shutdown) -> None:
         self.bus, self.cfg, self.stop = bus, cfg, stop
-        self.robot = load_robot_setting(cfg.robot)
-        self.scenario = load_scenario(cfg.scenario, self.robot)
-        sim_cfg = SimConfig(seed=cfg.seed, q_noise_rad=cfg.q_noise_rad)
-        self.profile = cfg.profile()
-        self.core = SimCore(
-            self.scenario.build_model(self.robot, timestep_s=sim_cfg.timestep_s),
-            self.scenario.base_start,
-            self.scenario.q_start,
-            sim_cfg,
-            profile=self.profile,
-            tool=self.scenario.tool,
-            robot=self.robot,
-        )
+        self.robot, self.scenario, self.profile, self.core = build_world(cfg)
         self.bad = BadInput(log)
         first_seq, self.resumed_from_tick = 0, None
         self._task_time_ns = 0  # of the newest ArmTorque taken (RobotState.task_time_ns; a checkpoint's)
@@ -276,7 +250,7 @@ class SimService:
         self.run_id = time.time_ns()
         self._msg.header.run_id = self.run_id
         self._published_tick = -1  # the commands' clock: none may answer a later tick than this
-        self._behind_ticks = (COMMAND_BEHIND_PERIODS + cfg.base_cmd_delay_periods) * cfg.mpc_period_ticks
+        self._behind_ticks = cfg.behind_ticks()
         self._pub = Publisher(
             session, bus.key("sim/state"), pb.RobotState, source=SERVICE, first_seq=first_seq
         )
@@ -305,15 +279,7 @@ class SimService:
         self._check_for_tick(msg.for_tick)
 
     def _check_cmd(self, msg: pb.BaseCmd) -> None:
-        check_base_cmd(msg)
-        base = self.core.robot.base
-        if msg.vy != 0.0 and base.kind != "omni":
-            raise Rejected(
-                "bad_value",
-                f"vy = {msg.vy} m/s for a {base.kind} base, which cannot move sideways (only an omni base "
-                "takes a non-zero vy)",
-            )
-        self._check_for_tick(msg.for_tick)
+        check_base_cmd_for(msg, self.core.robot.base.kind, self._published_tick, self._behind_ticks)
 
     def _on_torque(self, sample: zenoh.Sample) -> None:
         msg = decode_put(sample, pb.ArmTorque, self.bad, self._check_torque)
@@ -431,6 +397,28 @@ class SimService:
 
     # ------------------------------------------------------------ counters and status
 
+    def status_detail(self) -> str:
+        return f"scenario {self.scenario.name}, clock {self.cfg.clock}, base {self.cfg.base_source}"
+
+    def summary(self, wall_s: float) -> dict:
+        """The JSON line the service prints when it ends (services/sim/shell.serve)."""
+        counters = self.all_counters()
+        ticks = counters["ticks"]
+        return {
+            "service": SERVICE,
+            "scenario": self.scenario.name,
+            "clock": self.cfg.clock,
+            "fidelity": self.profile.name,
+            "ticks": ticks,
+            "sim_time_s": self.core.sim_time_ns * 1e-9,
+            "resumed_from_tick": self.resumed_from_tick,
+            "wall_s": wall_s,
+            "ticks_per_s": ticks / wall_s if wall_s > 0 else 0.0,
+            "deadline_misses_per_10s": counters["deadline_misses"] * 10.0 / wall_s if wall_s > 0 else 0.0,
+            "final_q": np.round(self.core.state.q, 6).tolist(),
+            "counters": counters,
+        }
+
     def all_counters(self) -> dict[str, int]:
         out = {
             "ticks": self.counters["ticks"],
@@ -516,34 +504,28 @@ class SimService:
             base_link.push(tick, tick, base)
         return arm.pop(tick), base_link.pop(tick)
 
+    def _missing(self, wanted: list[str]) -> list[str]:
+        self._wake.clear()
+        with self._lock:
+            self._pump()
+        return [s for s in wanted if not self.alive(s)]
+
     def wait_for_services(self) -> None:
         """Block until every service of cfg.start_services() holds its token (ServicesError after the
         timeout)."""
-        wanted = self.cfg.start_services()
-        end = time.monotonic() + self.cfg.start_timeout_s
-        while True:
-            self._wake.clear()
-            with self._lock:
-                self._pump()
-            missing = [s for s in wanted if not self.alive(s)]
-            if not missing:
-                return
-            if self.stop.is_set():
-                raise ServicesError("stopped while waiting for services")
-            if time.monotonic() > end:
-                raise ServicesError(
-                    f"sim: services {missing} did not come up within {self.cfg.start_timeout_s} s "
-                    f"(their tokens {[alive_key(self.bus.namespace, s) for s in missing]})"
-                )
-            self._wake.wait(0.05)
+        wait_for_services(self.cfg, self.bus.namespace, self.stop, self._missing, self._wake.wait)
 
     # ------------------------------------------------------------ the clocks
 
     def _n_ticks(self) -> int | None:
-        d = self.cfg.duration_s if self.cfg.duration_s is not None else self.scenario.duration_s
-        if d <= 0 or not math.isfinite(d):
-            return None
-        return int(round(d / self.core.config.timestep_s))
+        return self.cfg.run_ticks(self.scenario.duration_s, self.core.config.timestep_s)
+
+    def run(self) -> None:
+        """The run on the settings' clock: run_lockstep() or run_realtime()."""
+        if self.cfg.clock == "lockstep":
+            self.run_lockstep()
+        else:
+            self.run_realtime()
 
     def run_lockstep(self) -> None:
         """The stepping thread: steps the ticks no callback completes, gives up on answers at their
@@ -610,45 +592,5 @@ def main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     cfg = config_from_args(args)
     bus = BusConfig.from_args(args)
-    if cfg.arm == "external":  # a real arm publishes sim/state: the base alone, on the robot's clock
-        return base_only.main(cfg, bus)
-    stop = Shutdown.install()
-    with open_session(bus) as session:
-        svc = SimService(session, bus, cfg, stop)
-        token = declare_alive(session, bus.namespace, SERVICE)
-        status = StatusReporter(
-            session, bus, SERVICE, counters=svc.all_counters, sim_time_ns=lambda: svc.core.sim_time_ns
-        )
-        status.detail = f"scenario {svc.scenario.name}, clock {cfg.clock}, base {cfg.base_source}"
-        status.start("starting")
-        announce_ready(SERVICE)
-        svc.wait_for_services()
-        status.state = "running"
-        wall0 = time.perf_counter()
-        if cfg.clock == "lockstep":
-            svc.run_lockstep()
-        else:
-            svc.run_realtime()
-        wall_s = time.perf_counter() - wall0
-        status.stop("stopping")
-        svc.close()
-        token.undeclare()
-    counters = svc.all_counters()
-    ticks = counters["ticks"]
-    summary = {
-        "service": SERVICE,
-        "scenario": svc.scenario.name,
-        "clock": cfg.clock,
-        "fidelity": svc.profile.name,
-        "ticks": ticks,
-        "sim_time_s": svc.core.sim_time_ns * 1e-9,
-        "resumed_from_tick": svc.resumed_from_tick,
-        "wall_s": wall_s,
-        "ticks_per_s": ticks / wall_s if wall_s > 0 else 0.0,
-        "deadline_misses_per_10s": counters["deadline_misses"] * 10.0 / wall_s if wall_s > 0 else 0.0,
-        "final_q": np.round(svc.core.state.q, 6).tolist(),
-        "counters": counters,
-    }
-    print(json.dumps(summary), flush=True)
-    sys.stdout.flush()
-    return 0
+    # --arm external: a real arm publishes sim/state, the base runs alone on the robot's clock
+    return serve(BaseOnlySim if cfg.arm == "external" else SimService, cfg, bus)
