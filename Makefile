@@ -44,12 +44,15 @@ browser:
 	fi
 
 # the replay's Panda meshes (services/display_robot): franka_description's .dae (Apache-2.0) from
-# example-robot-data's wheel (pip download, no install), converted once to .glb in build/display_robot
+# example-robot-data's wheel (pip download, no install), converted once to .glb in build/display_robot;
+# and the visual meshes the URDFs of the other shipped robots name (the UR5's .dae as .glb, the Tiago's
+# .stl), from their wheels into build/display_robot/<robot>
 ERD := example-robot-data==6.0.0
 DISPLAY_DIR := build/display_robot
-$(DISPLAY_DIR)/manifest.json: services/display_robot/panda_scout.json services/display_robot/build.py | $(STAMP)
+$(DISPLAY_DIR)/manifest.json: services/display_robot/panda_scout.json services/display_robot/build.py \
+  services/display_robot/robot_meshes.py $(wildcard sim/robots/*.toml) | $(STAMP)
 	$(PY) -m pip install --quiet -c $(CONSTRAINTS) -e '.[meshes]'
-	$(PY) -m pip download --quiet --no-deps -d build/wheels $(ERD)
+	$(PY) -m pip download --quiet --no-deps -d build/wheels $(ERD) $(FRANKY_SIM)
 	$(PY) -m services.display_robot --wheels build/wheels -o $(DISPLAY_DIR)
 
 meshes: $(DISPLAY_DIR)/manifest.json

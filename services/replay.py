@@ -44,6 +44,9 @@ from schemas.errors import SchemaError
 from schemas.registry import parse_key
 from services.errors import ServicesError
 from services.sim.core import true_base_pose, true_ee_pose, true_q
+from sim.errors import SimError
+from sim.robot import Robot, load_robot, shipped_robots
+from sim.robot.files import DEFAULT_ROBOT
 
 log = logging.getLogger("irmpc.replay")
 
@@ -54,6 +57,9 @@ ARM_JOINTS: tuple[str, ...] = tuple(f"panda_joint{i}" for i in range(1, 8))
 WORLD = "world"
 ROBOT_PREFIX = "world/robot"
 DEFAULT_DISPLAY: Path = Path("<default display dir>")  # sentinel: services.display_robot.default_dir()
+OWN_URDF: Path = Path("<the robot's own URDF>")  # sentinel: the replayed robot's URDF (Replay.kinematic_urdf)
+PANDA_ROBOT = DEFAULT_ROBOT  # the Panda on the Scout: drawn with services/display_robot's meshes
+RECORDING_META = "irmpc.recording"  # the recorder's metadata record (services/recorder/service.py)
 
 
 @dataclass
@@ -68,6 +74,9 @@ class Recording:
     # the same, by reason: `rejected` (kept raw by the recorder), `undecodable`, `duplicate` (a message
     # an earlier segment already held; see read_run)
     skipped_by_reason: dict[str, int] = field(default_factory=dict)
+    # the recorder's metadata (RECORDING_META: `robot`, the namespace, and `robot_model`, the robot's
+    # name, since recorders loaded the run's robot); {} in a file without it
+    meta: dict[str, str] = field(default_factory=dict)
 
     def skip(self, reason: str, n: int = 1) -> None:
         if n:
@@ -89,6 +98,7 @@ def read_recording(path: Path | str, robot: str | None = None) -> Recording:
         try:
             reader = make_reader(f)
             items = list(reader.iter_messages(log_time_order=True))
+            meta = next((dict(m.metadata) for m in reader.iter_metadata() if m.name == RECORDING_META), {})
         except (McapError, EOFError, ValueError) as exc:
             raise ServicesError(
                 f"{path} does not read as a complete MCAP file ({exc}); if its recorder was killed, "
@@ -116,7 +126,7 @@ def read_recording(path: Path | str, robot: str | None = None) -> Recording:
         raise ServicesError(
             f"no robot {robot!r} in {path}; it has: {', '.join(sorted(rows)) or 'no messages'}"
         )
-    rec = Recording(path=path, robot=robot)
+    rec = Recording(path=path, robot=robot, meta=meta)
     for reason, n in sorted(skipped.items()):
         rec.skip(reason, n)
     for topic_name, msg in rows.get(robot, []):
@@ -201,12 +211,59 @@ def read_run(path: Path | str, robot: str | None = None) -> Recording:
     return read_segments(segments, robot)[0]
 
 
+def replay_robot(rec: Recording, spec: str | Path | None = None) -> Robot:
+    """The robot `rec` is a recording of: `spec` (--robot NAME|FILE) when given, else the one its recorder
+    named in its metadata (`robot_model`, a shipped robot's name), else the Panda on the Scout (a recording
+    from before recorders named it). Refused, with a ServicesError that says why, when `spec` is not the
+    recorded robot, or the robot does not fit the recording: the joint count of its states, or the model
+    hash its IRM answers were computed for."""
+    recorded = rec.meta.get("robot_model", "")
+    shipped = shipped_robots()
+    if spec is None and recorded and recorded not in shipped:
+        raise ServicesError(
+            f"{rec.path} is a recording of robot {recorded!r}, not a shipped robot ({', '.join(shipped)}): "
+            f"give its robot file with --robot FILE.toml"
+        )
+    flag = f"--robot {spec}" if spec is not None else f"robot {recorded or PANDA_ROBOT!r} (the recording's)"
+    try:
+        robot = load_robot(spec if spec is not None else (recorded or None))
+    except SimError as exc:
+        raise ServicesError(f"{flag}: {exc}") from None
+    if recorded and robot.name != recorded:
+        raise ServicesError(
+            f"{rec.path} is a recording of robot {recorded!r} (its recorder's metadata), "
+            f"not of {robot.name!r} ({flag}): leave --robot out, or name {recorded}"
+        )
+    counts = sorted({len(s.q) for s in rec.get("sim/state")})
+    if counts and counts != [robot.n_joints]:
+        raise ServicesError(
+            f"{rec.path}: its states carry {' or '.join(map(str, counts))} joint angles; robot "
+            f"{robot.name!r} ({flag}) has {robot.n_joints} ({', '.join(robot.arm_joint_names)}): "
+            f"name the recording's robot with --robot (shipped: {', '.join(shipped)})"
+        )
+    hashes = sorted({a.robot_hash for a in rec.get("irm/answer") if a.robot_hash})
+    if hashes and robot.model_hash not in hashes:
+        raise ServicesError(
+            f"{rec.path}: its IRM answers are for robot model {', '.join(hashes)}; robot {robot.name!r} "
+            f"({flag}) is model {robot.model_hash}: name the recording's robot with --robot "
+            f"(shipped: {', '.join(shipped)})"
+        )
+    return robot
+
+
+def urdf_robot_name(urdf_text: str) -> str:
+    """The URDF's robot name: Rerun's URDF loader logs its geometry under ROBOT_PREFIX/<name>."""
+    import xml.etree.ElementTree as ET
+
+    return ET.fromstring(urdf_text).get("name", "")
+
+
 FOLLOW = "world/base/follow"  # the camera's tracked entity (blueprint)
 FOLLOW_BOX = (np.array([-0.9, -0.9, 0.0]), np.array([0.9, 0.9, 1.2]))  # around the base [m]
 EE_ERROR = "metrics/ee_error_um"
 RUN_FIGURES = "metrics/run/figures"
 METRICS_FILE = "metrics.json"  # the run's figures beside its run.mcap (services/experiments/runner.py)
-ROBOT_NAME = "panda_scout"  # the URDF's robot name: its geometry is logged under ROBOT_PREFIX/ROBOT_NAME
+ROBOT_NAME = "panda_scout"  # the Panda's URDF's robot name: its geometry is under ROBOT_PREFIX/ROBOT_NAME
 COLORS = {  # RGB, one hue per thing, told apart on the dark background
     "base_path": (80, 160, 255),
     "ee_actual": (255, 140, 40),
@@ -326,14 +383,18 @@ class _Logger:
     def __init__(
         self,
         rec: Recording,
+        robot: Robot | None,
         urdf: Path | None,
         robot_hz: float,
         figures: dict | None = None,
         display_dir: Path | None = None,
     ) -> None:
+        """`urdf`: the URDF to draw `robot` from (OWN_URDF: the robot's own; None: no robot)."""
         self.rec = rec
+        self.robot = robot
         self.figures = figures or {}
-        self.urdf = urdf
+        self.draw = urdf is not None and robot is not None
+        self.urdf = None if urdf is None or urdf == OWN_URDF else urdf
         self.robot_hz = robot_hz
         self.display_dir = display_dir
         self.geometry = "none"  # how the robot was drawn: meshes, shapes (the URDF's) or none
@@ -411,17 +472,22 @@ class _Logger:
         self.log_ee_error(states)
 
     def log_robot(self, ts: np.ndarray, base: np.ndarray, states: list[Message]) -> None:
+        """The robot posed from the states: the base (world -> the URDF's root link) and each of the
+        robot's arm joints, in its display URDF (`display_urdf`), whose geometry is logged static."""
         import rerun as rr
 
-        if self.urdf is None:
+        if not self.draw or self.robot is None:
             return
-        if not self.urdf.is_file():
+        if self.urdf is not None and not self.urdf.is_file():
             log.warning("robot description %s not found: replaying without the robot's geometry", self.urdf)
             return
         from rerun.urdf import UrdfTree
 
-        self.log_geometry()
-        tree = UrdfTree.from_file_path(self.urdf, entity_path_prefix=ROBOT_PREFIX)
+        with tempfile.TemporaryDirectory() as tmp:
+            urdf = Path(tmp) / f"{self.robot.name}.urdf"
+            urdf.write_text(self.display_urdf())
+            self.log_geometry(urdf)
+            tree = UrdfTree.from_file_path(urdf, entity_path_prefix=ROBOT_PREFIX)
         root = tree.root_link().name
         half = base[:, 2] / 2
         quat_xyzw = np.column_stack([np.zeros_like(half), np.zeros_like(half), np.sin(half), np.cos(half)])
@@ -436,12 +502,16 @@ class _Logger:
                 child_frame=[root] * len(ts),
             ),
         )
-        q = np.array([list(true_q(s)) + [0.0] * (7 - len(s.q)) for s in states])[:, :7]  # (n, 7) the truth
-        for j, name in enumerate(ARM_JOINTS):
+        joints = self.robot.arm_joint_names
+        q = np.array([true_q(s) for s in states]).reshape(len(states), len(joints))  # (n, n_joints) the truth
+        for j, name in enumerate(joints):
             joint = tree.get_joint_by_name(name)
             if joint is None:
                 log.warning(
-                    "URDF %s has no joint %s; valid: %s", self.urdf, name, [x.name for x in tree.joints()]
+                    "the URDF of %s has no joint %s; it has: %s",
+                    self.robot.name,
+                    name,
+                    [x.name for x in tree.joints()],
                 )
                 continue
             self._columns(
@@ -450,41 +520,90 @@ class _Logger:
                 joint.compute_transform_columns(q[:, j].tolist(), clamp=False),
             )
 
-    def log_geometry(self) -> None:
-        """The robot's geometry, static, each part in its link's frame: the Panda's meshes (the display
-        description's, services/display_robot) when they are built, else the URDF's shapes (said once)."""
+    def urdf_name(self) -> str:
+        """The robot's name in its URDF (its geometry's entity, ROBOT_PREFIX/<name>); the Panda's when the
+        robot is not drawn or its URDF cannot be read."""
+        try:
+            return urdf_robot_name(self.kinematic_urdf()) if self.draw else ROBOT_NAME
+        except (OSError, SyntaxError):  # ET.ParseError is a SyntaxError
+            return ROBOT_NAME
+
+    def kinematic_urdf(self) -> str:
+        """The URDF the robot is posed in: `urdf` when one was given, else the robot's own (the Panda's
+        file; for another robot the one its robot file composes, with its mount and held joints)."""
+        assert self.robot is not None
+        if self.urdf is not None:
+            return self.urdf.read_text()
+        if self.robot.name == PANDA_ROBOT:
+            return Path(self.robot.urdf_file or DEFAULT_URDF).read_text()
+        return self.robot.urdf_text
+
+    def display_urdf(self) -> str:
+        """The kinematic URDF with the geometry to draw, and `geometry` set to how (said once when the
+        meshes are missing): the Panda's meshes (services/display_robot) or the URDF's shapes; for another
+        robot the meshes its own URDF names (services/display_robot/robot_meshes.py, built into
+        `<display dir>/<robot name>/` by `make meshes`) or shapes."""
+        from services.display_robot import display_urdf_text, load_description, missing_meshes
+        from services.display_robot.robot_meshes import missing_robot_meshes, robot_display_urdf
+
+        assert self.robot is not None
+        kinematic = self.kinematic_urdf()
+        if self.robot.name == PANDA_ROBOT:
+            self.geometry = "shapes"
+            if self.display_dir is None:
+                return kinematic
+            desc = load_description()
+            missing = missing_meshes(desc, self.display_dir)
+            if missing:
+                log.warning(
+                    "no Panda meshes for %s in %s (`make meshes` builds them): drawing the robot "
+                    "with the URDF's shapes",
+                    ", ".join(missing),
+                    self.display_dir,
+                )
+                return kinematic
+            self.geometry = "meshes"
+            return display_urdf_text(kinematic, desc, self.display_dir)
+        own = self.urdf or (Path(self.robot.urdf_file) if self.robot.urdf_file else None)
+        source = own.read_text() if own is not None else kinematic
+        urdf_dir = own.parent if own is not None else None
+        mesh_dir = self.display_dir / self.robot.name if self.display_dir is not None else None
+        b = self.robot.base
+        shown = robot_display_urdf(
+            kinematic,
+            source,
+            urdf_dir=urdf_dir,
+            mesh_dir=mesh_dir,
+            base_link=self.robot.base_link,
+            base_lwh=(b.length_m, b.width_m, b.height_m),
+        )
+        self.geometry = shown.geometry
+        missing = missing_robot_meshes(source, urdf_dir, mesh_dir)
+        if shown.geometry == "shapes" and mesh_dir is not None and missing:
+            log.warning(
+                "%d of the meshes the URDF of %s names are not in %s (e.g. %s; `make meshes` builds them): "
+                "drawing the robot with shapes",
+                len(missing),
+                self.robot.name,
+                mesh_dir,
+                missing[0],
+            )
+        return shown.text
+
+    def log_geometry(self, urdf: Path) -> None:
+        """The display URDF's geometry, static, each part in its link's frame (Rerun's URDF loader), its
+        boxes and cylinders filled."""
         import rerun as rr
 
-        from services.display_robot import display_urdf_text, load_description, missing_meshes
-
-        assert self.urdf is not None
-        urdf = self.urdf
-        with tempfile.TemporaryDirectory() as tmp:
-            if self.display_dir is not None:
-                desc = load_description()
-                missing = missing_meshes(desc, self.display_dir)
-                if not missing:
-                    urdf = Path(tmp) / self.urdf.name
-                    urdf.write_text(display_urdf_text(self.urdf.read_text(), desc, self.display_dir))
-                    self.geometry = "meshes"
-                else:
-                    log.warning(
-                        "no Panda meshes for %s in %s (`make meshes` builds them): drawing the robot "
-                        "with the URDF's shapes",
-                        ", ".join(missing),
-                        self.display_dir,
-                    )
-            if self.geometry != "meshes":
-                self.geometry = "shapes"
-            # read before it returns, so the temporary copy may go
-            rr.log_file_from_path(urdf, entity_path_prefix=ROBOT_PREFIX, static=True)
-            shapes = _visual_shapes(urdf.read_text())
+        rr.log_file_from_path(urdf, entity_path_prefix=ROBOT_PREFIX, static=True)
+        text = urdf.read_text()
         self.rows[f"{ROBOT_PREFIX}/geometry"] += 1
         # the loader draws boxes and cylinders as wireframes (the base looked like a cage): fill them
         fill = {"box": rr.Boxes3D, "cylinder": rr.Cylinders3D}
-        for link, i, kind in shapes:
+        name = urdf_robot_name(text)
+        for link, i, kind in _visual_shapes(text):
             if kind in fill:
-                entity = f"{ROBOT_PREFIX}/{ROBOT_NAME}/visual_geometries/{link}/visual_{i}"
+                entity = f"{ROBOT_PREFIX}/{name}/visual_geometries/{link}/visual_{i}"
                 rr.log(entity, fill[kind].from_fields(fill_mode="solid"), static=True)
 
     # -- EE reference and error --------------------------------------------------------------------
@@ -668,7 +787,8 @@ class ReplaySummary:
     rows: dict[str, int]
     skipped: int
     output: str
-    robot_geometry: str = "none"  # meshes (the Panda's, services/display_robot), shapes (the URDF's) or none
+    robot_geometry: str = "none"  # meshes (the robot's, services/display_robot), shapes or none
+    robot_model: str = ""  # the robot replayed (replay_robot: its name); "" when none was
 
 
 def replay(
@@ -677,16 +797,21 @@ def replay(
     rrd: Path | str | None = None,
     spawn: bool = False,
     connect: str | None = None,
-    urdf: Path | str | None = DEFAULT_URDF,
+    urdf: Path | str | None = OWN_URDF,
     namespace: str | None = None,
     robot_hz: float = 100.0,
     figures: dict | None = None,
     display_dir: Path | str | None = DEFAULT_DISPLAY,
+    robot: str | Path | None = None,
 ) -> ReplaySummary:
     """Replay `path` into Rerun: to an .rrd file, a spawned viewer, or a viewer at `connect` (exactly
-    one). `namespace`: the recording's bus namespace to replay (None: its only one). `robot_hz` caps the rate of robot poses logged (0: every state). `figures`: the run's metrics
-    (default: `metrics.json` beside the recording, when there is one). `display_dir`: the built Panda
-    meshes (services/display_robot; None: the URDF's shapes)."""
+    one). `namespace`: the recording's bus namespace to replay (None: its only one). `robot`: the robot
+    the recording is of (a shipped robot's NAME or a robot file; None: the one its recorder named, else
+    the Panda; `replay_robot` refuses one that does not fit). `urdf`: the URDF to draw it from (OWN_URDF:
+    its own; None: no robot). `robot_hz` caps the rate of robot poses logged (0: every state). `figures`:
+    the run's metrics (default: `metrics.json` beside the recording, when there is one). `display_dir`:
+    the built meshes (services/display_robot: the Panda's, and another robot's in `<dir>/<robot name>`;
+    None: shapes)."""
     import rerun as rr
 
     chosen = [
@@ -700,9 +825,28 @@ def replay(
     if figures is None:
         beside = Path(path).with_name(METRICS_FILE)
         figures = json.loads(beside.read_text()) if beside.is_file() else {}
+    try:
+        the_robot: Robot | None = replay_robot(rec, robot)
+    except ServicesError as exc:
+        if urdf is not None:
+            raise
+        log.warning("%s (the robot is not drawn)", exc)
+        the_robot = None
+    if display_dir is DEFAULT_DISPLAY:
+        from services.display_robot import default_dir
+
+        display_dir = default_dir()
+    logger = _Logger(
+        rec,
+        the_robot,
+        Path(urdf) if urdf is not None and the_robot is not None else None,
+        robot_hz,
+        figures,
+        Path(display_dir) if display_dir is not None else None,
+    )
     rr.init(f"irmpc_replay_{rec.robot or 'robot'}", spawn=False)
     rr.set_log_time_enabled(False)  # sim time is the timeline: log time is when the replay ran
-    bp = blueprint()
+    bp = blueprint(logger.urdf_name())
     if rrd is not None:
         Path(rrd).parent.mkdir(parents=True, exist_ok=True)
         rr.save(str(rrd), default_blueprint=bp)
@@ -713,17 +857,6 @@ def replay(
     else:
         rr.connect_grpc(connect, default_blueprint=bp)
         output = f"viewer at {connect}"
-    if display_dir is DEFAULT_DISPLAY:
-        from services.display_robot import default_dir
-
-        display_dir = default_dir()
-    logger = _Logger(
-        rec,
-        Path(urdf) if urdf is not None else None,
-        robot_hz,
-        figures,
-        Path(display_dir) if display_dir is not None else None,
-    )
     try:
         logger.log_all()
     finally:
@@ -736,4 +869,5 @@ def replay(
         skipped=rec.skipped,
         output=output,
         robot_geometry=logger.geometry,
+        robot_model=the_robot.name if the_robot is not None else "",
     )

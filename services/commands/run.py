@@ -90,18 +90,13 @@ def settings_from_args(
 
 def write_replay(args: argparse.Namespace, result: RunResult) -> Path | None:
     """`<out>/run.rrd`, the replay of the run's own run.mcap (unless --no-rrd: then none, the runner
-    removed an older one). The replay draws the Panda's geometry only: another robot's run is replayed
-    without the robot (its base, plan, EE path and IRM map are drawn), and says so."""
+    removed an older one), with the run's robot (--robot) drawn from its own URDF."""
     if args.no_rrd:
         return None
     from services.replay import replay
 
     rrd = result.out_dir / REPLAY_FILE
-    if getattr(args, "robot", None) is None:
-        replay(result.recording, rrd=rrd)
-    else:
-        say_to(args)(f"replay: no geometry of robot {args.robot} (the replay draws the Panda's only)")
-        replay(result.recording, rrd=rrd, urdf=None)
+    replay(result.recording, rrd=rrd, robot=getattr(args, "robot", None))
     return rrd
 
 
