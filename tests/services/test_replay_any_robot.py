@@ -1,0 +1,166 @@
+"""The replay of a robot other than the Panda (#18): a UR5 run (`irmpc run --robot ur5_omni`, lockstep, 1 s)
+and its run.rrd, read back: the UR5's six joints posed where the sim's FK puts its flange, its own meshes
+(or its shapes), none of the Panda's names; the robot taken from the recorder's metadata, and a robot that
+does not fit the recording refused."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import logging
+
+import numpy as np
+import pytest
+from rerun.chunk import RrdReader
+
+from services.cli import main
+from services.display_robot import default_dir
+from services.display_robot.robot_meshes import (
+    built_name,
+    missing_robot_meshes,
+    package_member,
+    visual_meshes,
+)
+from services.errors import ServicesError
+from services.replay import read_recording, replay
+from sim.kinematics import ArmKinematics, T_world_base
+from sim.robot import load_robot
+from tests.services.test_display_robot import _tf_rows
+from tests.services.test_replay import _record
+
+UR5 = "ur5_omni"
+UR5_LINKS = (
+    "base_link",
+    "shoulder_link",
+    "upper_arm_link",
+    "forearm_link",
+    "wrist_1_link",
+    "wrist_2_link",
+    "wrist_3_link",
+)
+GEOMETRY = "/world/robot/ur5/visual_geometries"  # the UR5's URDF is named "ur5"
+FLANGE_TOL_M = 1e-6
+
+
+def _ur5_meshes_missing() -> list[str]:
+    robot = load_robot(UR5)
+    own = open(robot.urdf_file).read()
+    return missing_robot_meshes(own, None, default_dir() / UR5)
+
+
+needs_ur5_meshes = pytest.mark.skipif(
+    bool(_ur5_meshes_missing()), reason=f"no built UR5 meshes in {default_dir() / UR5} (make meshes)"
+)
+
+
+@pytest.fixture(scope="module")
+def ur5_run(tmp_path_factory) -> dict:
+    """`irmpc run --robot ur5_omni --planner fixed`, 1 s lockstep, with its run.rrd (the replay)."""
+    out = tmp_path_factory.mktemp("ur5-replay")
+    argv = ["run", "--robot", UR5, "--scenario", "linear", "--planner", "fixed", "--duration-s", "1"]
+    stdout = io.StringIO()
+    with contextlib.redirect_stdout(stdout):
+        assert main([*argv, "--json", "--out", str(out)]) == 0
+    folder = out / "linear" / "fixed"
+    return {"figures": json.loads(stdout.getvalue()), "mcap": folder / "run.mcap", "rrd": folder / "run.rrd"}
+
+
+def _entities(rrd) -> set[str]:
+    return {chunk.entity_path for chunk in RrdReader(rrd).stream().to_chunks()}
+
+
+def _flange_error_m(rrd, mcap, robot) -> tuple[int, float]:
+    """(poses, worst |drawn tool0 - FK flange| [m]): the .rrd's transforms composed from the world to
+    the flange link, against the sim's FK of the recorded joints on the recorded base."""
+    static, timed, _ = _tf_rows(rrd)
+    kin = ArmKinematics(robot)
+    states = {s.header.sim_time_ns: s for s in read_recording(mcap).get("sim/state")}
+    entities = ["/world/robot/base_tf"] + [f"/world/robot/joints/{j}" for j in robot.arm_joint_names]
+    n = len(timed[entities[0]])
+    assert n > 0 and all(len(timed[e]) == n for e in entities)
+    worst = 0.0
+    for i in range(n):
+        frames = dict(static)
+        t_ns = timed[entities[0]][i][0]
+        for e in entities:
+            k, child, parent, T = timed[e][i]
+            assert k == t_ns
+            frames[child] = (parent, T)
+        T, frame = np.eye(4), robot.flange_link
+        while frame in frames:  # up to the world (tf#/world)
+            parent, T_pc = frames[frame]
+            T, frame = T_pc @ T, parent
+        assert frame == "tf#/world"
+        s = states[t_ns]
+        T_fk = T_world_base(s.base_x, s.base_y, s.base_yaw) @ robot.T_base_armbase @ kin.fk(np.array(s.q))
+        worst = max(worst, float(np.linalg.norm(T[:3, 3] - T_fk[:3, 3])))
+    return n, worst
+
+
+def test_the_ur5_s_recording_names_its_robot(ur5_run):
+    assert ur5_run["figures"]["success"] is True
+    assert read_recording(ur5_run["mcap"]).meta["robot_model"] == UR5
+
+
+def test_the_ur5_s_run_rrd_poses_its_six_joints_where_fk_puts_its_flange(ur5_run):
+    robot = load_robot(UR5)
+    paths = _entities(ur5_run["rrd"])
+    joints = {p.rsplit("/", 1)[1] for p in paths if p.startswith("/world/robot/joints/")}
+    assert joints == set(robot.arm_joint_names) and len(joints) == 6
+    assert not [p for p in paths if "panda" in p.lower()]  # none of the Panda's links, joints or meshes
+    n, worst = _flange_error_m(ur5_run["rrd"], ur5_run["mcap"], robot)
+    assert n == 101 and worst < FLANGE_TOL_M, worst  # 1 s at the replay's 100 poses per second
+
+
+@needs_ur5_meshes
+def test_the_ur5_s_run_rrd_draws_the_meshes_its_urdf_names(ur5_run):
+    _, _, meshes = _tf_rows(ur5_run["rrd"])
+    for link in UR5_LINKS:
+        m = meshes[f"{GEOMETRY}/{link}/visual_0"]
+        assert m.get("Asset3D:media_type") == ["model/gltf-binary"], (link, sorted(m))  # its .dae, as .glb
+        assert m.get("CoordinateFrame:frame") == [link]
+    base = meshes[f"{GEOMETRY}/mobile_base/visual_0"]  # the robot file's base box, from its [base]
+    assert np.allclose(np.array(base["Boxes3D:half_sizes"]) * 2, [0.960, 0.793, 0.296])
+
+
+def test_without_meshes_the_ur5_is_drawn_with_shapes_said_once(ur5_run, tmp_path, caplog):
+    with caplog.at_level(logging.WARNING, logger="irmpc.replay"):
+        summary = replay(ur5_run["mcap"], rrd=tmp_path / "s.rrd", display_dir=tmp_path / "none")
+    assert summary.robot_model == UR5 and summary.robot_geometry == "shapes"
+    said = [r.getMessage() for r in caplog.records if "meshes" in r.getMessage()]
+    assert len(said) == 1 and "make meshes" in said[0] and UR5 in said[0], said
+    _, _, meshes = _tf_rows(tmp_path / "s.rrd")
+    assert not any("Asset3D:blob" in m for m in meshes.values())
+    rods = {e.split("/")[-2] for e, m in meshes.items() if "Cylinders3D:lengths" in m}
+    assert set(UR5_LINKS[:-1]) <= rods  # a rod from each link to its child joint
+    assert not [p for p in _entities(tmp_path / "s.rrd") if "panda" in p.lower()]
+    n, worst = _flange_error_m(tmp_path / "s.rrd", ur5_run["mcap"], load_robot(UR5))
+    assert worst < FLANGE_TOL_M, worst
+
+
+def test_a_robot_that_does_not_fit_the_recording_is_refused(ur5_run, tmp_path, capsys):
+    rrd = tmp_path / "s.rrd"
+    assert main(["replay", str(ur5_run["mcap"]), "--rrd", str(rrd), "--robot", "tiago"]) == 2
+    said = capsys.readouterr().err
+    assert "a recording of robot 'ur5_omni'" in said and "not of 'tiago'" in said, said
+    assert main(["replay", str(ur5_run["mcap"]), "--rrd", str(rrd), "--robot", UR5, "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["robot_model"] == UR5
+    # a recording without the recorder's metadata (a Panda's, scripted): its states' 7 joints
+    panda = tmp_path / "panda.mcap"
+    _record(panda, ticks=20)
+    with pytest.raises(ServicesError, match=r"states carry 7 joint angles; robot 'ur5_omni' .* has 6"):
+        replay(panda, rrd=rrd, robot=UR5)
+    assert replay(panda, rrd=rrd).robot_model == "panda_scout"  # the default, as before
+
+
+def test_a_urdf_s_package_uris_map_to_the_wheel_and_the_built_meshes():
+    uri = "package://example-robot-data/robots/ur_description/meshes/ur5/visual/base.dae"
+    assert (
+        package_member(uri)
+        == "cmeel.prefix/share/example-robot-data/robots/ur_description/meshes/ur5/visual/base.dae"
+    )
+    assert built_name(uri) == "example-robot-data/robots/ur_description/meshes/ur5/visual/base.glb"
+    assert built_name(uri.replace(".dae", ".stl")).endswith("base.stl")  # Rerun reads .stl as it is
+    own = open(load_robot(UR5).urdf_file).read()
+    assert len(visual_meshes(own)) == 7  # one per UR5 link
