@@ -2,12 +2,15 @@
 
 What it shows, on the `sim_time` timeline (seconds of simulation time; the only timeline: no log time):
 
-- `/world/robot/...`: the robot, posed from the recorded states: the base (world -> base_link) in
-  `/world/robot/base_tf`, each arm joint in `/world/robot/joints/<joint>` (Rerun's named-frame
-  transforms, from the kinematic URDF sim/robot/panda_scout.urdf); its geometry static, in each link's
-  frame: the Panda's real meshes (one Asset3D per link, services/display_robot, built by `make meshes`)
-  and the URDF's shapes for the Scout base, or the URDF's shapes throughout when the meshes are not built
-  (said once);
+- `/world/robot/...`: the robot the recording is of (`replay_robot`: `--robot`, else the one the
+  recorder named in the file's metadata, else the Panda), posed from the recorded states: the base
+  (world -> the URDF's root link) in `/world/robot/base_tf`, each of its arm joints in
+  `/world/robot/joints/<joint>` (Rerun's named-frame transforms, from its kinematic URDF: the Panda's
+  sim/robot/panda_scout.urdf, another robot's as its robot file composes it, mount and held joints
+  included); its geometry static, in each link's frame, under `/world/robot/<URDF robot name>`: the
+  Panda's real meshes (one Asset3D per link, services/display_robot, built by `make meshes`) and the
+  URDF's shapes for the Scout base; another robot's the meshes its own URDF names
+  (services/display_robot/robot_meshes.py); shapes throughout when the meshes are not built (said once);
 - `/world/base/position` and the whole base path `/world/base/path`, and `/world/base/follow`, the
   near-transparent box around the robot that the camera tracks; the MPC plans `/world/mpc/plan`
   and their IRM references `/world/mpc/reference`;

@@ -113,6 +113,22 @@ def test_the_ur5_s_run_rrd_poses_its_six_joints_where_fk_puts_its_flange(ur5_run
     assert n == 101 and worst < FLANGE_TOL_M, worst  # 1 s at the replay's 100 poses per second
 
 
+def _view_queries(rrd) -> list[str]:
+    """The entity filters of the .rrd's blueprint views (ViewContents:query)."""
+    reader = RrdReader(rrd)
+    out: list[str] = []
+    for chunk in reader.stream(store=reader.blueprints()[0]).to_chunks():
+        batch = chunk.to_record_batch()
+        if "ViewContents:query" in batch.schema.names:
+            for row in batch.column("ViewContents:query").to_pylist():
+                out.extend(row or [])
+    return out
+
+
+def test_the_ur5_s_collision_geometry_is_hidden_as_the_panda_s(ur5_run):
+    assert "- /world/robot/ur5/collision_geometries/**" in _view_queries(ur5_run["rrd"])
+
+
 @needs_ur5_meshes
 def test_the_ur5_s_run_rrd_draws_the_meshes_its_urdf_names(ur5_run):
     _, _, meshes = _tf_rows(ur5_run["rrd"])
