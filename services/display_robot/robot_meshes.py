@@ -170,6 +170,12 @@ def shapes_urdf_text(
             for v in own
             if v.find("geometry") is not None and any(v.find(f"geometry/{p}") is not None for p in PRIMITIVES)
         ]
+    if base_link in links and not drawn[base_link]:
+        l, w, h = base_lwh
+        visual = ET.Element("visual")
+        ET.SubElement(visual, "origin", xyz=f"0 0 {h / 2!r}", rpy="0 0 0")
+        ET.SubElement(ET.SubElement(visual, "geometry"), "box", size=f"{l!r} {w!r} {h!r}")
+        drawn[base_link].insert(0, visual)
     for joint in root.iter("joint"):
         parent = joint.find("parent")
         origin = joint.find("origin")
@@ -178,12 +184,6 @@ def shapes_urdf_text(
         xyz = np.array([float(v) for v in origin.get("xyz", "0 0 0").split()])
         if parent.get("link") in drawn and np.linalg.norm(xyz) >= 0.01:
             drawn[parent.get("link", "")].append(_rod(xyz))
-    if base_link in links and not drawn[base_link]:
-        l, w, h = base_lwh
-        visual = ET.Element("visual")
-        ET.SubElement(visual, "origin", xyz=f"0 0 {h / 2!r}", rpy="0 0 0")
-        ET.SubElement(ET.SubElement(visual, "geometry"), "box", size=f"{l!r} {w!r} {h!r}")
-        drawn[base_link].insert(0, visual)
     for name, link in links.items():
         _visuals_first(link, drawn[name])
     return ET.tostring(root, encoding="unicode")

@@ -180,3 +180,60 @@ def test_a_urdf_s_package_uris_map_to_the_wheel_and_the_built_meshes():
     assert built_name(uri.replace(".dae", ".stl")).endswith("base.stl")  # Rerun reads .stl as it is
     own = open(load_robot(UR5).urdf_file).read()
     assert len(visual_meshes(own)) == 7  # one per UR5 link
+
+
+@needs_ur5_meshes
+def test_the_built_ur5_meshes_are_what_their_manifest_says():
+    import hashlib
+
+    mesh_dir = default_dir() / UR5
+    manifest = json.loads((mesh_dir / "manifest.json").read_text())
+    own = open(load_robot(UR5).urdf_file).read()
+    assert sorted(manifest["meshes"]) == sorted(visual_meshes(own))
+    for uri, entry in manifest["meshes"].items():
+        data = (mesh_dir / entry["file"]).read_bytes()
+        assert entry["file"] == built_name(uri) and data[:4] == b"glTF", uri  # .dae -> binary glTF
+        assert hashlib.sha256(data).hexdigest() == entry["sha256"]
+
+
+def test_the_shapes_rods_run_from_each_link_to_its_child_joint():
+    """Each rod of the shapes URDF: a cylinder centred halfway to its child joint's origin, its axis on
+    the offset, as long as it; the base's box on the ground."""
+    import xml.etree.ElementTree as ET
+
+    from services.display_robot.robot_meshes import shapes_urdf_text
+    from sim.robot import rpy_to_matrix
+
+    robot = load_robot(UR5)
+    b = robot.base
+    root = ET.fromstring(
+        shapes_urdf_text(
+            robot.urdf_text,
+            open(robot.urdf_file).read(),
+            robot.base_link,
+            (b.length_m, b.width_m, b.height_m),
+        )
+    )
+    offsets = {}
+    for joint in root.iter("joint"):
+        xyz = np.array([float(v) for v in joint.find("origin").get("xyz").split()])
+        if np.linalg.norm(xyz) >= 0.01:
+            offsets.setdefault(joint.find("parent").get("link"), []).append(xyz)
+    rods = 0
+    for link in root.iter("link"):
+        for visual in link.findall("visual"):
+            cyl = visual.find("geometry/cylinder")
+            if cyl is None:
+                continue
+            origin = visual.find("origin")
+            centre = np.array([float(v) for v in origin.get("xyz").split()])
+            axis = rpy_to_matrix(np.array([float(v) for v in origin.get("rpy").split()]))[:, 2]
+            d = 2 * centre
+            assert any(np.allclose(d, o) for o in offsets[link.get("name")])
+            assert np.allclose(axis, d / np.linalg.norm(d)) and float(cyl.get("length")) == pytest.approx(
+                np.linalg.norm(d)
+            )
+            rods += 1
+    assert rods == sum(len(v) for v in offsets.values()) >= 6
+    box = root.find(f"link[@name='{robot.base_link}']/visual/geometry/box")
+    assert box is not None and np.allclose([float(v) for v in box.get("size").split()], [0.960, 0.793, 0.296])
