@@ -14,6 +14,9 @@ The replay (services/replay.py) calls `display_urdf_text` to swap the Panda link
 in a copy of the kinematic URDF and logs that copy with Rerun's URDF loader: one static Asset3D per link
 in the link's frame; the per-frame joint transforms come from the kinematic URDF, unchanged. When the
 meshes are missing it draws today's shapes (`missing_meshes` says which).
+
+Another robot (the UR5, the Tiago) is drawn with the meshes its own URDF names: robot_meshes.py makes its
+display URDF, and `make meshes` builds those meshes from its wheel into `<display dir>/<robot name>/`.
 """
 
 from __future__ import annotations
