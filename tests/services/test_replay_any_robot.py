@@ -24,6 +24,7 @@ from services.display_robot.robot_meshes import (
 )
 from services.errors import ServicesError
 from services.replay import read_recording, replay
+from sim.errors import SimError
 from sim.kinematics import ArmKinematics, T_world_base
 from sim.robot import load_robot
 from tests.services.test_display_robot import _tf_rows
@@ -44,7 +45,10 @@ FLANGE_TOL_M = 1e-6
 
 
 def _ur5_meshes_missing() -> list[str]:
-    robot = load_robot(UR5)
+    try:
+        robot = load_robot(UR5)
+    except SimError as exc:  # its URDF not extracted (make robots): the tests that load it say so
+        return [str(exc)]
     own = open(robot.urdf_file).read()
     return missing_robot_meshes(own, None, default_dir() / UR5)
 
