@@ -60,9 +60,8 @@ ARM_JOINTS: tuple[str, ...] = tuple(f"panda_joint{i}" for i in range(1, 8))
 WORLD = "world"
 ROBOT_PREFIX = "world/robot"
 DEFAULT_DISPLAY: Path = Path("<default display dir>")  # sentinel: services.display_robot.default_dir()
-OWN_URDF: Path = Path(
-    "<the robot's own URDF>"
-)  # sentinel: the replayed robot's URDF (_Logger.kinematic_urdf)
+# sentinel: the replayed robot's own URDF (_Logger.kinematic_urdf)
+OWN_URDF: Path = Path("<the robot's own URDF>")
 PANDA_ROBOT = DEFAULT_ROBOT  # the Panda on the Scout: drawn with services/display_robot's meshes
 RECORDING_META = "irmpc.recording"  # the recorder's metadata record (services/recorder/service.py)
 
