@@ -262,6 +262,28 @@ def restart(
     return proc
 
 
+def unmolested_failure(
+    exit_codes: dict[str, int], gone: list[str], task_paused_ticks: int, logs: Path
+) -> str | None:
+    """Why a run without faults is not one (None: it is): a service that left before the sim's end
+    (`gone`), one that exited non-zero when stopped, or a task the arm paused (it saw a service it needs
+    go down). Such a run's figures are not the planner's: they are reported as a failure, never a table."""
+    if gone:
+        return "; ".join(
+            f"{n} exited with {exit_codes.get(n)} before the run's end (see {logs / (n + '.log')})"
+            for n in gone
+        )
+    bad_exit = [n for n, code in exit_codes.items() if code != 0]
+    if bad_exit:
+        return "; ".join(f"{n} exited with {exit_codes[n]} when stopped" for n in bad_exit)
+    if task_paused_ticks:
+        return (
+            f"the arm paused the task for {task_paused_ticks} ticks in a run without faults: it saw a service "
+            f"the task needs go down (see {logs / 'arm.log'})"
+        )
+    return None
+
+
 def _json_or_none(proc: Proc) -> dict | None:
     """A stopped service's JSON summary line, None when it printed none (killed, or failed early)."""
     try:
@@ -403,14 +425,6 @@ def run_experiment(
                 exit_codes[name] = procs[name].stop(timeout_s=30)
         summaries = {name: _json_or_none(proc) for name, proc in procs.items()}
     (out_dir / "summaries.json").write_text(json.dumps(summaries, indent=2) + "\n")
-    if failure is None and gone:
-        failure = "; ".join(
-            f"{n} exited with {exit_codes[n]} before the run's end (see {out_dir / 'logs' / (n + '.log')})"
-            for n in gone
-        )
-    bad_exit = [n for n, code in exit_codes.items() if code != 0 and n not in gone]
-    if failure is None and during is None and bad_exit:
-        failure = "; ".join(f"{n} exited with {exit_codes[n]} when stopped" for n in bad_exit)
     wall_s = time.perf_counter() - t0
     # every segment the run's recorders wrote (a restarted one writes the next: segments_of)
     paths = segments_of(recording)
@@ -433,11 +447,8 @@ def run_experiment(
         skipped=rec.skipped_by_reason if rec is not None else {},
         torques=rec.get("arm/torque") if rec is not None else [],
     )
-    if failure is None and during is None and figures.task_paused_ticks:
-        failure = (
-            f"the arm paused the task for {figures.task_paused_ticks} ticks in a run without faults: it saw "
-            f"a service the task needs go down (see {out_dir / 'logs' / 'arm.log'})"
-        )
+    if failure is None and during is None:  # a run without faults: every service to the end, no pause
+        failure = unmolested_failure(exit_codes, gone, figures.task_paused_ticks, out_dir / "logs")
     if failure is not None and figures.no_data_reason is None:
         figures.no_data_reason, figures.success = failure, False
     result = RunResult(

@@ -182,3 +182,16 @@ def test_unknown_planner_or_scenario_is_refused_with_the_valid_ones():
         cwd=ROOT, capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert res.returncode == 2 and "linear, spray, inspection" in res.stderr
+
+
+def test_a_run_without_faults_whose_service_left_or_paused_the_task_is_a_failure(tmp_path):
+    from services.experiments.runner import unmolested_failure
+
+    ok = {"sim": 0, "recorder": 0, "arm": 0, "planner": 0}
+    assert unmolested_failure(ok, [], 0, tmp_path) is None
+    why = unmolested_failure({**ok, "planner": 1}, ["planner"], 0, tmp_path)
+    assert "planner exited with 1 before the run's end" in why and "planner.log" in why
+    assert "recorder exited with -15 when stopped" in unmolested_failure(
+        {**ok, "recorder": -15}, [], 0, tmp_path
+    )
+    assert "paused the task for 1900 ticks" in unmolested_failure(ok, [], 1900, tmp_path)
