@@ -6,12 +6,15 @@ today's, bit for bit (no component code runs, no random number is drawn). `reali
 
 Components (the values are the `realistic` ones; sources in sim/fidelity/realistic.toml too):
 
-* `friction` (plant only): the Panda's identified joint friction, Gaz et al., "Dynamic Identification of
-  the Franka Emika Panda Robot With Retrieval of Feasible Parameters Using Penalty-Based Optimization",
-  RA-L 2019: τ_f,i(q̇) = φ1,i / (1 + exp(−φ2,i (q̇i + φ3,i))) − φ1,i / (1 + exp(−φ2,i φ3,i)) [N·m], applied
-  as −τ_f(q̇) through `qfrc_applied` each step. The arm controller's model is the rigid-body model alone,
+* `friction` (plant only): the robot's identified joint friction, from its robot file's `[friction]`
+  (sim/robots/__init__.py; the Panda's: Gaz et al., "Dynamic Identification of the Franka Emika Panda
+  Robot With Retrieval of Feasible Parameters Using Penalty-Based Optimization", RA-L 2019, which the FR3's
+  file takes as an approximation): τ_f,i(q̇) = φ1,i / (1 + exp(−φ2,i (q̇i + φ3,i))) − φ1,i /
+  (1 + exp(−φ2,i φ3,i)) [N·m], applied as −τ_f(q̇) through `qfrc_applied` each step. A robot whose file
+  identifies none (the Tiago, the UR5) has no plant friction under any profile (`for_robot`: one log line
+  says so), never another arm's values. The arm controller's model is the rigid-body model alone,
   without friction; with `arm_compensation` (below) its disturbance observer takes the friction too.
-* `model_error` (plant only): the arm links' masses (1σ `mass_rel_std` relative), centres of mass
+* `model_error` (plant only): the arm links' (the bodies the robot's arm joints move) masses (1σ `mass_rel_std` relative), centres of mass
   (1σ `com_std_m` per axis) and principal inertias (1σ `inertia_rel_std` relative) perturbed per seed,
   kept physically valid (positive, triangle inequality); with `unmodelled_tool` the scenario's tool
   (its `[tool]` table) is added to the plant's flange. The controller keeps the nominal model.
@@ -29,7 +32,7 @@ Components (the values are the `realistic` ones; sources in sim/fidelity/realist
   Kalman filter (sim/estimator.py; process noise per metre and per radian, optionally the skid-steer's
   slip as states), or `"complementary"`, the estimate pulled toward each fix with gain `fix_gain`. The
   base's speeds the controllers see are the wheels' times the estimated slip (no lateral speed:
-  odometry does not see it).
+  odometry does not see it). A unicycle's odometry: off on an omni base (`for_robot`, one log line).
 * `timing` (links): a torque (arm link) or a base command (planner link) is late by 1..max_extra whole
   ticks with probability `late_probability`, drawn per command; a late command is superseded by a newer
   one that is due first (a real link drops it).
@@ -41,6 +44,10 @@ from what a real one reads (its measurements and the torques it commanded; never
 residual of Haddadin, De Luca & Albu-Schäffer's survey of collision handling, T-RO 2017) with gain `observer_gain_per_s` estimates the joint
 torque the controller's model does not explain (friction, the perturbed links, an unmodelled tool) and
 the controller subtracts it, within ±`observer_max_nm`. Off (`ideal`): today's controller, bit for bit.
+
+`for_robot(profile, robot)` is the profile as it applies to one robot, with a line per component it had
+to switch off: `friction` for a robot file without `[friction]`, `localization` on an omni base. The
+Panda-Scout and the FR3-Scout keep every component.
 
 Randomness: every component draws from its own Generator, `component_rng(seed, name)`, so switching one
 off does not change the others' draws. `FidelityProfile.without("friction", ...)` is the profile less
@@ -58,6 +65,7 @@ from pathlib import Path
 import numpy as np
 
 from sim.errors import SimError
+from sim.robot import Robot
 
 FIDELITY_DIR = Path(__file__).with_name("fidelity")
 PROFILES: tuple[str, ...] = ("ideal", "realistic")
@@ -67,25 +75,12 @@ class FidelityError(SimError):
     """A fidelity profile that is missing, malformed or out of range."""
 
 
-# Gaz et al., RA-L 2019, Table (friction parameters of the sigmoid model), joints 1..7
-GAZ_PHI1: tuple[float, ...] = (0.54615, 0.87224, 0.64068, 1.2794, 0.83904, 0.30301, 0.56489)
-GAZ_PHI2: tuple[float, ...] = (5.1181, 9.0657, 10.136, 5.5903, 8.3469, 17.133, 10.336)
-GAZ_PHI3: tuple[float, ...] = (0.039533, 0.025882, -0.04607, 0.036194, 0.026226, -0.021047, 0.0035526)
-
-
 @dataclass(frozen=True)
 class Friction:
-    """Joint friction of the plant (Gaz et al. 2019 sigmoid model); φ1 [N·m], φ2 [s/rad], φ3 [rad/s]."""
+    """Joint friction of the plant: the robot's own identified model (its robot file's `[friction]`,
+    sim.robot.JointFriction: Gaz et al. 2019's sigmoid per arm joint); off for a robot without one."""
 
     enabled: bool = False
-    phi1: tuple[float, ...] = GAZ_PHI1
-    phi2: tuple[float, ...] = GAZ_PHI2
-    phi3: tuple[float, ...] = GAZ_PHI3
-
-    def torque(self, qd_radps: np.ndarray) -> np.ndarray:
-        """τ_f(q̇) (7,) [N·m]: the torque friction takes from the motor (the plant gets −τ_f)."""
-        p1, p2, p3 = (np.asarray(v) for v in (self.phi1, self.phi2, self.phi3))
-        return p1 / (1.0 + np.exp(-p2 * (qd_radps + p3))) - p1 / (1.0 + np.exp(-p2 * p3))
 
 
 @dataclass(frozen=True)
@@ -222,6 +217,31 @@ class FidelityProfile:
         return replace(self, name=name, **off)
 
 
+def for_robot(profile: FidelityProfile, robot: Robot) -> tuple[FidelityProfile, tuple[str, ...]]:
+    """`profile` as it applies to `robot`, and one line for each component it switched off for it (the
+    profile's name stays: the run is under that profile, on a robot that cannot have all of it):
+
+    * `friction` without the robot file's `[friction]` (no identified friction: the plant gets none, never
+      another arm's values);
+    * `localization` on an omni base (the estimate is a unicycle's wheel odometry).
+    """
+    off: dict[str, object] = {}
+    notes: list[str] = []
+    if profile.friction.enabled and robot.friction is None:
+        off["friction"] = replace(profile.friction, enabled=False)
+        notes.append(
+            f"fidelity {profile.name!r}: friction is off for {robot.name}: its robot file "
+            f"({robot.robot_file or 'none'}) identifies no joint friction ([friction])"
+        )
+    if profile.localization.enabled and robot.base.kind == "omni":
+        off["localization"] = replace(profile.localization, enabled=False)
+        notes.append(
+            f"fidelity {profile.name!r}: localization is off for {robot.name}: its base is omni and the "
+            "estimate is a unicycle's wheel odometry; the controllers see the true base pose"
+        )
+    return (replace(profile, **off) if off else profile), tuple(notes)
+
+
 def component_rng(seed: int, component: str) -> np.random.Generator:
     """The Generator of one random component of a run: from the run's seed and the component's name only."""
     return np.random.default_rng([zlib.crc32(component.encode()), int(seed) % 2**64])
@@ -256,16 +276,6 @@ def _check_value(where: str, key: str, value: object, default: object) -> object
         if not _is_number(value) or not math.isfinite(value) or value < 0:
             raise FidelityError(f"{where}.{key} must be a finite number >= 0, got {value!r}")
         return float(value)
-    if isinstance(default, tuple):
-        if (
-            not isinstance(value, list)
-            or len(value) != len(default)
-            or not all(_is_number(v) and math.isfinite(v) for v in value)
-        ):
-            raise FidelityError(
-                f"{where}.{key} must be a list of {len(default)} finite numbers (one per joint), got {value!r}"
-            )
-        return tuple(float(v) for v in value)
     raise AssertionError(f"no check for {type(default)}")  # a field type this loader does not know
 
 
@@ -276,10 +286,7 @@ def _check_ranges(where: str, c: object) -> None:
         if not ok:
             raise FidelityError(f"{where}.{key} = {getattr(c, key)!r}; valid: {valid}")
 
-    if isinstance(c, Friction):
-        need(all(v > 0 for v in c.phi1), "phi1", "positive values [N·m]")
-        need(all(v > 0 for v in c.phi2), "phi2", "positive values [s/rad]")
-    elif isinstance(c, Encoders):
+    if isinstance(c, Encoders):
         need(c.resolution_rad > 0, "resolution_rad", "> 0 rad")
         need(c.velocity_cutoff_hz > 0, "velocity_cutoff_hz", "> 0 Hz")
     elif isinstance(c, BaseDynamics):
@@ -333,6 +340,11 @@ def parse_profile(data: dict, source: str = "<data>") -> FidelityProfile:
         valid = [f.name for f in fields(cls)]
         kwargs = {}
         for key, value in table.items():
+            if comp == "friction" and key in ("phi1", "phi2", "phi3"):
+                raise FidelityError(
+                    f"{where}: {key} is the robot's, not the profile's: give the arm's identified friction in "
+                    f"its robot file's [friction] (sim/robots/__init__.py); valid here: {', '.join(valid)}"
+                )
             if key not in valid:
                 raise FidelityError(f"{where}: unknown key {key!r}; valid: {', '.join(valid)}")
             kwargs[key] = _check_value(where, key, value, getattr(defaults, key))

@@ -124,10 +124,6 @@ def dof_index(model: mujoco.MjModel, robot: Robot | None = None) -> tuple[np.nda
     return base, arm
 
 
-ARM_LINKS: tuple[str, ...] = tuple(f"panda_link{i}" for i in range(1, 8))
-"""The links the arm's joints move (link0 sits on the base)."""
-
-
 def _triangle_ok(inertia: np.ndarray) -> bool:
     a, b, c = (float(v) for v in inertia)
     return bool(min(a, b, c) > 0 and a <= b + c and b <= a + c and c <= a + b)
@@ -139,15 +135,17 @@ def perturb_arm_inertials(
     mass_rel_std: float,
     com_std_m: float,
     inertia_rel_std: float,
+    links: tuple[str, ...],
 ) -> None:
     """Perturb the arm links' masses, centres of mass and principal inertias of `model` in place.
 
-    Per link, in ARM_LINKS order: mass × (1 + mass_rel_std n), CoM + com_std_m n (3,) [m] in the body frame,
+    `links`: the bodies the arm's joints move, from the arm base out (`Robot.arm_links`: each arm joint's
+    child link; panda_link1..7 on the Panda). Per link, in that order: mass × (1 + mass_rel_std n), CoM + com_std_m n (3,) [m] in the body frame,
     each principal moment × (1 + inertia_rel_std n); the factors are clipped to [0.5, 1.5] so masses and
     moments stay positive, and a draw that breaks the triangle inequality (I_a <= I_b + I_c) is drawn
     again (the nominal moments after 100 tries). Then the model's derived constants are recomputed.
     """
-    for name in ARM_LINKS:
+    for name in links:
         i = model.body(name).id
         model.body_mass[i] *= float(np.clip(1.0 + mass_rel_std * rng.standard_normal(), 0.5, 1.5))
         model.body_ipos[i] += com_std_m * rng.standard_normal(3)

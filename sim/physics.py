@@ -19,7 +19,8 @@ inputs are this tick's fresh commands, or None when none came:
   the same smoother; the planar speed is clamped to v_max and its change to a_max in any direction
   (BaseSpec), and the world-frame actuators get (v cos yaw − vy sin yaw, v sin yaw + vy cos yaw, ω). Under
   the fidelity `base` component the three speeds go through the velocity loop's lag, with no skid-steer
-  slip (an omni base has no ICR); `localization` (a unicycle's wheel odometry) is refused for it.
+  slip (an omni base has no ICR); `localization` (a unicycle's wheel odometry) is off for it
+  (`sim.fidelity.for_robot`, logged).
 
 Watchdogs, in sim time: with no fresh torque for `arm_timeout_s` (5 ms) the arm holds (bias compensation
 plus joint damping, `tau = c(q, q̇) - M q̇ / T_hold`, T_hold = 20 ms: the velocities decay, whatever
@@ -31,9 +32,12 @@ computed (mj_step1); the next `step` sets the controls and integrates (mj_step2)
 tick k + 1. `sim_time_ns = tick * dt_ns` exactly (integer), so runs compare bit for bit.
 
 Fidelity (`profile`, sim/fidelity.py; default `ideal`: none of this runs, the sim is the exact one):
-the plant side lives here. `friction`: −τ_f(q̇) of Gaz et al. (2019) on the arm's joints through
-`qfrc_applied`, from the velocities at the start of the step. `model_error`: the core's model is a copy
-of the given one with the arm links' inertials perturbed per seed and the scenario's `tool` on the flange;
+the plant side lives here, for the robot's own arm: the profile is first `sim.fidelity.for_robot`'s (a
+component the robot cannot have is off, logged once: `fidelity_notes`). `friction`: −τ_f(q̇) of the
+robot's identified friction (its robot file's [friction]; the Panda's is Gaz et al. 2019's) on the arm's
+joints through `qfrc_applied`, from the velocities at the start of the step. `model_error`: the core's
+model is a copy of the given one with the inertials of the bodies the arm's joints move
+(`robot.arm_links`) perturbed per seed and the scenario's `tool` on the robot's flange (`flange_link`);
 the given (nominal) model stays as `nominal_model`, for the controllers. `base`: the unicycle speeds above
 go through a first-order lag (the Scout's velocity loop: the wheels' speeds), then skid-steer slip (ICR
 model: yaw rate / χ, forward speed × (1 − s), lateral speed −x_ICR ω) before they drive the actuators.
@@ -49,6 +53,7 @@ from __future__ import annotations
 
 import copy
 import json
+import logging
 import math
 from dataclasses import astuple, dataclass, field
 from typing import NamedTuple
@@ -57,7 +62,7 @@ import mujoco
 import numpy as np
 
 from sim.errors import SimError
-from sim.fidelity import FidelityProfile, component_rng
+from sim.fidelity import FidelityProfile, component_rng, for_robot
 from sim.links import LateLink
 from sim.model import (
     EE_SITE,
@@ -70,6 +75,8 @@ from sim.model import (
 )
 from sim.robot import Robot, load_robot
 from sim.sensing import SensedState, Sensing, TrueBase
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -159,9 +166,9 @@ class SimState(NamedTuple):
     base_qvel: np.ndarray  # (3,) world vx m/s, vy m/s, yaw rate rad/s
     base_v_mps: float  # forward speed
     base_omega_radps: float
-    q: np.ndarray  # (7,) rad
-    qd: np.ndarray  # (7,) rad/s
-    tau: np.ndarray  # (7,) N·m applied during the tick that led here
+    q: np.ndarray  # (n,) rad (n: the robot's arm joints)
+    qd: np.ndarray  # (n,) rad/s
+    tau: np.ndarray  # (n,) N·m applied during the tick that led here
     ee_pos_m: np.ndarray  # (3,)
     ee_quat_wxyz: np.ndarray  # (4,)
     arm_holding: bool
@@ -210,10 +217,11 @@ class SimCore:
     Args:
         model: the compiled model (e.g. `Scenario.build_model()`); default: robot on a floor.
         base_start: (x m, y m, yaw rad) at tick 0.
-        q_start: (7,) arm joints [rad] at tick 0 (default: the robot's home).
+        q_start: (n,) arm joints [rad] at tick 0 (default: the robot's home).
         config: physics and safety settings (its seed seeds the fidelity components too).
         robot: limits (tau_max, base limits).
-        profile: the fidelity profile (default: ideal, the exact sim).
+        profile: the fidelity profile (default: ideal, the exact sim), as it applies to `robot`
+            (`sim.fidelity.for_robot`: what it switched off is in `fidelity_notes`, each logged once).
         tool: what the flange carries (the scenario's); in the plant only under `model_error` with
             `unmodelled_tool`.
     """
@@ -230,7 +238,9 @@ class SimCore:
     ) -> None:
         self.robot = robot or load_robot()
         self.config = config or SimConfig()
-        self.profile = profile or FidelityProfile()
+        self.profile, self.fidelity_notes = for_robot(profile or FidelityProfile(), self.robot)
+        for note in self.fidelity_notes:
+            log.warning(note)
         self.tool = tool
         self.model = model if model is not None else build_model(self.robot, self.config.timestep_s)
         self.nominal_model = self.model  # what the controllers' models are
@@ -238,7 +248,9 @@ class SimCore:
         if me.enabled:
             self.model = copy.deepcopy(self.model)
             rng = component_rng(self.config.seed, "model_error")
-            perturb_arm_inertials(self.model, rng, me.mass_rel_std, me.com_std_m, me.inertia_rel_std)
+            perturb_arm_inertials(
+                self.model, rng, me.mass_rel_std, me.com_std_m, me.inertia_rel_std, self.robot.arm_links
+            )
             if me.unmodelled_tool and tool is not None:
                 attach_payload(
                     self.model, self.robot.flange_link, tool.mass_kg, tool.com_m, tool.inertia_kgm2
@@ -262,11 +274,6 @@ class SimCore:
         self._hold_out = np.zeros(self.model.nv)
         b = self.robot.base
         self._omni = b.kind == "omni"
-        if self._omni and self.profile.localization.enabled:
-            raise SimError(
-                f"fidelity {self.profile.name!r}: localization (a unicycle's wheel odometry) is not modelled "
-                f"for an omni base ({self.robot.name}); use a profile without localization"
-            )
         self._v_max, self._w_max = b.v_max_mps, b.omega_max_radps
         self._dv_max = b.a_max_mps2 * self.config.timestep_s
         self._dw_max = b.alpha_max_radps2 * self.config.timestep_s
@@ -275,9 +282,9 @@ class SimCore:
         self._dt_s = self.config.timestep_s
         self._base_start = np.zeros(3) if base_start is None else np.asarray(base_start, dtype=float)
         self._q_start = self.robot.q_home if q_start is None else self.robot.check_q(q_start)
-        fr = self.profile.friction
+        fr = self.robot.friction  # the robot's identified friction (for_robot: the component is off without)
         self._friction: tuple[np.ndarray, ...] | None = None
-        if fr.enabled:
+        if self.profile.friction.enabled:
             p1, p2, p3 = (np.array(v, dtype=float) for v in (fr.phi1, fr.phi2, fr.phi3))
             self._friction = (p1, p2, p3, p1 / (1.0 + np.exp(-p2 * p3)))
         bd = self.profile.base
@@ -611,7 +618,7 @@ class SimCore:
             ctrl[ax] = v * cy - v_lat * sy
             ctrl[ay] = v * sy + v_lat * cy
             ctrl[aw] = w
-        if self._friction is not None:  # the plant's joint friction, opposing the motion (Gaz et al.)
+        if self._friction is not None:  # the plant's joint friction, opposing the motion (the robot's)
             p1, p2, p3, offset = self._friction
             qd = d.qvel[self._vadr_arm]
             d.qfrc_applied[self._vadr_arm] = offset - p1 / (1.0 + np.exp(-p2 * (qd + p3)))

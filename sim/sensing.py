@@ -38,8 +38,8 @@ from sim.trajectory import matrix_to_quat
 class SensedState(NamedTuple):
     """The measured and estimated state the controllers read (world frame for the base)."""
 
-    q: np.ndarray  # (7,) rad, measured
-    qd: np.ndarray  # (7,) rad/s, estimated
+    q: np.ndarray  # (n,) rad, measured (n: the robot's arm joints)
+    qd: np.ndarray  # (n,) rad/s, estimated
     base_pose: np.ndarray  # (3,) x m, y m, yaw rad, estimated
     base_v_mps: float
     base_omega_radps: float
@@ -79,6 +79,7 @@ class Sensing:
 
     def __init__(self, profile: FidelityProfile, seed: int, dt_s: float, robot: Robot) -> None:
         self.profile, self.dt_s = profile, dt_s
+        self._n = robot.n_joints
         self.encoders = profile.encoders if profile.encoders.enabled else None
         self.localization = profile.localization if profile.localization.enabled else None
         self._enc_rng = component_rng(seed, "encoders")
@@ -93,7 +94,7 @@ class Sensing:
                 self._kf = BaseKalman(kalman_params(self.localization))
         self.fixes = 0
         self._q_prev: np.ndarray | None = None
-        self._qd = np.zeros(7)
+        self._qd = np.zeros(self._n)
         self._pose = np.zeros(3)
         self._speeds = (0.0, 0.0)
 
@@ -104,7 +105,7 @@ class Sensing:
     def reset(self, q_true: np.ndarray, base_pose_true: np.ndarray) -> None:
         """At tick 0: the velocity filter at rest, the base estimate at the true start (a localized start)."""
         self._q_prev = None
-        self._qd = np.zeros(7)
+        self._qd = np.zeros(self._n)
         self._pose = np.array(base_pose_true, dtype=float)
         self._speeds = (0.0, 0.0)
         self.fixes = 0
@@ -113,7 +114,7 @@ class Sensing:
 
     def _measure_q(self, q_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         enc = self.encoders
-        q = quantize(q_true + enc.noise_std_rad * self._enc_rng.standard_normal(7), enc.resolution_rad)
+        q = quantize(q_true + enc.noise_std_rad * self._enc_rng.standard_normal(self._n), enc.resolution_rad)
         if self._q_prev is not None:
             self._qd = self._qd + self._gain * ((q - self._q_prev) / self.dt_s - self._qd)
         self._q_prev = q

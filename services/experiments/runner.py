@@ -47,7 +47,7 @@ from services.procs import Proc, free_port, loopback
 from services.recorder.core import segments_of
 from services.replay import Recording, read_segments
 from sim.errors import SimError
-from sim.fidelity import load_profile
+from sim.fidelity import for_robot, load_profile
 from sim.robot import Robot, load_robot
 from sim.scenario import load_scenario
 
@@ -135,8 +135,11 @@ def _check(scenario: str, planner: str, bus: str = "peer", clock: str = "lockste
 
 def mpc_overrides(settings: RunSettings) -> list[str]:
     """The MPC's settings a run's fidelity profile implies (`--set` items): what its base estimate has not
-    calibrated (services.mpc.config.estimate_overrides; none under `ideal`, whose estimate is exact)."""
+    calibrated (services.mpc.config.estimate_overrides; none under `ideal`, whose estimate is exact, nor on
+    a robot the profile's localization is off for: sim.fidelity.for_robot)."""
     profile = load_profile(settings.fidelity, tuple(settings.fidelity_off))
+    if profile.localization.enabled:  # as the sim applies it to the robot (off on an omni base)
+        profile, _ = for_robot(profile, load_run_robot(settings.robot))
     return estimate_overrides(profile.localization)
 
 

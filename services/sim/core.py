@@ -182,7 +182,8 @@ class SimServiceConfig:
 
 
 class SimWorld(NamedTuple):
-    """What a sim shell runs: the robot, the scenario, the fidelity profile and the core built from them."""
+    """What a sim shell runs: the robot, the scenario, the fidelity profile (as it applies to the robot:
+    sim.fidelity.for_robot) and the core built from them."""
 
     robot: Robot
     scenario: Scenario
@@ -206,7 +207,9 @@ def build_world(cfg: SimServiceConfig) -> SimWorld:
         tool=scenario.tool,
         robot=robot,
     )
-    return SimWorld(robot, scenario, profile, core)
+    return SimWorld(
+        robot, scenario, core.profile, core
+    )  # as it applies to the robot (sim.fidelity.for_robot)
 
 
 def check_base_cmd_for(msg: pb.BaseCmd, base_kind: str, newest_tick: int, behind_ticks: int) -> None:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import os
 import tomllib
 import xml.etree.ElementTree as ET
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +32,7 @@ from sim.robot.urdf import (
     BASE_KINDS,
     MOVABLE_JOINT_TYPES,
     BaseSpec,
+    JointFriction,
     Robot,
     joint_motion,
     make_transform,
@@ -55,12 +57,13 @@ BASE_NUMBERS: tuple[str, ...] = (
 )
 LIMIT_KEYS: tuple[str, ...] = ("lower_rad", "upper_rad", "velocity_radps", "effort_nm")
 KEYS: dict[str, tuple[str, ...]] = {
-    "": ("name", "description", "urdf", "arm", "base", "mount", "tool", "fixed_joints"),
+    "": ("name", "description", "urdf", "arm", "base", "mount", "tool", "fixed_joints", "friction"),
     "urdf": ("file", "wheel", "member"),
     "arm": ("joints", "base_link", "flange_link", "home_rad", "limits"),
     "base": ("link", "kind", "model", *BASE_NUMBERS),
     "mount": ("xyz", "rpy"),
     "tool": ("xyz", "rpy"),
+    "friction": ("source", "phi1", "phi2", "phi3"),
 }
 REQUIRED: dict[str, tuple[str, ...]] = {
     "": ("name", "urdf", "arm", "base"),
@@ -68,6 +71,7 @@ REQUIRED: dict[str, tuple[str, ...]] = {
     "base": ("link", "kind", "model", *BASE_NUMBERS),
     "mount": ("xyz", "rpy"),
     "tool": ("xyz", "rpy"),
+    "friction": ("source", "phi1", "phi2", "phi3"),
 }
 MUJOCO_COMPILER = {
     "fusestatic": "false",
@@ -321,6 +325,34 @@ def _add_base(
     root.insert(first, link)
 
 
+FRICTION_UNITS: dict[str, str] = {"phi1": "N·m", "phi2": "s/rad", "phi3": "rad/s"}
+
+
+def _friction(data: dict, n_joints: int, where: str) -> JointFriction | None:
+    """The robot file's [friction] (None without one): one value per arm joint of each parameter, φ1 and
+    φ2 positive; SimError naming the field and the length arm.joints asks for."""
+    if "friction" not in data:
+        return None
+    table = _table(data, "friction", where)
+    _check_keys(table, "friction", where)
+    values = {}
+    for key, unit in FRICTION_UNITS.items():
+        v = table[key]
+        if not isinstance(v, list) or len(v) != n_joints:
+            got = f"{len(v)} values" if isinstance(v, list) else repr(v)
+            raise SimError(
+                f"{where}: friction.{key} must be a list of {n_joints} numbers [{unit}], one per arm joint "
+                f"(arm.joints has {n_joints}), got {got}"
+            )
+        values[key] = _numbers(v, n_joints, f"friction.{key}", where)
+    for key in ("phi1", "phi2"):
+        if not all(v > 0 for v in values[key]):
+            raise SimError(
+                f"{where}: friction.{key} must be positive [{FRICTION_UNITS[key]}], got {list(values[key])}"
+            )
+    return JointFriction(**values, source=_string(table["source"], "friction.source", where))
+
+
 def load_robot_file(path: Path, T_flange_tool: np.ndarray | None = None) -> Robot:
     """Read, check and parse a robot file; errors are SimErrors that name the file and the field."""
     where = f"robot file {path}"
@@ -403,7 +435,8 @@ def load_robot_file(path: Path, T_flange_tool: np.ndarray | None = None) -> Robo
             mount=mount,
             where=where,
         )
-    return robot_from_urdf(
+    friction = _friction(data, len(arm_joints), where)
+    robot = robot_from_urdf(
         text,
         arm_joints=arm_joints,
         arm_base_link=_string(arm["base_link"], "arm.base_link", where),
@@ -419,3 +452,4 @@ def load_robot_file(path: Path, T_flange_tool: np.ndarray | None = None) -> Robo
         robot_file=str(path),
         where=where,
     )
+    return replace(robot, friction=friction)

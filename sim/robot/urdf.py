@@ -63,6 +63,24 @@ class JointSpec:
 
 
 @dataclass(frozen=True)
+class JointFriction:
+    """A robot's identified joint friction (the robot file's `[friction]`): the sigmoid model of Gaz et al.,
+    RA-L 2019, per arm joint, τ_f,i(q̇) = φ1,i / (1 + exp(−φ2,i (q̇i + φ3,i))) − φ1,i / (1 + exp(−φ2,i φ3,i)).
+    φ1 [N·m], φ2 [s/rad], φ3 [rad/s], one value per arm joint; `source`: where the values come from. The
+    plant's only (the fidelity profile's `friction` component, sim/physics.py), never the controllers'."""
+
+    phi1: tuple[float, ...]
+    phi2: tuple[float, ...]
+    phi3: tuple[float, ...]
+    source: str = ""
+
+    def torque(self, qd_radps: np.ndarray) -> np.ndarray:
+        """τ_f(q̇) (n,) [N·m]: the torque friction takes from the motor (the plant gets −τ_f)."""
+        p1, p2, p3 = (np.asarray(v) for v in (self.phi1, self.phi2, self.phi3))
+        return p1 / (1.0 + np.exp(-p2 * (qd_radps + p3))) - p1 / (1.0 + np.exp(-p2 * p3))
+
+
+@dataclass(frozen=True)
 class BaseSpec:
     """The mobile base: footprint (m), mass (kg), motion limits and kind; the defaults are the AgileX Scout 2.0.
 
@@ -110,6 +128,9 @@ class Robot:
     """where the URDF came from ("": the packaged panda_scout.urdf)"""
     robot_file: str = ""
     """the robot file it was loaded from ("": a URDF loaded directly)"""
+    friction: JointFriction | None = None
+    """the arm's identified joint friction (the robot file's [friction]); None: none identified, so the
+    fidelity profile's friction component is off for this robot"""
 
     @property
     def arm_joint_names(self) -> tuple[str, ...]:

@@ -19,4 +19,9 @@ A robot file has these keys (sim/robot/files.py checks them; an unknown key is a
 * `[tool]` (optional): `xyz`, `rpy` of the tool frame on the flange (default: none, EE = flange).
 * `[fixed_joints]` (optional): `<joint> = value` (rad or m) holds a movable non-arm joint (a torso lift);
   any other movable non-arm joint is held at 0.
+* `[friction]` (optional): the arm's identified joint friction, the sigmoid model of Gaz et al. (RA-L 2019;
+  sim.robot.JointFriction): `phi1` [N·m], `phi2` [s/rad], `phi3` [rad/s], one value per arm joint each
+  (a list of another length is an error naming the field and the length arm.joints asks for), and
+  `source` (where they come from: a paper, an identification). The plant's only: the fidelity profile's
+  `friction` component applies it; a robot file without it has that component off (one log line says so).
 """

@@ -17,18 +17,20 @@ from sim.errors import SimError
 from sim.fidelity import (
     COMPONENTS,
     FIDELITY_DIR,
-    GAZ_PHI1,
-    GAZ_PHI2,
-    GAZ_PHI3,
     ArmCompensation,
     FidelityError,
     FidelityProfile,
-    Friction,
     component_rng,
     load_profile,
     parse_off,
     parse_profile,
 )
+from sim.robot import load_robot
+
+# Gaz et al., RA-L 2019, the Panda's friction parameters of the sigmoid model, joints 1..7
+GAZ_PHI1 = (0.54615, 0.87224, 0.64068, 1.2794, 0.83904, 0.30301, 0.56489)
+GAZ_PHI2 = (5.1181, 9.0657, 10.136, 5.5903, 8.3469, 17.133, 10.336)
+GAZ_PHI3 = (0.039533, 0.025882, -0.04607, 0.036194, 0.026226, -0.021047, 0.0035526)
 
 
 def realistic_data() -> dict:
@@ -55,10 +57,11 @@ def test_realistic_switches_the_arm_s_compensation_on_and_ablations_keep_it():
     assert FidelityProfile().arm_compensation == ArmCompensation(enabled=False)
 
 
-def test_realistic_has_every_component_on_with_gaz_friction():
+def test_realistic_has_every_component_on_and_the_panda_gaz_friction():
     p = load_profile("realistic")
     assert p.enabled_components == tuple(COMPONENTS)
-    assert (p.friction.phi1, p.friction.phi2, p.friction.phi3) == (GAZ_PHI1, GAZ_PHI2, GAZ_PHI3)
+    f = load_robot().friction  # the values are the robot's (its robot file's [friction]), not the profile's
+    assert (f.phi1, f.phi2, f.phi3) == (GAZ_PHI1, GAZ_PHI2, GAZ_PHI3) and "Gaz" in f.source
     assert p.timing.arm_max_extra_ticks == 1 and isinstance(p.timing.base_max_extra_ticks, int)
 
 
@@ -87,7 +90,7 @@ def test_without_switches_off_only_the_named_components():
 
 
 def test_friction_formula_at_a_few_velocities():
-    f = Friction(enabled=True)
+    f = load_robot().friction
     qd = np.array([0.0, 0.05, -0.05, 0.5, -1.0, 2.0, 0.01])
     p1, p2, p3 = (np.array(v) for v in (GAZ_PHI1, GAZ_PHI2, GAZ_PHI3))
     expected = p1 / (1 + np.exp(-p2 * (qd + p3))) - p1 / (1 + np.exp(-p2 * p3))
@@ -123,10 +126,9 @@ def test_friction_formula_at_a_few_velocities():
             r"velocity_time_constant_s = 0.0; valid: > 0 s",
         ),
         (
-            lambda d: d["friction"].update(phi1=[0.5] * 6),
-            r"friction\]\.phi1 must be a list of 7 finite numbers",
+            lambda d: d["friction"].update(phi1=[0.5] * 7),
+            r"friction\]: phi1 is the robot's, not the profile's: .*robot file's \[friction\]",
         ),
-        (lambda d: d["friction"].update(phi3=[0.0] * 8), r"phi3 must be a list of 7"),
         (
             lambda d: d["timing"].update(arm_max_extra_ticks=1.5),
             r"arm_max_extra_ticks must be a whole number of ticks",

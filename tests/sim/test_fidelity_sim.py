@@ -21,9 +21,8 @@ from sim.fidelity import (
     load_profile,
 )
 from sim.links import LateLink
-from sim.model import ARM_LINKS
 from sim.physics import SimConfig, SimCore
-from sim.robot import FLANGE_LINK
+from sim.robot import FLANGE_LINK, load_robot
 from sim.scenario import load_scenario
 from sim.sensing import Sensing, TrueBase, lowpass_gain
 
@@ -98,8 +97,8 @@ def test_snapshot_restore_continues_bit_for_bit_under_realistic():
 
 
 def test_friction_opposes_motion_with_the_gaz_torque():
-    fr = Friction(enabled=True)
-    with_f, without = core(only(friction=fr)), core(None)
+    fr = load_robot().friction  # the Panda's (its robot file's [friction]: Gaz et al. 2019)
+    with_f, without = core(only(friction=Friction(enabled=True))), core(None)
     qd0 = np.array([0.3, -0.2, 0.1, 0.4, -0.5, 0.2, 1.0])
     for sim in (with_f, without):
         sim.data.qvel[sim._vadr_arm] = qd0
@@ -120,7 +119,7 @@ def test_model_error_perturbs_the_plant_per_seed_and_keeps_the_nominal():
     me = ModelError(enabled=True)
     nominal = SCENARIO.build_model()
     a, b, c = (core(only(model_error=me), seed=s) for s in (1, 1, 2))
-    ids = [nominal.body(n).id for n in ARM_LINKS]
+    ids = [nominal.body(n).id for n in load_robot().arm_links]  # panda_link1..7
     assert np.array_equal(a.nominal_model.body_mass, nominal.body_mass)  # the controllers' model is untouched
     assert not np.array_equal(a.model.body_mass[ids], nominal.body_mass[ids])
     assert np.array_equal(a.model.body_mass, b.model.body_mass) and np.array_equal(

@@ -1,6 +1,7 @@
 """The physics core: watchdogs, bad-input handling, base limits, determinism, agreement with the kinematics."""
 
 import dataclasses
+import logging
 import math
 
 import numpy as np
@@ -298,7 +299,9 @@ def test_omni_snapshot_continues_bit_for_bit_and_is_refused_by_another_base_kind
         SimCore(robot=robot).restore(snap)
 
 
-def test_omni_base_under_the_velocity_lag_reaches_the_command_without_slip_and_refuses_localization(robot):
+def test_omni_base_under_the_velocity_lag_reaches_the_command_without_slip_and_has_no_localization(
+    robot, caplog
+):
     lagged = FidelityProfile(name="lag", base=BaseDynamics(enabled=True, velocity_time_constant_s=0.1))
     core = SimCore(robot=_omni(robot), profile=lagged)
     for k in range(300):  # 0.3 s: the ramp (0.3 m/s at 1 m/s²) and three time constants behind it
@@ -308,9 +311,14 @@ def test_omni_base_under_the_velocity_lag_reaches_the_command_without_slip_and_r
         st = core.step(None, (0.0, 0.0, 0.3) if k % 50 == 0 else None)
     assert st.base_v_lateral_mps == pytest.approx(0.3, abs=1e-6)  # no slip: the command is reached
     assert abs(st.base_v_mps) < 1e-9 and abs(st.base_omega_radps) < 1e-9
+    # localization is a unicycle's wheel odometry: off on an omni base, one line says so
     located = FidelityProfile(name="loc", localization=Localization(enabled=True))
-    with pytest.raises(SimError, match="localization.*omni base"):
-        SimCore(robot=_omni(robot), profile=located)
+    with caplog.at_level(logging.WARNING, logger="sim.physics"):
+        omni = SimCore(robot=_omni(robot), profile=located)
+    assert not omni.profile.localization.enabled and omni.profile.name == "loc"
+    assert [r.getMessage() for r in caplog.records] == list(omni.fidelity_notes)
+    assert len(omni.fidelity_notes) == 1 and "localization is off" in omni.fidelity_notes[0]
+    assert "omni" in omni.fidelity_notes[0] and omni.state.meas is None
 
 
 def test_the_ideal_plant_has_no_urdf_friction():
