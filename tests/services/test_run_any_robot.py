@@ -184,3 +184,33 @@ def test_the_offset_planner_limits_its_commands_to_the_robot_s_base(name):
     ee = EeHorizon(np.array([0, 10**9]), np.stack([T_far, T_far]))
     out = core.step(0, np.zeros(3), np.zeros(2), robot.q_home, ee)
     assert out.v_mps == pytest.approx(robot.base.a_max_mps2 * 0.05, rel=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("name", "notes"),
+    [
+        ("tiago", ("friction is off for tiago",)),
+        ("ur5_omni", ("friction is off for ur5_omni", "localization is off")),
+    ],
+)
+def test_the_realistic_profile_runs_on_the_tiago_and_the_ur5(name, notes, caplog):
+    """1 s of linear in process under `realistic` (#18): the robot's own links perturbed, its encoders per
+    joint, and each component it cannot have off with one log line (no identified friction; on the UR5's
+    omni base no wheel odometry)."""
+    with caplog.at_level(logging.WARNING, logger="sim.physics"):
+        res = run_inproc(
+            "linear", "fixed", RunSettings(seed=0, duration_s=1.0, fidelity="realistic", robot=name)
+        )
+    said = [r.getMessage() for r in caplog.records]
+    assert len(said) == len(notes) and all(n in s for n, s in zip(notes, said, strict=True)), said
+    f = res.figures.as_dict()
+    assert f["completed"] and f["success"] and f["ticks"] == 1001 and f["fidelity"] == "realistic"
+    assert all(math.isfinite(f[k]) for k in ("ee_pos_rms_m", "ee_pos_max_m", "ee_rot_rms_rad", "manip_mean"))
+    assert 0 < f["ee_pos_max_m"] < 0.02 and f["collisions"] == 0
+    # the sensing reached the controllers: the measured joints differ from the truth, per joint
+    st = res.states[-1]
+    n = load_robot(name).n_joints
+    assert len(st.q) == len(st.q_true) == n and list(st.q) != list(st.q_true)
+    print(
+        f"{name} realistic, 1 s: EE RMS {f['ee_pos_rms_m'] * 1e6:.1f} um, max {f['ee_pos_max_m'] * 1e6:.1f} um"
+    )
