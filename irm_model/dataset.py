@@ -285,6 +285,8 @@ def _outside(grid: VoxelMap, rng: np.random.Generator, m: int, margin: float) ->
     z = np.where(beyond_z, z_end, rng.uniform(spec.z_min_m - pad, spec.z_max_m + pad, m))
     phi = rng.uniform(-math.pi, math.pi, m)
     c = np.stack((r * np.cos(phi), r * np.sin(phi), z), axis=1)
+    if spec.has_axis_offset:  # the lattice is about joint 1's axis (the Tiago's is off the arm base's z)
+        c = c + spec.axis_point()
     R = _random_rotations(rng, m)
     p = c - R @ np.asarray(spec.ref_point_ee_m)
     return _labelled(grid, R, p, OUTSIDE, -1 - np.arange(m))

@@ -4,11 +4,12 @@ Input encoding (all continuous in rotation; `encode`):
 
 * Positions are those of a reference point fixed in the EE frame, c = p + R v (`NetConfig.ref_point_ee_m`:
   the wrist centre, the same point the voxel map bins), whose reach does not depend on the orientation.
-* The arm's reachable set is nearly symmetric about joint 1's vertical axis (limits ±166°), so the pose is
-  expressed in the *azimuth frame*: rotate the arm-base frame about z by the reference point's
-  azimuth φ = atan2(c_y, c_x). The position there is (r, 0, z) with r = hypot(c_x, c_y); the orientation
-  R_az = Rz(-φ) · R_armbase_ee. What is left of the asymmetry (joint 1's limits behind the arm) comes in
-  through (cos φ, sin φ).
+* The arm's reachable set is nearly symmetric about joint 1's vertical axis (the Panda's limits ±166°), so
+  the pose is expressed in the *azimuth frame*: rotate the arm-base frame about that axis by the reference
+  point's azimuth φ = atan2(c_y - a_y, c_x - a_x), a = `NetConfig.axis_xy_m` (the map's: 0 but on the
+  Tiago). The position there is (r, 0, z) with r = hypot(c_x - a_x, c_y - a_y), z centred at the
+  shoulder (`shoulder_z_m`); the orientation R_az = Rz(-φ) · R_armbase_ee. What is left of the asymmetry
+  (joint 1's limits) comes in through (cos φ, sin φ).
 * The orientation enters as the 6-D representation of Zhou et al. (the first two columns of R_az),
   continuous over SO(3) unlike Euler angles or quaternions (sign ambiguity).
 * Base features u = (r, z, 6-D rotation), scaled to about [-1, 1], plus axis-aligned Fourier features
@@ -32,8 +33,8 @@ from torch import nn
 
 from irm_model.errors import IrmError
 
-R_SCALE_M = 1.0  # r and z are divided by this (the Panda reaches ~0.86 m from joint 2)
-Z_OFFSET_M = 0.333  # height of joint 2 above the arm base: z is centred there
+R_SCALE_M = 1.0  # r and z are divided by this (the arms reach 0.76-1.16 m from joint 2)
+Z_OFFSET_M = 0.333  # the Panda's joint 2 height: NetConfig.shoulder_z_m of files that do not carry one
 REACH_GATE_M = 0.01  # width of the reach gate's ramp [m]
 R_BLEND_M = 0.02  # within about this radius of joint 1's axis the azimuth terms fade out
 
@@ -47,14 +48,18 @@ class NetConfig:
     n_freqs: int = 4
     ref_point_ee_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # v: positions are encoded at p + R v
     reach_m: float = 0.0  # bound on |c - shoulder| (irm_model.train.reach_bound_m); 0 = no gate
-    shoulder_z_m: float = Z_OFFSET_M  # height of joint 2 above the arm base
+    shoulder_z_m: float = Z_OFFSET_M  # height of joint 2 above the arm base: z is centred there
+    axis_xy_m: tuple[float, float] = (0.0, 0.0)  # joint 1's axis in the arm base's xy (VoxelSpec.axis_xy_m)
 
     def __post_init__(self) -> None:
         if self.hidden < 1 or self.depth < 1 or self.n_freqs < 0:
             raise IrmError(f"NetConfig needs hidden >= 1, depth >= 1, n_freqs >= 0; got {self}")
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        if self.axis_xy_m == (0.0, 0.0):  # arms with joint 1 on the arm base's z: their files read as before
+            del d["axis_xy_m"]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> NetConfig:
@@ -65,6 +70,8 @@ class NetConfig:
         d = dict(d)
         if "ref_point_ee_m" in d:
             d["ref_point_ee_m"] = tuple(float(v) for v in d["ref_point_ee_m"])
+        if "axis_xy_m" in d:
+            d["axis_xy_m"] = tuple(float(v) for v in d["axis_xy_m"])
         return cls(**d)
 
 
@@ -81,17 +88,23 @@ def encode(
     p_armbase_ee_m: torch.Tensor,
     freqs: torch.Tensor,
     ref_point_ee_m: torch.Tensor | None = None,
+    axis_xy_m: torch.Tensor | None = None,
+    shoulder_z_m: float = Z_OFFSET_M,
 ) -> torch.Tensor:
     """Features (B, n_inputs) of EE poses R (B, 3, 3), p (B, 3) [m] in the arm-base frame; differentiable.
 
     `freqs` (n_freqs,): the Fourier angular frequencies π·2^k. `ref_point_ee_m` (3,): v, when given the
     position encoded is the reference point c = p + R v (the wrist centre, as the voxel map bins it: its
-    reach does not depend on the orientation). Written with few, batched ops: its backward pass is most of
-    the cost of a score gradient on a short horizon.
+    reach does not depend on the orientation). r and φ are taken about joint 1's axis, at `axis_xy_m` (2,)
+    in the arm base's xy (None: its z axis), about which the reachable set is symmetric (off the arm base's
+    z on the Tiago); z is centred at the shoulder, `shoulder_z_m` [m]. Written with few, batched ops: its
+    backward pass is most of the cost of a score gradient on a short horizon.
     """
     if ref_point_ee_m is not None:
         p_armbase_ee_m = p_armbase_ee_m + R_armbase_ee @ ref_point_ee_m
     pxy = p_armbase_ee_m[:, :2]  # (B, 2)
+    if axis_xy_m is not None:
+        pxy = pxy - axis_xy_m
     r2 = (pxy * pxy).sum(1, keepdim=True)  # (B, 1)
     cs = pxy * torch.rsqrt(r2 + R_BLEND_M * R_BLEND_M)  # ρ·(cos φ, sin φ), ρ = r / sqrt(r² + r0²)
     c, s = cs[:, :1], cs[:, 1:]
@@ -100,7 +113,7 @@ def encode(
     u = torch.cat(
         (
             torch.sqrt(r2 + 1e-12) / R_SCALE_M,
-            (p_armbase_ee_m[:, 2:] - Z_OFFSET_M) / R_SCALE_M,  # (the shoulder of the Panda)
+            (p_armbase_ee_m[:, 2:] - shoulder_z_m) / R_SCALE_M,
             top.flatten(1),
             R_armbase_ee[:, 2, :2],
         ),
@@ -130,7 +143,10 @@ class IrmNet(nn.Module):
         self.mlp = nn.Sequential(*layers)
         self.register_buffer("freqs", fourier_freqs(self.config.n_freqs).float(), persistent=False)
         self.register_buffer("ref_point", torch.tensor(self.config.ref_point_ee_m), persistent=False)
-        self.register_buffer("shoulder", torch.tensor([0.0, 0.0, self.config.shoulder_z_m]), persistent=False)
+        shoulder = (*self.config.axis_xy_m, self.config.shoulder_z_m)  # joint 1's axis at joint 2's height
+        self.register_buffer("shoulder", torch.tensor(shoulder), persistent=False)
+        # None on an arm with joint 1 on the arm base's z: the encoding's ops stay those of the Panda's nets
+        self.axis_xy = torch.tensor(self.config.axis_xy_m) if self.config.axis_xy_m != (0.0, 0.0) else None
 
     def forward(self, R_armbase_ee: torch.Tensor, p_armbase_ee_m: torch.Tensor) -> torch.Tensor:
         """Logits (B, 2): [:, 0] reachability, [:, 1] normalized score given reachability.
@@ -139,7 +155,10 @@ class IrmNet(nn.Module):
         cell) the reachability logit drops by softplus((d - reach) / REACH_GATE_M), so the net cannot call
         a pose reachable far outside what it was trained on; smooth, and ~0 inside the bound.
         """
-        logits = self.mlp(encode(R_armbase_ee, p_armbase_ee_m, self.freqs, self.ref_point))
+        axis = None if self.axis_xy is None else self.axis_xy.to(p_armbase_ee_m)
+        logits = self.mlp(
+            encode(R_armbase_ee, p_armbase_ee_m, self.freqs, self.ref_point, axis, self.config.shoulder_z_m)
+        )
         if self.config.reach_m <= 0:
             return logits
         c = p_armbase_ee_m + R_armbase_ee @ self.ref_point

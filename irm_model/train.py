@@ -140,19 +140,18 @@ def _loss(  # noqa: ANN202
 
 
 def reach_bound_m(dataset: VoxelDataset) -> float:
-    """The net's reach gate: the farthest reachable training pose's reference point from the shoulder,
-    plus one cell (the map has nothing reachable beyond it), and never beyond the lattice's own bound (about
-    joint 1's axis; the shoulder point here is on the arm base's z axis, so an axis off it (the Tiago's)
-    widens the bound by its offset)."""
+    """The net's reach gate: the farthest reachable training pose's reference point from the shoulder
+    (joint 1's axis at the lattice's mid height, NetConfig's), plus one cell (the map has nothing reachable
+    beyond it), and never beyond the lattice's own bound (its radius about that axis)."""
     spec = dataset.spec
     s = dataset.train
     R, p = s.R_armbase_ee[s.reachable].astype(np.float64), s.p_armbase_ee_m[s.reachable].astype(np.float64)
     if len(p) == 0:
         return float(spec.r_max_m)
     c = p + R @ np.asarray(spec.ref_point_ee_m)
-    shoulder = np.array([0.0, 0.0, 0.5 * (spec.z_min_m + spec.z_max_m)])
+    shoulder = np.array([*spec.axis_xy_m, 0.5 * (spec.z_min_m + spec.z_max_m)])
     d = float(np.linalg.norm(c - shoulder, axis=1).max())
-    return min(d + spec.position_res_m, float(spec.r_max_m) + math.hypot(*spec.axis_xy_m))
+    return min(d + spec.position_res_m, float(spec.r_max_m))
 
 
 def _lr_at(config: TrainConfig, progress: float) -> float:
@@ -180,6 +179,7 @@ def train(
         ref_point_ee_m=tuple(float(v) for v in spec.ref_point_ee_m),
         reach_m=reach_bound_m(dataset),
         shoulder_z_m=0.5 * float(spec.z_min_m + spec.z_max_m),
+        axis_xy_m=tuple(float(v) for v in spec.axis_xy_m),
     )
     config = config or TrainConfig()
     device = resolve_device(config.device)

@@ -18,12 +18,15 @@ import numpy as np
 import pytest
 import torch
 
+from irm_model.dataset import DatasetConfig, make_dataset
 from irm_model.errors import IrmError
 from irm_model.grid import GridBackend, GridMap
 from irm_model.ik import IkConfig, IkSolver
+from irm_model.network import N_BASE_FEATURES, IrmNet, NetConfig, encode
 from irm_model.sampling import build_grid
 from irm_model.storage import load_grid, save_grid
-from irm_model.voxel import VoxelSpec
+from irm_model.train import TrainConfig, reach_bound_m, train
+from irm_model.voxel import VoxelSpec, matrix_from_quat
 from sim.batch_kinematics import BatchKinematics
 from sim.errors import SimError
 from sim.kinematics import ArmKinematics, T_world_base
@@ -37,6 +40,7 @@ TINY = tiny_build_config(500_000, seed=4, azimuth_bins=32, threads=1)
 # main before the IRM took n joints: its BatchKinematics is the Panda's reference, bit for bit
 SEVEN_JOINT_COMMIT = "9c8197a"
 REPO = Path(__file__).resolve().parents[2]
+TINY_COUNTS = ("voxel", "near", "boundary", "boundary_near", "far", "outside")
 
 
 def _extracted(name: str) -> bool:
@@ -198,3 +202,91 @@ def test_joint_1_must_turn_about_the_vertical(robots):
     )
     with pytest.raises(IrmError, match=r"\(panda_joint1\) of panda_scout.*vertical.*valid: \[0, 0, 1\]"):
         VoxelSpec.for_robot(bad)
+
+
+# the learned IRM of any robot: the net's encoding is about joint 1's axis, from the map (#18)
+NET_BEFORE_AXIS_COMMIT = "fa50288"  # main before the net took joint 1's axis: the Panda's reference
+
+
+def _random_poses(n: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    q = torch.randn(n, 4, generator=g, dtype=torch.float64)
+    q = q / q.norm(dim=1, keepdim=True)
+    R = torch.as_tensor(matrix_from_quat(q.numpy()))
+    return R.float(), (torch.rand(n, 3, generator=g) * 2 - 1)
+
+
+def test_net_encoding_is_symmetric_about_joint_1s_axis_off_the_arm_base(robots, tiny_maps):
+    """The Tiago's joint 1 sits 0.16 m off its arm base's z: turning a pose about that axis must leave the
+    net's (r, z, R_az) features and its reach-gate distance as they are (about the arm base's z, as the net
+    encoded before, the Tiago's map is not symmetric: the net had to learn the offset from (cos φ, sin φ))."""
+    if "tiago" not in robots:
+        pytest.skip("`make robots` has not run")
+    spec = tiny_maps["tiago"].spec
+    data = make_dataset(tiny_maps["tiago"], DatasetConfig(**{f"n_{k}": 500 for k in TINY_COUNTS}, seed=1))
+    net = train(
+        data,
+        NetConfig(hidden=8, depth=1, n_freqs=2),
+        TrainConfig(epochs=1, calib_ik_n=0, progress=False, time_budget_s=0),
+        robot_hash=robots["tiago"].model_hash,
+    ).net
+    assert net.config.axis_xy_m == spec.axis_xy_m and spec.has_axis_offset
+    assert NetConfig.from_dict(net.config.to_dict()) == net.config  # the weights file keeps the axis
+    R, p = _random_poses(256, 2)
+    theta = 1.1
+    Rz = torch.tensor(
+        [[np.cos(theta), -np.sin(theta), 0], [np.sin(theta), np.cos(theta), 0], [0, 0, 1]]
+    ).float()
+    a = torch.tensor([*spec.axis_xy_m, 0.0]).float()
+    R2, p2 = Rz @ R, (p - a) @ Rz.T + a  # the pose turned about joint 1's axis
+    f1 = encode(R, p, net.freqs, net.ref_point, net.axis_xy, net.config.shoulder_z_m)
+    f2 = encode(R2, p2, net.freqs, net.ref_point, net.axis_xy, net.config.shoulder_z_m)
+    n_sym = N_BASE_FEATURES * (1 + 2 * net.config.n_freqs)  # all but the (cos φ, sin φ) pass-through
+    torch.testing.assert_close(f2[:, :n_sym], f1[:, :n_sym], atol=2e-5, rtol=0)
+    c1, c2 = (p + R @ net.ref_point - net.shoulder), (p2 + R2 @ net.ref_point - net.shoulder)
+    torch.testing.assert_close(c2.norm(dim=1), c1.norm(dim=1), atol=1e-5, rtol=0)
+    # the gate's bound is the map's reach about that axis: within the lattice's radius about it
+    assert net.config.reach_m == reach_bound_m(data) and 0 < net.config.reach_m <= spec.r_max_m
+
+
+def _network_before_axis():
+    """irm_model/network.py as of NET_BEFORE_AXIS_COMMIT, or None outside a git checkout holding it."""
+    try:
+        text = subprocess.run(
+            ["git", "show", f"{NET_BEFORE_AXIS_COMMIT}:irm_model/network.py"],
+            cwd=REPO,
+            capture_output=True,
+            check=True,
+            text=True,
+            timeout=10,
+        ).stdout
+    except (OSError, subprocess.SubprocessError):
+        return None
+    spec = importlib.util.spec_from_loader("network_before_axis", loader=None)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    exec(compile(text, f"{NET_BEFORE_AXIS_COMMIT}:irm_model/network.py", "exec"), module.__dict__)
+    return module
+
+
+def test_panda_net_bit_for_bit_with_joint_1_on_the_arm_base_z():
+    """An arm with joint 1 on its arm base's z (the Panda, the UR5) gets the net of before, to the bit:
+    same config in the weights file, same logits and gradients (float32: training and the backends)."""
+    old = _network_before_axis()
+    if old is None:
+        pytest.skip(f"commit {NET_BEFORE_AXIS_COMMIT} is not in this checkout")
+    # the Panda's net as irm train configures it from its map (shoulder_z_m: the lattice's mid height)
+    cfg = dict(ref_point_ee_m=(0.0, 0.0, -0.107), reach_m=0.8792623327153458, shoulder_z_m=0.3330000000000001)
+    torch.manual_seed(0)
+    net_old = old.IrmNet(old.NetConfig(**cfg))
+    torch.manual_seed(0)
+    net_new = IrmNet(NetConfig(**cfg))
+    assert net_new.config.to_dict() == net_old.config.to_dict()
+    R, p = _random_poses(4096, 3)
+    outs = []
+    for net in (net_old, net_new):
+        Rg, pg = R.clone().requires_grad_(), p.clone().requires_grad_()
+        logits = net(Rg, pg)
+        outs.append((logits, *torch.autograd.grad(logits.square().sum(), [Rg, pg, *net.parameters()])))
+    for a, b in zip(*outs, strict=True):
+        assert torch.equal(a, b)
