@@ -43,6 +43,14 @@ def test_arm_process_answers_states_publishes_horizons_and_drops_bad_input():
                 assert left > 0, f"only {len(got[name])} {name} messages"
                 cond.wait(left)
 
+    def matched(pub, timeout_s=30.0):
+        """Wait until the arm's subscription reaches this session: a put before it is lost (its "ready"
+        line can come first on a loaded machine)."""
+        end = time.monotonic() + timeout_s
+        while not pub.matching_status.matching:
+            assert time.monotonic() < end, "the arm never subscribed"
+            time.sleep(0.01)
+
     conf = bus.config()
     conf.connect, conf.listen = [], [bus.endpoint]  # this test is the sim's side: it listens
     with open_session(conf) as session:
@@ -59,6 +67,8 @@ def test_arm_process_answers_states_publishes_horizons_and_drops_bad_input():
             st = core.state
             expected = []
             older_st = prev_st = st
+            matched(pub)
+            matched(again)
             for k in range(60):
                 pub.put(state_to_msg(st, pb.RobotState()).SerializeToString())
                 wait_for("torque", k + 1)
@@ -89,6 +99,7 @@ def test_arm_process_answers_states_publishes_horizons_and_drops_bad_input():
         # a restarted arm, the state of tick 60 sent again: its first, answered; the horizon of tick 50
         with start(arm_cmd(bus, "--horizon-steps", "10"), ready="irmpc arm: ready", name="arm2") as arm2:
             first = state_to_msg(st, pb.RobotState())
+            matched(again)
             again.put(first.SerializeToString())
             wait_for("torque", n_torques + 1)
             wait_for("horizon", 1)

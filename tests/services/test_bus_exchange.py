@@ -28,7 +28,8 @@ from tests.procs import free_port, loopback, router, start, unique_namespace
 
 
 def _wait_matching(session, key: str, timeout_s: float = 10.0) -> zenoh.Publisher:
-    pub = session.declare_publisher(key)
+    # blocking: a loaded machine's full queue waits rather than drops what the test counts
+    pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
     end = time.monotonic() + timeout_s
     while not pub.matching_status.matching:
         assert time.monotonic() < end, f"no subscriber on {key}"
@@ -125,10 +126,11 @@ def test_bad_input_is_counted_logged_once_and_dropped_and_recorded_raw(tmp_path)
                   ready="irmpc recorder: ready") as recorder,
             open_session(bus.config()) as session,
         ):  # fmt: skip
+            pubs = []  # kept to the end: a publisher undeclared right after its puts may take them along
             for key, (payload, encoding) in bad.items():
-                pub = _wait_matching(session, key)
+                pubs.append(_wait_matching(session, key))
                 for _ in range(3):
-                    pub.put(payload, encoding=zenoh.Encoding(encoding))
+                    pubs[-1].put(payload, encoding=zenoh.Encoding(encoding))
             good = Publisher(session, registry.key(r, "sim/state"), pb.RobotState, source="test")
             assert good.wait_matching(10)
             good.put(example("sim/state"))
