@@ -25,10 +25,10 @@ A stop is bounded: the sweep is cancelled, the last status goes out, what is alr
 stderr, the file is finished and the process exits (2 when the file had to be finished that way, else
 0). `kill -USR1 <pid>` prints the stacks at any time.
 
-History is not the default yet: with it, a full `make test` still saw one recorder that did not end
-within 20 s of its SIGINT (1 of 2 fresh-clone runs, with the two causes fixed that 140 stress stops no
-longer hit) and printed nothing, so neither its own guard nor its signal handler ran: a thread held
-the GIL. And in about 1 run in 4 of tests/services/test_recorder_stop.py, a late recorder with history
+History is not the default yet. A full `make test` once saw a recorder with it that did not end within
+20 s of its SIGINT and printed nothing: its signal handler had called `Event.set()` while the main thread,
+in `Event.wait`, held the event's lock, and waited for it for ever (services/bus/shutdown.py; fixed, the
+handler takes no lock now; the same hang held an arm in another run). And in about 1 run in 4 of tests/services/test_recorder_stop.py, a late recorder with history
 lacked the first ~1.1 s of the probe's sim/tf (200 Hz, cached as a 50 Hz topic) while it had every
 sim/state. The fault bench turns history on (its recorder row measures what a restart loses).
 """
