@@ -88,22 +88,8 @@ def _obj_parts(scene: trimesh.Scene, out_dir: Path, link: str) -> list[dict]:
 
 
 def _convert(dae: Path, glb: Path, link: str) -> dict:
-    import trimesh
-    from trimesh.visual.material import PBRMaterial
-
-    scene = trimesh.load(str(dae), force="scene")
-    faces = 0
-    for geom in scene.geometry.values():
-        material = getattr(geom.visual, "material", None)
-        color = getattr(material, "baseColorFactor", None)
-        if color is None:
-            color = getattr(material, "diffuse", None)
-        geom.visual = trimesh.visual.TextureVisuals(
-            material=PBRMaterial(baseColorFactor=color, metallicFactor=0.0, roughnessFactor=0.6)
-        )
-        geom.merge_vertices(merge_tex=True, merge_norm=True)
-        faces += len(geom.faces)
-    glb.write_bytes(scene.export(file_type="glb"))
+    scene = dae_to_glb(dae, glb)
+    faces = sum(len(geom.faces) for geom in scene.geometry.values())
     data = glb.read_bytes()
     return {
         "faces": faces,
@@ -144,7 +130,7 @@ def build_robot(name: str, wheel: Path, member: str, out_dir: Path) -> dict:
             if Path(src).suffix.lower() == ".dae":
                 dae = Path(tmp) / Path(src).name
                 dae.write_bytes(data)
-                _write_glb(dae, target)
+                dae_to_glb(dae, target)
             else:
                 target.write_bytes(data)
             out = target.read_bytes()
@@ -166,8 +152,8 @@ def build_robot(name: str, wheel: Path, member: str, out_dir: Path) -> dict:
     return manifest
 
 
-def _write_glb(dae: Path, glb: Path) -> None:
-    """One .dae as one .glb, each part's flat colour kept (as the Panda's, `_convert`)."""
+def dae_to_glb(dae: Path, glb: Path) -> trimesh.Scene:
+    """One .dae as one .glb, each part a flat PBR material of its diffuse colour; the scene."""
     import trimesh
     from trimesh.visual.material import PBRMaterial
 
@@ -182,6 +168,7 @@ def _write_glb(dae: Path, glb: Path) -> None:
         )
         geom.merge_vertices(merge_tex=True, merge_norm=True)
     glb.write_bytes(scene.export(file_type="glb"))
+    return scene
 
 
 def build(out_dir: Path, *, wheel: Path | None = None, source: Path | None = None) -> dict:

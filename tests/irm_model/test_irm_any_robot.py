@@ -94,11 +94,11 @@ def test_batch_kinematics_refuses_another_joint_count(robots):
         BatchKinematics(robots["ur5_omni"]).compute(torch.zeros(3, 7))
 
 
-def _seven_joint_module():
-    """sim/batch_kinematics.py as of SEVEN_JOINT_COMMIT, or None outside a git checkout holding it."""
+def _module_at(commit: str, path: str, name: str):
+    """The module `path` as of `commit`, loaded as `name`, or None outside a git checkout holding it."""
     try:
         text = subprocess.run(
-            ["git", "show", f"{SEVEN_JOINT_COMMIT}:sim/batch_kinematics.py"],
+            ["git", "show", f"{commit}:{path}"],
             cwd=REPO,
             capture_output=True,
             check=True,
@@ -107,11 +107,16 @@ def _seven_joint_module():
         ).stdout
     except (OSError, subprocess.SubprocessError):
         return None
-    spec = importlib.util.spec_from_loader("batch_kinematics_7", loader=None)
+    spec = importlib.util.spec_from_loader(name, loader=None)
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # dataclass-like NamedTuples resolve their module
-    exec(compile(text, f"{SEVEN_JOINT_COMMIT}:sim/batch_kinematics.py", "exec"), module.__dict__)
+    exec(compile(text, f"{commit}:{path}", "exec"), module.__dict__)
     return module
+
+
+def _seven_joint_module():
+    """sim/batch_kinematics.py as of SEVEN_JOINT_COMMIT (None outside a checkout holding it)."""
+    return _module_at(SEVEN_JOINT_COMMIT, "sim/batch_kinematics.py", "batch_kinematics_7")
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -250,23 +255,8 @@ def test_net_encoding_is_symmetric_about_joint_1s_axis_off_the_arm_base(robots, 
 
 
 def _network_before_axis():
-    """irm_model/network.py as of NET_BEFORE_AXIS_COMMIT, or None outside a git checkout holding it."""
-    try:
-        text = subprocess.run(
-            ["git", "show", f"{NET_BEFORE_AXIS_COMMIT}:irm_model/network.py"],
-            cwd=REPO,
-            capture_output=True,
-            check=True,
-            text=True,
-            timeout=10,
-        ).stdout
-    except (OSError, subprocess.SubprocessError):
-        return None
-    spec = importlib.util.spec_from_loader("network_before_axis", loader=None)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    exec(compile(text, f"{NET_BEFORE_AXIS_COMMIT}:irm_model/network.py", "exec"), module.__dict__)
-    return module
+    """irm_model/network.py as of NET_BEFORE_AXIS_COMMIT (None outside a checkout holding it)."""
+    return _module_at(NET_BEFORE_AXIS_COMMIT, "irm_model/network.py", "network_before_axis")
 
 
 def test_panda_net_bit_for_bit_with_joint_1_on_the_arm_base_z():
