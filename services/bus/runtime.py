@@ -18,8 +18,9 @@ READY_FMT = "irmpc {service}: ready"
 
 
 def announce_ready(service: str) -> None:
-    """Print the readiness line (see READY_FMT) and flush."""
-    print(READY_FMT.format(service=service), flush=True)
+    """Print the readiness line (see READY_FMT) and flush: one write, line and newline together, so a
+    line another thread prints meanwhile never lands inside it (print writes the two apart)."""
+    sys.stdout.write(READY_FMT.format(service=service) + "\n")
     sys.stdout.flush()
 
 

@@ -33,7 +33,8 @@ from services.bus import (
 
 
 def _say(line: str) -> None:
-    print(line, flush=True)
+    sys.stdout.write(line + "\n")  # one write: print's line and newline go apart, and threads interleave
+    sys.stdout.flush()
 
 
 def main(argv: list[str] | None = None) -> int:
