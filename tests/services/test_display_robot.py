@@ -153,6 +153,27 @@ def _tf_rows(rrd) -> tuple[dict, dict, dict]:
     return static, timed, meshes
 
 
+def drawn_link_poses(static: dict, timed: dict, joint_names, link: str):
+    """(t_ns, T_world_link) for each replayed pose: the .rrd's base and joint transforms at one time,
+    composed with the static ones from `link` up to the world (tf#/world, the /world entity's frame)."""
+    entities = ["/world/robot/base_tf"] + [f"/world/robot/joints/{j}" for j in joint_names]
+    n = len(timed[entities[0]])
+    assert all(len(timed[e]) == n for e in entities)
+    for i in range(n):
+        frames = dict(static)
+        t_ns = timed[entities[0]][i][0]
+        for e in entities:
+            k, child, parent, T = timed[e][i]
+            assert k == t_ns
+            frames[child] = (parent, T)
+        T, frame = np.eye(4), link
+        while frame in frames:
+            parent, T_pc = frames[frame]
+            T, frame = T_pc @ T, parent
+        assert frame == "tf#/world"
+        yield t_ns, T
+
+
 @needs_meshes
 def test_a_replay_logs_every_links_mesh_where_fk_puts_it(tmp_path):
     """A scripted recording replayed with the built meshes: one static Asset3D per Panda link in its
@@ -188,22 +209,10 @@ def test_a_replay_logs_every_links_mesh_where_fk_puts_it(tmp_path):
     robot = load_robot()
     kin = ArmKinematics(robot)
     states = {s.header.sim_time_ns: s for s in read_recording(mcap_path).get("sim/state")}
-    entities = ["/world/robot/base_tf"] + [f"/world/robot/joints/{j}" for j in ARM_JOINTS]
-    n = len(timed[entities[0]])
-    assert n == 30 and all(len(timed[e]) == n for e in entities)
+    poses = list(drawn_link_poses(static, timed, ARM_JOINTS, "panda_link7"))
+    assert len(poses) == 30
     worst = 0.0
-    for i in range(n):
-        frames = dict(static)
-        t_ns = timed[entities[0]][i][0]
-        for e in entities:
-            k, c, p, T = timed[e][i]
-            assert k == t_ns
-            frames[c] = (p, T)
-        T, frame = np.eye(4), "panda_link7"
-        while frame in frames:  # up to the world (tf#/world, the /world entity's frame)
-            parent, T_pc = frames[frame]
-            T, frame = T_pc @ T, parent
-        assert frame == "tf#/world"
+    for t_ns, T in poses:
         T_drawn_ee = T @ T_link7_mesh @ T_mesh_flange
         s = states[t_ns]
         T_fk = T_world_base(s.base_x, s.base_y, s.base_yaw) @ robot.T_base_armbase @ kin.fk(np.array(s.q))

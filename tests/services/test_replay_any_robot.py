@@ -27,7 +27,7 @@ from services.replay import read_recording, replay
 from sim.errors import SimError
 from sim.kinematics import ArmKinematics, T_world_base
 from sim.robot import load_robot
-from tests.services.test_display_robot import _tf_rows
+from tests.services.test_display_robot import _tf_rows, drawn_link_poses
 from tests.services.test_replay import _record
 
 UR5 = "ur5_omni"
@@ -80,26 +80,14 @@ def _flange_error_m(rrd, mcap, robot) -> tuple[int, float]:
     static, timed, _ = _tf_rows(rrd)
     kin = ArmKinematics(robot)
     states = {s.header.sim_time_ns: s for s in read_recording(mcap).get("sim/state")}
-    entities = ["/world/robot/base_tf"] + [f"/world/robot/joints/{j}" for j in robot.arm_joint_names]
-    n = len(timed[entities[0]])
-    assert n > 0 and all(len(timed[e]) == n for e in entities)
+    poses = list(drawn_link_poses(static, timed, robot.arm_joint_names, robot.flange_link))
+    assert poses
     worst = 0.0
-    for i in range(n):
-        frames = dict(static)
-        t_ns = timed[entities[0]][i][0]
-        for e in entities:
-            k, child, parent, T = timed[e][i]
-            assert k == t_ns
-            frames[child] = (parent, T)
-        T, frame = np.eye(4), robot.flange_link
-        while frame in frames:  # up to the world (tf#/world)
-            parent, T_pc = frames[frame]
-            T, frame = T_pc @ T, parent
-        assert frame == "tf#/world"
+    for t_ns, T in poses:
         s = states[t_ns]
         T_fk = T_world_base(s.base_x, s.base_y, s.base_yaw) @ robot.T_base_armbase @ kin.fk(np.array(s.q))
         worst = max(worst, float(np.linalg.norm(T[:3, 3] - T_fk[:3, 3])))
-    return n, worst
+    return len(poses), worst
 
 
 def test_the_ur5_s_recording_names_its_robot(ur5_run):
