@@ -78,8 +78,8 @@ class Recording:
     # the same, by reason: `rejected` (kept raw by the recorder), `undecodable`, `duplicate` (a message
     # an earlier segment already held; see read_run)
     skipped_by_reason: dict[str, int] = field(default_factory=dict)
-    # the recorder's metadata (RECORDING_META: `robot`, the namespace, and `robot_model`, the robot's
-    # name, since recorders loaded the run's robot); {} in a file without it
+    # the recorder's metadata (RECORDING_META: `robot`, the namespace; `robot_model` and `robot_hash`, the
+    # robot's name and model hash, since recorders loaded the run's robot); {} in a file without it
     meta: dict[str, str] = field(default_factory=dict)
 
     def skip(self, reason: str, n: int = 1) -> None:
@@ -219,8 +219,8 @@ def replay_robot(rec: Recording, spec: str | Path | None = None) -> Robot:
     """The robot `rec` is a recording of: `spec` (--robot NAME|FILE) when given, else the one its recorder
     named in its metadata (`robot_model`, a shipped robot's name), else the Panda on the Scout (a recording
     from before recorders named it). Refused, with a ServicesError that says why, when `spec` is not the
-    recorded robot, or the robot does not fit the recording: the joint count of its states, or the model
-    hash its IRM answers were computed for."""
+    recorded robot, or the robot does not fit the recording: the model hash its recorder wrote, the joint
+    count of its states, or the model hash its IRM answers were computed for."""
     recorded = rec.meta.get("robot_model", "")
     shipped = shipped_robots()
     if spec is None and recorded and recorded not in shipped:
@@ -237,6 +237,13 @@ def replay_robot(rec: Recording, spec: str | Path | None = None) -> Robot:
         raise ServicesError(
             f"{rec.path} is a recording of robot {recorded!r} (its recorder's metadata), "
             f"not of {robot.name!r} ({flag}): leave --robot out, or name {recorded}"
+        )
+    recorded_hash = rec.meta.get("robot_hash", "")
+    if recorded_hash and robot.model_hash != recorded_hash:
+        raise ServicesError(
+            f"{rec.path} was recorded with robot {recorded or robot.name!r} model {recorded_hash} (its "
+            f"recorder's metadata); {flag} is model {robot.model_hash}, a robot file changed since "
+            f"(URDF, mount or tool): replay with the robot file it was recorded with (--robot FILE.toml)"
         )
     counts = sorted({len(s.q) for s in rec.get("sim/state")})
     if counts and counts != [robot.n_joints]:

@@ -139,6 +139,7 @@ def record(cfg: BusConfig, settings: RecorderSettings, out: Path, stop: Shutdown
     meta = {
         "robot": cfg.namespace,
         "robot_model": robot.name,
+        "robot_hash": robot.model_hash,  # a replay refuses a robot file changed since (sim.robot)
         "keys": settings.keys,
         "started_wall_ns": str(time.time_ns()),
         "mode": cfg.mode,

@@ -9,6 +9,7 @@ import contextlib
 import io
 import json
 import logging
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -92,7 +93,21 @@ def _flange_error_m(rrd, mcap, robot) -> tuple[int, float]:
 
 def test_the_ur5_s_recording_names_its_robot(ur5_run):
     assert ur5_run["figures"]["success"] is True
-    assert read_recording(ur5_run["mcap"]).meta["robot_model"] == UR5
+    meta = read_recording(ur5_run["mcap"]).meta
+    assert meta["robot_model"] == UR5 and meta["robot_hash"] == load_robot(UR5).model_hash
+
+
+def test_a_robot_file_changed_since_the_recording_is_refused(ur5_run, tmp_path):
+    """Same name, another model (the arm mounted 5 cm further forward): the recorder's model hash says
+    the recording is not of it."""
+    own = Path(load_robot(UR5).robot_file).read_text()
+    assert "xyz = [0.25, 0.0, 0.296]" in own
+    moved = tmp_path / "ur5_moved.toml"
+    moved.write_text(own.replace("xyz = [0.25, 0.0, 0.296]", "xyz = [0.30, 0.0, 0.296]"))
+    recorded, changed = load_robot(UR5).model_hash, load_robot(moved).model_hash
+    assert recorded != changed
+    with pytest.raises(ServicesError, match=rf"model {recorded} .* is model {changed}, a robot file changed"):
+        replay(ur5_run["mcap"], rrd=tmp_path / "s.rrd", robot=moved)
 
 
 def test_the_ur5_s_run_rrd_poses_its_six_joints_where_fk_puts_its_flange(ur5_run):
