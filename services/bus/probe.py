@@ -166,12 +166,12 @@ def answer(session: object, cfg: BusConfig, args: argparse.Namespace, stop: Shut
 
 
 def scripted_state(tick: int) -> pb.RobotState:
-    """The scripted robot state at physics tick `tick` (1 kHz)."""
+    """The scripted robot state at physics tick `tick` (1 kHz): the Panda's joints (schemas.examples)."""
     t = tick * DT_NS * 1e-9
     base_x, base_y = 0.2 * t, 0.1 * math.sin(0.5 * t)
     base_yaw = math.atan2(0.05 * math.cos(0.5 * t), 0.2)
     q = [qh + 0.3 * math.sin(0.7 * t + j) for j, qh in enumerate(Q_HOME_RAD)]
-    qd = [0.21 * math.cos(0.7 * t + j) for j in range(7)]
+    qd = [0.21 * math.cos(0.7 * t + j) for j in range(len(q))]
     ee = pb.Pose(
         x=base_x + 0.5 + 0.05 * math.sin(t),
         y=base_y + 0.05 * math.cos(t),
@@ -190,7 +190,7 @@ def scripted_state(tick: int) -> pb.RobotState:
         base_omega=0.0,
         q=q,
         qd=qd,
-        tau=[0.1 * j for j in range(7)],
+        tau=[0.1 * j for j in range(len(q))],
         T_world_ee=ee,
         tick=tick,
     )

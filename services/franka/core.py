@@ -44,7 +44,7 @@ from schemas import irmpc_pb2 as pb
 from services.errors import ServicesError
 from sim.trajectory import shepperd_wxyz
 
-ARM_JOINTS = 7
+ARM_JOINTS = 7  # every Franka arm (Panda, FR3) has seven: libfranka's state arrays are std::array<double, 7>
 CYCLE_S = 0.001
 """The Franka's control cycle [s] (1 kHz)."""
 TAU_MAX_NM = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])
