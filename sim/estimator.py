@@ -59,6 +59,7 @@ class BaseKalman:
         self.n = 6 if params.estimate_slip else 3
         self.x = np.zeros(self.n)
         self.P = np.zeros((self.n, self.n))
+        self._eye, self._eye3 = np.eye(self.n), np.eye(3)  # predict's F and R start from copies of these
 
     def reset(self, pose: np.ndarray) -> None:
         """The estimate at `pose` (x m, y m, yaw rad) with the start's uncertainty; the nominal slip."""
@@ -81,18 +82,20 @@ class BaseKalman:
 
     def predict(self, ds_m: float, dtheta_rad: float) -> None:
         """One tick of odometry: the wheels' forward distance ds [m] and yaw increment dθ [rad]."""
-        p, x = self.params, self.x
-        kv, kw, xi = self.slip
-        c, s = math.cos(x[2]), math.sin(x[2])
+        p = self.params
+        x, yaw = self.x.tolist(), float(self.x[2])  # plain floats: each numpy scalar op costs ~0.1 µs
+        kv, kw, xi = (x[3], x[4], x[5]) if self.n == 6 else (1.0, 1.0, 0.0)
+        c, s = math.cos(yaw), math.sin(yaw)
         fwd, dl = kv * ds_m, -xi * kw * dtheta_rad  # base frame: forward and sideways [m]
-        F = np.eye(self.n)  # (n, n)
+        F = self._eye.copy()  # (n, n)
         F[0, 2], F[1, 2] = -fwd * s - dl * c, fwd * c - dl * s
-        self.x = x.copy()
-        self.x[0] += fwd * c - dl * s
-        self.x[1] += fwd * s + dl * c
-        self.x[2] += kw * dtheta_rad
+        x[0] += fwd * c - dl * s
+        x[1] += fwd * s + dl * c
+        x[2] += kw * dtheta_rad
+        self.x = np.array(x)
         ads, adt = abs(ds_m), abs(dtheta_rad)
-        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        R = self._eye3.copy()
+        R[0, 0], R[0, 1], R[1, 0], R[1, 1] = c, -s, s, c
         q_base = np.zeros((3, 3))  # the diagonal below, without np.diag's list round trip
         q_base[0, 0], q_base[1, 1] = p.long_var_m2_per_m * ads, p.lat_var_m2_per_m * ads
         q_base[2, 2] = p.yaw_var_rad2_per_rad * adt + p.yaw_var_rad2_per_m * ads
