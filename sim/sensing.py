@@ -65,8 +65,8 @@ class TrueBase(NamedTuple):
 
 
 def quantize(x: np.ndarray, step: float) -> np.ndarray:
-    """x rounded to the nearest multiple of step."""
-    return np.round(x / step) * step
+    """x rounded to the nearest multiple of step (half to even)."""
+    return np.rint(x / step) * step  # np.round's values (it calls rint for 0 decimals), without its wrapper
 
 
 def lowpass_gain(dt_s: float, cutoff_hz: float) -> float:
