@@ -270,6 +270,10 @@ class SimCore:
         self._act_arm = index_slice(np.array([names.index(f"tau_{j.name}") for j in self.robot.joints]))
         self._act_base = [names.index(f"vel_{n}") for n in ("base_x", "base_y", "base_yaw")]
         self._tau_max = self.robot.tau_max
+        self._n_joints = self.robot.n_joints
+        # the watchdogs' limits [ticks], read every tick (the config is frozen)
+        self._arm_timeout_ticks = self.config.arm_timeout_ticks
+        self._base_timeout_ticks = self.config.base_timeout_ticks
         self._hold_vec = np.zeros(self.model.nv)
         self._hold_out = np.zeros(self.model.nv)
         b = self.robot.base
@@ -286,7 +290,7 @@ class SimCore:
         self._friction: tuple[np.ndarray, ...] | None = None
         if self.profile.friction.enabled:
             p1, p2, p3 = (np.array(v, dtype=float) for v in (fr.phi1, fr.phi2, fr.phi3))
-            self._friction = (p1, p2, p3, p1 / (1.0 + np.exp(-p2 * p3)))
+            self._friction = (p1, -p2, p3, p1 / (1.0 + np.exp(-p2 * p3)))  # -φ2 once: step's (-φ2) · (q̇ + φ3)
         bd = self.profile.base
         self._base_dyn = bd if bd.enabled else None
         if bd.enabled:
@@ -454,14 +458,14 @@ class SimCore:
         except (TypeError, ValueError):
             self.counters.torque_rejected += 1
             return False
-        if t.shape != (self.robot.n_joints,):
+        if t.shape != (self._n_joints,):
             self.counters.torque_rejected += 1
             return False
         a = np.abs(t)
-        if not a.max() < math.inf:  # NaN or inf (NaN fails every comparison)
-            self.counters.torque_rejected += 1
-            return False
-        if (a > self._tau_max).any():
+        if not (a <= self._tau_max).all():  # one test for the usual torque: finite and within the limits
+            if not a.max() < math.inf:  # NaN or inf (NaN fails every comparison)
+                self.counters.torque_rejected += 1
+                return False
             self.counters.torque_clamped += 1
             t = np.clip(t, -self._tau_max, self._tau_max)
         self._arm.tau = t
@@ -555,7 +559,7 @@ class SimCore:
             self._accept_base(base_cmd)
 
         # arm: the last fresh torque, or hold when it is too old
-        arm_holding = self.tick - self._arm.last_tau_tick >= cfg.arm_timeout_ticks
+        arm_holding = self.tick - self._arm.last_tau_tick >= self._arm_timeout_ticks
         if arm_holding:
             # joint damping through the arm's inertia, D = M / T (stable at any T >> dt), plus the bias
             vec = self._hold_vec
@@ -573,7 +577,7 @@ class SimCore:
 
         # base: unicycle speeds toward the command (or zero when stale) within the acceleration limits
         b = self._base
-        base_holding = self.tick - b.last_cmd_tick >= cfg.base_timeout_ticks
+        base_holding = self.tick - b.last_cmd_tick >= self._base_timeout_ticks
         v_target, w_target = (0.0, 0.0) if base_holding else b.cmd
         if base_holding:
             c.base_hold_ticks += 1
@@ -619,9 +623,9 @@ class SimCore:
             ctrl[ay] = v * sy + v_lat * cy
             ctrl[aw] = w
         if self._friction is not None:  # the plant's joint friction, opposing the motion (the robot's)
-            p1, p2, p3, offset = self._friction
+            p1, neg_p2, p3, offset = self._friction
             qd = d.qvel[self._vadr_arm]
-            d.qfrc_applied[self._vadr_arm] = offset - p1 / (1.0 + np.exp(-p2 * (qd + p3)))
+            d.qfrc_applied[self._vadr_arm] = offset - p1 / (1.0 + np.exp(neg_p2 * (qd + p3)))
 
         mujoco.mj_step2(self.model, d)
         self.tick += 1
@@ -645,15 +649,22 @@ class SimCore:
         acc_v, aw = (v_fwd - v_prev) / self._dt_s, (wz - w_prev) / self._dt_s
         acc_lat = (v_lat - lat_prev) / self._dt_s
         self._base_speeds_prev = (v_fwd, wz, v_lat)
-        state = SimState(
+        q, qd = d.qpos[self._qadr_arm].copy(), d.qvel[self._vadr_arm].copy()
+        meas = None
+        if self._sensing is not None and sense:
+            b = self._base
+            wheels = (b.wheel_v, b.wheel_w) if self._base_dyn is not None else (b.v_mps, b.omega_radps)
+            truth = TrueBase(base, v_fwd, wz, acc_v, aw, v_lat, acc_lat)
+            meas = self._sensing.measure(self.tick, q, qd, truth, *wheels)
+        return SimState(
             self.tick,
             self.tick * self._dt_ns,
             base,
             bvel,
             v_fwd,
             wz,
-            d.qpos[self._qadr_arm].copy(),
-            d.qvel[self._vadr_arm].copy(),
+            q,
+            qd,
             np.array(self._applied, dtype=float),
             d.site_xpos[self._site].copy(),
             quat,
@@ -665,11 +676,5 @@ class SimCore:
             aw,
             v_lat,
             acc_lat,
+            meas,
         )
-        if self._sensing is None or not sense:
-            return state
-        b = self._base
-        wheels = (b.wheel_v, b.wheel_w) if self._base_dyn is not None else (b.v_mps, b.omega_radps)
-        truth = TrueBase(base, v_fwd, wz, acc_v, aw, v_lat, acc_lat)
-        meas = self._sensing.measure(self.tick, state.q, state.qd, truth, *wheels)
-        return state._replace(meas=meas)
