@@ -16,7 +16,7 @@ import numpy as np
 
 from irm_model.backend import BaseGrid
 from schemas import irmpc_pb2 as pb
-from services.sim.core import true_base_pose, true_ee_pose, true_q
+from services.sim.core import true_base_pose, true_ee_pose, true_fields
 from services.stats import median_p99
 from sim.kinematics import ArmKinematics
 from sim.robot import Robot
@@ -90,7 +90,7 @@ class RunFigures:
 
 
 def _finite(*values: float) -> bool:
-    return all(math.isfinite(v) for v in values)
+    return all(map(math.isfinite, values))  # map: no generator frame per value (every state's 17)
 
 
 def clean_states(
@@ -112,7 +112,7 @@ def clean_states(
     whole: list[pb.RobotState] = []
     for s in states:
         # what the figures use: the sim's truth (services/sim/core.true_*; the measured fields without it)
-        p, q, base = true_ee_pose(s), true_q(s), true_base_pose(s)
+        q, base, p = true_fields(s)
         if len(q) != n_joints:
             skip("q_length")
         elif not _finite(*q, *base, p.x, p.y, p.z, p.qw, p.qx, p.qy, p.qz):
@@ -272,23 +272,27 @@ def irm_score_ratio(
     return float(np.mean(ratios)), float(np.min(ratios)), len(ratios)
 
 
-def _singular_values(kin: ArmKinematics, qs: list[np.ndarray]) -> list[np.ndarray | None]:
-    """The singular values (6,) of the Jacobian at each configuration, None where it has no SVD (LAPACK
-    fails, or gives a non-finite value). One batched call (LAPACK once per matrix, as matrix by matrix:
-    the same values to the bit); matrix by matrix only when the batch fails."""
-    if not qs:
+def _singular_values(kin: ArmKinematics, Q: np.ndarray) -> list[np.ndarray | None]:
+    """The singular values (6,) of the Jacobian at each configuration (a row of Q (states, joints)), None
+    where it has no SVD (LAPACK fails, or gives a non-finite value). One batched call (LAPACK once per
+    matrix, as matrix by matrix: the same values to the bit); matrix by matrix only when the batch fails."""
+    if len(Q) == 0:
         return []
-    J = kin.jacobians(np.array(qs))  # (states, 6, joints), kin.jacobian's values stacked
+    J = kin.jacobians(Q)  # (states, 6, joints), kin.jacobian's values stacked
     try:
-        svs = list(np.linalg.svd(J, compute_uv=False))
+        svs = np.linalg.svd(J, compute_uv=False)  # (states, 6)
+        finite = np.isfinite(svs).all(axis=1)  # one test for all, not one per state
+        return [sv if ok else None for sv, ok in zip(svs, finite.tolist(), strict=True)]
     except np.linalg.LinAlgError:
-        svs = []
-        for Ji in J:
-            try:
-                svs.append(np.linalg.svd(Ji, compute_uv=False))
-            except np.linalg.LinAlgError:
-                svs.append(None)
-    return [sv if sv is not None and np.all(np.isfinite(sv)) else None for sv in svs]
+        pass
+    out: list[np.ndarray | None] = []
+    for Ji in J:
+        try:
+            sv = np.linalg.svd(Ji, compute_uv=False)
+        except np.linalg.LinAlgError:
+            sv = None
+        out.append(sv if sv is not None and np.all(np.isfinite(sv)) else None)
+    return out
 
 
 def compute_figures(
@@ -324,12 +328,13 @@ def compute_figures(
     for reason, n in dropped.items():
         skip(f"state_{reason}", n)
     kin = ArmKinematics(robot)
-    qs = [true_q(s) for s in states]
-    svd_ok = [
-        (s, q, sv) for s, q, sv in zip(states, qs, _singular_values(kin, qs), strict=True) if sv is not None
-    ]
-    skip("state_no_svd", len(states) - len(svd_ok))
-    states = [s for s, _, _ in svd_ok]
+    # (states, joints): one array from the plain lists (clean_states kept n_joints per state)
+    Q = np.array([true_fields(s)[0] for s in states], dtype=np.float64).reshape(len(states), robot.n_joints)
+    svs = _singular_values(kin, Q)
+    keep = [i for i, sv in enumerate(svs) if sv is not None]
+    skip("state_no_svd", len(states) - len(keep))
+    if len(keep) < len(states):
+        states, Q = [states[i] for i in keep], Q[keep]
     if not states:
         return no_figures(
             scenario.name,
@@ -355,12 +360,14 @@ def compute_figures(
     for i, s in enumerate(states):
         ref_pos, ref_quat = sample(t_task_s[i])[:2]
         T = true_ee_pose(s)  # the truth, whatever the controllers measured
-        pos_err[i] = np.linalg.norm(np.array(ref_pos) - np.array([T.x, T.y, T.z]))
-        rot_err[i] = np.linalg.norm(rotation_error(np.array(ref_quat), np.array([T.qw, T.qx, T.qy, T.qz])))
-    SV = np.array([sv for _, _, sv in svd_ok])  # (states, 6)
+        # |d| as np.linalg.norm computes it for a vector (sqrt(d · d)), without its Python checks
+        d = np.array([ref_pos[0] - T.x, ref_pos[1] - T.y, ref_pos[2] - T.z])
+        pos_err[i] = math.sqrt(d.dot(d))
+        e = rotation_error(np.array(ref_quat), np.array([T.qw, T.qx, T.qy, T.qz]))
+        rot_err[i] = math.sqrt(e.dot(e))
+    SV = np.array([svs[i] for i in keep])  # (states, 6)
     manip = np.prod(SV, axis=1)  # = sqrt(det(J Jᵀ)); row by row as np.prod(sv)
     sigma_min = SV[:, -1].copy()
-    Q = np.array([q for _, q, _ in svd_ok])  # (states, joints)
     near = np.any((Q - lower < margin) | (upper - Q < margin), axis=1)
     base_xy = np.array([true_base_pose(s)[:2] for s in states], dtype=np.float64)  # (n, 2)
     contacts = np.array([s.contacts > 0 for s in states])

@@ -303,6 +303,14 @@ def true_ee_pose(msg: pb.RobotState) -> pb.Pose:
     return msg.T_world_ee_true if has_truth(msg) else msg.T_world_ee
 
 
+def true_fields(msg: pb.RobotState) -> tuple[list[float], tuple[float, float, float], pb.Pose]:
+    """(true_q as a plain list, true_base_pose, true_ee_pose) with one `has_truth` test: for the metrics'
+    loops over every state of a run (a numpy array per state costs more than the rest of the loop)."""
+    if has_truth(msg):
+        return msg.q_true[:], (msg.base_x_true, msg.base_y_true, msg.base_yaw_true), msg.T_world_ee_true
+    return msg.q[:], (msg.base_x, msg.base_y, msg.base_yaw), msg.T_world_ee
+
+
 # ---------------------------------------------------------------- the base alone (--arm external)
 
 BASE_CATCH_UP_STEPS = 1000

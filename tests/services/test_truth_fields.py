@@ -18,7 +18,7 @@ from sim.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 TRUTH_FIELDS = {f.name for f in pb.RobotState.DESCRIPTOR.fields if f.name.endswith("_true")}
-TRUTH_READERS = {"true_q", "true_base_pose", "true_ee_pose", "has_truth"}
+TRUTH_READERS = {"true_q", "true_base_pose", "true_ee_pose", "true_fields", "has_truth"}
 # who may read the truth: the sim and the franka service that fill it (a real arm's state is its own
 # truth), the metrics, the replay that shows it
 ALLOWED = ("services/sim/", "services/franka/", "services/experiments/metrics.py", "services/replay.py")
