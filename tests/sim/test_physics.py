@@ -160,7 +160,14 @@ def test_steady_base_commands_are_reached_over_their_interval(robot):
 
 @pytest.mark.parametrize(
     "bad",
-    [np.full(7, np.nan), np.array([0, 0, np.inf, 0, 0, 0, 0]), np.zeros(6), "seven", None],
+    [
+        np.full(7, np.nan),
+        np.array([0, 0, np.inf, 0, 0, 0, 0]),
+        np.array([1e6, np.nan, 0, 0, 0, 0, 0]),  # NaN beside a torque beyond the limit: rejected, not clamped
+        np.zeros(6),
+        "seven",
+        None,
+    ],
 )
 def test_non_finite_or_malformed_torques_are_rejected_and_counted(bad):
     core = SimCore()
