@@ -83,9 +83,9 @@ class BaseKalman:
     def predict(self, ds_m: float, dtheta_rad: float) -> None:
         """One tick of odometry: the wheels' forward distance ds [m] and yaw increment dθ [rad]."""
         p = self.params
-        x, yaw = self.x.tolist(), float(self.x[2])  # plain floats: each numpy scalar op costs ~0.1 µs
+        x = self.x.tolist()  # plain floats: each numpy scalar op costs ~0.1 µs
         kv, kw, xi = (x[3], x[4], x[5]) if self.n == 6 else (1.0, 1.0, 0.0)
-        c, s = math.cos(yaw), math.sin(yaw)
+        c, s = math.cos(x[2]), math.sin(x[2])
         fwd, dl = kv * ds_m, -xi * kw * dtheta_rad  # base frame: forward and sideways [m]
         F = self._eye.copy()  # (n, n)
         F[0, 2], F[1, 2] = -fwd * s - dl * c, fwd * c - dl * s
