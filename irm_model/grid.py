@@ -127,19 +127,22 @@ class GridBackend(IrmBackend):
         shape = dx.shape
         dx, dy = dx.reshape(-1), dy.reshape(-1)
         r = torch.hypot(dx, dy)
-        dz = torch.broadcast_to(p_we[..., 2] - tz, shape).reshape(-1)
-        th = torch.broadcast_to(th, shape).reshape(-1)
-        w, qx, qy, qz = (torch.broadcast_to(q_we[..., i], shape).reshape(-1) for i in range(4))
+        # the per-pair values of the base (th) and of the EE (dz, quaternion), one (n, 6) table: one copy
+        # and one gather instead of six
+        per_ee = torch.cat((p_we[..., 2:] - tz, q_we), -1)  # (..., 5)
+        pair = torch.cat(
+            (torch.broadcast_to(th, shape)[..., None], torch.broadcast_to(per_ee, (*shape, 5))), -1
+        ).reshape(-1, 6)
         # only pairs whose (r, z) column holds a cell can score > 0 (a slice: about a fifth of its poses);
         # where most do, the gathers would cost more than the lookups they save
-        keep = self.map.rz_occupied(r, dz)
+        keep = self.map.rz_occupied(r, pair[:, 1])
         n_keep = int(keep.sum())
         if n_keep == 0:
             return torch.zeros(r.shape, dtype=torch.float32)
         idx = keep.nonzero().squeeze(1) if n_keep < 0.7 * len(r) else None
         if idx is not None:
-            dx, dy, r, dz, th = dx[idx], dy[idx], r[idx], dz[idx], th[idx]
-            w, qx, qy, qz = w[idx], qx[idx], qy[idx], qz[idx]
+            dx, dy, r, pair = dx[idx], dy[idx], r[idx], pair[idx]
+        th, dz, w, qx, qy, qz = pair.unbind(1)
         psi = torch.atan2(dy, dx)
         ch, sh = torch.cos(0.5 * psi), torch.sin(0.5 * psi)
         # q_rel = (cos ψ/2, 0, 0, -sin ψ/2) ⊗ q_we

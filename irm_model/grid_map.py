@@ -14,7 +14,7 @@ from irm_model.voxel import (
     EXTENT_MARGIN,
     VoxelSpec,
     azimuth_bin,
-    cell_index,
+    cell_index_of_bins,
     orientation_bin,
     quat_from_matrix_unnormalized,
     relative_pose,
@@ -75,10 +75,11 @@ class GridMap:
         self.extent = extent
         self.manip_max = float(manip_max)
         self.meta = dict(meta or {})
-        row_of_cell = np.full(spec.n_cells + 1, -1, dtype=np.int64)  # the last entry: "outside"
+        # the row of each cell; unoccupied cells and the last entry ("outside": voxel.cell_index's -1
+        # indexes it) read the extra all-zero row N, so a lookup needs no masking
+        row_of_cell = np.full(spec.n_cells + 1, len(cells), dtype=np.int64)
         row_of_cell[cells] = np.arange(len(cells))
         self._row_of_cell = torch.from_numpy(row_of_cell)
-        # one extra all-zero row for "unreachable", so a lookup needs no masking
         flat = np.zeros((len(cells) + 1) * spec.azimuth_bins, dtype=np.float32)
         flat[: score.size] = score.reshape(-1)
         self._score_flat = torch.from_numpy(flat)
@@ -142,13 +143,12 @@ class GridMap:
         """Scores (float32 tensor) at (r, z, azimuth φ, R_rel given as a quaternion up to sign/scale)."""
         spec = self.spec
         io = orientation_bin(quat_rel, spec.orientation_bins_per_axis)
-        cell = cell_index(spec, r_m, z_m, io)
-        cell = torch.where(cell < 0, torch.full_like(cell, spec.n_cells), cell)
-        row = self._row_of_cell[cell]
-        row = torch.where(row < 0, torch.full_like(row, len(self.cells)), row)
         fr = r_m / spec.position_res_m
         fz = (z_m - spec.z_min_m) / spec.position_res_m
-        fr, fz = (fr - torch.floor(fr)).float(), (fz - torch.floor(fz)).float()
+        ir, iz = torch.floor(fr), torch.floor(fz)
+        cell = cell_index_of_bins(spec, ir.long(), iz.long(), io)  # voxel.cell_index, its floors shared
+        row = self._row_of_cell[cell]  # cell -1 (outside) reads the last entry: the all-zero row
+        fr, fz = (fr - ir).float(), (fz - iz).float()
         b = self._bounds[row]  # (K, 4)
         inside = (fr >= b[:, 0]) & (fr <= b[:, 1]) & (fz >= b[:, 2]) & (fz <= b[:, 3])
         s = self._score_flat[row * spec.azimuth_bins + azimuth_bin(spec, phi_rad)]

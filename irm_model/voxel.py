@@ -236,12 +236,15 @@ def quat_from_matrix_unnormalized(R: torch.Tensor) -> torch.Tensor:
 
 
 _OTHERS = ((1, 2, 3), (2, 3, 0), (3, 0, 1), (0, 1, 2))
+_OTHERS_CPU = torch.tensor(_OTHERS)  # made once: the queries call orientation_bin on every lookup
 
 
 def orientation_bin(quat: torch.Tensor, n: int) -> torch.Tensor:
     """Cube-map bin in [0, 4n³) of quaternions (B, 4) given up to sign and scale (int64)."""
-    face = torch.argmax(quat.abs(), dim=-1)  # (B,)
-    others = torch.as_tensor(_OTHERS, device=quat.device)[face]  # (B, 3)
+    # the first largest |component| (argmax's, at about half its cost on 4 columns)
+    face = torch.max(quat.abs(), dim=-1).indices  # (B,)
+    table = _OTHERS_CPU if quat.device.type == "cpu" else torch.as_tensor(_OTHERS, device=quat.device)
+    others = table[face]  # (B, 3)
     qf = torch.take_along_dim(quat, face[:, None], dim=1)  # (B, 1), |qf| > 0
     u = torch.take_along_dim(quat, others, dim=1) / qf  # (B, 3) in [-1, 1]
     b = torch.floor((torch.atan(u) + _QUARTER_PI) * (2 * n / math.pi)).long().clamp_(0, n - 1)
@@ -301,6 +304,12 @@ def cell_index(spec: VoxelSpec, r: torch.Tensor, z: torch.Tensor, io: torch.Tens
     """Flat (r, z, R_rel) cell index, -1 where (r, z) falls outside the lattice (int64)."""
     ir = torch.floor(r / spec.position_res_m).long()
     iz = torch.floor((z - spec.z_min_m) / spec.position_res_m).long()
+    return cell_index_of_bins(spec, ir, iz, io)
+
+
+def cell_index_of_bins(spec: VoxelSpec, ir: torch.Tensor, iz: torch.Tensor, io: torch.Tensor) -> torch.Tensor:
+    """`cell_index` from the (r, z) bins ir = floor(r / res), iz = floor((z - z_min) / res) (int64), for a
+    caller that needs the floors anyway (the grid's lookup: the position within the cell)."""
     inside = (ir >= 0) & (ir < spec.nr) & (iz >= 0) & (iz < spec.nz)
     idx = (ir * spec.nz + iz) * spec.n_orientations + io
     return torch.where(inside, idx, torch.full_like(idx, -1))
