@@ -156,6 +156,8 @@ class IrmNet(nn.Module):
         a pose reachable far outside what it was trained on; smooth, and ~0 inside the bound.
         """
         axis = None if self.axis_xy is None else self.axis_xy.to(p_armbase_ee_m)
+        if not torch.is_grad_enabled():  # values only (slices, centroid lattices): the same ops, fewer copies
+            return self._forward_values(R_armbase_ee, p_armbase_ee_m, axis)
         logits = self.mlp(
             encode(R_armbase_ee, p_armbase_ee_m, self.freqs, self.ref_point, axis, self.config.shoulder_z_m)
         )
@@ -165,6 +167,22 @@ class IrmNet(nn.Module):
         d = torch.linalg.vector_norm(c - self.shoulder, dim=1)
         drop = F.softplus((d - self.config.reach_m) / REACH_GATE_M)
         return torch.stack((logits[:, 0] - drop, logits[:, 1]), 1)
+
+    def _forward_values(
+        self, R_armbase_ee: torch.Tensor, p_armbase_ee_m: torch.Tensor, axis: torch.Tensor | None
+    ) -> torch.Tensor:
+        """`forward` without autograd, to the bit: the reference point c is computed once for the encoding
+        and the reach gate (forward computes it twice: under autograd, once per use keeps the gradient's
+        sums as they are), and each SiLU overwrites its Linear's fresh output instead of allocating."""
+        c = p_armbase_ee_m + R_armbase_ee @ self.ref_point  # as encode computes it
+        h = encode(R_armbase_ee, c, self.freqs, None, axis, self.config.shoulder_z_m)
+        for layer in self.mlp:
+            h = F.silu(h, inplace=True) if isinstance(layer, nn.SiLU) else layer(h)
+        if self.config.reach_m <= 0:
+            return h
+        d = torch.linalg.vector_norm(c - self.shoulder, dim=1)
+        drop = F.softplus((d - self.config.reach_m) / REACH_GATE_M)
+        return torch.stack((h[:, 0] - drop, h[:, 1]), 1)
 
     def predict(
         self, R_armbase_ee: torch.Tensor, p_armbase_ee_m: torch.Tensor
