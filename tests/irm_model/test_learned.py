@@ -252,6 +252,25 @@ def test_reach_gate_says_unreachable_far_beyond_the_arm():
     assert 1e-6 < reach[1] < reach[0]  # a smooth ramp, not a cliff
 
 
+@pytest.mark.parametrize("axis_xy_m", [(0.0, 0.0), (-0.06, 0.02)])
+def test_values_only_forward_is_the_autograd_forward_to_the_bit(axis_xy_m):
+    """IrmNet._forward_values (no autograd: slices, centroid lattices) must give forward's bits: the MPC's
+    runs reproduce bit for bit whichever path scores a pose."""
+    torch.manual_seed(5)
+    cfg = NetConfig(
+        hidden=16, depth=2, n_freqs=2, ref_point_ee_m=(0.0, 0.0, -0.107), reach_m=0.9, axis_xy_m=axis_xy_m
+    )
+    n = IrmNet(cfg).eval()
+    T, _ = random_pairs(np.random.default_rng(6), 300)
+    R = torch.as_tensor(T[:, :3, :3], dtype=torch.float32)
+    p = torch.as_tensor(T[:, :3, 3], dtype=torch.float32)
+    with torch.enable_grad():
+        ref = n(R.clone().requires_grad_(True), p.clone().requires_grad_(True)).detach()
+    with torch.inference_mode():
+        got = n(R, p)
+    assert torch.equal(got, ref)
+
+
 def test_bench_figures(net, tmp_path):
     from services.bench.irm_learned import learned_figures
 
