@@ -24,6 +24,7 @@ given reachability (sigmoid -> [0, 1]). The backend's score is their product (ir
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import asdict, dataclass, fields
 
@@ -37,6 +38,7 @@ R_SCALE_M = 1.0  # r and z are divided by this (the arms reach 0.76-1.16 m from 
 Z_OFFSET_M = 0.333  # the Panda's joint 2 height: NetConfig.shoulder_z_m of files that do not carry one
 REACH_GATE_M = 0.01  # width of the reach gate's ramp [m]
 R_BLEND_M = 0.02  # within about this radius of joint 1's axis the azimuth terms fade out
+MLP_BLOCK_ROWS = 1024  # rows per block of the values-only MLP (IrmNet._mlp_blocks): a multiple of 64
 
 
 @dataclass(frozen=True)
@@ -173,16 +175,36 @@ class IrmNet(nn.Module):
     ) -> torch.Tensor:
         """`forward` without autograd, to the bit: the reference point c is computed once for the encoding
         and the reach gate (forward computes it twice: under autograd, once per use keeps the gradient's
-        sums as they are), and each SiLU overwrites its Linear's fresh output instead of allocating."""
+        sums as they are), and the MLP runs in blocks of rows (`_mlp_blocks`)."""
         c = p_armbase_ee_m + R_armbase_ee @ self.ref_point  # as encode computes it
-        h = encode(R_armbase_ee, c, self.freqs, None, axis, self.config.shoulder_z_m)
-        for layer in self.mlp:
-            h = F.silu(h, inplace=True) if isinstance(layer, nn.SiLU) else layer(h)
+        x = encode(R_armbase_ee, c, self.freqs, None, axis, self.config.shoulder_z_m)
+        h = self._mlp_blocks(x)
         if self.config.reach_m <= 0:
             return h
         d = torch.linalg.vector_norm(c - self.shoulder, dim=1)
         drop = F.softplus((d - self.config.reach_m) / REACH_GATE_M)
         return torch.stack((h[:, 0] - drop, h[:, 1]), 1)
+
+    def _mlp_blocks(self, x: torch.Tensor) -> torch.Tensor:
+        """self.mlp(x), to the bit, in blocks of MLP_BLOCK_ROWS rows (the last one takes the rest, so every
+        block has at least that many), each SiLU overwriting its Linear's fresh output.
+
+        Why blocks: a block's activations (1024 x 128 float32, 0.5 MB) stay in cache from one layer to the
+        next; the MPC's centroid lattice (7203 poses, 3.7 MB a layer) did not (about 20 % of its CPU time).
+        Why the same bits: a row's Linear output does not depend on how many rows MKL's GEMM is given as
+        long as there are many (measured: 35 to 7203 rows agree, 1 and 7 do not; hence no small blocks),
+        and every block but the last starts at a multiple of 64 rows, so SiLU's vectorized loop splits the
+        elements as it does on the whole tensor (its scalar tail rounds differently).
+        """
+        n_blocks = max(1, len(x) // MLP_BLOCK_ROWS)
+        bounds = [k * MLP_BLOCK_ROWS for k in range(n_blocks)] + [len(x)]
+        out = []
+        for lo, hi in itertools.pairwise(bounds):
+            h = x[lo:hi]
+            for layer in self.mlp:
+                h = F.silu(h, inplace=True) if isinstance(layer, nn.SiLU) else layer(h)
+            out.append(h)
+        return out[0] if len(out) == 1 else torch.cat(out)
 
     def predict(
         self, R_armbase_ee: torch.Tensor, p_armbase_ee_m: torch.Tensor

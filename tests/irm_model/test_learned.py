@@ -16,7 +16,7 @@ from irm_model.learned import (
     read_info,
     save_weights,
 )
-from irm_model.network import IrmNet, NetConfig, encode, fourier_freqs
+from irm_model.network import MLP_BLOCK_ROWS, IrmNet, NetConfig, encode, fourier_freqs
 from irm_model.voxel import matrix_from_quat
 from sim.robot import load_robot
 
@@ -252,16 +252,16 @@ def test_reach_gate_says_unreachable_far_beyond_the_arm():
     assert 1e-6 < reach[1] < reach[0]  # a smooth ramp, not a cliff
 
 
-@pytest.mark.parametrize("axis_xy_m", [(0.0, 0.0), (-0.06, 0.02)])
-def test_values_only_forward_is_the_autograd_forward_to_the_bit(axis_xy_m):
+@pytest.mark.parametrize(("axis_xy_m", "hidden"), [((0.0, 0.0), 16), ((-0.06, 0.02), 24), ((0.0, 0.0), 128)])
+def test_values_only_forward_is_the_autograd_forward_to_the_bit(axis_xy_m, hidden):
     """IrmNet._forward_values (no autograd: slices, centroid lattices) must give forward's bits: the MPC's
     runs reproduce bit for bit whichever path scores a pose."""
     torch.manual_seed(5)
     cfg = NetConfig(
-        hidden=16, depth=2, n_freqs=2, ref_point_ee_m=(0.0, 0.0, -0.107), reach_m=0.9, axis_xy_m=axis_xy_m
+        hidden=hidden, depth=2, n_freqs=2, ref_point_ee_m=(0.0, 0.0, -0.107), reach_m=0.9, axis_xy_m=axis_xy_m
     )
     n = IrmNet(cfg).eval()
-    T, _ = random_pairs(np.random.default_rng(6), 300)
+    T, _ = random_pairs(np.random.default_rng(6), 3 * MLP_BLOCK_ROWS + 77)  # 3 blocks, the last one longer
     R = torch.as_tensor(T[:, :3, :3], dtype=torch.float32)
     p = torch.as_tensor(T[:, :3, 3], dtype=torch.float32)
     with torch.enable_grad():
