@@ -65,7 +65,9 @@ def test_each_robot_s_start_reaches_the_first_pose_well_and_clear(robot, scenari
     assert np.linalg.norm(rotation_error(first.quat_wxyz, matrix_to_quat(T[:3, :3]))) < 1e-6
 
     margin = np.minimum(q - robot.q_lower, robot.q_upper - q)
-    assert margin.min() > LIMIT_MARGIN_RAD, f"joint {int(margin.argmin()) + 1} {margin.min():.3f} rad from its limit"
+    assert margin.min() > LIMIT_MARGIN_RAD, (
+        f"joint {int(margin.argmin()) + 1} {margin.min():.3f} rad from its limit"
+    )
     assert kin.compute(q).manipulability > MANIP_MIN
 
     # the sim's own contacts at the start (what a run counts as a collision)
