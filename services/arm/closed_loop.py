@@ -18,6 +18,7 @@ from services.arm.core import ArmController, ArmGains, measurement_from_sim
 from services.stats import median_p99
 from sim.fidelity import FidelityProfile
 from sim.physics import SimConfig, SimCore, SimState
+from sim.robot import Robot
 from sim.scenario import Scenario
 from sim.trajectory import rotation_error
 
@@ -34,8 +35,8 @@ class LoopResult:
     step_cpu_us: np.ndarray = field(default_factory=lambda: np.zeros(0))  # the same in thread CPU time
     final_state: SimState | None = None
     torque_clamped_ticks: int = 0
-    q_min: np.ndarray = field(default_factory=lambda: np.zeros(7))
-    q_max: np.ndarray = field(default_factory=lambda: np.zeros(7))
+    q_min: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (n,) per joint over the run
+    q_max: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def summary(self) -> dict[str, float]:
         return {
@@ -67,22 +68,25 @@ def run_closed_loop(
     duration_s: float | None = None,
     sim_config: SimConfig | None = None,
     profile: FidelityProfile | None = None,
+    robot: Robot | None = None,
 ) -> LoopResult:
     """Run sim + arm cores in lockstep for `duration_s` of sim time (default: the scenario's), the sim under
     the fidelity `profile` (default ideal; its timing links are not modelled here: no delays). The arm
-    reads what the sim's sensing measured, with the profile's `arm_compensation`; the errors are the truth's."""
+    reads what the sim's sensing measured, with the profile's `arm_compensation`; the errors are the truth's.
+    `robot`: the one `scenario` was loaded for (sim.scenario.load_scenario; default the Panda on the Scout)."""
     cfg = sim_config or SimConfig()
     sim = SimCore(
-        scenario.build_model(timestep_s=cfg.timestep_s),
+        scenario.build_model(robot, timestep_s=cfg.timestep_s),
         scenario.base_start,
         scenario.q_start,
         cfg,
         profile=profile,
         tool=scenario.tool,
+        robot=robot,
     )
     comp = profile.arm_compensation if profile is not None else None
     # the nominal model, not the plant's; the profile's compensation (off in ideal)
-    arm = ArmController(scenario.trajectory, gains, model=sim.nominal_model, compensation=comp)
+    arm = ArmController(scenario.trajectory, gains, robot, model=sim.nominal_model, compensation=comp)
     n = int(round((duration_s if duration_s is not None else scenario.duration_s) / cfg.timestep_s))
     pos_err, rot_err, manip, step_us, cpu_us = (np.empty(n) for _ in range(5))
     clamped = 0

@@ -12,6 +12,7 @@ from scipy.integrate import solve_ivp
 from services.arm.closed_loop import run_closed_loop
 from services.arm.core import ArmController, ArmControllerError, ArmGains, ArmMeasurement
 from sim.kinematics import ArmDynamics, ArmKinematics
+from sim.robot import load_robot
 from sim.scenario import load_scenario, scenario_path, solve_ik
 from sim.trajectory import matrix_to_quat, quat_log, quat_to_matrix
 
@@ -143,6 +144,18 @@ def test_linear_path_tracking_pure_cores(linear):
     assert np.all(res.q_min > ArmKinematics().robot.q_lower) and np.all(
         res.q_max < ArmKinematics().robot.q_upper
     )
+
+
+@pytest.mark.parametrize("robot_name", ["ur5_omni", "tiago"])
+def test_any_robot_tracks_on_the_scripted_base_pure_cores(robot_name):
+    """The same lockstep on another robot's sim and controller (its own model, joints and start): spray's
+    first 6 s with the base on the scenario's profile, tracked to micrometres inside its joint limits."""
+    robot = load_robot(robot_name)
+    res = run_closed_loop(load_scenario("spray", robot), duration_s=6.0, robot=robot)
+    s = res.summary()
+    assert s["ee_pos_err_rms_m"] < 1e-4 and s["ee_rot_err_rms_rad"] < 1e-3, s
+    assert res.q_min.shape == (robot.n_joints,) and res.torque_clamped_ticks == 0
+    assert np.all(res.q_min > robot.q_lower) and np.all(res.q_max < robot.q_upper)
 
 
 def test_null_space_term_raises_manipulability_at_equal_error(linear_origin):
