@@ -191,8 +191,10 @@ class IrmNet(nn.Module):
 
         Why blocks: a block's activations (1024 x 128 float32, 0.5 MB) stay in cache from one layer to the
         next; the MPC's centroid lattice (7203 poses, 3.7 MB a layer) did not (about 20 % of its CPU time).
-        Why the same bits: a row's Linear output does not depend on how many rows MKL's GEMM is given as
-        long as there are many (measured: 35 to 7203 rows agree, 1 and 7 do not; hence no small blocks),
+        Why the same bits (measured on this project's x86 machines; another CPU or BLAS may round a row
+        differently, within float32, tests/irm_model/test_learned.py): a row's Linear output does not
+        depend on how many rows MKL's GEMM is given as long as there are many (measured: 35 to 7203 rows
+        agree, 1 and 7 do not; hence no small blocks),
         and every block but the last starts at a multiple of 64 rows, so SiLU's vectorized loop splits the
         elements as it does on the whole tensor (its scalar tail rounds differently).
         """
