@@ -38,7 +38,9 @@ def test_the_batched_svd_has_the_values_of_matrix_by_matrix_also_when_it_falls_b
     kin, Q = ArmKinematics(ROBOT), _qs(20)
     one_by_one = [np.linalg.svd(J, compute_uv=False) for J in kin.jacobians(Q)]
     batched = metrics._singular_values(kin, Q)
-    assert all(np.array_equal(a, b) for a, b in zip(batched, one_by_one, strict=True))
+    # the same LAPACK routine per matrix: the same bits here; to rounding on any CPU (a batch's copies
+    # may sit at other alignments, which a vectorized kernel may round differently)
+    assert all(np.allclose(a, b, rtol=1e-12, atol=1e-15) for a, b in zip(batched, one_by_one, strict=True))
 
     svd = np.linalg.svd
 
