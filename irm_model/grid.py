@@ -34,7 +34,7 @@ from irm_model.errors import IrmError
 from irm_model.grid_map import GridMap, robot_label
 from irm_model.ik import IkConfig, IkSolver
 from irm_model.storage import load_grid
-from irm_model.voxel import quat_from_matrix_unnormalized
+from irm_model.voxel import orientation_bin, quat_from_matrix_unnormalized
 from sim.robot import Robot, load_robot
 from sim.robot.files import DEFAULT_ROBOT
 
@@ -264,3 +264,79 @@ def ik_check_cells(
         meta,
     )
     return checked, stats
+
+
+def _axis_turn(axis: int, angle_rad: float) -> np.ndarray:
+    """The rotation (3, 3) by `angle_rad` about body axis `axis` (0 x, 1 y, 2 z)."""
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    i, j = ((1, 2), (2, 0), (0, 1))[axis]
+    R = np.eye(3)
+    R[i, i] = R[j, j] = c
+    R[i, j], R[j, i] = -s, s
+    return R
+
+
+def erode_orientation(
+    grid_map: GridMap, min_neighbours: int = 6, step_bins: float = 1.0
+) -> tuple[GridMap, dict]:
+    """Keep a voxel (cell, azimuth bin) reachable only where `min_neighbours` of its 6 orientation
+    neighbours are reachable too; returns the new map and {"voxels", "kept", "removed", ...}.
+
+    Why: a voxel is reachable when one sample fell in it, so where the reachable set's orientation boundary
+    cuts a voxel (≈ π/n wide) a query in its unreached part is called reachable. An arm with a narrow
+    wrist (the Tiago's) has a thin reachable set in orientation, most of whose voxels such a boundary cuts:
+    IK reached 84-88 % of its default map's reachable poses, against the 95 % asked. The (r, z) extent
+    resolves the same problem in position. A neighbour is the voxel's centre orientation turned by
+    ±`step_bins` orientation bins about each of its body axes, binned again, at the same (r, z) and
+    azimuth; a voxel whose neighbours are all reachable (6 of 6) lies inside the set, and one bin of its
+    boundary goes. Scores of kept voxels are unchanged; cells left with no reachable azimuth are dropped.
+    """
+    if not 1 <= min_neighbours <= 6:
+        raise IrmError(
+            f"erode_orientation: min_neighbours must be 1-6 (6: all neighbours), got {min_neighbours}"
+        )
+    if not step_bins > 0:
+        raise IrmError(f"erode_orientation: step_bins must be > 0 orientation bins, got {step_bins}")
+    t = time.perf_counter()
+    spec = grid_map.spec
+    n_bins, n_orient = spec.orientation_bins_per_axis, spec.n_orientations
+    cells = grid_map.cells
+    reachable = grid_map.score > 0  # (N, K)
+    # the neighbours' rows; a neighbour cell that is not in the map reads the extra all-False row N
+    reachable_padded = np.concatenate((reachable, np.zeros((1, reachable.shape[1]), bool)))
+    _, _, R_centre = spec.cell_centres(cells)
+    rz_part = (cells // n_orient) * n_orient
+    neighbours = np.zeros(reachable.shape, np.int8)
+    step_rad = step_bins * math.pi / n_bins
+    for axis in range(3):
+        for sign in (1.0, -1.0):
+            R = R_centre @ _axis_turn(axis, sign * step_rad)
+            io = orientation_bin(quat_from_matrix_unnormalized(torch.from_numpy(R)), n_bins).numpy()
+            neighbour = rz_part + io
+            pos = np.minimum(np.searchsorted(cells, neighbour), len(cells) - 1)
+            row = np.where(cells[pos] == neighbour, pos, len(cells))
+            neighbours += reachable_padded[row]
+    keep = reachable & (neighbours >= min_neighbours)
+    alive = keep.any(axis=1)
+    score = np.where(keep, grid_map.score, np.float16(0))[alive]
+    stats = {
+        "min_neighbours": int(min_neighbours),
+        "step_bins": float(step_bins),
+        "voxels": int(reachable.sum()),
+        "kept": int(keep.sum()),
+        "removed": int(reachable.sum() - keep.sum()),
+        "cells_removed": int((~alive).sum()),
+        "seconds": time.perf_counter() - t,
+    }
+    meta = dict(grid_map.meta, erode_orientation=stats)
+    eroded = GridMap(
+        spec,
+        grid_map.robot_hash,
+        cells[alive],
+        score,
+        grid_map.count[alive],
+        grid_map.manip_max,
+        grid_map.extent[alive],
+        meta,
+    )
+    return eroded, stats

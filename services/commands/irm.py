@@ -79,7 +79,12 @@ def _add_build(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--samples", type=_count, default=100_000_000, help="joint samples (default 1e8)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--position-res", type=float, default=0.05, help="position bin [m] (default 0.05)")
-    p.add_argument("--angle-res", type=float, default=math.pi / 8, help="orientation bin [rad] (default π/8)")
+    p.add_argument(
+        "--angle-res",
+        type=float,
+        default=None,
+        help="orientation bin [rad] (default: the robot file's [irm] angle_res_rad, else π/8)",
+    )
     p.add_argument("--azimuth-bins", type=int, default=64, help="bins of the arm-base azimuth (default 64)")
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda[:i]")
     p.add_argument("--no-compile", action="store_true", help="run eager (no torch.compile)")
@@ -92,6 +97,14 @@ def _add_build(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         type=Path,
         default=None,
         help=f"map file (default {DEFAULT_MAP_PATH}; grid-<robot>.npz beside it for another robot)",
+    )
+    p.add_argument(
+        "--erode-orientation",
+        type=int,
+        default=None,
+        metavar="M",
+        help="keep a voxel only where M of its 6 orientation neighbours are reachable too (0: off; default: "
+        "the robot file's [irm] erode_orientation, else 0; irm_model.grid.erode_orientation)",
     )
     p.add_argument(
         "--ik-check", action="store_true", help="confirm each occupied cell's centre by IK, drop the others"
@@ -112,17 +125,23 @@ def _add_build(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run_build(args: argparse.Namespace) -> int:
-    from irm_model.grid import GridMap, default_map_path, ik_check_cells
+    from irm_model.grid import GridMap, default_map_path, erode_orientation, ik_check_cells
     from irm_model.sampling import BuildConfig, build_grid
     from irm_model.storage import save_grid
 
     robot = robot_from_flag(args.robot)
     out = args.out or default_map_path(robot)
+    angle_res = args.angle_res if args.angle_res is not None else robot.irm.angle_res_rad or math.pi / 8
+    erode = args.erode_orientation if args.erode_orientation is not None else robot.irm.erode_orientation
+    if not 0 <= erode <= 6:
+        raise IrmError(
+            f"--erode-orientation must be 0 (off) to 6 (all of a voxel's orientation neighbours), got {erode}"
+        )
     config = BuildConfig(
         samples=args.samples,
         seed=args.seed,
         position_res_m=args.position_res,
-        angle_res_rad=args.angle_res,
+        angle_res_rad=angle_res,
         azimuth_bins=args.azimuth_bins,
         device=args.device,
         compile=not args.no_compile,
@@ -133,6 +152,8 @@ def run_build(args: argparse.Namespace) -> int:
     result = build_grid(config, robot)
     grid_map = GridMap.from_build(result, robot.model_hash)
     summary: dict = {}
+    if erode:
+        grid_map, summary["erode_orientation"] = erode_orientation(grid_map, erode)
     if args.ik_check:
         grid_map, summary["ik_check"] = ik_check_cells(
             grid_map, robot, n_seeds=args.ik_seeds, seed=args.seed, progress=not args.no_progress
@@ -163,6 +184,7 @@ def run_build(args: argparse.Namespace) -> int:
             "first_chunk_s": result.compile_time_s,
             "samples_per_s": result.samples_per_s,
             "peak_rss_bytes": _peak_rss_bytes(),
+            "angle_res_rad": grid_map.spec.angle_res_rad,
             "occupied_cells": len(grid_map.cells),
             "occupied_voxels": grid_map.n_occupied_voxels,
             "lattice_voxels": grid_map.spec.n_voxels,
@@ -179,6 +201,12 @@ def run_build(args: argparse.Namespace) -> int:
             f"{len(grid_map.cells)} cells / {grid_map.n_occupied_voxels} voxels occupied; "
             f"peak RSS {summary['peak_rss_bytes'] / 2**30:.2f} GiB; wrote {path} ({summary['file_bytes'] / 1e6:.1f} MB)"
         )
+        if "erode_orientation" in summary:
+            e = summary["erode_orientation"]
+            print(
+                f"orientation erosion ({e['min_neighbours']} of 6 neighbours): kept {e['kept']} of {e['voxels']} "
+                f"reachable voxels, {e['cells_removed']} cells left with none"
+            )
         for protocol, a in summary.get("ik_agreement", {}).items():
             if isinstance(a, dict):
                 print(

@@ -19,6 +19,7 @@ into the text the `Robot` carries (and MuJoCo compiles, and the model hash cover
 
 from __future__ import annotations
 
+import math
 import os
 import tomllib
 import xml.etree.ElementTree as ET
@@ -32,6 +33,7 @@ from sim.robot.urdf import (
     BASE_KINDS,
     MOVABLE_JOINT_TYPES,
     BaseSpec,
+    IrmBuildDefaults,
     JointFriction,
     Robot,
     joint_motion,
@@ -57,13 +59,14 @@ BASE_NUMBERS: tuple[str, ...] = (
 )
 LIMIT_KEYS: tuple[str, ...] = ("lower_rad", "upper_rad", "velocity_radps", "effort_nm")
 KEYS: dict[str, tuple[str, ...]] = {
-    "": ("name", "description", "urdf", "arm", "base", "mount", "tool", "fixed_joints", "friction"),
+    "": ("name", "description", "urdf", "arm", "base", "mount", "tool", "fixed_joints", "friction", "irm"),
     "urdf": ("file", "wheel", "member"),
     "arm": ("joints", "base_link", "flange_link", "home_rad", "limits"),
     "base": ("link", "kind", "model", *BASE_NUMBERS),
     "mount": ("xyz", "rpy"),
     "tool": ("xyz", "rpy"),
     "friction": ("source", "phi1", "phi2", "phi3"),
+    "irm": ("angle_res_rad", "erode_orientation"),
 }
 REQUIRED: dict[str, tuple[str, ...]] = {
     "": ("name", "urdf", "arm", "base"),
@@ -72,6 +75,7 @@ REQUIRED: dict[str, tuple[str, ...]] = {
     "mount": ("xyz", "rpy"),
     "tool": ("xyz", "rpy"),
     "friction": ("source", "phi1", "phi2", "phi3"),
+    "irm": (),
 }
 MUJOCO_COMPILER = {
     "fusestatic": "false",
@@ -353,6 +357,26 @@ def _friction(data: dict, n_joints: int, where: str) -> JointFriction | None:
     return JointFriction(**values, source=_string(table["source"], "friction.source", where))
 
 
+def _irm_defaults(data: dict, where: str) -> IrmBuildDefaults:
+    """The robot file's [irm] (the map's build defaults; none: irm_model's)."""
+    if "irm" not in data:
+        return IrmBuildDefaults()
+    table = _table(data, "irm", where)
+    _check_keys(table, "irm", where)
+    angle = table.get("angle_res_rad")
+    if angle is not None and not 0 < _number(angle, "irm.angle_res_rad", where) <= math.pi / 2:
+        raise SimError(
+            f"{where}: irm.angle_res_rad must be in (0, π/2] rad (π/8 = 0.3927 is the default), got {angle!r}"
+        )
+    erode = table.get("erode_orientation", 0)
+    if isinstance(erode, bool) or not isinstance(erode, int) or not 0 <= erode <= 6:
+        raise SimError(
+            f"{where}: irm.erode_orientation must be an integer 0 (off) to 6 (the orientation neighbours of "
+            f"a voxel that must be reachable), got {erode!r}"
+        )
+    return IrmBuildDefaults(angle_res_rad=None if angle is None else float(angle), erode_orientation=erode)
+
+
 def load_robot_file(path: Path, T_flange_tool: np.ndarray | None = None) -> Robot:
     """Read, check and parse a robot file; errors are SimErrors that name the file and the field."""
     where = f"robot file {path}"
@@ -452,4 +476,4 @@ def load_robot_file(path: Path, T_flange_tool: np.ndarray | None = None) -> Robo
         robot_file=str(path),
         where=where,
     )
-    return replace(robot, friction=friction)
+    return replace(robot, friction=friction, irm=_irm_defaults(data, where))

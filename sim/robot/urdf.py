@@ -81,6 +81,19 @@ class JointFriction:
 
 
 @dataclass(frozen=True)
+class IrmBuildDefaults:
+    """How `irmpc irm build` builds this robot's map unless told otherwise (the robot file's `[irm]`).
+
+    `angle_res_rad`: the orientation bin (None: irm_model's π/8). `erode_orientation`: 0 (off) or the
+    number of a voxel's 6 orientation neighbours (one bin about each body axis, both ways) that must be
+    reachable for it to stay reachable (irm_model.grid.erode_orientation; 6: all). Build settings, not
+    the model: they do not enter `Robot.model_hash`, and a map records the ones it was built with."""
+
+    angle_res_rad: float | None = None
+    erode_orientation: int = 0
+
+
+@dataclass(frozen=True)
 class BaseSpec:
     """The mobile base: footprint (m), mass (kg), motion limits and kind; the defaults are the AgileX Scout 2.0.
 
@@ -131,6 +144,8 @@ class Robot:
     friction: JointFriction | None = None
     """the arm's identified joint friction (the robot file's [friction]); None: none identified, so the
     fidelity profile's friction component is off for this robot"""
+    irm: IrmBuildDefaults = field(default_factory=IrmBuildDefaults)
+    """the robot file's `[irm]`: its map's build defaults"""
 
     @property
     def arm_joint_names(self) -> tuple[str, ...]:
@@ -222,6 +237,11 @@ class Robot:
                 "omega_max_radps": self.base.omega_max_radps,
                 "a_max_mps2": self.base.a_max_mps2,
                 "alpha_max_radps2": self.base.alpha_max_radps2,
+            },
+            # `irmpc irm build`'s defaults for this robot (None / 0: irm_model's own)
+            "irm_build": {
+                "angle_res_rad": self.irm.angle_res_rad,
+                "erode_orientation": self.irm.erode_orientation,
             },
         }
 

@@ -24,4 +24,8 @@ A robot file has these keys (sim/robot/files.py checks them; an unknown key is a
   (a list of another length is an error naming the field and the length arm.joints asks for), and
   `source` (where they come from: a paper, an identification). The plant's only: the fidelity profile's
   `friction` component applies it; a robot file without it has that component off (one log line says so).
+* `[irm]` (optional): how `irmpc irm build --robot R` builds R's map when its flags are left out:
+  `angle_res_rad` (the orientation bin, in (0, π/2]; default π/8) and `erode_orientation` (0 off, else
+  1-6: a voxel stays reachable only where that many of its 6 orientation neighbours are reachable too,
+  irm_model.grid.erode_orientation). Build settings, not the model: `model_hash` does not see them.
 """

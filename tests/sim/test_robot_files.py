@@ -211,6 +211,18 @@ BAD_FILES = {
         lambda t: t.replace("home_rad = [0.0, ", "home_rad = ["),
         r"arm\.home_rad must have 7 joint angles",
     ),
+    "unknown key in [irm]": (
+        lambda t: t + "\n[irm]\nsamples = 1e8\n",
+        r"unknown key 'samples' in \[irm\]; valid: angle_res_rad, erode_orientation",
+    ),
+    "erosion out of range": (
+        lambda t: t + "\n[irm]\nerode_orientation = 7\n",
+        r"irm\.erode_orientation must be an integer 0 \(off\) to 6",
+    ),
+    "negative orientation bin": (
+        lambda t: t + "\n[irm]\nangle_res_rad = -0.1\n",
+        r"irm\.angle_res_rad must be in \(0, π/2\] rad",
+    ),
     "home posture outside the limits": (
         lambda t: t.replace("home_rad = [0.0, -0.785", "home_rad = [3.0, -0.785"),
         r"arm\.home_rad outside the joint limits: panda_joint1=3.0",
