@@ -1,4 +1,7 @@
-"""Kinematics speed: one configuration for control, batched throughput for the IRM."""
+"""Kinematics speed: one configuration for control, batched throughput for the IRM.
+
+`--robot NAME|FILE` times that robot's arm (its joint count; default the Panda on the Scout), reported as
+`robot` and `n_joints`."""
 
 from __future__ import annotations
 
@@ -8,12 +11,14 @@ import time
 import numpy as np
 import torch
 
+from services.bench import add_robot_argument, bench_robot
 from services.stats import median_p99
 from sim.batch_kinematics import BatchKinematics
 from sim.kinematics import ArmDynamics, ArmKinematics
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_robot_argument(parser)
     parser.add_argument("--single-iters", type=int, default=20000, help="timed single-configuration steps")
     parser.add_argument("--batch-reps", type=int, default=5, help="timed repetitions per batch size")
     parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile'd batched path")
@@ -31,11 +36,12 @@ def _throughput(batch: BatchKinematics, B: int, reps: int, generator: torch.Gene
 
 
 def run(args: argparse.Namespace) -> dict:
-    kin, dyn = ArmKinematics(), ArmDynamics()
-    robot = kin.robot
+    robot = bench_robot(args)
+    n = robot.n_joints
+    kin, dyn = ArmKinematics(robot), ArmDynamics(robot=robot)
     rng = np.random.default_rng(0)
-    qs = rng.uniform(robot.q_lower, robot.q_upper, size=(256, 7))
-    qds = rng.normal(size=(256, 7))
+    qs = rng.uniform(robot.q_lower, robot.q_upper, size=(256, n))
+    qds = rng.normal(size=(256, n))
     times = np.empty(args.single_iters)
     for i in range(args.single_iters):
         q, qd = qs[i % 256], qds[i % 256]
@@ -45,29 +51,31 @@ def run(args: argparse.Namespace) -> dict:
         times[i] = time.perf_counter() - t0
     # what the arm controller runs: one MuJoCo pass (M, C, EE pose and Jacobian), the rest from J (numpy)
     control = np.empty(args.single_iters)
-    base_pose, base_vel, qdd = np.zeros(3), np.zeros(3), np.zeros(7)
+    base_pose, base_vel, qdd = np.zeros(3), np.zeros(3), np.zeros(n)
     for i in range(args.single_iters):
         q, qd = qs[i % 256], qds[i % 256]
         t0 = time.perf_counter()
         dyn.forward(q, qd, base_pose, base_vel)
         _, _, J_world = dyn.ee_kinematics()
-        kin.differential(J_world.reshape(6, 7), qd)
+        kin.differential(J_world.reshape(6, n), qd)
         dyn.torque_now(qdd)
         control[i] = time.perf_counter() - t0
 
     g = torch.Generator().manual_seed(0)
     result = {
+        "robot": robot.name,
+        "n_joints": n,
         "single_step_us": median_p99(times[100:] * 1e6, extra=("mean",)),
         "single_step_includes": "FK + J + Jdot*qd + H + grad H (numpy) + M + C (MuJoCo)",
         "control_path_us": median_p99(control[100:] * 1e6, extra=("mean",)),
         "control_path_includes": "M + C + EE pose + J (one MuJoCo pass) + Jdot*qd + H + grad H + M qdd + c",
         "torch_threads": torch.get_num_threads(),
     }
-    eager = BatchKinematics(dtype=torch.float32)
+    eager = BatchKinematics(robot, dtype=torch.float32)
     rates = {f"eager_b{B}": _throughput(eager, B, args.batch_reps, g) for B in (10_000, 100_000)}
     if not args.no_compile:
         try:
-            compiled = BatchKinematics(dtype=torch.float32, compile=True)
+            compiled = BatchKinematics(robot, dtype=torch.float32, compile=True)
             t0 = time.perf_counter()
             rates.update(
                 {f"compiled_b{B}": _throughput(compiled, B, args.batch_reps, g) for B in (10_000, 100_000)}
