@@ -15,6 +15,11 @@ falls back: last map, then `--fallback-grid`, then hold); `--drop-stall-ms` make
 that long with the base running its last command (a query waiting out its timeout); `--cmd-delay 1` plans
 from the state predicted one period ahead, as the service. `base_path_m`, `yaw_travel_rad` and the score
 ratio show how gently it degrades.
+
+`--robot NAME|FILE` runs that robot (default the Panda on the Scout), reported as `robot`: its base's
+model (an omni base's plant is the holonomic one), its start in the scenario, and its own map: the one
+`irmpc irm build --robot R` wrote (irm_model.grid.default_map_path) when there is one, else a small one
+built here, as for the Panda without its map.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ import time
 
 import numpy as np
 
+from services.bench import add_robot_argument, bench_robot, bench_scenario
 from services.mpc.config import MpcConfig
 from services.mpc.core import BaseState, MpcCore
 from services.mpc.obstacles import ObstacleMap
@@ -54,6 +60,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--grid-samples", type=int, default=300_000, help="samples of a grid built on the spot"
     )
     parser.add_argument("--scenario", default="linear")
+    add_robot_argument(parser)
     parser.add_argument(
         "--drop-irm",
         type=float,
@@ -112,10 +119,11 @@ def _backend(kind: str, robot: object, samples: int) -> tuple[object, str]:
         return LearnedBackend(None, robot), "learned: default weights"
     if kind in ("auto", "grid"):
         try:
-            from irm_model.grid import DEFAULT_MAP_PATH, GridBackend, GridMap
+            from irm_model.grid import GridBackend, GridMap, default_map_path
 
-            if DEFAULT_MAP_PATH.is_file():
-                return GridBackend.from_file(DEFAULT_MAP_PATH, robot), f"grid: {DEFAULT_MAP_PATH.name}"
+            map_path = default_map_path(robot)  # the Panda's: DEFAULT_MAP_PATH; another's: its own build
+            if map_path.is_file():
+                return GridBackend.from_file(map_path, robot), f"grid: {map_path.name}"
             from irm_model.sampling import BuildConfig, build_grid
 
             t0 = time.perf_counter()
@@ -141,12 +149,17 @@ def _backend(kind: str, robot: object, samples: int) -> tuple[object, str]:
     return AnalyticIrm(robot.T_base_armbase, robot.model_hash), f"analytic (smooth stand-in; grid: {reason})"
 
 
-def run(args: argparse.Namespace) -> dict:
-    from sim.robot import load_robot
-    from sim.scenario import load_scenario
+def _base_state(t_ns: int, x: np.ndarray, u: np.ndarray, plant: dyn.BaseModel) -> BaseState:
+    """The measured base: pose x (3,) and the input u it runs, (v, ω) on a unicycle, (vx, vy, ω) on omni."""
+    if not plant.holonomic:
+        return BaseState(t_ns, *x, *u)
+    v_mps, vy_mps, omega_radps = plant.twist_from_input(u)
+    return BaseState(t_ns, *x, v_mps=v_mps, omega_radps=omega_radps, vy_mps=vy_mps)
 
-    robot = load_robot()
-    scenario = load_scenario(args.scenario, robot)
+
+def run(args: argparse.Namespace) -> dict:
+    robot = bench_robot(args)
+    scenario = bench_scenario(args.scenario, robot)
     overrides = [f"horizon.n_steps={args.n_steps}", *args.set]
     if args.formulation:
         overrides.append(f'solver.formulation="{args.formulation}"')
@@ -186,15 +199,16 @@ def run(args: argparse.Namespace) -> dict:
     for _ in range(args.runs):
         core = MpcCore(cfg, robot.base, robot.model_hash, obstacles=obstacles, fallback_irm=fallback_irm)
         drops = _drops(ticks, args.drop_irm, args.drop_every, args.drop_seed)
-        x, u = scenario.base_start.copy(), np.zeros(2)
+        plant = core.model  # the base's model: the unicycle's step, or the omni base's
+        x, u = scenario.base_start.copy(), np.zeros(plant.nu)
         path_m.append(0.0)
         yaw_travel_rad.append(0.0)
         t_ns, i = 0, 0
         while t_ns < ticks * dt_ns:
             ee = ee_at(t_ns)
-            state = BaseState(t_ns, *x, *u)
+            state = _base_state(t_ns, x, u, plant)
             if args.cmd_delay:  # as MpcCore.predicted: the base when this command takes effect
-                state = BaseState(t_ns + dt_ns, *dyn.step(x, u, dt_s), *u)
+                state = _base_state(t_ns + dt_ns, plant.step(x, u, dt_s), u, plant)
             answer = None
             if not drops[i]:  # as the service: the IRM is asked about the core's nominal poses before step()
                 times, _, x_nom = core.nominal(state)
@@ -229,8 +243,10 @@ def run(args: argparse.Namespace) -> dict:
             ):
                 x_before = x
                 for _ in range(20):
-                    x = dyn.step(x, u_run, run_s / 20)
-                path_m[-1] += abs(float(u_run[0])) * run_s
+                    x = plant.step(x, u_run, run_s / 20)
+                # the speed: |v| on a unicycle, |(vx, vy)| on an omni base
+                speed = float(np.hypot(u_run[0], u_run[1])) if plant.holonomic else abs(float(u_run[0]))
+                path_m[-1] += speed * run_s
                 yaw_travel_rad[-1] += abs(float(dyn.wrap_angle(x[2] - x_before[2])))
             u = u_next
             t_ns += dt_ns + int(round(stall_s * 1e9))
@@ -251,7 +267,8 @@ def run(args: argparse.Namespace) -> dict:
     return {
         "irm_source": source,
         "scenario": args.scenario,
-        "plant": "ideal unicycle, 20 substeps a tick",
+        "robot": robot.name,
+        "plant": f"ideal {dyn.base_model(robot.base.kind).name}, 20 substeps a tick",
         "n_steps": cfg.horizon.n_steps,
         "dt_s": dt_s,
         "formulation": "sparse" if cfg.use_sparse else "dense",
