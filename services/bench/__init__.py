@@ -7,8 +7,10 @@ left out, they time the Panda on the Scout exactly as before, and each reports t
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from services.errors import ServicesError
+from services.experiments.artifacts import choose_robot_artifacts, ensure_irm_artifacts
 from services.settings import ROBOT_HELP, load_robot_setting
 from sim.errors import SimError
 from sim.robot import Robot
@@ -37,3 +39,20 @@ def bench_scenario(name: str, robot: Robot) -> object:
             f"--scenario {name} with --robot {robot.name}: {exc} (a scenario gives a robot its own start in "
             f"[robots.{robot.name}.start]; see sim/scenario.py)"
         ) from None
+
+
+def bench_irm_files(args: argparse.Namespace, robot: Robot) -> tuple[Path | None, Path | None]:
+    """(map, weights) the runs of a bench with `--planner`, `--map`, `--weights` use: the given files; else,
+    for the default robot (no --robot), the demo's (built when missing, as before --robot); for another, the
+    ones `irmpc irm build --robot R` / `irmpc irm train --robot R` wrote, or a ServicesError naming the robot
+    and that command (there are no demo files of other robots, and a run's map is too big to build here)."""
+    irm_map, weights = args.map, args.weights
+    need_map = args.planner.startswith("irm-")
+    need_weights = args.planner == "irm-learned"
+    if getattr(args, "robot", None) is not None:
+        files = choose_robot_artifacts(robot, irm_map, weights, need_map=need_map, need_weights=need_weights)
+        return files.map_path if need_map else irm_map, files.weights_path if need_weights else weights
+    if need_map and (irm_map is None or (need_weights and weights is None)):
+        built_map, built_weights = ensure_irm_artifacts(need_weights=need_weights)
+        irm_map, weights = irm_map or built_map, weights or built_weights
+    return irm_map, weights

@@ -13,6 +13,8 @@ Three measurements:
   `--realtime-s` seconds of wall time, scaled to 10 s.
 
 The machine's load is reported next to the figures (other work on the cores skews every one of them).
+`--robot NAME|FILE` runs that robot (both processes get the flag; default the Panda on the Scout, whose
+processes' argv stay as they were), reported as `robot`.
 """
 
 from __future__ import annotations
@@ -28,8 +30,9 @@ import time
 from pathlib import Path
 
 from services.arm.closed_loop import run_closed_loop
+from services.bench import add_robot_argument, bench_robot, bench_scenario
+from services.experiments.runner import robot_arg
 from services.stats import median_p99
-from sim.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -39,6 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--realtime-s", type=float, default=5.0, help="realtime run length [s] (default 5)")
     parser.add_argument("--step-ticks", type=int, default=3000, help="arm core steps to time (default 3000)")
     parser.add_argument("--scenario", default="linear")
+    add_robot_argument(parser)
 
 
 def _free_port() -> int:
@@ -70,11 +74,14 @@ def _wait_ready(proc: subprocess.Popen, name: str, timeout_s: float = 60.0) -> N
     raise RuntimeError(f"bench loop: {name} did not start (exit code {proc.poll()})")
 
 
-def _run_pair(scenario: str, clock: str, duration_s: float, torque_delay_ticks: int = 0) -> dict:
-    """Start sim + arm on a fresh peer bus; the sim's JSON summary."""
+def _run_pair(
+    scenario: str, clock: str, duration_s: float, torque_delay_ticks: int = 0, robot: str | None = None
+) -> dict:
+    """Start sim + arm (of `robot`, a --robot value; None: the default) on a fresh peer bus; the sim's JSON
+    summary."""
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     namespace = f"bench{os.getpid()}{clock}"
-    common = ["--namespace", namespace, "--mode", "peer"]
+    common = ["--namespace", namespace, "--mode", "peer", *([] if robot is None else ["--robot", robot])]
     sim = _spawn(
         ["sim", *common, "--listen", endpoint, "--scenario", scenario, "--clock", clock]
         + ["--duration-s", f"{duration_s}", "--wait-for", "arm"]
@@ -101,15 +108,17 @@ def _run_pair(scenario: str, clock: str, duration_s: float, torque_delay_ticks: 
 
 
 def run(args: argparse.Namespace) -> dict:
-    sc = load_scenario(args.scenario)
+    robot = bench_robot(args)
+    sc = bench_scenario(args.scenario, robot)
+    spec = robot_arg(args.robot)  # a robot file's path made absolute: the processes start in the repo root
     load0 = os.getloadavg()[0]
-    pure = run_closed_loop(sc, duration_s=args.step_ticks / 1000.0)
+    pure = run_closed_loop(sc, duration_s=args.step_ticks / 1000.0, robot=robot)
     step = pure.step_us[100:]  # the first calls warm caches up
     cpu = pure.step_cpu_us[100:]
-    lock = _run_pair(args.scenario, "lockstep", args.ticks / 1000.0)
+    lock = _run_pair(args.scenario, "lockstep", args.ticks / 1000.0, robot=spec)
     # the same with the one-tick torque delay (the arm computes while the sim steps): what the runs use
-    lock1 = _run_pair(args.scenario, "lockstep", args.ticks / 1000.0, torque_delay_ticks=1)
-    rt = _run_pair(args.scenario, "realtime", args.realtime_s)
+    lock1 = _run_pair(args.scenario, "lockstep", args.ticks / 1000.0, torque_delay_ticks=1, robot=spec)
+    rt = _run_pair(args.scenario, "realtime", args.realtime_s, robot=spec)
     rt_ticks = rt["ticks"]
     return {
         "lockstep_ticks_per_s": round(lock["ticks_per_s"], 1),
@@ -135,4 +144,5 @@ def run(args: argparse.Namespace) -> dict:
             "loadavg_1min_after": round(os.getloadavg()[0], 2),
         },
         "scenario": sc.name,
+        "robot": robot.name,
     }

@@ -1,4 +1,8 @@
-"""The whole pipeline (sim, arm, irm, mpc, recorder as processes) in lockstep: real-time factor."""
+"""The whole pipeline (sim, arm, irm, mpc, recorder as processes) in lockstep: real-time factor.
+
+`--robot NAME|FILE` runs that robot (every process gets the flag; default the Panda on the Scout), reported
+as `robot`; an irm-* planner then needs that robot's map (`irmpc irm build --robot R`, or --map).
+"""
 
 from __future__ import annotations
 
@@ -6,12 +10,13 @@ import argparse
 import tempfile
 from pathlib import Path
 
-from services.experiments.artifacts import ensure_irm_artifacts
-from services.experiments.runner import PLANNERS, RunSettings, run_experiment
+from services.bench import add_robot_argument, bench_irm_files, bench_robot
+from services.experiments.runner import PLANNERS, RunSettings, robot_arg, run_experiment
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="linear")
+    add_robot_argument(parser)
     parser.add_argument("--planner", default="irm-grid", choices=PLANNERS)
     parser.add_argument("--duration-s", type=float, default=10.0, help="sim time of the run [s]")
     parser.add_argument(
@@ -24,13 +29,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> dict:
-    irm_map, weights = args.map, args.weights
-    if args.planner.startswith("irm-") and (
-        irm_map is None or (args.planner == "irm-learned" and weights is None)
-    ):
-        built_map, built_weights = ensure_irm_artifacts(need_weights=args.planner == "irm-learned")
-        irm_map, weights = irm_map or built_map, weights or built_weights
-    settings = RunSettings(duration_s=args.duration_s, irm_map=irm_map, irm_weights=weights)
+    robot = bench_robot(args)
+    irm_map, weights = bench_irm_files(args, robot)
+    settings = RunSettings(
+        duration_s=args.duration_s, irm_map=irm_map, irm_weights=weights, robot=robot_arg(args.robot)
+    )
     with tempfile.TemporaryDirectory() as tmp:
         out = args.out or Path(tmp)
         result = run_experiment(args.scenario, args.planner, out, settings)
@@ -38,6 +41,7 @@ def run(args: argparse.Namespace) -> dict:
     return {
         "scenario": args.scenario,
         "planner": args.planner,
+        "robot": robot.name,
         "sim_time_s": sim.get("sim_time_s"),
         "lockstep_wall_s": sim.get("wall_s"),
         "lockstep_ticks_per_s": sim.get("ticks_per_s"),

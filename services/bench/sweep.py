@@ -11,6 +11,8 @@
   With it, `sweep_20x3_estimate_s`: the wall time of 20 seeds x 3 planners of the full scenario.
 
 The machine's load is reported beside the figures: other work on the cores lowers every one of them.
+`--robot NAME|FILE` runs that robot (default the Panda on the Scout), reported as `robot`; an irm-* planner
+then needs that robot's map (`irmpc irm build --robot R`, or --map).
 """
 
 from __future__ import annotations
@@ -23,15 +25,16 @@ from pathlib import Path
 
 import torch
 
+from services.bench import add_robot_argument, bench_irm_files, bench_robot, bench_scenario
 from services.experiments import sweep as sw
-from services.experiments.artifacts import ensure_irm_artifacts
 from services.experiments.inproc import run_inproc
-from services.experiments.runner import PLANNERS, RunSettings
-from sim.scenario import load_scenario
+from services.experiments.runner import PLANNERS, RunSettings, robot_arg
+from sim.robot import Robot
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="linear", help="scenario (default linear)")
+    add_robot_argument(parser)
     parser.add_argument("--planner", default="irm-grid", choices=PLANNERS, help="planner (default irm-grid)")
     parser.add_argument("--duration-s", type=float, default=5.0, help="sim time per run [s] (default 5)")
     parser.add_argument(
@@ -46,22 +49,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _settings(args: argparse.Namespace) -> RunSettings:
-    irm_map, weights = args.map, args.weights
-    if args.planner.startswith("irm-") and (
-        irm_map is None or (args.planner == "irm-learned" and weights is None)
-    ):
-        built_map, built_weights = ensure_irm_artifacts(need_weights=args.planner == "irm-learned")
-        irm_map, weights = irm_map or built_map, weights or built_weights
+def _settings(args: argparse.Namespace, robot: Robot) -> RunSettings:
+    irm_map, weights = bench_irm_files(args, robot)
     return RunSettings(
-        duration_s=args.duration_s, irm_map=irm_map, irm_weights=weights, fidelity=args.fidelity
+        duration_s=args.duration_s,
+        irm_map=irm_map,
+        irm_weights=weights,
+        fidelity=args.fidelity,
+        robot=robot_arg(getattr(args, "robot", None)),
     )
 
 
 def run(args: argparse.Namespace) -> dict:
     if not args.duration_s > 0:
         raise ValueError(f"--duration-s must be > 0, got {args.duration_s}")
-    settings = _settings(args)
+    robot = bench_robot(args)
+    # the scenario's own length; a scenario without this robot's start fails here, before any run
+    full_s = bench_scenario(args.scenario, robot).duration_s
+    settings = _settings(args, robot)
     torch.set_num_threads(1)
     load0 = os.getloadavg()[0]
     # warm-up: the IRM files read, first calls compiled
@@ -77,11 +82,11 @@ def run(args: argparse.Namespace) -> dict:
     sw.run_local(jobs, workers)  # includes each worker's start-up and file reads, as a sweep pays them
     par_wall_s = time.perf_counter() - t1
     runs_per_hour = len(jobs) / par_wall_s * 3600.0
-    full_s = load_scenario(args.scenario).duration_s
     per_run_full_s = par_wall_s / len(jobs) * (full_s / args.duration_s)
     return {
         "scenario": args.scenario,
         "planner": args.planner,
+        "robot": robot.name,
         "duration_s": args.duration_s,
         "fidelity": settings.fidelity,
         "inproc_real_time_factor": rtf,
