@@ -8,6 +8,11 @@ just built when none exists) and reports:
 * `queries_per_s`: `score` on a batch of --queries random (EE pose, base pose) pairs;
 * `grad_queries_per_s`: the same with `score_and_grad`;
 * `file_bytes`, `load_s` (median of 3 loads).
+
+`--robot NAME|FILE` times that robot (default the Panda on the Scout), reported as `robot`: the build
+samples its arm, and the grid section loads its map (`irmpc irm build --robot R` writes it; else the map
+this bench just built), the learned section its network (`irmpc irm train --robot R`; else the section
+holds the error).
 """
 
 from __future__ import annotations
@@ -17,15 +22,18 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
+from services.bench import add_robot_argument, bench_robot
 from services.bench.backend_figures import backend_figures
 from services.bench.irm_learned import bench_section
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from irm_model.grid import DEFAULT_MAP_PATH
-
+    add_robot_argument(parser)
     parser.add_argument(
-        "--map", type=Path, default=DEFAULT_MAP_PATH, help="grid map to time (default: the built one)"
+        "--map",
+        type=Path,
+        default=None,
+        help="grid map to time (default: the robot's built one, `irmpc irm build [--robot R]`)",
     )
     parser.add_argument(
         "--build-samples", type=float, default=3e6, help="samples of the timed build (default 3e6)"
@@ -40,9 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _bench_build(args: argparse.Namespace, ctx: dict) -> dict:
     from irm_model.grid import GridMap
     from irm_model.sampling import BuildConfig, build_grid
-    from sim.robot import load_robot
 
-    robot = load_robot()
+    robot = ctx["robot"]
     config = BuildConfig(
         samples=int(args.build_samples),
         seed=args.seed,
@@ -66,14 +73,15 @@ def _bench_grid(args: argparse.Namespace, ctx: dict) -> dict:
     from irm_model.grid import GridBackend
     from irm_model.storage import save_grid
 
-    path, source = Path(args.map), "file"
+    path, source = ctx["map"], "file"
+    robot = ctx["robot_arg"]
     tmp = None
     if not path.is_file():
         tmp = tempfile.TemporaryDirectory()
         path, source = save_grid(ctx["built"], Path(tmp.name) / "grid.npz"), "this bench's build"
     try:
-        figures = backend_figures(lambda: GridBackend.from_file(path), path, args)
-        m = GridBackend.from_file(path).map
+        figures = backend_figures(lambda: GridBackend.from_file(path, robot), path, args)
+        m = GridBackend.from_file(path, robot).map
         figures.update(
             map_source=source,
             map_samples=m.meta.get("samples"),
@@ -94,8 +102,20 @@ BACKEND_SECTIONS: dict[str, Callable[[argparse.Namespace, dict], dict]] = {
 
 
 def run(args: argparse.Namespace) -> dict:
-    ctx: dict = {}
+    from irm_model.grid import default_map_path
+
+    robot = bench_robot(args)
+    # ctx["robot_arg"]: what the sections load files for, None for the default robot so that the loads time
+    # what they did before --robot (from_file then loads the default robot itself); ctx["map"]: --map, else
+    # the robot's built map
+    given = getattr(args, "robot", None) is not None
+    ctx: dict = {
+        "robot": robot,
+        "robot_arg": robot if given else None,
+        "map": Path(args.map or default_map_path(robot)),
+    }
     out = {"build": _bench_build(args, ctx)}
     for name, section in BACKEND_SECTIONS.items():
         out[name] = section(args, ctx)
+    out["robot"] = robot.name
     return out

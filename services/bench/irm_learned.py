@@ -22,6 +22,7 @@ import numpy as np
 from irm_model.backend import IrmBackend
 from irm_model.errors import IrmError
 from services.bench.backend_figures import backend_figures
+from sim.robot import Robot
 
 HORIZON_STEPS = 30
 HORIZON_REPEATS = 300
@@ -53,15 +54,17 @@ def learned_figures(
     seed: int = 0,
     args: argparse.Namespace | None = None,
     threads: int = 1,
+    robot: Robot | None = None,
 ) -> dict:
-    """Speed and size of the learned backend (see the module docstring)."""
+    """Speed and size of the learned backend (see the module docstring); `robot`: the one the weights are
+    for (default: the grid backend's, else the Panda on the Scout), whose network is the default file."""
     import torch
 
     from irm_model.evaluate import speed_figures
-    from irm_model.learned import DEFAULT_WEIGHTS_PATH, LearnedBackend
+    from irm_model.learned import LearnedBackend, default_weights_path
 
-    robot = getattr(grid_backend, "robot", None)
-    path = Path(weights_path or DEFAULT_WEIGHTS_PATH)
+    robot = robot or getattr(grid_backend, "robot", None)
+    path = Path(weights_path or default_weights_path(robot))
     try:
         learned = LearnedBackend(path, robot=robot, device=device)
     except IrmError as exc:
@@ -97,15 +100,17 @@ def learned_figures(
 
 
 def bench_section(args: argparse.Namespace, ctx: dict) -> dict:
-    """services.bench.irm.BACKEND_SECTIONS["learned"]: the figures above for the default weights (or
-    `args.weights`), next to the grid of `args.map` when it exists."""
+    """services.bench.irm.BACKEND_SECTIONS["learned"]: the figures above for the robot's default weights
+    (or `args.weights`), next to the grid of the map the grid section timed (ctx["map"], else `args.map`)
+    when it exists; ctx["robot_arg"]: the robot (None: the default)."""
     from irm_model.grid import GridBackend
 
     grid = None
-    map_path = getattr(args, "map", None)
+    robot = ctx.get("robot_arg")
+    map_path = ctx.get("map", getattr(args, "map", None))
     if map_path is not None and Path(map_path).is_file():
         try:
-            grid = GridBackend.from_file(map_path)
+            grid = GridBackend.from_file(map_path, robot)
         except IrmError:
             grid = None
-    return learned_figures(grid, weights_path=getattr(args, "weights", None), args=args)
+    return learned_figures(grid, weights_path=getattr(args, "weights", None), args=args, robot=robot)
