@@ -72,13 +72,8 @@ class PlannerCore:
         self.name, self.period_s = name, period_s
         self.robot = robot or load_robot()
         self.n_joints = self.robot.n_joints
-        b = self.robot.base  # the offset planner limits its commands to the robot's base
-        self._offset_config = OffsetConfig(
-            v_max_mps=b.v_max_mps,
-            omega_max_radps=b.omega_max_radps,
-            a_max_mps2=b.a_max_mps2,
-            alpha_max_radps2=b.alpha_max_radps2,
-        )
+        # the offset planner: the robot's base limits and its offset (its file's, else its home reach)
+        self._offset_config = OffsetConfig.for_robot(self.robot)
         self.entry = get_planner(name).load()
         self.wholebody = None
         if name == "wholebody":

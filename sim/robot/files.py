@@ -57,13 +57,25 @@ BASE_NUMBERS: tuple[str, ...] = (
 )
 LIMIT_KEYS: tuple[str, ...] = ("lower_rad", "upper_rad", "velocity_radps", "effort_nm")
 KEYS: dict[str, tuple[str, ...]] = {
-    "": ("name", "description", "urdf", "arm", "base", "mount", "tool", "fixed_joints", "friction"),
+    "": (
+        "name",
+        "description",
+        "urdf",
+        "arm",
+        "base",
+        "mount",
+        "tool",
+        "fixed_joints",
+        "friction",
+        "planner",
+    ),
     "urdf": ("file", "wheel", "member"),
     "arm": ("joints", "base_link", "flange_link", "home_rad", "limits"),
     "base": ("link", "kind", "model", *BASE_NUMBERS),
     "mount": ("xyz", "rpy"),
     "tool": ("xyz", "rpy"),
     "friction": ("source", "phi1", "phi2", "phi3"),
+    "planner": ("offset_m",),
 }
 REQUIRED: dict[str, tuple[str, ...]] = {
     "": ("name", "urdf", "arm", "base"),
@@ -353,6 +365,21 @@ def _friction(data: dict, n_joints: int, where: str) -> JointFriction | None:
     return JointFriction(**values, source=_string(table["source"], "friction.source", where))
 
 
+def _planner_offset_m(data: dict, where: str) -> float | None:
+    """The robot file's planner.offset_m [m] (None without one: the offset planner computes the robot's home
+    reach); a number >= 0, else a SimError naming the field."""
+    if "planner" not in data:
+        return None
+    table = _table(data, "planner", where)
+    _check_keys(table, "planner", where)
+    if "offset_m" not in table:
+        return None
+    offset_m = _number(table["offset_m"], "planner.offset_m", where)
+    if not offset_m >= 0:
+        raise SimError(f"{where}: planner.offset_m must be >= 0 m, got {offset_m}")
+    return offset_m
+
+
 def load_robot_file(path: Path, T_flange_tool: np.ndarray | None = None) -> Robot:
     """Read, check and parse a robot file; errors are SimErrors that name the file and the field."""
     where = f"robot file {path}"
@@ -436,6 +463,7 @@ def load_robot_file(path: Path, T_flange_tool: np.ndarray | None = None) -> Robo
             where=where,
         )
     friction = _friction(data, len(arm_joints), where)
+    planner_offset_m = _planner_offset_m(data, where)
     robot = robot_from_urdf(
         text,
         arm_joints=arm_joints,
@@ -452,4 +480,4 @@ def load_robot_file(path: Path, T_flange_tool: np.ndarray | None = None) -> Robo
         robot_file=str(path),
         where=where,
     )
-    return replace(robot, friction=friction)
+    return replace(robot, friction=friction, planner_offset_m=planner_offset_m)

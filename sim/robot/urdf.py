@@ -131,6 +131,10 @@ class Robot:
     friction: JointFriction | None = None
     """the arm's identified joint friction (the robot file's [friction]); None: none identified, so the
     fidelity profile's friction component is off for this robot"""
+    planner_offset_m: float | None = None
+    """the `offset` base planner's EE distance ahead of the base [m] (the robot file's planner.offset_m);
+    None: the horizontal reach at the home posture (services.planner.simple.default_offset_m). Not part of
+    `model_hash`: a planner setting, not the model"""
 
     @property
     def arm_joint_names(self) -> tuple[str, ...]:

@@ -24,4 +24,9 @@ A robot file has these keys (sim/robot/files.py checks them; an unknown key is a
   (a list of another length is an error naming the field and the length arm.joints asks for), and
   `source` (where they come from: a paper, an identification). The plant's only: the fidelity profile's
   `friction` component applies it; a robot file without it has that component off (one log line says so).
+* `[planner]` (optional): `offset_m` [m, >= 0], the `offset` base planner's distance of the EE ahead of the
+  base origin along its heading (services/planner/simple.py). Left out: the robot's horizontal reach at
+  its home posture (the EE's distance from the base origin on the ground), computed from its kinematics.
+  The Panda-Scout's file gives 0.5 (its home reach is 0.507 m): the number its runs were made with. Like
+  every key here but the URDF and the tool frame, it does not change `Robot.model_hash`.
 """
