@@ -73,7 +73,7 @@ class PlannerCore:
         self.robot = robot or load_robot()
         self.n_joints = self.robot.n_joints
         # the offset planner: the robot's base limits and its offset (its file's, else its home reach)
-        self._offset_config = OffsetConfig.for_robot(self.robot)
+        self.offset_config = OffsetConfig.for_robot(self.robot)
         self.entry = get_planner(name).load()
         self.wholebody = None
         if name == "wholebody":
@@ -142,7 +142,7 @@ class PlannerCore:
             cmd = self.entry(
                 base,
                 ee.at(np.array([stamp_ns]))[0],
-                config=self._offset_config,
+                config=self.offset_config,
                 v_omega_prev=self._prev,
                 dt_s=self.period_s,
             )

@@ -3,20 +3,25 @@
 import subprocess
 import sys
 
+import mujoco
 import numpy as np
 import pytest
 
 from services.planner import PLANNER_NAMES, PlannerError, get_planner, load_planner
+from services.planner.core import PlannerCore
 from services.planner.simple import (
     BaseCommand,
     OffsetConfig,
+    default_offset_m,
     fixed_command,
+    home_reach_m,
     offset_command,
     offset_target,
     rate_and_magnitude_limit,
 )
 from services.planner.wholebody_model import unicycle_step
-from sim.robot import BaseSpec
+from sim.model import EE_SITE, build_model, qpos_index
+from sim.robot import BaseSpec, load_robot
 
 
 def ee_at(x, y, z=0.8):
@@ -123,3 +128,37 @@ def test_importing_the_registry_imports_no_planner():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60)
     assert out.stdout.strip() == "[]"
+
+
+def _mujoco_home_reach_m(robot) -> float:
+    """The EE's distance from the base origin on the ground at the home posture, from MuJoCo's model (the base
+    at the world origin): independent of sim.kinematics."""
+    model = build_model(robot)
+    data = mujoco.MjData(model)
+    _, qadr_arm = qpos_index(model, robot)
+    data.qpos[qadr_arm] = robot.q_home
+    mujoco.mj_forward(model, data)
+    return float(np.hypot(*data.site(EE_SITE).xpos[:2]))
+
+
+@pytest.mark.parametrize("name", ["ur5_omni", "tiago"])
+def test_the_offset_follows_the_robots_home_reach(name):
+    robot = load_robot(name)
+    assert robot.planner_offset_m is None  # its file leaves the offset to its kinematics
+    reach_m = _mujoco_home_reach_m(robot)
+    assert home_reach_m(robot) == pytest.approx(reach_m, abs=1e-9)
+    config = PlannerCore("offset", 0.05, robot=robot).offset_config
+    assert config.offset_m == default_offset_m(robot) == home_reach_m(robot)
+    assert config.v_max_mps == robot.base.v_max_mps and config.a_max_mps2 == robot.base.a_max_mps2
+
+
+def test_the_pandas_offset_stays_half_a_metre_from_its_robot_file():
+    robot = load_robot()
+    # its home reach is 0.507 m; its file keeps the 0.5 every Panda-Scout run was made with
+    assert _mujoco_home_reach_m(robot) == pytest.approx(0.5069, abs=1e-4)
+    assert robot.planner_offset_m == 0.5 and default_offset_m() == default_offset_m(robot) == 0.5
+    # what PlannerCore built before the offset followed the robot: 0.5 and the Scout's limits
+    assert PlannerCore("offset", 0.05).offset_config == OffsetConfig(offset_m=0.5)
+    # a config without an offset takes the default robot's: the same command as with 0.5
+    base, T = np.array([0.2, -0.1, 0.3]), ee_at(1.0, 0.4)
+    assert offset_command(base, T, OffsetConfig()) == offset_command(base, T, OffsetConfig(offset_m=0.5))

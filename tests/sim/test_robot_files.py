@@ -215,6 +215,14 @@ BAD_FILES = {
         lambda t: t.replace("home_rad = [0.0, -0.785", "home_rad = [3.0, -0.785"),
         r"arm\.home_rad outside the joint limits: panda_joint1=3.0",
     ),
+    "negative planner offset": (
+        lambda t: t.replace("offset_m = 0.5", "offset_m = -0.2"),
+        r"planner\.offset_m must be >= 0 m, got -0\.2",
+    ),
+    "unknown planner key": (
+        lambda t: t.replace("offset_m = 0.5", "reach_m = 0.5"),
+        r"unknown key 'reach_m' in \[planner\]; valid: offset_m",
+    ),
 }
 
 
