@@ -1,7 +1,8 @@
 """The fault matrix on real runs: SIGKILL one service mid-run, restart it, measure hold / resume / loss.
 
 One run of the experiment runner per fault (`--scenario linear`, `--planner offset`: no IRM map needed),
-every service its own process. `--kill-after-s` seconds (wall clock) after every process is ready, the
+every service its own process, of the robot `--robot NAME|FILE` names (default the Panda on the Scout;
+reported as `robot`; the offset planner is a unicycle's law, so an omni base runs `--planner fixed`). `--kill-after-s` seconds (wall clock) after every process is ready, the
 service is SIGKILLed; `--restart-after-s` later it is started again with the same argv (the recorder
 writes the run's next segment, `run.1.mcap`; the killed recorder's file is mended with `services.recorder.core.recover` and both files
 are read back, a message both hold kept once: `duplicates_dropped`). Measured with `services.faults` on
@@ -77,14 +78,18 @@ import tempfile
 import time
 from pathlib import Path
 
+from services.bench import add_robot_argument, bench_robot, bench_scenario
 from services.errors import ServicesError
 from services.experiments.runner import (
     BUSES,
     CLOCKS,
     PLANNERS,
     RunSettings,
+    check_base_kind,
+    load_run_robot,
     read_recordings,
     restart,
+    robot_arg,
     run_experiment,
 )
 from services.faults import Fault, StateSample, hold_stretches, measure
@@ -103,6 +108,7 @@ REALTIME_SETTLE_MS = 20.0
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="linear")
+    add_robot_argument(parser)
     parser.add_argument("--planner", default="offset", choices=PLANNERS)
     parser.add_argument(
         "--duration-s", type=float, default=30.0, help="sim time of each run [s] (default 30)"
@@ -138,7 +144,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--map",
         type=Path,
         default=None,
-        help="voxel IRM of the irm and mpc faults' irm-grid runs (default: irm_model.grid.DEFAULT_MAP_PATH)",
+        help="voxel IRM of the irm and mpc faults' irm-grid runs (default: the robot's, "
+        "irm_model.grid.default_map_path)",
     )
     parser.add_argument("--out", type=Path, default=None, help="keep the runs here (default: temporary)")
 
@@ -198,9 +205,11 @@ def run_fault(
     bus: str = "peer",
     clock: str | None = None,
     irm_map: Path | None = None,
+    robot: str | None = None,
 ) -> dict:
     """One run with `service` SIGKILLed and restarted; its entry of the bench's `faults` list.
-    `clock` None: lockstep, realtime for a ROUTED fault (see the module docstring)."""
+    `clock` None: lockstep, realtime for a ROUTED fault (see the module docstring). `robot`: a --robot
+    value (None: the Panda on the Scout)."""
     if service in ROUTED:
         bus = "router"
     if clock is None:
@@ -208,11 +217,12 @@ def run_fault(
     if service in SKIPPED:
         return _skipped(service)
     if service in IRM_PLANNED:
-        from irm_model.grid import DEFAULT_MAP_PATH
+        from irm_model.grid import default_map_path
 
-        irm_map = Path(irm_map or DEFAULT_MAP_PATH)
+        irm_map = Path(irm_map or default_map_path(None if robot is None else load_run_robot(robot)))
         if not irm_map.exists():
-            return _skipped(service, f"no voxel map at {irm_map} for the irm-grid run: `irmpc irm build`")
+            build = "irmpc irm build" + ("" if robot is None else f" --robot {robot}")
+            return _skipped(service, f"no voxel map at {irm_map} for the irm-grid run: `{build}`")
         planner = "irm-grid"
     if service not in INJECTED:
         raise ServicesError(f"unknown fault service {service!r}; valid: {', '.join(ALL)}")
@@ -244,6 +254,7 @@ def run_fault(
             sim_checkpoint=service == "sim",
             recorder_history=True,
             irm_map=irm_map if service in IRM_PLANNED else None,
+            robot=robot_arg(robot),
         ),
         during=during,
     )
@@ -329,6 +340,11 @@ def run(args: argparse.Namespace) -> dict:
     unknown = [s for s in services if s not in ALL]
     if unknown:
         raise ServicesError(f"unknown fault services {unknown}; valid: {', '.join(ALL)}")
+    # a bad robot, a scenario without its start, or a planner its base cannot run: refused before any run
+    robot = bench_robot(args)
+    bench_scenario(args.scenario, robot)
+    if any(s not in IRM_PLANNED for s in services):
+        check_base_kind(robot, args.planner)
     faults = []
     with tempfile.TemporaryDirectory() as tmp:
         root = args.out or Path(tmp)
@@ -346,11 +362,13 @@ def run(args: argparse.Namespace) -> dict:
                     bus=args.bus,
                     clock=args.clock,
                     irm_map=args.map,
+                    robot=args.robot,
                 )
             )
     return {
         "scenario": args.scenario,
         "planner": args.planner,
+        "robot": robot.name,
         "duration_s": args.duration_s,
         "kill_after_s": args.kill_after_s,
         "restart_after_s": args.restart_after_s,

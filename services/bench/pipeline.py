@@ -10,7 +10,7 @@ import argparse
 import tempfile
 from pathlib import Path
 
-from services.bench import add_robot_argument, bench_irm_files, bench_robot
+from services.bench import add_robot_argument, bench_irm_files, bench_robot, bench_scenario
 from services.experiments.runner import PLANNERS, RunSettings, robot_arg, run_experiment
 
 
@@ -30,6 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> dict:
     robot = bench_robot(args)
+    bench_scenario(args.scenario, robot)  # without this robot's start: a clear error, before any process
     irm_map, weights = bench_irm_files(args, robot)
     settings = RunSettings(
         duration_s=args.duration_s, irm_map=irm_map, irm_weights=weights, robot=robot_arg(args.robot)
