@@ -59,7 +59,19 @@ BASE_NUMBERS: tuple[str, ...] = (
 )
 LIMIT_KEYS: tuple[str, ...] = ("lower_rad", "upper_rad", "velocity_radps", "effort_nm")
 KEYS: dict[str, tuple[str, ...]] = {
-    "": ("name", "description", "urdf", "arm", "base", "mount", "tool", "fixed_joints", "friction", "irm"),
+    "": (
+        "name",
+        "description",
+        "urdf",
+        "arm",
+        "base",
+        "mount",
+        "tool",
+        "fixed_joints",
+        "friction",
+        "planner",
+        "irm",
+    ),
     "urdf": ("file", "wheel", "member"),
     "arm": ("joints", "base_link", "flange_link", "home_rad", "limits"),
     "base": ("link", "kind", "model", *BASE_NUMBERS),
@@ -67,6 +79,7 @@ KEYS: dict[str, tuple[str, ...]] = {
     "tool": ("xyz", "rpy"),
     "friction": ("source", "phi1", "phi2", "phi3"),
     "irm": ("angle_res_rad", "erode_orientation"),
+    "planner": ("offset_m",),
 }
 REQUIRED: dict[str, tuple[str, ...]] = {
     "": ("name", "urdf", "arm", "base"),
@@ -377,6 +390,21 @@ def _irm_defaults(data: dict, where: str) -> IrmBuildDefaults:
     return IrmBuildDefaults(angle_res_rad=None if angle is None else float(angle), erode_orientation=erode)
 
 
+def _planner_offset_m(data: dict, where: str) -> float | None:
+    """The robot file's planner.offset_m [m] (None without one: the offset planner computes the robot's home
+    reach); a number >= 0, else a SimError naming the field."""
+    if "planner" not in data:
+        return None
+    table = _table(data, "planner", where)
+    _check_keys(table, "planner", where)
+    if "offset_m" not in table:
+        return None
+    offset_m = _number(table["offset_m"], "planner.offset_m", where)
+    if not offset_m >= 0:
+        raise SimError(f"{where}: planner.offset_m must be >= 0 m, got {offset_m}")
+    return offset_m
+
+
 def load_robot_file(path: Path, T_flange_tool: np.ndarray | None = None) -> Robot:
     """Read, check and parse a robot file; errors are SimErrors that name the file and the field."""
     where = f"robot file {path}"
@@ -460,6 +488,7 @@ def load_robot_file(path: Path, T_flange_tool: np.ndarray | None = None) -> Robo
             where=where,
         )
     friction = _friction(data, len(arm_joints), where)
+    planner_offset_m = _planner_offset_m(data, where)
     robot = robot_from_urdf(
         text,
         arm_joints=arm_joints,
@@ -476,4 +505,6 @@ def load_robot_file(path: Path, T_flange_tool: np.ndarray | None = None) -> Robo
         robot_file=str(path),
         where=where,
     )
-    return replace(robot, friction=friction, irm=_irm_defaults(data, where))
+    return replace(
+        robot, friction=friction, planner_offset_m=planner_offset_m, irm=_irm_defaults(data, where)
+    )
