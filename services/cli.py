@@ -13,7 +13,9 @@ import importlib
 import inspect
 import sys
 
+from irm_model.errors import IrmError
 from services.errors import ServicesError
+from sim.errors import SimError
 
 # Order is the order of `irmpc --help`.
 COMMANDS: tuple[str, ...] = (
@@ -66,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args) or 0)
-    except (ServicesError, ValueError, FileNotFoundError) as exc:
+    except (ServicesError, SimError, IrmError, ValueError, FileNotFoundError) as exc:
         # Errors of ours carry what was wrong and what would be valid: print them, no traceback.
         name = type(exc).__name__
         print(f"irmpc {args.command}: {name}: {exc}", file=sys.stderr)

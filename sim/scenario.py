@@ -313,7 +313,11 @@ def parse_scenario(data: dict, source: str = "<data>", robot: Robot | None = Non
         T0 = np.eye(4)
         T0[:3, :3] = quat_to_matrix(np.asarray(w0.quat_wxyz) / np.linalg.norm(w0.quat_wxyz))
         T0[:3, 3] = w0.pos_m
-        q_start = solve_ik(kin, T0, base, q_seed)
+        try:
+            q_start = solve_ik(kin, T0, base, q_seed)
+        except ScenarioError as exc:
+            hint = "" if "start" in own else f"; this scenario has no [robots.{robot.name}.start]: add one"
+            raise ScenarioError(f"{start_where}, robot {robot.name}: {exc}{hint}") from None
     else:
         q_start = robot.check_q(q_seed)
     if np.any(q_start < robot.q_lower) or np.any(q_start > robot.q_upper):

@@ -99,3 +99,21 @@ def test_a_robot_without_a_start_of_its_own_is_told_which_table_to_add(tmp_path)
     bad.write_text(text + "[robots.tiago]\nbase = [0, 0, 0]\n")
     with pytest.raises(ScenarioError, match=r"\[robots\.tiago\]: unknown key\(s\) base; valid: start"):
         load_scenario(bad, load_robot("tiago"))
+
+
+def test_a_start_out_of_another_robots_reach_names_the_table_it_lacks(tmp_path):
+    import re
+
+    from sim.robot import load_robot
+    from sim.scenario import scenario_path
+
+    text = scenario_path("linear").read_text()
+    without = re.sub(r"\[robots\.tiago\.start\].*?(?=\n\[robots\.ur5_omni)", "", text, flags=re.S)
+    assert "[robots.tiago.start]" not in without and "[robots.ur5_omni.start]" in without
+    path = tmp_path / "linear.toml"
+    path.write_text(without)
+    # the Panda's [start] puts the Tiago's EE out of reach: the error says which start and what to add
+    with pytest.raises(
+        ScenarioError, match=r"\[start\], robot tiago: IK did not reach.*no \[robots\.tiago\.start\]: add one"
+    ):
+        load_scenario(path, load_robot("tiago"))
