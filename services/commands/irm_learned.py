@@ -77,7 +77,11 @@ def add_train_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
             f"--n-{name}", type=int, default=getattr(d, attr), help=f"{what} (default {getattr(d, attr)})"
         )
     g.add_argument(
-        "--data-scale", type=float, default=1.0, help="multiply every count (e.g. 0.01: a smoke test)"
+        "--data-scale",
+        type=float,
+        default=None,
+        help="multiply every count (e.g. 0.01: a smoke test; default: the robot file's [irm] "
+        "train_data_scale, else 1); the default time budget grows with it",
     )
     g = p.add_argument_group("network")
     g.add_argument("--hidden", type=int, default=n.hidden)
@@ -91,7 +95,10 @@ def add_train_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
         "--patience", type=int, default=t.patience, help="early stopping: epochs without improvement"
     )
     g.add_argument(
-        "--time-budget-s", type=float, default=t.time_budget_s, help="wall-time budget [s]; 0 = none"
+        "--time-budget-s",
+        type=float,
+        default=None,
+        help=f"wall-time budget [s]; 0 = none (default {t.time_budget_s:g} times the data scale, at least 1)",
     )
     g.add_argument("--seed", type=int, default=0, help="seeds the split, the init and the batches")
     g.add_argument("--weights-dtype", choices=("float16", "float32"), default=t.weights_dtype)
@@ -156,7 +163,7 @@ def run_train(args: argparse.Namespace) -> int:
         robot = robot_from_flag(args.robot)
         out_path = args.out or default_weights_path(robot)
         grid = GridBackend.from_file(args.map, robot)
-        k = args.data_scale
+        k = args.data_scale if args.data_scale is not None else robot.irm.train_data_scale
         data = DatasetConfig(
             n_voxel=int(k * args.n_voxel),
             n_near=int(k * args.n_near),
@@ -172,7 +179,9 @@ def run_train(args: argparse.Namespace) -> int:
             batch_size=args.batch_size,
             lr=args.lr,
             patience=args.patience,
-            time_budget_s=args.time_budget_s,
+            time_budget_s=TrainConfig.time_budget_s * max(1.0, k)
+            if args.time_budget_s is None
+            else args.time_budget_s,
             seed=args.seed,
             device=args.device,
             threads=args.threads,

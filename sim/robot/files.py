@@ -78,7 +78,7 @@ KEYS: dict[str, tuple[str, ...]] = {
     "mount": ("xyz", "rpy"),
     "tool": ("xyz", "rpy"),
     "friction": ("source", "phi1", "phi2", "phi3"),
-    "irm": ("angle_res_rad", "erode_orientation"),
+    "irm": ("angle_res_rad", "erode_orientation", "train_data_scale"),
     "planner": ("offset_m",),
 }
 REQUIRED: dict[str, tuple[str, ...]] = {
@@ -387,7 +387,14 @@ def _irm_defaults(data: dict, where: str) -> IrmBuildDefaults:
             f"{where}: irm.erode_orientation must be an integer 0 (off) to 6 (the orientation neighbours of "
             f"a voxel that must be reachable), got {erode!r}"
         )
-    return IrmBuildDefaults(angle_res_rad=None if angle is None else float(angle), erode_orientation=erode)
+    scale = _number(table.get("train_data_scale", 1.0), "irm.train_data_scale", where)
+    if not 0 < scale <= 100:
+        raise SimError(
+            f"{where}: irm.train_data_scale must be in (0, 100] (1: irm_model's counts), got {scale}"
+        )
+    return IrmBuildDefaults(
+        angle_res_rad=None if angle is None else float(angle), erode_orientation=erode, train_data_scale=scale
+    )
 
 
 def _planner_offset_m(data: dict, where: str) -> float | None:

@@ -86,11 +86,14 @@ class IrmBuildDefaults:
 
     `angle_res_rad`: the orientation bin (None: irm_model's π/8). `erode_orientation`: 0 (off) or the
     number of a voxel's 6 orientation neighbours (one bin about each body axis, both ways) that must be
-    reachable for it to stay reachable (irm_model.grid.erode_orientation; 6: all). Build settings, not
-    the model: they do not enter `Robot.model_hash`, and a map records the ones it was built with."""
+    reachable for it to stay reachable (irm_model.grid.erode_orientation; 6: all). `train_data_scale`:
+    `irmpc irm train`'s dataset counts and time budget times this (a finer map has more voxels to learn).
+    Build and training settings, not the model: they do not enter `Robot.model_hash`, and a map or a
+    network records the ones it was made with."""
 
     angle_res_rad: float | None = None
     erode_orientation: int = 0
+    train_data_scale: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -246,6 +249,7 @@ class Robot:
             "irm_build": {
                 "angle_res_rad": self.irm.angle_res_rad,
                 "erode_orientation": self.irm.erode_orientation,
+                "train_data_scale": self.irm.train_data_scale,
             },
         }
 

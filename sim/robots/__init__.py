@@ -27,7 +27,9 @@ A robot file has these keys (sim/robot/files.py checks them; an unknown key is a
 * `[irm]` (optional): how `irmpc irm build --robot R` builds R's map when its flags are left out:
   `angle_res_rad` (the orientation bin, in (0, π/2]; default π/8) and `erode_orientation` (0 off, else
   1-6: a voxel stays reachable only where that many of its 6 orientation neighbours are reachable too,
-  irm_model.grid.erode_orientation). Build settings, not the model: `model_hash` does not see them.
+  irm_model.grid.erode_orientation), and for `irmpc irm train --robot R`, `train_data_scale` (its
+  dataset counts and time budget times this, in (0, 100]; default 1). Build and training settings, not the
+  model: `model_hash` does not see them.
 * `[planner]` (optional): `offset_m` [m, >= 0], the `offset` base planner's distance of the EE ahead of the
   base origin along its heading (services/planner/simple.py). Left out: the robot's horizontal reach at
   its home posture (the EE's distance from the base origin on the ground), computed from its kinematics.

@@ -5,6 +5,7 @@ voxels are inside the set, and by how much, is known without the pass's own code
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -140,3 +141,34 @@ def test_irm_build_takes_the_robots_defaults_and_the_flags_override_them(capsys,
     assert main([*common, "--erode-orientation", "7", "--out", str(tmp_path / "bad.npz")]) == 2
     assert "--erode-orientation must be 0 (off) to 6" in capsys.readouterr().err
     assert not (tmp_path / "bad.npz").exists()
+
+
+def test_irm_train_takes_the_robots_data_scale(capsys, tmp_path):
+    """A copy of the Tiago's file with a tiny train_data_scale: `irm train` without --data-scale trains on
+    that many examples (the dataset's counts), and --data-scale overrides it."""
+    from irm_model.dataset import DatasetConfig
+    from irm_model.sampling import build_grid
+    from irm_model.storage import save_grid
+    from sim.robot import shipped_robots
+    from tests.maps import tiny_build_config
+
+    torch.set_num_threads(1)
+    text = shipped_robots()["tiago"].read_text()
+    robot_file = tmp_path / "tiago_small.toml"
+    text = re.sub(r"\ntrain_data_scale = .*", "", text)
+    robot_file.write_text(text.replace("\n[irm]\n", "\n[irm]\ntrain_data_scale = 0.002\n"))
+    robot = load_robot(robot_file)
+    assert robot.irm.train_data_scale == 0.002 and robot.model_hash == load_robot("tiago").model_hash
+    map_path = save_grid(
+        GridMap.from_build(build_grid(tiny_build_config(100_000), robot), robot.model_hash),
+        tmp_path / "m.npz",
+    )
+    common = ["irm", "train", "--robot", str(robot_file), "--map", str(map_path), "--epochs", "1"]
+    common += ["--calib-ik-pairs", "0", "--no-progress", "--json"]
+    default = DatasetConfig()
+    for flags, scale in (([], 0.002), (["--data-scale", "0.001"], 0.001)):
+        assert main([*common, *flags, "--out", str(tmp_path / f"w{scale}.safetensors")]) == 0
+        counts = json.loads(capsys.readouterr().out)["dataset"]["config"]
+        assert counts["n_voxel"] == int(scale * default.n_voxel) and counts["n_far"] == int(
+            scale * default.n_far
+        )

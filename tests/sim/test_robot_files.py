@@ -219,6 +219,10 @@ BAD_FILES = {
         lambda t: t + "\n[irm]\nerode_orientation = 7\n",
         r"irm\.erode_orientation must be an integer 0 \(off\) to 6",
     ),
+    "training data scale of 0": (
+        lambda t: t + "\n[irm]\ntrain_data_scale = 0\n",
+        r"irm\.train_data_scale must be in \(0, 100\]",
+    ),
     "negative orientation bin": (
         lambda t: t + "\n[irm]\nangle_res_rad = -0.1\n",
         r"irm\.angle_res_rad must be in \(0, π/2\] rad",
