@@ -285,7 +285,7 @@ def erode_orientation(
     Why: a voxel is reachable when one sample fell in it, so where the reachable set's orientation boundary
     cuts a voxel (≈ π/n wide) a query in its unreached part is called reachable. An arm with a narrow
     wrist (the Tiago's) has a thin reachable set in orientation, most of whose voxels such a boundary cuts:
-    IK reached 84-88 % of its default map's reachable poses, against the 95 % asked. The (r, z) extent
+    IK reached 81-88 % of its default map's reachable poses, against the 95 % asked. The (r, z) extent
     resolves the same problem in position. A neighbour is the voxel's centre orientation turned by
     ±`step_bins` orientation bins about each of its body axes, binned again, at the same (r, z) and
     azimuth; a voxel whose neighbours are all reachable (6 of 6) lies inside the set, and one bin of its
