@@ -238,11 +238,15 @@ def parse_scenario(data: dict, source: str = "<data>", robot: Robot | None = Non
         if not isinstance(own["start"], dict):
             raise ScenarioError(f"{where} [robots.{robot.name}.start] must be a table (base, q, ik)")
         start, start_where = own["start"], f"{where} [robots.{robot.name}.start]"
-    elif robots and len(start.get("q", ())) != robot.n_joints:
+    elif isinstance(start.get("q"), list) and len(start["q"]) != robot.n_joints:
+        given = (
+            f"this scenario gives starts for: {', '.join(sorted(robots))}"
+            if robots
+            else "it gives none other"
+        )
         raise ScenarioError(
-            f"{where}: [start] is for a {len(start.get('q', ()))}-joint arm and robot {robot.name} has "
-            f"{robot.n_joints}; this scenario gives starts for: {', '.join(sorted(robots))} "
-            f"(add [robots.{robot.name}.start])"
+            f"{where}: [start] is for a {len(start['q'])}-joint arm and robot {robot.name} has "
+            f"{robot.n_joints}; {given} (add [robots.{robot.name}.start])"
         )
     base = _vec(start, "base", 3, start_where)
     q_seed = _vec(start, "q", robot.n_joints, start_where)

@@ -29,16 +29,13 @@ def bench_robot(args: argparse.Namespace) -> Robot:
 
 def bench_scenario(name: str, robot: Robot) -> object:
     """The scenario `name` loaded for `robot`; a scenario without a start for it (or one it cannot reach) is a
-    ServicesError naming both, not a traceback."""
+    ServicesError naming both flags, not a traceback (the scenario's own error names the start table)."""
     from sim.scenario import load_scenario
 
     try:
         return load_scenario(name, robot)
     except SimError as exc:
-        raise ServicesError(
-            f"--scenario {name} with --robot {robot.name}: {exc} (a scenario gives a robot its own start in "
-            f"[robots.{robot.name}.start]; see sim/scenario.py)"
-        ) from None
+        raise ServicesError(f"--scenario {name} with --robot {robot.name}: {exc}") from None
 
 
 def bench_irm_files(args: argparse.Namespace, robot: Robot) -> tuple[Path | None, Path | None]:
