@@ -1,5 +1,6 @@
 """The base pose estimator of the `localization` component: an extended Kalman filter on wheel odometry and
-localization fixes (what a real robot's stack runs, e.g. robot_localization's EKF), pure numpy.
+localization fixes (what a real robot's stack runs, e.g. robot_localization's EKF): numpy, its 1 kHz
+predict compiled (sim.tick_kernels.ekf_predict, the same floats as the numpy code).
 
 State (world frame): x [m], y [m], yaw [rad], and with `estimate_slip` the skid-steer's slip as three
 more: k_v (forward speed / the wheels' forward speed), k_w (yaw rate / the wheels' yaw rate) and x_icr [m]
@@ -31,6 +32,7 @@ from typing import NamedTuple
 import numpy as np
 
 from sim.errors import SimError
+from sim.tick_kernels import EKF_NOISE_FIELDS, ekf_predict
 
 
 class KalmanParams(NamedTuple):
@@ -59,7 +61,7 @@ class BaseKalman:
         self.n = 6 if params.estimate_slip else 3
         self.x = np.zeros(self.n)
         self.P = np.zeros((self.n, self.n))
-        self._eye, self._eye3 = np.eye(self.n), np.eye(3)  # predict's F and R start from copies of these
+        self._noise = np.array([getattr(params, f) for f in EKF_NOISE_FIELDS], dtype=np.float64)
 
     def reset(self, pose: np.ndarray) -> None:
         """The estimate at `pose` (x m, y m, yaw rad) with the start's uncertainty; the nominal slip."""
@@ -82,33 +84,7 @@ class BaseKalman:
 
     def predict(self, ds_m: float, dtheta_rad: float) -> None:
         """One tick of odometry: the wheels' forward distance ds [m] and yaw increment dθ [rad]."""
-        p = self.params
-        x = self.x.tolist()  # plain floats: each numpy scalar op costs ~0.1 µs
-        kv, kw, xi = (x[3], x[4], x[5]) if self.n == 6 else (1.0, 1.0, 0.0)
-        c, s = math.cos(x[2]), math.sin(x[2])
-        fwd, dl = kv * ds_m, -xi * kw * dtheta_rad  # base frame: forward and sideways [m]
-        F = self._eye.copy()  # (n, n)
-        F[0, 2], F[1, 2] = -fwd * s - dl * c, fwd * c - dl * s
-        x[0] += fwd * c - dl * s
-        x[1] += fwd * s + dl * c
-        x[2] += kw * dtheta_rad
-        self.x = np.array(x)
-        ads, adt = abs(ds_m), abs(dtheta_rad)
-        R = self._eye3.copy()
-        R[0, 0], R[0, 1], R[1, 0], R[1, 1] = c, -s, s, c
-        q_base = np.zeros((3, 3))  # the diagonal below, without np.diag's list round trip
-        q_base[0, 0], q_base[1, 1] = p.long_var_m2_per_m * ads, p.lat_var_m2_per_m * ads
-        q_base[2, 2] = p.yaw_var_rad2_per_rad * adt + p.yaw_var_rad2_per_m * ads
-        Q = np.zeros((self.n, self.n))
-        Q[:3, :3] = R @ q_base @ R.T
-        if self.n == 6:
-            F[0, 3], F[1, 3] = ds_m * c, ds_m * s  # ∂/∂k_v
-            F[0, 4], F[1, 4], F[2, 4] = xi * dtheta_rad * s, -xi * dtheta_rad * c, dtheta_rad  # ∂/∂k_w
-            F[0, 5], F[1, 5] = kw * dtheta_rad * s, -kw * dtheta_rad * c  # ∂/∂x_icr
-            Q[3, 3] = p.speed_scale_var_per_m * ads
-            Q[4, 4] = p.yaw_rate_scale_var_per_rad * adt
-            Q[5, 5] = p.icr_x_var_m2_per_rad * adt
-        self.P = F @ self.P @ F.T + Q
+        ekf_predict(self.x, self.P, self._noise, ds_m, dtheta_rad)  # in place, compiled: numpy's floats
 
     def update(self, fix: np.ndarray, std_xy_m: float, std_yaw_rad: float) -> None:
         """Fuse one fix (x m, y m, yaw rad) of 1σ noise std_xy_m per axis and std_yaw_rad."""

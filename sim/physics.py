@@ -75,6 +75,7 @@ from sim.model import (
 )
 from sim.robot import Robot, load_robot
 from sim.sensing import SensedState, Sensing, TrueBase
+from sim.tick_kernels import TORQUE_NONFINITE, TORQUE_OK, torque_status
 
 log = logging.getLogger(__name__)
 
@@ -266,10 +267,15 @@ class SimCore:
         self._vadr_base, self._vadr_arm = (index_slice(a) for a in dof_index(self.model, self.robot))
         self._yaw_adr = int(qpos_index(self.model, self.robot)[0][2])
         self._site = self.model.site(EE_SITE).id
+        # MuJoCo's arrays, looked up once (each `data.x` makes a new numpy view): the same memory for the
+        # data's life (mj_resetData and mj_setState write into it)
+        d = self.data
+        self._qpos, self._qvel, self._ctrl, self._qfrc_applied = d.qpos, d.qvel, d.ctrl, d.qfrc_applied
+        self._ee_xpos, self._ee_xmat = d.site_xpos[self._site], d.site_xmat[self._site]
         names = [self.model.actuator(i).name for i in range(self.model.nu)]
         self._act_arm = index_slice(np.array([names.index(f"tau_{j.name}") for j in self.robot.joints]))
         self._act_base = [names.index(f"vel_{n}") for n in ("base_x", "base_y", "base_yaw")]
-        self._tau_max = self.robot.tau_max
+        self._tau_max = np.asarray(self.robot.tau_max, dtype=np.float64)
         self._n_joints = self.robot.n_joints
         # the watchdogs' limits [ticks], read every tick (the config is frozen)
         self._arm_timeout_ticks = self.config.arm_timeout_ticks
@@ -291,6 +297,7 @@ class SimCore:
         if self.profile.friction.enabled:
             p1, p2, p3 = (np.array(v, dtype=float) for v in (fr.phi1, fr.phi2, fr.phi3))
             self._friction = (p1, -p2, p3, p1 / (1.0 + np.exp(-p2 * p3)))  # -φ2 once: step's (-φ2) · (q̇ + φ3)
+            self._friction_buf = np.empty(len(p1))
         bd = self.profile.base
         self._base_dyn = bd if bd.enabled else None
         if bd.enabled:
@@ -461,9 +468,9 @@ class SimCore:
         if t.shape != (self._n_joints,):
             self.counters.torque_rejected += 1
             return False
-        a = np.abs(t)
-        if not (a <= self._tau_max).all():  # one test for the usual torque: finite and within the limits
-            if not a.max() < math.inf:  # NaN or inf (NaN fails every comparison)
+        status = torque_status(t, self._tau_max)  # one pass for the usual torque: finite and within limits
+        if status != TORQUE_OK:
+            if status == TORQUE_NONFINITE:  # NaN or inf
                 self.counters.torque_rejected += 1
                 return False
             self.counters.torque_clamped += 1
@@ -590,8 +597,8 @@ class SimCore:
             dv, dw = (self._dv_max, self._dw_max) if base_holding else (b.dv_step, b.dw_step)
             b.v_mps += min(max(v_target - b.v_mps, -dv), dv)
             b.omega_radps += min(max(w_target - b.omega_radps, -dw), dw)
-        yaw = float(d.qpos[self._yaw_adr])
-        ctrl = d.ctrl
+        yaw = float(self._qpos[self._yaw_adr])
+        ctrl = self._ctrl
         ctrl[self._act_arm] = tau
         ax, ay, aw = self._act_base
         if self._omni:
@@ -623,9 +630,15 @@ class SimCore:
             ctrl[ay] = v * sy + v_lat * cy
             ctrl[aw] = w
         if self._friction is not None:  # the plant's joint friction, opposing the motion (the robot's)
+            # offset - p1 / (1 + exp(-φ2 (q̇ + φ3))), numpy's ufuncs (its exp) into one buffer
             p1, neg_p2, p3, offset = self._friction
-            qd = d.qvel[self._vadr_arm]
-            d.qfrc_applied[self._vadr_arm] = offset - p1 / (1.0 + np.exp(neg_p2 * (qd + p3)))
+            f = self._friction_buf
+            np.add(self._qvel[self._vadr_arm], p3, out=f)
+            np.multiply(neg_p2, f, out=f)
+            np.exp(f, out=f)
+            np.add(1.0, f, out=f)
+            np.divide(p1, f, out=f)
+            self._qfrc_applied[self._vadr_arm] = np.subtract(offset, f, out=f)
 
         mujoco.mj_step2(self.model, d)
         self.tick += 1
@@ -634,13 +647,13 @@ class SimCore:
         return self._state
 
     def _read_state(self, sense: bool = True) -> SimState:
-        d = self.data
-        base = d.qpos[self._qadr_base].copy()
-        bvel = d.qvel[self._vadr_base].copy()
+        qpos, qvel = self._qpos, self._qvel
+        base = qpos[self._qadr_base].copy()
+        bvel = qvel[self._vadr_base].copy()
         yaw = float(base[2])
         vx, vy, wz = bvel.tolist()
         quat = np.empty(4)
-        mujoco.mju_mat2Quat(quat, d.site_xmat[self._site])
+        mujoco.mju_mat2Quat(quat, self._ee_xmat)
         c, s = math.cos(yaw), math.sin(yaw)
         # the step's accelerations as the velocity change over it: qacc is the acceleration before the
         # implicit integration of the velocity servos' damping, ~1.3x the realized one on this base
@@ -649,7 +662,7 @@ class SimCore:
         acc_v, aw = (v_fwd - v_prev) / self._dt_s, (wz - w_prev) / self._dt_s
         acc_lat = (v_lat - lat_prev) / self._dt_s
         self._base_speeds_prev = (v_fwd, wz, v_lat)
-        q, qd = d.qpos[self._qadr_arm].copy(), d.qvel[self._vadr_arm].copy()
+        q, qd = qpos[self._qadr_arm].copy(), qvel[self._vadr_arm].copy()
         meas = None
         if self._sensing is not None and sense:
             b = self._base
@@ -666,12 +679,12 @@ class SimCore:
             q,
             qd,
             np.array(self._applied, dtype=float),
-            d.site_xpos[self._site].copy(),
+            self._ee_xpos.copy(),
             quat,
             self._arm_holding,
             self._base_holding,
             self.counters.rejected_total,
-            int(d.ncon),  # the floor collides with nothing, so every contact involves the robot
+            int(self.data.ncon),  # the floor collides with nothing, so every contact involves the robot
             acc_v,
             aw,
             v_lat,

@@ -32,6 +32,7 @@ from sim.estimator import BaseKalman, KalmanParams
 from sim.fidelity import FidelityProfile, Localization, component_rng
 from sim.kinematics import ArmKinematics
 from sim.robot import Robot
+from sim.tick_kernels import encoders_measure
 from sim.trajectory import matrix_to_quat
 
 
@@ -87,6 +88,9 @@ class Sensing:
         self._kin = ArmKinematics(robot)
         if self.encoders is not None:
             self._gain = lowpass_gain(dt_s, self.encoders.velocity_cutoff_hz)
+            enc = self.encoders
+            self._enc_params = np.array([enc.noise_std_rad, enc.resolution_rad, self._gain, dt_s])
+        self._enc_noise = np.empty(self._n)  # each tick's draws (the Generator fills it)
         self._kf: BaseKalman | None = None
         if self.localization is not None:
             self._fix_ticks = max(1, int(round(self.localization.fix_period_s / dt_s)))
@@ -113,12 +117,15 @@ class Sensing:
             self._kf.reset(self._pose)
 
     def _measure_q(self, q_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        enc = self.encoders
-        q = quantize(q_true + enc.noise_std_rad * self._enc_rng.standard_normal(self._n), enc.resolution_rad)
-        if self._q_prev is not None:
-            self._qd = self._qd + self._gain * ((q - self._q_prev) / self.dt_s - self._qd)
-        self._q_prev = q
-        return q, self._qd.copy()
+        """quantize(q_true + noise) and the low-passed differences (sim.tick_kernels.encoders_measure:
+        this module docstring's numpy, compiled), as fresh arrays; the filter's state in place."""
+        noise = self._enc_rng.standard_normal(out=self._enc_noise)  # the same draws as standard_normal(n)
+        has_prev = self._q_prev is not None
+        if not has_prev:
+            self._q_prev = np.empty(self._n)
+        q, qd = np.empty(self._n), np.empty(self._n)
+        encoders_measure(q_true, noise, self._enc_params, self._q_prev, self._qd, has_prev, q, qd)
+        return q, qd
 
     def _estimate_base_kalman(self, tick: int, truth: TrueBase, wheel_v: float, wheel_w: float) -> tuple:
         loc, dt, kf = self.localization, self.dt_s, self._kf
@@ -131,13 +138,14 @@ class Sensing:
                 fix[2] = math.remainder(fix[2], 2.0 * math.pi)
                 kf.update(fix, loc.fix_noise_xy_m, loc.fix_noise_yaw_rad)
                 self.fixes += 1
-        kv, kw, _ = kf.slip  # x_icr moves the pose only: the sideways speed stays odometry's 0
-        v, w = kv * wheel_v, kw * wheel_w
+        x = kf.x.tolist()
+        kv, kw = (x[3], x[4]) if kf.n == 6 else (1.0, 1.0)  # kf.slip; x_icr moves the pose only: the
+        v, w = kv * wheel_v, kw * wheel_w  # sideways speed stays odometry's 0
         v_prev, w_prev = self._speeds
         self._speeds = (v, w)
-        self._pose = kf.pose
+        self._pose = pose = kf.x[:3].copy()  # never changed in place: the state may share it
         acc_v, acc_w = ((v - v_prev) / dt, (w - w_prev) / dt) if tick > 0 else (0.0, 0.0)
-        return self._pose.copy(), v, w, acc_v, acc_w, 0.0, 0.0
+        return pose, v, w, acc_v, acc_w, 0.0, 0.0
 
     def _estimate_base(self, tick: int, truth: TrueBase, wheel_v: float, wheel_w: float) -> tuple:
         if self._kf is not None:
