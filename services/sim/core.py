@@ -227,53 +227,67 @@ def check_base_cmd_for(msg: pb.BaseCmd, base_kind: str, newest_tick: int, behind
 
 
 def _set_pose(T: pb.Pose, p: np.ndarray, qt: np.ndarray) -> None:
-    T.x, T.y, T.z = np.asarray(p, dtype=np.float64).tolist()
-    T.qw, T.qx, T.qy, T.qz = np.asarray(qt, dtype=np.float64).tolist()
+    T.x, T.y, T.z = p.tolist()
+    T.qw, T.qx, T.qy, T.qz = qt.tolist()
+
+
+def _set_repeated(field: object, values: list[float]) -> None:
+    """A repeated field's values replaced: a fresh message's field extended, a reused one's cleared first
+    (cheaper than slice assignment)."""
+    if len(field):
+        del field[:]
+    field.extend(values)
 
 
 def state_to_msg(state: SimState, msg: pb.RobotState, fidelity: str = "ideal") -> pb.RobotState:
     """Fill a (reused) RobotState from a SimState: the truth into `*_true`, and into the plain fields what
     the controllers read (`state.meas`, or the truth when the profile senses nothing); header.seq / wall
-    time are the publisher's."""
-    msg.header.sim_time_ns = state.sim_time_ns
-    msg.header.wall_time_ns = 0  # the publisher stamps it
+    time are the publisher's. Each field is looked up once (per tick: every lookup costs)."""
+    h = msg.header
+    h.sim_time_ns = state.sim_time_ns
+    h.wall_time_ns = 0  # the publisher stamps it
     msg.tick = state.tick
     msg.fidelity = fidelity
-    x, y, yaw = np.asarray(state.base_pose, dtype=np.float64).tolist()
+    x, y, yaw = state.base_pose.tolist()
+    v, w, v_lat = state.base_v_mps, state.base_omega_radps, state.base_v_lateral_mps
     msg.base_x_true, msg.base_y_true, msg.base_yaw_true = x, y, yaw
-    msg.base_v_true = state.base_v_mps
-    msg.base_omega_true = state.base_omega_radps
-    msg.base_v_lateral_true = state.base_v_lateral_mps
+    msg.base_v_true = v
+    msg.base_omega_true = w
+    msg.base_v_lateral_true = v_lat
     q, qd = state.q.tolist(), state.qd.tolist()
-    msg.q_true[:] = q
-    msg.qd_true[:] = qd
-    _set_pose(msg.T_world_ee_true, state.ee_pos_m, state.ee_quat_wxyz)
-    msg.tau[:] = state.tau.tolist()
+    _set_repeated(msg.q_true, q)
+    _set_repeated(msg.qd_true, qd)
+    T_true = msg.T_world_ee_true
+    _set_pose(T_true, state.ee_pos_m, state.ee_quat_wxyz)
+    _set_repeated(msg.tau, state.tau.tolist())
     m = state.meas
+    cov = msg.base_pose_cov
+    if len(cov):
+        del cov[:]
     if m is None:
         msg.base_x, msg.base_y, msg.base_yaw = x, y, yaw
-        msg.base_v = state.base_v_mps
-        msg.base_omega = state.base_omega_radps
-        msg.q[:] = q
-        msg.qd[:] = qd
-        msg.T_world_ee.CopyFrom(msg.T_world_ee_true)
+        msg.base_v = v
+        msg.base_omega = w
+        _set_repeated(msg.q, q)
+        _set_repeated(msg.qd, qd)
+        msg.T_world_ee.CopyFrom(T_true)
         msg.base_acc_v = state.base_acc_v_mps2
         msg.base_acc_omega = state.base_acc_omega_radps2
-        msg.base_v_lateral = state.base_v_lateral_mps
+        msg.base_v_lateral = v_lat
         msg.base_acc_lateral = state.base_acc_lateral_mps2
     else:
-        msg.base_x, msg.base_y, msg.base_yaw = np.asarray(m.base_pose, dtype=np.float64).tolist()
+        msg.base_x, msg.base_y, msg.base_yaw = m.base_pose.tolist()
         msg.base_v = m.base_v_mps
         msg.base_omega = m.base_omega_radps
-        msg.q[:] = m.q.tolist()
-        msg.qd[:] = m.qd.tolist()
+        _set_repeated(msg.q, m.q.tolist())
+        _set_repeated(msg.qd, m.qd.tolist())
         _set_pose(msg.T_world_ee, m.ee_pos_m, m.ee_quat_wxyz)
         msg.base_acc_v = m.base_acc_v_mps2
         msg.base_acc_omega = m.base_acc_omega_radps2
         msg.base_v_lateral = m.base_v_lateral_mps
         msg.base_acc_lateral = m.base_acc_lateral_mps2
-    cov = None if m is None else m.base_pose_cov
-    msg.base_pose_cov[:] = () if cov is None else cov.ravel().tolist()
+        if m.base_pose_cov is not None:
+            cov.extend(m.base_pose_cov.ravel().tolist())
     msg.arm_holding = state.arm_holding
     msg.base_holding = state.base_holding
     msg.rejected_commands = state.rejected_commands
