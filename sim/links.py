@@ -15,6 +15,10 @@ import numpy as np
 from sim.errors import SimError
 
 
+def _key(item: tuple[int, int, object]) -> int:
+    return item[1]
+
+
 class LateLink:
     """Whole-tick lateness of one link (see the module docstring)."""
 
@@ -42,12 +46,20 @@ class LateLink:
 
     def pop(self, tick: int) -> object | None:
         """The newest command released by `tick` (None: none new)."""
-        due = [item for item in self._queue if item[0] <= tick]
-        if not due:
+        queue = self._queue
+        if not queue:
             return None
-        self._queue = [item for item in self._queue if item[0] > tick]
-        _, key, payload = max(due, key=lambda item: item[1])
-        self.dropped += len(due) - 1
+        if len(queue) == 1:  # the usual case (a command each tick, popped each tick): no lists built
+            if queue[0][0] > tick:
+                return None
+            _, key, payload = queue.pop()
+        else:
+            due = [item for item in queue if item[0] <= tick]
+            if not due:
+                return None
+            self._queue = [item for item in queue if item[0] > tick]
+            _, key, payload = max(due, key=_key)
+            self.dropped += len(due) - 1
         if self._last_key is not None and key <= self._last_key:
             self.dropped += 1
             return None

@@ -650,7 +650,7 @@ class SimCore:
         qpos, qvel = self._qpos, self._qvel
         base = qpos[self._qadr_base].copy()
         bvel = qvel[self._vadr_base].copy()
-        yaw = float(base[2])
+        yaw = base.item(2)
         vx, vy, wz = bvel.tolist()
         quat = np.empty(4)
         mujoco.mju_mat2Quat(quat, self._ee_xmat)
@@ -659,32 +659,35 @@ class SimCore:
         # implicit integration of the velocity servos' damping, ~1.3x the realized one on this base
         v_fwd, v_lat = vx * c + vy * s, vy * c - vx * s
         v_prev, w_prev, lat_prev = self._speeds_for_acc = self._base_speeds_prev
-        acc_v, aw = (v_fwd - v_prev) / self._dt_s, (wz - w_prev) / self._dt_s
-        acc_lat = (v_lat - lat_prev) / self._dt_s
+        dt = self._dt_s
+        acc_v, aw = (v_fwd - v_prev) / dt, (wz - w_prev) / dt
+        acc_lat = (v_lat - lat_prev) / dt
         self._base_speeds_prev = (v_fwd, wz, v_lat)
         q, qd = qpos[self._qadr_arm].copy(), qvel[self._vadr_arm].copy()
         meas = None
-        if self._sensing is not None and sense:
-            b = self._base
-            wheels = (b.wheel_v, b.wheel_w) if self._base_dyn is not None else (b.v_mps, b.omega_radps)
+        tick = self.tick
+        sensing = self._sensing
+        if sensing is not None and sense:
+            b = self._base  # the wheels' speeds: behind the velocity loop's lag, or the commanded ones
+            wheel_v, wheel_w = (b.v_mps, b.omega_radps) if self._base_dyn is None else (b.wheel_v, b.wheel_w)
             truth = TrueBase(base, v_fwd, wz, acc_v, aw, v_lat, acc_lat)
-            meas = self._sensing.measure(self.tick, q, qd, truth, *wheels)
+            meas = sensing.measure(tick, q, qd, truth, wheel_v, wheel_w)
         return SimState(
-            self.tick,
-            self.tick * self._dt_ns,
+            tick,
+            tick * self._dt_ns,
             base,
             bvel,
             v_fwd,
             wz,
             q,
             qd,
-            np.array(self._applied, dtype=float),
+            self._applied.copy(),  # a float64 array of the core's (the held torque or the hold's)
             self._ee_xpos.copy(),
             quat,
             self._arm_holding,
             self._base_holding,
             self.counters.rejected_total,
-            int(self.data.ncon),  # the floor collides with nothing, so every contact involves the robot
+            self.data.ncon,  # the floor collides with nothing, so every contact involves the robot
             acc_v,
             aw,
             v_lat,

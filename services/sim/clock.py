@@ -151,6 +151,7 @@ class LockstepClock:
         self._torque = _Input("torque", arm_service)
         self._base = _Input("base_cmd", base_service)
         self._inputs = (self._torque, self._base)
+        self._streams = {"torque": self._torque, "base_cmd": self._base}  # `awaited`'s, twice a tick
         self._alive: set[str] = set()
         self._joined: set[str] = set()  # came up and not awaited since: its first answer may be slow
         self._tick: int | None = None  # the published tick whose step is to be decided; None: HOLD
@@ -171,7 +172,7 @@ class LockstepClock:
 
     def awaited(self, stream: str) -> int | None:
         """The tick whose answer is awaited on `stream` ("torque" or "base_cmd"); None: nothing awaited."""
-        return {"torque": self._torque, "base_cmd": self._base}[stream].want
+        return self._streams[stream].want
 
     def alive(self, service: str) -> bool:
         return service in self._alive
