@@ -75,7 +75,13 @@ from sim.model import (
 )
 from sim.robot import Robot, load_robot
 from sim.sensing import SensedState, Sensing, TrueBase
-from sim.tick_kernels import TORQUE_NONFINITE, TORQUE_OK, torque_status
+from sim.tick_kernels import (
+    TORQUE_NONFINITE,
+    TORQUE_OK,
+    friction_exponent,
+    friction_torque,
+    torque_status,
+)
 
 log = logging.getLogger(__name__)
 
@@ -298,6 +304,7 @@ class SimCore:
             p1, p2, p3 = (np.array(v, dtype=float) for v in (fr.phi1, fr.phi2, fr.phi3))
             self._friction = (p1, -p2, p3, p1 / (1.0 + np.exp(-p2 * p3)))  # -φ2 once: step's (-φ2) · (q̇ + φ3)
             self._friction_buf = np.empty(len(p1))
+            self._dof_arm = np.asarray(dof_index(self.model, self.robot)[1], dtype=np.int64)
         bd = self.profile.base
         self._base_dyn = bd if bd.enabled else None
         if bd.enabled:
@@ -630,15 +637,12 @@ class SimCore:
             ctrl[ay] = v * sy + v_lat * cy
             ctrl[aw] = w
         if self._friction is not None:  # the plant's joint friction, opposing the motion (the robot's)
-            # offset - p1 / (1 + exp(-φ2 (q̇ + φ3))), numpy's ufuncs (its exp) into one buffer
+            # offset - p1 / (1 + exp(-φ2 (q̇ + φ3))): compiled around numpy's exp, into one buffer
             p1, neg_p2, p3, offset = self._friction
-            f = self._friction_buf
-            np.add(self._qvel[self._vadr_arm], p3, out=f)
-            np.multiply(neg_p2, f, out=f)
+            f, dof = self._friction_buf, self._dof_arm
+            friction_exponent(self._qvel, dof, p3, neg_p2, f)
             np.exp(f, out=f)
-            np.add(1.0, f, out=f)
-            np.divide(p1, f, out=f)
-            self._qfrc_applied[self._vadr_arm] = np.subtract(offset, f, out=f)
+            friction_torque(offset, p1, f, self._qfrc_applied, dof)
 
         mujoco.mj_step2(self.model, d)
         self.tick += 1

@@ -209,8 +209,9 @@ class Sensing:
         }
 
     def set_state(self, s: dict) -> None:
-        self._q_prev = None if s["q_prev"] is None else np.array(s["q_prev"])
-        self._qd, self._pose = np.array(s["qd"]), np.array(s["pose"])
+        # float64 buffers: the encoders' kernel updates them in place
+        self._q_prev = None if s["q_prev"] is None else np.array(s["q_prev"], dtype=np.float64)
+        self._qd, self._pose = np.array(s["qd"], dtype=np.float64), np.array(s["pose"])
         self._speeds = tuple(s["speeds"])
         self.fixes = int(s["fixes"])
         self._enc_rng.bit_generator.state = s["enc_rng"]

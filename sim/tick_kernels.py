@@ -143,3 +143,22 @@ def torque_status(tau: np.ndarray, tau_max: np.ndarray) -> int:
                 return TORQUE_NONFINITE
             status = TORQUE_CLAMP
     return status
+
+
+@njit(cache=True)
+def friction_exponent(
+    qvel: np.ndarray, dof: np.ndarray, p3: np.ndarray, neg_p2: np.ndarray, out: np.ndarray
+) -> None:
+    """out = -φ2 (q̇ + φ3) of the arm's dofs `dof` (indices into qvel): the friction model's exponent, for
+    numpy's exp (its SIMD exp rounds otherwise than libm's, so it stays numpy's)."""
+    for i in range(out.shape[0]):
+        out[i] = neg_p2[i] * (qvel[dof[i]] + p3[i])
+
+
+@njit(cache=True)
+def friction_torque(
+    offset: np.ndarray, p1: np.ndarray, e: np.ndarray, qfrc: np.ndarray, dof: np.ndarray
+) -> None:
+    """qfrc[dof] = offset − φ1 / (1 + e), e = exp(friction_exponent): the joints' friction torque [N·m]."""
+    for i in range(e.shape[0]):
+        qfrc[dof[i]] = offset[i] - p1[i] / (1.0 + e[i])

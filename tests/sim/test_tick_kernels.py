@@ -15,6 +15,8 @@ from sim.tick_kernels import (
     TORQUE_OK,
     ekf_predict,
     encoders_measure,
+    friction_exponent,
+    friction_torque,
     matmul,
     matmul_bt,
     torque_status,
@@ -122,3 +124,20 @@ def test_torque_status() -> None:
     assert torque_status(np.array([87.5, 0.0, 0.0]), tau_max) == TORQUE_CLAMP
     assert torque_status(np.array([1e9, 0.0, np.nan]), tau_max) == TORQUE_NONFINITE
     assert torque_status(np.array([0.0, -np.inf, 0.0]), tau_max) == TORQUE_NONFINITE
+
+
+def test_friction_kernels_match_numpy() -> None:
+    """offset - φ1 / (1 + exp(-φ2 (q̇ + φ3))) on the arm's dofs, as SimCore computed it in numpy (its exp)."""
+    rng = np.random.default_rng(3)
+    p1, p2, p3 = rng.uniform(0.1, 1.5, 7), rng.uniform(5.0, 60.0, 7), rng.uniform(0.0, 0.2, 7)
+    neg_p2, offset = -p2, p1 / (1.0 + np.exp(-p2 * p3))
+    dof = np.arange(3, 10)
+    for _ in range(50):
+        qvel = rng.normal(0.0, 1.0, 12)
+        ref = offset - p1 / (1.0 + np.exp(neg_p2 * (qvel[3:10] + p3)))
+        e, qfrc = np.empty(7), np.full(12, 7.0)
+        friction_exponent(qvel, dof, p3, neg_p2, e)
+        np.exp(e, out=e)
+        friction_torque(offset, p1, e, qfrc, dof)
+        np.testing.assert_array_equal(qfrc[3:10], ref)  # elementwise IEEE operations: the same floats
+        assert (qfrc[:3] == 7.0).all() and (qfrc[10:] == 7.0).all()  # only the arm's dofs written
