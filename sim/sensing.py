@@ -192,7 +192,8 @@ class Sensing:
             base = (truth.pose.copy(), truth.v_mps, truth.omega_radps, truth.acc_v_mps2,
                     truth.acc_omega_radps2, truth.v_lateral_mps, truth.acc_lateral_mps2)  # fmt: skip
         T = self._kin.T_world_ee(q, tuple(base[0].tolist()))
-        cov = self._kf.P[:3, :3].copy() if self.localization is not None and self._kf is not None else None
+        kf = self._kf  # a Kalman filter only with localization on
+        cov = None if kf is None else kf.P[:3, :3].copy()
         return SensedState(q, qd, *base, T[:3, 3].copy(), matrix_to_quat(T[:3, :3]), cov)
 
     def state(self) -> dict:
