@@ -26,15 +26,16 @@ import numpy as np
 from scipy.linalg.lapack import dgesdd as _dgesdd
 from scipy.linalg.lapack import dposv as _dposv
 
+from sim import kinematics_jit as _jit
+from sim.kinematics_jit import _CHEAP_SLACK_SQ, _RTOL_SQ_INV, RANK_RTOL
 from sim.model import EE_SITE, build_model, dof_index, index_slice, qpos_index
 from sim.robot import Robot, load_robot
 
-RANK_RTOL = 1e-5
-"""J is singular (H = 0, ∇H = 0, no J⁺) when σ_min(J) / σ_max(J) < RANK_RTOL: J⁺ would then amplify a task
-by more than 1e5 / σ_max. Decided on the singular values, not on whether a Cholesky of J Jᵀ happens to
-fail (on a rank-5 J one CPU's LAPACK fails, another's returns H = 5e-8 and a J⁺ of 1e8)."""
-_CHEAP_SLACK_SQ = 36.0  # κ ≤ ‖J‖_F ‖J⁺‖_F ≤ 6 κ for a 6-row J: outside that band no SVD is needed
-_RTOL_SQ_INV = 1.0 / RANK_RTOL**2
+# RANK_RTOL: J is singular (H = 0, ∇H = 0, no J⁺) when σ_min(J) / σ_max(J) < RANK_RTOL (1e-5): J⁺ would then
+# amplify a task by more than 1e5 / σ_max. Decided on the singular values, not on whether a Cholesky of J Jᵀ
+# happens to fail (on a rank-5 J one CPU's LAPACK fails, another's returns H = 5e-8 and a J⁺ of 1e8).
+# _CHEAP_SLACK_SQ: κ ≤ ‖J‖_F ‖J⁺‖_F ≤ 6 κ for a 6-row J: outside that band no SVD is needed. Defined with
+# the compiled kernels (sim/kinematics_jit.py), which decide the same way.
 
 
 def is_singular(J: np.ndarray, J_pinv_T: np.ndarray) -> bool:
@@ -108,6 +109,7 @@ class ArmKinematics:
         n = self.n_joints = self.robot.n_joints
         self._T_fixed = np.stack([j.T_parent_joint for j in self.robot.joints])  # (n, 4, 4)
         self._T_link7_ee = self.robot.T_link7_ee
+        self._T_base_armbase = np.ascontiguousarray(self.robot.T_base_armbase, dtype=np.float64)
         self._Rz = np.zeros((n, 4, 4))
         self._Rz[:, 2, 2] = self._Rz[:, 3, 3] = 1.0
         self._local = np.empty((n, 4, 4))  # T_parent_joint_i · Rz(q_i)
@@ -272,8 +274,15 @@ class ArmKinematics:
     def T_world_ee(
         self, q: np.ndarray, base_xy_yaw: tuple[float, float, float] = (0.0, 0.0, 0.0)
     ) -> np.ndarray:
-        """EE pose in the world for the base at (x m, y m, yaw rad) on the ground."""
-        return T_world_base(*base_xy_yaw) @ self.robot.T_base_armbase @ self.fk(q)
+        """EE pose in the world for the base at (x m, y m, yaw rad) on the ground (the sim's sensing calls it
+        every tick: one compiled call, `fk`'s chain up to rounding)."""
+        q = np.asarray(q, dtype=np.float64)
+        if q.shape != (self.n_joints,):
+            raise ValueError(f"T_world_ee needs {self.n_joints} joint angles, got shape {q.shape}")
+        x_m, y_m, yaw_rad = base_xy_yaw
+        return _jit.world_ee_pose(
+            self._T_fixed, self._T_link7_ee, self._T_base_armbase, q, float(x_m), float(y_m), float(yaw_rad)
+        )
 
 
 class ArmDynamics:
@@ -344,11 +353,16 @@ class ArmDynamics:
 
     def torque_now(self, qdd: np.ndarray, base_qacc: np.ndarray | None = None) -> np.ndarray:
         """`torque` at the state of the last `forward`."""
+        return self.inertial_force_now(qdd, base_qacc)[self._vs_arm] + self.data.qfrc_bias[self._vs_arm]
+
+    def inertial_force_now(self, qdd: np.ndarray, base_qacc: np.ndarray | None = None) -> np.ndarray:
+        """M ν̇ (nv,) at the state of the last `forward`, ν̇ the arm's qdd and the base's base_qacc (None: 0):
+        a buffer of this instance, valid until the next call (`torque_now` adds the arm's bias to its rows)."""
         acc = self._acc
         acc[self._vs_arm] = qdd
         acc[self._vs_base] = 0.0 if base_qacc is None else base_qacc
         mujoco.mj_mulM(self.model, self.data, self._Macc, acc)
-        return self._Macc[self._vs_arm] + self.data.qfrc_bias[self._vs_arm]
+        return self._Macc
 
     def ee_kinematics(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """At the state of the last `forward`, in the world: the EE site's position (3,), orientation (3, 3)
@@ -357,3 +371,16 @@ class ArmDynamics:
         m, d = self.model, self.data
         mujoco.mj_jacSite(m, d, self._jac[0], self._jac[1], self._site)
         return d.site_xpos[self._site], d.site_xmat[self._site].reshape(3, 3), self._jac[:, :, self._vs_arm]
+
+    def ee_jacobian_now(self) -> None:
+        """`ee_kinematics` without the views: the EE site's Jacobian into the buffer of `ee_buffers`."""
+        mujoco.mj_jacSite(self.model, self.data, self._jac[0], self._jac[1], self._site)
+
+    def ee_buffers(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Where `forward` and `ee_jacobian_now` leave the EE site's world pose and Jacobian, for compiled
+        code to read in place: position (3,), orientation (9,, row-major), the full Jacobian (2, 3, nv) of
+        linear and angular rows, and the arm's dof indices (n,) into its last axis. Views, valid for this
+        instance's life."""
+        d = self.data
+        arm_dofs = np.asarray(self._vadr_arm, dtype=np.intp)
+        return d.site_xpos[self._site], d.site_xmat[self._site], self._jac, arm_dofs
