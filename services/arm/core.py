@@ -50,9 +50,10 @@ import mujoco
 import numpy as np
 
 from schemas import irmpc_pb2 as pb
+from services.arm import law_jit as law
 from services.errors import ServicesError
 from sim.fidelity import ArmCompensation
-from sim.kinematics import ArmDynamics, ArmKinematics
+from sim.kinematics import ArmDynamics, ArmKinematics, is_singular
 from sim.model import dof_index, index_slice
 from sim.robot import Robot, load_robot
 from sim.trajectory import Trajectory, TrajectorySample, quat_to_matrix, shepperd_wxyz
@@ -312,20 +313,32 @@ class MomentumObserver:
         """r (n,) [N·m], clipped to ±max_nm, at the state of time t_s [s]: M_arm (n, nv) the arm's rows of
         M, nu (nv,) the full velocity, c_arm (n,) the arm's bias, tau_applied (n,) the torque applied over
         the step that led here (None: not known, the observer starts again)."""
-        p = M_arm @ nu
         dt = None if self._t_s is None else t_s - self._t_s
-        if tau_applied is None or dt is None or not 0 < dt <= self.MAX_GAP_S:
-            self._s = p.copy()  # start again: r = 0 here
-            self.residual = np.zeros(self.n_joints)
-        else:
-            # Δs = (τ - c̄ + r) dt + ΔM ν̄: the change of M over the step carries Ṁ ν dt
-            self._s += (tau_applied - 0.5 * (c_arm + self._c) + self.residual) * dt
-            self._s += (M_arm - self._M) @ (0.5 * (nu + self._nu))
-            self.residual = self.gain_per_s * (p - self._s)
-        self._t_s = t_s
-        self._M, self._nu, self._c = M_arm.copy(), nu.copy(), c_arm.copy()
-        # np.clip's values, without its Python-level dispatch (~10 us a tick)
-        return np.minimum(np.maximum(self.residual, -self.max_nm), self.max_nm)
+        restart = tau_applied is None or dt is None or not 0 < dt <= self.MAX_GAP_S
+        if self._M is None:  # the last state's M, ν, c: kept in place from here on
+            self._M, self._nu, self._c = np.empty_like(M_arm), np.empty_like(nu), np.empty_like(c_arm)
+        out, residual = np.empty(self.n_joints), np.empty(self.n_joints)  # fresh: a caller may keep the last
+        # p = (M ν)_arm; Δs = (τ - c̄ + r) dt + ΔM ν̄ (the change of M over the step carries Ṁ ν dt), r =
+        # K_O (p - s), or a start again (s = p, r = 0); out = clip(r, ±max_nm): compiled (law_jit.py)
+        law.momentum_update(
+            np.asarray(M_arm, dtype=np.float64),
+            np.asarray(nu, dtype=np.float64),
+            np.asarray(c_arm, dtype=np.float64),
+            self._s if restart else np.asarray(tau_applied, dtype=np.float64),  # (unused on a restart)
+            0.0 if restart else dt,
+            restart,
+            self.gain_per_s,
+            self.max_nm,
+            self._M,
+            self._nu,
+            self._c,
+            self._s,
+            self.residual,
+            residual,
+            out,
+        )
+        self._t_s, self.residual = t_s, residual
+        return out
 
 
 class ArmController:
@@ -392,6 +405,20 @@ class ArmController:
         self._base_qacc = np.zeros(3)
         self._quat_key: list | None = None  # the last reference quaternion and its matrix (cache)
         self._R_world_d_cache = np.eye(3)
+        # the compiled law's inputs (services/arm/law_jit.py): gains, limits, MuJoCo's buffers, work arrays
+        n = self.n_joints
+        self._gains_jit = np.zeros(law.N_GAINS)
+        self._gains_jit[
+            [law.G_KP_POS, law.G_KP_ROT, law.G_KD_POS, law.G_KD_ROT, law.G_BETA, law.G_K_POSTURE]
+        ] = (g.kp_pos, g.kp_rot, g.kd_pos, g.kd_rot, g.beta, g.k_posture)
+        self._limits_jit = np.ascontiguousarray(
+            np.vstack([self._lim_lo, self._lim_hi, np.broadcast_to(self._limit_gain, (n,))]), dtype=np.float64
+        )
+        self._p_ee, self._R_ee, self._jac, self._arm_dofs = self.dyn.ee_buffers()
+        self._bias = self.dyn.data.qfrc_bias
+        self._qdd, self._task, self._null = np.zeros(n), np.zeros(6), np.zeros(n)
+        self._pinv_T = np.zeros((6, n), order="F")  # (J Jᵀ)⁻¹ J as LAPACK leaves it
+        self._no_posture = np.zeros(n)
         self.compensation = compensation if compensation is not None else ArmCompensation()
         self.observer: MomentumObserver | None = None
         if self.compensation.enabled:
@@ -571,51 +598,67 @@ class ArmController:
         bq[0], bq[1], bq[2] = v_b * c - u_b * s, v_b * s + u_b * c, w_b
         dyn = self.dyn
         dyn.forward(q, qd, base_pose, bq)
-        p_world_ee, R_world_ee, J_world = dyn.ee_kinematics()
-        # The law of the module docstring in world coordinates: it is R_world_A times the A-frame one (the
-        # gains act per 3-D block, isotropically), so q̈ and the torque are the same without rotating into A.
-        J = J_world.reshape(6, n)  # arm columns (a view of MuJoCo's buffer: valid this tick)
-        _, jdot_qd, H, grad_H, J_pinv = self.kin.differential(J, qd)
+        dyn.ee_jacobian_now()
+        # Steps 2-3 in world coordinates (compiled, services/arm/law_jit.py): they are R_world_A times the
+        # A-frame ones (the gains act per 3-D block, isotropically), so q̈ and the torque are the same without
+        # rotating into A. The Hessian, J̇q̇, H and ∇H come from J's columns; the one Cholesky factor of J Jᵀ
+        # that gives H also gives J⁺ (undamped).
         (px, py, pz), quat_d = smp[0], smp[1]
-        ex, ey, ez = p_world_ee.tolist()
-        dx, dy, dz = px - ex, py - ey, pz - ez
-        rx, ry, rz = _rotation_vector((self._R_world_d(quat_d) @ R_world_ee.T).tolist())  # of R_d Rᵀ
-        e = np.array([dx, dy, dz, rx, ry, rz])
-        xd_d, xdd_d = np.array(rel[3:9]), np.array(rel[9:15])  # (v_d, ω_d), (a_d, α_d)
-        xdd_ref = xdd_d + self._kd * (xd_d - J @ qd) + self._kp * e
-
-        if self.redundant:
-            alpha = 0.0 if (q_posture is not None and self.nullspace == "posture") else g.alpha
-            null = self.joint_limit_push(q) - g.beta * qd
-            if alpha != 0.0:
-                null += alpha * grad_H
-            if q_posture is not None:
-                null += g.k_posture * (q_posture - q)
+        posture = q_posture is not None
+        alpha = 0.0 if (posture and self.nullspace == "posture") else g.alpha
+        law_args = (
+            self._jac,
+            self._arm_dofs,
+            self._p_ee,
+            self._R_ee,
+            q,
+            qd,
+            rel,
+            px,
+            py,
+            pz,
+            self._R_world_d(quat_d),
+            self._gains_jit,
+            self._limits_jit,
+            alpha,
+            q_posture if posture else self._no_posture,
+            posture,
+            self.redundant,
+        )
+        answer, H, dx, dy, dz, rx, ry, rz = law.task_space_qdd(
+            *law_args, law.DECIDE, self._qdd, self._task, self._null, self._pinv_T
+        )
+        if answer == law.RANK_UNDECIDED:  # J's conditioning is in the band only its singular values decide
+            rank = law.SINGULAR if is_singular(self._J_arm(), self._pinv_T) else law.FULL_RANK
+            answer, H, dx, dy, dz, rx, ry, rz = law.task_space_qdd(
+                *law_args, rank, self._qdd, self._task, self._null, self._pinv_T
+            )
+        # q̈ = J⁺ (ẍ_ref - J̇q̇) + N null with N = I - J⁺J, as null + J⁺ task, task = ẍ_ref - J̇q̇ - J null
+        if answer == law.FULL_RANK and not H < g.singular_manip:
+            qdd = self._qdd  # the kinematics' own (J Jᵀ)⁻¹: no second factorization
         else:
-            null = np.zeros(n)
-        # q̈ = J⁺ (ẍ_ref - J̇q̇) + N null with N = I - J⁺J, as null + J⁺ (ẍ_ref - J̇q̇ - J null): one product
-        task = xdd_ref - jdot_qd - J @ null
-        if J_pinv is not None and not H < g.singular_manip:
-            qdd = null + J_pinv @ task  # the kinematics' own (J Jᵀ)⁻¹: no second factorization
-        else:
+            J = self._J_arm()
             A = J @ J.T
             if H < g.singular_manip:  # damped least squares near singularities
                 A += (g.damping_max**2) * (1.0 - (H / g.singular_manip) ** 2) * self._eye6
-            qdd = null + J.T @ np.linalg.solve(A, task)
+            qdd = self._null + J.T @ np.linalg.solve(A, self._task)
 
         # the base's world acceleration (x, y, yaw): M_arm,base · it joins M q̈ + c in one product
         ba = self._base_qacc
         a_fwd, a_side = acc[0] - w_b * u_b, ud_b + w_b * v_b  # base-frame acceleration of the origin
         ba[0], ba[1], ba[2] = a_fwd * c - a_side * s, a_fwd * s + a_side * c, acc[1]
-        tau = dyn.torque_now(qdd, ba)
-        if self.observer is not None:
-            tau = tau - self._disturbance(meas)
-        clamped = bool((np.abs(tau) > self._tau_max).any())
-        if clamped:
-            tau = np.clip(tau, -self._tau_max, self._tau_max)
+        Macc = dyn.inertial_force_now(qdd, ba)
+        observed = self.observer is not None
+        r = self._disturbance(meas) if observed else self._no_posture
+        tau = np.empty(n)
+        clamped = law.finish_torque(Macc, self._bias, self._arm_dofs, r, observed, self._tau_max, tau)
         pos_err = math.sqrt(dx * dx + dy * dy + dz * dz)
         rot_err = math.sqrt(rx * rx + ry * ry + rz * rz)
         return ArmCommand(tau, np.array(smp[0]), np.array(smp[1]), H, pos_err, rot_err, clamped)
+
+    def _J_arm(self) -> np.ndarray:
+        """The arm's columns of the EE site's world Jacobian (6, n) at the last `dyn.forward` (a view)."""
+        return self._jac[:, :, self._arm_dofs].reshape(6, self.n_joints)
 
     def _disturbance(self, meas: ArmMeasurement) -> np.ndarray:
         """The observer's clipped estimate (n,) [N·m] at the state of the last `dyn.forward` (this tick's)."""
