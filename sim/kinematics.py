@@ -302,6 +302,12 @@ class ArmDynamics:
         # slices where the addresses are contiguous (they are in the robot's model): cheaper than fancy indexing
         self._qs_base, self._qs_arm = index_slice(self._qadr_base), index_slice(self._qadr_arm)
         self._vs_base, self._vs_arm = index_slice(self._vadr_base), index_slice(self._vadr_arm)
+        # where forward writes the state: views of qpos / qvel made once where the addresses are contiguous
+        # (MjData's attributes build a new array on each access), else the arrays and the indices
+        self._qpos_arm, self._qs_arm_in = self._state_view(self.data.qpos, self._qs_arm)
+        self._qvel_arm, self._vs_arm_in = self._state_view(self.data.qvel, self._vs_arm)
+        self._qpos_base, self._qs_base_in = self._state_view(self.data.qpos, self._qs_base)
+        self._qvel_base, self._vs_base_in = self._state_view(self.data.qvel, self._vs_base)
         self._M = np.zeros((self.model.nv, self.model.nv))
         self._arm_ix = np.ix_(self._vadr_arm, self._vadr_arm)
         self._site = self.model.site(EE_SITE).id
@@ -309,16 +315,22 @@ class ArmDynamics:
         self._acc = np.zeros(self.model.nv)
         self._Macc = np.zeros(self.model.nv)
 
+    @staticmethod
+    def _state_view(buf: np.ndarray, index: slice | np.ndarray) -> tuple[np.ndarray, slice | np.ndarray]:
+        """(array, index) with array[index] the entries of buf at `index`: buf[index] itself, all of it, for
+        a slice (a view)."""
+        return (buf[index], slice(None)) if isinstance(index, slice) else (buf, index)
+
     def forward(
         self, q: np.ndarray, qd: np.ndarray, base_qpos: np.ndarray | None, base_qvel: np.ndarray | None
     ) -> None:
         """Kinematics, composite inertia (qM) and bias forces (qfrc_bias) at the state; `ee_kinematics` and
         `torque_now` read them."""
         m, d = self.model, self.data
-        d.qpos[self._qs_arm] = q
-        d.qvel[self._vs_arm] = qd
-        d.qpos[self._qs_base] = 0.0 if base_qpos is None else base_qpos
-        d.qvel[self._vs_base] = 0.0 if base_qvel is None else base_qvel
+        self._qpos_arm[self._qs_arm_in] = q
+        self._qvel_arm[self._vs_arm_in] = qd
+        self._qpos_base[self._qs_base_in] = 0.0 if base_qpos is None else base_qpos
+        self._qvel_base[self._vs_base_in] = 0.0 if base_qvel is None else base_qvel
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
         mujoco.mj_crb(m, d)

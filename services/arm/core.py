@@ -313,20 +313,39 @@ class MomentumObserver:
         """r (n,) [N·m], clipped to ±max_nm, at the state of time t_s [s]: M_arm (n, nv) the arm's rows of
         M, nu (nv,) the full velocity, c_arm (n,) the arm's bias, tau_applied (n,) the torque applied over
         the step that led here (None: not known, the observer starts again)."""
+        return self._update(
+            t_s,
+            np.asarray(M_arm, dtype=np.float64),
+            np.asarray(nu, dtype=np.float64),
+            np.asarray(c_arm, dtype=np.float64),
+            None if tau_applied is None else np.asarray(tau_applied, dtype=np.float64),
+        )
+
+    def _update(
+        self,
+        t_s: float,
+        M_arm: np.ndarray,
+        nu: np.ndarray,
+        c_arm: np.ndarray,
+        tau_applied: np.ndarray | None,
+        finite_tau_only: bool = False,
+    ) -> np.ndarray:
+        """`update` of float64 arrays; `finite_tau_only`: a tau_applied with a NaN or inf counts as not
+        reported (the observer starts again), as the controller's measurements need."""
         dt = None if self._t_s is None else t_s - self._t_s
         restart = tau_applied is None or dt is None or not 0 < dt <= self.MAX_GAP_S
         if self._M is None:  # the last state's M, ν, c: kept in place from here on
             self._M, self._nu, self._c = np.empty_like(M_arm), np.empty_like(nu), np.empty_like(c_arm)
-        out, residual = np.empty(self.n_joints), np.empty(self.n_joints)  # fresh: a caller may keep the last
         # p = (M ν)_arm; Δs = (τ - c̄ + r) dt + ΔM ν̄ (the change of M over the step carries Ṁ ν dt), r =
-        # K_O (p - s), or a start again (s = p, r = 0); out = clip(r, ±max_nm): compiled (law_jit.py)
-        law.momentum_update(
-            np.asarray(M_arm, dtype=np.float64),
-            np.asarray(nu, dtype=np.float64),
-            np.asarray(c_arm, dtype=np.float64),
-            self._s if restart else np.asarray(tau_applied, dtype=np.float64),  # (unused on a restart)
+        # K_O (p - s), or a start again (s = p, r = 0); the clipped r: compiled (law_jit.py)
+        self.residual, out = law.momentum_update(
+            M_arm,
+            nu,
+            c_arm,
+            self._s if restart else tau_applied,  # (unused on a restart)
             0.0 if restart else dt,
             restart,
+            finite_tau_only,
             self.gain_per_s,
             self.max_nm,
             self._M,
@@ -334,10 +353,8 @@ class MomentumObserver:
             self._c,
             self._s,
             self.residual,
-            residual,
-            out,
         )
-        self._t_s, self.residual = t_s, residual
+        self._t_s = t_s
         return out
 
 
@@ -400,6 +417,7 @@ class ArmController:
         # the mount is usually unrotated: R_A_world is then Rz(yaw)ᵀ, no matmul needed
         self._R_A_base = None if np.array_equal(self._R_base_A, np.eye(3)) else self._R_base_A.T.copy()
         self._t_base_A = [float(v) for v in self._T_base_A[:3, 3]]
+        self._t_base_A_tuple = tuple(self._t_base_A)
         self._limit_gain = self.gains.k_limit / (self._margin * self._margin)
         self._base_qvel = np.zeros(3)
         self._base_qacc = np.zeros(3)
@@ -407,16 +425,23 @@ class ArmController:
         self._R_world_d_cache = np.eye(3)
         # the compiled law's inputs (services/arm/law_jit.py): gains, limits, MuJoCo's buffers, work arrays
         n = self.n_joints
-        self._gains_jit = np.zeros(law.N_GAINS)
-        self._gains_jit[
-            [law.G_KP_POS, law.G_KP_ROT, law.G_KD_POS, law.G_KD_ROT, law.G_BETA, law.G_K_POSTURE]
-        ] = (g.kp_pos, g.kp_rot, g.kd_pos, g.kd_rot, g.beta, g.k_posture)
-        self._limits_jit = np.ascontiguousarray(
-            np.vstack([self._lim_lo, self._lim_hi, np.broadcast_to(self._limit_gain, (n,))]), dtype=np.float64
+        self._params_jit = np.zeros((4, max(n, 6)))
+        self._params_jit[law.P_LO, :n], self._params_jit[law.P_HI, :n] = self._lim_lo, self._lim_hi
+        self._params_jit[law.P_GAIN, :n] = self._limit_gain
+        gains_row = self._params_jit[law.P_GAINS]
+        gains_row[[law.G_KP_POS, law.G_KP_ROT, law.G_KD_POS, law.G_KD_ROT, law.G_BETA, law.G_K_POSTURE]] = (
+            g.kp_pos,
+            g.kp_rot,
+            g.kd_pos,
+            g.kd_rot,
+            g.beta,
+            g.k_posture,
         )
         self._p_ee, self._R_ee, self._jac, self._arm_dofs = self.dyn.ee_buffers()
         self._bias = self.dyn.data.qfrc_bias
-        self._qdd, self._task, self._null = np.zeros(n), np.zeros(6), np.zeros(n)
+        self._work = np.zeros((3, max(n, 6)))  # q̈, the null-space pull, the task (law.W_*)
+        self._qdd, self._null = self._work[law.W_QDD, :n], self._work[law.W_NULL, :n]
+        self._task = self._work[law.W_TASK, :6]
         self._pinv_T = np.zeros((6, n), order="F")  # (J Jᵀ)⁻¹ J as LAPACK leaves it
         self._no_posture = np.zeros(n)
         self.compensation = compensation if compensation is not None else ArmCompensation()
@@ -426,6 +451,9 @@ class ArmController:
             self.observer = MomentumObserver(c.observer_gain_per_s, c.observer_max_nm, self.n_joints)
             self._M_full = np.zeros((self.dyn.model.nv, self.dyn.model.nv))
             self._vs_arm = index_slice(dof_index(self.dyn.model, self.robot)[1])
+            # the arm's rows of M (a view mj_fullM fills in place, where the arm's dofs are contiguous)
+            self._M_arm = self._M_full[self._vs_arm] if isinstance(self._vs_arm, slice) else None
+            self._qvel = self.dyn.data.qvel
         self.reset()
 
     def reset(self) -> None:
@@ -574,7 +602,7 @@ class ArmController:
             checksum = math.nan
         else:
             x_b, y_b, yaw_b = base_pose.tolist()
-            checksum = float((q + qd).sum()) + x_b + y_b + yaw_b + v_b + w_b  # nan/inf if any entry is
+            checksum = law.state_checksum(q, qd) + x_b + y_b + yaw_b + v_b + w_b  # nan/inf if any entry is
         if not math.isfinite(checksum):
             raise ArmControllerError(
                 f"state needs {n} q, {n} qd, 3 base pose values, all finite; got q={q.tolist()}, "
@@ -585,12 +613,13 @@ class ArmController:
         acc = self.base_acceleration(meas.sim_time_ns * 1e-9, v_b, w_b)  # keeps the estimate current
         if meas.base_acc is not None and math.isfinite(meas.base_acc[0] + meas.base_acc[1]):
             acc = (float(meas.base_acc[0]), float(meas.base_acc[1]))
-        u_b, ud_b = meas.base_lateral
+        u_b, ud_b = (float(v) for v in meas.base_lateral)
         if not math.isfinite(u_b + ud_b):
             u_b = ud_b = 0.0
-        rel, smp = self._relative_reference(
-            t_s, x_b, y_b, yaw_b, v_b, w_b, acc[0], acc[1], u_b, ud_b, hold=hold
-        )
+        smp = self.trajectory.sample_lists(t_s)
+        if hold:  # a paused task: the pose at t_s, at rest
+            smp = (smp[0], smp[1], [0.0] * 3, [0.0] * 3, [0.0] * 3, [0.0] * 3)
+        (px, py, pz), quat_d, (vx, vy, vz), (ox, oy, oz), (ax, ay, az), (alx, aly, alz) = smp
 
         # MuJoCo on the controller's model: M, the bias, and the EE pose and Jacobian (world) in one pass
         c, s = math.cos(yaw_b), math.sin(yaw_b)
@@ -603,7 +632,6 @@ class ArmController:
         # A-frame ones (the gains act per 3-D block, isotropically), so q̈ and the torque are the same without
         # rotating into A. The Hessian, J̇q̇, H and ∇H come from J's columns; the one Cholesky factor of J Jᵀ
         # that gives H also gives J⁺ (undamped).
-        (px, py, pz), quat_d = smp[0], smp[1]
         posture = q_posture is not None
         alpha = 0.0 if (posture and self.nullspace == "posture") else g.alpha
         law_args = (
@@ -613,26 +641,38 @@ class ArmController:
             self._R_ee,
             q,
             qd,
-            rel,
-            px,
-            py,
-            pz,
+            (
+                px,
+                py,
+                pz,
+                vx,
+                vy,
+                vz,
+                ox,
+                oy,
+                oz,
+                ax,
+                ay,
+                az,
+                alx,
+                aly,
+                alz,
+            ),  # _relative_reference's, compiled
+            (x_b, y_b, yaw_b, v_b, w_b, acc[0], acc[1], u_b, ud_b),
+            self._t_base_A_tuple,
             self._R_world_d(quat_d),
-            self._gains_jit,
-            self._limits_jit,
+            self._params_jit,
             alpha,
             q_posture if posture else self._no_posture,
             posture,
             self.redundant,
         )
         answer, H, dx, dy, dz, rx, ry, rz = law.task_space_qdd(
-            *law_args, law.DECIDE, self._qdd, self._task, self._null, self._pinv_T
+            *law_args, law.DECIDE, self._work, self._pinv_T
         )
         if answer == law.RANK_UNDECIDED:  # J's conditioning is in the band only its singular values decide
             rank = law.SINGULAR if is_singular(self._J_arm(), self._pinv_T) else law.FULL_RANK
-            answer, H, dx, dy, dz, rx, ry, rz = law.task_space_qdd(
-                *law_args, rank, self._qdd, self._task, self._null, self._pinv_T
-            )
+            answer, H, dx, dy, dz, rx, ry, rz = law.task_space_qdd(*law_args, rank, self._work, self._pinv_T)
         # q̈ = J⁺ (ẍ_ref - J̇q̇) + N null with N = I - J⁺J, as null + J⁺ task, task = ẍ_ref - J̇q̇ - J null
         if answer == law.FULL_RANK and not H < g.singular_manip:
             qdd = self._qdd  # the kinematics' own (J Jᵀ)⁻¹: no second factorization
@@ -667,10 +707,13 @@ class ArmController:
         tau = meas.tau_applied
         if tau is not None:
             tau = np.asarray(tau, dtype=np.float64)
-            if tau.shape != (self.n_joints,) or not np.isfinite(tau).all():
-                tau = None  # not reported (or malformed): the observer starts again
+            if tau.shape != (self.n_joints,):
+                tau = (
+                    None  # not reported (or malformed, or not finite: see _update): the observer starts again
+                )
+        M_arm = self._M_arm if self._M_arm is not None else self._M_full[self._vs_arm]
         c_arm = d.qfrc_bias[self._vs_arm]
-        return self.observer.update(meas.sim_time_ns * 1e-9, self._M_full[self._vs_arm], d.qvel, c_arm, tau)
+        return self.observer._update(meas.sim_time_ns * 1e-9, M_arm, self._qvel, c_arm, tau, True)
 
     def horizon(self, t_s: float, n_steps: int, dt_s: float) -> list[tuple[float, np.ndarray, np.ndarray]]:
         """The EE reference over a horizon: [(t, pos_m (3,), quat_wxyz (4,)) for t = t_s + k dt_s, k < n]."""
@@ -842,23 +885,26 @@ def measurement_from_sim(state: object) -> ArmMeasurement:
 def measurement_from_msg(msg: object, n_joints: int) -> ArmMeasurement:
     """ArmMeasurement from an irmpc.v1.RobotState message of an arm of `n_joints`; ArmControllerError if it
     is malformed."""
-    q = np.array(msg.q[:], dtype=np.float64)  # a slice is a plain list: faster than iterating the field
-    qd = np.array(msg.qd[:], dtype=np.float64)
-    if q.shape != (n_joints,) or qd.shape != (n_joints,):
-        raise ArmControllerError(
-            f"RobotState needs {n_joints} q and {n_joints} qd, got {q.size} and {qd.size}"
-        )
+    q, qd, tau = msg.q[:], msg.qd[:], msg.tau[:]  # a slice is a plain list: faster than iterating the field
+    n = n_joints
+    if len(q) != n or len(qd) != n:
+        raise ArmControllerError(f"RobotState needs {n} q and {n} qd, got {len(q)} and {len(qd)}")
+    # one array for q, q̇, the base pose (and τ): views of it (np.array's per-call cost, once)
+    with_tau = len(tau) == n
+    values = np.array(
+        q + qd + [msg.base_x, msg.base_y, msg.base_yaw] + (tau if with_tau else []), dtype=np.float64
+    )
     return ArmMeasurement(
         int(msg.tick),
         int(msg.header.sim_time_ns),
-        np.array([msg.base_x, msg.base_y, msg.base_yaw]),
+        values[2 * n : 2 * n + 3],
         float(msg.base_v),
         float(msg.base_omega),
-        q,
-        qd,
+        values[:n],
+        values[n : 2 * n],
         (float(msg.base_acc_v), float(msg.base_acc_omega)),
         (float(msg.base_v_lateral), float(msg.base_acc_lateral)),
-        np.array(msg.tau[:], dtype=np.float64) if len(msg.tau) == n_joints else None,
+        values[2 * n + 3 :] if with_tau else None,
     )
 
 

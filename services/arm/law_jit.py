@@ -16,20 +16,26 @@ from numba import njit
 
 from sim.kinematics_jit import _UPLO_U, DECIDE, FULL_RANK, RANK_UNDECIDED, SINGULAR, differential_into
 
-# the layout of `task_space_qdd`'s gains array (ArmController fills it)
-G_KP_POS, G_KP_ROT, G_KD_POS, G_KD_ROT, G_BETA, G_K_POSTURE = range(6)
-N_GAINS = 6
-# the rows of its limits array (3, n): the margins' inner edges and the push's gain per joint
-L_LO, L_HI, L_GAIN = range(3)
+# the rows of `task_space_qdd`'s params array (4, max(n, 6)), which ArmController fills: the joint-limit
+# margins' inner edges and the push's gain per joint, then the gains
+P_LO, P_HI, P_GAIN, P_GAINS = range(4)
+G_KP_POS, G_KP_ROT, G_KD_POS, G_KD_ROT, G_BETA, G_K_POSTURE = range(6)  # in row P_GAINS
+# the rows of its work array (3, max(n, 6)): q̈ (n), the null-space pull (n), the task (6)
+W_QDD, W_NULL, W_TASK = range(3)
 
 __all__ = [
     "DECIDE",
     "FULL_RANK",
     "RANK_UNDECIDED",
     "SINGULAR",
+    "W_NULL",
+    "W_QDD",
+    "W_TASK",
     "finish_torque",
     "momentum_update",
+    "relative_reference",
     "rotation_vector",
+    "state_checksum",
     "task_space_qdd",
 ]
 
@@ -65,6 +71,54 @@ def rotation_vector(
 
 
 @njit(cache=True)
+def state_checksum(q: np.ndarray, qd: np.ndarray) -> float:
+    """float((q + qd).sum()): numpy's sum of so few entries runs left to right, so does this one."""
+    s = 0.0
+    for i in range(q.shape[0]):
+        s += q[i] + qd[i]
+    return s
+
+
+@njit(cache=True)
+def relative_reference(
+    smp: tuple, base: tuple, t_base_A: tuple
+) -> tuple[
+    float, float, float, float, float, float, float, float, float, float, float, float, float, float, float
+]:
+    """services.arm.core.ArmController._relative_reference's 15 floats, the same operations: the sample's
+    (pos, vel, omega, acc, alpha) as 15 floats `smp`, the base's (x, y, yaw, v, w, vd, wd, u, ud) `base`,
+    the mount's offset (tx, ty, tz) in the base frame."""
+    px, py, pz, vx, vy, vz, ox, oy, oz, ax, ay, az, alx, aly, alz = smp
+    x, y, yaw, v, w, vd, wd, u, ud = base
+    tx, ty, tz = t_base_A
+    c, s = math.cos(yaw), math.sin(yaw)
+    rx, ry = c * tx - s * ty, s * tx + c * ty
+    vAx, vAy = v * c - u * s - w * ry, v * s + u * c + w * rx
+    aAx = (vd - w * u) * c - (ud + w * v) * s - wd * ry - w * w * rx
+    aAy = (vd - w * u) * s + (ud + w * v) * c + wd * rx - w * w * ry
+    r0, r1, r2 = px - (x + rx), py - (y + ry), pz - tz
+    d0, d1, d2 = vx - vAx, vy - vAy, vz
+    dd0, dd1, dd2 = ax - aAx, ay - aAy, az
+    return (
+        r0,
+        r1,
+        r2,
+        d0 + w * r1,
+        d1 - w * r0,
+        d2,
+        ox,
+        oy,
+        oz - w,
+        dd0 + wd * r1 + 2.0 * w * d1 - w * w * r0,
+        dd1 - wd * r0 - 2.0 * w * d0 - w * w * r1,
+        dd2,
+        alx + w * oy,
+        aly - w * ox,
+        alz - wd,
+    )
+
+
+@njit(cache=True)
 def task_space_qdd(
     jac: np.ndarray,
     arm_dofs: np.ndarray,
@@ -72,31 +126,28 @@ def task_space_qdd(
     R_ee: np.ndarray,
     q: np.ndarray,
     qd: np.ndarray,
-    rel: tuple,
-    px: float,
-    py: float,
-    pz: float,
+    smp: tuple,
+    base: tuple,
+    t_base_A: tuple,
     R_d: np.ndarray,
-    gains: np.ndarray,
-    limits: np.ndarray,
+    params: np.ndarray,
     alpha: float,
     q_posture: np.ndarray,
     use_posture: bool,
     redundant: bool,
     rank: int,
-    qdd: np.ndarray,
-    task: np.ndarray,
-    null: np.ndarray,
+    work: np.ndarray,
     pinv_T: np.ndarray,
 ) -> tuple[int, float, float, float, float, float, float, float]:
-    """q̈ of steps 2-3 (world coordinates) into `qdd` (n,), from MuJoCo's EE-site Jacobian buffer
+    """q̈ of steps 2-3 (world coordinates) into work[W_QDD, :n], from MuJoCo's EE-site Jacobian buffer
     jac (2, 3, nv) (the arm's columns at arm_dofs (n,)), the site's position p_ee (3,) and orientation
-    R_ee (9,), the measured q, q̇, the relative reference `rel` (ArmController._relative_reference's 15
-    floats), the reference position (px, py, pz) and orientation R_d (3, 3).
+    R_ee (9,), the measured q, q̇, the reference sample and the base's state as `relative_reference` takes
+    them (smp, base, t_base_A), the reference orientation R_d (3, 3); `params` the limits and gains
+    (rows P_*), `alpha` the manipulability gain, `q_posture` the posture target where `use_posture`.
 
     Returns (answer, H, e (6 floats)), answer that of sim.kinematics_jit.differential_into: FULL_RANK,
-    q̈ = null + J⁺ task in `qdd`; SINGULAR, `qdd` untouched (the caller solves the damped system for `task`
-    and `null`, filled); RANK_UNDECIDED (only with rank=DECIDE), nothing else done: pinv_T (6, n), Fortran
+    q̈ = null + J⁺ task in work[W_QDD]; SINGULAR, q̈ not formed (the caller solves the damped system for
+    the task and null-space pull, filled in work[W_TASK, :6] and work[W_NULL, :n]); RANK_UNDECIDED (only with rank=DECIDE), nothing else done: pinv_T (6, n), Fortran
     order, holds (J Jᵀ)⁻¹ J for sim.kinematics.is_singular: call again with its decision. H is the
     manipulability (0 when singular)."""
     n = q.shape[0]
@@ -111,8 +162,9 @@ def task_space_qdd(
     answer, H = differential_into(J, qd, rank, _UPLO_U, hessian, jdot_qd, grad, pinv_T)
     if answer == RANK_UNDECIDED:
         return answer, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    rel = relative_reference(smp, base, t_base_A)
     # e = (p_d - p, rotation vector of R_d Rᵀ)
-    dx, dy, dz = px - p_ee[0], py - p_ee[1], pz - p_ee[2]
+    dx, dy, dz = smp[0] - p_ee[0], smp[1] - p_ee[1], smp[2] - p_ee[2]
     Rerr = np.dot(R_d, R_ee.reshape(3, 3).T)
     rx, ry, rz = rotation_vector(
         Rerr[0, 0],
@@ -128,27 +180,30 @@ def task_space_qdd(
     e = np.array([dx, dy, dz, rx, ry, rz])
     Jqd = np.dot(J, qd)
     # the null-space pull: joint limits, damping, manipulability, posture
+    gains = params[P_GAINS]
+    null = np.zeros(n)
     if redundant:
         for i in range(n):
             qi = q[i]
-            d = min(max(qi, limits[L_LO, i]), limits[L_HI, i]) - qi
-            v = d * abs(d) * limits[L_GAIN, i] - gains[G_BETA] * qd[i]
+            d = min(max(qi, params[P_LO, i]), params[P_HI, i]) - qi
+            v = d * abs(d) * params[P_GAIN, i] - gains[G_BETA] * qd[i]
             if alpha != 0.0:
                 v += alpha * grad[i]
             if use_posture:
                 v += gains[G_K_POSTURE] * (q_posture[i] - qi)
             null[i] = v
-    else:
-        null[:] = 0.0
+    work[W_NULL, :n] = null
     # task = ẍ_ref - J̇q̇ - J null, ẍ_ref = ẍ_d + Kd (ẋ_d - J q̇) + Kp e
     Jnull = np.dot(J, null)
+    task = np.empty(6)
     for a in range(6):
         kp = gains[G_KP_POS] if a < 3 else gains[G_KP_ROT]
         kd = gains[G_KD_POS] if a < 3 else gains[G_KD_ROT]
         xdd_ref = rel[9 + a] + kd * (rel[3 + a] - Jqd[a]) + kp * e[a]
         task[a] = xdd_ref - jdot_qd[a] - Jnull[a]
+    work[W_TASK, :6] = task
     if answer == FULL_RANK:
-        qdd[:] = null + np.dot(pinv_T.T, task)
+        work[W_QDD, :n] = null + np.dot(pinv_T.T, task)
     return answer, H, dx, dy, dz, rx, ry, rz
 
 
@@ -160,6 +215,7 @@ def momentum_update(
     tau: np.ndarray,
     dt: float,
     restart: bool,
+    finite_tau_only: bool,
     gain_per_s: float,
     max_nm: float,
     M_prev: np.ndarray,
@@ -167,27 +223,28 @@ def momentum_update(
     c_prev: np.ndarray,
     s: np.ndarray,
     r_prev: np.ndarray,
-    residual: np.ndarray,
-    out: np.ndarray,
-) -> None:
+) -> tuple[np.ndarray, np.ndarray]:
     """One step of services.arm.core.MomentumObserver (its `update`): s and the last state (M_prev,
-    nu_prev, c_prev) in place, the new residual (from the last one, r_prev) into `residual`, it clipped to
-    ±max_nm into `out`; `restart`: s = p, r = 0 here."""
-    n, nv = M_arm.shape
+    nu_prev, c_prev) in place; returns the new residual (from the last one, r_prev) and it clipped to
+    ±max_nm. `restart`: s = p, r = 0 here; so too with `finite_tau_only` where tau has a NaN or inf."""
+    if finite_tau_only and not restart:
+        for t in tau:
+            if not math.isfinite(t):
+                restart = True
     p = np.dot(M_arm, nu)
     if restart:
         s[:] = p
-        residual[:] = 0.0
+        residual = np.zeros(p.shape[0])
     else:
         # Δs = (τ - c̄ + r) dt + ΔM ν̄
         s[:] = s + (tau - 0.5 * (c_arm + c_prev) + r_prev) * dt
         s[:] = s + np.dot(M_arm - M_prev, 0.5 * (nu + nu_prev))
-        residual[:] = gain_per_s * (p - s)
-    for i in range(n):
-        out[i] = min(max(residual[i], -max_nm), max_nm)
+        residual = gain_per_s * (p - s)
+    out = np.minimum(np.maximum(residual, -max_nm), max_nm)
     M_prev[:, :] = M_arm
     nu_prev[:] = nu
     c_prev[:] = c_arm
+    return residual, out
 
 
 @njit(cache=True)
