@@ -438,6 +438,7 @@ class ArmController:
             g.k_posture,
         )
         self._p_ee, self._R_ee, self._jac, self._arm_dofs = self.dyn.ee_buffers()
+        self._arm_cols = index_slice(self._arm_dofs)
         self._bias = self.dyn.data.qfrc_bias
         self._work = np.zeros((3, max(n, 6)))  # q̈, the null-space pull, the task (law.W_*)
         self._qdd, self._null = self._work[law.W_QDD, :n], self._work[law.W_NULL, :n]
@@ -671,7 +672,11 @@ class ArmController:
             *law_args, law.DECIDE, self._work, self._pinv_T
         )
         if answer == law.RANK_UNDECIDED:  # J's conditioning is in the band only its singular values decide
-            rank = law.SINGULAR if is_singular(self._J_arm(), self._pinv_T) else law.FULL_RANK
+            rank = (
+                law.SINGULAR
+                if is_singular(np.ascontiguousarray(self._J_arm()), self._pinv_T)
+                else law.FULL_RANK
+            )
             answer, H, dx, dy, dz, rx, ry, rz = law.task_space_qdd(*law_args, rank, self._work, self._pinv_T)
         # q̈ = J⁺ (ẍ_ref - J̇q̇) + N null with N = I - J⁺J, as null + J⁺ task, task = ẍ_ref - J̇q̇ - J null
         if answer == law.FULL_RANK and not H < g.singular_manip:
@@ -697,8 +702,9 @@ class ArmController:
         return ArmCommand(tau, np.array(smp[0]), np.array(smp[1]), H, pos_err, rot_err, clamped)
 
     def _J_arm(self) -> np.ndarray:
-        """The arm's columns of the EE site's world Jacobian (6, n) at the last `dyn.forward` (a view)."""
-        return self._jac[:, :, self._arm_dofs].reshape(6, self.n_joints)
+        """The arm's columns of the EE site's world Jacobian (6, n) at the last `dyn.forward`: a view of
+        MuJoCo's buffer where the arm's dofs are contiguous (BLAS then sums as it did on it)."""
+        return self._jac[:, :, self._arm_cols].reshape(6, self.n_joints)
 
     def _disturbance(self, meas: ArmMeasurement) -> np.ndarray:
         """The observer's clipped estimate (n,) [N·m] at the state of the last `dyn.forward` (this tick's)."""
