@@ -151,15 +151,15 @@ def world_ee_pose(
     c, s = np.cos(q), np.sin(q)
     Rz = np.zeros((4, 4))
     Rz[2, 2] = Rz[3, 3] = 1.0
-    frame = np.empty((4, 4))
-    local = np.empty((4, 4))
+    frame, frame_next, local = np.empty((4, 4)), np.empty((4, 4)), np.empty((4, 4))
     for i in range(n):
         Rz[0, 0], Rz[1, 1], Rz[1, 0], Rz[0, 1] = c[i], c[i], s[i], -s[i]
         if i == 0:
             np.dot(T_fixed[0], Rz, frame)
         else:
             np.dot(T_fixed[i], Rz, local)
-            frame = np.dot(frame, local)
+            np.dot(frame, local, frame_next)
+            frame, frame_next = frame_next, frame
     T_armbase_ee = np.dot(frame, T_link7_ee)
     cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
     T_wb = np.eye(4)
