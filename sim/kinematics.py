@@ -390,7 +390,7 @@ class ArmDynamics:
 
     def ee_buffers(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Where `forward` and `ee_jacobian_now` leave the EE site's world pose and Jacobian, for compiled
-        code to read in place: position (3,), orientation (9,, row-major), the full Jacobian (2, 3, nv) of
+        code to read in place: position (3,), orientation (9,) row-major, the full Jacobian (2, 3, nv) of
         linear and angular rows, and the arm's dof indices (n,) into its last axis. Views, valid for this
         instance's life."""
         d = self.data

@@ -23,8 +23,9 @@ Per tick, from the measured state (arm q, q̇; base pose and unicycle speeds) an
 (the gains act per 3-D block, isotropically; J⁺, N, H and ∇H do not change under the rotation), so the
 torque is the same, without rotating anything into A. One MuJoCo pass per tick gives the dynamics and the
 EE pose and Jacobian; the Hessian, J̇q̇, H and ∇H come from the Jacobian's columns (sim.kinematics), and
-the one Cholesky factor of J Jᵀ that gives H also gives J⁺ (undamped) for step 3. The loop runs at 1 kHz
-in Python: scalar work is done in plain floats, vectors in as few numpy calls as the algebra allows.
+the one Cholesky factor of J Jᵀ that gives H also gives J⁺ (undamped) for step 3. The loop runs at 1 kHz:
+steps 1-3, the observer and the clamp are compiled (services/arm/law_jit.py, numba), bit for bit the numpy
+code they replaced (the same BLAS and LAPACK calls, the same scalar steps); MuJoCo's calls stay in Python.
 
 The controller's model is the nominal one (the URDF's rigid-body dynamics): under a fidelity profile
 (sim/fidelity.py) it does not know the plant's joint friction, its perturbed inertials or an unmodelled
@@ -444,7 +445,7 @@ class ArmController:
         self._qdd, self._null = self._work[law.W_QDD, :n], self._work[law.W_NULL, :n]
         self._task = self._work[law.W_TASK, :6]
         self._pinv_T = np.zeros((6, n), order="F")  # (J Jᵀ)⁻¹ J as LAPACK leaves it
-        self._no_posture = np.zeros(n)
+        self._zeros_n = np.zeros(n)  # the kernels' stand-in for no posture target, no disturbance estimate
         self.compensation = compensation if compensation is not None else ArmCompensation()
         self.observer: MomentumObserver | None = None
         if self.compensation.enabled:
@@ -620,7 +621,7 @@ class ArmController:
         smp = self.trajectory.sample_lists(t_s)
         if hold:  # a paused task: the pose at t_s, at rest
             smp = (smp[0], smp[1], [0.0] * 3, [0.0] * 3, [0.0] * 3, [0.0] * 3)
-        (px, py, pz), quat_d, (vx, vy, vz), (ox, oy, oz), (ax, ay, az), (alx, aly, alz) = smp
+        pos_d, quat_d, vel_d, omega_d, acc_d, alpha_d = smp
 
         # MuJoCo on the controller's model: M, the bias, and the EE pose and Jacobian (world) in one pass
         c, s = math.cos(yaw_b), math.sin(yaw_b)
@@ -642,29 +643,13 @@ class ArmController:
             self._R_ee,
             q,
             qd,
-            (
-                px,
-                py,
-                pz,
-                vx,
-                vy,
-                vz,
-                ox,
-                oy,
-                oz,
-                ax,
-                ay,
-                az,
-                alx,
-                aly,
-                alz,
-            ),  # _relative_reference's, compiled
+            (*pos_d, *vel_d, *omega_d, *acc_d, *alpha_d),  # what _relative_reference takes, and the base's:
             (x_b, y_b, yaw_b, v_b, w_b, acc[0], acc[1], u_b, ud_b),
             self._t_base_A_tuple,
             self._R_world_d(quat_d),
             self._params_jit,
             alpha,
-            q_posture if posture else self._no_posture,
+            q_posture if posture else self._zeros_n,
             posture,
             self.redundant,
         )
@@ -694,7 +679,7 @@ class ArmController:
         ba[0], ba[1], ba[2] = a_fwd * c - a_side * s, a_fwd * s + a_side * c, acc[1]
         Macc = dyn.inertial_force_now(qdd, ba)
         observed = self.observer is not None
-        r = self._disturbance(meas) if observed else self._no_posture
+        r = self._disturbance(meas) if observed else self._zeros_n
         tau = np.empty(n)
         clamped = law.finish_torque(Macc, self._bias, self._arm_dofs, r, observed, self._tau_max, tau)
         pos_err = math.sqrt(dx * dx + dy * dy + dz * dz)
@@ -713,10 +698,8 @@ class ArmController:
         tau = meas.tau_applied
         if tau is not None:
             tau = np.asarray(tau, dtype=np.float64)
-            if tau.shape != (self.n_joints,):
-                tau = (
-                    None  # not reported (or malformed, or not finite: see _update): the observer starts again
-                )
+            if tau.shape != (self.n_joints,):  # malformed (a NaN or inf: _update's finite_tau_only)
+                tau = None  # not reported: the observer starts again
         M_arm = self._M_arm if self._M_arm is not None else self._M_full[self._vs_arm]
         c_arm = d.qfrc_bias[self._vs_arm]
         return self.observer._update(meas.sim_time_ns * 1e-9, M_arm, self._qvel, c_arm, tau, True)
