@@ -85,24 +85,26 @@ def differential_into(
     pinv_T holds (J Jᵀ)⁻¹ J for `is_singular`, call again with its decision as `rank`). The Hessian and J̇q̇
     are filled in every case but the last. `uplo`: _UPLO_U."""
     n = J.shape[1]
-    # skew(w_j) of the joint axes (J's angular rows), then [w_j × v_i ; w_j × w_i] (2, n, 3, n) by products
+    # skew(w_j) of the joint axes (J's angular rows) stacked (3n, 3), then w_j × v_i and w_j × w_i (3n, n)
+    # each in one product: numpy's stack of n (3, 3) @ (3, n) products, row block j (the same sums over
+    # 3 terms: tests/sim/test_kinematics_jit.py)
     V = J.reshape(2, 3, n)
-    cross = np.empty((2, n, 3, n))
-    S = np.zeros((3, 3))
+    S = np.zeros((3 * n, 3))
     for j in range(n):
         w0, w1, w2 = J[3, j], J[4, j], J[5, j]
-        S[0, 1], S[0, 2], S[1, 0], S[1, 2], S[2, 0], S[2, 1] = -w2, w1, w2, -w0, -w1, w0
-        np.dot(S, V[0], cross[0, j])
-        np.dot(S, V[1], cross[1, j])
+        r = 3 * j
+        S[r, 1], S[r, 2], S[r + 1, 0], S[r + 1, 2], S[r + 2, 0], S[r + 2, 1] = -w2, w1, w2, -w0, -w1, w0
+    lin = np.dot(S, V[0])
+    ang = np.dot(S, V[1])
     # [j, :, i] = ∂J_i/∂q_j: j < i -> [w_j × v_i ; w_j × w_i]; j >= i -> [w_i × v_j ; 0]
     for j in range(n):
         for i in range(n):
             for a in range(3):
                 if j < i:
-                    hessian[j, a, i] = cross[0, j, a, i]
-                    hessian[j, 3 + a, i] = cross[1, j, a, i]
+                    hessian[j, a, i] = lin[3 * j + a, i]
+                    hessian[j, 3 + a, i] = ang[3 * j + a, i]
                 else:
-                    hessian[j, a, i] = cross[0, i, a, j]
+                    hessian[j, a, i] = lin[3 * i + a, j]
                     hessian[j, 3 + a, i] = 0.0
     Hs = hessian.reshape(n, 6 * n)
     jdot_qd[:] = np.dot(np.dot(qd, Hs).reshape(6, n), qd)  # Σ_j Σ_i q̇_j q̇_i ∂J_i/∂q_j
