@@ -23,8 +23,9 @@ Per tick, from the measured state (arm q, q̇; base pose and unicycle speeds) an
 (the gains act per 3-D block, isotropically; J⁺, N, H and ∇H do not change under the rotation), so the
 torque is the same, without rotating anything into A. One MuJoCo pass per tick gives the dynamics and the
 EE pose and Jacobian; the Hessian, J̇q̇, H and ∇H come from the Jacobian's columns (sim.kinematics), and
-the one Cholesky factor of J Jᵀ that gives H also gives J⁺ (undamped) for step 3. The loop runs at 1 kHz
-in Python: scalar work is done in plain floats, vectors in as few numpy calls as the algebra allows.
+the one Cholesky factor of J Jᵀ that gives H also gives J⁺ (undamped) for step 3. The loop runs at 1 kHz:
+steps 1-3, the observer and the clamp are compiled (services/arm/law_jit.py, numba), bit for bit the numpy
+code they replaced (the same BLAS and LAPACK calls, the same scalar steps); MuJoCo's calls stay in Python.
 
 The controller's model is the nominal one (the URDF's rigid-body dynamics): under a fidelity profile
 (sim/fidelity.py) it does not know the plant's joint friction, its perturbed inertials or an unmodelled
@@ -50,9 +51,10 @@ import mujoco
 import numpy as np
 
 from schemas import irmpc_pb2 as pb
+from services.arm import law_jit as law
 from services.errors import ServicesError
 from sim.fidelity import ArmCompensation
-from sim.kinematics import ArmDynamics, ArmKinematics
+from sim.kinematics import ArmDynamics, ArmKinematics, is_singular
 from sim.model import dof_index, index_slice
 from sim.robot import Robot, load_robot
 from sim.trajectory import Trajectory, TrajectorySample, quat_to_matrix, shepperd_wxyz
@@ -312,20 +314,49 @@ class MomentumObserver:
         """r (n,) [N·m], clipped to ±max_nm, at the state of time t_s [s]: M_arm (n, nv) the arm's rows of
         M, nu (nv,) the full velocity, c_arm (n,) the arm's bias, tau_applied (n,) the torque applied over
         the step that led here (None: not known, the observer starts again)."""
-        p = M_arm @ nu
+        return self._update(
+            t_s,
+            np.asarray(M_arm, dtype=np.float64),
+            np.asarray(nu, dtype=np.float64),
+            np.asarray(c_arm, dtype=np.float64),
+            None if tau_applied is None else np.asarray(tau_applied, dtype=np.float64),
+        )
+
+    def _update(
+        self,
+        t_s: float,
+        M_arm: np.ndarray,
+        nu: np.ndarray,
+        c_arm: np.ndarray,
+        tau_applied: np.ndarray | None,
+        finite_tau_only: bool = False,
+    ) -> np.ndarray:
+        """`update` of float64 arrays; `finite_tau_only`: a tau_applied with a NaN or inf counts as not
+        reported (the observer starts again), as the controller's measurements need."""
         dt = None if self._t_s is None else t_s - self._t_s
-        if tau_applied is None or dt is None or not 0 < dt <= self.MAX_GAP_S:
-            self._s = p.copy()  # start again: r = 0 here
-            self.residual = np.zeros(self.n_joints)
-        else:
-            # Δs = (τ - c̄ + r) dt + ΔM ν̄: the change of M over the step carries Ṁ ν dt
-            self._s += (tau_applied - 0.5 * (c_arm + self._c) + self.residual) * dt
-            self._s += (M_arm - self._M) @ (0.5 * (nu + self._nu))
-            self.residual = self.gain_per_s * (p - self._s)
+        restart = tau_applied is None or dt is None or not 0 < dt <= self.MAX_GAP_S
+        if self._M is None:  # the last state's M, ν, c: kept in place from here on
+            self._M, self._nu, self._c = np.empty_like(M_arm), np.empty_like(nu), np.empty_like(c_arm)
+        # p = (M ν)_arm; Δs = (τ - c̄ + r) dt + ΔM ν̄ (the change of M over the step carries Ṁ ν dt), r =
+        # K_O (p - s), or a start again (s = p, r = 0); the clipped r: compiled (law_jit.py)
+        self.residual, out = law.momentum_update(
+            M_arm,
+            nu,
+            c_arm,
+            self._s if restart else tau_applied,  # (unused on a restart)
+            0.0 if restart else dt,
+            restart,
+            finite_tau_only,
+            self.gain_per_s,
+            self.max_nm,
+            self._M,
+            self._nu,
+            self._c,
+            self._s,
+            self.residual,
+        )
         self._t_s = t_s
-        self._M, self._nu, self._c = M_arm.copy(), nu.copy(), c_arm.copy()
-        # np.clip's values, without its Python-level dispatch (~10 us a tick)
-        return np.minimum(np.maximum(self.residual, -self.max_nm), self.max_nm)
+        return out
 
 
 class ArmController:
@@ -387,11 +418,34 @@ class ArmController:
         # the mount is usually unrotated: R_A_world is then Rz(yaw)ᵀ, no matmul needed
         self._R_A_base = None if np.array_equal(self._R_base_A, np.eye(3)) else self._R_base_A.T.copy()
         self._t_base_A = [float(v) for v in self._T_base_A[:3, 3]]
+        self._t_base_A_tuple = tuple(self._t_base_A)
         self._limit_gain = self.gains.k_limit / (self._margin * self._margin)
         self._base_qvel = np.zeros(3)
         self._base_qacc = np.zeros(3)
         self._quat_key: list | None = None  # the last reference quaternion and its matrix (cache)
         self._R_world_d_cache = np.eye(3)
+        # the compiled law's inputs (services/arm/law_jit.py): gains, limits, MuJoCo's buffers, work arrays
+        n = self.n_joints
+        self._params_jit = np.zeros((4, max(n, 6)))
+        self._params_jit[law.P_LO, :n], self._params_jit[law.P_HI, :n] = self._lim_lo, self._lim_hi
+        self._params_jit[law.P_GAIN, :n] = self._limit_gain
+        gains_row = self._params_jit[law.P_GAINS]
+        gains_row[[law.G_KP_POS, law.G_KP_ROT, law.G_KD_POS, law.G_KD_ROT, law.G_BETA, law.G_K_POSTURE]] = (
+            g.kp_pos,
+            g.kp_rot,
+            g.kd_pos,
+            g.kd_rot,
+            g.beta,
+            g.k_posture,
+        )
+        self._p_ee, self._R_ee, self._jac, self._arm_dofs = self.dyn.ee_buffers()
+        self._arm_cols = index_slice(self._arm_dofs)
+        self._bias = self.dyn.data.qfrc_bias
+        self._work = np.zeros((3, max(n, 6)))  # q̈, the null-space pull, the task (law.W_*)
+        self._qdd, self._null = self._work[law.W_QDD, :n], self._work[law.W_NULL, :n]
+        self._task = self._work[law.W_TASK, :6]
+        self._pinv_T = np.zeros((6, n), order="F")  # (J Jᵀ)⁻¹ J as LAPACK leaves it
+        self._zeros_n = np.zeros(n)  # the kernels' stand-in for no posture target, no disturbance estimate
         self.compensation = compensation if compensation is not None else ArmCompensation()
         self.observer: MomentumObserver | None = None
         if self.compensation.enabled:
@@ -399,6 +453,9 @@ class ArmController:
             self.observer = MomentumObserver(c.observer_gain_per_s, c.observer_max_nm, self.n_joints)
             self._M_full = np.zeros((self.dyn.model.nv, self.dyn.model.nv))
             self._vs_arm = index_slice(dof_index(self.dyn.model, self.robot)[1])
+            # the arm's rows of M (a view mj_fullM fills in place, where the arm's dofs are contiguous)
+            self._M_arm = self._M_full[self._vs_arm] if isinstance(self._vs_arm, slice) else None
+            self._qvel = self.dyn.data.qvel
         self.reset()
 
     def reset(self) -> None:
@@ -547,7 +604,7 @@ class ArmController:
             checksum = math.nan
         else:
             x_b, y_b, yaw_b = base_pose.tolist()
-            checksum = float((q + qd).sum()) + x_b + y_b + yaw_b + v_b + w_b  # nan/inf if any entry is
+            checksum = law.state_checksum(q, qd) + x_b + y_b + yaw_b + v_b + w_b  # nan/inf if any entry is
         if not math.isfinite(checksum):
             raise ArmControllerError(
                 f"state needs {n} q, {n} qd, 3 base pose values, all finite; got q={q.tolist()}, "
@@ -558,12 +615,13 @@ class ArmController:
         acc = self.base_acceleration(meas.sim_time_ns * 1e-9, v_b, w_b)  # keeps the estimate current
         if meas.base_acc is not None and math.isfinite(meas.base_acc[0] + meas.base_acc[1]):
             acc = (float(meas.base_acc[0]), float(meas.base_acc[1]))
-        u_b, ud_b = meas.base_lateral
+        u_b, ud_b = (float(v) for v in meas.base_lateral)
         if not math.isfinite(u_b + ud_b):
             u_b = ud_b = 0.0
-        rel, smp = self._relative_reference(
-            t_s, x_b, y_b, yaw_b, v_b, w_b, acc[0], acc[1], u_b, ud_b, hold=hold
-        )
+        smp = self.trajectory.sample_lists(t_s)
+        if hold:  # a paused task: the pose at t_s, at rest
+            smp = (smp[0], smp[1], [0.0] * 3, [0.0] * 3, [0.0] * 3, [0.0] * 3)
+        pos_d, quat_d, vel_d, omega_d, acc_d, alpha_d = smp
 
         # MuJoCo on the controller's model: M, the bias, and the EE pose and Jacobian (world) in one pass
         c, s = math.cos(yaw_b), math.sin(yaw_b)
@@ -571,51 +629,67 @@ class ArmController:
         bq[0], bq[1], bq[2] = v_b * c - u_b * s, v_b * s + u_b * c, w_b
         dyn = self.dyn
         dyn.forward(q, qd, base_pose, bq)
-        p_world_ee, R_world_ee, J_world = dyn.ee_kinematics()
-        # The law of the module docstring in world coordinates: it is R_world_A times the A-frame one (the
-        # gains act per 3-D block, isotropically), so q̈ and the torque are the same without rotating into A.
-        J = J_world.reshape(6, n)  # arm columns (a view of MuJoCo's buffer: valid this tick)
-        _, jdot_qd, H, grad_H, J_pinv = self.kin.differential(J, qd)
-        (px, py, pz), quat_d = smp[0], smp[1]
-        ex, ey, ez = p_world_ee.tolist()
-        dx, dy, dz = px - ex, py - ey, pz - ez
-        rx, ry, rz = _rotation_vector((self._R_world_d(quat_d) @ R_world_ee.T).tolist())  # of R_d Rᵀ
-        e = np.array([dx, dy, dz, rx, ry, rz])
-        xd_d, xdd_d = np.array(rel[3:9]), np.array(rel[9:15])  # (v_d, ω_d), (a_d, α_d)
-        xdd_ref = xdd_d + self._kd * (xd_d - J @ qd) + self._kp * e
-
-        if self.redundant:
-            alpha = 0.0 if (q_posture is not None and self.nullspace == "posture") else g.alpha
-            null = self.joint_limit_push(q) - g.beta * qd
-            if alpha != 0.0:
-                null += alpha * grad_H
-            if q_posture is not None:
-                null += g.k_posture * (q_posture - q)
+        dyn.ee_jacobian_now()
+        # Steps 2-3 in world coordinates (compiled, services/arm/law_jit.py): they are R_world_A times the
+        # A-frame ones (the gains act per 3-D block, isotropically), so q̈ and the torque are the same without
+        # rotating into A. The Hessian, J̇q̇, H and ∇H come from J's columns; the one Cholesky factor of J Jᵀ
+        # that gives H also gives J⁺ (undamped).
+        posture = q_posture is not None
+        alpha = 0.0 if (posture and self.nullspace == "posture") else g.alpha
+        law_args = (
+            self._jac,
+            self._arm_dofs,
+            self._p_ee,
+            self._R_ee,
+            q,
+            qd,
+            (*pos_d, *vel_d, *omega_d, *acc_d, *alpha_d),  # what _relative_reference takes, and the base's:
+            (x_b, y_b, yaw_b, v_b, w_b, acc[0], acc[1], u_b, ud_b),
+            self._t_base_A_tuple,
+            self._R_world_d(quat_d),
+            self._params_jit,
+            alpha,
+            q_posture if posture else self._zeros_n,
+            posture,
+            self.redundant,
+        )
+        answer, H, dx, dy, dz, rx, ry, rz = law.task_space_qdd(
+            *law_args, law.DECIDE, self._work, self._pinv_T
+        )
+        if answer == law.RANK_UNDECIDED:  # J's conditioning is in the band only its singular values decide
+            rank = (
+                law.SINGULAR
+                if is_singular(np.ascontiguousarray(self._J_arm()), self._pinv_T)
+                else law.FULL_RANK
+            )
+            answer, H, dx, dy, dz, rx, ry, rz = law.task_space_qdd(*law_args, rank, self._work, self._pinv_T)
+        # q̈ = J⁺ (ẍ_ref - J̇q̇) + N null with N = I - J⁺J, as null + J⁺ task, task = ẍ_ref - J̇q̇ - J null
+        if answer == law.FULL_RANK and not H < g.singular_manip:
+            qdd = self._qdd  # the kinematics' own (J Jᵀ)⁻¹: no second factorization
         else:
-            null = np.zeros(n)
-        # q̈ = J⁺ (ẍ_ref - J̇q̇) + N null with N = I - J⁺J, as null + J⁺ (ẍ_ref - J̇q̇ - J null): one product
-        task = xdd_ref - jdot_qd - J @ null
-        if J_pinv is not None and not H < g.singular_manip:
-            qdd = null + J_pinv @ task  # the kinematics' own (J Jᵀ)⁻¹: no second factorization
-        else:
+            J = self._J_arm()
             A = J @ J.T
             if H < g.singular_manip:  # damped least squares near singularities
                 A += (g.damping_max**2) * (1.0 - (H / g.singular_manip) ** 2) * self._eye6
-            qdd = null + J.T @ np.linalg.solve(A, task)
+            qdd = self._null + J.T @ np.linalg.solve(A, self._task)
 
         # the base's world acceleration (x, y, yaw): M_arm,base · it joins M q̈ + c in one product
         ba = self._base_qacc
         a_fwd, a_side = acc[0] - w_b * u_b, ud_b + w_b * v_b  # base-frame acceleration of the origin
         ba[0], ba[1], ba[2] = a_fwd * c - a_side * s, a_fwd * s + a_side * c, acc[1]
-        tau = dyn.torque_now(qdd, ba)
-        if self.observer is not None:
-            tau = tau - self._disturbance(meas)
-        clamped = bool((np.abs(tau) > self._tau_max).any())
-        if clamped:
-            tau = np.clip(tau, -self._tau_max, self._tau_max)
+        Macc = dyn.inertial_force_now(qdd, ba)
+        observed = self.observer is not None
+        r = self._disturbance(meas) if observed else self._zeros_n
+        tau = np.empty(n)
+        clamped = law.finish_torque(Macc, self._bias, self._arm_dofs, r, observed, self._tau_max, tau)
         pos_err = math.sqrt(dx * dx + dy * dy + dz * dz)
         rot_err = math.sqrt(rx * rx + ry * ry + rz * rz)
         return ArmCommand(tau, np.array(smp[0]), np.array(smp[1]), H, pos_err, rot_err, clamped)
+
+    def _J_arm(self) -> np.ndarray:
+        """The arm's columns of the EE site's world Jacobian (6, n) at the last `dyn.forward`: a view of
+        MuJoCo's buffer where the arm's dofs are contiguous (BLAS then sums as it did on it)."""
+        return self._jac[:, :, self._arm_cols].reshape(6, self.n_joints)
 
     def _disturbance(self, meas: ArmMeasurement) -> np.ndarray:
         """The observer's clipped estimate (n,) [N·m] at the state of the last `dyn.forward` (this tick's)."""
@@ -624,10 +698,11 @@ class ArmController:
         tau = meas.tau_applied
         if tau is not None:
             tau = np.asarray(tau, dtype=np.float64)
-            if tau.shape != (self.n_joints,) or not np.isfinite(tau).all():
-                tau = None  # not reported (or malformed): the observer starts again
+            if tau.shape != (self.n_joints,):  # malformed (a NaN or inf: _update's finite_tau_only)
+                tau = None  # not reported: the observer starts again
+        M_arm = self._M_arm if self._M_arm is not None else self._M_full[self._vs_arm]
         c_arm = d.qfrc_bias[self._vs_arm]
-        return self.observer.update(meas.sim_time_ns * 1e-9, self._M_full[self._vs_arm], d.qvel, c_arm, tau)
+        return self.observer._update(meas.sim_time_ns * 1e-9, M_arm, self._qvel, c_arm, tau, True)
 
     def horizon(self, t_s: float, n_steps: int, dt_s: float) -> list[tuple[float, np.ndarray, np.ndarray]]:
         """The EE reference over a horizon: [(t, pos_m (3,), quat_wxyz (4,)) for t = t_s + k dt_s, k < n]."""
@@ -799,23 +874,26 @@ def measurement_from_sim(state: object) -> ArmMeasurement:
 def measurement_from_msg(msg: object, n_joints: int) -> ArmMeasurement:
     """ArmMeasurement from an irmpc.v1.RobotState message of an arm of `n_joints`; ArmControllerError if it
     is malformed."""
-    q = np.array(msg.q[:], dtype=np.float64)  # a slice is a plain list: faster than iterating the field
-    qd = np.array(msg.qd[:], dtype=np.float64)
-    if q.shape != (n_joints,) or qd.shape != (n_joints,):
-        raise ArmControllerError(
-            f"RobotState needs {n_joints} q and {n_joints} qd, got {q.size} and {qd.size}"
-        )
+    q, qd, tau = msg.q[:], msg.qd[:], msg.tau[:]  # a slice is a plain list: faster than iterating the field
+    n = n_joints
+    if len(q) != n or len(qd) != n:
+        raise ArmControllerError(f"RobotState needs {n} q and {n} qd, got {len(q)} and {len(qd)}")
+    # one array for q, q̇, the base pose (and τ): views of it (np.array's per-call cost, once)
+    with_tau = len(tau) == n
+    values = np.array(
+        q + qd + [msg.base_x, msg.base_y, msg.base_yaw] + (tau if with_tau else []), dtype=np.float64
+    )
     return ArmMeasurement(
         int(msg.tick),
         int(msg.header.sim_time_ns),
-        np.array([msg.base_x, msg.base_y, msg.base_yaw]),
+        values[2 * n : 2 * n + 3],
         float(msg.base_v),
         float(msg.base_omega),
-        q,
-        qd,
+        values[:n],
+        values[n : 2 * n],
         (float(msg.base_acc_v), float(msg.base_acc_omega)),
         (float(msg.base_v_lateral), float(msg.base_acc_lateral)),
-        np.array(msg.tau[:], dtype=np.float64) if len(msg.tau) == n_joints else None,
+        values[2 * n + 3 :] if with_tau else None,
     )
 
 
