@@ -34,6 +34,8 @@ import numpy as np
 from sim.errors import SimError
 from sim.tick_kernels import EKF_NOISE_FIELDS, ekf_predict
 
+NOMINAL_SLIP = (1.0, 1.0, 0.0)  # (k_v, k_w, x_icr m): the nominal unicycle's odometry
+
 
 class KalmanParams(NamedTuple):
     """Process noise [per metre / per radian], the start's uncertainty and the slip states' priors."""
@@ -43,9 +45,9 @@ class KalmanParams(NamedTuple):
     yaw_var_rad2_per_rad: float
     yaw_var_rad2_per_m: float
     estimate_slip: bool
-    speed_scale_std: float  # prior 1σ of k_v about 1
-    yaw_rate_scale_std: float  # prior 1σ of k_w about 1
-    icr_x_std_m: float  # prior 1σ of x_icr about 0 [m]
+    speed_scale_std: float  # prior 1σ of k_v (about 1, or about the calibration's value)
+    yaw_rate_scale_std: float  # prior 1σ of k_w (about 1, or the calibration's)
+    icr_x_std_m: float  # prior 1σ of x_icr (about 0, or the calibration's) [m]
     speed_scale_var_per_m: float  # k_v's random walk [1/m]
     yaw_rate_scale_var_per_rad: float  # k_w's random walk [1/rad]
     icr_x_var_m2_per_rad: float  # x_icr's random walk [m²/rad]
@@ -63,13 +65,14 @@ class BaseKalman:
         self.P = np.zeros((self.n, self.n))
         self._noise = np.array([getattr(params, f) for f in EKF_NOISE_FIELDS], dtype=np.float64)
 
-    def reset(self, pose: np.ndarray) -> None:
-        """The estimate at `pose` (x m, y m, yaw rad) with the start's uncertainty; the nominal slip."""
+    def reset(self, pose: np.ndarray, slip: tuple[float, float, float] = NOMINAL_SLIP) -> None:
+        """The estimate at `pose` (x m, y m, yaw rad) with the start's uncertainty, the slip states at `slip`
+        (k_v, k_w, x_icr m; default the nominal kinematics) with their priors' uncertainty."""
         p = self.params
         var = [p.start_std_m**2, p.start_std_m**2, p.start_std_rad**2]
         self.x = np.array(pose, dtype=float)
         if self.n == 6:
-            self.x = np.concatenate([self.x, [1.0, 1.0, 0.0]])
+            self.x = np.concatenate([self.x, slip])
             var += [p.speed_scale_std**2, p.yaw_rate_scale_std**2, p.icr_x_std_m**2]
         self.P = np.diag(var)
 

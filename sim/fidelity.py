@@ -144,6 +144,12 @@ class Localization:
     speed_scale_var_per_m: float = 1.0e-6  # k_v's random walk [1/m]
     yaw_rate_scale_var_per_rad: float = 1.0e-5  # k_w's random walk [1/rad]
     icr_x_var_m2_per_rad: float = 1.0e-6  # x_icr's random walk [m²/rad]
+    # kalman, with estimate_slip: the odometry was calibrated on this floor before the run (a robot's
+    # stored odometry calibration): the slip states start at the plant's slip (the `base` component's;
+    # the nominal one with it off) plus a calibration error drawn per seed with the 1σ of the three
+    # *_std keys above, which are then the calibration's uncertainty; false: they start at the nominal
+    # (1, 1, 0), an uncalibrated robot
+    odometry_calibrated: bool = False
     # kalman: the start (a localized start: the estimate is the true pose, this uncertain)
     start_std_m: float = 0.002
     start_std_rad: float = 0.0017453292519943296  # 0.1°
@@ -306,6 +312,12 @@ def _check_ranges(where: str, c: object) -> None:
                 need(0 < c.speed_scale_std < 1, "speed_scale_std", "in (0, 1)")
                 need(0 < c.yaw_rate_scale_std < 1, "yaw_rate_scale_std", "in (0, 1)")
                 need(c.icr_x_std_m > 0, "icr_x_std_m", "> 0 m")
+        if c.odometry_calibrated:
+            need(
+                c.estimator == "kalman" and c.estimate_slip,
+                "odometry_calibrated",
+                "false, or true with estimator = 'kalman' and estimate_slip = true (the slip states it starts)",
+            )
     elif isinstance(c, ArmCompensation):
         # the discrete observer r_k = (1 - K_O dt) r_k-1 + K_O dt τ_d is smooth only while K_O dt < 1
         need(

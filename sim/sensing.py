@@ -28,7 +28,7 @@ from typing import NamedTuple
 import numpy as np
 
 from sim.errors import SimError
-from sim.estimator import BaseKalman, KalmanParams
+from sim.estimator import NOMINAL_SLIP, BaseKalman, KalmanParams
 from sim.fidelity import FidelityProfile, Localization, component_rng
 from sim.kinematics import ArmKinematics
 from sim.robot import Robot
@@ -85,6 +85,7 @@ class Sensing:
         self.localization = profile.localization if profile.localization.enabled else None
         self._enc_rng = component_rng(seed, "encoders")
         self._loc_rng = component_rng(seed, "localization")
+        self._cal_rng = component_rng(seed, "odometry_calibration")
         self._kin = ArmKinematics(robot)
         if self.encoders is not None:
             self._gain = lowpass_gain(dt_s, self.encoders.velocity_cutoff_hz)
@@ -114,7 +115,20 @@ class Sensing:
         self._speeds = (0.0, 0.0)
         self.fixes = 0
         if self._kf is not None:
-            self._kf.reset(self._pose)
+            self._kf.reset(self._pose, self._start_slip())
+
+    def _start_slip(self) -> tuple[float, float, float]:
+        """The slip states' start (k_v, k_w, x_icr m): the nominal, or with `odometry_calibrated` the
+        plant's slip plus a calibration error drawn on its own stream (the other streams keep their draws)."""
+        loc = self.localization
+        if loc is None or not loc.odometry_calibrated:
+            return NOMINAL_SLIP
+        bd = self.profile.base
+        k_v, k_w, x_icr = (
+            (1.0 - bd.longitudinal_slip, 1.0 / bd.yaw_expansion, bd.icr_x_m) if bd.enabled else NOMINAL_SLIP
+        )
+        e = self._cal_rng.standard_normal(3) * (loc.speed_scale_std, loc.yaw_rate_scale_std, loc.icr_x_std_m)
+        return (k_v + float(e[0]), k_w + float(e[1]), x_icr + float(e[2]))
 
     def _measure_q(self, q_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """quantize(q_true + noise) and the low-passed differences (sim.tick_kernels.encoders_measure:

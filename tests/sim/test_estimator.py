@@ -145,3 +145,43 @@ def test_realistic_uses_the_kalman_filter_and_ideal_no_estimator():
     assert loc.enabled and loc.estimator == "kalman" and loc.estimate_slip
     assert not load_profile("ideal").localization.enabled  # ideal: no Sensing at all (test_fidelity_sim)
     assert replace(loc, estimator="complementary").fix_gain == 0.1
+
+
+def test_a_calibrated_odometry_starts_at_the_plants_slip_within_its_sigma():
+    """`odometry_calibrated`: the slip states start at the `base` component's slip plus an error drawn per
+    seed with the *_std keys' 1σ (a robot calibrated on its floor), on a stream of its own: the fixes and
+    the encoders draw what they draw without it."""
+    sd = (0.0025, 0.0065, 0.0025)
+    base = load_profile("realistic").base
+    plant = np.array([1.0 - base.longitudinal_slip, 1.0 / base.yaw_expansion, base.icr_x_m])
+
+    def calibrated(seed: int, on: bool = True) -> Sensing:
+        loc = Localization(
+            enabled=True,
+            odometry_calibrated=on,
+            speed_scale_std=sd[0],
+            yaw_rate_scale_std=sd[1],
+            icr_x_std_m=sd[2],
+        )
+        profile = FidelityProfile(name="test", base=base, localization=loc)
+        sens = Sensing(profile, seed, DT_S, ROBOT)
+        sens.reset(Q0, np.zeros(3))
+        return sens
+
+    errors = np.array([np.array(calibrated(seed)._kf.slip) - plant for seed in range(200)])
+    z = errors / np.array(sd)
+    # 200 draws of a unit normal per state: mean within ±0.3, RMS within [0.8, 1.2] (both > 4σ margins)
+    assert np.all(np.abs(z.mean(axis=0)) < 0.3) and np.all(np.abs(np.sqrt((z**2).mean(axis=0)) - 1.0) < 0.2)
+    assert np.allclose(np.sqrt(np.diag(calibrated(0)._kf.P)[3:]), sd, rtol=1e-12)  # the filter knows its σ
+    assert len({tuple(e) for e in errors.tolist()}) == 200  # a draw per seed
+    # the nominal start without it; and the same fix draws either way (the calibration has its own stream)
+    off = calibrated(3, on=False)
+    assert off._kf.slip == (1.0, 1.0, 0.0)
+    on = calibrated(3)
+    assert np.array_equal(off._loc_rng.standard_normal(5), on._loc_rng.standard_normal(5))
+    assert np.array_equal(off._enc_rng.standard_normal(5), on._enc_rng.standard_normal(5))
+    # with the base component off the plant has no slip: the calibration centres on the nominal one
+    loc = Localization(enabled=True, odometry_calibrated=True)
+    sens = Sensing(FidelityProfile(name="test", localization=loc), 5, DT_S, ROBOT)
+    sens.reset(Q0, np.zeros(3))
+    assert np.all(np.abs(np.array(sens._kf.slip) - (1.0, 1.0, 0.0)) < 5 * np.array([0.05, 0.15, 0.05]))

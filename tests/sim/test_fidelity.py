@@ -168,6 +168,14 @@ def test_friction_formula_at_a_few_velocities():
         ),
         (lambda d: d["localization"].update(estimate_slip="yes"), r"estimate_slip must be true or false"),
         (
+            lambda d: d["localization"].update(odometry_calibrated=True, estimate_slip=False),
+            r"odometry_calibrated = True; valid: false, or true with estimator = 'kalman' and estimate_slip",
+        ),
+        (
+            lambda d: d["localization"].update(odometry_calibrated=1),
+            r"odometry_calibrated must be true or false",
+        ),
+        (
             lambda d: d["localization"].update(speed_scale_std=1.5),
             r"speed_scale_std = 1.5; valid: in \(0, 1\)",
         ),
