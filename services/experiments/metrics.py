@@ -16,12 +16,11 @@ import numpy as np
 
 from irm_model.backend import BaseGrid
 from schemas import irmpc_pb2 as pb
-from services.sim.core import true_base_pose, true_ee_pose, true_fields
+from services.sim.core import true_base_pose, true_fields
 from services.stats import median_p99
 from sim.kinematics import ArmKinematics
 from sim.robot import Robot
 from sim.scenario import Scenario
-from sim.trajectory import rotation_error
 
 # A joint is "near its limit" inside this fraction of its range from either end.
 NEAR_LIMIT_FRACTION = 0.05
@@ -89,10 +88,6 @@ class RunFigures:
         return asdict(self)
 
 
-def _finite(*values: float) -> bool:
-    return all(map(math.isfinite, values))  # map: no generator frame per value (every state's 17)
-
-
 def clean_states(
     states: list[pb.RobotState], n_joints: int, max_tick: int | None = None
 ) -> tuple[list[pb.RobotState], dict[str, int]]:
@@ -104,40 +99,73 @@ def clean_states(
     `duplicate_tick` (a tick already kept: a sim resumed from its checkpoint simulates a few again; the
     first one recorded is kept). States that came out of order (a cache fetch logs them late) are put
     back in order, not left out."""
+    kept, _, skipped = _clean_states_and_truth(states, n_joints, max_tick)
+    return kept, skipped
+
+
+def _clean_states_and_truth(
+    states: list[pb.RobotState], n_joints: int, max_tick: int | None = None
+) -> tuple[list[pb.RobotState], np.ndarray, dict[str, int]]:
+    """`clean_states`, and the truth of every state kept, read once: (states, n_joints + 10) float64 rows
+    of true q [rad], base (x m, y m, yaw rad) and EE pose (x, y, z m, qw, qx, qy, qz)."""
     skipped: dict[str, int] = {}
 
-    def skip(reason: str) -> None:
-        skipped[reason] = skipped.get(reason, 0) + 1
+    def skip(reason: str, n: int = 1) -> None:
+        if n:
+            skipped[reason] = skipped.get(reason, 0) + n
 
     whole: list[pb.RobotState] = []
-    for s in states:
+    rows: list[tuple[float, ...]] = []
+    whole_at: list[int] = []  # each whole state's place among `states` (for the order of the reasons)
+    first_short: int | None = None
+    for i, s in enumerate(states):
         # what the figures use: the sim's truth (services/sim/core.true_*; the measured fields without it)
         q, base, p = true_fields(s)
         if len(q) != n_joints:
             skip("q_length")
-        elif not _finite(*q, *base, p.x, p.y, p.z, p.qw, p.qx, p.qy, p.qz):
-            skip("non_finite")
+            if first_short is None:
+                first_short = i
         else:
             whole.append(s)
+            whole_at.append(i)
+            rows.append((*q, *base, p.x, p.y, p.z, p.qw, p.qx, p.qy, p.qz))
+    truth = np.array(rows, dtype=np.float64).reshape(len(rows), n_joints + 10)
+    finite = np.isfinite(truth).all(axis=1)  # math.isfinite of every value, in one test
+    if not finite.all():
+        bad = np.flatnonzero(~finite)
+        n_short = skipped.pop("q_length", 0)
+        # the reasons in the order a state-by-state pass meets them (the figures' JSON keeps it)
+        if first_short is not None and first_short < whole_at[bad[0]]:
+            skip("q_length", n_short)
+            skip("non_finite", len(bad))
+        else:
+            skip("non_finite", len(bad))
+            skip("q_length", n_short)
+        whole = [s for s, ok in zip(whole, finite.tolist(), strict=True) if ok]
+        truth = truth[finite]
     # the run's tick length: what most states say (a stray state can not change it)
-    lengths = Counter(s.header.sim_time_ns // s.tick for s in whole if s.tick > 0)
+    ticks = [s.tick for s in whole]
+    sim_ns = [s.header.sim_time_ns for s in whole]
+    lengths = Counter(t_ns // tick for t_ns, tick in zip(sim_ns, ticks, strict=True) if tick > 0)
     dt_ns = lengths.most_common(1)[0][0] if lengths else None
-    kept: list[pb.RobotState] = []
-    for s in whole:
-        if dt_ns is not None and s.header.sim_time_ns != s.tick * dt_ns:
+    kept: list[int] = []
+    for i, (tick, t_ns) in enumerate(zip(ticks, sim_ns, strict=True)):
+        if dt_ns is not None and t_ns != tick * dt_ns:
             skip("inconsistent_time")
-        elif max_tick is not None and s.tick > max_tick:
+        elif max_tick is not None and tick > max_tick:
             skip("tick_out_of_range")
         else:
-            kept.append(s)
-    kept.sort(key=lambda s: s.tick)  # stable: of two with one tick, the first recorded comes first
-    out: list[pb.RobotState] = []
-    for s in kept:
-        if out and out[-1].tick == s.tick:
+            kept.append(i)
+    kept.sort(key=ticks.__getitem__)  # stable: of two with one tick, the first recorded comes first
+    out: list[int] = []
+    for i in kept:
+        if out and ticks[out[-1]] == ticks[i]:
             skip("duplicate_tick")
         else:
-            out.append(s)
-    return out, skipped
+            out.append(i)
+    if out == list(range(len(whole))):
+        return whole, truth, skipped  # in order already, nothing left out: no copies
+    return [whole[i] for i in out], truth[out], skipped
 
 
 def no_figures(scenario: str, planner: str, seed: int, reason: str, skipped: dict[str, int]) -> RunFigures:
@@ -240,8 +268,112 @@ def _best_of_slice(grid: object, T: np.ndarray) -> float:
     key = np.asarray(T, dtype=np.float64).tobytes()
     if key not in known:
         lattice = BaseGrid.around(T[0, 3], T[1, 3], IRM_RATIO_SLICE_M, IRM_RATIO_RES_M, IRM_RATIO_NYAW)
-        known[key] = float(grid.slice(T, lattice).max())
+        if _is_grid_backend(grid):
+            known[key] = _bounded_slice_best(grid, T, lattice)
+        else:  # another backend: the whole slice
+            known[key] = float(grid.slice(T, lattice).max())
     return known[key]
+
+
+def _is_grid_backend(grid: object) -> bool:
+    from irm_model.grid import GridBackend  # here: torch's import only where a map is measured
+
+    return isinstance(grid, GridBackend)
+
+
+# A lookup scores at most the best cell of its (r, z) column (irm_model.grid_map.GridMap.lookup), so the
+# slice's best is found by scoring only the poses whose column could beat it.
+_COLUMN_BEST: weakref.WeakKeyDictionary[object, np.ndarray] = weakref.WeakKeyDictionary()
+# the best of the last slice measured on a map: the next slice's first guess (one scoring call, mostly)
+_LAST_BEST: weakref.WeakKeyDictionary[object, float] = weakref.WeakKeyDictionary()
+# [bins] a value within this of a bin's edge counts in both bins: the map bins its own (torch) arithmetic,
+# which may differ from this module's in the last bits
+_BIN_EDGE_EPS = 1e-9
+# the guess stays below the last best by this (less than a float16 score's step): poses of columns whose
+# best is the last best exactly are scored first too
+_GUESS_BELOW = 1e-6
+# scored batches are padded to a multiple of this (with copies of a pose; a copy changes no maximum): no
+# vectorized kernel of the lookup ends on a scalar tail that the whole slice would not end on
+_PAD_POSES = 64
+
+
+def _column_best(grid: object) -> np.ndarray:
+    """(nr + 2,  nz + 2) float64: the best score of any cell of each (r, z) column of `grid`'s map (its
+    float16 scores, as the lookup reads them), 0 for empty columns and on the border outside the lattice."""
+    try:
+        return _COLUMN_BEST[grid]
+    except KeyError:
+        pass
+    grid_map = grid.map
+    spec = grid_map.spec
+    best = np.zeros(spec.nr * spec.nz)
+    if len(grid_map.cells):
+        column = grid_map.cells // spec.n_orientations  # ir · nz + iz (GridMap's rz_occupied); ascending
+        row_best = grid_map.score.max(axis=1).astype(np.float64)
+        starts = np.flatnonzero(np.r_[True, column[1:] != column[:-1]])
+        best[column[starts]] = np.maximum.reduceat(row_best, starts)
+    out = np.zeros((spec.nr + 2, spec.nz + 2))
+    out[1:-1, 1:-1] = best.reshape(spec.nr, spec.nz)
+    _COLUMN_BEST[grid] = out
+    return out
+
+
+def _bounded_slice_best(grid: object, T: np.ndarray, lattice: BaseGrid) -> float:
+    """`float(grid.slice(T, lattice).max())` of a GridBackend, to the bit, from the scores of a few poses:
+    those whose (r, z) column's best cell (`_column_best`) beats a guess (the last slice's best), then, if
+    their best falls below the guess, those whose column beats that best. A pose's score is the map's own
+    (`score_grouped`: `slice`'s arithmetic pose by pose); the bounds only choose which poses to score."""
+    spec = grid.map.spec
+    res = spec.position_res_m
+    T = np.asarray(T, dtype=np.float64)
+    # (r, z) of a base pose: of the map's reference point about joint 1's axis (GridBackend._score_t)
+    c_world = T[:3, 3] + T[:3, :3] @ np.asarray(spec.ref_point_ee_m, dtype=np.float64)
+    T_ba = grid.robot.T_base_armbase
+    t_ba = T_ba[:3, 3] + (T_ba[:3, :3] @ spec.axis_point() if spec.has_axis_offset else 0.0)
+    fz = (c_world[2] - t_ba[2] - spec.z_min_m) / res  # one z for the whole slice
+    iz = np.clip(np.floor([fz - _BIN_EDGE_EPS, fz + _BIN_EDGE_EPS]), -1, spec.nz).astype(np.intp) + 1
+    bounds = _column_best(grid)
+    bound_of_r = np.maximum(bounds[:, iz[0]], bounds[:, iz[1]])  # (nr + 2,), [0] and [-1] the border
+    cos_yaw, sin_yaw = np.cos(lattice.yaw), np.sin(lattice.yaw)
+    dx = c_world[0] - (lattice.x[:, None] + (cos_yaw * t_ba[0] - sin_yaw * t_ba[1]))  # (nx, nyaw)
+    dy = c_world[1] - (lattice.y[:, None] + (sin_yaw * t_ba[0] + cos_yaw * t_ba[1]))  # (ny, nyaw)
+    r2 = (dx * dx)[:, None, :] + (dy * dy)[None, :, :]  # (nx, ny, nyaw) [m²], C order: lattice.poses()'s
+
+    def above(thr: float) -> np.ndarray:
+        """A mask of the poses (flat) whose r may fall in a column of best > thr (edges ± _BIN_EDGE_EPS)."""
+        ok = np.r_[False, bound_of_r[1:-1] > thr, False]
+        mask = np.zeros(r2.size, dtype=bool)
+        edges = np.flatnonzero(ok[1:] != ok[:-1])  # runs of columns: table rows [start + 1, stop]
+        for start, stop in zip(edges[::2], edges[1::2], strict=True):
+            b0, b1 = start, stop - 1  # bins (table row - 1) of the run
+            lo2 = -1.0 if b0 == 0 else ((b0 - _BIN_EDGE_EPS) * res) ** 2
+            hi2 = ((b1 + 1 + _BIN_EDGE_EPS) * res) ** 2
+            mask |= ((r2 >= lo2) & (r2 <= hi2)).ravel()
+        return mask
+
+    guess = _LAST_BEST.get(grid)
+    guess = (0.95 * bound_of_r.max()) if guess is None else guess - _GUESS_BELOW
+    first = above(guess)
+    best = _score_poses(grid, T, lattice, np.flatnonzero(first)) if first.any() else 0.0
+    if best < guess:  # poses whose column beats `best` may lie outside the first set
+        rest = np.flatnonzero(above(best) & ~first)
+        if len(rest):
+            best = max(best, _score_poses(grid, T, lattice, rest))
+    try:
+        _LAST_BEST[grid] = best
+    except TypeError:  # not weakly referable: no guess kept
+        pass
+    return best
+
+
+def _score_poses(grid: object, T: np.ndarray, lattice: BaseGrid, flat: np.ndarray) -> float:
+    """The best score of the lattice poses of C-order indices `flat` for the EE pose T."""
+    pad = -len(flat) % _PAD_POSES
+    if pad:
+        flat = np.concatenate((flat, np.full(pad, flat[0])))
+    i, j, k = np.unravel_index(flat, (lattice.nx, lattice.ny, lattice.nyaw))
+    bases = np.stack((lattice.x[i], lattice.y[j], lattice.yaw[k]), axis=1)
+    return float(grid.score_grouped(T[None], bases[None]).max())
 
 
 def irm_score_ratio(
@@ -295,6 +427,47 @@ def _singular_values(kin: ArmKinematics, Q: np.ndarray) -> list[np.ndarray | Non
     return out
 
 
+def _dot_rows(v: np.ndarray) -> np.ndarray:
+    """v_i · v_i of each row of v (n, 3), as `v_i.dot(v_i)` computes it: the same BLAS dot per row (a
+    (1, 3) @ (3, 1) product of a stack), not a sum whose order (or fused multiply-add) could differ."""
+    return (v[:, None, :] @ v[:, :, None])[:, 0, 0]
+
+
+def _ee_errors(scenario: Scenario, t_task_s: np.ndarray, ee: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(position error [m], rotation error [rad]) (n,) of the true EE poses `ee` (n, 7: x, y, z m, qw,
+    qx, qy, qz) against the trajectory at the task times: |ref − p| and |sim.trajectory.rotation_error(
+    q_ref, q)|, over all states at once with the scalar code's operations, to the bit."""
+    sample = scenario.trajectory.sample_lists
+    ref = np.array([(*pos, *quat) for pos, quat, *_ in map(sample, t_task_s.tolist())], dtype=np.float64)
+    ref = ref.reshape(len(ee), 7)
+    d = ref[:, :3] - ee[:, :3]
+    pos_err = np.sqrt(_dot_rows(d))
+    # q_e = q_ref ⊗ conj(q) (sim.trajectory.quat_mul, term by term in its order), in w >= 0
+    aw, ax, ay, az = ref[:, 3], ref[:, 4], ref[:, 5], ref[:, 6]
+    bw, bx, by, bz = ee[:, 3], -ee[:, 4], -ee[:, 5], -ee[:, 6]
+    qe = np.stack(
+        (
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ),
+        axis=1,
+    )
+    qe[qe[:, 0] < 0] *= -1.0
+    # e = 2 log(q_e) (sim.trajectory.quat_log): math.atan2 per state, as libm gives it (numpy's own may
+    # round otherwise)
+    v = qe[:, 1:]
+    s = np.sqrt(_dot_rows(v))
+    small = s < 1e-12
+    s_safe = np.where(small, 1.0, s)
+    k = np.array(list(map(math.atan2, s_safe.tolist(), qe[:, 0].tolist())), dtype=np.float64) / s_safe
+    log = np.where(small[:, None], v, k[:, None] * v)
+    e = 2.0 * log
+    rot_err = np.sqrt(_dot_rows(e))
+    return pos_err, rot_err
+
+
 def compute_figures(
     scenario: Scenario,
     robot: Robot,
@@ -324,17 +497,16 @@ def compute_figures(
             skipped_samples[reason] = skipped_samples.get(reason, 0) + n
 
     max_tick = None if expected_ticks is None else expected_ticks  # ticks 0..N of an N-tick run
-    states, dropped = clean_states(list(states), robot.n_joints, max_tick)
+    states, truth, dropped = _clean_states_and_truth(list(states), robot.n_joints, max_tick)
     for reason, n in dropped.items():
         skip(f"state_{reason}", n)
     kin = ArmKinematics(robot)
-    # (states, joints): one array from the plain lists (clean_states kept n_joints per state)
-    Q = np.array([true_fields(s)[0] for s in states], dtype=np.float64).reshape(len(states), robot.n_joints)
-    svs = _singular_values(kin, Q)
+    nj = robot.n_joints
+    svs = _singular_values(kin, truth[:, :nj])
     keep = [i for i, sv in enumerate(svs) if sv is not None]
     skip("state_no_svd", len(states) - len(keep))
     if len(keep) < len(states):
-        states, Q = [states[i] for i in keep], Q[keep]
+        states, truth = [states[i] for i in keep], truth[keep]
     if not states:
         return no_figures(
             scenario.name,
@@ -344,6 +516,7 @@ def compute_figures(
             + (f" (skipped: {skipped_samples})" if skipped_samples else ""),
             skipped_samples,
         ), TimeSeries()
+    Q = truth[:, :nj]  # (states, joints)
     good_plans = [p for p in plans or [] if math.isfinite(p.solve_ms)]
     skip("plan_non_finite", len(plans or []) - len(good_plans))
     plans = good_plans
@@ -352,24 +525,14 @@ def compute_figures(
     # the reference each state is measured against: the trajectory at the task's time (paused while a
     # service the task needs was down); without torques (or pauses) that is the sim time
     t_task_s = task_times_s(states, torques) if torques else t_s
-    pos_err = np.empty(n)
-    rot_err = np.empty(n)
+    pos_err, rot_err = _ee_errors(scenario, t_task_s, truth[:, nj + 3 :])
     lower, upper = robot.q_lower, robot.q_upper
     margin = NEAR_LIMIT_FRACTION * (upper - lower)
-    sample = scenario.trajectory.sample_lists
-    for i, s in enumerate(states):
-        ref_pos, ref_quat = sample(t_task_s[i])[:2]
-        T = true_ee_pose(s)  # the truth, whatever the controllers measured
-        # |d| as np.linalg.norm computes it for a vector (sqrt(d · d)), without its Python checks
-        d = np.array([ref_pos[0] - T.x, ref_pos[1] - T.y, ref_pos[2] - T.z])
-        pos_err[i] = math.sqrt(d.dot(d))
-        e = rotation_error(np.array(ref_quat), np.array([T.qw, T.qx, T.qy, T.qz]))
-        rot_err[i] = math.sqrt(e.dot(e))
     SV = np.array([svs[i] for i in keep])  # (states, 6)
     manip = np.prod(SV, axis=1)  # = sqrt(det(J Jᵀ)); row by row as np.prod(sv)
     sigma_min = SV[:, -1].copy()
     near = np.any((Q - lower < margin) | (upper - Q < margin), axis=1)
-    base_xy = np.array([true_base_pose(s)[:2] for s in states], dtype=np.float64)  # (n, 2)
+    base_xy = truth[:, nj : nj + 2]  # (n, 2)
     contacts = np.array([s.contacts > 0 for s in states])
     solve_stats = median_p99([p.solve_ms for p in plans or []])
     fallbacks: dict[str, int] = {}

@@ -1,0 +1,113 @@
+"""compute_figures' whole-run arithmetic against the code it replaces: the slice's best from the bounds of
+its (r, z) columns (`_bounded_slice_best`) and the EE errors of every state at once (`_ee_errors`), both to
+the bit; `clean_states`' reasons in the order a state-by-state pass meets them."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+from irm_model.backend import BaseGrid
+from irm_model.grid import GridBackend, UnreachableWarning
+from schemas import irmpc_pb2 as pb
+from services.experiments import metrics
+from sim.robot import load_robot
+from sim.scenario import load_scenario
+from sim.trajectory import rotation_error
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+ROBOT = load_robot()
+
+
+def _poses(rng: np.random.Generator) -> list[np.ndarray]:
+    """EE poses of every scenario, moved about (some out of reach: an all-zero slice)."""
+    poses = []
+    for name in ("linear", "spray", "inspection"):
+        sc = load_scenario(name, ROBOT)
+        poses += [sc.trajectory.sample_world_T(t) for t in np.linspace(0.0, sc.duration_s, 6)]
+    for T in list(poses):
+        moved = T.copy()
+        moved[:3, 3] += rng.normal(0.0, [0.3, 0.3, 0.4])
+        poses.append(moved)
+    high = poses[0].copy()
+    high[2, 3] += 3.0  # above every column of the map
+    return [*poses, high]
+
+
+def _lattice(T: np.ndarray) -> BaseGrid:
+    return BaseGrid.around(
+        T[0, 3], T[1, 3], metrics.IRM_RATIO_SLICE_M, metrics.IRM_RATIO_RES_M, metrics.IRM_RATIO_NYAW
+    )
+
+
+def test_the_bounded_best_of_a_slice_is_the_whole_slices_best_to_the_bit(small_map_path):
+    grid = GridBackend.from_file(small_map_path, ROBOT)
+    poses = _poses(np.random.default_rng(7))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UnreachableWarning)
+        want = [float(grid.slice(T, _lattice(T)).max()) for T in poses]
+    assert 0.0 in want and max(want) > 0.0  # both kinds of slice are covered
+    # the last best guides the first poses scored; any guess gives the same best: too high (nothing
+    # scored first), too low (most poses scored first), none (the first slice of a map)
+    for guess in (None, 2.0, 0.0, 0.5):
+        for T, best in zip(poses, want, strict=True):
+            metrics._LAST_BEST.pop(grid, None)
+            if guess is not None:
+                metrics._LAST_BEST[grid] = guess
+            assert metrics._bounded_slice_best(grid, T, _lattice(T)) == best
+    metrics._LAST_BEST.pop(grid, None)
+    assert [metrics._bounded_slice_best(grid, T, _lattice(T)) for T in poses] == want  # the guess chained
+
+
+def test_a_columns_bound_is_the_best_cell_of_the_column(small_map_path):
+    grid = GridBackend.from_file(small_map_path, ROBOT)
+    spec = grid.map.spec
+    bounds = metrics._column_best(grid)
+    column = grid.map.cells // spec.n_orientations
+    want = np.zeros(spec.nr * spec.nz)
+    np.maximum.at(want, column, grid.map.score.astype(np.float64).max(axis=1))
+    assert np.array_equal(bounds[1:-1, 1:-1].ravel(), want)
+    assert not bounds[0].any() and not bounds[-1].any() and not bounds[:, 0].any() and not bounds[:, -1].any()
+
+
+def test_the_ee_errors_of_all_states_are_the_scalar_codes_to_the_bit():
+    sc = load_scenario("spray", ROBOT)
+    rng = np.random.default_rng(3)
+    t_s = np.sort(rng.uniform(0.0, sc.duration_s, 400))
+    ee = np.empty((len(t_s), 7))
+    for i, t in enumerate(t_s):
+        pos, quat = sc.trajectory.sample_lists(float(t))[:2]
+        q = np.array(quat) + rng.normal(0.0, 0.05, 4) * (i % 3 != 0)  # every third exactly on the path
+        q *= -1.0 if i % 4 == 1 else 1.0  # either hemisphere
+        ee[i] = (*(np.array(pos) + rng.normal(0.0, 0.01, 3)), *q)
+    pos_err, rot_err = metrics._ee_errors(sc, t_s, ee)
+    for i, t in enumerate(t_s):  # compute_figures' loop before
+        ref_pos, ref_quat = sc.trajectory.sample_lists(t_s[i])[:2]
+        d = np.array([ref_pos[0] - ee[i, 0], ref_pos[1] - ee[i, 1], ref_pos[2] - ee[i, 2]])
+        e = rotation_error(np.array(ref_quat), ee[i, 3:])
+        assert pos_err[i] == math.sqrt(d.dot(d)), t
+        assert rot_err[i] == math.sqrt(e.dot(e)), t
+    assert (rot_err[::3] == 0.0).any()  # the zero-rotation branch of the log was taken
+
+
+def _state(tick: int, q: list[float]) -> pb.RobotState:
+    m = pb.RobotState(tick=tick)
+    m.header.sim_time_ns = tick * 1_000_000
+    m.q.extend(q)
+    m.T_world_ee.qw = 1.0
+    return m
+
+
+@pytest.mark.parametrize("nan_first", [True, False])
+def test_clean_states_counts_its_reasons_in_the_order_it_meets_them(nan_first):
+    n = ROBOT.n_joints
+    short, nan = _state(1, [0.0] * (n - 1)), _state(2, [math.nan] + [0.0] * (n - 1))
+    states = [_state(0, [0.0] * n), *((nan, short) if nan_first else (short, nan)), _state(3, [0.0] * n)]
+    states.append(_state(3, [0.1] * n))  # a duplicate tick: the first recorded is kept
+    kept, skipped = metrics.clean_states(states, n, max_tick=5)
+    assert [s.tick for s in kept] == [0, 3] and kept[1].q[0] == 0.0
+    order = ["non_finite", "q_length"] if nan_first else ["q_length", "non_finite"]
+    assert list(skipped.items()) == [(order[0], 1), (order[1], 1), ("duplicate_tick", 1)]
