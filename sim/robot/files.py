@@ -19,6 +19,8 @@ into the text the `Robot` carries (and MuJoCo compiles, and the model hash cover
 
 from __future__ import annotations
 
+import copy
+import hashlib
 import math
 import os
 import tomllib
@@ -412,12 +414,57 @@ def _planner_offset_m(data: dict, where: str) -> float | None:
     return offset_m
 
 
+# Parsing a robot (its URDF's XML, the chain) takes milliseconds and every service of a run loads it (an
+# in-process run, 7 times): a process parses a robot file once, and again when it or its URDF has changed.
+# key: the file as named and as resolved, its text's digest, the wheels' folder, the tool frame;
+# value: (the URDF read, its text's digest, the robot)
+_PARSED: dict[tuple, tuple[Path, str, Robot]] = {}
+
+
+def _digest(text: str) -> str:
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
 def load_robot_file(path: Path, T_flange_tool: np.ndarray | None = None) -> Robot:
-    """Read, check and parse a robot file; errors are SimErrors that name the file and the field."""
+    """Read, check and parse a robot file; errors are SimErrors that name the file and the field. A file
+    parsed before in this process, unchanged and with its URDF unchanged (their texts' digests), is not
+    parsed again: the robot comes back as a copy (nothing a caller does to it reaches the next one)."""
+    path = Path(path)
     where = f"robot file {path}"
     try:
-        data = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
+        text = path.read_text()
+        key = (
+            str(path),
+            str(path.resolve()),
+            _digest(text),
+            os.environ.get(EXTRACTED_ENV),
+            None
+            if T_flange_tool is None
+            else (np.shape(T_flange_tool), np.asarray(T_flange_tool, dtype=np.float64).tobytes()),
+        )
+    except OSError as exc:
+        raise SimError(f"{where}: cannot be read as TOML: {exc}") from None
+    known = _PARSED.get(key)
+    if known is not None:
+        urdf_file, urdf_digest, robot = known
+        try:
+            unchanged = _digest(urdf_file.read_text()) == urdf_digest
+        except OSError:
+            unchanged = False  # gone: parsed again, to fail as it does
+        if unchanged:
+            return copy.deepcopy(robot)
+    robot, urdf_file, urdf_text = _parse_robot_file(path, text, where, T_flange_tool)
+    _PARSED[key] = (urdf_file, _digest(urdf_text), robot)
+    return copy.deepcopy(robot)
+
+
+def _parse_robot_file(
+    path: Path, toml_text: str, where: str, T_flange_tool: np.ndarray | None
+) -> tuple[Robot, Path, str]:
+    """`load_robot_file`'s work: (the robot, the URDF file it read, that file's text)."""
+    try:
+        data = tomllib.loads(toml_text)
+    except tomllib.TOMLDecodeError as exc:
         raise SimError(f"{where}: cannot be read as TOML: {exc}") from None
     _check_keys(data, "", where)
     name = _string(data["name"], "name", where)
@@ -478,7 +525,7 @@ def load_robot_file(path: Path, T_flange_tool: np.ndarray | None = None) -> Robo
     home = _numbers(arm["home_rad"], None, "arm.home_rad", where)
 
     urdf_file = _urdf_source(_table(data, "urdf", where), path, where)
-    text = urdf_file.read_text()
+    urdf_read = text = urdf_file.read_text()
     try:
         root = ET.fromstring(text)
     except ET.ParseError as exc:
@@ -512,6 +559,7 @@ def load_robot_file(path: Path, T_flange_tool: np.ndarray | None = None) -> Robo
         robot_file=str(path),
         where=where,
     )
-    return replace(
+    robot = replace(
         robot, friction=friction, planner_offset_m=planner_offset_m, irm=_irm_defaults(data, where)
     )
+    return robot, urdf_file, urdf_read

@@ -348,3 +348,39 @@ def test_kin_command_gives_the_pose_jacobian_and_manipulability(capsys, robots, 
     assert np.shape(out["jacobian"]) == (6, robot.n_joints)
     assert out["manipulability"] == state.manipulability > 0 and out["outside_joint_limits"] == []
     assert out["jacobian_frame"].startswith(f"arm base ({robot.arm_base_link})")
+
+
+def test_a_robot_file_is_parsed_once_and_again_when_it_or_its_urdf_changes(tmp_path, monkeypatch):
+    from sim.robot import files
+
+    parsed = []
+    parse = files._parse_robot_file
+    monkeypatch.setattr(files, "_parse_robot_file", lambda *a: parsed.append(a[0]) or parse(*a))
+    path = _panda_file(tmp_path, urdf_text=urdf_path().read_text())
+    first, second = load_robot(path), load_robot(path)
+    assert len(parsed) == 1 and _same_robot(first, second)
+    assert first is not second and first.T_base_armbase is not second.T_base_armbase  # copies
+    first.T_base_armbase[0, 3] = 99.0  # what one caller does to its robot reaches no other
+    assert load_robot(path).T_base_armbase[0, 3] == second.T_base_armbase[0, 3] != 99.0
+    assert len(parsed) == 1
+    # the URDF changed (a joint's limit): parsed again
+    urdf = tmp_path / "robot.urdf"
+    urdf.write_text(urdf.read_text().replace('effort="87"', 'effort="86"', 1))
+    assert load_robot(path).tau_max[0] == 86.0 and len(parsed) == 2
+    # the robot file changed: parsed again
+    path.write_text(path.read_text().replace("mass_kg = 62.0", "mass_kg = 61.0"))
+    assert load_robot(path).base.mass_kg == 61.0 and len(parsed) == 3
+    assert load_robot(path).base.mass_kg == 61.0 and len(parsed) == 3
+    # another tool frame is another robot; the same one again is not parsed again
+    tool = make_transform(np.array([0.0, 0.0, 0.1]), np.zeros(3))
+    assert np.array_equal(load_robot(path, tool).T_flange_tool, tool) and len(parsed) == 4
+    assert np.array_equal(load_robot(path, tool).T_flange_tool, tool) and len(parsed) == 4
+    # a broken file is refused every time, as before
+    path.write_text(path.read_text().replace('kind = "skid_steer"', 'kind = "tracked"'))
+    for _ in range(2):
+        with pytest.raises(SimError, match="base.kind 'tracked' is not a base kind"):
+            load_robot(path)
+
+
+def _same_robot(a, b) -> bool:
+    return a.summary() == b.summary() and a.urdf_text == b.urdf_text
