@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import tomllib
 import types
 import typing
@@ -108,10 +109,16 @@ def _flag_name(f: dataclasses.Field) -> str:
     return _meta(f).flag or "--" + f.name.replace("_", "-")
 
 
+@functools.cache
+def _type_hints(cls: type) -> dict[str, Any]:
+    """typing.get_type_hints of a settings class, resolved once per class (each field of every settings
+    file and flag asks: milliseconds a service's start-up spent evaluating the same annotations)."""
+    return typing.get_type_hints(cls)
+
+
 def _plain_type(cls: type, f: dataclasses.Field) -> tuple[type, bool]:
     """(the value type, whether None is allowed) of a field's annotation."""
-    hints = typing.get_type_hints(cls)
-    tp = hints[f.name]
+    tp = _type_hints(cls)[f.name]
     optional = False
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
