@@ -261,18 +261,32 @@ _SLICE_BEST: weakref.WeakKeyDictionary[object, dict[bytes, float]] = weakref.Wea
 def _best_of_slice(grid: object, T: np.ndarray) -> float:
     """The best score over the IRM-ratio slice (IRM_RATIO_SLICE_M square, IRM_RATIO_RES_M, IRM_RATIO_NYAW
     yaws) around the EE pose T (4, 4), remembered per map object."""
+    return _best_of_slices(grid, [T])[0]
+
+
+def _best_of_slices(grid: object, Ts: list[np.ndarray]) -> list[float]:
+    """`_best_of_slice` of each EE pose of Ts (a GridBackend's from its bounds: `_bounded_slice_best`; the
+    last slice's best guides the next one's first poses)."""
     try:
         known = _SLICE_BEST.setdefault(grid, {})
     except TypeError:  # not weakly referable: no memory
         known = {}
-    key = np.asarray(T, dtype=np.float64).tobytes()
-    if key not in known:
-        lattice = BaseGrid.around(T[0, 3], T[1, 3], IRM_RATIO_SLICE_M, IRM_RATIO_RES_M, IRM_RATIO_NYAW)
-        if _is_grid_backend(grid):
-            known[key] = _bounded_slice_best(grid, T, lattice)
-        else:  # another backend: the whole slice
-            known[key] = float(grid.slice(T, lattice).max())
-    return known[key]
+    keys = [np.asarray(T, dtype=np.float64).tobytes() for T in Ts]
+    todo = {key: T for key, T in zip(keys, Ts, strict=True) if key not in known}  # each pose once
+    if todo:
+        poses = list(todo.values())
+        lattices = [
+            BaseGrid.around(T[0, 3], T[1, 3], IRM_RATIO_SLICE_M, IRM_RATIO_RES_M, IRM_RATIO_NYAW)
+            for T in poses
+        ]
+        slice_best = _bounded_slice_best if _is_grid_backend(grid) else _whole_slice_best
+        bests = [slice_best(grid, T, lattice) for T, lattice in zip(poses, lattices, strict=True)]
+        known.update(zip(todo, bests, strict=True))
+    return [known[key] for key in keys]
+
+
+def _whole_slice_best(grid: object, T: np.ndarray, lattice: BaseGrid) -> float:
+    return float(grid.slice(T, lattice).max())
 
 
 def _is_grid_backend(grid: object) -> bool:
@@ -284,7 +298,7 @@ def _is_grid_backend(grid: object) -> bool:
 # A lookup scores at most the best cell of its (r, z) column (irm_model.grid_map.GridMap.lookup), so the
 # slice's best is found by scoring only the poses whose column could beat it.
 _COLUMN_BEST: weakref.WeakKeyDictionary[object, np.ndarray] = weakref.WeakKeyDictionary()
-# the best of the last slice measured on a map: the next slice's first guess (one scoring call, mostly)
+# the best of the last slice measured on a map: the next slices' first guess (one scoring pass, mostly)
 _LAST_BEST: weakref.WeakKeyDictionary[object, float] = weakref.WeakKeyDictionary()
 # [bins] a value within this of a bin's edge counts in both bins: the map bins its own (torch) arithmetic,
 # which may differ from this module's in the last bits
@@ -292,8 +306,10 @@ _BIN_EDGE_EPS = 1e-9
 # the guess stays below the last best by this (less than a float16 score's step): poses of columns whose
 # best is the last best exactly are scored first too
 _GUESS_BELOW = 1e-6
-# scored batches are padded to a multiple of this (with copies of a pose; a copy changes no maximum): no
-# vectorized kernel of the lookup ends on a scalar tail that the whole slice would not end on
+# without a last best, the first guess is this fraction of the slice's best column
+_FIRST_GUESS_FRACTION = 0.95
+# the poses scored are padded to a multiple of this (with copies of one of them: a copy changes no
+# maximum): no vectorized kernel of the lookup ends on a scalar tail that the whole slice would not
 _PAD_POSES = 64
 
 
@@ -318,47 +334,52 @@ def _column_best(grid: object) -> np.ndarray:
     return out
 
 
-def _bounded_slice_best(grid: object, T: np.ndarray, lattice: BaseGrid) -> float:
-    """`float(grid.slice(T, lattice).max())` of a GridBackend, to the bit, from the scores of a few poses:
-    those whose (r, z) column's best cell (`_column_best`) beats a guess (the last slice's best), then, if
-    their best falls below the guess, those whose column beats that best. A pose's score is the map's own
-    (`score_grouped`: `slice`'s arithmetic pose by pose); the bounds only choose which poses to score."""
-    spec = grid.map.spec
-    res = spec.position_res_m
-    T = np.asarray(T, dtype=np.float64)
-    # (r, z) of a base pose: of the map's reference point about joint 1's axis (GridBackend._score_t)
-    c_world = T[:3, 3] + T[:3, :3] @ np.asarray(spec.ref_point_ee_m, dtype=np.float64)
-    T_ba = grid.robot.T_base_armbase
-    t_ba = T_ba[:3, 3] + (T_ba[:3, :3] @ spec.axis_point() if spec.has_axis_offset else 0.0)
-    fz = (c_world[2] - t_ba[2] - spec.z_min_m) / res  # one z for the whole slice
-    iz = np.clip(np.floor([fz - _BIN_EDGE_EPS, fz + _BIN_EDGE_EPS]), -1, spec.nz).astype(np.intp) + 1
-    bounds = _column_best(grid)
-    bound_of_r = np.maximum(bounds[:, iz[0]], bounds[:, iz[1]])  # (nr + 2,), [0] and [-1] the border
-    cos_yaw, sin_yaw = np.cos(lattice.yaw), np.sin(lattice.yaw)
-    dx = c_world[0] - (lattice.x[:, None] + (cos_yaw * t_ba[0] - sin_yaw * t_ba[1]))  # (nx, nyaw)
-    dy = c_world[1] - (lattice.y[:, None] + (sin_yaw * t_ba[0] + cos_yaw * t_ba[1]))  # (ny, nyaw)
-    r2 = (dx * dx)[:, None, :] + (dy * dy)[None, :, :]  # (nx, ny, nyaw) [m²], C order: lattice.poses()'s
+class _SliceBounds:
+    """The bound of every pose of a slice (its (r, z) column's best cell): which poses may beat a score."""
 
-    def above(thr: float) -> np.ndarray:
-        """A mask of the poses (flat) whose r may fall in a column of best > thr (edges ± _BIN_EDGE_EPS)."""
-        ok = np.r_[False, bound_of_r[1:-1] > thr, False]
-        mask = np.zeros(r2.size, dtype=bool)
-        edges = np.flatnonzero(ok[1:] != ok[:-1])  # runs of columns: table rows [start + 1, stop]
+    def __init__(self, grid: object, T: np.ndarray, lattice: BaseGrid) -> None:
+        spec = grid.map.spec
+        self.res = res = spec.position_res_m
+        # (r, z) of a base pose: of the map's reference point about joint 1's axis (GridBackend._score_t)
+        c_world = T[:3, 3] + T[:3, :3] @ np.asarray(spec.ref_point_ee_m, dtype=np.float64)
+        T_ba = grid.robot.T_base_armbase
+        t_ba = T_ba[:3, 3] + (T_ba[:3, :3] @ spec.axis_point() if spec.has_axis_offset else 0.0)
+        fz = (c_world[2] - t_ba[2] - spec.z_min_m) / res  # one z for the whole slice
+        iz = np.clip(np.floor([fz - _BIN_EDGE_EPS, fz + _BIN_EDGE_EPS]), -1, spec.nz).astype(np.intp) + 1
+        bounds = _column_best(grid)
+        self.bound_of_r = np.maximum(bounds[:, iz[0]], bounds[:, iz[1]])  # (nr + 2,), border at the ends
+        cos_yaw, sin_yaw = np.cos(lattice.yaw), np.sin(lattice.yaw)
+        dx = c_world[0] - (lattice.x[:, None] + (cos_yaw * t_ba[0] - sin_yaw * t_ba[1]))  # (nx, nyaw)
+        dy = c_world[1] - (lattice.y[:, None] + (sin_yaw * t_ba[0] + cos_yaw * t_ba[1]))  # (ny, nyaw)
+        # (poses,) [m²] in C order (lattice.poses()'s)
+        self.r2 = ((dx * dx)[:, None, :] + (dy * dy)[None, :, :]).ravel()
+
+    def above(self, score: float) -> np.ndarray:
+        """A mask of the poses whose r may fall in a column whose best beats `score`."""
+        ok = np.r_[False, self.bound_of_r[1:-1] > score, False]
+        mask = np.zeros(len(self.r2), dtype=bool)
+        edges = np.flatnonzero(ok[1:] != ok[:-1])  # runs of such columns: table rows [start + 1, stop]
         for start, stop in zip(edges[::2], edges[1::2], strict=True):
-            b0, b1 = start, stop - 1  # bins (table row - 1) of the run
-            lo2 = -1.0 if b0 == 0 else ((b0 - _BIN_EDGE_EPS) * res) ** 2
-            hi2 = ((b1 + 1 + _BIN_EDGE_EPS) * res) ** 2
-            mask |= ((r2 >= lo2) & (r2 <= hi2)).ravel()
+            b0, b1 = start, stop - 1  # the run's first and last bins (table row - 1)
+            lo2 = -1.0 if b0 == 0 else ((b0 - _BIN_EDGE_EPS) * self.res) ** 2
+            hi2 = ((b1 + 1 + _BIN_EDGE_EPS) * self.res) ** 2
+            mask |= (self.r2 >= lo2) & (self.r2 <= hi2)
         return mask
 
-    guess = _LAST_BEST.get(grid)
-    guess = (0.95 * bound_of_r.max()) if guess is None else guess - _GUESS_BELOW
-    first = above(guess)
-    best = _score_poses(grid, T, lattice, np.flatnonzero(first)) if first.any() else 0.0
-    if best < guess:  # poses whose column beats `best` may lie outside the first set
-        rest = np.flatnonzero(above(best) & ~first)
-        if len(rest):
-            best = max(best, _score_poses(grid, T, lattice, rest))
+
+def _bounded_slice_best(grid: object, T: np.ndarray, lattice: BaseGrid) -> float:
+    """`float(grid.slice(T, lattice).max())` of a GridBackend, to the bit, from the scores of a few poses:
+    those whose (r, z) column's best cell (`_SliceBounds`) beats a guess (the last slice's best), then, if
+    their best falls below the guess, those whose column beats that best. A pose's score is the map's own
+    (`score_grouped`: `slice`'s arithmetic pose by pose); the bounds only choose which poses to score."""
+    T = np.asarray(T, dtype=np.float64)
+    bounds = _SliceBounds(grid, T, lattice)
+    last = _LAST_BEST.get(grid)
+    guess = _FIRST_GUESS_FRACTION * bounds.bound_of_r.max() if last is None else last - _GUESS_BELOW
+    first = bounds.above(guess)
+    best = _score_poses(grid, T, lattice, np.flatnonzero(first))
+    if best < guess:  # poses whose column beats the best found may lie outside the first ones
+        best = max(best, _score_poses(grid, T, lattice, np.flatnonzero(bounds.above(best) & ~first)))
     try:
         _LAST_BEST[grid] = best
     except TypeError:  # not weakly referable: no guess kept
@@ -367,13 +388,31 @@ def _bounded_slice_best(grid: object, T: np.ndarray, lattice: BaseGrid) -> float
 
 
 def _score_poses(grid: object, T: np.ndarray, lattice: BaseGrid, flat: np.ndarray) -> float:
-    """The best score of the lattice poses of C-order indices `flat` for the EE pose T."""
-    pad = -len(flat) % _PAD_POSES
-    if pad:
-        flat = np.concatenate((flat, np.full(pad, flat[0])))
+    """The best score of the lattice poses of C-order indices `flat` for the EE pose T (0 for none)."""
+    if len(flat) == 0:
+        return 0.0
+    flat = np.concatenate((flat, np.full(-len(flat) % _PAD_POSES, flat[0])))
     i, j, k = np.unravel_index(flat, (lattice.nx, lattice.ny, lattice.nyaw))
     bases = np.stack((lattice.x[i], lattice.y[j], lattice.yaw[k]), axis=1)
     return float(grid.score_grouped(T[None], bases[None]).max())
+
+
+# A GridBackend scores this many (EE pose, base pose) pairs in one call: fewer than one vectorized step of
+# torch's element-wise loops (16 doubles with AVX-512, 8 with AVX2), so every pair takes the scalar path
+# of its atan2 and hypot, as a pair scored alone does: the same bits as one call per pair
+_PAIRS_PER_CALL = 7
+
+
+def _scores_at(grid: object, Ts: list[np.ndarray], bases: list[tuple[float, float, float]]) -> list[float]:
+    """`grid.score` of each (EE pose (4, 4), base pose (x, y, yaw)) pair: a GridBackend's _PAIRS_PER_CALL at
+    a time, another backend's one by one."""
+    if not _is_grid_backend(grid):
+        return [float(grid.score(T[None], np.array([b]))[0]) for T, b in zip(Ts, bases, strict=True)]
+    out: list[float] = []
+    for at in range(0, len(Ts), _PAIRS_PER_CALL):
+        chunk = slice(at, at + _PAIRS_PER_CALL)
+        out += grid.score(np.stack(Ts[chunk]), np.array(bases[chunk], dtype=np.float64)).tolist()
+    return out
 
 
 def irm_score_ratio(
@@ -386,19 +425,18 @@ def irm_score_ratio(
     `grid` is an irm_model.grid.GridBackend (the exact map: the reference, whatever planned the run).
     Samples where no base pose of the slice reaches the EE are left out.
     """
-    ratios = []
+    samples: list[tuple[pb.RobotState, np.ndarray]] = []  # (state, desired EE pose)
     next_t_s = t_from_s
     for m in states:
         t_s = m.header.sim_time_ns * 1e-9
         if t_s + 1e-9 < next_t_s:
             continue
         next_t_s = t_s + IRM_RATIO_EVERY_S
-        T = scenario.trajectory.sample_world_T(t_s)
-        best = _best_of_slice(grid, T)
-        if best <= 0.0:
-            continue
-        score = float(grid.score(T[None], np.array([true_base_pose(m)]))[0])
-        ratios.append(score / best)
+        samples.append((m, scenario.trajectory.sample_world_T(t_s)))
+    bests = _best_of_slices(grid, [T for _, T in samples])
+    reached = [(m, T, best) for (m, T), best in zip(samples, bests, strict=True) if best > 0.0]
+    scores = _scores_at(grid, [T for _, T, _ in reached], [true_base_pose(m) for m, _, _ in reached])
+    ratios = [score / best for score, (_, _, best) in zip(scores, reached, strict=True)]
     if not ratios:
         raise ValueError(f"no state at t >= {t_from_s:.2f} s with a reachable EE pose: no IRM ratio")
     return float(np.mean(ratios)), float(np.min(ratios)), len(ratios)

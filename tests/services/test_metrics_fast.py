@@ -111,3 +111,17 @@ def test_clean_states_counts_its_reasons_in_the_order_it_meets_them(nan_first):
     assert [s.tick for s in kept] == [0, 3] and kept[1].q[0] == 0.0
     order = ["non_finite", "q_length"] if nan_first else ["q_length", "non_finite"]
     assert list(skipped.items()) == [(order[0], 1), (order[1], 1), ("duplicate_tick", 1)]
+
+
+def test_pairs_scored_a_few_at_a_time_score_as_one_by_one_to_the_bit(small_map_path):
+    grid = GridBackend.from_file(small_map_path, ROBOT)
+    rng = np.random.default_rng(11)
+    Ts = _poses(rng)
+    Ts = [Ts[i] for i in rng.integers(0, len(Ts), 300)]
+    # bases around each EE pose, where the arm reaches (a score > 0) and where it does not
+    bases = [
+        (T[0, 3] + rng.normal(0, 0.5), T[1, 3] + rng.normal(0, 0.5), rng.uniform(-np.pi, np.pi)) for T in Ts
+    ]
+    one_by_one = [float(grid.score(T[None], np.array([b]))[0]) for T, b in zip(Ts, bases, strict=True)]
+    assert sum(s > 0 for s in one_by_one) > 30
+    assert metrics._scores_at(grid, Ts, bases) == one_by_one
