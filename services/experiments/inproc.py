@@ -21,7 +21,8 @@ from the same settings the runner hands the services, fed as each shell feeds it
   through the same messages (`build_query`, `answer_query` of the IRM core, `guide_from_answer`);
 * other planners: `services.planner.core.PlannerCore`, with the prediction of services/planner/service.py;
 * figures: `compute_figures` over the RobotState (measured and true fields, `state_to_msg` with the
-  profile's name), MpcPlan and ArmTorque (its tick and task time) messages a recording would hold.
+  profile's name) and MpcPlan messages a recording would hold, and what it reads of the ArmTorque ones
+  (their tick and task time, as `metrics.TorqueTimes` columns: no message per tick).
 
 The conversions through protobuf are exact (every field on the way is a double or an integer; the one
 float32 field, the IRM map's cells, feeds no planner), and they are kept where a service has them.
@@ -52,7 +53,7 @@ from services.arm.core import (
 )
 from services.arm.service import ArmSettings, warm_up
 from services.errors import ServicesError
-from services.experiments.metrics import RunFigures, TimeSeries, compute_figures
+from services.experiments.metrics import RunFigures, TimeSeries, TorqueTimes, compute_figures
 from services.experiments.runner import (
     PLANNERS,
     SCENARIOS,
@@ -394,7 +395,9 @@ def run_inproc(
     book = HorizonBook()
     qpos: dict[int, np.ndarray] = {}
     task_ns_of: dict[int, int] = {}  # the task time of each torque not yet taken [ns]
-    torque_msgs: list[pb.ArmTorque] = []
+    # what the figures read of the ArmTorque messages a recording would hold (never paused here)
+    torque_ticks: list[int] = []
+    torque_task_ns: list[int] = []
     task_time_ns = 0
     state = sim.state
     while True:
@@ -408,7 +411,8 @@ def run_inproc(
         # its EE horizon is what the planner waits for
         torques[tick], task_ns, horizon = arm.step(msg)
         task_ns_of[tick] = task_ns
-        torque_msgs.append(pb.ArmTorque(for_tick=tick, task_time_ns=task_ns))  # what metrics read of it
+        torque_ticks.append(tick)
+        torque_task_ns.append(task_ns)
         if horizon is not None:
             book.add(horizon)
         if tick % period == 0:
@@ -445,7 +449,7 @@ def run_inproc(
         seed=settings.seed,
         expected_ticks=int(round(duration_s * 1000)),
         irm_grid=reference_grid(settings.irm_map, sim.robot),
-        torques=torque_msgs,
+        torques=TorqueTimes(torque_ticks, torque_task_ns),
     )
     return InprocResult(
         figures,

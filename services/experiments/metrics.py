@@ -202,7 +202,21 @@ def no_figures(scenario: str, planner: str, seed: int, reason: str, skipped: dic
     )
 
 
-def task_times_s(states: list[pb.RobotState], torques: list[pb.ArmTorque] | None) -> np.ndarray:
+@dataclass(frozen=True)
+class TorqueTimes:
+    """What the figures read of a run's ArmTorque messages, as columns in the messages' order: their
+    `for_tick`, `task_time_ns` and `task_paused` (None: never paused). An in-process run records these
+    instead of a message per tick; the figures take either."""
+
+    for_tick: list[int]
+    task_time_ns: list[int]
+    task_paused: list[bool] | None = None
+
+    def __len__(self) -> int:  # as the list of messages: empty is false
+        return len(self.for_tick)
+
+
+def task_times_s(states: list[pb.RobotState], torques: list[pb.ArmTorque] | TorqueTimes | None) -> np.ndarray:
     """The task time [s] of each state: the `task_time_ns` of the arm's torque for its tick (the
     reference the arm tracked then: sim time less every pause, services/arm/core.TaskClock). A tick
     without a torque (the arm was down, or its states did not reach it) lies between two that have one,
@@ -212,12 +226,18 @@ def task_times_s(states: list[pb.RobotState], torques: list[pb.ArmTorque] | None
     paused the task); before the first: sim time. Torques without the field (recordings from before it)
     count as none."""
     by_tick: dict[int, int] = {}
-    for m in torques or []:
-        tick, task_ns = int(m.for_tick), int(m.task_time_ns)
+    if isinstance(torques, TorqueTimes):
+        pairs = zip(torques.for_tick, torques.task_time_ns, strict=True)
+    else:
+        pairs = ((m.for_tick, m.task_time_ns) for m in torques or [])
+    for tick, task_ns in pairs:
+        tick, task_ns = int(tick), int(task_ns)
         if (task_ns > 0 or tick == 0) and tick not in by_tick:
             by_tick[tick] = task_ns
-    sim_ns = [int(s.header.sim_time_ns) for s in states]
     known = [by_tick.get(int(s.tick)) for s in states]
+    if None not in known and min(known, default=0) >= 0:  # a torque for every state: k · 1e-9, as below
+        return np.array(known, dtype=np.int64).reshape(len(states)) * 1e-9
+    sim_ns = [int(s.header.sim_time_ns) for s in states]
     out = np.empty(len(states))
     next_known: int | None = None  # the task time of the next state that has a torque
     for i in range(len(states) - 1, -1, -1):  # backwards: each missing stretch's cap
@@ -240,9 +260,14 @@ def task_times_s(states: list[pb.RobotState], torques: list[pb.ArmTorque] | None
     return out
 
 
-def _paused_ticks(states: list[pb.RobotState], torques: list[pb.ArmTorque] | None) -> int:
+def _paused_ticks(states: list[pb.RobotState], torques: list[pb.ArmTorque] | TorqueTimes | None) -> int:
     """How many of the states the arm answered with its task paused (ArmTorque.task_paused)."""
-    paused = {int(m.for_tick) for m in torques or [] if m.task_paused}
+    if isinstance(torques, TorqueTimes):
+        if torques.task_paused is None:
+            return 0
+        paused = {int(t) for t, p in zip(torques.for_tick, torques.task_paused, strict=True) if p}
+    else:
+        paused = {int(m.for_tick) for m in torques or [] if m.task_paused}
     return sum(int(s.tick) in paused for s in states)
 
 
@@ -518,7 +543,7 @@ def compute_figures(
     series_every: int = 20,
     irm_grid: object | None = None,
     skipped: dict[str, int] | None = None,
-    torques: list[pb.ArmTorque] | None = None,
+    torques: list[pb.ArmTorque] | TorqueTimes | None = None,
 ) -> tuple[RunFigures, TimeSeries]:
     """Figures and decimated time series of a run from its recorded states (and MPC plans); with
         `irm_grid` (a GridBackend) also the IRM ratio over the whole run (`irm_score_ratio`). With the arm's

@@ -125,3 +125,33 @@ def test_pairs_scored_a_few_at_a_time_score_as_one_by_one_to_the_bit(small_map_p
     one_by_one = [float(grid.score(T[None], np.array([b]))[0]) for T, b in zip(Ts, bases, strict=True)]
     assert sum(s > 0 for s in one_by_one) > 30
     assert metrics._scores_at(grid, Ts, bases) == one_by_one
+
+
+def _columns(torques: list[pb.ArmTorque], paused: bool = True) -> metrics.TorqueTimes:
+    return metrics.TorqueTimes(
+        [m.for_tick for m in torques],
+        [m.task_time_ns for m in torques],
+        [m.task_paused for m in torques] if paused else None,
+    )
+
+
+def test_torque_columns_give_the_figures_of_the_messages():
+    ms = 1_000_000
+    states = [_state(k, [0.0] * ROBOT.n_joints) for k in range(12)]
+    states[11].task_time_ns = 8 * ms
+    every = [pb.ArmTorque(for_tick=k, task_time_ns=k * ms) for k in range(12)]
+    # a gap (3..5), a paused stretch, a repeated tick (the first counts), none after 9
+    gaps = [
+        pb.ArmTorque(for_tick=k, task_time_ns=(k - 2 * (k > 5)) * ms, task_paused=k in (6, 7))
+        for k in range(10)
+    ]
+    gaps = [m for m in gaps if m.for_tick not in (3, 4, 5)] + [pb.ArmTorque(for_tick=2, task_time_ns=99 * ms)]
+    for torques in (every, gaps, []):
+        want = metrics.task_times_s(states, torques)
+        assert np.array_equal(metrics.task_times_s(states, _columns(torques)), want)
+        assert metrics._paused_ticks(states, _columns(torques)) == metrics._paused_ticks(states, torques)
+    assert (
+        metrics._paused_ticks(states, gaps) == 2 and metrics._paused_ticks(states, _columns(gaps, False)) == 0
+    )
+    assert np.array_equal(metrics.task_times_s(states, every), np.arange(12) * ms * 1e-9)  # the fast path
+    assert not metrics.TorqueTimes([], []) and metrics.TorqueTimes([0], [0])  # as a list of them
