@@ -115,7 +115,8 @@ def _clean_states_and_truth(
             skipped[reason] = skipped.get(reason, 0) + n
 
     whole: list[pb.RobotState] = []
-    rows: list[tuple[float, ...]] = []
+    values: list[float] = []  # the rows, one after another (one flat list: the cheapest to make an array)
+    add = values.extend
     whole_at: list[int] = []  # each whole state's place among `states` (for the order of the reasons)
     first_short: int | None = None
     for i, s in enumerate(states):
@@ -128,8 +129,10 @@ def _clean_states_and_truth(
         else:
             whole.append(s)
             whole_at.append(i)
-            rows.append((*q, *base, p.x, p.y, p.z, p.qw, p.qx, p.qy, p.qz))
-    truth = np.array(rows, dtype=np.float64).reshape(len(rows), n_joints + 10)
+            add(q)
+            add(base)
+            add((p.x, p.y, p.z, p.qw, p.qx, p.qy, p.qz))
+    truth = np.array(values, dtype=np.float64).reshape(len(whole), n_joints + 10)
     finite = np.isfinite(truth).all(axis=1)  # math.isfinite of every value, in one test
     if not finite.all():
         bad = np.flatnonzero(~finite)
