@@ -12,8 +12,10 @@ import pytest
 
 from irm_model.backend import BaseGrid
 from irm_model.grid import GridBackend, UnreachableWarning
+from irm_model.voxel import matrix_from_quat
 from schemas import irmpc_pb2 as pb
 from services.experiments import metrics
+from sim.errors import SimError
 from sim.robot import load_robot
 from sim.scenario import load_scenario
 from sim.trajectory import rotation_error
@@ -60,6 +62,39 @@ def test_the_bounded_best_of_a_slice_is_the_whole_slices_best_to_the_bit(small_m
             assert metrics._bounded_slice_best(grid, T, _lattice(T)) == best
     metrics._LAST_BEST.pop(grid, None)
     assert [metrics._bounded_slice_best(grid, T, _lattice(T)) for T in poses] == want  # the guess chained
+
+
+def _tiago_grid() -> GridBackend:
+    """A small map of the Tiago: joint 1 off the arm base's axis, a reference point off the flange."""
+    from irm_model.grid import GridMap
+    from irm_model.sampling import BuildConfig, build_grid
+
+    try:
+        robot = load_robot("tiago")
+    except SimError as exc:  # its URDF comes out of a wheel (`make robots`)
+        pytest.skip(str(exc))
+    cfg = BuildConfig(
+        samples=200_000, seed=0, angle_res_rad=math.pi / 4, azimuth_bins=32, compile=False, progress=False
+    )
+    return GridBackend(GridMap.from_build(build_grid(cfg, robot), robot.model_hash), robot)
+
+
+def test_the_bounded_best_is_the_slices_also_off_the_axis_and_at_any_orientation():
+    grid = _tiago_grid()
+    assert grid.map.spec.has_axis_offset and np.count_nonzero(grid.map.spec.ref_point_ee_m) > 1
+    rng = np.random.default_rng(5)
+    reached = 0
+    for _ in range(40):
+        q = rng.normal(size=4)
+        T = np.eye(4)
+        T[:3, :3] = matrix_from_quat((q / np.linalg.norm(q))[None])[0]
+        T[:3, 3] = rng.normal([0.0, 0.0, 1.0], [1.0, 1.0, 0.4])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UnreachableWarning)
+            want = float(grid.slice(T, _lattice(T)).max())
+        assert metrics._bounded_slice_best(grid, T, _lattice(T)) == want
+        reached += want > 0.0
+    assert reached > 20
 
 
 def test_a_columns_bound_is_the_best_cell_of_the_column(small_map_path):
