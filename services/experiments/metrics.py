@@ -341,6 +341,15 @@ _FIRST_GUESS_FRACTION = 0.95
 _PAD_POSES = 64
 
 
+def _row_max_float16(score: np.ndarray) -> np.ndarray:
+    """The largest of each row of a float16 array: on the bits as unsigned integers, which order as the
+    values do where no sign bit is set (numpy compares float16 in software, many times slower)."""
+    bits = np.ascontiguousarray(score, dtype=np.float16).view(np.uint16)
+    if bits.size == 0 or bits.max() >= 0x8000:  # a negative value (or -0): by value
+        return np.asarray(score, dtype=np.float16).max(axis=1)
+    return bits.max(axis=1).view(np.float16)
+
+
 def _column_best(grid: object) -> np.ndarray:
     """(nr + 2,  nz + 2) float64: the best score of any cell of each (r, z) column of `grid`'s map (its
     float16 scores, as the lookup reads them), 0 for empty columns and on the border outside the lattice."""
@@ -353,7 +362,7 @@ def _column_best(grid: object) -> np.ndarray:
     best = np.zeros(spec.nr * spec.nz)
     if len(grid_map.cells):
         column = grid_map.cells // spec.n_orientations  # ir · nz + iz (GridMap's rz_occupied); ascending
-        row_best = grid_map.score.max(axis=1).astype(np.float64)
+        row_best = _row_max_float16(grid_map.score).astype(np.float64)
         starts = np.flatnonzero(np.r_[True, column[1:] != column[:-1]])
         best[column[starts]] = np.maximum.reduceat(row_best, starts)
     out = np.zeros((spec.nr + 2, spec.nz + 2))

@@ -190,3 +190,16 @@ def test_torque_columns_give_the_figures_of_the_messages():
     )
     assert np.array_equal(metrics.task_times_s(states, every), np.arange(12) * ms * 1e-9)  # the fast path
     assert not metrics.TorqueTimes([], []) and metrics.TorqueTimes([0], [0])  # as a list of them
+
+
+def test_the_row_maxima_of_float16_scores_on_their_bits_are_numpys():
+    rng = np.random.default_rng(2)
+    score = rng.uniform(0.0, 1.0, (500, 64)).astype(np.float16)
+    score[rng.uniform(size=score.shape) < 0.5] = 0.0
+    score[:3] = np.float16(6e-8)  # subnormals
+    score[3] = 0.0
+    assert np.array_equal(metrics._row_max_float16(score), score.max(axis=1))
+    signed = score.copy()
+    signed[4, :] = -0.5  # a sign bit: compared by value
+    signed[5, 0] = -0.0
+    assert np.array_equal(metrics._row_max_float16(signed), signed.max(axis=1))
