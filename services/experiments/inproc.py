@@ -40,7 +40,7 @@ import torch
 
 from irm_model.backend import IrmBackend
 from irm_model.errors import IrmError
-from irm_model.grid import DEFAULT_MAP_PATH, GridBackend, UnreachableWarning
+from irm_model.grid import DEFAULT_MAP_PATH, UnreachableWarning
 from irm_model.learned import DEFAULT_WEIGHTS_PATH, LearnedBackend
 from schemas import irmpc_pb2 as pb
 from services.arm.core import (
@@ -58,9 +58,12 @@ from services.experiments.runner import (
     PLANNERS,
     SCENARIOS,
     RunSettings,
+    cached_grid,
     check_base_kind,
     load_run_robot,
+    map_file_key,
     mpc_overrides,
+    reference_grid,
 )
 from services.irm.core import CoreConfig, IrmServiceCore
 from services.irm.messages import answer_query
@@ -76,7 +79,6 @@ from services.settings import load_robot_setting
 from services.sim.clock import LockstepClock, Step
 from services.sim.core import SimServiceConfig, build_world, state_to_msg
 from sim.physics import SimCore, base_command
-from sim.robot import Robot
 from sim.scenario import Scenario, load_scenario
 
 # what the runner hands the services (services/experiments/runner.py, service_commands)
@@ -297,27 +299,10 @@ def build_planner(scenario: str, planner: str, settings: RunSettings) -> _Mpc | 
 
 # ------------------------------------------------------------------------------------------ the maps
 
-# A map file takes seconds to read and every run of a sweep reads the same one: each process reads it once.
+# A map file takes seconds to read and every run of a sweep reads the same one: each process reads it once
+# (the voxel maps: services.experiments.runner.cached_grid, which the runner's figures share).
 # The backends keep no state between queries, so a shared one answers as a fresh one would.
-_GRIDS: dict[tuple[str, int, str], GridBackend] = {}
 _LEARNED: dict[tuple[str, int, str], IrmBackend] = {}
-
-
-def _key(path: Path) -> tuple[str, int]:
-    path = Path(path).resolve()
-    return str(path), path.stat().st_mtime_ns
-
-
-def cached_grid(path: Path, robot: Robot | None = None) -> GridBackend:
-    """GridBackend.from_file(path, robot), read once per process (IrmError as from_file)."""
-    try:
-        key = _key(path)
-    except OSError as exc:
-        raise IrmError(f"map {path}: {exc}") from None
-    key = (*key, robot.model_hash if robot is not None else "")
-    if key not in _GRIDS:
-        _GRIDS[key] = GridBackend.from_file(path, robot)
-    return _GRIDS[key]
 
 
 def _irm_core(s: IrmSettings) -> IrmServiceCore:
@@ -331,7 +316,7 @@ def _irm_core(s: IrmSettings) -> IrmServiceCore:
     warnings.simplefilter("ignore", UnreachableWarning)  # as load_core: an all-zero slice is an answer
 
     def learned_loader() -> IrmBackend:
-        key = (*_key(s.weights_path), s.device)
+        key = (*map_file_key(s.weights_path), s.device)
         if key not in _LEARNED:
             _LEARNED[key] = LearnedBackend(s.weights_path, robot=robot, device=s.device)
         return _LEARNED[key]
@@ -340,13 +325,6 @@ def _irm_core(s: IrmSettings) -> IrmServiceCore:
     return IrmServiceCore(
         grid, learned_loader, s.backend, robot_hash=robot.model_hash, config=config, grid_error=grid_error
     )
-
-
-def reference_grid(path: Path | None, robot: Robot | None = None) -> GridBackend | None:
-    """The runner's reference_grid (the map the IRM ratio is measured on), read once per process."""
-    if path is None or not Path(path).exists():
-        return None
-    return cached_grid(path, robot)
 
 
 # ------------------------------------------------------------------------------------------ the run

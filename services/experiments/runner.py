@@ -295,14 +295,39 @@ def _json_or_none(proc: Proc) -> dict | None:
         return None
 
 
+# A map file takes seconds to read and every run of a sweep or a comparison reads the same one: each
+# process reads it once (and again when the file changed: its modification time). The backends keep no
+# state between queries, so a shared one answers as a fresh one would.
+_GRIDS: dict[tuple[str, int, str], object] = {}
+
+
+def map_file_key(path: Path) -> tuple[str, int]:
+    """(resolved path, modification time [ns]) of a map or weights file; OSError where it has none."""
+    path = Path(path).resolve()
+    return str(path), path.stat().st_mtime_ns
+
+
+def cached_grid(path: Path, robot: Robot | None = None) -> object:
+    """irm_model.grid.GridBackend.from_file(path, robot), read once per process (IrmError as from_file)."""
+    from irm_model.errors import IrmError
+    from irm_model.grid import GridBackend  # here: torch's import only where a map is read
+
+    try:
+        key = map_file_key(path)
+    except OSError as exc:
+        raise IrmError(f"map {path}: {exc}") from None
+    key = (*key, robot.model_hash if robot is not None else "")
+    if key not in _GRIDS:
+        _GRIDS[key] = GridBackend.from_file(path, robot)
+    return _GRIDS[key]
+
+
 def reference_grid(path: Path | None, robot: Robot | None = None) -> object | None:
     """The voxel map (of `robot`, default the Panda's) the IRM ratio of a run is measured on (whatever
-    planned it), or None without one."""
+    planned it), or None without one; read once per process (`cached_grid`)."""
     if path is None or not Path(path).exists():
         return None
-    from irm_model.grid import GridBackend
-
-    return GridBackend.from_file(path, robot)
+    return cached_grid(path, robot)
 
 
 def read_recordings(
