@@ -505,6 +505,7 @@ def _singular_values(kin: ArmKinematics, Q: np.ndarray) -> list[np.ndarray | Non
 def _dot_rows(v: np.ndarray) -> np.ndarray:
     """v_i · v_i of each row of v (n, 3), as `v_i.dot(v_i)` computes it: the same BLAS dot per row (a
     (1, 3) @ (3, 1) product of a stack), not a sum whose order (or fused multiply-add) could differ."""
+    v = np.ascontiguousarray(v)  # the layout numpy hands BLAS as it does a single vector's
     return (v[:, None, :] @ v[:, :, None])[:, 0, 0]
 
 
@@ -577,7 +578,7 @@ def compute_figures(
         skip(f"state_{reason}", n)
     kin = ArmKinematics(robot)
     nj = robot.n_joints
-    svs = _singular_values(kin, truth[:, :nj])
+    svs = _singular_values(kin, np.ascontiguousarray(truth[:, :nj]))  # (states, joints), as it was built
     keep = [i for i, sv in enumerate(svs) if sv is not None]
     skip("state_no_svd", len(states) - len(keep))
     if len(keep) < len(states):
@@ -591,7 +592,7 @@ def compute_figures(
             + (f" (skipped: {skipped_samples})" if skipped_samples else ""),
             skipped_samples,
         ), TimeSeries()
-    Q = truth[:, :nj]  # (states, joints)
+    Q = np.ascontiguousarray(truth[:, :nj])  # (states, joints)
     good_plans = [p for p in plans or [] if math.isfinite(p.solve_ms)]
     skip("plan_non_finite", len(plans or []) - len(good_plans))
     plans = good_plans
