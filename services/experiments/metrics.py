@@ -435,9 +435,10 @@ def _score_poses(grid: object, T: np.ndarray, lattice: BaseGrid, flat: np.ndarra
 
 
 # A GridBackend scores this many (EE pose, base pose) pairs in one call: fewer than one vectorized step of
-# torch's element-wise loops (16 doubles with AVX-512, 8 with AVX2), so every pair takes the scalar path
-# of its atan2 and hypot, as a pair scored alone does: the same bits as one call per pair
-_PAIRS_PER_CALL = 7
+# torch's element-wise loops (two vectors: 16 doubles with AVX-512, 8 with AVX2, 4 with NEON), so every
+# pair takes the scalar path of its atan2 and hypot, as a pair scored alone does: the same bits as one
+# call per pair
+_PAIRS_PER_CALL = 3
 
 
 def _scores_at(grid: object, Ts: list[np.ndarray], bases: list[tuple[float, float, float]]) -> list[float]:
