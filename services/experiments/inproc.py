@@ -21,7 +21,8 @@ from the same settings the runner hands the services, fed as each shell feeds it
   through the same messages (`build_query`, `answer_query` of the IRM core, `guide_from_answer`);
 * other planners: `services.planner.core.PlannerCore`, with the prediction of services/planner/service.py;
 * figures: `compute_figures` over the RobotState (measured and true fields, `state_to_msg` with the
-  profile's name), MpcPlan and ArmTorque (its tick and task time) messages a recording would hold.
+  profile's name) and MpcPlan messages a recording would hold, and what it reads of the ArmTorque ones
+  (their tick and task time, as `metrics.TorqueTimes` columns: no message per tick).
 
 The conversions through protobuf are exact (every field on the way is a double or an integer; the one
 float32 field, the IRM map's cells, feeds no planner), and they are kept where a service has them.
@@ -39,7 +40,7 @@ import torch
 
 from irm_model.backend import IrmBackend
 from irm_model.errors import IrmError
-from irm_model.grid import DEFAULT_MAP_PATH, GridBackend, UnreachableWarning
+from irm_model.grid import DEFAULT_MAP_PATH, UnreachableWarning
 from irm_model.learned import DEFAULT_WEIGHTS_PATH, LearnedBackend
 from schemas import irmpc_pb2 as pb
 from services.arm.core import (
@@ -52,14 +53,17 @@ from services.arm.core import (
 )
 from services.arm.service import ArmSettings, warm_up
 from services.errors import ServicesError
-from services.experiments.metrics import RunFigures, TimeSeries, compute_figures
+from services.experiments.metrics import RunFigures, TimeSeries, TorqueTimes, compute_figures
 from services.experiments.runner import (
     PLANNERS,
     SCENARIOS,
     RunSettings,
+    cached_grid,
     check_base_kind,
     load_run_robot,
+    map_file_key,
     mpc_overrides,
+    reference_grid,
 )
 from services.irm.core import CoreConfig, IrmServiceCore
 from services.irm.messages import answer_query
@@ -75,7 +79,6 @@ from services.settings import load_robot_setting
 from services.sim.clock import LockstepClock, Step
 from services.sim.core import SimServiceConfig, build_world, state_to_msg
 from sim.physics import SimCore, base_command
-from sim.robot import Robot
 from sim.scenario import Scenario, load_scenario
 
 # what the runner hands the services (services/experiments/runner.py, service_commands)
@@ -296,27 +299,10 @@ def build_planner(scenario: str, planner: str, settings: RunSettings) -> _Mpc | 
 
 # ------------------------------------------------------------------------------------------ the maps
 
-# A map file takes seconds to read and every run of a sweep reads the same one: each process reads it once.
+# A map file takes seconds to read and every run of a sweep reads the same one: each process reads it once
+# (the voxel maps: services.experiments.runner.cached_grid, which the runner's figures share).
 # The backends keep no state between queries, so a shared one answers as a fresh one would.
-_GRIDS: dict[tuple[str, int, str], GridBackend] = {}
 _LEARNED: dict[tuple[str, int, str], IrmBackend] = {}
-
-
-def _key(path: Path) -> tuple[str, int]:
-    path = Path(path).resolve()
-    return str(path), path.stat().st_mtime_ns
-
-
-def cached_grid(path: Path, robot: Robot | None = None) -> GridBackend:
-    """GridBackend.from_file(path, robot), read once per process (IrmError as from_file)."""
-    try:
-        key = _key(path)
-    except OSError as exc:
-        raise IrmError(f"map {path}: {exc}") from None
-    key = (*key, robot.model_hash if robot is not None else "")
-    if key not in _GRIDS:
-        _GRIDS[key] = GridBackend.from_file(path, robot)
-    return _GRIDS[key]
 
 
 def _irm_core(s: IrmSettings) -> IrmServiceCore:
@@ -330,7 +316,7 @@ def _irm_core(s: IrmSettings) -> IrmServiceCore:
     warnings.simplefilter("ignore", UnreachableWarning)  # as load_core: an all-zero slice is an answer
 
     def learned_loader() -> IrmBackend:
-        key = (*_key(s.weights_path), s.device)
+        key = (*map_file_key(s.weights_path), s.device)
         if key not in _LEARNED:
             _LEARNED[key] = LearnedBackend(s.weights_path, robot=robot, device=s.device)
         return _LEARNED[key]
@@ -339,13 +325,6 @@ def _irm_core(s: IrmSettings) -> IrmServiceCore:
     return IrmServiceCore(
         grid, learned_loader, s.backend, robot_hash=robot.model_hash, config=config, grid_error=grid_error
     )
-
-
-def reference_grid(path: Path | None, robot: Robot | None = None) -> GridBackend | None:
-    """The runner's reference_grid (the map the IRM ratio is measured on), read once per process."""
-    if path is None or not Path(path).exists():
-        return None
-    return cached_grid(path, robot)
 
 
 # ------------------------------------------------------------------------------------------ the run
@@ -394,7 +373,9 @@ def run_inproc(
     book = HorizonBook()
     qpos: dict[int, np.ndarray] = {}
     task_ns_of: dict[int, int] = {}  # the task time of each torque not yet taken [ns]
-    torque_msgs: list[pb.ArmTorque] = []
+    # what the figures read of the ArmTorque messages a recording would hold (never paused here)
+    torque_ticks: list[int] = []
+    torque_task_ns: list[int] = []
     task_time_ns = 0
     state = sim.state
     while True:
@@ -408,7 +389,8 @@ def run_inproc(
         # its EE horizon is what the planner waits for
         torques[tick], task_ns, horizon = arm.step(msg)
         task_ns_of[tick] = task_ns
-        torque_msgs.append(pb.ArmTorque(for_tick=tick, task_time_ns=task_ns))  # what metrics read of it
+        torque_ticks.append(tick)
+        torque_task_ns.append(task_ns)
         if horizon is not None:
             book.add(horizon)
         if tick % period == 0:
@@ -445,7 +427,7 @@ def run_inproc(
         seed=settings.seed,
         expected_ticks=int(round(duration_s * 1000)),
         irm_grid=reference_grid(settings.irm_map, sim.robot),
-        torques=torque_msgs,
+        torques=TorqueTimes(torque_ticks, torque_task_ns),
     )
     return InprocResult(
         figures,

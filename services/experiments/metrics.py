@@ -16,12 +16,11 @@ import numpy as np
 
 from irm_model.backend import BaseGrid
 from schemas import irmpc_pb2 as pb
-from services.sim.core import true_base_pose, true_ee_pose, true_fields
+from services.sim.core import true_base_pose, true_fields
 from services.stats import median_p99
 from sim.kinematics import ArmKinematics
 from sim.robot import Robot
 from sim.scenario import Scenario
-from sim.trajectory import rotation_error
 
 # A joint is "near its limit" inside this fraction of its range from either end.
 NEAR_LIMIT_FRACTION = 0.05
@@ -89,10 +88,6 @@ class RunFigures:
         return asdict(self)
 
 
-def _finite(*values: float) -> bool:
-    return all(map(math.isfinite, values))  # map: no generator frame per value (every state's 17)
-
-
 def clean_states(
     states: list[pb.RobotState], n_joints: int, max_tick: int | None = None
 ) -> tuple[list[pb.RobotState], dict[str, int]]:
@@ -104,40 +99,76 @@ def clean_states(
     `duplicate_tick` (a tick already kept: a sim resumed from its checkpoint simulates a few again; the
     first one recorded is kept). States that came out of order (a cache fetch logs them late) are put
     back in order, not left out."""
+    kept, _, skipped = _clean_states_and_truth(states, n_joints, max_tick)
+    return kept, skipped
+
+
+def _clean_states_and_truth(
+    states: list[pb.RobotState], n_joints: int, max_tick: int | None = None
+) -> tuple[list[pb.RobotState], np.ndarray, dict[str, int]]:
+    """`clean_states`, and the truth of every state kept, read once: (states, n_joints + 10) float64 rows
+    of true q [rad], base (x m, y m, yaw rad) and EE pose (x, y, z m, qw, qx, qy, qz)."""
     skipped: dict[str, int] = {}
 
-    def skip(reason: str) -> None:
-        skipped[reason] = skipped.get(reason, 0) + 1
+    def skip(reason: str, n: int = 1) -> None:
+        if n:
+            skipped[reason] = skipped.get(reason, 0) + n
 
     whole: list[pb.RobotState] = []
-    for s in states:
+    values: list[float] = []  # the rows, one after another (one flat list: the cheapest to make an array)
+    add = values.extend
+    whole_at: list[int] = []  # each whole state's place among `states` (for the order of the reasons)
+    first_short: int | None = None
+    for i, s in enumerate(states):
         # what the figures use: the sim's truth (services/sim/core.true_*; the measured fields without it)
         q, base, p = true_fields(s)
         if len(q) != n_joints:
             skip("q_length")
-        elif not _finite(*q, *base, p.x, p.y, p.z, p.qw, p.qx, p.qy, p.qz):
-            skip("non_finite")
+            if first_short is None:
+                first_short = i
         else:
             whole.append(s)
+            whole_at.append(i)
+            add(q)
+            add(base)
+            add((p.x, p.y, p.z, p.qw, p.qx, p.qy, p.qz))
+    truth = np.array(values, dtype=np.float64).reshape(len(whole), n_joints + 10)
+    finite = np.isfinite(truth).all(axis=1)  # math.isfinite of every value, in one test
+    if not finite.all():
+        bad = np.flatnonzero(~finite)
+        n_short = skipped.pop("q_length", 0)
+        # the reasons in the order a state-by-state pass meets them (the figures' JSON keeps it)
+        if first_short is not None and first_short < whole_at[bad[0]]:
+            skip("q_length", n_short)
+            skip("non_finite", len(bad))
+        else:
+            skip("non_finite", len(bad))
+            skip("q_length", n_short)
+        whole = [s for s, ok in zip(whole, finite.tolist(), strict=True) if ok]
+        truth = truth[finite]
     # the run's tick length: what most states say (a stray state can not change it)
-    lengths = Counter(s.header.sim_time_ns // s.tick for s in whole if s.tick > 0)
+    ticks = [s.tick for s in whole]
+    sim_ns = [s.header.sim_time_ns for s in whole]
+    lengths = Counter(t_ns // tick for t_ns, tick in zip(sim_ns, ticks, strict=True) if tick > 0)
     dt_ns = lengths.most_common(1)[0][0] if lengths else None
-    kept: list[pb.RobotState] = []
-    for s in whole:
-        if dt_ns is not None and s.header.sim_time_ns != s.tick * dt_ns:
+    kept: list[int] = []
+    for i, (tick, t_ns) in enumerate(zip(ticks, sim_ns, strict=True)):
+        if dt_ns is not None and t_ns != tick * dt_ns:
             skip("inconsistent_time")
-        elif max_tick is not None and s.tick > max_tick:
+        elif max_tick is not None and tick > max_tick:
             skip("tick_out_of_range")
         else:
-            kept.append(s)
-    kept.sort(key=lambda s: s.tick)  # stable: of two with one tick, the first recorded comes first
-    out: list[pb.RobotState] = []
-    for s in kept:
-        if out and out[-1].tick == s.tick:
+            kept.append(i)
+    kept.sort(key=ticks.__getitem__)  # stable: of two with one tick, the first recorded comes first
+    out: list[int] = []
+    for i in kept:
+        if out and ticks[out[-1]] == ticks[i]:
             skip("duplicate_tick")
         else:
-            out.append(s)
-    return out, skipped
+            out.append(i)
+    if out == list(range(len(whole))):
+        return whole, truth, skipped  # in order already, nothing left out: no copies
+    return [whole[i] for i in out], truth[out], skipped
 
 
 def no_figures(scenario: str, planner: str, seed: int, reason: str, skipped: dict[str, int]) -> RunFigures:
@@ -174,7 +205,21 @@ def no_figures(scenario: str, planner: str, seed: int, reason: str, skipped: dic
     )
 
 
-def task_times_s(states: list[pb.RobotState], torques: list[pb.ArmTorque] | None) -> np.ndarray:
+@dataclass(frozen=True)
+class TorqueTimes:
+    """What the figures read of a run's ArmTorque messages, as columns in the messages' order: their
+    `for_tick`, `task_time_ns` and `task_paused` (None: never paused). An in-process run records these
+    instead of a message per tick; the figures take either."""
+
+    for_tick: list[int]
+    task_time_ns: list[int]
+    task_paused: list[bool] | None = None
+
+    def __len__(self) -> int:  # as the list of messages: empty is false
+        return len(self.for_tick)
+
+
+def task_times_s(states: list[pb.RobotState], torques: list[pb.ArmTorque] | TorqueTimes | None) -> np.ndarray:
     """The task time [s] of each state: the `task_time_ns` of the arm's torque for its tick (the
     reference the arm tracked then: sim time less every pause, services/arm/core.TaskClock). A tick
     without a torque (the arm was down, or its states did not reach it) lies between two that have one,
@@ -184,12 +229,18 @@ def task_times_s(states: list[pb.RobotState], torques: list[pb.ArmTorque] | None
     paused the task); before the first: sim time. Torques without the field (recordings from before it)
     count as none."""
     by_tick: dict[int, int] = {}
-    for m in torques or []:
-        tick, task_ns = int(m.for_tick), int(m.task_time_ns)
+    if isinstance(torques, TorqueTimes):
+        pairs = zip(torques.for_tick, torques.task_time_ns, strict=True)
+    else:
+        pairs = ((m.for_tick, m.task_time_ns) for m in torques or [])
+    for tick, task_ns in pairs:
+        tick, task_ns = int(tick), int(task_ns)
         if (task_ns > 0 or tick == 0) and tick not in by_tick:
             by_tick[tick] = task_ns
-    sim_ns = [int(s.header.sim_time_ns) for s in states]
     known = [by_tick.get(int(s.tick)) for s in states]
+    if None not in known and min(known, default=0) >= 0:  # a torque for every state: k · 1e-9, as below
+        return np.array(known, dtype=np.int64).reshape(len(states)) * 1e-9
+    sim_ns = [int(s.header.sim_time_ns) for s in states]
     out = np.empty(len(states))
     next_known: int | None = None  # the task time of the next state that has a torque
     for i in range(len(states) - 1, -1, -1):  # backwards: each missing stretch's cap
@@ -212,9 +263,14 @@ def task_times_s(states: list[pb.RobotState], torques: list[pb.ArmTorque] | None
     return out
 
 
-def _paused_ticks(states: list[pb.RobotState], torques: list[pb.ArmTorque] | None) -> int:
+def _paused_ticks(states: list[pb.RobotState], torques: list[pb.ArmTorque] | TorqueTimes | None) -> int:
     """How many of the states the arm answered with its task paused (ArmTorque.task_paused)."""
-    paused = {int(m.for_tick) for m in torques or [] if m.task_paused}
+    if isinstance(torques, TorqueTimes):
+        if torques.task_paused is None:
+            return 0
+        paused = {int(t) for t, p in zip(torques.for_tick, torques.task_paused, strict=True) if p}
+    else:
+        paused = {int(m.for_tick) for m in torques or [] if m.task_paused}
     return sum(int(s.tick) in paused for s in states)
 
 
@@ -233,15 +289,168 @@ _SLICE_BEST: weakref.WeakKeyDictionary[object, dict[bytes, float]] = weakref.Wea
 def _best_of_slice(grid: object, T: np.ndarray) -> float:
     """The best score over the IRM-ratio slice (IRM_RATIO_SLICE_M square, IRM_RATIO_RES_M, IRM_RATIO_NYAW
     yaws) around the EE pose T (4, 4), remembered per map object."""
+    return _best_of_slices(grid, [T])[0]
+
+
+def _best_of_slices(grid: object, Ts: list[np.ndarray]) -> list[float]:
+    """`_best_of_slice` of each EE pose of Ts (a GridBackend's from its bounds: `_bounded_slice_best`; the
+    last slice's best guides the next one's first poses)."""
     try:
         known = _SLICE_BEST.setdefault(grid, {})
     except TypeError:  # not weakly referable: no memory
         known = {}
-    key = np.asarray(T, dtype=np.float64).tobytes()
-    if key not in known:
-        lattice = BaseGrid.around(T[0, 3], T[1, 3], IRM_RATIO_SLICE_M, IRM_RATIO_RES_M, IRM_RATIO_NYAW)
-        known[key] = float(grid.slice(T, lattice).max())
-    return known[key]
+    keys = [np.asarray(T, dtype=np.float64).tobytes() for T in Ts]
+    todo = {key: T for key, T in zip(keys, Ts, strict=True) if key not in known}  # each pose once
+    if todo:
+        poses = list(todo.values())
+        lattices = [
+            BaseGrid.around(T[0, 3], T[1, 3], IRM_RATIO_SLICE_M, IRM_RATIO_RES_M, IRM_RATIO_NYAW)
+            for T in poses
+        ]
+        slice_best = _bounded_slice_best if _is_grid_backend(grid) else _whole_slice_best
+        bests = [slice_best(grid, T, lattice) for T, lattice in zip(poses, lattices, strict=True)]
+        known.update(zip(todo, bests, strict=True))
+    return [known[key] for key in keys]
+
+
+def _whole_slice_best(grid: object, T: np.ndarray, lattice: BaseGrid) -> float:
+    return float(grid.slice(T, lattice).max())
+
+
+def _is_grid_backend(grid: object) -> bool:
+    from irm_model.grid import GridBackend  # here: torch's import only where a map is measured
+
+    return isinstance(grid, GridBackend)
+
+
+# A lookup scores at most the best cell of its (r, z) column (irm_model.grid_map.GridMap.lookup), so the
+# slice's best is found by scoring only the poses whose column could beat it.
+_COLUMN_BEST: weakref.WeakKeyDictionary[object, np.ndarray] = weakref.WeakKeyDictionary()
+# the best of the last slice measured on a map: the next slices' first guess (one scoring pass, mostly)
+_LAST_BEST: weakref.WeakKeyDictionary[object, float] = weakref.WeakKeyDictionary()
+# [bins] a value within this of a bin's edge counts in both bins: the map bins its own (torch) arithmetic,
+# which may differ from this module's in the last bits
+_BIN_EDGE_EPS = 1e-9
+# the guess stays below the last best by this (less than a float16 score's step): poses of columns whose
+# best is the last best exactly are scored first too
+_GUESS_BELOW = 1e-6
+# without a last best, the first guess is this fraction of the slice's best column
+_FIRST_GUESS_FRACTION = 0.95
+# the poses scored are padded to a multiple of this (with copies of one of them: a copy changes no
+# maximum): no vectorized kernel of the lookup ends on a scalar tail that the whole slice would not
+_PAD_POSES = 64
+
+
+def _row_max_float16(score: np.ndarray) -> np.ndarray:
+    """The largest of each row of a float16 array: on the bits as unsigned integers, which order as the
+    values do where no sign bit is set (numpy compares float16 in software, many times slower)."""
+    bits = np.ascontiguousarray(score, dtype=np.float16).view(np.uint16)
+    if bits.size == 0 or bits.max() >= 0x8000:  # a negative value (or -0): by value
+        return np.asarray(score, dtype=np.float16).max(axis=1)
+    return bits.max(axis=1).view(np.float16)
+
+
+def _column_best(grid: object) -> np.ndarray:
+    """(nr + 2,  nz + 2) float64: the best score of any cell of each (r, z) column of `grid`'s map (its
+    float16 scores, as the lookup reads them), 0 for empty columns and on the border outside the lattice."""
+    try:
+        return _COLUMN_BEST[grid]
+    except KeyError:
+        pass
+    grid_map = grid.map
+    spec = grid_map.spec
+    best = np.zeros(spec.nr * spec.nz)
+    if len(grid_map.cells):
+        column = grid_map.cells // spec.n_orientations  # ir · nz + iz (GridMap's rz_occupied); ascending
+        row_best = _row_max_float16(grid_map.score).astype(np.float64)
+        starts = np.flatnonzero(np.r_[True, column[1:] != column[:-1]])
+        best[column[starts]] = np.maximum.reduceat(row_best, starts)
+    out = np.zeros((spec.nr + 2, spec.nz + 2))
+    out[1:-1, 1:-1] = best.reshape(spec.nr, spec.nz)
+    _COLUMN_BEST[grid] = out
+    return out
+
+
+class _SliceBounds:
+    """The bound of every pose of a slice (its (r, z) column's best cell): which poses may beat a score."""
+
+    def __init__(self, grid: object, T: np.ndarray, lattice: BaseGrid) -> None:
+        spec = grid.map.spec
+        self.res = res = spec.position_res_m
+        # (r, z) of a base pose: of the map's reference point about joint 1's axis (GridBackend._score_t)
+        c_world = T[:3, 3] + T[:3, :3] @ np.asarray(spec.ref_point_ee_m, dtype=np.float64)
+        T_ba = grid.robot.T_base_armbase
+        t_ba = T_ba[:3, 3] + (T_ba[:3, :3] @ spec.axis_point() if spec.has_axis_offset else 0.0)
+        fz = (c_world[2] - t_ba[2] - spec.z_min_m) / res  # one z for the whole slice
+        iz = np.clip(np.floor([fz - _BIN_EDGE_EPS, fz + _BIN_EDGE_EPS]), -1, spec.nz).astype(np.intp) + 1
+        bounds = _column_best(grid)
+        self.bound_of_r = np.maximum(bounds[:, iz[0]], bounds[:, iz[1]])  # (nr + 2,), border at the ends
+        cos_yaw, sin_yaw = np.cos(lattice.yaw), np.sin(lattice.yaw)
+        dx = c_world[0] - (lattice.x[:, None] + (cos_yaw * t_ba[0] - sin_yaw * t_ba[1]))  # (nx, nyaw)
+        dy = c_world[1] - (lattice.y[:, None] + (sin_yaw * t_ba[0] + cos_yaw * t_ba[1]))  # (ny, nyaw)
+        # (poses,) [m²] in C order (lattice.poses()'s)
+        self.r2 = ((dx * dx)[:, None, :] + (dy * dy)[None, :, :]).ravel()
+
+    def above(self, score: float) -> np.ndarray:
+        """A mask of the poses whose r may fall in a column whose best beats `score`."""
+        ok = np.r_[False, self.bound_of_r[1:-1] > score, False]
+        mask = np.zeros(len(self.r2), dtype=bool)
+        edges = np.flatnonzero(ok[1:] != ok[:-1])  # runs of such columns: table rows [start + 1, stop]
+        for start, stop in zip(edges[::2], edges[1::2], strict=True):
+            b0, b1 = start, stop - 1  # the run's first and last bins (table row - 1)
+            lo2 = -1.0 if b0 == 0 else ((b0 - _BIN_EDGE_EPS) * self.res) ** 2
+            hi2 = ((b1 + 1 + _BIN_EDGE_EPS) * self.res) ** 2
+            mask |= (self.r2 >= lo2) & (self.r2 <= hi2)
+        return mask
+
+
+def _bounded_slice_best(grid: object, T: np.ndarray, lattice: BaseGrid) -> float:
+    """`float(grid.slice(T, lattice).max())` of a GridBackend, to the bit, from the scores of a few poses:
+    those whose (r, z) column's best cell (`_SliceBounds`) beats a guess (the last slice's best), then, if
+    their best falls below the guess, those whose column beats that best. A pose's score is the map's own
+    (`score_grouped`: `slice`'s arithmetic pose by pose); the bounds only choose which poses to score."""
+    T = np.asarray(T, dtype=np.float64)
+    bounds = _SliceBounds(grid, T, lattice)
+    last = _LAST_BEST.get(grid)
+    guess = _FIRST_GUESS_FRACTION * bounds.bound_of_r.max() if last is None else last - _GUESS_BELOW
+    first = bounds.above(guess)
+    best = _score_poses(grid, T, lattice, np.flatnonzero(first))
+    if best < guess:  # poses whose column beats the best found may lie outside the first ones
+        best = max(best, _score_poses(grid, T, lattice, np.flatnonzero(bounds.above(best) & ~first)))
+    try:
+        _LAST_BEST[grid] = best
+    except TypeError:  # not weakly referable: no guess kept
+        pass
+    return best
+
+
+def _score_poses(grid: object, T: np.ndarray, lattice: BaseGrid, flat: np.ndarray) -> float:
+    """The best score of the lattice poses of C-order indices `flat` for the EE pose T (0 for none)."""
+    if len(flat) == 0:
+        return 0.0
+    flat = np.concatenate((flat, np.full(-len(flat) % _PAD_POSES, flat[0])))
+    i, j, k = np.unravel_index(flat, (lattice.nx, lattice.ny, lattice.nyaw))
+    bases = np.stack((lattice.x[i], lattice.y[j], lattice.yaw[k]), axis=1)
+    return float(grid.score_grouped(T[None], bases[None]).max())
+
+
+# A GridBackend scores this many (EE pose, base pose) pairs in one call: fewer than one vectorized step of
+# torch's element-wise loops (two vectors: 16 doubles with AVX-512, 8 with AVX2, 4 with NEON), so every
+# pair takes the scalar path of its atan2 and hypot, as a pair scored alone does: the same bits as one
+# call per pair
+_PAIRS_PER_CALL = 3
+
+
+def _scores_at(grid: object, Ts: list[np.ndarray], bases: list[tuple[float, float, float]]) -> list[float]:
+    """`grid.score` of each (EE pose (4, 4), base pose (x, y, yaw)) pair: a GridBackend's _PAIRS_PER_CALL at
+    a time, another backend's one by one."""
+    if not _is_grid_backend(grid):
+        return [float(grid.score(T[None], np.array([b]))[0]) for T, b in zip(Ts, bases, strict=True)]
+    out: list[float] = []
+    for at in range(0, len(Ts), _PAIRS_PER_CALL):
+        chunk = slice(at, at + _PAIRS_PER_CALL)
+        out += grid.score(np.stack(Ts[chunk]), np.array(bases[chunk], dtype=np.float64)).tolist()
+    return out
 
 
 def irm_score_ratio(
@@ -254,19 +463,18 @@ def irm_score_ratio(
     `grid` is an irm_model.grid.GridBackend (the exact map: the reference, whatever planned the run).
     Samples where no base pose of the slice reaches the EE are left out.
     """
-    ratios = []
+    samples: list[tuple[pb.RobotState, np.ndarray]] = []  # (state, desired EE pose)
     next_t_s = t_from_s
     for m in states:
         t_s = m.header.sim_time_ns * 1e-9
         if t_s + 1e-9 < next_t_s:
             continue
         next_t_s = t_s + IRM_RATIO_EVERY_S
-        T = scenario.trajectory.sample_world_T(t_s)
-        best = _best_of_slice(grid, T)
-        if best <= 0.0:
-            continue
-        score = float(grid.score(T[None], np.array([true_base_pose(m)]))[0])
-        ratios.append(score / best)
+        samples.append((m, scenario.trajectory.sample_world_T(t_s)))
+    bests = _best_of_slices(grid, [T for _, T in samples])
+    reached = [(m, T, best) for (m, T), best in zip(samples, bests, strict=True) if best > 0.0]
+    scores = _scores_at(grid, [T for _, T, _ in reached], [true_base_pose(m) for m, _, _ in reached])
+    ratios = [score / best for score, (_, _, best) in zip(scores, reached, strict=True)]
     if not ratios:
         raise ValueError(f"no state at t >= {t_from_s:.2f} s with a reachable EE pose: no IRM ratio")
     return float(np.mean(ratios)), float(np.min(ratios)), len(ratios)
@@ -295,6 +503,48 @@ def _singular_values(kin: ArmKinematics, Q: np.ndarray) -> list[np.ndarray | Non
     return out
 
 
+def _dot_rows(v: np.ndarray) -> np.ndarray:
+    """v_i · v_i of each row of v (n, 3), as `v_i.dot(v_i)` computes it: the same BLAS dot per row (a
+    (1, 3) @ (3, 1) product of a stack), not a sum whose order (or fused multiply-add) could differ."""
+    v = np.ascontiguousarray(v)  # the layout numpy hands BLAS as it does a single vector's
+    return (v[:, None, :] @ v[:, :, None])[:, 0, 0]
+
+
+def _ee_errors(scenario: Scenario, t_task_s: np.ndarray, ee: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(position error [m], rotation error [rad]) (n,) of the true EE poses `ee` (n, 7: x, y, z m, qw,
+    qx, qy, qz) against the trajectory at the task times: |ref − p| and |sim.trajectory.rotation_error(
+    q_ref, q)|, over all states at once with the scalar code's operations, to the bit."""
+    sample = scenario.trajectory.sample_lists
+    ref = np.array([(*pos, *quat) for pos, quat, *_ in map(sample, t_task_s.tolist())], dtype=np.float64)
+    ref = ref.reshape(len(ee), 7)
+    d = ref[:, :3] - ee[:, :3]
+    pos_err = np.sqrt(_dot_rows(d))
+    # q_e = q_ref ⊗ conj(q) (sim.trajectory.quat_mul, term by term in its order), in w >= 0
+    aw, ax, ay, az = ref[:, 3], ref[:, 4], ref[:, 5], ref[:, 6]
+    bw, bx, by, bz = ee[:, 3], -ee[:, 4], -ee[:, 5], -ee[:, 6]
+    qe = np.stack(
+        (
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ),
+        axis=1,
+    )
+    qe[qe[:, 0] < 0] *= -1.0
+    # e = 2 log(q_e) (sim.trajectory.quat_log): math.atan2 per state, as libm gives it (numpy's own may
+    # round otherwise)
+    v = qe[:, 1:]
+    s = np.sqrt(_dot_rows(v))
+    small = s < 1e-12
+    s_safe = np.where(small, 1.0, s)
+    k = np.array(list(map(math.atan2, s_safe.tolist(), qe[:, 0].tolist())), dtype=np.float64) / s_safe
+    log = np.where(small[:, None], v, k[:, None] * v)
+    e = 2.0 * log
+    rot_err = np.sqrt(_dot_rows(e))
+    return pos_err, rot_err
+
+
 def compute_figures(
     scenario: Scenario,
     robot: Robot,
@@ -307,7 +557,7 @@ def compute_figures(
     series_every: int = 20,
     irm_grid: object | None = None,
     skipped: dict[str, int] | None = None,
-    torques: list[pb.ArmTorque] | None = None,
+    torques: list[pb.ArmTorque] | TorqueTimes | None = None,
 ) -> tuple[RunFigures, TimeSeries]:
     """Figures and decimated time series of a run from its recorded states (and MPC plans); with
         `irm_grid` (a GridBackend) also the IRM ratio over the whole run (`irm_score_ratio`). With the arm's
@@ -324,17 +574,16 @@ def compute_figures(
             skipped_samples[reason] = skipped_samples.get(reason, 0) + n
 
     max_tick = None if expected_ticks is None else expected_ticks  # ticks 0..N of an N-tick run
-    states, dropped = clean_states(list(states), robot.n_joints, max_tick)
+    states, truth, dropped = _clean_states_and_truth(list(states), robot.n_joints, max_tick)
     for reason, n in dropped.items():
         skip(f"state_{reason}", n)
     kin = ArmKinematics(robot)
-    # (states, joints): one array from the plain lists (clean_states kept n_joints per state)
-    Q = np.array([true_fields(s)[0] for s in states], dtype=np.float64).reshape(len(states), robot.n_joints)
-    svs = _singular_values(kin, Q)
+    nj = robot.n_joints
+    svs = _singular_values(kin, np.ascontiguousarray(truth[:, :nj]))  # (states, joints), as it was built
     keep = [i for i, sv in enumerate(svs) if sv is not None]
     skip("state_no_svd", len(states) - len(keep))
     if len(keep) < len(states):
-        states, Q = [states[i] for i in keep], Q[keep]
+        states, truth = [states[i] for i in keep], truth[keep]
     if not states:
         return no_figures(
             scenario.name,
@@ -344,6 +593,7 @@ def compute_figures(
             + (f" (skipped: {skipped_samples})" if skipped_samples else ""),
             skipped_samples,
         ), TimeSeries()
+    Q = np.ascontiguousarray(truth[:, :nj])  # (states, joints)
     good_plans = [p for p in plans or [] if math.isfinite(p.solve_ms)]
     skip("plan_non_finite", len(plans or []) - len(good_plans))
     plans = good_plans
@@ -352,24 +602,14 @@ def compute_figures(
     # the reference each state is measured against: the trajectory at the task's time (paused while a
     # service the task needs was down); without torques (or pauses) that is the sim time
     t_task_s = task_times_s(states, torques) if torques else t_s
-    pos_err = np.empty(n)
-    rot_err = np.empty(n)
+    pos_err, rot_err = _ee_errors(scenario, t_task_s, truth[:, nj + 3 :])
     lower, upper = robot.q_lower, robot.q_upper
     margin = NEAR_LIMIT_FRACTION * (upper - lower)
-    sample = scenario.trajectory.sample_lists
-    for i, s in enumerate(states):
-        ref_pos, ref_quat = sample(t_task_s[i])[:2]
-        T = true_ee_pose(s)  # the truth, whatever the controllers measured
-        # |d| as np.linalg.norm computes it for a vector (sqrt(d · d)), without its Python checks
-        d = np.array([ref_pos[0] - T.x, ref_pos[1] - T.y, ref_pos[2] - T.z])
-        pos_err[i] = math.sqrt(d.dot(d))
-        e = rotation_error(np.array(ref_quat), np.array([T.qw, T.qx, T.qy, T.qz]))
-        rot_err[i] = math.sqrt(e.dot(e))
     SV = np.array([svs[i] for i in keep])  # (states, 6)
     manip = np.prod(SV, axis=1)  # = sqrt(det(J Jᵀ)); row by row as np.prod(sv)
     sigma_min = SV[:, -1].copy()
     near = np.any((Q - lower < margin) | (upper - Q < margin), axis=1)
-    base_xy = np.array([true_base_pose(s)[:2] for s in states], dtype=np.float64)  # (n, 2)
+    base_xy = truth[:, nj : nj + 2]  # (n, 2)
     contacts = np.array([s.contacts > 0 for s in states])
     solve_stats = median_p99([p.solve_ms for p in plans or []])
     fallbacks: dict[str, int] = {}
