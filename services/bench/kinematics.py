@@ -49,7 +49,9 @@ def run(args: argparse.Namespace) -> dict:
         kin.compute(q, qd)  # FK + J + J̇q̇ + H + ∇H
         dyn.compute(q, qd)  # M + C
         times[i] = time.perf_counter() - t0
-    # what the arm controller runs: one MuJoCo pass (M, C, EE pose and Jacobian), the rest from J (numpy)
+    # the arm controller's algebra in its numpy form: one MuJoCo pass (M, C, EE pose and Jacobian), the rest
+    # from J. The controller itself runs the compiled kernels of the same algebra (sim/kinematics_jit.py,
+    # services/arm/law_jit.py, bit for bit this code's): `irmpc bench loop`'s arm_step_cpu_us times that
     control = np.empty(args.single_iters)
     base_pose, base_vel, qdd = np.zeros(3), np.zeros(3), np.zeros(n)
     for i in range(args.single_iters):
@@ -68,7 +70,8 @@ def run(args: argparse.Namespace) -> dict:
         "single_step_us": median_p99(times[100:] * 1e6, extra=("mean",)),
         "single_step_includes": "FK + J + Jdot*qd + H + grad H (numpy) + M + C (MuJoCo)",
         "control_path_us": median_p99(control[100:] * 1e6, extra=("mean",)),
-        "control_path_includes": "M + C + EE pose + J (one MuJoCo pass) + Jdot*qd + H + grad H + M qdd + c",
+        "control_path_includes": "M + C + EE pose + J (one MuJoCo pass) + Jdot*qd + H + grad H + M qdd + c, "
+        "numpy (the controller's compiled step: bench loop's arm_step_cpu_us)",
         "torch_threads": torch.get_num_threads(),
     }
     eager = BatchKinematics(robot, dtype=torch.float32)
