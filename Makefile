@@ -76,7 +76,8 @@ format: $(STAMP)
 	$(VENV)/bin/ruff format .
 
 # for deploy/gpu_check.sh on a GPU image with Python 3.12 and CUDA torch but no network: what it lacks
-GPU_WHEELS := mujoco==4.0.1 mujoco-core==4.0.1 glfw==2.11.0 PyOpenGL==3.1.10
+# (MuJoCo, and numba for the per-tick kernels sim/ imports)
+GPU_WHEELS := mujoco==4.0.1 mujoco-core==4.0.1 glfw==2.11.0 PyOpenGL==3.1.10 numba==0.68.1 llvmlite==0.50.0
 gpu-wheels: $(STAMP)
 	$(PY) -m pip download --quiet --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
 	  --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64 \
