@@ -57,7 +57,7 @@ from sim.fidelity import ArmCompensation
 from sim.kinematics import ArmDynamics, ArmKinematics, is_singular
 from sim.model import dof_index, index_slice
 from sim.robot import Robot, load_robot
-from sim.trajectory import Trajectory, TrajectorySample, quat_to_matrix, shepperd_wxyz
+from sim.trajectory import Trajectory, TrajectorySample, quat_to_matrix
 
 log = logging.getLogger(__name__)
 
@@ -138,21 +138,6 @@ class ArmCommand(NamedTuple):
     pos_err_m: float  # |p_d - p|
     rot_err_rad: float  # angle of R_d Rᵀ
     clamped: bool  # the torque hit ±tau_max
-
-
-def _rotation_vector(R: list) -> tuple[float, float, float]:
-    """Rotation vector (rad) of a rotation matrix given as nested lists: 2 log(q), q its unit quaternion
-    with w >= 0 (plain floats: it runs every tick)."""
-    w, x, y, z = shepperd_wxyz(R)
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    if w < 0:
-        n = -n
-    w, x, y, z = w / n, x / n, y / n, z / n
-    sv = math.sqrt(x * x + y * y + z * z)
-    if sv < 1e-12:
-        return 2.0 * x, 2.0 * y, 2.0 * z
-    f = 2.0 * math.atan2(sv, w) / sv
-    return f * x, f * y, f * z
 
 
 class TaskClock:

@@ -44,7 +44,7 @@ __all__ = [
 def rotation_vector(
     r00: float, r01: float, r02: float, r10: float, r11: float, r12: float, r20: float, r21: float, r22: float
 ) -> tuple[float, float, float]:
-    """services.arm.core._rotation_vector of the rotation matrix (r00 ... r22): 2 log(q), q its unit
+    """The rotation vector of the rotation matrix (r00 ... r22): 2 log(q), q its unit
     quaternion by Shepperd's method (sim.trajectory.shepperd_wxyz) with w >= 0; the same operations."""
     tr = r00 + r11 + r22
     if tr > 0:

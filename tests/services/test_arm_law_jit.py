@@ -15,13 +15,27 @@ from services.arm.core import (
     ArmController,
     ArmGains,
     MomentumObserver,
-    _rotation_vector,
     measurement_from_sim,
 )
 from sim.fidelity import load_profile
 from sim.physics import SimConfig, SimCore
 from sim.scenario import load_scenario
 from sim.trajectory import shepperd_wxyz
+
+
+def _rotation_vector(R: list) -> tuple[float, float, float]:
+    """The controller's rotation vector as it was in plain floats (rad, of a rotation matrix as nested
+    lists): 2 log(q), q its unit quaternion with w >= 0; the kernel's reference."""
+    w, x, y, z = shepperd_wxyz(R)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if w < 0:
+        n = -n
+    w, x, y, z = w / n, x / n, y / n, z / n
+    sv = math.sqrt(x * x + y * y + z * z)
+    if sv < 1e-12:
+        return 2.0 * x, 2.0 * y, 2.0 * z
+    f = 2.0 * math.atan2(sv, w) / sv
+    return f * x, f * y, f * z
 
 
 class _NumpyObserver:
