@@ -29,18 +29,10 @@ from sim.kinematics import ArmDynamics
 from sim.physics import SimConfig, SimCore
 from sim.robot import load_robot
 
-# (duration s, v m/s, omega rad/s): two straight runs each way at the Scout's working speed, turns on the
-# spot both ways, and stops between (the velocity loop settles); 56 s, about 6 m and 8 rad in all
-PATTERN = [
-    (2.0, 0.0, 0.0),
-    (6.0, 0.3, 0.0),
-    (2.0, 0.0, 0.0),
-    (6.0, -0.3, 0.0),
-    (2.0, 0.0, 0.0),
-    (4.0, 0.0, 0.5),
-    (2.0, 0.0, 0.0),
-    (4.0, 0.0, -0.5),
-    (2.0, 0.0, 0.0),
+# (duration s, v m/s, omega rad/s): a straight run each way at the Scout's working speed and a turn on the
+# spot each way, stops between (the velocity loop settles); the drive is a standstill and two rounds, 56 s,
+# 7.2 m and 8 rad in all
+ROUND = [
     (6.0, 0.3, 0.0),
     (2.0, 0.0, 0.0),
     (6.0, -0.3, 0.0),
@@ -49,6 +41,7 @@ PATTERN = [
     (2.0, 0.0, 0.0),
     (4.0, 0.0, -0.5),
 ]
+PATTERN = [(2.0, 0.0, 0.0), *ROUND, (2.0, 0.0, 0.0), *ROUND]
 KP, KD = 400.0, 40.0  # the arm's hold [1/s², 1/s]: it only has to keep the arm still while the base drives
 
 
