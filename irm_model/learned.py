@@ -183,6 +183,10 @@ def load_weights(
     """
     from safetensors.torch import load_file
 
+    if robot is not None and not Path(path).is_file():  # the command that makes them, for this robot
+        raise IrmError(
+            f"learned IRM weights {path} not found (train them with `irmpc irm train --robot {robot.name}`)"
+        )
     info = read_info(path)
     if robot is not None:
         robot_hash = robot_hash or robot.model_hash

@@ -190,6 +190,11 @@ def test_weights_round_trip_with_metadata(net, tmp_path):
 def test_bad_weights_files_are_refused_with_a_clear_message(net, tmp_path):
     with pytest.raises(IrmError, match="not found"):
         LearnedBackend(tmp_path / "missing.safetensors")
+    # for a robot, the command that makes its weights
+    with pytest.raises(
+        IrmError, match=r"not found \(train them with `irmpc irm train --robot panda_scout`\)"
+    ):
+        load_weights(tmp_path / "missing.safetensors", robot=ROBOT)
     corrupt = tmp_path / "corrupt.safetensors"
     corrupt.write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{not json at all")
     with pytest.raises(IrmError, match="corrupt"):
