@@ -31,6 +31,12 @@ import torch
 
 from irm_model.backend import BaseGrid, IrmBackend, check_pairs, register
 from irm_model.errors import IrmError
+from irm_model.grid_kernel import (
+    ee_reference_kernel,
+    orientation_thresholds,
+    score_grouped_kernel,
+    score_offsets_kernel,
+)
 from irm_model.grid_map import GridMap, robot_label
 from irm_model.ik import IkConfig, IkSolver
 from irm_model.storage import load_grid
@@ -101,6 +107,39 @@ class GridBackend(IrmBackend):
         self._beta = beta
         self.grad_step = np.array(
             [grid_map.spec.position_res_m, grid_map.spec.position_res_m, 0.5 * grid_map.spec.angle_res_rad]
+        )
+        self._kernel_args = self._kernel_tables()
+        self._yaw_cache: tuple[bytes, np.ndarray, np.ndarray] | None = None  # score_offsets' last offsets
+
+    def _kernel_tables(self) -> tuple:
+        """The map and the lattice as irm_model.grid_kernel takes them (its constants as voxel computes them)."""
+        spec, m = self.map.spec, self.map
+        grid = (
+            float(spec.position_res_m),
+            float(spec.z_min_m),
+            spec.nr,
+            spec.nz,
+            spec.n_orientations,
+            spec.orientation_bins_per_axis,
+            spec.azimuth_bins,
+            1.0 / (2 * math.pi),
+            2 * math.pi,
+            1.0 / spec.azimuth_res_rad,
+        )
+        tables = (
+            grid,
+            orientation_thresholds(spec.orientation_bins_per_axis),
+            m._rz_padded.numpy(),
+            m._row_of_cell.numpy().astype(np.int32),  # half the cache lines of int64
+            m._bounds.numpy(),
+            m._score_flat.numpy(),
+        )
+        return self._t_ba.astype(np.float64), float(self._beta), tables
+
+    def _ee_reference(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`_ee_tensors` in numpy (for the kernels): reference points (K, 3), quaternions (K, 4)."""
+        return ee_reference_kernel(
+            np.ascontiguousarray(T), np.asarray(self.map.spec.ref_point_ee_m, np.float64)
         )
 
     @classmethod
@@ -180,10 +219,38 @@ class GridBackend(IrmBackend):
             )
         if not (np.all(np.isfinite(T)) and np.all(np.isfinite(b))):
             raise IrmError("EE and base poses must be finite (got NaN or inf)")
-        p, q = self._ee_tensors(T)
-        bt = torch.from_numpy(np.ascontiguousarray(b))
-        s = self._score_t(p[:, None, :], q[:, None, :], bt[..., 0], bt[..., 1], bt[..., 2])
-        return s.double().numpy().reshape(b.shape[:2])
+        p, q = self._ee_reference(T)
+        return score_grouped_kernel(p, q, np.ascontiguousarray(b), *self._kernel_args)
+
+    def score_offsets(
+        self, T_world_ee: np.ndarray, base_xy_yaw: np.ndarray, offsets: np.ndarray
+    ) -> np.ndarray:
+        """Scores (K, L) of K EE poses (K, 4, 4), each against the L base poses base_xy_yaw[k] + offsets
+        (base_xy_yaw (K, 3), offsets (L, 3)): `score_grouped` of those poses, with cos and sin of the
+        yaws taken once per step and distinct yaw offset (a lattice has few)."""
+        T = np.asarray(T_world_ee, dtype=np.float64)
+        b = np.asarray(base_xy_yaw, dtype=np.float64)
+        off = np.ascontiguousarray(offsets, dtype=np.float64)
+        if (
+            T.ndim != 3
+            or T.shape[1:] != (4, 4)
+            or b.shape != (len(T), 3)
+            or off.ndim != 2
+            or off.shape[1] != 3
+        ):
+            raise IrmError(
+                f"expected T_world_ee (K, 4, 4), base_xy_yaw (K, 3) and offsets (L, 3), got {T.shape}, "
+                f"{b.shape} and {off.shape}"
+            )
+        if not (np.all(np.isfinite(T)) and np.all(np.isfinite(b)) and np.all(np.isfinite(off))):
+            raise IrmError("EE poses, base poses and offsets must be finite (got NaN or inf)")
+        key = off.tobytes()
+        if self._yaw_cache is None or self._yaw_cache[0] != key:
+            yaws, inverse = np.unique(off[:, 2], return_inverse=True)
+            self._yaw_cache = (key, yaws, inverse.astype(np.int64).reshape(-1))
+        _, yaws, inverse = self._yaw_cache
+        p, q = self._ee_reference(T)
+        return score_offsets_kernel(p, q, np.ascontiguousarray(b), off, inverse, yaws, *self._kernel_args)
 
     def score_and_grad(
         self, T_world_ee: np.ndarray, base_xy_yaw: np.ndarray

@@ -188,7 +188,11 @@ class BackendIrm:
             return np.asarray(s, np.float64), np.asarray(g, np.float64), self.centroid(T, b)
         stencil = gradient_stencil(step)  # (M, 3): the grid's own gradient stencil
         M = len(stencil)
-        s = self.backend.score_grouped(T, b[:, None, :] + np.concatenate((stencil, self._offsets))[None])
+        lattice = np.concatenate((stencil, self._offsets))
+        if hasattr(self.backend, "score_offsets"):  # the same poses, the lattice's yaws shared (the grid)
+            s = self.backend.score_offsets(T, b, lattice)
+        else:
+            s = self.backend.score_grouped(T, b[:, None, :] + lattice[None])
         grad = gradient_from_stencil(s[:, :M], step)
         return s[:, 0].copy(), grad, self._centroid_from_scores(s[:, M:], b)
 
