@@ -34,6 +34,7 @@ l = −∞ so the QP keeps its size and its warm start).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
@@ -108,6 +109,13 @@ class BaseLinearization:
     @property
     def n_obs_rows(self) -> int:
         return int(self.obs_slack.size)
+
+    @cached_property
+    def sensitivity(self) -> np.ndarray:
+        """G (N, 3, nu·N) with δx_{k+1} = G[k] δu (dynamics.condensed_sensitivity): once per QP, for its
+        build and its cost terms."""
+        N = self.n_steps
+        return condensed_sensitivity(self.A, self.B).reshape(N, NX, self.n_inputs * N)
 
     def tracking_error(self) -> np.ndarray:
         """e_k = x̄_k − x̂_k (N+1, 3), yaw wrapped to [−π, π)."""
@@ -200,7 +208,7 @@ def _obstacle_bounds(lin: BaseLinearization) -> tuple[np.ndarray, np.ndarray]:
 def build_dense(lin: BaseLinearization, w: Weights, bnd: Bounds) -> QpProblem:
     """The condensed QP in z = δu (nu·N); see the module docstring."""
     N, nu = lin.n_steps, lin.n_inputs
-    G = condensed_sensitivity(lin.A, lin.B).reshape(N, NX, nu * N)  # (N, 3, nu·N): δx_{k+1} = G[k] δu
+    G = lin.sensitivity  # (N, 3, nu·N): δx_{k+1} = G[k] δu
     Gm = G.reshape(NX * N, nu * N)
     Hb, gx, c_x = _step_terms(lin, w)
     HG = np.einsum("kab,kbj->kaj", Hb, G).reshape(NX * N, nu * N)
@@ -302,7 +310,7 @@ def input_correction(problem: QpProblem, z: np.ndarray, n_steps: int) -> np.ndar
 def cost_terms(lin: BaseLinearization, w: Weights, du: np.ndarray) -> dict[str, float]:
     """The QP's objective split into its terms at the correction du (N, nu), on the linearized prediction."""
     N = lin.n_steps
-    G = condensed_sensitivity(lin.A, lin.B).reshape(N, NX, lin.n_inputs * N)
+    G = lin.sensitivity
     dx = np.einsum("kaj,j->ka", G, du.ravel())  # (N, 3)
     e = lin.tracking_error()[1:] + dx
     Q = np.tile(w.q, (N, 1))

@@ -31,6 +31,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from services.planning.errors import PlanningError
@@ -91,14 +92,34 @@ def condensed_sensitivity(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """G (N, 3, N, nu): ∂x_{k+1}/∂u_j of the linearized rollout, x_0 fixed; G[k, :, j] = 0 for j > k.
 
     A (N, 3, 3), B (N, 3, nu) (nu inputs of the base model) are the step Jacobians along the nominal trajectory (A[k] = ∂x_{k+1}/∂x_k).
-    Recursion: G[k] = A[k] · G[k-1] with the new block G[k, :, k] = B[k].
+    Recursion: G[k] = A[k] · G[k-1] with the new block G[k, :, k] = B[k]. Compiled (`_sensitivity_kernel`):
+    the numpy recursion's 20 einsums cost ~15x its arithmetic; the products are summed in einsum's order.
     """
-    n = len(A)
-    G = np.zeros((n, NX, n, B.shape[-1]))
-    G[0, :, 0] = B[0]
+    A = np.ascontiguousarray(A, dtype=np.float64)
+    B = np.ascontiguousarray(B, dtype=np.float64)
+    if A.ndim != 3 or A.shape[1:] != (NX, NX) or B.ndim != 3 or B.shape[:2] != (len(A), NX):
+        raise PlanningError(
+            f"condensed_sensitivity: want A (N, 3, 3) and B (N, 3, nu), got {A.shape}, {B.shape}"
+        )
+    return _sensitivity_kernel(A, B)
+
+
+@numba.njit(cache=True)
+def _sensitivity_kernel(A, B):  # noqa: ANN001, ANN202 - numba: the types of the call
+    n, nu = A.shape[0], B.shape[2]
+    G = np.zeros((n, NX, n, nu))
+    if n == 0:
+        return G
+    G[0, :, 0, :] = B[0]
     for k in range(1, n):
-        G[k, :, :k] = np.einsum("ab,bjc->ajc", A[k], G[k - 1, :, :k])
-        G[k, :, k] = B[k]
+        for a in range(NX):
+            for j in range(k):
+                for c in range(nu):
+                    acc = 0.0  # einsum's sum over b: from 0, in order
+                    for b in range(NX):
+                        acc += A[k, a, b] * G[k - 1, b, j, c]
+                    G[k, a, j, c] = acc
+        G[k, :, k, :] = B[k]
     return G
 
 

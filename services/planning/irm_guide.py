@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+import numba
 import numpy as np
 
 from irm_model.backend import IrmBackend, check_pairs
@@ -118,6 +119,9 @@ class BackendIrm:
         self._prior = np.exp(
             -(dx.ravel() ** 2 + dy.ravel() ** 2) / (2 * sigma_m**2) - dw.ravel() ** 2 / (2 * sigma_yaw_rad**2)
         )  # (L,)
+        # the yaw offsets' sin and cos as the centroid's numpy code took them (a strided (1, L) view)
+        self._sin_dyaw = np.sin(self._offsets[None, :, 2])[0].copy()
+        self._cos_dyaw = np.cos(self._offsets[None, :, 2])[0].copy()
 
     @staticmethod
     def from_config(backend: IrmBackend, cfg: object) -> BackendIrm:
@@ -157,6 +161,31 @@ class BackendIrm:
 
     def _centroid_from_scores(self, s: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Centroids (K, 3) from the scores (K, L) of each step's lattice around its pose b (K, 3)."""
+        s = np.ascontiguousarray(s, dtype=np.float64)
+        b = np.asarray(b, dtype=np.float64)
+        if s.ndim != 2 or s.shape[1] != len(self._offsets) or b.shape != (len(s), 3):
+            raise PlanningError(
+                f"centroid: want scores (K, {len(self._offsets)}) and poses (K, 3), got {s.shape}, {b.shape}"
+            )
+        if s.shape[1] > _PAIRWISE_MAX:
+            return self._centroid_from_scores_numpy(s, b)
+        # (K, 5): Σw, Σw·x, Σw·y, Σw·sin Δyaw, Σw·cos Δyaw, compiled (the numpy code's 20 passes over
+        # (K, L) temporaries cost ~10x the arithmetic), summed as its sum(axis=1) sums
+        sums = _centroid_sums(
+            s, b, self._offsets[:, 0].copy(), self._offsets[:, 1].copy(), self._prior, self._sin_dyaw,
+            self._cos_dyaw, float(self.good_fraction),
+        )  # fmt: skip
+        wsum = sums[:, 0]
+        safe = np.where(wsum > 0, wsum, 1.0)
+        out = b.copy()
+        ok = wsum > 0
+        out[ok, 0] = sums[ok, 1] / safe[ok]
+        out[ok, 1] = sums[ok, 2] / safe[ok]
+        out[ok, 2] = b[ok, 2] + np.arctan2(sums[:, 3], sums[:, 4])[ok]
+        return out
+
+    def _centroid_from_scores_numpy(self, s: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """`_centroid_from_scores` in numpy (lattices longer than _PAIRWISE_MAX; the kernel's reference)."""
         K, L = s.shape
         poses = b[:, None, :] + self._offsets[None]  # (K, L, 3)
         best = s.max(axis=1, keepdims=True)
@@ -211,6 +240,89 @@ class BackendIrm:
             backend=self.backend.name,
             robot_hash=self.backend.robot_hash,
         )
+
+
+@numba.njit(cache=True)
+def _block_sum(a, lo, n):  # noqa: ANN001, ANN202 - numba: the types of the call
+    """numpy's pairwise summation of a[lo : lo + n], n <= 128 (PW_BLOCKSIZE): one block."""
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += a[lo + i]
+        return res
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    i = 8
+    while i < n - (n % 8):
+        r0 += a[lo + i]
+        r1 += a[lo + i + 1]
+        r2 += a[lo + i + 2]
+        r3 += a[lo + i + 3]
+        r4 += a[lo + i + 4]
+        r5 += a[lo + i + 5]
+        r6 += a[lo + i + 6]
+        r7 += a[lo + i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+# numpy splits a longer row in two (the first part a multiple of 8) until the parts fit a block; one
+# function per level, as numba caches no recursion: _split2 takes n <= 240, _split3 464, _split4 912
+@numba.njit(cache=True)
+def _split2(a, lo, n):  # noqa: ANN001, ANN202
+    if n <= 128:
+        return _block_sum(a, lo, n)
+    n2 = n // 2 - (n // 2) % 8
+    return _block_sum(a, lo, n2) + _block_sum(a, lo + n2, n - n2)
+
+
+@numba.njit(cache=True)
+def _split3(a, lo, n):  # noqa: ANN001, ANN202
+    if n <= 128:
+        return _block_sum(a, lo, n)
+    n2 = n // 2 - (n // 2) % 8
+    return _split2(a, lo, n2) + _split2(a, lo + n2, n - n2)
+
+
+@numba.njit(cache=True)
+def _split4(a, lo, n):  # noqa: ANN001, ANN202
+    if n <= 128:
+        return _block_sum(a, lo, n)
+    n2 = n // 2 - (n // 2) % 8
+    return _split3(a, lo, n2) + _split3(a, lo + n2, n - n2)
+
+
+_PAIRWISE_MAX = 912  # the longest lattice _split4 sums as numpy does; longer ones take the numpy path
+
+
+@numba.njit(cache=True)
+def _centroid_sums(s, b, off_x, off_y, prior, sin_dyaw, cos_dyaw, good_fraction):  # noqa: ANN001, ANN202
+    """(K, 5) per step: Σw, Σw·x, Σw·y, Σw·sin Δyaw, Σw·cos Δyaw over its lattice, w = (score / the
+    step's best, 0 below `good_fraction`) · prior: BackendIrm's numpy centroid, operation for operation
+    (its sums numpy's pairwise ones, from 0)."""
+    K, L = s.shape
+    out = np.zeros((K, 5))
+    terms = np.empty((5, L))
+    for k in range(K):
+        best = s[k, 0]
+        for j in range(1, L):
+            if s[k, j] > best:
+                best = s[k, j]
+        for j in range(L):
+            norm = s[k, j] / best if best > 0 else 0.0
+            w = (norm if norm >= good_fraction else 0.0) * prior[j]
+            terms[0, j] = w
+            terms[1, j] = w * (b[k, 0] + off_x[j])
+            terms[2, j] = w * (b[k, 1] + off_y[j])
+            terms[3, j] = w * sin_dyaw[j]
+            terms[4, j] = w * cos_dyaw[j]
+        for c in range(5):
+            out[k, c] = 0.0 + _split4(terms[c], 0, L)
+    return out
 
 
 class AnalyticIrm(IrmBackend):

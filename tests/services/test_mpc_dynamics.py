@@ -156,3 +156,32 @@ def test_base_model_by_kind_and_a_clear_error_for_an_unknown_kind():
     assert dyn.UNICYCLE.twist_from_input([0.1, 0.3]) == (0.1, 0.0, 0.3)
     with pytest.raises(PlanningError, match="base kind 'mecanum'.*valid: skid_steer, diff_drive, omni"):
         dyn.base_model("mecanum")
+
+
+def _condensed_sensitivity_numpy(A, B):
+    """The numpy recursion `condensed_sensitivity` compiles (G[k] = A[k] · G[k-1], G[k, :, k] = B[k])."""
+    n = len(A)
+    G = np.zeros((n, 3, n, B.shape[-1]))
+    G[0, :, 0] = B[0]
+    for k in range(1, n):
+        G[k, :, :k] = np.einsum("ab,bjc->ajc", A[k], G[k - 1, :, :k])
+        G[k, :, k] = B[k]
+    return G
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_condensed_sensitivity_kernel_is_the_numpy_recursion_bit_for_bit(seed):
+    rng = np.random.default_rng(seed)
+    for N in (1, 2, 7, 20, 31):
+        x = rng.normal(size=(N, 3))
+        if seed % 2:  # the omni base's (vx, vy, ω)
+            A, B = dyn.omni_jacobians(x, rng.normal(size=(N, 3)), DT)
+        else:
+            A, B = dyn.jacobians(x, rng.normal(size=(N, 2)), DT)
+        if seed >= 4:  # any matrices, not only the models' sparse ones
+            A, B = rng.normal(size=A.shape), rng.normal(size=B.shape)
+        got, want = dyn.condensed_sensitivity(A, B), _condensed_sensitivity_numpy(A, B)
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(np.signbit(got), np.signbit(want))  # zeros of the same sign too
+    with pytest.raises(PlanningError, match="A \\(N, 3, 3\\)"):
+        dyn.condensed_sensitivity(np.zeros((3, 3)), np.zeros((3, 3, 2)))

@@ -120,3 +120,32 @@ def test_recentred_moves_the_score_to_first_order_and_shift_aligns_steps():
     shifted = g2.at_time(200, K)  # two steps later: step k is the old k+2, held at the end
     np.testing.assert_allclose(shifted.score, [0.2, 0.3, 0.4, 0.4, 0.4])
     assert shifted.stamp_ns == 200
+
+
+@pytest.mark.parametrize("n", [0, 1, 7, 8, 9, 127, 128, 129, 240, 241, 343, 464, 465, 700, 912])
+def test_pairwise_sum_kernel_is_numpys_row_sum(n):
+    from services.planning.irm_guide import _split4
+
+    rng = np.random.default_rng(n)
+    for _ in range(20):
+        a = rng.normal(size=n) * rng.uniform(0, 1e3)
+        assert 0.0 + _split4(a, 0, n) == a.sum()  # the same bits: numpy's pairwise order
+
+
+@pytest.mark.parametrize(("n_xy", "n_yaw"), [(7, 7), (3, 1), (1, 1), (5, 9), (11, 7)])
+def test_centroid_kernel_is_the_numpy_centroid_bit_for_bit(n_xy, n_yaw):
+    """The compiled centroid against the numpy code it replaced: scores with exact zeros, ties, rows
+    all zero and rows whose best is below good_fraction of nothing."""
+    guide = BackendIrm(AnalyticIrm(ROBOT.T_base_armbase, ROBOT.model_hash), n_xy=n_xy, n_yaw=n_yaw)
+    rng = np.random.default_rng(n_xy * 100 + n_yaw)
+    K, L = 21, n_xy * n_xy * n_yaw
+    for _ in range(10):
+        s = rng.uniform(0, 1, (K, L)).astype(np.float32).astype(np.float64)  # map scores are float32
+        s[rng.uniform(size=(K, L)) < 0.4] = 0.0
+        s[3] = 0.0  # nothing reachable: the pose itself
+        s[4] = s[4, 0]  # all tied
+        b = np.column_stack((rng.uniform(-3, 3, K), rng.uniform(-3, 3, K), rng.uniform(-7, 7, K)))
+        got = guide._centroid_from_scores(s, b)
+        want = guide._centroid_from_scores_numpy(s, b)
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(got[3], b[3])
