@@ -273,11 +273,12 @@ class GridBackend(IrmBackend):
     def slice(self, T_world_ee: np.ndarray, grid: BaseGrid) -> np.ndarray:
         """Scores (nx, ny, nyaw) over the base lattice for one EE pose (4, 4); warns when all zero."""
         T, _ = check_pairs(np.asarray(T_world_ee, dtype=np.float64).reshape(4, 4), np.zeros(3))
-        p, q = self._ee_tensors(T)
-        x = torch.from_numpy(grid.x)[:, None, None]  # the lattice by broadcasting: (nx, ny, nyaw)
-        y = torch.from_numpy(grid.y)[None, :, None]
-        th = torch.from_numpy(grid.yaw)[None, None, :]
-        out = self._score_t(p, q, x, y, th).double().numpy().reshape(grid.nx, grid.ny, grid.nyaw)
+        p, q = self._ee_reference(T)
+        # the lattice as offsets from the origin (0 + x is x), its yaws shared: the kernel's lookups
+        yaw_of_pose = np.tile(np.arange(grid.nyaw, dtype=np.int64), grid.nx * grid.ny)
+        out = score_offsets_kernel(
+            p, q, np.zeros((1, 3)), grid.poses(), yaw_of_pose, grid.yaw, *self._kernel_args
+        ).reshape(grid.nx, grid.ny, grid.nyaw)
         if not out.any():
             warnings.warn(
                 f"EE position {np.round(T[0, :3, 3], 3).tolist()} m is out of reach from every base pose "

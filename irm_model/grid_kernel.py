@@ -6,8 +6,11 @@ Each pair goes through the same float64 operations as `GridBackend._score_t` and
 in the same order, with two exceptions that only move values by an ulp (libm here, SLEEF in torch): the
 transcendental functions, and the orientation bin, which compares the cube-map ratios u with the
 thresholds of `orientation_thresholds` instead of evaluating floor((atan(u) + π/4) · 2n/π) (the same
-bins as that formula with libm's atan, without the three atans per pair). The scores are the map's
-values, so the two agree exactly except where a pose lies within an ulp of a bin or extent boundary.
+bins as that formula with libm's atan, without the three atans per pair); and (cos ψ/2, sin ψ/2) is taken
+up to scale from (dx, dy) (the bin needs q_rel up to scale). The scores are the map's values, so the two
+agree exactly except where a pose lies within an ulp of a bin or extent boundary: never in the recorded
+runs (1.6 million MPC pairs), but on purpose-built lattices, e.g. an EE exactly tool down and base poses
+exactly diagonal to it (|dx| = |dy|), whose q_rel ratio is tan(π/8), a bin boundary, up to rounding.
 """
 
 # ruff: noqa: ANN001, ANN201 - numba kernels: their types are those of the arguments of each call

@@ -104,7 +104,10 @@ class BaseState:
         return np.array([self.v_mps, self.omega_radps], dtype=np.float64)
 
     def finite(self) -> bool:
-        return bool(np.all(np.isfinite(np.r_[self.pose, self.twist]))) and math.isfinite(self.vy_mps)
+        return all(
+            math.isfinite(v)
+            for v in (self.x_m, self.y_m, self.yaw_rad, self.v_mps, self.omega_radps, self.vy_mps)
+        )
 
 
 @dataclass(frozen=True)

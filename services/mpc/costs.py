@@ -181,15 +181,32 @@ def _step_terms(lin: BaseLinearization, w: Weights) -> tuple[np.ndarray, np.ndar
 def _input_terms(lin: BaseLinearization, w: Weights) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """D (nu·N, nu·N) with Δu = D u − d0; the input block Hu, gu (nu·N,) and its constant."""
     N, nu = lin.n_steps, lin.n_inputs
-    n = nu * N
-    D = np.eye(n) - np.eye(n, k=-nu)
     du_bar = lin.u_bar - np.vstack((lin.u_prev[None], lin.u_bar[:-1]))  # (N, nu)
     Rb, Sb = w.r_steps(N), np.tile(w.s, N)
+    D, Hu = _input_hessian(nu, Rb, Sb, float(w.trust))
     ub = lin.u_bar.ravel()
-    Hu = 2.0 * np.diag(Rb) + 2.0 * (D.T * Sb) @ D + 2.0 * w.trust * np.eye(n)
     gu = 2.0 * Rb * ub + 2.0 * D.T @ (Sb * du_bar.ravel())
     const = float(np.sum(Rb * ub * ub) + np.sum(Sb * du_bar.ravel() ** 2))
     return D, Hu, gu, const
+
+
+_INPUT_HESSIANS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _input_hessian(nu: int, Rb: np.ndarray, Sb: np.ndarray, trust: float) -> tuple[np.ndarray, np.ndarray]:
+    """(D, Hu) of `_input_terms`: the same every tick for the same weights, so built once per weights
+    (read-only arrays: the QP only reads them)."""
+    key = (nu, Rb.tobytes(), Sb.tobytes(), trust)
+    hit = _INPUT_HESSIANS.get(key)
+    if hit is None:
+        n = len(Rb)
+        D = np.eye(n) - np.eye(n, k=-nu)
+        Hu = 2.0 * np.diag(Rb) + 2.0 * (D.T * Sb) @ D + 2.0 * trust * np.eye(n)
+        D.flags.writeable = Hu.flags.writeable = False
+        if len(_INPUT_HESSIANS) > 16:  # per-step input weights (an uncertain estimate) change every tick
+            _INPUT_HESSIANS.clear()
+        hit = _INPUT_HESSIANS[key] = (D, Hu)
+    return hit
 
 
 def _rate_bounds(lin: BaseLinearization, bnd: Bounds) -> tuple[np.ndarray, np.ndarray]:

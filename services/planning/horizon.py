@@ -4,7 +4,7 @@ them by stamp (`HorizonBook`), for every planner service (services.planning.shel
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -18,9 +18,13 @@ class EeHorizon:
 
     sim_time_ns: np.ndarray
     T_world_ee: np.ndarray
+    # set by Horizon.extended on the horizon it builds from a usable one: `problem()` is known to be None
+    _usable: bool = field(default=False, init=False, repr=False, compare=False)
 
     def problem(self) -> str | None:
         """Why this horizon cannot be used, or None."""
+        if self._usable:
+            return None
         t = np.asarray(self.sim_time_ns)
         T = np.asarray(self.T_world_ee)
         if T.ndim != 3 or T.shape[1:] != (4, 4) or t.shape != (len(T),) or len(T) == 0:
@@ -65,10 +69,11 @@ def pose_to_matrix(p: pb.Pose) -> np.ndarray:
 
 def matrix_to_pose(T: np.ndarray, out: pb.Pose) -> pb.Pose:
     """Fill a Pose from a (4, 4) rigid transform (quaternion with w >= 0)."""
-    q = shepperd_wxyz(T[:3, :3])
+    rows = np.asarray(T, dtype=np.float64)[:3].tolist()  # plain floats: the same maths, ~5x faster
+    q = shepperd_wxyz([r[:3] for r in rows])
     sign = -1.0 if q[0] < 0 else 1.0
-    out.x, out.y, out.z = (float(v) for v in T[:3, 3])
-    out.qw, out.qx, out.qy, out.qz = (sign * float(v) for v in q)
+    out.x, out.y, out.z = rows[0][3], rows[1][3], rows[2][3]
+    out.qw, out.qx, out.qy, out.qz = (sign * v for v in q)
     return out
 
 
@@ -90,9 +95,12 @@ class Horizon:
         T_last = np.asarray(self.ee.T_world_ee[-1])
         T_extra = np.repeat(T_last[None], len(extra), axis=0)
         T_extra[:, :3, 3] += ((extra - t[-1]) * 1e-9)[:, None] * self.last_vel_mps[None]
-        return EeHorizon(
-            np.concatenate((t, extra)), np.concatenate((np.asarray(self.ee.T_world_ee), T_extra))
-        )
+        out = EeHorizon(np.concatenate((t, extra)), np.concatenate((np.asarray(self.ee.T_world_ee), T_extra)))
+        # the usable horizon's rows, then later copies of its last pose: usable where those are finite (its
+        # own arrays, so nothing else can change them)
+        if np.all(np.isfinite(T_extra)):
+            object.__setattr__(out, "_usable", True)
+        return out
 
 
 class HorizonBook:

@@ -160,3 +160,20 @@ def test_score_offsets_is_score_grouped_of_the_offset_poses(small_backend):
         small_backend.score_offsets(T, b, lattice[:, :2])
     with pytest.raises(IrmError, match="finite"):
         small_backend.score_offsets(T, b, np.full((2, 3), np.nan))
+
+
+def test_slice_is_the_torch_lattice_lookup(small_backend):
+    """A lattice off the EE's own grid: on it (|dx| = |dy| exactly, an EE exactly tool down) a ratio lies
+    on a cube-map boundary up to rounding, where the kernel's ulp and torch's may bin to either side."""
+    from irm_model.backend import BaseGrid
+
+    rng = np.random.default_rng(6)
+    for T in _ee_poses(rng, 6):
+        x0, y0 = float(T[0, 3]) - 0.5 + rng.uniform(-0.05, 0.05), float(T[1, 3]) + rng.uniform(-0.05, 0.05)
+        grid = BaseGrid.around(x0, y0, 2.0, 0.1, 16)
+        p, q = small_backend._ee_tensors(T[None])
+        x = torch.from_numpy(grid.x)[:, None, None]
+        y = torch.from_numpy(grid.y)[None, :, None]
+        th = torch.from_numpy(grid.yaw)[None, None, :]
+        want = small_backend._score_t(p, q, x, y, th).double().numpy().reshape(grid.nx, grid.ny, grid.nyaw)
+        np.testing.assert_array_equal(small_backend.slice(T, grid), want)
