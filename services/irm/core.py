@@ -38,6 +38,7 @@ from irm_model.grid import GridBackend, UnreachableWarning
 from irm_model.learned import LearnedBackend
 from irm_model.storage import read_meta
 from services.errors import ServicesError
+from services.planning.horizon import orthonormality_error
 from services.planning.irm_guide import BackendIrm
 from sim.robot import Robot, load_robot
 
@@ -401,8 +402,7 @@ class IrmServiceCore:
             raise IrmError(
                 f"a position of {far:g} m exceeds the limit {self.config.limits.max_abs_position_m:g} m"
             )
-        R = T[:, :3, :3]
-        orth = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max()
+        orth = orthonormality_error(T)
         if orth > 1e-3:
             raise IrmError(
                 f"EE rotations are not orthonormal (|R Rᵀ - I| = {orth:.2g}); normalize the quaternions"

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 
-from irm_model.voxel import matrix_from_quat
 from schemas import irmpc_pb2 as pb
 from services.irm.core import IrmResult, IrmServiceCore
 
@@ -20,13 +22,25 @@ def poses_to_matrices(poses: list[pb.Pose]) -> np.ndarray:
     K = len(poses)
     p = np.array([(q.x, q.y, q.z) for q in poses], dtype=np.float64).reshape(K, 3)
     q = np.array([(q.qw, q.qx, q.qy, q.qz) for q in poses], dtype=np.float64).reshape(K, 4)
-    n = np.linalg.norm(q, axis=1, keepdims=True)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        q = np.where(n > 1e-9, q / n, np.nan)
+    return _matrices_kernel(p, q)
+
+
+@numba.njit(cache=True)
+def _matrices_kernel(p, q):  # noqa: ANN001, ANN202 - numba: the types of the call
+    """numpy's normalization (np.linalg.norm: the squares summed in order from 0) and
+    irm_model.voxel.matrix_from_quat, operation for operation, without their ~40 small-array passes."""
+    K = len(p)
     T = np.zeros((K, 4, 4))
-    T[:, :3, :3] = matrix_from_quat(q) if K else np.zeros((0, 3, 3))
-    T[:, :3, 3] = p
-    T[:, 3, 3] = 1.0
+    for k in range(K):
+        n = math.sqrt(0.0 + q[k, 0] * q[k, 0] + q[k, 1] * q[k, 1] + q[k, 2] * q[k, 2] + q[k, 3] * q[k, 3])
+        if n > 1e-9:
+            w, x, y, z = q[k, 0] / n, q[k, 1] / n, q[k, 2] / n, q[k, 3] / n
+        else:
+            w = x = y = z = np.nan
+        T[k, 0, 0], T[k, 0, 1], T[k, 0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+        T[k, 1, 0], T[k, 1, 1], T[k, 1, 2] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+        T[k, 2, 0], T[k, 2, 1], T[k, 2, 2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+        T[k, 0, 3], T[k, 1, 3], T[k, 2, 3], T[k, 3, 3] = p[k, 0], p[k, 1], p[k, 2], 1.0
     return T
 
 

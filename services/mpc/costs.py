@@ -190,23 +190,26 @@ def _input_terms(lin: BaseLinearization, w: Weights) -> tuple[np.ndarray, np.nda
     return D, Hu, gu, const
 
 
-_INPUT_HESSIANS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+_RATE_HESSIANS: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
 
 def _input_hessian(nu: int, Rb: np.ndarray, Sb: np.ndarray, trust: float) -> tuple[np.ndarray, np.ndarray]:
-    """(D, Hu) of `_input_terms`: the same every tick for the same weights, so built once per weights
-    (read-only arrays: the QP only reads them)."""
-    key = (nu, Rb.tobytes(), Sb.tobytes(), trust)
-    hit = _INPUT_HESSIANS.get(key)
+    """(D, Hu) of `_input_terms`, Hu = 2 diag(Rb) + 2 DᵀSD + 2ρI summed in that order; D and the two
+    later terms depend on the rate weights only, so they are built once per weights (read-only: the QP
+    only reads them). Rb changes every tick under an uncertain estimate (its per-step input cost)."""
+    key = (nu, Sb.tobytes(), trust)
+    hit = _RATE_HESSIANS.get(key)
     if hit is None:
-        n = len(Rb)
+        n = len(Sb)
         D = np.eye(n) - np.eye(n, k=-nu)
-        Hu = 2.0 * np.diag(Rb) + 2.0 * (D.T * Sb) @ D + 2.0 * trust * np.eye(n)
-        D.flags.writeable = Hu.flags.writeable = False
-        if len(_INPUT_HESSIANS) > 16:  # per-step input weights (an uncertain estimate) change every tick
-            _INPUT_HESSIANS.clear()
-        hit = _INPUT_HESSIANS[key] = (D, Hu)
-    return hit
+        rate, prox = 2.0 * (D.T * Sb) @ D, 2.0 * trust * np.eye(n)
+        for M in (D, rate, prox):
+            M.flags.writeable = False
+        if len(_RATE_HESSIANS) > 16:
+            _RATE_HESSIANS.clear()
+        hit = _RATE_HESSIANS[key] = (D, rate, prox)
+    D, rate, prox = hit
+    return D, 2.0 * np.diag(Rb) + rate + prox
 
 
 def _rate_bounds(lin: BaseLinearization, bnd: Bounds) -> tuple[np.ndarray, np.ndarray]:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from schemas import irmpc_pb2 as pb
@@ -33,8 +34,7 @@ class EeHorizon:
             return "nan: a pose is not finite"
         if np.any(np.diff(t) <= 0):
             return "times: not strictly increasing"
-        R = T[:, :3, :3]
-        if np.max(np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3))) > 1e-3:
+        if orthonormality_error(T) > 1e-3:
             return "rotation: not orthonormal"
         return None
 
@@ -52,6 +52,29 @@ class EeHorizon:
         for i in range(3):
             out[:, i, 3] = np.interp(q, t, T[:, i, 3])
         return out
+
+
+def orthonormality_error(T: np.ndarray) -> float:
+    """max |R Rᵀ - I| over the rotations of poses (K, 4, 4) (or (K, 3, 3)); 0 for K = 0. Compiled: the
+    numpy expression's 5 passes over (K, 3, 3) temporaries cost ~10x the arithmetic at K = 20."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.ndim != 3 or T.shape[1] < 3 or T.shape[2] < 3:
+        raise ValueError(f"orthonormality_error: want poses (K, 4, 4) or rotations (K, 3, 3), got {T.shape}")
+    return float(_orthonormality_kernel(np.ascontiguousarray(T)))
+
+
+@numba.njit(cache=True)
+def _orthonormality_kernel(T):  # noqa: ANN001, ANN202 - numba: the types of the call
+    worst = 0.0
+    for k in range(T.shape[0]):
+        for i in range(3):
+            for j in range(3):
+                d = T[k, i, 0] * T[k, j, 0] + T[k, i, 1] * T[k, j, 1] + T[k, i, 2] * T[k, j, 2]
+                d = abs(d - (1.0 if i == j else 0.0))
+                if d != d:  # NaN, as numpy's max gives it
+                    return d
+                worst = max(worst, d)
+    return worst
 
 
 def pose_to_matrix(p: pb.Pose) -> np.ndarray:

@@ -365,3 +365,23 @@ def test_a_map_finer_than_its_cell_limit_allows_is_refused_and_the_mpc_s_queries
     far[:, 0, 3] = 1e9
     res = core.answer(far, b, 0.3)
     assert res.status == "error" and "1e+09 m exceeds the limit 10000 m" in res.fallback_reason
+
+
+def test_poses_to_matrices_kernel_is_the_numpy_conversion_bit_for_bit():
+    from irm_model.voxel import matrix_from_quat
+
+    rng = np.random.default_rng(3)
+    K = 40
+    q = rng.normal(size=(K, 4)) * rng.uniform(0.1, 3, (K, 1))  # not normalized: the conversion normalizes
+    q[5] = 0.0  # a zero quaternion: NaN rotation
+    p = rng.normal(size=(K, 3))
+    poses = [
+        pb.Pose(x=a[0], y=a[1], z=a[2], qw=b[0], qx=b[1], qy=b[2], qz=b[3]) for a, b in zip(p, q, strict=True)
+    ]
+    n = np.linalg.norm(q, axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        qn = np.where(n > 1e-9, q / n, np.nan)
+    want = np.zeros((K, 4, 4))
+    want[:, :3, :3], want[:, :3, 3], want[:, 3, 3] = matrix_from_quat(qn), p, 1.0
+    np.testing.assert_array_equal(poses_to_matrices(poses), want)
+    assert poses_to_matrices([]).shape == (0, 4, 4)

@@ -427,3 +427,20 @@ def test_omni_refusals_brake_all_three_inputs_and_the_delay_is_predicted_under_v
     assert np.all(np.abs(held.inputs[-1]) == 0) and np.all(
         np.abs(np.diff(held.inputs, axis=0)) <= core.bounds.du_max + 1e-12
     )
+
+
+def test_orthonormality_error_is_the_numpy_maximum():
+    from services.planning.horizon import orthonormality_error
+
+    rng = np.random.default_rng(0)
+    for K in (1, 5, 40):
+        T = rng.normal(size=(K, 4, 4)) * rng.uniform(0, 2)
+        R = T[:, :3, :3]
+        want = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max()
+        np.testing.assert_allclose(orthonormality_error(T), want, rtol=1e-14)
+        np.testing.assert_allclose(orthonormality_error(R), want, rtol=1e-14)
+    assert orthonormality_error(np.zeros((0, 4, 4))) == 0.0
+    assert orthonormality_error(np.tile(np.eye(4), (3, 1, 1))) == 0.0
+    T = np.tile(np.eye(4), (3, 1, 1))
+    T[1, 0, 0] = np.nan
+    assert np.isnan(orthonormality_error(T))
