@@ -245,10 +245,11 @@ class GridBackend(IrmBackend):
         if not (np.all(np.isfinite(T)) and np.all(np.isfinite(b)) and np.all(np.isfinite(off))):
             raise IrmError("EE poses, base poses and offsets must be finite (got NaN or inf)")
         key = off.tobytes()
-        if self._yaw_cache is None or self._yaw_cache[0] != key:
+        cache = self._yaw_cache  # one read: the irm service's threads may replace it meanwhile
+        if cache is None or cache[0] != key:
             yaws, inverse = np.unique(off[:, 2], return_inverse=True)
-            self._yaw_cache = (key, yaws, inverse.astype(np.int64).reshape(-1))
-        _, yaws, inverse = self._yaw_cache
+            cache = self._yaw_cache = (key, yaws, inverse.astype(np.int64).reshape(-1))
+        _, yaws, inverse = cache
         p, q = self._ee_reference(T)
         return score_offsets_kernel(p, q, np.ascontiguousarray(b), off, inverse, yaws, *self._kernel_args)
 
