@@ -142,6 +142,25 @@ class GridBackend(IrmBackend):
             np.ascontiguousarray(T), np.asarray(self.map.spec.ref_point_ee_m, np.float64)
         )
 
+    def _on_boundary(self, q_we: np.ndarray) -> bool:
+        """Whether an EE quaternion (K, 4) puts a cube-map ratio of q_rel on a bin boundary at every
+        azimuth ψ: where its (x, y) pair is the (w, z) pair turned by a multiple of 90° and scaled by 1 or
+        by a threshold (`orientation_thresholds`), the ratio of a (w, z) and an (x, y) component of q_rel is
+        that constant (an EE turned 90° about a horizontal axis: |w| = |x|, |y| = |z|). Its bin is then
+        decided by rounding, so such poses take the torch lookup, whose rounding the runs were made with."""
+        w, x, y, z = np.asarray(q_we, dtype=np.float64).T
+        a, b = np.hypot(w, z), np.hypot(x, y)
+        both = (a > 0) & (b > 0)
+        tol = 1e-9 * np.where(both, a * b, 1.0)
+        aligned = (np.abs(x * z - y * w) <= tol) | (np.abs(x * w + y * z) <= tol)
+        ratio = np.where(both, b / np.where(both, a, 1.0), 0.0)
+        targets = np.abs(np.asarray(self._kernel_args[2][1]))
+        targets = np.concatenate(([1.0], targets[np.isfinite(targets) & (targets > 1e-12)]))
+        near = np.zeros(len(ratio), dtype=bool)
+        for t in targets:
+            near |= (np.abs(ratio - t) <= 1e-9 * t) | (np.abs(ratio * t - 1.0) <= 1e-9)
+        return bool(np.any(both & aligned & near))
+
     @classmethod
     def from_file(
         cls, path: str | Path | None = None, robot: Robot | None = None, **expect: object
@@ -220,7 +239,16 @@ class GridBackend(IrmBackend):
         if not (np.all(np.isfinite(T)) and np.all(np.isfinite(b))):
             raise IrmError("EE and base poses must be finite (got NaN or inf)")
         p, q = self._ee_reference(T)
+        if self._on_boundary(q):
+            return self._score_grouped_torch(T, b)
         return score_grouped_kernel(p, q, np.ascontiguousarray(b), *self._kernel_args)
+
+    def _score_grouped_torch(self, T: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """`score_grouped` by the torch lookup (EE poses whose bins rounding decides: `_on_boundary`)."""
+        p, q = self._ee_tensors(T)
+        bt = torch.from_numpy(np.ascontiguousarray(b))
+        s = self._score_t(p[:, None, :], q[:, None, :], bt[..., 0], bt[..., 1], bt[..., 2])
+        return s.double().numpy().reshape(b.shape[:2])
 
     def score_offsets(
         self, T_world_ee: np.ndarray, base_xy_yaw: np.ndarray, offsets: np.ndarray
@@ -251,6 +279,8 @@ class GridBackend(IrmBackend):
             cache = self._yaw_cache = (key, yaws, inverse.astype(np.int64).reshape(-1))
         _, yaws, inverse = cache
         p, q = self._ee_reference(T)
+        if self._on_boundary(q):
+            return self._score_grouped_torch(T, b[:, None, :] + off[None])
         return score_offsets_kernel(p, q, np.ascontiguousarray(b), off, inverse, yaws, *self._kernel_args)
 
     def score_and_grad(
@@ -272,23 +302,43 @@ class GridBackend(IrmBackend):
         return s[:, 0].copy(), gradient_from_stencil(s, self.grad_step)
 
     def slice(self, T_world_ee: np.ndarray, grid: BaseGrid) -> np.ndarray:
-        """Scores (nx, ny, nyaw) over the base lattice for one EE pose (4, 4); warns when all zero."""
+        """Scores (nx, ny, nyaw) over the base lattice for one EE pose (4, 4); warns when all zero. The
+        torch lookup: a lattice centred on the EE (the figures' IRM ratio) puts poses exactly diagonal to
+        it, where a tool-down EE's bins are decided by rounding; `slice_compiled` is the fast one."""
+        T, _ = check_pairs(np.asarray(T_world_ee, dtype=np.float64).reshape(4, 4), np.zeros(3))
+        p, q = self._ee_tensors(T)
+        x = torch.from_numpy(grid.x)[:, None, None]  # the lattice by broadcasting: (nx, ny, nyaw)
+        y = torch.from_numpy(grid.y)[None, :, None]
+        th = torch.from_numpy(grid.yaw)[None, None, :]
+        out = self._score_t(p, q, x, y, th).double().numpy().reshape(grid.nx, grid.ny, grid.nyaw)
+        self._warn_if_unreachable(out, T, grid)
+        return out
+
+    def slice_compiled(self, T_world_ee: np.ndarray, grid: BaseGrid) -> np.ndarray:
+        """`slice` by the kernel (~7x faster), for maps that are shown, not measured (the IRM answer's):
+        the same scores but where a pose lies within an ulp of a bin boundary (see irm_model.grid_kernel)."""
         T, _ = check_pairs(np.asarray(T_world_ee, dtype=np.float64).reshape(4, 4), np.zeros(3))
         p, q = self._ee_reference(T)
-        # the lattice as offsets from the origin (0 + x is x), its yaws shared: the kernel's lookups
+        if self._on_boundary(q):  # its bins decided by rounding everywhere: torch's
+            return self.slice(T[0], grid)
+        # the lattice as offsets from the origin (0 + x is x), its yaws shared
         yaw_of_pose = np.tile(np.arange(grid.nyaw, dtype=np.int64), grid.nx * grid.ny)
         out = score_offsets_kernel(
             p, q, np.zeros((1, 3)), grid.poses(), yaw_of_pose, grid.yaw, *self._kernel_args
         ).reshape(grid.nx, grid.ny, grid.nyaw)
+        self._warn_if_unreachable(out, T, grid)
+        return out
+
+    @staticmethod
+    def _warn_if_unreachable(out: np.ndarray, T: np.ndarray, grid: BaseGrid) -> None:
         if not out.any():
             warnings.warn(
                 f"EE position {np.round(T[0, :3, 3], 3).tolist()} m is out of reach from every base pose "
                 f"of the lattice (x {grid.x[0]:.2f}..{grid.x[-1]:.2f}, y {grid.y[0]:.2f}..{grid.y[-1]:.2f} m):"
                 " the map is all zeros",
                 UnreachableWarning,
-                stacklevel=2,
+                stacklevel=3,
             )
-        return out
 
 
 def ik_check_cells(

@@ -460,7 +460,9 @@ class IrmServiceCore:
         radius = float(radius_m) if radius_m > 0 else m.radius_m
         n = max(1, int(round(2 * radius / m.resolution_m)))
         grid = BaseGrid.around(float(b[0]), float(b[1]), n * m.resolution_m, m.resolution_m, m.nyaw)
-        scores = backend.slice(T, grid).max(axis=2).astype(np.float32)  # (nx, ny): best yaw
+        # a map to show: the grid's compiled slice (its scores but within an ulp of a bin boundary)
+        slicer = backend.slice_compiled if isinstance(backend, GridBackend) else backend.slice
+        scores = slicer(T, grid).max(axis=2).astype(np.float32)  # (nx, ny): best yaw
         return MapSlice(
             grid.x0_m - 0.5 * m.resolution_m, grid.y0_m - 0.5 * m.resolution_m, m.resolution_m, scores
         )

@@ -162,7 +162,7 @@ def test_score_offsets_is_score_grouped_of_the_offset_poses(small_backend):
         small_backend.score_offsets(T, b, np.full((2, 3), np.nan))
 
 
-def test_slice_is_the_torch_lattice_lookup(small_backend):
+def test_compiled_slice_is_the_torch_lattice_lookup(small_backend):
     """A lattice off the EE's own grid: on it (|dx| = |dy| exactly, an EE exactly tool down) a ratio lies
     on a cube-map boundary up to rounding, where the kernel's ulp and torch's may bin to either side."""
     from irm_model.backend import BaseGrid
@@ -176,4 +176,31 @@ def test_slice_is_the_torch_lattice_lookup(small_backend):
         y = torch.from_numpy(grid.y)[None, :, None]
         th = torch.from_numpy(grid.yaw)[None, None, :]
         want = small_backend._score_t(p, q, x, y, th).double().numpy().reshape(grid.nx, grid.ny, grid.nyaw)
+        np.testing.assert_array_equal(small_backend.slice_compiled(T, grid), want)
         np.testing.assert_array_equal(small_backend.slice(T, grid), want)
+
+
+def test_ee_turned_90_degrees_about_a_horizontal_axis_takes_the_torch_lookup(small_backend):
+    """|w| = |x|, |y| = |z| (the inspection scenario's EE): a cube-map face tie of q_rel at every azimuth,
+    decided by rounding: those queries are torch's, bit for bit; tool-down and general poses are not."""
+    c, s = math.cos(0.0012), math.sin(0.0012)
+    T = np.eye(4)
+    T[:3, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ np.array(
+        [[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]
+    )  # 90° about x, then a little yaw
+    T[:3, 3] = (1.6, 0.7, 0.7)
+    _, q = small_backend._ee_reference(T[None])
+    assert small_backend._on_boundary(q)
+    assert not small_backend._on_boundary(
+        small_backend._ee_reference(_ee_poses(np.random.default_rng(7), 20))[1]
+    )
+    rng = np.random.default_rng(8)
+    b = np.column_stack((rng.uniform(0.5, 1.2, 5), rng.uniform(0.2, 0.9, 5), rng.uniform(-3, 3, 5)))
+    lattice = np.column_stack(
+        (rng.uniform(-0.5, 0.5, 300), rng.uniform(-0.5, 0.5, 300), rng.uniform(-1, 1, 300))
+    )
+    Ts = np.repeat(T[None], 5, axis=0)
+    np.testing.assert_array_equal(
+        small_backend.score_offsets(Ts, b, lattice),
+        _torch_grouped(small_backend, Ts, b[:, None] + lattice[None]),
+    )
