@@ -33,6 +33,7 @@ from irm_model.backend import BaseGrid, IrmBackend, check_pairs, register
 from irm_model.errors import IrmError
 from irm_model.grid_kernel import (
     ee_reference_kernel,
+    on_boundary_kernel,
     orientation_thresholds,
     score_grouped_kernel,
     score_offsets_kernel,
@@ -109,6 +110,8 @@ class GridBackend(IrmBackend):
             [grid_map.spec.position_res_m, grid_map.spec.position_res_m, 0.5 * grid_map.spec.angle_res_rad]
         )
         self._kernel_args = self._kernel_tables()
+        thr = np.abs(np.asarray(orientation_thresholds(grid_map.spec.orientation_bins_per_axis)))
+        self._boundary_ratios = np.concatenate(([1.0], thr[np.isfinite(thr) & (thr > 1e-12)]))
         self._yaw_cache: tuple[bytes, np.ndarray, np.ndarray] | None = None  # score_offsets' last offsets
 
     def _kernel_tables(self) -> tuple:
@@ -148,18 +151,7 @@ class GridBackend(IrmBackend):
         by a threshold (`orientation_thresholds`), the ratio of a (w, z) and an (x, y) component of q_rel is
         that constant (an EE turned 90° about a horizontal axis: |w| = |x|, |y| = |z|). Its bin is then
         decided by rounding, so such poses take the torch lookup, whose rounding the runs were made with."""
-        w, x, y, z = np.asarray(q_we, dtype=np.float64).T
-        a, b = np.hypot(w, z), np.hypot(x, y)
-        both = (a > 0) & (b > 0)
-        tol = 1e-9 * np.where(both, a * b, 1.0)
-        aligned = (np.abs(x * z - y * w) <= tol) | (np.abs(x * w + y * z) <= tol)
-        ratio = np.where(both, b / np.where(both, a, 1.0), 0.0)
-        targets = np.abs(np.asarray(self._kernel_args[2][1]))
-        targets = np.concatenate(([1.0], targets[np.isfinite(targets) & (targets > 1e-12)]))
-        near = np.zeros(len(ratio), dtype=bool)
-        for t in targets:
-            near |= (np.abs(ratio - t) <= 1e-9 * t) | (np.abs(ratio * t - 1.0) <= 1e-9)
-        return bool(np.any(both & aligned & near))
+        return bool(on_boundary_kernel(np.ascontiguousarray(q_we, dtype=np.float64), self._boundary_ratios))
 
     @classmethod
     def from_file(

@@ -244,3 +244,23 @@ def ee_reference_kernel(T_world_ee, ref_point_ee):
         else:
             q[i, 0], q[i, 1], q[i, 2], q[i, 3] = c, e, f, t3
     return p, q
+
+
+@numba.njit(cache=True, error_model="numpy")
+def on_boundary_kernel(q_we, ratios):
+    """GridBackend._on_boundary: any EE quaternion (K, 4) whose (x, y) pair is its (w, z) pair turned by
+    a multiple of 90° (parallel or perpendicular, to 1e-9) and scaled by one of `ratios` or its inverse
+    (to 1e-9): then a ratio of q_rel's components is that constant at every azimuth."""
+    for k in range(q_we.shape[0]):
+        w, x, y, z = q_we[k, 0], q_we[k, 1], q_we[k, 2], q_we[k, 3]
+        a, b = math.hypot(w, z), math.hypot(x, y)
+        if not (a > 0 and b > 0):
+            continue
+        tol = 1e-9 * a * b
+        if not (abs(x * z - y * w) <= tol or abs(x * w + y * z) <= tol):
+            continue
+        ratio = b / a
+        for t in ratios:
+            if abs(ratio - t) <= 1e-9 * t or abs(ratio * t - 1.0) <= 1e-9:
+                return True
+    return False
