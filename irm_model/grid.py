@@ -31,6 +31,13 @@ import torch
 
 from irm_model.backend import BaseGrid, IrmBackend, check_pairs, register
 from irm_model.errors import IrmError
+from irm_model.grid_kernel import (
+    ee_reference_kernel,
+    on_boundary_kernel,
+    orientation_thresholds,
+    score_grouped_kernel,
+    score_offsets_kernel,
+)
 from irm_model.grid_map import GridMap, robot_label
 from irm_model.ik import IkConfig, IkSolver
 from irm_model.storage import load_grid
@@ -102,6 +109,49 @@ class GridBackend(IrmBackend):
         self.grad_step = np.array(
             [grid_map.spec.position_res_m, grid_map.spec.position_res_m, 0.5 * grid_map.spec.angle_res_rad]
         )
+        self._kernel_args = self._kernel_tables()
+        thr = np.abs(np.asarray(orientation_thresholds(grid_map.spec.orientation_bins_per_axis)))
+        self._boundary_ratios = np.concatenate(([1.0], thr[np.isfinite(thr) & (thr > 1e-12)]))
+        self._yaw_cache: tuple[bytes, np.ndarray, np.ndarray] | None = None  # score_offsets' last offsets
+
+    def _kernel_tables(self) -> tuple:
+        """The map and the lattice as irm_model.grid_kernel takes them (its constants as voxel computes them)."""
+        spec, m = self.map.spec, self.map
+        grid = (
+            float(spec.position_res_m),
+            float(spec.z_min_m),
+            spec.nr,
+            spec.nz,
+            spec.n_orientations,
+            spec.orientation_bins_per_axis,
+            spec.azimuth_bins,
+            1.0 / (2 * math.pi),
+            2 * math.pi,
+            1.0 / spec.azimuth_res_rad,
+        )
+        tables = (
+            grid,
+            orientation_thresholds(spec.orientation_bins_per_axis),
+            m._rz_padded.numpy(),
+            m._row_of_cell.numpy().astype(np.int32),  # half the cache lines of int64
+            m._bounds.numpy(),
+            m._score_flat.numpy(),
+        )
+        return self._t_ba.astype(np.float64), float(self._beta), tables
+
+    def _ee_reference(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`_ee_tensors` in numpy (for the kernels): reference points (K, 3), quaternions (K, 4)."""
+        return ee_reference_kernel(
+            np.ascontiguousarray(T), np.asarray(self.map.spec.ref_point_ee_m, np.float64)
+        )
+
+    def _on_boundary(self, q_we: np.ndarray) -> bool:
+        """Whether an EE quaternion (K, 4) puts a cube-map ratio of q_rel on a bin boundary at every
+        azimuth ψ: where its (x, y) pair is the (w, z) pair turned by a multiple of 90° and scaled by 1 or
+        by a threshold (`orientation_thresholds`), the ratio of a (w, z) and an (x, y) component of q_rel is
+        that constant (an EE turned 90° about a horizontal axis: |w| = |x|, |y| = |z|). Its bin is then
+        decided by rounding, so such poses take the torch lookup, whose rounding the runs were made with."""
+        return bool(on_boundary_kernel(np.ascontiguousarray(q_we, dtype=np.float64), self._boundary_ratios))
 
     @classmethod
     def from_file(
@@ -180,10 +230,50 @@ class GridBackend(IrmBackend):
             )
         if not (np.all(np.isfinite(T)) and np.all(np.isfinite(b))):
             raise IrmError("EE and base poses must be finite (got NaN or inf)")
+        p, q = self._ee_reference(T)
+        if self._on_boundary(q):
+            return self._score_grouped_torch(T, b)
+        return score_grouped_kernel(p, q, np.ascontiguousarray(b), *self._kernel_args)
+
+    def _score_grouped_torch(self, T: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """`score_grouped` by the torch lookup (EE poses whose bins rounding decides: `_on_boundary`)."""
         p, q = self._ee_tensors(T)
         bt = torch.from_numpy(np.ascontiguousarray(b))
         s = self._score_t(p[:, None, :], q[:, None, :], bt[..., 0], bt[..., 1], bt[..., 2])
         return s.double().numpy().reshape(b.shape[:2])
+
+    def score_offsets(
+        self, T_world_ee: np.ndarray, base_xy_yaw: np.ndarray, offsets: np.ndarray
+    ) -> np.ndarray:
+        """Scores (K, L) of K EE poses (K, 4, 4), each against the L base poses base_xy_yaw[k] + offsets
+        (base_xy_yaw (K, 3), offsets (L, 3)): `score_grouped` of those poses, with cos and sin of the
+        yaws taken once per step and distinct yaw offset (a lattice has few)."""
+        T = np.asarray(T_world_ee, dtype=np.float64)
+        b = np.asarray(base_xy_yaw, dtype=np.float64)
+        off = np.ascontiguousarray(offsets, dtype=np.float64)
+        if (
+            T.ndim != 3
+            or T.shape[1:] != (4, 4)
+            or b.shape != (len(T), 3)
+            or off.ndim != 2
+            or off.shape[1] != 3
+        ):
+            raise IrmError(
+                f"expected T_world_ee (K, 4, 4), base_xy_yaw (K, 3) and offsets (L, 3), got {T.shape}, "
+                f"{b.shape} and {off.shape}"
+            )
+        if not (np.all(np.isfinite(T)) and np.all(np.isfinite(b)) and np.all(np.isfinite(off))):
+            raise IrmError("EE poses, base poses and offsets must be finite (got NaN or inf)")
+        key = off.tobytes()
+        cache = self._yaw_cache  # one read: the irm service's threads may replace it meanwhile
+        if cache is None or cache[0] != key:
+            yaws, inverse = np.unique(off[:, 2], return_inverse=True)
+            cache = self._yaw_cache = (key, yaws, inverse.astype(np.int64).reshape(-1))
+        _, yaws, inverse = cache
+        p, q = self._ee_reference(T)
+        if self._on_boundary(q):
+            return self._score_grouped_torch(T, b[:, None, :] + off[None])
+        return score_offsets_kernel(p, q, np.ascontiguousarray(b), off, inverse, yaws, *self._kernel_args)
 
     def score_and_grad(
         self, T_world_ee: np.ndarray, base_xy_yaw: np.ndarray
@@ -204,22 +294,43 @@ class GridBackend(IrmBackend):
         return s[:, 0].copy(), gradient_from_stencil(s, self.grad_step)
 
     def slice(self, T_world_ee: np.ndarray, grid: BaseGrid) -> np.ndarray:
-        """Scores (nx, ny, nyaw) over the base lattice for one EE pose (4, 4); warns when all zero."""
+        """Scores (nx, ny, nyaw) over the base lattice for one EE pose (4, 4); warns when all zero. The
+        torch lookup: a lattice centred on the EE (the figures' IRM ratio) puts poses exactly diagonal to
+        it, where a tool-down EE's bins are decided by rounding; `slice_compiled` is the fast one."""
         T, _ = check_pairs(np.asarray(T_world_ee, dtype=np.float64).reshape(4, 4), np.zeros(3))
         p, q = self._ee_tensors(T)
         x = torch.from_numpy(grid.x)[:, None, None]  # the lattice by broadcasting: (nx, ny, nyaw)
         y = torch.from_numpy(grid.y)[None, :, None]
         th = torch.from_numpy(grid.yaw)[None, None, :]
         out = self._score_t(p, q, x, y, th).double().numpy().reshape(grid.nx, grid.ny, grid.nyaw)
+        self._warn_if_unreachable(out, T, grid)
+        return out
+
+    def slice_compiled(self, T_world_ee: np.ndarray, grid: BaseGrid) -> np.ndarray:
+        """`slice` by the kernel (~7x faster), for maps that are shown, not measured (the IRM answer's):
+        the same scores but where a pose lies within an ulp of a bin boundary (see irm_model.grid_kernel)."""
+        T, _ = check_pairs(np.asarray(T_world_ee, dtype=np.float64).reshape(4, 4), np.zeros(3))
+        p, q = self._ee_reference(T)
+        if self._on_boundary(q):  # its bins decided by rounding everywhere: torch's
+            return self.slice(T[0], grid)
+        # the lattice as offsets from the origin (0 + x is x), its yaws shared
+        yaw_of_pose = np.tile(np.arange(grid.nyaw, dtype=np.int64), grid.nx * grid.ny)
+        out = score_offsets_kernel(
+            p, q, np.zeros((1, 3)), grid.poses(), yaw_of_pose, grid.yaw, *self._kernel_args
+        ).reshape(grid.nx, grid.ny, grid.nyaw)
+        self._warn_if_unreachable(out, T, grid)
+        return out
+
+    @staticmethod
+    def _warn_if_unreachable(out: np.ndarray, T: np.ndarray, grid: BaseGrid) -> None:
         if not out.any():
             warnings.warn(
                 f"EE position {np.round(T[0, :3, 3], 3).tolist()} m is out of reach from every base pose "
                 f"of the lattice (x {grid.x[0]:.2f}..{grid.x[-1]:.2f}, y {grid.y[0]:.2f}..{grid.y[-1]:.2f} m):"
                 " the map is all zeros",
                 UnreachableWarning,
-                stacklevel=2,
+                stacklevel=3,
             )
-        return out
 
 
 def ik_check_cells(

@@ -38,6 +38,7 @@ from irm_model.grid import GridBackend, UnreachableWarning
 from irm_model.learned import LearnedBackend
 from irm_model.storage import read_meta
 from services.errors import ServicesError
+from services.planning.horizon import orthonormality_error
 from services.planning.irm_guide import BackendIrm
 from sim.robot import Robot, load_robot
 
@@ -401,8 +402,7 @@ class IrmServiceCore:
             raise IrmError(
                 f"a position of {far:g} m exceeds the limit {self.config.limits.max_abs_position_m:g} m"
             )
-        R = T[:, :3, :3]
-        orth = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max()
+        orth = orthonormality_error(T)
         if orth > 1e-3:
             raise IrmError(
                 f"EE rotations are not orthonormal (|R Rᵀ - I| = {orth:.2g}); normalize the quaternions"
@@ -460,7 +460,9 @@ class IrmServiceCore:
         radius = float(radius_m) if radius_m > 0 else m.radius_m
         n = max(1, int(round(2 * radius / m.resolution_m)))
         grid = BaseGrid.around(float(b[0]), float(b[1]), n * m.resolution_m, m.resolution_m, m.nyaw)
-        scores = backend.slice(T, grid).max(axis=2).astype(np.float32)  # (nx, ny): best yaw
+        # a map to show: the grid's compiled slice (its scores but within an ulp of a bin boundary)
+        slicer = backend.slice_compiled if isinstance(backend, GridBackend) else backend.slice
+        scores = slicer(T, grid).max(axis=2).astype(np.float32)  # (nx, ny): best yaw
         return MapSlice(
             grid.x0_m - 0.5 * m.resolution_m, grid.y0_m - 0.5 * m.resolution_m, m.resolution_m, scores
         )

@@ -34,6 +34,7 @@ l = −∞ so the QP keeps its size and its warm start).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
@@ -109,6 +110,13 @@ class BaseLinearization:
     def n_obs_rows(self) -> int:
         return int(self.obs_slack.size)
 
+    @cached_property
+    def sensitivity(self) -> np.ndarray:
+        """G (N, 3, nu·N) with δx_{k+1} = G[k] δu (dynamics.condensed_sensitivity): once per QP, for its
+        build and its cost terms."""
+        N = self.n_steps
+        return condensed_sensitivity(self.A, self.B).reshape(N, NX, self.n_inputs * N)
+
     def tracking_error(self) -> np.ndarray:
         """e_k = x̄_k − x̂_k (N+1, 3), yaw wrapped to [−π, π)."""
         e = self.x_bar - self.x_ref
@@ -173,15 +181,35 @@ def _step_terms(lin: BaseLinearization, w: Weights) -> tuple[np.ndarray, np.ndar
 def _input_terms(lin: BaseLinearization, w: Weights) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """D (nu·N, nu·N) with Δu = D u − d0; the input block Hu, gu (nu·N,) and its constant."""
     N, nu = lin.n_steps, lin.n_inputs
-    n = nu * N
-    D = np.eye(n) - np.eye(n, k=-nu)
     du_bar = lin.u_bar - np.vstack((lin.u_prev[None], lin.u_bar[:-1]))  # (N, nu)
     Rb, Sb = w.r_steps(N), np.tile(w.s, N)
+    D, Hu = _input_hessian(nu, Rb, Sb, float(w.trust))
     ub = lin.u_bar.ravel()
-    Hu = 2.0 * np.diag(Rb) + 2.0 * (D.T * Sb) @ D + 2.0 * w.trust * np.eye(n)
     gu = 2.0 * Rb * ub + 2.0 * D.T @ (Sb * du_bar.ravel())
     const = float(np.sum(Rb * ub * ub) + np.sum(Sb * du_bar.ravel() ** 2))
     return D, Hu, gu, const
+
+
+_RATE_HESSIANS: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _input_hessian(nu: int, Rb: np.ndarray, Sb: np.ndarray, trust: float) -> tuple[np.ndarray, np.ndarray]:
+    """(D, Hu) of `_input_terms`, Hu = 2 diag(Rb) + 2 DᵀSD + 2ρI summed in that order; D and the two
+    later terms depend on the rate weights only, so they are built once per weights (read-only: the QP
+    only reads them). Rb changes every tick under an uncertain estimate (its per-step input cost)."""
+    key = (nu, Sb.tobytes(), trust)
+    hit = _RATE_HESSIANS.get(key)
+    if hit is None:
+        n = len(Sb)
+        D = np.eye(n) - np.eye(n, k=-nu)
+        rate, prox = 2.0 * (D.T * Sb) @ D, 2.0 * trust * np.eye(n)
+        for M in (D, rate, prox):
+            M.flags.writeable = False
+        if len(_RATE_HESSIANS) > 16:
+            _RATE_HESSIANS.clear()
+        hit = _RATE_HESSIANS[key] = (D, rate, prox)
+    D, rate, prox = hit
+    return D, 2.0 * np.diag(Rb) + rate + prox
 
 
 def _rate_bounds(lin: BaseLinearization, bnd: Bounds) -> tuple[np.ndarray, np.ndarray]:
@@ -200,7 +228,7 @@ def _obstacle_bounds(lin: BaseLinearization) -> tuple[np.ndarray, np.ndarray]:
 def build_dense(lin: BaseLinearization, w: Weights, bnd: Bounds) -> QpProblem:
     """The condensed QP in z = δu (nu·N); see the module docstring."""
     N, nu = lin.n_steps, lin.n_inputs
-    G = condensed_sensitivity(lin.A, lin.B).reshape(N, NX, nu * N)  # (N, 3, nu·N): δx_{k+1} = G[k] δu
+    G = lin.sensitivity  # (N, 3, nu·N): δx_{k+1} = G[k] δu
     Gm = G.reshape(NX * N, nu * N)
     Hb, gx, c_x = _step_terms(lin, w)
     HG = np.einsum("kab,kbj->kaj", Hb, G).reshape(NX * N, nu * N)
@@ -302,7 +330,7 @@ def input_correction(problem: QpProblem, z: np.ndarray, n_steps: int) -> np.ndar
 def cost_terms(lin: BaseLinearization, w: Weights, du: np.ndarray) -> dict[str, float]:
     """The QP's objective split into its terms at the correction du (N, nu), on the linearized prediction."""
     N = lin.n_steps
-    G = condensed_sensitivity(lin.A, lin.B).reshape(N, NX, lin.n_inputs * N)
+    G = lin.sensitivity
     dx = np.einsum("kaj,j->ka", G, du.ravel())  # (N, 3)
     e = lin.tracking_error()[1:] + dx
     Q = np.tile(w.q, (N, 1))

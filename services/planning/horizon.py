@@ -4,8 +4,9 @@ them by stamp (`HorizonBook`), for every planner service (services.planning.shel
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from schemas import irmpc_pb2 as pb
@@ -18,9 +19,13 @@ class EeHorizon:
 
     sim_time_ns: np.ndarray
     T_world_ee: np.ndarray
+    # set by Horizon.extended on the horizon it builds from a usable one: `problem()` is known to be None
+    _usable: bool = field(default=False, init=False, repr=False, compare=False)
 
     def problem(self) -> str | None:
         """Why this horizon cannot be used, or None."""
+        if self._usable:
+            return None
         t = np.asarray(self.sim_time_ns)
         T = np.asarray(self.T_world_ee)
         if T.ndim != 3 or T.shape[1:] != (4, 4) or t.shape != (len(T),) or len(T) == 0:
@@ -29,8 +34,7 @@ class EeHorizon:
             return "nan: a pose is not finite"
         if np.any(np.diff(t) <= 0):
             return "times: not strictly increasing"
-        R = T[:, :3, :3]
-        if np.max(np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3))) > 1e-3:
+        if orthonormality_error(T) > 1e-3:
             return "rotation: not orthonormal"
         return None
 
@@ -50,6 +54,29 @@ class EeHorizon:
         return out
 
 
+def orthonormality_error(T: np.ndarray) -> float:
+    """max |R Rᵀ - I| over the rotations of poses (K, 4, 4) (or (K, 3, 3)); 0 for K = 0. Compiled: the
+    numpy expression's 5 passes over (K, 3, 3) temporaries cost ~10x the arithmetic at K = 20."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.ndim != 3 or T.shape[1] < 3 or T.shape[2] < 3:
+        raise ValueError(f"orthonormality_error: want poses (K, 4, 4) or rotations (K, 3, 3), got {T.shape}")
+    return float(_orthonormality_kernel(np.ascontiguousarray(T)))
+
+
+@numba.njit(cache=True)
+def _orthonormality_kernel(T):  # noqa: ANN001, ANN202 - numba: the types of the call
+    worst = 0.0
+    for k in range(T.shape[0]):
+        for i in range(3):
+            for j in range(3):
+                d = T[k, i, 0] * T[k, j, 0] + T[k, i, 1] * T[k, j, 1] + T[k, i, 2] * T[k, j, 2]
+                d = abs(d - (1.0 if i == j else 0.0))
+                if d != d:  # NaN, as numpy's max gives it
+                    return d
+                worst = max(worst, d)
+    return worst
+
+
 def pose_to_matrix(p: pb.Pose) -> np.ndarray:
     """(4, 4) of a Pose; the quaternion is normalized, a zero (or non-finite) one gives NaN rotation."""
     q = np.array([p.qw, p.qx, p.qy, p.qz], dtype=np.float64)
@@ -65,10 +92,11 @@ def pose_to_matrix(p: pb.Pose) -> np.ndarray:
 
 def matrix_to_pose(T: np.ndarray, out: pb.Pose) -> pb.Pose:
     """Fill a Pose from a (4, 4) rigid transform (quaternion with w >= 0)."""
-    q = shepperd_wxyz(T[:3, :3])
+    rows = np.asarray(T, dtype=np.float64)[:3].tolist()  # plain floats: the same maths, ~5x faster
+    q = shepperd_wxyz([r[:3] for r in rows])
     sign = -1.0 if q[0] < 0 else 1.0
-    out.x, out.y, out.z = (float(v) for v in T[:3, 3])
-    out.qw, out.qx, out.qy, out.qz = (sign * float(v) for v in q)
+    out.x, out.y, out.z = rows[0][3], rows[1][3], rows[2][3]
+    out.qw, out.qx, out.qy, out.qz = (sign * v for v in q)
     return out
 
 
@@ -90,9 +118,12 @@ class Horizon:
         T_last = np.asarray(self.ee.T_world_ee[-1])
         T_extra = np.repeat(T_last[None], len(extra), axis=0)
         T_extra[:, :3, 3] += ((extra - t[-1]) * 1e-9)[:, None] * self.last_vel_mps[None]
-        return EeHorizon(
-            np.concatenate((t, extra)), np.concatenate((np.asarray(self.ee.T_world_ee), T_extra))
-        )
+        out = EeHorizon(np.concatenate((t, extra)), np.concatenate((np.asarray(self.ee.T_world_ee), T_extra)))
+        # the usable horizon's rows, then later copies of its last pose: usable where those are finite (its
+        # own arrays, so nothing else can change them)
+        if np.all(np.isfinite(T_extra)):
+            object.__setattr__(out, "_usable", True)
+        return out
 
 
 class HorizonBook:
