@@ -388,6 +388,33 @@ class ArmDynamics:
         """`ee_kinematics` without the views: the EE site's Jacobian into the buffer of `ee_buffers`."""
         mujoco.mj_jacSite(self.model, self.data, self._jac[0], self._jac[1], self._site)
 
+    def native_layout(self) -> dict[str, int | np.ndarray]:
+        """What a compiled kernel needs to run `forward`, `ee_jacobian_now` and `inertial_force_now` itself
+        (services/arm/law_jit.py's arm_step, through sim/mj_native.py): the MjModel's and MjData's
+        addresses, those of the float64 buffers (qpos, qvel, qfrc_bias, the EE site's xpos and xmat rows,
+        this instance's Jacobian (2, 3, nv), acceleration and M ν̇ (nv,)), the sizes and the site's id, and
+        the index arrays of the arm's and the base's qpos and dofs. Valid for this instance's life."""
+        m, d = self.model, self.data
+        return {
+            "model": m._address,
+            "data": d._address,
+            "qpos": d.qpos.ctypes.data,
+            "qvel": d.qvel.ctypes.data,
+            "bias": d.qfrc_bias.ctypes.data,
+            "site_xpos": d.site_xpos[self._site].ctypes.data,
+            "site_xmat": d.site_xmat[self._site].ctypes.data,
+            "jac": self._jac.ctypes.data,
+            "acc": self._acc.ctypes.data,
+            "Macc": self._Macc.ctypes.data,
+            "nq": m.nq,
+            "nv": m.nv,
+            "site": self._site,
+            "qpos_arm": np.asarray(self._qadr_arm, dtype=np.int64),
+            "qpos_base": np.asarray(self._qadr_base, dtype=np.int64),
+            "dof_arm": np.asarray(self._vadr_arm, dtype=np.int64),
+            "dof_base": np.asarray(self._vadr_base, dtype=np.int64),
+        }
+
     def ee_buffers(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Where `forward` and `ee_jacobian_now` leave the EE site's world pose and Jacobian, for compiled
         code to read in place: position (3,), orientation (9,) row-major, the full Jacobian (2, 3, nv) of

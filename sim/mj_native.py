@@ -68,3 +68,15 @@ mj_jacBody = types.ExternalFunction("mj_jacBody", types.void(_V, _V, _V, _V, _I)
 mj_fullM = types.ExternalFunction("mj_fullM", types.void(_V, _V, _V))
 # (m, d, mjtNum* res, const mjtNum* vec): res = M vec
 mj_mulM = types.ExternalFunction("mj_mulM", types.void(_V, _V, _V, _V))
+
+
+@intrinsic
+def f64_ptr(typingctx: object, address: types.Integer) -> tuple:
+    """An address (an int: `arr.ctypes.data` of a float64 array) as a typed pointer, for `numba.carray`
+    and `numba.farray` (views of MjData's arrays and of a caller's buffers inside a kernel)."""
+    sig = types.CPointer(types.float64)(types.intp)
+
+    def codegen(context: object, builder: object, signature: object, args: list) -> object:
+        return builder.inttoptr(args[0], context.get_value_type(types.CPointer(types.float64)))
+
+    return sig, codegen

@@ -287,11 +287,32 @@ class MomentumObserver:
 
     def reset(self) -> None:
         self._t_s: float | None = None
-        self._M: np.ndarray | None = None  # (n, nv) the arm rows of M at the last update
-        self._nu: np.ndarray | None = None  # (nv,)
-        self._c: np.ndarray | None = None  # (n,)
-        self._s = np.zeros(self.n_joints)  # p(0) + ∫ (τ - c + Ṁ ν + r) dt
-        self.residual = np.zeros(self.n_joints)  # r, unclipped [N·m]
+        if not hasattr(self, "_s"):  # buffers kept in place from here on (a compiled step holds their addresses)
+            self._M: np.ndarray | None = None  # (n, nv) the arm rows of M at the last update
+            self._nu: np.ndarray | None = None  # (nv,)
+            self._c: np.ndarray | None = None  # (n,)
+            self._s = np.zeros(self.n_joints)  # p(0) + ∫ (τ - c + Ṁ ν + r) dt
+            self.residual = np.zeros(self.n_joints)  # r, unclipped [N·m]
+        self._s[:] = 0.0
+        self.residual[:] = 0.0
+
+    def _buffers(self, nv: int) -> tuple[np.ndarray, ...]:
+        """(M (n, nv), ν (nv,), c (n,), s (n,), r (n,)): the state a compiled update reads and writes in place
+        (services/arm/law_jit.py's arm_step), for a model of nv dofs."""
+        if self._M is None:
+            n = self.n_joints
+            self._M, self._nu, self._c = np.empty((n, nv)), np.empty(nv), np.empty(n)
+        if self._M.shape[1] != nv:
+            raise ArmControllerError(f"momentum observer has {self._M.shape[1]} dofs, not {nv}")
+        return self._M, self._nu, self._c, self._s, self.residual
+
+    def _timing(self, t_s: float, reported: bool) -> tuple[bool, float]:
+        """(restart, dt [s]) of an update at t_s, and t_s kept as the last update's time: a restart when
+        no applied torque is reported, at the first update, or after a gap (MAX_GAP_S) or a backward step."""
+        dt = None if self._t_s is None else t_s - self._t_s
+        self._t_s = t_s
+        restart = not reported or dt is None or not 0 < dt <= self.MAX_GAP_S
+        return restart, 0.0 if restart else dt
 
     def update(
         self, t_s: float, M_arm: np.ndarray, nu: np.ndarray, c_arm: np.ndarray, tau_applied: np.ndarray | None
@@ -318,18 +339,16 @@ class MomentumObserver:
     ) -> np.ndarray:
         """`update` of float64 arrays; `finite_tau_only`: a tau_applied with a NaN or inf counts as not
         reported (the observer starts again), as the controller's measurements need."""
-        dt = None if self._t_s is None else t_s - self._t_s
-        restart = tau_applied is None or dt is None or not 0 < dt <= self.MAX_GAP_S
-        if self._M is None:  # the last state's M, ν, c: kept in place from here on
-            self._M, self._nu, self._c = np.empty_like(M_arm), np.empty_like(nu), np.empty_like(c_arm)
+        restart, dt = self._timing(t_s, tau_applied is not None)
+        self._buffers(nu.shape[0])  # the last state's M, ν, c: kept in place
         # p = (M ν)_arm; Δs = (τ - c̄ + r) dt + ΔM ν̄ (the change of M over the step carries Ṁ ν dt), r =
         # K_O (p - s), or a start again (s = p, r = 0); the clipped r: compiled (law_jit.py)
-        self.residual, out = law.momentum_update(
+        residual, out = law.momentum_update(
             M_arm,
             nu,
             c_arm,
             self._s if restart else tau_applied,  # (unused on a restart)
-            0.0 if restart else dt,
+            dt,
             restart,
             finite_tau_only,
             self.gain_per_s,
@@ -340,7 +359,7 @@ class MomentumObserver:
             self._s,
             self.residual,
         )
-        self._t_s = t_s
+        self.residual[:] = residual
         return out
 
 
@@ -411,7 +430,7 @@ class ArmController:
         self._R_world_d_cache = np.eye(3)
         # the compiled law's inputs (services/arm/law_jit.py): gains, limits, MuJoCo's buffers, work arrays
         n = self.n_joints
-        self._params_jit = np.zeros((4, max(n, 6)))
+        self._params_jit = np.zeros((5, max(n, 6)))
         self._params_jit[law.P_LO, :n], self._params_jit[law.P_HI, :n] = self._lim_lo, self._lim_hi
         self._params_jit[law.P_GAIN, :n] = self._limit_gain
         gains_row = self._params_jit[law.P_GAINS]
@@ -423,6 +442,9 @@ class ArmController:
             g.beta,
             g.k_posture,
         )
+        misc = self._params_jit[law.P_MISC]
+        misc[law.M_SINGULAR_MANIP] = g.singular_manip
+        misc[3:6] = self._t_base_A  # the mount's offset (tx, ty, tz), as relative_reference takes it
         self._p_ee, self._R_ee, self._jac, self._arm_dofs = self.dyn.ee_buffers()
         self._arm_cols = index_slice(self._arm_dofs)
         self._bias = self.dyn.data.qfrc_bias
@@ -441,7 +463,50 @@ class ArmController:
             # the arm's rows of M (a view mj_fullM fills in place, where the arm's dofs are contiguous)
             self._M_arm = self._M_full[self._vs_arm] if isinstance(self._vs_arm, slice) else None
             self._qvel = self.dyn.data.qvel
+            misc[law.M_OBS_GAIN], misc[law.M_OBS_MAX] = self.observer.gain_per_s, self.observer.max_nm
+        self._layout = self._step_layout()
         self.reset()
+
+    def _step_layout(self) -> np.ndarray:
+        """law.arm_step's layout (law.L_*): the addresses of MuJoCo's state and of this controller's buffers,
+        which live as long as it does (the observer's too: it keeps them in place)."""
+        n, dyn = self.n_joints, self.dyn
+        native = dyn.native_layout()
+        layout = np.zeros(law.L_INDEX + 2 * n + 6, dtype=np.int64)
+        layout[law.L_MODEL], layout[law.L_DATA] = native["model"], native["data"]
+        for slot, key in (
+            (law.L_QPOS, "qpos"),
+            (law.L_QVEL, "qvel"),
+            (law.L_BIAS, "bias"),
+            (law.L_SITE_XPOS, "site_xpos"),
+            (law.L_SITE_XMAT, "site_xmat"),
+            (law.L_JAC, "jac"),
+            (law.L_ACC, "acc"),
+            (law.L_MACC, "Macc"),
+            (law.L_NQ, "nq"),
+            (law.L_NV, "nv"),
+            (law.L_SITE, "site"),
+        ):
+            layout[slot] = native[key]
+        self._tau_max = np.ascontiguousarray(self._tau_max, dtype=np.float64)
+        for slot, arr in (
+            (law.L_PARAMS, self._params_jit),
+            (law.L_WORK, self._work),
+            (law.L_PINV_T, self._pinv_T),
+            (law.L_TAU_MAX, self._tau_max),
+        ):
+            layout[slot] = arr.ctypes.data
+        if self.observer is not None:
+            layout[law.L_M_FULL] = self._M_full.ctypes.data
+            bufs = self.observer._buffers(dyn.model.nv)
+            for slot, arr in zip((law.L_OBS_M, law.L_OBS_NU, law.L_OBS_C, law.L_OBS_S, law.L_OBS_R), bufs):
+                layout[slot] = arr.ctypes.data
+        layout[law.L_N], layout[law.L_PARAM_COLS] = n, self._params_jit.shape[1]
+        layout[law.L_REDUNDANT] = int(self.redundant)
+        layout[law.L_INDEX :] = np.concatenate(
+            [native["qpos_arm"], native["qpos_base"], native["dof_arm"], native["dof_base"]]
+        )
+        return layout
 
     def reset(self) -> None:
         """Forget the base-acceleration estimate (e.g. after a restart)."""
@@ -604,90 +669,66 @@ class ArmController:
         if not math.isfinite(u_b + ud_b):
             u_b = ud_b = 0.0
         smp = self.trajectory.sample_lists(t_s)
-        if hold:  # a paused task: the pose at t_s, at rest
-            smp = (smp[0], smp[1], [0.0] * 3, [0.0] * 3, [0.0] * 3, [0.0] * 3)
         pos_d, quat_d, vel_d, omega_d, acc_d, alpha_d = smp
+        if hold:  # a paused task: the pose at t_s, at rest
+            vel_d = omega_d = acc_d = alpha_d = (0.0, 0.0, 0.0)
 
-        # MuJoCo on the controller's model: M, the bias, and the EE pose and Jacobian (world) in one pass
-        c, s = math.cos(yaw_b), math.sin(yaw_b)
-        bq = self._base_qvel
-        bq[0], bq[1], bq[2] = v_b * c - u_b * s, v_b * s + u_b * c, w_b
-        dyn = self.dyn
-        dyn.forward(q, qd, base_pose, bq)
-        dyn.ee_jacobian_now()
-        # Steps 2-3 in world coordinates (compiled, services/arm/law_jit.py): they are R_world_A times the
-        # A-frame ones (the gains act per 3-D block, isotropically), so q̈ and the torque are the same without
-        # rotating into A. The Hessian, J̇q̇, H and ∇H come from J's columns; the one Cholesky factor of J Jᵀ
-        # that gives H also gives J⁺ (undamped).
+        # One compiled call (law.arm_step) from here to the torque: MuJoCo on the controller's model (M,
+        # the bias, the EE pose and Jacobian in one pass), steps 2-3 in world coordinates (they are
+        # R_world_A times the A-frame ones: the gains act per 3-D block, isotropically, so q̈ and the torque
+        # are the same without rotating into A; the Hessian, J̇q̇, H and ∇H from J's columns, the one
+        # Cholesky factor of J Jᵀ that gives H also gives J⁺), M ν̇ with the base's measured acceleration,
+        # the observer and the clamp. The two rare branches come back here: J's rank where only its
+        # singular values decide, and the damped solve near singularities.
         posture = q_posture is not None
-        alpha = 0.0 if (posture and self.nullspace == "posture") else g.alpha
-        law_args = (
-            self._jac,
-            self._arm_dofs,
-            self._p_ee,
-            self._R_ee,
+        observer = self.observer
+        tau_applied = self._zeros_n
+        restart, dt = True, 0.0
+        if observer is not None:
+            tau_in = meas.tau_applied
+            if tau_in is not None:
+                tau_in = np.asarray(tau_in, dtype=np.float64)
+                if tau_in.shape == (n,):  # (a NaN or inf: the kernel's finite_tau_only restarts it)
+                    tau_applied = tau_in
+                else:
+                    tau_in = None  # malformed: not reported, the observer starts again
+            restart, dt = observer._timing(meas.sim_time_ns * 1e-9, tau_in is not None)
+        base = (x_b, y_b, yaw_b, v_b, w_b, acc[0], acc[1], u_b, ud_b)
+        step_args = (
+            self._layout,
             q,
             qd,
-            (*pos_d, *vel_d, *omega_d, *acc_d, *alpha_d),  # what _relative_reference takes, and the base's:
-            (x_b, y_b, yaw_b, v_b, w_b, acc[0], acc[1], u_b, ud_b),
-            self._t_base_A_tuple,
-            self._R_world_d(quat_d),
-            self._params_jit,
-            alpha,
+            (*pos_d, *vel_d, *omega_d, *acc_d, *alpha_d),
+            tuple(quat_d),
+            base,
+            0.0 if (posture and self.nullspace == "posture") else g.alpha,
             q_posture if posture else self._zeros_n,
             posture,
-            self.redundant,
         )
-        answer, H, dx, dy, dz, rx, ry, rz = law.task_space_qdd(
-            *law_args, law.DECIDE, self._work, self._pinv_T
-        )
-        if answer == law.RANK_UNDECIDED:  # J's conditioning is in the band only its singular values decide
+        obs_args = (observer is not None, restart, dt, tau_applied)
+        tau = np.empty(n)
+        status, H, pos_err, rot_err, clamped = law.arm_step(*step_args, law.DECIDE, *obs_args, tau)
+        if status == law.STEP_UNDECIDED:  # J's conditioning is in the band only its singular values decide
             rank = (
                 law.SINGULAR
                 if is_singular(np.ascontiguousarray(self._J_arm()), self._pinv_T)
                 else law.FULL_RANK
             )
-            answer, H, dx, dy, dz, rx, ry, rz = law.task_space_qdd(*law_args, rank, self._work, self._pinv_T)
-        # q̈ = J⁺ (ẍ_ref - J̇q̇) + N null with N = I - J⁺J, as null + J⁺ task, task = ẍ_ref - J̇q̇ - J null
-        if answer == law.FULL_RANK and not H < g.singular_manip:
-            qdd = self._qdd  # the kinematics' own (J Jᵀ)⁻¹: no second factorization
-        else:
+            status, H, pos_err, rot_err, clamped = law.arm_step(*step_args, rank, *obs_args, tau)
+        if status == law.STEP_DAMPED:
+            # q̈ = J⁺ (ẍ_ref - J̇q̇) + N null with N = I - J⁺J, as null + J⁺ task, task = ẍ_ref - J̇q̇ - J null
             J = self._J_arm()
             A = J @ J.T
             if H < g.singular_manip:  # damped least squares near singularities
                 A += (g.damping_max**2) * (1.0 - (H / g.singular_manip) ** 2) * self._eye6
             qdd = self._null + J.T @ np.linalg.solve(A, self._task)
-
-        # the base's world acceleration (x, y, yaw): M_arm,base · it joins M q̈ + c in one product
-        ba = self._base_qacc
-        a_fwd, a_side = acc[0] - w_b * u_b, ud_b + w_b * v_b  # base-frame acceleration of the origin
-        ba[0], ba[1], ba[2] = a_fwd * c - a_side * s, a_fwd * s + a_side * c, acc[1]
-        Macc = dyn.inertial_force_now(qdd, ba)
-        observed = self.observer is not None
-        r = self._disturbance(meas) if observed else self._zeros_n
-        tau = np.empty(n)
-        clamped = law.finish_torque(Macc, self._bias, self._arm_dofs, r, observed, self._tau_max, tau)
-        pos_err = math.sqrt(dx * dx + dy * dy + dz * dz)
-        rot_err = math.sqrt(rx * rx + ry * ry + rz * rz)
-        return ArmCommand(tau, np.array(smp[0]), np.array(smp[1]), H, pos_err, rot_err, clamped)
+            clamped = law.arm_finish(self._layout, qdd, base, *obs_args, tau)
+        return ArmCommand(tau, np.array(pos_d), np.array(quat_d), H, pos_err, rot_err, clamped)
 
     def _J_arm(self) -> np.ndarray:
         """The arm's columns of the EE site's world Jacobian (6, n) at the last `dyn.forward`: a view of
         MuJoCo's buffer where the arm's dofs are contiguous (BLAS then sums as it did on it)."""
         return self._jac[:, :, self._arm_cols].reshape(6, self.n_joints)
-
-    def _disturbance(self, meas: ArmMeasurement) -> np.ndarray:
-        """The observer's clipped estimate (n,) [N·m] at the state of the last `dyn.forward` (this tick's)."""
-        m, d = self.dyn.model, self.dyn.data
-        mujoco.mj_fullM(m, d, self._M_full)
-        tau = meas.tau_applied
-        if tau is not None:
-            tau = np.asarray(tau, dtype=np.float64)
-            if tau.shape != (self.n_joints,):  # malformed (a NaN or inf: _update's finite_tau_only)
-                tau = None  # not reported: the observer starts again
-        M_arm = self._M_arm if self._M_arm is not None else self._M_full[self._vs_arm]
-        c_arm = d.qfrc_bias[self._vs_arm]
-        return self.observer._update(meas.sim_time_ns * 1e-9, M_arm, self._qvel, c_arm, tau, True)
 
     def horizon(self, t_s: float, n_steps: int, dt_s: float) -> list[tuple[float, np.ndarray, np.ndarray]]:
         """The EE reference over a horizon: [(t, pos_m (3,), quat_wxyz (4,)) for t = t_s + k dt_s, k < n]."""

@@ -12,8 +12,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import carray, farray, njit
 
+from sim import mj_native as mjn
 from sim.kinematics_jit import _UPLO_U, DECIDE, FULL_RANK, RANK_UNDECIDED, SINGULAR, differential_into
 
 # the rows of `task_space_qdd`'s params array (4, max(n, 6)), which ArmController fills: the joint-limit
@@ -275,3 +276,238 @@ def finish_torque(
             elif tau[i] < -tau_max[i]:
                 tau[i] = -tau_max[i]
     return clamped
+
+
+# ---------------------------------------------------------------- the whole step, MuJoCo inside
+
+# the slots of the step's layout (int64, ArmController builds it once): addresses (MjModel, MjData and the
+# float64 buffers the step reads and writes in place), sizes, then the index runs from L_INDEX: the arm's
+# qpos addresses (n), the base's (3), the arm's dofs (n), the base's (3)
+(
+    L_MODEL,
+    L_DATA,
+    L_QPOS,
+    L_QVEL,
+    L_BIAS,
+    L_SITE_XPOS,
+    L_SITE_XMAT,
+    L_JAC,
+    L_PARAMS,
+    L_WORK,
+    L_PINV_T,
+    L_ACC,
+    L_MACC,
+    L_TAU_MAX,
+    L_M_FULL,
+    L_OBS_M,
+    L_OBS_NU,
+    L_OBS_C,
+    L_OBS_S,
+    L_OBS_R,
+    L_N,
+    L_NV,
+    L_NQ,
+    L_SITE,
+    L_PARAM_COLS,
+    L_REDUNDANT,
+    L_INDEX,
+) = range(27)
+# the entries of the params row P_MISC: the damping's threshold, the observer's gain and clip
+P_MISC = 4
+M_SINGULAR_MANIP, M_OBS_GAIN, M_OBS_MAX = range(3)
+# `arm_step`'s status: the torque is in `tau`; or q̈ needs the damped solve (FULL_RANK with H below
+# singular_manip, or SINGULAR), left to the caller with work[W_TASK] and work[W_NULL] (then `arm_finish`);
+# or the rank is undecided (RANK_UNDECIDED: decide with the singular values and call again)
+STEP_DONE, STEP_DAMPED, STEP_UNDECIDED = range(3)
+
+
+@njit(cache=True)
+def _layout_arrays(layout: np.ndarray) -> tuple:
+    """The step's buffers as arrays (views of the addresses in `layout`)."""
+    n, nv = layout[L_N], layout[L_NV]
+    cols = layout[L_PARAM_COLS]
+    jac = carray(mjn.f64_ptr(layout[L_JAC]), (2, 3, nv))
+    params = carray(mjn.f64_ptr(layout[L_PARAMS]), (5, cols))
+    work = carray(mjn.f64_ptr(layout[L_WORK]), (3, cols))
+    pinv_T = farray(mjn.f64_ptr(layout[L_PINV_T]), (6, n))
+    return jac, params, work, pinv_T
+
+
+@njit(cache=True)
+def _finish(
+    layout: np.ndarray,
+    qdd: np.ndarray,
+    ba0: float,
+    ba1: float,
+    ba2: float,
+    observe: bool,
+    restart: bool,
+    dt: float,
+    tau_applied: np.ndarray,
+    tau: np.ndarray,
+) -> bool:
+    """M ν̇ (MuJoCo's mj_mulM, ν̇ = (q̈, the base's world acceleration)), the observer's update (mj_fullM,
+    `momentum_update`) where `observe`, and `finish_torque` into `tau`; returns whether it was clamped."""
+    n, nv = layout[L_N], layout[L_NV]
+    m, d = mjn.ptr(layout[L_MODEL]), mjn.ptr(layout[L_DATA])
+    ix = L_INDEX + 2 * n + 3
+    arm_dofs, base_dofs = layout[L_INDEX + n + 3 : ix], layout[ix : ix + 3]
+    acc = carray(mjn.f64_ptr(layout[L_ACC]), nv)
+    for i in range(n):
+        acc[arm_dofs[i]] = qdd[i]
+    acc[base_dofs[0]], acc[base_dofs[1]], acc[base_dofs[2]] = ba0, ba1, ba2
+    mjn.mj_mulM(m, d, mjn.ptr(layout[L_MACC]), mjn.ptr(layout[L_ACC]))
+    Macc = carray(mjn.f64_ptr(layout[L_MACC]), nv)
+    bias = carray(mjn.f64_ptr(layout[L_BIAS]), nv)
+    tau_max = carray(mjn.f64_ptr(layout[L_TAU_MAX]), n)
+    if observe:
+        mjn.mj_fullM(m, d, mjn.ptr(layout[L_M_FULL]))
+        M_full = carray(mjn.f64_ptr(layout[L_M_FULL]), (nv, nv))
+        M_arm = np.empty((n, nv))  # the arm's rows, C order (the observer's product as on numpy's view)
+        c_arm = np.empty(n)
+        for i in range(n):
+            M_arm[i] = M_full[arm_dofs[i]]
+            c_arm[i] = bias[arm_dofs[i]]
+        r_prev = carray(mjn.f64_ptr(layout[L_OBS_R]), n)
+        residual, disturbance = momentum_update(
+            M_arm,
+            carray(mjn.f64_ptr(layout[L_QVEL]), nv),
+            c_arm,
+            tau_applied,
+            0.0 if restart else dt,
+            restart,
+            True,
+            carray(mjn.f64_ptr(layout[L_PARAMS]), (5, layout[L_PARAM_COLS]))[P_MISC, M_OBS_GAIN],
+            carray(mjn.f64_ptr(layout[L_PARAMS]), (5, layout[L_PARAM_COLS]))[P_MISC, M_OBS_MAX],
+            carray(mjn.f64_ptr(layout[L_OBS_M]), (n, nv)),
+            carray(mjn.f64_ptr(layout[L_OBS_NU]), nv),
+            carray(mjn.f64_ptr(layout[L_OBS_C]), n),
+            carray(mjn.f64_ptr(layout[L_OBS_S]), n),
+            r_prev,
+        )
+        r_prev[:] = residual
+    else:
+        disturbance = tau_applied  # (unused)
+    return finish_torque(Macc, bias, arm_dofs, disturbance, observe, tau_max, tau)
+
+
+@njit(cache=True)
+def arm_step(
+    layout: np.ndarray,
+    q: np.ndarray,
+    qd: np.ndarray,
+    smp: tuple,
+    quat_d: tuple,
+    base: tuple,
+    alpha: float,
+    q_posture: np.ndarray,
+    use_posture: bool,
+    rank: int,
+    observe: bool,
+    restart: bool,
+    dt: float,
+    tau_applied: np.ndarray,
+    tau: np.ndarray,
+) -> tuple[int, float, float, float, bool]:
+    """services.arm.core.ArmController.step from the measured arm state q, q̇ (n,) on: MuJoCo's pass on the
+    controller's model (mj_kinematics, mj_comPos, mj_crb, mj_comVel, mj_rne, mj_jacSite: `ArmDynamics.forward`
+    and `ee_jacobian_now`), `task_space_qdd`, and `_finish` (M ν̇, the observer, the clamp), into `tau` (n,).
+
+    `smp`: the reference sample's (pos, vel, omega, acc, alpha) as 15 floats, `quat_d` its orientation
+    (w, x, y, z); `base`: the base's (x, y, yaw, v, w, vd, wd, u, ud); `alpha`, `q_posture`, `use_posture`,
+    `rank` as `task_space_qdd` takes them; `observe`, `restart`, `dt`, `tau_applied`: the observer's update
+    (`MomentumObserver._update`, its timing decided by the caller).
+
+    Returns (status, H, |e_pos|, |e_rot|, clamped): STEP_DONE, the torque is in `tau`; STEP_DAMPED, q̈ needs
+    the damped solve (the caller's, then `arm_finish`); STEP_UNDECIDED, the rank needs the singular values
+    (nothing else done: call again with the decision)."""
+    n, nv = layout[L_N], layout[L_NV]
+    m, d = mjn.ptr(layout[L_MODEL]), mjn.ptr(layout[L_DATA])
+    x_b, y_b, yaw_b, v_b, w_b, vd_b, wd_b, u_b, ud_b = base
+    # the state into MjData (ArmDynamics.forward), the base's world velocity from its planar twist
+    qpos, qvel = carray(mjn.f64_ptr(layout[L_QPOS]), layout[L_NQ]), carray(mjn.f64_ptr(layout[L_QVEL]), nv)
+    ix = L_INDEX
+    for i in range(n):
+        qpos[layout[ix + i]] = q[i]
+    qpos[layout[ix + n]], qpos[layout[ix + n + 1]], qpos[layout[ix + n + 2]] = x_b, y_b, yaw_b
+    ix += n + 3
+    for i in range(n):
+        qvel[layout[ix + i]] = qd[i]
+    c, s = math.cos(yaw_b), math.sin(yaw_b)
+    ix += n
+    qvel[layout[ix]], qvel[layout[ix + 1]], qvel[layout[ix + 2]] = v_b * c - u_b * s, v_b * s + u_b * c, w_b
+    mjn.mj_kinematics(m, d)
+    mjn.mj_comPos(m, d)
+    mjn.mj_crb(m, d)
+    mjn.mj_comVel(m, d)  # cvel, cdof_dot: the velocity terms of the bias
+    mjn.mj_rne(m, d, 0, mjn.ptr(layout[L_BIAS]))
+    jac, params, work, pinv_T = _layout_arrays(layout)
+    mjn.mj_jacSite(m, d, mjn.ptr(layout[L_JAC]), mjn.ptr(layout[L_JAC] + 3 * nv * 8), layout[L_SITE])
+    # R_d: sim.trajectory.quat_to_matrix's operations
+    w, x, y, z = quat_d
+    R_d = np.empty((3, 3))
+    R_d[0, 0], R_d[0, 1], R_d[0, 2] = 1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)
+    R_d[1, 0], R_d[1, 1], R_d[1, 2] = 2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)
+    R_d[2, 0], R_d[2, 1], R_d[2, 2] = 2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)
+    answer, H, dx, dy, dz, rx, ry, rz = task_space_qdd(
+        jac,
+        layout[L_INDEX + n + 3 : L_INDEX + 2 * n + 3],
+        carray(mjn.f64_ptr(layout[L_SITE_XPOS]), 3),
+        carray(mjn.f64_ptr(layout[L_SITE_XMAT]), 9),
+        q,
+        qd,
+        smp,
+        (x_b, y_b, yaw_b, v_b, w_b, vd_b, wd_b, u_b, ud_b),
+        (params[P_MISC, 3], params[P_MISC, 4], params[P_MISC, 5]),  # the mount's offset
+        R_d,
+        params,
+        alpha,
+        q_posture,
+        use_posture,
+        layout[L_REDUNDANT] != 0,
+        rank,
+        work,
+        pinv_T,
+    )
+    if answer == RANK_UNDECIDED:
+        return STEP_UNDECIDED, 0.0, 0.0, 0.0, False
+    pos_err = math.sqrt(dx * dx + dy * dy + dz * dz)
+    rot_err = math.sqrt(rx * rx + ry * ry + rz * rz)
+    if answer != FULL_RANK or H < params[P_MISC, M_SINGULAR_MANIP]:
+        return STEP_DAMPED, H, pos_err, rot_err, False
+    # the base's world acceleration (x, y, yaw), from its base-frame acceleration of the origin
+    a_fwd, a_side = vd_b - w_b * u_b, ud_b + w_b * v_b
+    clamped = _finish(
+        layout,
+        work[W_QDD, :n],
+        a_fwd * c - a_side * s,
+        a_fwd * s + a_side * c,
+        wd_b,
+        observe,
+        restart,
+        dt,
+        tau_applied,
+        tau,
+    )
+    return STEP_DONE, H, pos_err, rot_err, clamped
+
+
+@njit(cache=True)
+def arm_finish(
+    layout: np.ndarray,
+    qdd: np.ndarray,
+    base: tuple,
+    observe: bool,
+    restart: bool,
+    dt: float,
+    tau_applied: np.ndarray,
+    tau: np.ndarray,
+) -> bool:
+    """`arm_step`'s end after the caller's damped solve gave q̈ (n,): M ν̇, the observer, the clamp into
+    `tau`; `base` as `arm_step` takes it. Returns whether the torque was clamped."""
+    x_b, y_b, yaw_b, v_b, w_b, vd_b, wd_b, u_b, ud_b = base
+    c, s = math.cos(yaw_b), math.sin(yaw_b)
+    a_fwd, a_side = vd_b - w_b * u_b, ud_b + w_b * v_b
+    return _finish(
+        layout, qdd, a_fwd * c - a_side * s, a_fwd * s + a_side * c, wd_b, observe, restart, dt, tau_applied, tau
+    )
