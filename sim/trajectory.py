@@ -413,6 +413,19 @@ class Trajectory:
         self._seg_log = [_conj_mul_log(a, b) for a, b in zip(self._qt[:-1], self._qt[1:], strict=True)]
         self._inner_log = [_conj_mul_log(a, b) for a, b in zip(self._it[:-1], self._it[1:], strict=True)]
 
+    def compiled_table(self) -> np.ndarray | None:
+        """The trajectory as a compiled kernel samples it (services/arm/law_jit.py's `lspb_sample`), where
+        one does: an LSPB of a constant orientation (the other generators and a turning orientation: None).
+        Float64: [blend_s, number of blends, p0 (3), the orientation (w, x, y, z), then per blend its
+        centre and its velocity change (3)], the values `sample_lists` uses."""
+        if self.generator != "lspb" or not self._constant_rot:
+            return None
+        scheme = self._scheme
+        table = [scheme.tb, float(len(scheme._blends)), *scheme._p0[:3], *self._q0]
+        for ci, dvi in scheme._blends:
+            table += [ci, *dvi[:3]]
+        return np.array(table, dtype=np.float64)
+
     @property
     def duration_s(self) -> float:
         return self.t_end_s - self.t_start_s

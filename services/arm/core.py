@@ -465,6 +465,8 @@ class ArmController:
             self._qvel = self.dyn.data.qvel
             misc[law.M_OBS_GAIN], misc[law.M_OBS_MAX] = self.observer.gain_per_s, self.observer.max_nm
         self._layout = self._step_layout()
+        self._table_of: Trajectory | None = None  # the trajectory whose compiled table is _table
+        self._table: np.ndarray | None = None
         self.reset()
 
     def _step_layout(self) -> np.ndarray:
@@ -665,21 +667,18 @@ class ArmController:
         acc = self.base_acceleration(meas.sim_time_ns * 1e-9, v_b, w_b)  # keeps the estimate current
         if meas.base_acc is not None and math.isfinite(meas.base_acc[0] + meas.base_acc[1]):
             acc = (float(meas.base_acc[0]), float(meas.base_acc[1]))
-        u_b, ud_b = (float(v) for v in meas.base_lateral)
+        u_b, ud_b = meas.base_lateral
+        u_b, ud_b = float(u_b), float(ud_b)
         if not math.isfinite(u_b + ud_b):
             u_b = ud_b = 0.0
-        smp = self.trajectory.sample_lists(t_s)
-        pos_d, quat_d, vel_d, omega_d, acc_d, alpha_d = smp
-        if hold:  # a paused task: the pose at t_s, at rest
-            vel_d = omega_d = acc_d = alpha_d = (0.0, 0.0, 0.0)
-
         # One compiled call (law.arm_step) from here to the torque: MuJoCo on the controller's model (M,
         # the bias, the EE pose and Jacobian in one pass), steps 2-3 in world coordinates (they are
         # R_world_A times the A-frame ones: the gains act per 3-D block, isotropically, so q̈ and the torque
         # are the same without rotating into A; the Hessian, J̇q̇, H and ∇H from J's columns, the one
         # Cholesky factor of J Jᵀ that gives H also gives J⁺), M ν̇ with the base's measured acceleration,
-        # the observer and the clamp. The two rare branches come back here: J's rank where only its
-        # singular values decide, and the damped solve near singularities.
+        # the observer and the clamp; an LSPB of a constant orientation is sampled there too. The two rare
+        # branches come back here: J's rank where only its singular values decide, and the damped solve
+        # near singularities.
         posture = q_posture is not None
         observer = self.observer
         tau_applied = self._zeros_n
@@ -694,27 +693,34 @@ class ArmController:
                     tau_in = None  # malformed: not reported, the observer starts again
             restart, dt = observer._timing(meas.sim_time_ns * 1e-9, tau_in is not None)
         base = (x_b, y_b, yaw_b, v_b, w_b, acc[0], acc[1], u_b, ud_b)
-        step_args = (
-            self._layout,
-            q,
-            qd,
-            (*pos_d, *vel_d, *omega_d, *acc_d, *alpha_d),
-            tuple(quat_d),
-            base,
-            0.0 if (posture and self.nullspace == "posture") else g.alpha,
-            q_posture if posture else self._zeros_n,
-            posture,
-        )
+        alpha = 0.0 if (posture and self.nullspace == "posture") else g.alpha
+        target = q_posture if posture else self._zeros_n
         obs_args = (observer is not None, restart, dt, tau_applied)
-        tau = np.empty(n)
-        status, H, pos_err, rot_err, clamped = law.arm_step(*step_args, law.DECIDE, *obs_args, tau)
+        if self.trajectory is not self._table_of:
+            self._table_of, self._table = self.trajectory, self.trajectory.compiled_table()
+        out = np.empty(n + 7)  # the torque, the reference's position and orientation
+        tau = out[:n]
+        if self._table is not None:
+            step_args = (self._layout, self._table, float(t_s), hold, q, qd, base, alpha, target, posture)
+            step = law.arm_step_lspb
+            step_out = out
+        else:
+            pos_d, quat_d, vel_d, omega_d, acc_d, alpha_d = self.trajectory.sample_lists(t_s)
+            if hold:  # a paused task: the pose at t_s, at rest
+                vel_d = omega_d = acc_d = alpha_d = (0.0, 0.0, 0.0)
+            out[n : n + 3], out[n + 3 :] = pos_d, quat_d
+            smp = (*pos_d, *vel_d, *omega_d, *acc_d, *alpha_d)
+            step_args = (self._layout, q, qd, smp, tuple(quat_d), base, alpha, target, posture)
+            step = law.arm_step
+            step_out = tau
+        status, H, pos_err, rot_err, clamped = step(*step_args, law.DECIDE, *obs_args, step_out)
         if status == law.STEP_UNDECIDED:  # J's conditioning is in the band only its singular values decide
             rank = (
                 law.SINGULAR
                 if is_singular(np.ascontiguousarray(self._J_arm()), self._pinv_T)
                 else law.FULL_RANK
             )
-            status, H, pos_err, rot_err, clamped = law.arm_step(*step_args, rank, *obs_args, tau)
+            status, H, pos_err, rot_err, clamped = step(*step_args, rank, *obs_args, step_out)
         if status == law.STEP_DAMPED:
             # q̈ = J⁺ (ẍ_ref - J̇q̇) + N null with N = I - J⁺J, as null + J⁺ task, task = ẍ_ref - J̇q̇ - J null
             J = self._J_arm()
@@ -723,7 +729,7 @@ class ArmController:
                 A += (g.damping_max**2) * (1.0 - (H / g.singular_manip) ** 2) * self._eye6
             qdd = self._null + J.T @ np.linalg.solve(A, self._task)
             clamped = law.arm_finish(self._layout, qdd, base, *obs_args, tau)
-        return ArmCommand(tau, np.array(pos_d), np.array(quat_d), H, pos_err, rot_err, clamped)
+        return ArmCommand(tau, out[n : n + 3], out[n + 3 :], H, pos_err, rot_err, clamped)
 
     def _J_arm(self) -> np.ndarray:
         """The arm's columns of the EE site's world Jacobian (6, n) at the last `dyn.forward`: a view of

@@ -421,6 +421,112 @@ def arm_step(
     Returns (status, H, |e_pos|, |e_rot|, clamped): STEP_DONE, the torque is in `tau`; STEP_DAMPED, q̈ needs
     the damped solve (the caller's, then `arm_finish`); STEP_UNDECIDED, the rank needs the singular values
     (nothing else done: call again with the decision)."""
+    return _step(
+        layout, q, qd, smp, quat_d, base, alpha, q_posture, use_posture, rank, observe, restart, dt, tau_applied, tau
+    )
+
+
+@njit(cache=True)
+def lspb_sample(table: np.ndarray, t_s: float) -> tuple:
+    """sim.trajectory.Trajectory.sample_lists of an LSPB of a constant orientation from its
+    `compiled_table`, the same operations (_Lspb.__call__, _smooth_ramp): ((pos, vel, omega, acc, alpha)
+    as 15 floats, the orientation (w, x, y, z))."""
+    tb, nb = table[0], int(table[1])
+    p0, p1, p2 = table[2], table[3], table[4]
+    v0 = v1 = v2 = a0 = a1 = a2 = 0.0
+    h = 0.5 * tb
+    for k in range(nb):
+        i = 9 + 4 * k
+        tau = t_s - table[i]
+        if tau <= -h:
+            r, dr, ddr = 0.0, 0.0, 0.0
+        elif tau >= h:
+            r, dr, ddr = tau, 1.0, 0.0
+        else:
+            u = tau + h
+            r, dr, ddr = u * u / (2.0 * tb), u / tb, 1.0 / tb
+        if r == 0.0 and dr == 0.0:
+            break  # later blends have not started either
+        x0, x1, x2 = table[i + 1], table[i + 2], table[i + 3]
+        p0 += x0 * r
+        v0 += x0 * dr
+        a0 += x0 * ddr
+        p1 += x1 * r
+        v1 += x1 * dr
+        a1 += x1 * ddr
+        p2 += x2 * r
+        v2 += x2 * dr
+        a2 += x2 * ddr
+    smp = (p0, p1, p2, v0, v1, v2, 0.0, 0.0, 0.0, a0, a1, a2, 0.0, 0.0, 0.0)
+    return smp, (table[5], table[6], table[7], table[8])
+
+
+@njit(cache=True)
+def arm_step_lspb(
+    layout: np.ndarray,
+    table: np.ndarray,
+    t_s: float,
+    hold: bool,
+    q: np.ndarray,
+    qd: np.ndarray,
+    base: tuple,
+    alpha: float,
+    q_posture: np.ndarray,
+    use_posture: bool,
+    rank: int,
+    observe: bool,
+    restart: bool,
+    dt: float,
+    tau_applied: np.ndarray,
+    out: np.ndarray,
+) -> tuple[int, float, float, float, bool]:
+    """`arm_step` with the reference sampled here (`lspb_sample` of the trajectory's table at t_s; `hold`:
+    the pose at t_s, at rest): the torque into out[:n], the reference's position and orientation into
+    out[n:n + 3] and out[n + 3:n + 7]."""
+    smp, quat_d = lspb_sample(table, t_s)
+    n = q.shape[0]
+    out[n], out[n + 1], out[n + 2] = smp[0], smp[1], smp[2]
+    out[n + 3], out[n + 4], out[n + 5], out[n + 6] = quat_d
+    if hold:
+        smp = (smp[0], smp[1], smp[2], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    return _step(
+        layout,
+        q,
+        qd,
+        smp,
+        quat_d,
+        base,
+        alpha,
+        q_posture,
+        use_posture,
+        rank,
+        observe,
+        restart,
+        dt,
+        tau_applied,
+        out[:n],
+    )
+
+
+@njit(cache=True)
+def _step(
+    layout: np.ndarray,
+    q: np.ndarray,
+    qd: np.ndarray,
+    smp: tuple,
+    quat_d: tuple,
+    base: tuple,
+    alpha: float,
+    q_posture: np.ndarray,
+    use_posture: bool,
+    rank: int,
+    observe: bool,
+    restart: bool,
+    dt: float,
+    tau_applied: np.ndarray,
+    tau: np.ndarray,
+) -> tuple[int, float, float, float, bool]:
+    """`arm_step`'s body."""
     n, nv = layout[L_N], layout[L_NV]
     m, d = mjn.ptr(layout[L_MODEL]), mjn.ptr(layout[L_DATA])
     x_b, y_b, yaw_b, v_b, w_b, vd_b, wd_b, u_b, ud_b = base
