@@ -287,7 +287,9 @@ class MomentumObserver:
 
     def reset(self) -> None:
         self._t_s: float | None = None
-        if not hasattr(self, "_s"):  # buffers kept in place from here on (a compiled step holds their addresses)
+        if not hasattr(
+            self, "_s"
+        ):  # buffers kept in place from here on (a compiled step holds their addresses)
             self._M: np.ndarray | None = None  # (n, nv) the arm rows of M at the last update
             self._nu: np.ndarray | None = None  # (nv,)
             self._c: np.ndarray | None = None  # (n,)
@@ -501,7 +503,9 @@ class ArmController:
         if self.observer is not None:
             layout[law.L_M_FULL] = self._M_full.ctypes.data
             bufs = self.observer._buffers(dyn.model.nv)
-            for slot, arr in zip((law.L_OBS_M, law.L_OBS_NU, law.L_OBS_C, law.L_OBS_S, law.L_OBS_R), bufs):
+            for slot, arr in zip(
+                (law.L_OBS_M, law.L_OBS_NU, law.L_OBS_C, law.L_OBS_S, law.L_OBS_R), bufs, strict=True
+            ):
                 layout[slot] = arr.ctypes.data
         layout[law.L_N], layout[law.L_PARAM_COLS] = n, self._params_jit.shape[1]
         layout[law.L_REDUNDANT] = int(self.redundant)

@@ -422,7 +422,21 @@ def arm_step(
     the damped solve (the caller's, then `arm_finish`); STEP_UNDECIDED, the rank needs the singular values
     (nothing else done: call again with the decision)."""
     return _step(
-        layout, q, qd, smp, quat_d, base, alpha, q_posture, use_posture, rank, observe, restart, dt, tau_applied, tau
+        layout,
+        q,
+        qd,
+        smp,
+        quat_d,
+        base,
+        alpha,
+        q_posture,
+        use_posture,
+        rank,
+        observe,
+        restart,
+        dt,
+        tau_applied,
+        tau,
     )
 
 
@@ -552,9 +566,21 @@ def _step(
     # R_d: sim.trajectory.quat_to_matrix's operations
     w, x, y, z = quat_d
     R_d = np.empty((3, 3))
-    R_d[0, 0], R_d[0, 1], R_d[0, 2] = 1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)
-    R_d[1, 0], R_d[1, 1], R_d[1, 2] = 2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)
-    R_d[2, 0], R_d[2, 1], R_d[2, 2] = 2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)
+    R_d[0, 0], R_d[0, 1], R_d[0, 2] = (
+        1.0 - 2.0 * (y * y + z * z),
+        2.0 * (x * y - w * z),
+        2.0 * (x * z + w * y),
+    )
+    R_d[1, 0], R_d[1, 1], R_d[1, 2] = (
+        2.0 * (x * y + w * z),
+        1.0 - 2.0 * (x * x + z * z),
+        2.0 * (y * z - w * x),
+    )
+    R_d[2, 0], R_d[2, 1], R_d[2, 2] = (
+        2.0 * (x * z - w * y),
+        2.0 * (y * z + w * x),
+        1.0 - 2.0 * (x * x + y * y),
+    )
     answer, H, dx, dy, dz, rx, ry, rz = task_space_qdd(
         jac,
         layout[L_INDEX + n + 3 : L_INDEX + 2 * n + 3],
@@ -615,5 +641,14 @@ def arm_finish(
     c, s = math.cos(yaw_b), math.sin(yaw_b)
     a_fwd, a_side = vd_b - w_b * u_b, ud_b + w_b * v_b
     return _finish(
-        layout, qdd, a_fwd * c - a_side * s, a_fwd * s + a_side * c, wd_b, observe, restart, dt, tau_applied, tau
+        layout,
+        qdd,
+        a_fwd * c - a_side * s,
+        a_fwd * s + a_side * c,
+        wd_b,
+        observe,
+        restart,
+        dt,
+        tau_applied,
+        tau,
     )
