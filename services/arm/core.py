@@ -426,13 +426,11 @@ class ArmController:
         self._t_base_A = [float(v) for v in self._T_base_A[:3, 3]]
         self._t_base_A_tuple = tuple(self._t_base_A)
         self._limit_gain = self.gains.k_limit / (self._margin * self._margin)
-        self._base_qvel = np.zeros(3)
-        self._base_qacc = np.zeros(3)
         self._quat_key: list | None = None  # the last reference quaternion and its matrix (cache)
         self._R_world_d_cache = np.eye(3)
         # the compiled law's inputs (services/arm/law_jit.py): gains, limits, MuJoCo's buffers, work arrays
         n = self.n_joints
-        self._params_jit = np.zeros((5, max(n, 6)))
+        self._params_jit = np.zeros((5, max(n, law.PARAM_COLS_MIN)))
         self._params_jit[law.P_LO, :n], self._params_jit[law.P_HI, :n] = self._lim_lo, self._lim_hi
         self._params_jit[law.P_GAIN, :n] = self._limit_gain
         gains_row = self._params_jit[law.P_GAINS]
@@ -446,11 +444,13 @@ class ArmController:
         )
         misc = self._params_jit[law.P_MISC]
         misc[law.M_SINGULAR_MANIP] = g.singular_manip
-        misc[3:6] = self._t_base_A  # the mount's offset (tx, ty, tz), as relative_reference takes it
+        misc[law.M_MOUNT : law.M_MOUNT + 3] = self._t_base_A  # (tx, ty, tz), as relative_reference takes it
+        misc[law.M_BASE_ACC_TAU] = g.base_acc_tau_s
+        self._acc_state = np.zeros(6)  # the base-acceleration filter's (law.A_*), the compiled step's too
         self._p_ee, self._R_ee, self._jac, self._arm_dofs = self.dyn.ee_buffers()
         self._arm_cols = index_slice(self._arm_dofs)
         self._bias = self.dyn.data.qfrc_bias
-        self._work = np.zeros((3, max(n, 6)))  # q̈, the null-space pull, the task (law.W_*)
+        self._work = np.zeros((3, self._params_jit.shape[1]))  # q̈, the null-space pull, the task (law.W_*)
         self._qdd, self._null = self._work[law.W_QDD, :n], self._work[law.W_NULL, :n]
         self._task = self._work[law.W_TASK, :6]
         self._pinv_T = np.zeros((6, n), order="F")  # (J Jᵀ)⁻¹ J as LAPACK leaves it
@@ -509,6 +509,7 @@ class ArmController:
                 layout[slot] = arr.ctypes.data
         layout[law.L_N], layout[law.L_PARAM_COLS] = n, self._params_jit.shape[1]
         layout[law.L_REDUNDANT] = int(self.redundant)
+        layout[law.L_ACC_STATE] = self._acc_state.ctypes.data
         layout[law.L_INDEX :] = np.concatenate(
             [native["qpos_arm"], native["qpos_base"], native["dof_arm"], native["dof_base"]]
         )
@@ -516,28 +517,26 @@ class ArmController:
 
     def reset(self) -> None:
         """Forget the base-acceleration estimate (e.g. after a restart)."""
-        self._prev_t_s: float | None = None
-        self._prev_v = 0.0
-        self._prev_w = 0.0
-        self._acc_v = 0.0
-        self._acc_w = 0.0
+        self._acc_state[:] = 0.0  # in place: the compiled step holds its address
         if self.observer is not None:
             self.observer.reset()
 
     # ------------------------------------------------------------ pieces (public for tests)
 
     def base_acceleration(self, t_s: float, v_mps: float, omega_radps: float) -> tuple[float, float]:
-        """Filtered derivative of the measured unicycle speeds: (v̇ [m/s²], ω̇ [rad/s²])."""
-        if self._prev_t_s is not None:
-            dt = t_s - self._prev_t_s
+        """Filtered derivative of the measured unicycle speeds: (v̇ [m/s²], ω̇ [rad/s²]). `step` runs the
+        same filter compiled (law_jit._base_state), on the same state."""
+        seen, prev_t, prev_v, prev_w, acc_v, acc_w = self._acc_state.tolist()
+        if seen:
+            dt = t_s - prev_t
             if 0 < dt <= 0.05:
                 k = dt / (self.gains.base_acc_tau_s + dt)
-                self._acc_v += k * ((v_mps - self._prev_v) / dt - self._acc_v)
-                self._acc_w += k * ((omega_radps - self._prev_w) / dt - self._acc_w)
+                acc_v += k * ((v_mps - prev_v) / dt - acc_v)
+                acc_w += k * ((omega_radps - prev_w) / dt - acc_w)
             elif dt > 0.05 or dt < 0:
-                self._acc_v = self._acc_w = 0.0
-        self._prev_t_s, self._prev_v, self._prev_w = t_s, v_mps, omega_radps
-        return self._acc_v, self._acc_w
+                acc_v = acc_w = 0.0
+        self._acc_state[:] = (1.0, t_s, v_mps, omega_radps, acc_v, acc_w)
+        return acc_v, acc_w
 
     def _relative_reference(
         self,
@@ -657,24 +656,21 @@ class ArmController:
         base_pose = np.asarray(meas.base_pose, dtype=np.float64)
         v_b, w_b = float(meas.base_v_mps), float(meas.base_omega_radps)
         if q.shape != (n,) or qd.shape != (n,) or base_pose.shape != (3,):
-            checksum = math.nan
-        else:
-            x_b, y_b, yaw_b = base_pose.tolist()
-            checksum = law.state_checksum(q, qd) + x_b + y_b + yaw_b + v_b + w_b  # nan/inf if any entry is
-        if not math.isfinite(checksum):
-            raise ArmControllerError(
-                f"state needs {n} q, {n} qd, 3 base pose values, all finite; got q={q.tolist()}, "
-                f"qd={qd.tolist()}, base={base_pose.tolist()}, v={v_b}, omega={w_b}"
-            )
+            self._bad_state(q, qd, base_pose, v_b, w_b)
         g = self.gains
-        # the base's rates are differentiated in sim time, whatever the task's time does
-        acc = self.base_acceleration(meas.sim_time_ns * 1e-9, v_b, w_b)  # keeps the estimate current
-        if meas.base_acc is not None and math.isfinite(meas.base_acc[0] + meas.base_acc[1]):
-            acc = (float(meas.base_acc[0]), float(meas.base_acc[1]))
+        # the base's rates (its acceleration filter runs in sim time, whatever the task's time does); a
+        # measured acceleration replaces the filter's where it is finite, a sideways pair that is not is 0
+        acc_meas = meas.base_acc if meas.base_acc is not None else (math.nan, math.nan)
         u_b, ud_b = meas.base_lateral
-        u_b, ud_b = float(u_b), float(ud_b)
-        if not math.isfinite(u_b + ud_b):
-            u_b = ud_b = 0.0
+        rates = (
+            meas.sim_time_ns * 1e-9,
+            v_b,
+            w_b,
+            float(acc_meas[0]),
+            float(acc_meas[1]),
+            float(u_b),
+            float(ud_b),
+        )
         # One compiled call (law.arm_step) from here to the torque: MuJoCo on the controller's model (M,
         # the bias, the EE pose and Jacobian in one pass), steps 2-3 in world coordinates (they are
         # R_world_A times the A-frame ones: the gains act per 3-D block, isotropically, so q̈ and the torque
@@ -696,7 +692,6 @@ class ArmController:
                 else:
                     tau_in = None  # malformed: not reported, the observer starts again
             restart, dt = observer._timing(meas.sim_time_ns * 1e-9, tau_in is not None)
-        base = (x_b, y_b, yaw_b, v_b, w_b, acc[0], acc[1], u_b, ud_b)
         alpha = 0.0 if (posture and self.nullspace == "posture") else g.alpha
         target = q_posture if posture else self._zeros_n
         obs_args = (observer is not None, restart, dt, tau_applied)
@@ -705,7 +700,19 @@ class ArmController:
         out = np.empty(n + 7)  # the torque, the reference's position and orientation
         tau = out[:n]
         if self._table is not None:
-            step_args = (self._layout, self._table, float(t_s), hold, q, qd, base, alpha, target, posture)
+            step_args = (
+                self._layout,
+                self._table,
+                float(t_s),
+                hold,
+                q,
+                qd,
+                base_pose,
+                rates,
+                alpha,
+                target,
+                posture,
+            )
             step = law.arm_step_lspb
             step_out = out
         else:
@@ -714,10 +721,12 @@ class ArmController:
                 vel_d = omega_d = acc_d = alpha_d = (0.0, 0.0, 0.0)
             out[n : n + 3], out[n + 3 :] = pos_d, quat_d
             smp = (*pos_d, *vel_d, *omega_d, *acc_d, *alpha_d)
-            step_args = (self._layout, q, qd, smp, tuple(quat_d), base, alpha, target, posture)
+            step_args = (self._layout, q, qd, base_pose, rates, smp, tuple(quat_d), alpha, target, posture)
             step = law.arm_step
             step_out = tau
         status, H, pos_err, rot_err, clamped = step(*step_args, law.DECIDE, *obs_args, step_out)
+        if status == law.STEP_BAD_STATE:
+            self._bad_state(q, qd, base_pose, v_b, w_b)
         if status == law.STEP_UNDECIDED:  # J's conditioning is in the band only its singular values decide
             rank = (
                 law.SINGULAR
@@ -732,8 +741,17 @@ class ArmController:
             if H < g.singular_manip:  # damped least squares near singularities
                 A += (g.damping_max**2) * (1.0 - (H / g.singular_manip) ** 2) * self._eye6
             qdd = self._null + J.T @ np.linalg.solve(A, self._task)
-            clamped = law.arm_finish(self._layout, qdd, base, *obs_args, tau)
+            clamped = law.arm_finish(self._layout, qdd, base_pose, rates, *obs_args, tau)
         return ArmCommand(tau, out[n : n + 3], out[n + 3 :], H, pos_err, rot_err, clamped)
+
+    def _bad_state(
+        self, q: np.ndarray, qd: np.ndarray, base_pose: np.ndarray, v_b: float, w_b: float
+    ) -> None:
+        n = self.n_joints
+        raise ArmControllerError(
+            f"state needs {n} q, {n} qd, 3 base pose values, all finite; got q={q.tolist()}, "
+            f"qd={qd.tolist()}, base={base_pose.tolist()}, v={v_b}, omega={w_b}"
+        )
 
     def _J_arm(self) -> np.ndarray:
         """The arm's columns of the EE site's world Jacobian (6, n) at the last `dyn.forward`: a view of

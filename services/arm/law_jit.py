@@ -310,15 +310,49 @@ def finish_torque(
     L_SITE,
     L_PARAM_COLS,
     L_REDUNDANT,
+    L_ACC_STATE,
     L_INDEX,
-) = range(27)
-# the entries of the params row P_MISC: the damping's threshold, the observer's gain and clip
+) = range(28)
+# the entries of the params row P_MISC: the damping's threshold, the observer's gain and clip, the mount's
+# offset (3), the base-acceleration filter's time constant
 P_MISC = 4
-M_SINGULAR_MANIP, M_OBS_GAIN, M_OBS_MAX = range(3)
+M_SINGULAR_MANIP, M_OBS_GAIN, M_OBS_MAX, M_MOUNT, M_BASE_ACC_TAU = 0, 1, 2, 3, 6
+PARAM_COLS_MIN = 8
+# the base-acceleration filter's state (ArmController.base_acceleration): whether a speed was seen, its
+# time [s], v [m/s] and ω [rad/s], the estimate (v̇ [m/s²], ω̇ [rad/s²])
+A_SEEN, A_T, A_V, A_W, A_VD, A_WD = range(6)
 # `arm_step`'s status: the torque is in `tau`; or q̈ needs the damped solve (FULL_RANK with H below
 # singular_manip, or SINGULAR), left to the caller with work[W_TASK] and work[W_NULL] (then `arm_finish`);
-# or the rank is undecided (RANK_UNDECIDED: decide with the singular values and call again)
-STEP_DONE, STEP_DAMPED, STEP_UNDECIDED = range(3)
+# or the rank is undecided (RANK_UNDECIDED: decide with the singular values and call again); or the state
+# has a NaN or inf (nothing done: the caller raises)
+STEP_DONE, STEP_DAMPED, STEP_UNDECIDED, STEP_BAD_STATE = range(4)
+
+
+@njit(cache=True)
+def _base_state(layout: np.ndarray, base_pose: np.ndarray, rates: tuple, update: bool) -> tuple:
+    """The base's (x, y, yaw, v, w, vd, wd, u, ud) as `task_space_qdd` takes them, from its pose (3,) and
+    `rates` (t [s] sim time, v, w, the measured (vd, wd) or NaN, the sideways u and its rate ud); `update`:
+    the filtered (vd, wd) takes this speed in first (ArmController.base_acceleration, the same operations).
+    A measured acceleration that is finite replaces the filter's; a sideways pair that is not is zero."""
+    t, v, w, a0, a1, u, ud = rates
+    st = carray(mjn.f64_ptr(layout[L_ACC_STATE]), 6)
+    if update:
+        if st[A_SEEN] != 0.0:
+            dt = t - st[A_T]
+            if 0 < dt <= 0.05:
+                params = carray(mjn.f64_ptr(layout[L_PARAMS]), (5, layout[L_PARAM_COLS]))
+                k = dt / (params[P_MISC, M_BASE_ACC_TAU] + dt)
+                st[A_VD] += k * ((v - st[A_V]) / dt - st[A_VD])
+                st[A_WD] += k * ((w - st[A_W]) / dt - st[A_WD])
+            elif dt > 0.05 or dt < 0:
+                st[A_VD] = st[A_WD] = 0.0
+        st[A_SEEN], st[A_T], st[A_V], st[A_W] = 1.0, t, v, w
+    vd, wd = st[A_VD], st[A_WD]
+    if math.isfinite(a0 + a1):
+        vd, wd = a0, a1
+    if not math.isfinite(u + ud):
+        u = ud = 0.0
+    return base_pose[0], base_pose[1], base_pose[2], v, w, vd, wd, u, ud
 
 
 @njit(cache=True)
@@ -396,9 +430,10 @@ def arm_step(
     layout: np.ndarray,
     q: np.ndarray,
     qd: np.ndarray,
+    base_pose: np.ndarray,
+    rates: tuple,
     smp: tuple,
     quat_d: tuple,
-    base: tuple,
     alpha: float,
     q_posture: np.ndarray,
     use_posture: bool,
@@ -413,21 +448,24 @@ def arm_step(
     controller's model (mj_kinematics, mj_comPos, mj_crb, mj_comVel, mj_rne, mj_jacSite: `ArmDynamics.forward`
     and `ee_jacobian_now`), `task_space_qdd`, and `_finish` (M ν̇, the observer, the clamp), into `tau` (n,).
 
+    `base_pose` (3,) and `rates` the base's state as `_base_state` takes it (checked finite with q and q̇
+    first; its acceleration filter takes the speeds in when `rank` is DECIDE, the first call of a tick);
     `smp`: the reference sample's (pos, vel, omega, acc, alpha) as 15 floats, `quat_d` its orientation
-    (w, x, y, z); `base`: the base's (x, y, yaw, v, w, vd, wd, u, ud); `alpha`, `q_posture`, `use_posture`,
+    (w, x, y, z); `alpha`, `q_posture`, `use_posture`,
     `rank` as `task_space_qdd` takes them; `observe`, `restart`, `dt`, `tau_applied`: the observer's update
     (`MomentumObserver._update`, its timing decided by the caller).
 
     Returns (status, H, |e_pos|, |e_rot|, clamped): STEP_DONE, the torque is in `tau`; STEP_DAMPED, q̈ needs
     the damped solve (the caller's, then `arm_finish`); STEP_UNDECIDED, the rank needs the singular values
-    (nothing else done: call again with the decision)."""
+    (call again with the decision); STEP_BAD_STATE, a NaN or inf in the state (nothing done)."""
     return _step(
         layout,
         q,
         qd,
+        base_pose,
+        rates,
         smp,
         quat_d,
-        base,
         alpha,
         q_posture,
         use_posture,
@@ -483,7 +521,8 @@ def arm_step_lspb(
     hold: bool,
     q: np.ndarray,
     qd: np.ndarray,
-    base: tuple,
+    base_pose: np.ndarray,
+    rates: tuple,
     alpha: float,
     q_posture: np.ndarray,
     use_posture: bool,
@@ -507,9 +546,10 @@ def arm_step_lspb(
         layout,
         q,
         qd,
+        base_pose,
+        rates,
         smp,
         quat_d,
-        base,
         alpha,
         q_posture,
         use_posture,
@@ -527,9 +567,10 @@ def _step(
     layout: np.ndarray,
     q: np.ndarray,
     qd: np.ndarray,
+    base_pose: np.ndarray,
+    rates: tuple,
     smp: tuple,
     quat_d: tuple,
-    base: tuple,
     alpha: float,
     q_posture: np.ndarray,
     use_posture: bool,
@@ -543,7 +584,10 @@ def _step(
     """`arm_step`'s body."""
     n, nv = layout[L_N], layout[L_NV]
     m, d = mjn.ptr(layout[L_MODEL]), mjn.ptr(layout[L_DATA])
-    x_b, y_b, yaw_b, v_b, w_b, vd_b, wd_b, u_b, ud_b = base
+    checksum = state_checksum(q, qd) + base_pose[0] + base_pose[1] + base_pose[2] + rates[1] + rates[2]
+    if not math.isfinite(checksum):  # nan/inf if any entry is
+        return STEP_BAD_STATE, 0.0, 0.0, 0.0, False
+    x_b, y_b, yaw_b, v_b, w_b, vd_b, wd_b, u_b, ud_b = _base_state(layout, base_pose, rates, rank == DECIDE)
     # the state into MjData (ArmDynamics.forward), the base's world velocity from its planar twist
     qpos, qvel = carray(mjn.f64_ptr(layout[L_QPOS]), layout[L_NQ]), carray(mjn.f64_ptr(layout[L_QVEL]), nv)
     ix = L_INDEX
@@ -590,7 +634,7 @@ def _step(
         qd,
         smp,
         (x_b, y_b, yaw_b, v_b, w_b, vd_b, wd_b, u_b, ud_b),
-        (params[P_MISC, 3], params[P_MISC, 4], params[P_MISC, 5]),  # the mount's offset
+        (params[P_MISC, M_MOUNT], params[P_MISC, M_MOUNT + 1], params[P_MISC, M_MOUNT + 2]),
         R_d,
         params,
         alpha,
@@ -628,7 +672,8 @@ def _step(
 def arm_finish(
     layout: np.ndarray,
     qdd: np.ndarray,
-    base: tuple,
+    base_pose: np.ndarray,
+    rates: tuple,
     observe: bool,
     restart: bool,
     dt: float,
@@ -636,8 +681,9 @@ def arm_finish(
     tau: np.ndarray,
 ) -> bool:
     """`arm_step`'s end after the caller's damped solve gave q̈ (n,): M ν̇, the observer, the clamp into
-    `tau`; `base` as `arm_step` takes it. Returns whether the torque was clamped."""
-    x_b, y_b, yaw_b, v_b, w_b, vd_b, wd_b, u_b, ud_b = base
+    `tau`; `base_pose`, `rates` as `arm_step` took them (its filter already took this tick's speeds in).
+    Returns whether the torque was clamped."""
+    x_b, y_b, yaw_b, v_b, w_b, vd_b, wd_b, u_b, ud_b = _base_state(layout, base_pose, rates, False)
     c, s = math.cos(yaw_b), math.sin(yaw_b)
     a_fwd, a_side = vd_b - w_b * u_b, ud_b + w_b * v_b
     return _finish(

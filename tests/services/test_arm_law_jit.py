@@ -239,3 +239,33 @@ def test_a_non_finite_applied_torque_restarts_the_controller_s_observer(bad):
     tau[2] = bad
     ctrl.step(meas._replace(tau_applied=tau))
     assert not ctrl.observer.residual.any()  # r = 0: started again
+
+
+def test_the_compiled_step_equals_the_numpy_step_paused_and_damped_on_a_compiled_lspb():
+    """The linear scenario's LSPB (sampled inside the compiled step), paused every few ticks, every tick
+    on the damped branch (law_jit.arm_finish after the solve), the realistic observer on."""
+    damped, _ = _compare("linear", "realistic", 150, gains=ArmGains(singular_manip=10.0), hold_every=4)
+    assert damped == 150
+
+
+def test_the_lspb_sample_kernel_equals_sample_lists():
+    from sim.trajectory import Trajectory, Waypoint
+
+    rng = np.random.default_rng(6)
+    quat = np.array([0.2, 0.9, -0.3, 0.1])
+    for n_wp in (2, 3, 5):
+        times = np.cumsum(rng.uniform(2.5, 4.0, size=n_wp)) - 1.0
+        wps = [Waypoint(float(t), rng.normal(size=3), quat) for t in times]
+        traj = Trajectory(wps, "lspb", blend_s=float(rng.uniform(0.3, 1.0)))
+        table = traj.compiled_table()
+        for t in np.concatenate([np.linspace(times[0] - 1.0, times[-1] + 1.0, 400), times]):
+            pos, q, vel, omega, acc, alpha = traj.sample_lists(float(t))
+            smp, quat_d = law_jit.lspb_sample(table, float(t))
+            assert smp == (*pos, *vel, *omega, *acc, *alpha) and quat_d == tuple(q)
+    sc = load_scenario("linear")
+    assert sc.trajectory.compiled_table() is not None
+    # the generators and the turning orientations it does not compile: sampled in Python
+    assert load_scenario("spray").trajectory.compiled_table() is None
+    assert load_scenario("inspection").trajectory.compiled_table() is None
+    turning = [Waypoint(0.0, np.zeros(3), [1.0, 0, 0, 0]), Waypoint(4.0, np.ones(3), [0.0, 1.0, 0, 0])]
+    assert Trajectory(turning, "lspb").compiled_table() is None
