@@ -286,34 +286,33 @@ class MomentumObserver:
         self.reset()
 
     def reset(self) -> None:
-        self._t_s: float | None = None
-        if not hasattr(
-            self, "_s"
-        ):  # buffers kept in place from here on (a compiled step holds their addresses)
+        if not hasattr(self, "_s"):  # buffers kept in place from here on (a compiled step holds them)
             self._M: np.ndarray | None = None  # (n, nv) the arm rows of M at the last update
             self._nu: np.ndarray | None = None  # (nv,)
             self._c: np.ndarray | None = None  # (n,)
             self._s = np.zeros(self.n_joints)  # p(0) + ∫ (τ - c + Ṁ ν + r) dt
             self.residual = np.zeros(self.n_joints)  # r, unclipped [N·m]
+            self._t = np.zeros(1)  # the last update's time [s]; NaN: none yet
+        self._t[0] = math.nan
         self._s[:] = 0.0
         self.residual[:] = 0.0
 
     def _buffers(self, nv: int) -> tuple[np.ndarray, ...]:
-        """(M (n, nv), ν (nv,), c (n,), s (n,), r (n,)): the state a compiled update reads and writes in place
-        (services/arm/law_jit.py's arm_step), for a model of nv dofs."""
+        """(M (n, nv), ν (nv,), c (n,), s (n,), r (n,), t (1,)): the state a compiled update reads and writes
+        in place (services/arm/law_jit.py's arm_step, the timing of `_timing` too), for a model of nv dofs."""
         if self._M is None:
             n = self.n_joints
             self._M, self._nu, self._c = np.empty((n, nv)), np.empty(nv), np.empty(n)
         if self._M.shape[1] != nv:
             raise ArmControllerError(f"momentum observer has {self._M.shape[1]} dofs, not {nv}")
-        return self._M, self._nu, self._c, self._s, self.residual
+        return self._M, self._nu, self._c, self._s, self.residual, self._t
 
     def _timing(self, t_s: float, reported: bool) -> tuple[bool, float]:
         """(restart, dt [s]) of an update at t_s, and t_s kept as the last update's time: a restart when
         no applied torque is reported, at the first update, or after a gap (MAX_GAP_S) or a backward step."""
-        dt = None if self._t_s is None else t_s - self._t_s
-        self._t_s = t_s
-        restart = not reported or dt is None or not 0 < dt <= self.MAX_GAP_S
+        dt = t_s - float(self._t[0])  # NaN at the first update
+        self._t[0] = t_s
+        restart = not reported or not 0 < dt <= self.MAX_GAP_S
         return restart, 0.0 if restart else dt
 
     def update(
@@ -466,6 +465,7 @@ class ArmController:
             self._M_arm = self._M_full[self._vs_arm] if isinstance(self._vs_arm, slice) else None
             self._qvel = self.dyn.data.qvel
             misc[law.M_OBS_GAIN], misc[law.M_OBS_MAX] = self.observer.gain_per_s, self.observer.max_nm
+            misc[law.M_OBS_MAX_GAP] = self.observer.MAX_GAP_S
         self._layout = self._step_layout()
         self._table_of: Trajectory | None = None  # the trajectory whose compiled table is _table
         self._table: np.ndarray | None = None
@@ -503,9 +503,8 @@ class ArmController:
         if self.observer is not None:
             layout[law.L_M_FULL] = self._M_full.ctypes.data
             bufs = self.observer._buffers(dyn.model.nv)
-            for slot, arr in zip(
-                (law.L_OBS_M, law.L_OBS_NU, law.L_OBS_C, law.L_OBS_S, law.L_OBS_R), bufs, strict=True
-            ):
+            slots = (law.L_OBS_M, law.L_OBS_NU, law.L_OBS_C, law.L_OBS_S, law.L_OBS_R, law.L_OBS_T)
+            for slot, arr in zip(slots, bufs, strict=True):
                 layout[slot] = arr.ctypes.data
         layout[law.L_N], layout[law.L_PARAM_COLS] = n, self._params_jit.shape[1]
         layout[law.L_REDUNDANT] = int(self.redundant)
@@ -681,20 +680,14 @@ class ArmController:
         # near singularities.
         posture = q_posture is not None
         observer = self.observer
-        tau_applied = self._zeros_n
-        restart, dt = True, 0.0
-        if observer is not None:
-            tau_in = meas.tau_applied
-            if tau_in is not None:
-                tau_in = np.asarray(tau_in, dtype=np.float64)
-                if tau_in.shape == (n,):  # (a NaN or inf: the kernel's finite_tau_only restarts it)
-                    tau_applied = tau_in
-                else:
-                    tau_in = None  # malformed: not reported, the observer starts again
-            restart, dt = observer._timing(meas.sim_time_ns * 1e-9, tau_in is not None)
+        tau_applied, reported = self._zeros_n, False
+        if observer is not None and meas.tau_applied is not None:
+            tau_in = np.asarray(meas.tau_applied, dtype=np.float64)
+            if tau_in.shape == (n,):  # else malformed: not reported, the observer starts again (and a NaN
+                tau_applied, reported = tau_in, True  # or inf: the kernel's finite_tau_only)
         alpha = 0.0 if (posture and self.nullspace == "posture") else g.alpha
         target = q_posture if posture else self._zeros_n
-        obs_args = (observer is not None, restart, dt, tau_applied)
+        obs_args = (observer is not None, reported, tau_applied)
         if self.trajectory is not self._table_of:
             self._table_of, self._table = self.trajectory, self.trajectory.compiled_table()
         out = np.empty(n + 7)  # the torque, the reference's position and orientation
@@ -937,16 +930,17 @@ def measurement_from_msg(msg: object, n_joints: int) -> ArmMeasurement:
     values = np.array(
         q + qd + [msg.base_x, msg.base_y, msg.base_yaw] + (tau if with_tau else []), dtype=np.float64
     )
+    # (the message's integer and double fields read as Python ints and floats already)
     return ArmMeasurement(
-        int(msg.tick),
-        int(msg.header.sim_time_ns),
+        msg.tick,
+        msg.header.sim_time_ns,
         values[2 * n : 2 * n + 3],
-        float(msg.base_v),
-        float(msg.base_omega),
+        msg.base_v,
+        msg.base_omega,
         values[:n],
         values[n : 2 * n],
-        (float(msg.base_acc_v), float(msg.base_acc_omega)),
-        (float(msg.base_v_lateral), float(msg.base_acc_lateral)),
+        (msg.base_acc_v, msg.base_acc_omega),
+        (msg.base_v_lateral, msg.base_acc_lateral),
         values[2 * n + 3 :] if with_tau else None,
     )
 

@@ -304,6 +304,7 @@ def finish_torque(
     L_OBS_C,
     L_OBS_S,
     L_OBS_R,
+    L_OBS_T,
     L_N,
     L_NV,
     L_NQ,
@@ -312,11 +313,11 @@ def finish_torque(
     L_REDUNDANT,
     L_ACC_STATE,
     L_INDEX,
-) = range(28)
+) = range(29)
 # the entries of the params row P_MISC: the damping's threshold, the observer's gain and clip, the mount's
-# offset (3), the base-acceleration filter's time constant
+# offset (3), the base-acceleration filter's time constant, the observer's longest step (MAX_GAP_S)
 P_MISC = 4
-M_SINGULAR_MANIP, M_OBS_GAIN, M_OBS_MAX, M_MOUNT, M_BASE_ACC_TAU = 0, 1, 2, 3, 6
+M_SINGULAR_MANIP, M_OBS_GAIN, M_OBS_MAX, M_MOUNT, M_BASE_ACC_TAU, M_OBS_MAX_GAP = 0, 1, 2, 3, 6, 7
 PARAM_COLS_MIN = 8
 # the base-acceleration filter's state (ArmController.base_acceleration): whether a speed was seen, its
 # time [s], v [m/s] and ω [rad/s], the estimate (v̇ [m/s²], ω̇ [rad/s²])
@@ -375,8 +376,8 @@ def _finish(
     ba1: float,
     ba2: float,
     observe: bool,
-    restart: bool,
-    dt: float,
+    reported: bool,
+    t_s: float,
     tau_applied: np.ndarray,
     tau: np.ndarray,
 ) -> bool:
@@ -395,6 +396,13 @@ def _finish(
     bias = carray(mjn.f64_ptr(layout[L_BIAS]), nv)
     tau_max = carray(mjn.f64_ptr(layout[L_TAU_MAX]), n)
     if observe:
+        # MomentumObserver._timing: a restart when no torque is reported, at the first update (NaN), after
+        # a gap or a backward step
+        params = carray(mjn.f64_ptr(layout[L_PARAMS]), (5, layout[L_PARAM_COLS]))
+        t_prev = carray(mjn.f64_ptr(layout[L_OBS_T]), 1)
+        dt = t_s - t_prev[0]
+        t_prev[0] = t_s
+        restart = not reported or not 0 < dt <= params[P_MISC, M_OBS_MAX_GAP]
         mjn.mj_fullM(m, d, mjn.ptr(layout[L_M_FULL]))
         M_full = carray(mjn.f64_ptr(layout[L_M_FULL]), (nv, nv))
         M_arm = np.empty((n, nv))  # the arm's rows, C order (the observer's product as on numpy's view)
@@ -411,8 +419,8 @@ def _finish(
             0.0 if restart else dt,
             restart,
             True,
-            carray(mjn.f64_ptr(layout[L_PARAMS]), (5, layout[L_PARAM_COLS]))[P_MISC, M_OBS_GAIN],
-            carray(mjn.f64_ptr(layout[L_PARAMS]), (5, layout[L_PARAM_COLS]))[P_MISC, M_OBS_MAX],
+            params[P_MISC, M_OBS_GAIN],
+            params[P_MISC, M_OBS_MAX],
             carray(mjn.f64_ptr(layout[L_OBS_M]), (n, nv)),
             carray(mjn.f64_ptr(layout[L_OBS_NU]), nv),
             carray(mjn.f64_ptr(layout[L_OBS_C]), n),
@@ -439,8 +447,7 @@ def arm_step(
     use_posture: bool,
     rank: int,
     observe: bool,
-    restart: bool,
-    dt: float,
+    reported: bool,
     tau_applied: np.ndarray,
     tau: np.ndarray,
 ) -> tuple[int, float, float, float, bool]:
@@ -452,8 +459,9 @@ def arm_step(
     first; its acceleration filter takes the speeds in when `rank` is DECIDE, the first call of a tick);
     `smp`: the reference sample's (pos, vel, omega, acc, alpha) as 15 floats, `quat_d` its orientation
     (w, x, y, z); `alpha`, `q_posture`, `use_posture`,
-    `rank` as `task_space_qdd` takes them; `observe`, `restart`, `dt`, `tau_applied`: the observer's update
-    (`MomentumObserver._update`, its timing decided by the caller).
+    `rank` as `task_space_qdd` takes them; `observe`, `reported`, `tau_applied`: the observer's update
+    (`MomentumObserver._update`: whether the state reported the applied torque (n,); its timing as
+    `MomentumObserver._timing`'s, at the sim time in `rates`).
 
     Returns (status, H, |e_pos|, |e_rot|, clamped): STEP_DONE, the torque is in `tau`; STEP_DAMPED, q̈ needs
     the damped solve (the caller's, then `arm_finish`); STEP_UNDECIDED, the rank needs the singular values
@@ -471,8 +479,7 @@ def arm_step(
         use_posture,
         rank,
         observe,
-        restart,
-        dt,
+        reported,
         tau_applied,
         tau,
     )
@@ -528,8 +535,7 @@ def arm_step_lspb(
     use_posture: bool,
     rank: int,
     observe: bool,
-    restart: bool,
-    dt: float,
+    reported: bool,
     tau_applied: np.ndarray,
     out: np.ndarray,
 ) -> tuple[int, float, float, float, bool]:
@@ -555,8 +561,7 @@ def arm_step_lspb(
         use_posture,
         rank,
         observe,
-        restart,
-        dt,
+        reported,
         tau_applied,
         out[:n],
     )
@@ -576,8 +581,7 @@ def _step(
     use_posture: bool,
     rank: int,
     observe: bool,
-    restart: bool,
-    dt: float,
+    reported: bool,
     tau_applied: np.ndarray,
     tau: np.ndarray,
 ) -> tuple[int, float, float, float, bool]:
@@ -660,8 +664,8 @@ def _step(
         a_fwd * s + a_side * c,
         wd_b,
         observe,
-        restart,
-        dt,
+        reported,
+        rates[0],
         tau_applied,
         tau,
     )
@@ -675,8 +679,7 @@ def arm_finish(
     base_pose: np.ndarray,
     rates: tuple,
     observe: bool,
-    restart: bool,
-    dt: float,
+    reported: bool,
     tau_applied: np.ndarray,
     tau: np.ndarray,
 ) -> bool:
@@ -693,8 +696,8 @@ def arm_finish(
         a_fwd * s + a_side * c,
         wd_b,
         observe,
-        restart,
-        dt,
+        reported,
+        rates[0],
         tau_applied,
         tau,
     )
