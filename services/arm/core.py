@@ -286,12 +286,34 @@ class MomentumObserver:
         self.reset()
 
     def reset(self) -> None:
-        self._t_s: float | None = None
-        self._M: np.ndarray | None = None  # (n, nv) the arm rows of M at the last update
-        self._nu: np.ndarray | None = None  # (nv,)
-        self._c: np.ndarray | None = None  # (n,)
-        self._s = np.zeros(self.n_joints)  # p(0) + ∫ (τ - c + Ṁ ν + r) dt
-        self.residual = np.zeros(self.n_joints)  # r, unclipped [N·m]
+        if not hasattr(self, "_s"):  # buffers kept in place from here on (a compiled step holds them)
+            self._M: np.ndarray | None = None  # (n, nv) the arm rows of M at the last update
+            self._nu: np.ndarray | None = None  # (nv,)
+            self._c: np.ndarray | None = None  # (n,)
+            self._s = np.zeros(self.n_joints)  # p(0) + ∫ (τ - c + Ṁ ν + r) dt
+            self.residual = np.zeros(self.n_joints)  # r, unclipped [N·m]
+            self._t = np.zeros(1)  # the last update's time [s]; NaN: none yet
+        self._t[0] = math.nan
+        self._s[:] = 0.0
+        self.residual[:] = 0.0
+
+    def _buffers(self, nv: int) -> tuple[np.ndarray, ...]:
+        """(M (n, nv), ν (nv,), c (n,), s (n,), r (n,), t (1,)): the state a compiled update reads and writes
+        in place (services/arm/law_jit.py's arm_step, the timing of `_timing` too), for a model of nv dofs."""
+        if self._M is None:
+            n = self.n_joints
+            self._M, self._nu, self._c = np.empty((n, nv)), np.empty(nv), np.empty(n)
+        if self._M.shape[1] != nv:
+            raise ArmControllerError(f"momentum observer has {self._M.shape[1]} dofs, not {nv}")
+        return self._M, self._nu, self._c, self._s, self.residual, self._t
+
+    def _timing(self, t_s: float, reported: bool) -> tuple[bool, float]:
+        """(restart, dt [s]) of an update at t_s, and t_s kept as the last update's time: a restart when
+        no applied torque is reported, at the first update, or after a gap (MAX_GAP_S) or a backward step."""
+        dt = t_s - float(self._t[0])  # NaN at the first update
+        self._t[0] = t_s
+        restart = not reported or not 0 < dt <= self.MAX_GAP_S
+        return restart, 0.0 if restart else dt
 
     def update(
         self, t_s: float, M_arm: np.ndarray, nu: np.ndarray, c_arm: np.ndarray, tau_applied: np.ndarray | None
@@ -318,18 +340,16 @@ class MomentumObserver:
     ) -> np.ndarray:
         """`update` of float64 arrays; `finite_tau_only`: a tau_applied with a NaN or inf counts as not
         reported (the observer starts again), as the controller's measurements need."""
-        dt = None if self._t_s is None else t_s - self._t_s
-        restart = tau_applied is None or dt is None or not 0 < dt <= self.MAX_GAP_S
-        if self._M is None:  # the last state's M, ν, c: kept in place from here on
-            self._M, self._nu, self._c = np.empty_like(M_arm), np.empty_like(nu), np.empty_like(c_arm)
+        restart, dt = self._timing(t_s, tau_applied is not None)
+        self._buffers(nu.shape[0])  # the last state's M, ν, c: kept in place
         # p = (M ν)_arm; Δs = (τ - c̄ + r) dt + ΔM ν̄ (the change of M over the step carries Ṁ ν dt), r =
         # K_O (p - s), or a start again (s = p, r = 0); the clipped r: compiled (law_jit.py)
-        self.residual, out = law.momentum_update(
+        residual, out = law.momentum_update(
             M_arm,
             nu,
             c_arm,
             self._s if restart else tau_applied,  # (unused on a restart)
-            0.0 if restart else dt,
+            dt,
             restart,
             finite_tau_only,
             self.gain_per_s,
@@ -340,7 +360,7 @@ class MomentumObserver:
             self._s,
             self.residual,
         )
-        self._t_s = t_s
+        self.residual[:] = residual
         return out
 
 
@@ -405,13 +425,11 @@ class ArmController:
         self._t_base_A = [float(v) for v in self._T_base_A[:3, 3]]
         self._t_base_A_tuple = tuple(self._t_base_A)
         self._limit_gain = self.gains.k_limit / (self._margin * self._margin)
-        self._base_qvel = np.zeros(3)
-        self._base_qacc = np.zeros(3)
         self._quat_key: list | None = None  # the last reference quaternion and its matrix (cache)
         self._R_world_d_cache = np.eye(3)
         # the compiled law's inputs (services/arm/law_jit.py): gains, limits, MuJoCo's buffers, work arrays
         n = self.n_joints
-        self._params_jit = np.zeros((4, max(n, 6)))
+        self._params_jit = np.zeros((5, max(n, law.PARAM_COLS_MIN)))
         self._params_jit[law.P_LO, :n], self._params_jit[law.P_HI, :n] = self._lim_lo, self._lim_hi
         self._params_jit[law.P_GAIN, :n] = self._limit_gain
         gains_row = self._params_jit[law.P_GAINS]
@@ -423,10 +441,15 @@ class ArmController:
             g.beta,
             g.k_posture,
         )
+        misc = self._params_jit[law.P_MISC]
+        misc[law.M_SINGULAR_MANIP] = g.singular_manip
+        misc[law.M_MOUNT : law.M_MOUNT + 3] = self._t_base_A  # (tx, ty, tz), as relative_reference takes it
+        misc[law.M_BASE_ACC_TAU] = g.base_acc_tau_s
+        self._acc_state = np.zeros(6)  # the base-acceleration filter's (law.A_*), the compiled step's too
         self._p_ee, self._R_ee, self._jac, self._arm_dofs = self.dyn.ee_buffers()
         self._arm_cols = index_slice(self._arm_dofs)
         self._bias = self.dyn.data.qfrc_bias
-        self._work = np.zeros((3, max(n, 6)))  # q̈, the null-space pull, the task (law.W_*)
+        self._work = np.zeros((3, self._params_jit.shape[1]))  # q̈, the null-space pull, the task (law.W_*)
         self._qdd, self._null = self._work[law.W_QDD, :n], self._work[law.W_NULL, :n]
         self._task = self._work[law.W_TASK, :6]
         self._pinv_T = np.zeros((6, n), order="F")  # (J Jᵀ)⁻¹ J as LAPACK leaves it
@@ -441,32 +464,78 @@ class ArmController:
             # the arm's rows of M (a view mj_fullM fills in place, where the arm's dofs are contiguous)
             self._M_arm = self._M_full[self._vs_arm] if isinstance(self._vs_arm, slice) else None
             self._qvel = self.dyn.data.qvel
+            misc[law.M_OBS_GAIN], misc[law.M_OBS_MAX] = self.observer.gain_per_s, self.observer.max_nm
+            misc[law.M_OBS_MAX_GAP] = self.observer.MAX_GAP_S
+        self._layout = self._step_layout()
+        self._table_of: Trajectory | None = None  # the trajectory whose compiled table is _table
+        self._table: np.ndarray | None = None
         self.reset()
+
+    def _step_layout(self) -> np.ndarray:
+        """law.arm_step's layout (law.L_*): the addresses of MuJoCo's state and of this controller's buffers,
+        which live as long as it does (the observer's too: it keeps them in place)."""
+        n, dyn = self.n_joints, self.dyn
+        native = dyn.native_layout()
+        layout = np.zeros(law.L_INDEX + 2 * n + 6, dtype=np.int64)
+        layout[law.L_MODEL], layout[law.L_DATA] = native["model"], native["data"]
+        for slot, key in (
+            (law.L_QPOS, "qpos"),
+            (law.L_QVEL, "qvel"),
+            (law.L_BIAS, "bias"),
+            (law.L_SITE_XPOS, "site_xpos"),
+            (law.L_SITE_XMAT, "site_xmat"),
+            (law.L_JAC, "jac"),
+            (law.L_ACC, "acc"),
+            (law.L_MACC, "Macc"),
+            (law.L_NQ, "nq"),
+            (law.L_NV, "nv"),
+            (law.L_SITE, "site"),
+        ):
+            layout[slot] = native[key]
+        self._tau_max = np.ascontiguousarray(self._tau_max, dtype=np.float64)
+        for slot, arr in (
+            (law.L_PARAMS, self._params_jit),
+            (law.L_WORK, self._work),
+            (law.L_PINV_T, self._pinv_T),
+            (law.L_TAU_MAX, self._tau_max),
+        ):
+            layout[slot] = arr.ctypes.data
+        if self.observer is not None:
+            layout[law.L_M_FULL] = self._M_full.ctypes.data
+            bufs = self.observer._buffers(dyn.model.nv)
+            slots = (law.L_OBS_M, law.L_OBS_NU, law.L_OBS_C, law.L_OBS_S, law.L_OBS_R, law.L_OBS_T)
+            for slot, arr in zip(slots, bufs, strict=True):
+                layout[slot] = arr.ctypes.data
+        layout[law.L_N], layout[law.L_PARAM_COLS] = n, self._params_jit.shape[1]
+        layout[law.L_REDUNDANT] = int(self.redundant)
+        layout[law.L_ACC_STATE] = self._acc_state.ctypes.data
+        layout[law.L_INDEX :] = np.concatenate(
+            [native["qpos_arm"], native["qpos_base"], native["dof_arm"], native["dof_base"]]
+        )
+        return layout
 
     def reset(self) -> None:
         """Forget the base-acceleration estimate (e.g. after a restart)."""
-        self._prev_t_s: float | None = None
-        self._prev_v = 0.0
-        self._prev_w = 0.0
-        self._acc_v = 0.0
-        self._acc_w = 0.0
+        self._acc_state[:] = 0.0  # in place: the compiled step holds its address
         if self.observer is not None:
             self.observer.reset()
 
     # ------------------------------------------------------------ pieces (public for tests)
 
     def base_acceleration(self, t_s: float, v_mps: float, omega_radps: float) -> tuple[float, float]:
-        """Filtered derivative of the measured unicycle speeds: (v̇ [m/s²], ω̇ [rad/s²])."""
-        if self._prev_t_s is not None:
-            dt = t_s - self._prev_t_s
+        """Filtered derivative of the measured unicycle speeds: (v̇ [m/s²], ω̇ [rad/s²]). `step` runs the
+        same filter compiled (law_jit._base_state), on the same state."""
+        seen, prev_t, prev_v, prev_w, acc_v, acc_w = self._acc_state.tolist()
+        if seen:
+            dt = t_s - prev_t
             if 0 < dt <= 0.05:
                 k = dt / (self.gains.base_acc_tau_s + dt)
-                self._acc_v += k * ((v_mps - self._prev_v) / dt - self._acc_v)
-                self._acc_w += k * ((omega_radps - self._prev_w) / dt - self._acc_w)
+                acc_v += k * ((v_mps - prev_v) / dt - acc_v)
+                acc_w += k * ((omega_radps - prev_w) / dt - acc_w)
             elif dt > 0.05 or dt < 0:
-                self._acc_v = self._acc_w = 0.0
-        self._prev_t_s, self._prev_v, self._prev_w = t_s, v_mps, omega_radps
-        return self._acc_v, self._acc_w
+                acc_v = acc_w = 0.0
+        self._acc_state[:] = (1.0, t_s, v_mps, omega_radps, acc_v, acc_w)
+        return acc_v, acc_w
 
     def _relative_reference(
         self,
@@ -586,108 +655,101 @@ class ArmController:
         base_pose = np.asarray(meas.base_pose, dtype=np.float64)
         v_b, w_b = float(meas.base_v_mps), float(meas.base_omega_radps)
         if q.shape != (n,) or qd.shape != (n,) or base_pose.shape != (3,):
-            checksum = math.nan
-        else:
-            x_b, y_b, yaw_b = base_pose.tolist()
-            checksum = law.state_checksum(q, qd) + x_b + y_b + yaw_b + v_b + w_b  # nan/inf if any entry is
-        if not math.isfinite(checksum):
-            raise ArmControllerError(
-                f"state needs {n} q, {n} qd, 3 base pose values, all finite; got q={q.tolist()}, "
-                f"qd={qd.tolist()}, base={base_pose.tolist()}, v={v_b}, omega={w_b}"
-            )
+            self._bad_state(q, qd, base_pose, v_b, w_b)
         g = self.gains
-        # the base's rates are differentiated in sim time, whatever the task's time does
-        acc = self.base_acceleration(meas.sim_time_ns * 1e-9, v_b, w_b)  # keeps the estimate current
-        if meas.base_acc is not None and math.isfinite(meas.base_acc[0] + meas.base_acc[1]):
-            acc = (float(meas.base_acc[0]), float(meas.base_acc[1]))
-        u_b, ud_b = (float(v) for v in meas.base_lateral)
-        if not math.isfinite(u_b + ud_b):
-            u_b = ud_b = 0.0
-        smp = self.trajectory.sample_lists(t_s)
-        if hold:  # a paused task: the pose at t_s, at rest
-            smp = (smp[0], smp[1], [0.0] * 3, [0.0] * 3, [0.0] * 3, [0.0] * 3)
-        pos_d, quat_d, vel_d, omega_d, acc_d, alpha_d = smp
-
-        # MuJoCo on the controller's model: M, the bias, and the EE pose and Jacobian (world) in one pass
-        c, s = math.cos(yaw_b), math.sin(yaw_b)
-        bq = self._base_qvel
-        bq[0], bq[1], bq[2] = v_b * c - u_b * s, v_b * s + u_b * c, w_b
-        dyn = self.dyn
-        dyn.forward(q, qd, base_pose, bq)
-        dyn.ee_jacobian_now()
-        # Steps 2-3 in world coordinates (compiled, services/arm/law_jit.py): they are R_world_A times the
-        # A-frame ones (the gains act per 3-D block, isotropically), so q̈ and the torque are the same without
-        # rotating into A. The Hessian, J̇q̇, H and ∇H come from J's columns; the one Cholesky factor of J Jᵀ
-        # that gives H also gives J⁺ (undamped).
+        # the base's rates (its acceleration filter runs in sim time, whatever the task's time does); a
+        # measured acceleration replaces the filter's where it is finite, a sideways pair that is not is 0
+        acc_meas = meas.base_acc if meas.base_acc is not None else (math.nan, math.nan)
+        u_b, ud_b = meas.base_lateral
+        rates = (
+            meas.sim_time_ns * 1e-9,
+            v_b,
+            w_b,
+            float(acc_meas[0]),
+            float(acc_meas[1]),
+            float(u_b),
+            float(ud_b),
+        )
+        # One compiled call (law.arm_step) from here to the torque: MuJoCo on the controller's model (M,
+        # the bias, the EE pose and Jacobian in one pass), steps 2-3 in world coordinates (they are
+        # R_world_A times the A-frame ones: the gains act per 3-D block, isotropically, so q̈ and the torque
+        # are the same without rotating into A; the Hessian, J̇q̇, H and ∇H from J's columns, the one
+        # Cholesky factor of J Jᵀ that gives H also gives J⁺), M ν̇ with the base's measured acceleration,
+        # the observer and the clamp; an LSPB of a constant orientation is sampled there too. The two rare
+        # branches come back here: J's rank where only its singular values decide, and the damped solve
+        # near singularities.
         posture = q_posture is not None
+        observer = self.observer
+        tau_applied, reported = self._zeros_n, False
+        if observer is not None and meas.tau_applied is not None:
+            tau_in = np.asarray(meas.tau_applied, dtype=np.float64)
+            if tau_in.shape == (n,):  # else malformed: not reported, the observer starts again (and a NaN
+                tau_applied, reported = tau_in, True  # or inf: the kernel's finite_tau_only)
         alpha = 0.0 if (posture and self.nullspace == "posture") else g.alpha
-        law_args = (
-            self._jac,
-            self._arm_dofs,
-            self._p_ee,
-            self._R_ee,
-            q,
-            qd,
-            (*pos_d, *vel_d, *omega_d, *acc_d, *alpha_d),  # what _relative_reference takes, and the base's:
-            (x_b, y_b, yaw_b, v_b, w_b, acc[0], acc[1], u_b, ud_b),
-            self._t_base_A_tuple,
-            self._R_world_d(quat_d),
-            self._params_jit,
-            alpha,
-            q_posture if posture else self._zeros_n,
-            posture,
-            self.redundant,
-        )
-        answer, H, dx, dy, dz, rx, ry, rz = law.task_space_qdd(
-            *law_args, law.DECIDE, self._work, self._pinv_T
-        )
-        if answer == law.RANK_UNDECIDED:  # J's conditioning is in the band only its singular values decide
+        target = q_posture if posture else self._zeros_n
+        obs_args = (observer is not None, reported, tau_applied)
+        if self.trajectory is not self._table_of:
+            self._table_of, self._table = self.trajectory, self.trajectory.compiled_table()
+        out = np.empty(n + 7)  # the torque, the reference's position and orientation
+        tau = out[:n]
+        if self._table is not None:
+            step_args = (
+                self._layout,
+                self._table,
+                float(t_s),
+                hold,
+                q,
+                qd,
+                base_pose,
+                rates,
+                alpha,
+                target,
+                posture,
+            )
+            step = law.arm_step_lspb
+            step_out = out
+        else:
+            pos_d, quat_d, vel_d, omega_d, acc_d, alpha_d = self.trajectory.sample_lists(t_s)
+            if hold:  # a paused task: the pose at t_s, at rest
+                vel_d = omega_d = acc_d = alpha_d = (0.0, 0.0, 0.0)
+            out[n : n + 3], out[n + 3 :] = pos_d, quat_d
+            smp = (*pos_d, *vel_d, *omega_d, *acc_d, *alpha_d)
+            step_args = (self._layout, q, qd, base_pose, rates, smp, tuple(quat_d), alpha, target, posture)
+            step = law.arm_step
+            step_out = tau
+        status, H, pos_err, rot_err, clamped = step(*step_args, law.DECIDE, *obs_args, step_out)
+        if status == law.STEP_BAD_STATE:
+            self._bad_state(q, qd, base_pose, v_b, w_b)
+        if status == law.STEP_UNDECIDED:  # J's conditioning is in the band only its singular values decide
             rank = (
                 law.SINGULAR
                 if is_singular(np.ascontiguousarray(self._J_arm()), self._pinv_T)
                 else law.FULL_RANK
             )
-            answer, H, dx, dy, dz, rx, ry, rz = law.task_space_qdd(*law_args, rank, self._work, self._pinv_T)
-        # q̈ = J⁺ (ẍ_ref - J̇q̇) + N null with N = I - J⁺J, as null + J⁺ task, task = ẍ_ref - J̇q̇ - J null
-        if answer == law.FULL_RANK and not H < g.singular_manip:
-            qdd = self._qdd  # the kinematics' own (J Jᵀ)⁻¹: no second factorization
-        else:
+            status, H, pos_err, rot_err, clamped = step(*step_args, rank, *obs_args, step_out)
+        if status == law.STEP_DAMPED:
+            # q̈ = J⁺ (ẍ_ref - J̇q̇) + N null with N = I - J⁺J, as null + J⁺ task, task = ẍ_ref - J̇q̇ - J null
             J = self._J_arm()
             A = J @ J.T
             if H < g.singular_manip:  # damped least squares near singularities
                 A += (g.damping_max**2) * (1.0 - (H / g.singular_manip) ** 2) * self._eye6
             qdd = self._null + J.T @ np.linalg.solve(A, self._task)
+            clamped = law.arm_finish(self._layout, qdd, base_pose, rates, *obs_args, tau)
+        return ArmCommand(tau, out[n : n + 3], out[n + 3 :], H, pos_err, rot_err, clamped)
 
-        # the base's world acceleration (x, y, yaw): M_arm,base · it joins M q̈ + c in one product
-        ba = self._base_qacc
-        a_fwd, a_side = acc[0] - w_b * u_b, ud_b + w_b * v_b  # base-frame acceleration of the origin
-        ba[0], ba[1], ba[2] = a_fwd * c - a_side * s, a_fwd * s + a_side * c, acc[1]
-        Macc = dyn.inertial_force_now(qdd, ba)
-        observed = self.observer is not None
-        r = self._disturbance(meas) if observed else self._zeros_n
-        tau = np.empty(n)
-        clamped = law.finish_torque(Macc, self._bias, self._arm_dofs, r, observed, self._tau_max, tau)
-        pos_err = math.sqrt(dx * dx + dy * dy + dz * dz)
-        rot_err = math.sqrt(rx * rx + ry * ry + rz * rz)
-        return ArmCommand(tau, np.array(smp[0]), np.array(smp[1]), H, pos_err, rot_err, clamped)
+    def _bad_state(
+        self, q: np.ndarray, qd: np.ndarray, base_pose: np.ndarray, v_b: float, w_b: float
+    ) -> None:
+        n = self.n_joints
+        raise ArmControllerError(
+            f"state needs {n} q, {n} qd, 3 base pose values, all finite; got q={q.tolist()}, "
+            f"qd={qd.tolist()}, base={base_pose.tolist()}, v={v_b}, omega={w_b}"
+        )
 
     def _J_arm(self) -> np.ndarray:
         """The arm's columns of the EE site's world Jacobian (6, n) at the last `dyn.forward`: a view of
         MuJoCo's buffer where the arm's dofs are contiguous (BLAS then sums as it did on it)."""
         return self._jac[:, :, self._arm_cols].reshape(6, self.n_joints)
-
-    def _disturbance(self, meas: ArmMeasurement) -> np.ndarray:
-        """The observer's clipped estimate (n,) [N·m] at the state of the last `dyn.forward` (this tick's)."""
-        m, d = self.dyn.model, self.dyn.data
-        mujoco.mj_fullM(m, d, self._M_full)
-        tau = meas.tau_applied
-        if tau is not None:
-            tau = np.asarray(tau, dtype=np.float64)
-            if tau.shape != (self.n_joints,):  # malformed (a NaN or inf: _update's finite_tau_only)
-                tau = None  # not reported: the observer starts again
-        M_arm = self._M_arm if self._M_arm is not None else self._M_full[self._vs_arm]
-        c_arm = d.qfrc_bias[self._vs_arm]
-        return self.observer._update(meas.sim_time_ns * 1e-9, M_arm, self._qvel, c_arm, tau, True)
 
     def horizon(self, t_s: float, n_steps: int, dt_s: float) -> list[tuple[float, np.ndarray, np.ndarray]]:
         """The EE reference over a horizon: [(t, pos_m (3,), quat_wxyz (4,)) for t = t_s + k dt_s, k < n]."""
@@ -868,16 +930,17 @@ def measurement_from_msg(msg: object, n_joints: int) -> ArmMeasurement:
     values = np.array(
         q + qd + [msg.base_x, msg.base_y, msg.base_yaw] + (tau if with_tau else []), dtype=np.float64
     )
+    # (the message's integer and double fields read as Python ints and floats already)
     return ArmMeasurement(
-        int(msg.tick),
-        int(msg.header.sim_time_ns),
+        msg.tick,
+        msg.header.sim_time_ns,
         values[2 * n : 2 * n + 3],
-        float(msg.base_v),
-        float(msg.base_omega),
+        msg.base_v,
+        msg.base_omega,
         values[:n],
         values[n : 2 * n],
-        (float(msg.base_acc_v), float(msg.base_acc_omega)),
-        (float(msg.base_v_lateral), float(msg.base_acc_lateral)),
+        (msg.base_acc_v, msg.base_acc_omega),
+        (msg.base_v_lateral, msg.base_acc_lateral),
         values[2 * n + 3 :] if with_tau else None,
     )
 

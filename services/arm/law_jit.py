@@ -12,8 +12,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import carray, farray, njit
 
+from sim import mj_native as mjn
 from sim.kinematics_jit import _UPLO_U, DECIDE, FULL_RANK, RANK_UNDECIDED, SINGULAR, differential_into
 
 # the rows of `task_space_qdd`'s params array (4, max(n, 6)), which ArmController fills: the joint-limit
@@ -275,3 +276,428 @@ def finish_torque(
             elif tau[i] < -tau_max[i]:
                 tau[i] = -tau_max[i]
     return clamped
+
+
+# ---------------------------------------------------------------- the whole step, MuJoCo inside
+
+# the slots of the step's layout (int64, ArmController builds it once): addresses (MjModel, MjData and the
+# float64 buffers the step reads and writes in place), sizes, then the index runs from L_INDEX: the arm's
+# qpos addresses (n), the base's (3), the arm's dofs (n), the base's (3)
+(
+    L_MODEL,
+    L_DATA,
+    L_QPOS,
+    L_QVEL,
+    L_BIAS,
+    L_SITE_XPOS,
+    L_SITE_XMAT,
+    L_JAC,
+    L_PARAMS,
+    L_WORK,
+    L_PINV_T,
+    L_ACC,
+    L_MACC,
+    L_TAU_MAX,
+    L_M_FULL,
+    L_OBS_M,
+    L_OBS_NU,
+    L_OBS_C,
+    L_OBS_S,
+    L_OBS_R,
+    L_OBS_T,
+    L_N,
+    L_NV,
+    L_NQ,
+    L_SITE,
+    L_PARAM_COLS,
+    L_REDUNDANT,
+    L_ACC_STATE,
+    L_INDEX,
+) = range(29)
+# the entries of the params row P_MISC: the damping's threshold, the observer's gain and clip, the mount's
+# offset (3), the base-acceleration filter's time constant, the observer's longest step (MAX_GAP_S)
+P_MISC = 4
+M_SINGULAR_MANIP, M_OBS_GAIN, M_OBS_MAX, M_MOUNT, M_BASE_ACC_TAU, M_OBS_MAX_GAP = 0, 1, 2, 3, 6, 7
+PARAM_COLS_MIN = 8
+# the base-acceleration filter's state (ArmController.base_acceleration): whether a speed was seen, its
+# time [s], v [m/s] and ω [rad/s], the estimate (v̇ [m/s²], ω̇ [rad/s²])
+A_SEEN, A_T, A_V, A_W, A_VD, A_WD = range(6)
+# `arm_step`'s status: the torque is in `tau`; or q̈ needs the damped solve (FULL_RANK with H below
+# singular_manip, or SINGULAR), left to the caller with work[W_TASK] and work[W_NULL] (then `arm_finish`);
+# or the rank is undecided (RANK_UNDECIDED: decide with the singular values and call again); or the state
+# has a NaN or inf (nothing done: the caller raises)
+STEP_DONE, STEP_DAMPED, STEP_UNDECIDED, STEP_BAD_STATE = range(4)
+
+
+@njit(cache=True)
+def _base_state(layout: np.ndarray, base_pose: np.ndarray, rates: tuple, update: bool) -> tuple:
+    """The base's (x, y, yaw, v, w, vd, wd, u, ud) as `task_space_qdd` takes them, from its pose (3,) and
+    `rates` (t [s] sim time, v, w, the measured (vd, wd) or NaN, the sideways u and its rate ud); `update`:
+    the filtered (vd, wd) takes this speed in first (ArmController.base_acceleration, the same operations).
+    A measured acceleration that is finite replaces the filter's; a sideways pair that is not is zero."""
+    t, v, w, a0, a1, u, ud = rates
+    st = carray(mjn.f64_ptr(layout[L_ACC_STATE]), 6)
+    if update:
+        if st[A_SEEN] != 0.0:
+            dt = t - st[A_T]
+            if 0 < dt <= 0.05:
+                params = carray(mjn.f64_ptr(layout[L_PARAMS]), (5, layout[L_PARAM_COLS]))
+                k = dt / (params[P_MISC, M_BASE_ACC_TAU] + dt)
+                st[A_VD] += k * ((v - st[A_V]) / dt - st[A_VD])
+                st[A_WD] += k * ((w - st[A_W]) / dt - st[A_WD])
+            elif dt > 0.05 or dt < 0:
+                st[A_VD] = st[A_WD] = 0.0
+        st[A_SEEN], st[A_T], st[A_V], st[A_W] = 1.0, t, v, w
+    vd, wd = st[A_VD], st[A_WD]
+    if math.isfinite(a0 + a1):
+        vd, wd = a0, a1
+    if not math.isfinite(u + ud):
+        u = ud = 0.0
+    return base_pose[0], base_pose[1], base_pose[2], v, w, vd, wd, u, ud
+
+
+@njit(cache=True)
+def _layout_arrays(layout: np.ndarray) -> tuple:
+    """The step's buffers as arrays (views of the addresses in `layout`)."""
+    n, nv = layout[L_N], layout[L_NV]
+    cols = layout[L_PARAM_COLS]
+    jac = carray(mjn.f64_ptr(layout[L_JAC]), (2, 3, nv))
+    params = carray(mjn.f64_ptr(layout[L_PARAMS]), (5, cols))
+    work = carray(mjn.f64_ptr(layout[L_WORK]), (3, cols))
+    pinv_T = farray(mjn.f64_ptr(layout[L_PINV_T]), (6, n))
+    return jac, params, work, pinv_T
+
+
+@njit(cache=True)
+def _finish(
+    layout: np.ndarray,
+    qdd: np.ndarray,
+    ba0: float,
+    ba1: float,
+    ba2: float,
+    observe: bool,
+    reported: bool,
+    t_s: float,
+    tau_applied: np.ndarray,
+    tau: np.ndarray,
+) -> bool:
+    """M ν̇ (MuJoCo's mj_mulM, ν̇ = (q̈, the base's world acceleration)), the observer's update (mj_fullM,
+    `momentum_update`) where `observe`, and `finish_torque` into `tau`; returns whether it was clamped."""
+    n, nv = layout[L_N], layout[L_NV]
+    m, d = mjn.ptr(layout[L_MODEL]), mjn.ptr(layout[L_DATA])
+    ix = L_INDEX + 2 * n + 3
+    arm_dofs, base_dofs = layout[L_INDEX + n + 3 : ix], layout[ix : ix + 3]
+    acc = carray(mjn.f64_ptr(layout[L_ACC]), nv)
+    for i in range(n):
+        acc[arm_dofs[i]] = qdd[i]
+    acc[base_dofs[0]], acc[base_dofs[1]], acc[base_dofs[2]] = ba0, ba1, ba2
+    mjn.mj_mulM(m, d, mjn.ptr(layout[L_MACC]), mjn.ptr(layout[L_ACC]))
+    Macc = carray(mjn.f64_ptr(layout[L_MACC]), nv)
+    bias = carray(mjn.f64_ptr(layout[L_BIAS]), nv)
+    tau_max = carray(mjn.f64_ptr(layout[L_TAU_MAX]), n)
+    if observe:
+        # MomentumObserver._timing: a restart when no torque is reported, at the first update (NaN), after
+        # a gap or a backward step
+        params = carray(mjn.f64_ptr(layout[L_PARAMS]), (5, layout[L_PARAM_COLS]))
+        t_prev = carray(mjn.f64_ptr(layout[L_OBS_T]), 1)
+        dt = t_s - t_prev[0]
+        t_prev[0] = t_s
+        restart = not reported or not 0 < dt <= params[P_MISC, M_OBS_MAX_GAP]
+        mjn.mj_fullM(m, d, mjn.ptr(layout[L_M_FULL]))
+        M_full = carray(mjn.f64_ptr(layout[L_M_FULL]), (nv, nv))
+        M_arm = np.empty((n, nv))  # the arm's rows, C order (the observer's product as on numpy's view)
+        c_arm = np.empty(n)
+        for i in range(n):
+            M_arm[i] = M_full[arm_dofs[i]]
+            c_arm[i] = bias[arm_dofs[i]]
+        r_prev = carray(mjn.f64_ptr(layout[L_OBS_R]), n)
+        residual, disturbance = momentum_update(
+            M_arm,
+            carray(mjn.f64_ptr(layout[L_QVEL]), nv),
+            c_arm,
+            tau_applied,
+            0.0 if restart else dt,
+            restart,
+            True,
+            params[P_MISC, M_OBS_GAIN],
+            params[P_MISC, M_OBS_MAX],
+            carray(mjn.f64_ptr(layout[L_OBS_M]), (n, nv)),
+            carray(mjn.f64_ptr(layout[L_OBS_NU]), nv),
+            carray(mjn.f64_ptr(layout[L_OBS_C]), n),
+            carray(mjn.f64_ptr(layout[L_OBS_S]), n),
+            r_prev,
+        )
+        r_prev[:] = residual
+    else:
+        disturbance = tau_applied  # (unused)
+    return finish_torque(Macc, bias, arm_dofs, disturbance, observe, tau_max, tau)
+
+
+@njit(cache=True)
+def arm_step(
+    layout: np.ndarray,
+    q: np.ndarray,
+    qd: np.ndarray,
+    base_pose: np.ndarray,
+    rates: tuple,
+    smp: tuple,
+    quat_d: tuple,
+    alpha: float,
+    q_posture: np.ndarray,
+    use_posture: bool,
+    rank: int,
+    observe: bool,
+    reported: bool,
+    tau_applied: np.ndarray,
+    tau: np.ndarray,
+) -> tuple[int, float, float, float, bool]:
+    """services.arm.core.ArmController.step from the measured arm state q, q̇ (n,) on: MuJoCo's pass on the
+    controller's model (mj_kinematics, mj_comPos, mj_crb, mj_comVel, mj_rne, mj_jacSite: `ArmDynamics.forward`
+    and `ee_jacobian_now`), `task_space_qdd`, and `_finish` (M ν̇, the observer, the clamp), into `tau` (n,).
+
+    `base_pose` (3,) and `rates` the base's state as `_base_state` takes it (checked finite with q and q̇
+    first; its acceleration filter takes the speeds in when `rank` is DECIDE, the first call of a tick);
+    `smp`: the reference sample's (pos, vel, omega, acc, alpha) as 15 floats, `quat_d` its orientation
+    (w, x, y, z); `alpha`, `q_posture`, `use_posture`,
+    `rank` as `task_space_qdd` takes them; `observe`, `reported`, `tau_applied`: the observer's update
+    (`MomentumObserver._update`: whether the state reported the applied torque (n,); its timing as
+    `MomentumObserver._timing`'s, at the sim time in `rates`).
+
+    Returns (status, H, |e_pos|, |e_rot|, clamped): STEP_DONE, the torque is in `tau`; STEP_DAMPED, q̈ needs
+    the damped solve (the caller's, then `arm_finish`); STEP_UNDECIDED, the rank needs the singular values
+    (call again with the decision); STEP_BAD_STATE, a NaN or inf in the state (nothing done)."""
+    return _step(
+        layout,
+        q,
+        qd,
+        base_pose,
+        rates,
+        smp,
+        quat_d,
+        alpha,
+        q_posture,
+        use_posture,
+        rank,
+        observe,
+        reported,
+        tau_applied,
+        tau,
+    )
+
+
+@njit(cache=True)
+def lspb_sample(table: np.ndarray, t_s: float) -> tuple:
+    """sim.trajectory.Trajectory.sample_lists of an LSPB of a constant orientation from its
+    `compiled_table`, the same operations (_Lspb.__call__, _smooth_ramp): ((pos, vel, omega, acc, alpha)
+    as 15 floats, the orientation (w, x, y, z))."""
+    tb, nb = table[0], int(table[1])
+    p0, p1, p2 = table[2], table[3], table[4]
+    v0 = v1 = v2 = a0 = a1 = a2 = 0.0
+    h = 0.5 * tb
+    for k in range(nb):
+        i = 9 + 4 * k
+        tau = t_s - table[i]
+        if tau <= -h:
+            r, dr, ddr = 0.0, 0.0, 0.0
+        elif tau >= h:
+            r, dr, ddr = tau, 1.0, 0.0
+        else:
+            u = tau + h
+            r, dr, ddr = u * u / (2.0 * tb), u / tb, 1.0 / tb
+        if r == 0.0 and dr == 0.0:
+            break  # later blends have not started either
+        x0, x1, x2 = table[i + 1], table[i + 2], table[i + 3]
+        p0 += x0 * r
+        v0 += x0 * dr
+        a0 += x0 * ddr
+        p1 += x1 * r
+        v1 += x1 * dr
+        a1 += x1 * ddr
+        p2 += x2 * r
+        v2 += x2 * dr
+        a2 += x2 * ddr
+    smp = (p0, p1, p2, v0, v1, v2, 0.0, 0.0, 0.0, a0, a1, a2, 0.0, 0.0, 0.0)
+    return smp, (table[5], table[6], table[7], table[8])
+
+
+@njit(cache=True)
+def arm_step_lspb(
+    layout: np.ndarray,
+    table: np.ndarray,
+    t_s: float,
+    hold: bool,
+    q: np.ndarray,
+    qd: np.ndarray,
+    base_pose: np.ndarray,
+    rates: tuple,
+    alpha: float,
+    q_posture: np.ndarray,
+    use_posture: bool,
+    rank: int,
+    observe: bool,
+    reported: bool,
+    tau_applied: np.ndarray,
+    out: np.ndarray,
+) -> tuple[int, float, float, float, bool]:
+    """`arm_step` with the reference sampled here (`lspb_sample` of the trajectory's table at t_s; `hold`:
+    the pose at t_s, at rest): the torque into out[:n], the reference's position and orientation into
+    out[n:n + 3] and out[n + 3:n + 7]."""
+    smp, quat_d = lspb_sample(table, t_s)
+    n = q.shape[0]
+    out[n], out[n + 1], out[n + 2] = smp[0], smp[1], smp[2]
+    out[n + 3], out[n + 4], out[n + 5], out[n + 6] = quat_d
+    if hold:
+        smp = (smp[0], smp[1], smp[2], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    return _step(
+        layout,
+        q,
+        qd,
+        base_pose,
+        rates,
+        smp,
+        quat_d,
+        alpha,
+        q_posture,
+        use_posture,
+        rank,
+        observe,
+        reported,
+        tau_applied,
+        out[:n],
+    )
+
+
+@njit(cache=True)
+def _step(
+    layout: np.ndarray,
+    q: np.ndarray,
+    qd: np.ndarray,
+    base_pose: np.ndarray,
+    rates: tuple,
+    smp: tuple,
+    quat_d: tuple,
+    alpha: float,
+    q_posture: np.ndarray,
+    use_posture: bool,
+    rank: int,
+    observe: bool,
+    reported: bool,
+    tau_applied: np.ndarray,
+    tau: np.ndarray,
+) -> tuple[int, float, float, float, bool]:
+    """`arm_step`'s body."""
+    n, nv = layout[L_N], layout[L_NV]
+    m, d = mjn.ptr(layout[L_MODEL]), mjn.ptr(layout[L_DATA])
+    checksum = state_checksum(q, qd) + base_pose[0] + base_pose[1] + base_pose[2] + rates[1] + rates[2]
+    if not math.isfinite(checksum):  # nan/inf if any entry is
+        return STEP_BAD_STATE, 0.0, 0.0, 0.0, False
+    x_b, y_b, yaw_b, v_b, w_b, vd_b, wd_b, u_b, ud_b = _base_state(layout, base_pose, rates, rank == DECIDE)
+    # the state into MjData (ArmDynamics.forward), the base's world velocity from its planar twist
+    qpos, qvel = carray(mjn.f64_ptr(layout[L_QPOS]), layout[L_NQ]), carray(mjn.f64_ptr(layout[L_QVEL]), nv)
+    ix = L_INDEX
+    for i in range(n):
+        qpos[layout[ix + i]] = q[i]
+    qpos[layout[ix + n]], qpos[layout[ix + n + 1]], qpos[layout[ix + n + 2]] = x_b, y_b, yaw_b
+    ix += n + 3
+    for i in range(n):
+        qvel[layout[ix + i]] = qd[i]
+    c, s = math.cos(yaw_b), math.sin(yaw_b)
+    ix += n
+    qvel[layout[ix]], qvel[layout[ix + 1]], qvel[layout[ix + 2]] = v_b * c - u_b * s, v_b * s + u_b * c, w_b
+    mjn.mj_kinematics(m, d)
+    mjn.mj_comPos(m, d)
+    mjn.mj_crb(m, d)
+    mjn.mj_comVel(m, d)  # cvel, cdof_dot: the velocity terms of the bias
+    mjn.mj_rne(m, d, 0, mjn.ptr(layout[L_BIAS]))
+    jac, params, work, pinv_T = _layout_arrays(layout)
+    mjn.mj_jacSite(m, d, mjn.ptr(layout[L_JAC]), mjn.ptr(layout[L_JAC] + 3 * nv * 8), layout[L_SITE])
+    # R_d: sim.trajectory.quat_to_matrix's operations
+    w, x, y, z = quat_d
+    R_d = np.empty((3, 3))
+    R_d[0, 0], R_d[0, 1], R_d[0, 2] = (
+        1.0 - 2.0 * (y * y + z * z),
+        2.0 * (x * y - w * z),
+        2.0 * (x * z + w * y),
+    )
+    R_d[1, 0], R_d[1, 1], R_d[1, 2] = (
+        2.0 * (x * y + w * z),
+        1.0 - 2.0 * (x * x + z * z),
+        2.0 * (y * z - w * x),
+    )
+    R_d[2, 0], R_d[2, 1], R_d[2, 2] = (
+        2.0 * (x * z - w * y),
+        2.0 * (y * z + w * x),
+        1.0 - 2.0 * (x * x + y * y),
+    )
+    answer, H, dx, dy, dz, rx, ry, rz = task_space_qdd(
+        jac,
+        layout[L_INDEX + n + 3 : L_INDEX + 2 * n + 3],
+        carray(mjn.f64_ptr(layout[L_SITE_XPOS]), 3),
+        carray(mjn.f64_ptr(layout[L_SITE_XMAT]), 9),
+        q,
+        qd,
+        smp,
+        (x_b, y_b, yaw_b, v_b, w_b, vd_b, wd_b, u_b, ud_b),
+        (params[P_MISC, M_MOUNT], params[P_MISC, M_MOUNT + 1], params[P_MISC, M_MOUNT + 2]),
+        R_d,
+        params,
+        alpha,
+        q_posture,
+        use_posture,
+        layout[L_REDUNDANT] != 0,
+        rank,
+        work,
+        pinv_T,
+    )
+    if answer == RANK_UNDECIDED:
+        return STEP_UNDECIDED, 0.0, 0.0, 0.0, False
+    pos_err = math.sqrt(dx * dx + dy * dy + dz * dz)
+    rot_err = math.sqrt(rx * rx + ry * ry + rz * rz)
+    if answer != FULL_RANK or H < params[P_MISC, M_SINGULAR_MANIP]:
+        return STEP_DAMPED, H, pos_err, rot_err, False
+    # the base's world acceleration (x, y, yaw), from its base-frame acceleration of the origin
+    a_fwd, a_side = vd_b - w_b * u_b, ud_b + w_b * v_b
+    clamped = _finish(
+        layout,
+        work[W_QDD, :n],
+        a_fwd * c - a_side * s,
+        a_fwd * s + a_side * c,
+        wd_b,
+        observe,
+        reported,
+        rates[0],
+        tau_applied,
+        tau,
+    )
+    return STEP_DONE, H, pos_err, rot_err, clamped
+
+
+@njit(cache=True)
+def arm_finish(
+    layout: np.ndarray,
+    qdd: np.ndarray,
+    base_pose: np.ndarray,
+    rates: tuple,
+    observe: bool,
+    reported: bool,
+    tau_applied: np.ndarray,
+    tau: np.ndarray,
+) -> bool:
+    """`arm_step`'s end after the caller's damped solve gave q̈ (n,): M ν̇, the observer, the clamp into
+    `tau`; `base_pose`, `rates` as `arm_step` took them (its filter already took this tick's speeds in).
+    Returns whether the torque was clamped."""
+    x_b, y_b, yaw_b, v_b, w_b, vd_b, wd_b, u_b, ud_b = _base_state(layout, base_pose, rates, False)
+    c, s = math.cos(yaw_b), math.sin(yaw_b)
+    a_fwd, a_side = vd_b - w_b * u_b, ud_b + w_b * v_b
+    return _finish(
+        layout,
+        qdd,
+        a_fwd * c - a_side * s,
+        a_fwd * s + a_side * c,
+        wd_b,
+        observe,
+        reported,
+        rates[0],
+        tau_applied,
+        tau,
+    )
