@@ -12,6 +12,10 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+# ProxSuite's plain build, before any test module imports qpsolvers (which imports proxsuite): the MPC's
+# solves repeat bit for bit only with it (services/planning/proxsuite_build.py)
+import services.planning.qp  # noqa: E402, F401
+
 
 @pytest.fixture(scope="module")
 def one_torch_thread():

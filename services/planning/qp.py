@@ -19,9 +19,13 @@ from enum import Enum
 
 import numpy as np
 import scipy.sparse as sp
-from proxsuite import proxqp
 
 from services.planning.errors import PlanningError
+from services.planning.proxsuite_build import load_proxqp
+
+proxqp = (
+    load_proxqp()
+)  # the plain build: its solves repeat bit for bit (services/planning/proxsuite_build.py)
 
 Matrix = np.ndarray | sp.csc_matrix
 
