@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 CONSTRAINTS ?= constraints/cpu.txt
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint format install clean gpu-wheels browser debs meshes robots
+.PHONY: demo test lint format install clean gpu-wheels browser debs meshes robots kernels
 
 # Debian packages the tests need: Mesa's EGL (llvmpipe) for MuJoCo's offscreen renderer (MUJOCO_GL=egl,
 # the sweep's Fig. 3). Installed only when one is missing, so a machine that has them needs no root.
@@ -22,7 +22,7 @@ $(STAMP): pyproject.toml $(CONSTRAINTS) | $(PY)
 
 install: $(STAMP)
 
-demo: $(STAMP) meshes robots
+demo: $(STAMP) meshes robots kernels
 	$(VENV)/bin/irmpc demo
 
 lint: $(STAMP)
@@ -68,7 +68,12 @@ $(ROBOTS_DIR)/manifest.json: $(wildcard sim/robots/*.toml) sim/robots/extract.py
 
 robots: $(ROBOTS_DIR)/manifest.json
 
-test: lint browser debs meshes robots
+# the per-tick numba kernels compiled into their on-disk cache before any run meets them cold: ~30 s of
+# CPU the first time, a few seconds after (services/warm_kernels.py)
+kernels: $(STAMP)
+	$(PY) -m services.warm_kernels
+
+test: lint browser debs meshes robots kernels
 	$(VENV)/bin/pytest -q -p no:cacheprovider $(PYTEST_ARGS)
 
 format: $(STAMP)
