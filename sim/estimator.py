@@ -77,6 +77,11 @@ class BaseKalman:
         self.P = np.diag(var)
 
     @property
+    def noise_densities(self) -> np.ndarray:
+        """The process noise densities (sim.tick_kernels.EKF_NOISE_FIELDS' order) the compiled predict takes."""
+        return self._noise
+
+    @property
     def pose(self) -> np.ndarray:
         return self.x[:3].copy()
 

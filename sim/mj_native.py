@@ -68,3 +68,5 @@ mj_jacBody = types.ExternalFunction("mj_jacBody", types.void(_V, _V, _V, _V, _I)
 mj_fullM = types.ExternalFunction("mj_fullM", types.void(_V, _V, _V))
 # (m, d, mjtNum* res, const mjtNum* vec): res = M vec
 mj_mulM = types.ExternalFunction("mj_mulM", types.void(_V, _V, _V, _V))
+# (mjtNum quat[4], const mjtNum mat[9])
+mju_mat2Quat = types.ExternalFunction("mju_mat2Quat", types.void(_V, _V))

@@ -76,10 +76,49 @@ from sim.model import (
 from sim.robot import Robot, load_robot
 from sim.sensing import SensedState, Sensing, TrueBase
 from sim.tick_kernels import (
+    BASE_ACC_LAT,
+    BASE_ACC_V,
+    BASE_CMD_V,
+    BASE_CMD_VY,
+    BASE_CMD_W,
+    BASE_DV_STEP,
+    BASE_DW_STEP,
+    BASE_PREV_LAT,
+    BASE_PREV_V,
+    BASE_SIZE,
+    BASE_V,
+    BASE_VY,
+    BASE_W,
+    BASE_WHEEL_V,
+    BASE_WHEEL_VY,
+    BASE_WHEEL_W,
+    C_DT,
+    C_DV_MAX,
+    C_DW_MAX,
+    C_HOLD_T,
+    C_ICR_X,
+    C_LAG_GAIN,
+    C_LONG_SLIP,
+    C_SIZE,
+    C_YAW_EXPANSION,
+    I_ACT_ARM,
+    I_ACT_W,
+    I_ACT_X,
+    I_ACT_Y,
+    I_DOF_ARM,
+    I_DOF_BASE,
+    I_QPOS_ARM,
+    I_QPOS_BASE,
+    I_SIZE,
+    I_YAW,
+    OUT_BASE,
+    OUT_BVEL,
+    OUT_Q,
     TORQUE_NONFINITE,
     TORQUE_OK,
     friction_exponent,
-    friction_torque,
+    physics_step,
+    read_state,
     torque_status,
 )
 
@@ -193,23 +232,60 @@ class SimState(NamedTuple):
     meas: SensedState | None = None
 
 
-@dataclass
+def _slot(i: int, doc: str) -> property:
+    """A float of `_Base.f` as an attribute."""
+
+    def get(self: _Base) -> float:
+        return float(self.f[i])
+
+    def put(self: _Base, value: float) -> None:
+        self.f[i] = value
+
+    return property(get, put, doc=doc)
+
+
 class _Base:
-    v_mps: float = 0.0
-    omega_radps: float = 0.0
-    cmd: tuple[float, float] = (0.0, 0.0)
-    last_cmd_tick: int = -(10**12)
+    """The base's command state, in one float64 array (`f`, sim.tick_kernels' BASE_* slots) that the
+    step's kernel reads and writes; the attributes read and write it."""
+
+    __slots__ = ("f", "last_cmd_tick")
+
+    def __init__(
+        self,
+        v_mps: float = 0.0,
+        omega_radps: float = 0.0,
+        cmd: tuple[float, float] = (0.0, 0.0),
+        last_cmd_tick: int = -(10**12),
+        dv_step: float = 0.0,
+        dw_step: float = 0.0,
+    ) -> None:
+        self.f = np.zeros(BASE_SIZE)
+        self.v_mps, self.omega_radps, self.cmd = v_mps, omega_radps, cmd
+        self.dv_step, self.dw_step = dv_step, dw_step
+        self.last_cmd_tick = last_cmd_tick
+
+    v_mps = _slot(BASE_V, "the unicycle's forward speed [m/s]")
+    omega_radps = _slot(BASE_W, "its yaw rate [rad/s]")
     # per-tick speed steps toward `cmd` (m/s, rad/s): the acceleration limits, or less while interpolating;
     # on an omni base dv_step bounds the planar speed's change (v, vy) in any direction
-    dv_step: float = 0.0
-    dw_step: float = 0.0
+    dv_step = _slot(BASE_DV_STEP, "the forward speed's step per tick toward the command [m/s]")
+    dw_step = _slot(BASE_DW_STEP, "the yaw rate's step per tick [rad/s]")
     # the wheels' speeds behind the velocity loop's lag (fidelity `base` on), before the slip
-    wheel_v: float = 0.0
-    wheel_w: float = 0.0
+    wheel_v = _slot(BASE_WHEEL_V, "the wheels' forward speed [m/s]")
+    wheel_w = _slot(BASE_WHEEL_W, "the wheels' yaw rate [rad/s]")
     # an omni base's sideways speed (base frame y) [m/s], its command and its lagged speed
-    vy_mps: float = 0.0
-    cmd_vy: float = 0.0
-    wheel_vy: float = 0.0
+    vy_mps = _slot(BASE_VY, "an omni base's sideways speed [m/s]")
+    cmd_vy = _slot(BASE_CMD_VY, "its command [m/s]")
+    wheel_vy = _slot(BASE_WHEEL_VY, "its lagged speed [m/s]")
+
+    @property
+    def cmd(self) -> tuple[float, float]:
+        """The command (v m/s, ω rad/s) the speeds follow."""
+        return (float(self.f[BASE_CMD_V]), float(self.f[BASE_CMD_W]))
+
+    @cmd.setter
+    def cmd(self, value: tuple[float, float]) -> None:
+        self.f[BASE_CMD_V], self.f[BASE_CMD_W] = value
 
 
 @dataclass
@@ -309,7 +385,48 @@ class SimCore:
         self._base_dyn = bd if bd.enabled else None
         if bd.enabled:
             self._lag_gain = 1.0 - math.exp(-self._dt_s / bd.velocity_time_constant_s)
+        self._setup_step_kernel()
         self.reset()
+
+    def _setup_step_kernel(self) -> None:
+        """What sim.tick_kernels.physics_step takes besides the state: the MuJoCo addresses (contiguous
+        runs: the robot's model has them so), the constants, the buffers."""
+        runs = {
+            "the base's qpos": self._qadr_base,
+            "the arm's qpos": self._qadr_arm,
+            "the base's dofs": self._vadr_base,
+            "the arm's dofs": self._vadr_arm,
+            "the arm's actuators": self._act_arm,
+        }
+        for what, run in runs.items():
+            if not isinstance(run, slice):
+                raise SimError(
+                    f"{what} are not contiguous in the model ({run}): the step kernel needs them so"
+                )
+        idx = np.zeros(I_SIZE, dtype=np.int64)
+        idx[I_QPOS_BASE], idx[I_QPOS_ARM] = self._qadr_base.start, self._qadr_arm.start
+        idx[I_DOF_BASE], idx[I_DOF_ARM] = self._vadr_base.start, self._vadr_arm.start
+        idx[I_YAW], idx[I_ACT_ARM] = self._yaw_adr, self._act_arm.start
+        idx[I_ACT_X], idx[I_ACT_Y], idx[I_ACT_W] = self._act_base
+        self._step_idx = idx
+        consts = np.zeros(C_SIZE)
+        consts[C_DV_MAX], consts[C_DW_MAX], consts[C_DT] = self._dv_max, self._dw_max, self._dt_s
+        consts[C_HOLD_T] = self.config.hold_time_constant_s
+        if self._base_dyn is not None:
+            bd = self._base_dyn
+            consts[C_LAG_GAIN] = self._lag_gain
+            consts[C_LONG_SLIP], consts[C_YAW_EXPANSION], consts[C_ICR_X] = (
+                bd.longitudinal_slip,
+                bd.yaw_expansion,
+                bd.icr_x_m,
+            )
+        self._step_consts = consts
+        if self._friction is None:
+            self._friction_buf = np.zeros(self._n_joints)  # not read
+        self._qfrc_bias = self.data.qfrc_bias
+        # the addresses stay valid while the model and data live (they are this core's)
+        self._model_address, self._data_address = self.model._address, self.data._address
+        self._out_size = OUT_Q + 3 * self._n_joints + 13
 
     # ------------------------------------------------------------ lifecycle
 
@@ -335,8 +452,7 @@ class SimCore:
         self._base_holding = True
         self._applied = np.zeros(self.robot.n_joints)
         self._new_fidelity_state(q0)
-        mujoco.mj_step1(self.model, d)
-        self._base_speeds_prev = (0.0, 0.0, 0.0)  # (v, ω, lateral) of the last state read: at rest
+        mujoco.mj_step1(self.model, d)  # (the new _Base: the last state read at rest)
         self._state = self._read_state()
         return self._state
 
@@ -384,7 +500,7 @@ class SimCore:
             "arm_last_tau_tick": np.array(a.last_tau_tick, dtype=np.int64),
             "holding": np.array([self._arm_holding, self._base_holding]),
             "applied": np.array(self._applied, dtype=np.float64),
-            "speeds_for_acc": np.array(self._speeds_for_acc),
+            "speeds_for_acc": b.f[BASE_ACC_V : BASE_ACC_LAT + 1].copy(),
             "counters": np.array(astuple(self.counters), dtype=np.int64),
             **({"base_omni": np.array([b.vy_mps, b.cmd_vy, b.wheel_vy])} if self._omni else {}),
             **(
@@ -454,7 +570,7 @@ class SimCore:
             if fs["meas"] is not None:
                 meas = SensedState(*(_meas_field(v) for v in fs["meas"]))
         mujoco.mj_step1(self.model, self.data)  # the derived quantities, as after the step that led here
-        self._base_speeds_prev = tuple(float(x) for x in snap["speeds_for_acc"])
+        self._base.f[BASE_PREV_V : BASE_PREV_LAT + 1] = [float(x) for x in snap["speeds_for_acc"]]
         self._state = self._read_state(sense=False)
         if meas is not None:  # the measurement of this tick was taken before the snapshot: not again
             self._state = self._state._replace(meas=meas)
@@ -538,21 +654,6 @@ class SimCore:
         b.last_cmd_tick = self.tick
         return True
 
-    def _omni_speeds(self, holding: bool) -> None:
-        """Move an omni base's (v, vy) toward the command (zero when holding) along the straight line, at
-        most dv per tick, and ω as the unicycle's."""
-        b = self._base
-        (tv, tw), tvy = ((0.0, 0.0), 0.0) if holding else (b.cmd, b.cmd_vy)
-        dv, dw = (self._dv_max, self._dw_max) if holding else (b.dv_step, b.dw_step)
-        ev, evy = tv - b.v_mps, tvy - b.vy_mps
-        gap = math.hypot(ev, evy)
-        if gap <= dv:
-            b.v_mps, b.vy_mps = tv, tvy
-        else:
-            b.v_mps += ev * dv / gap
-            b.vy_mps += evy * dv / gap
-        b.omega_radps += min(max(tw - b.omega_radps, -dw), dw)
-
     # ------------------------------------------------------------ the step
 
     def step(
@@ -566,108 +667,96 @@ class SimCore:
             arm_torque: (n,) joint torques [N·m] for this tick, or None.
             base_cmd: (v [m/s], ω [rad/s]) or (v, ω, vy [m/s]) for this tick, or None.
         """
-        cfg, c, d = self.config, self.counters, self.data
+        c = self.counters
         if arm_torque is not None:
             self._accept_torque(arm_torque)
         if base_cmd is not None:
             self._accept_base(base_cmd)
 
-        # arm: the last fresh torque, or hold when it is too old
+        # arm: the last fresh torque, or hold when it is too old (the kernel computes the hold's torque)
         arm_holding = self.tick - self._arm.last_tau_tick >= self._arm_timeout_ticks
         if arm_holding:
-            # joint damping through the arm's inertia, D = M / T (stable at any T >> dt), plus the bias
-            vec = self._hold_vec
-            vec[self._vadr_arm] = d.qvel[self._vadr_arm]
-            mujoco.mj_mulM(self.model, d, self._hold_out, vec)
-            damp = self._hold_out[self._vadr_arm] / cfg.hold_time_constant_s
-            tau = np.clip(d.qfrc_bias[self._vadr_arm] - damp, -self._tau_max, self._tau_max)
+            self._applied = np.empty(self._n_joints)
             c.arm_hold_ticks += 1
             if not self._arm_holding:
                 c.arm_hold_events += 1
         else:
-            tau = self._arm.tau
+            self._applied = self._arm.tau
         self._arm_holding = arm_holding
-        self._applied = tau
-
-        # base: unicycle speeds toward the command (or zero when stale) within the acceleration limits
+        # base: its speeds toward the command (or zero when stale) within the acceleration limits
         b = self._base
         base_holding = self.tick - b.last_cmd_tick >= self._base_timeout_ticks
-        v_target, w_target = (0.0, 0.0) if base_holding else b.cmd
         if base_holding:
             c.base_hold_ticks += 1
             if not self._base_holding:
                 c.base_hold_events += 1
         self._base_holding = base_holding
-        if self._omni:
-            self._omni_speeds(base_holding)
-        else:
-            dv, dw = (self._dv_max, self._dw_max) if base_holding else (b.dv_step, b.dw_step)
-            b.v_mps += min(max(v_target - b.v_mps, -dv), dv)
-            b.omega_radps += min(max(w_target - b.omega_radps, -dw), dw)
-        yaw = float(self._qpos[self._yaw_adr])
-        ctrl = self._ctrl
-        ctrl[self._act_arm] = tau
-        ax, ay, aw = self._act_base
-        if self._omni:
-            v, vy, w = b.v_mps, b.vy_mps, b.omega_radps
-            if self._base_dyn is not None:  # the velocity loop's lag; no ICR slip on an omni base
-                g = self._lag_gain
-                b.wheel_v += g * (v - b.wheel_v)
-                b.wheel_vy += g * (vy - b.wheel_vy)
-                b.wheel_w += g * (w - b.wheel_w)
-                v, vy, w = b.wheel_v, b.wheel_vy, b.wheel_w
-            cy, sy = math.cos(yaw), math.sin(yaw)
-            ctrl[ax] = v * cy - vy * sy
-            ctrl[ay] = v * sy + vy * cy
-            ctrl[aw] = w
-        elif self._base_dyn is None:
-            ctrl[ax] = b.v_mps * math.cos(yaw)
-            ctrl[ay] = b.v_mps * math.sin(yaw)
-            ctrl[aw] = b.omega_radps
-        else:
-            # the velocity loop's lag (exact for a first-order system over one step), then the ICR slip
-            bd, g = self._base_dyn, self._lag_gain
-            b.wheel_v += g * (b.v_mps - b.wheel_v)
-            b.wheel_w += g * (b.omega_radps - b.wheel_w)
-            v = b.wheel_v * (1.0 - bd.longitudinal_slip)
-            w = b.wheel_w / bd.yaw_expansion
-            v_lat = -bd.icr_x_m * w
-            cy, sy = math.cos(yaw), math.sin(yaw)
-            ctrl[ax] = v * cy - v_lat * sy
-            ctrl[ay] = v * sy + v_lat * cy
-            ctrl[aw] = w
-        if self._friction is not None:  # the plant's joint friction, opposing the motion (the robot's)
-            # offset - p1 / (1 + exp(-φ2 (q̇ + φ3))): compiled around numpy's exp, into one buffer
+        friction = self._friction is not None
+        if friction:  # the plant's joint friction, opposing the motion (the robot's), from this q̇
+            # offset - p1 / (1 + exp(-φ2 (q̇ + φ3))): the exponent compiled, numpy's exp, the rest in the step
             p1, neg_p2, p3, offset = self._friction
-            f, dof = self._friction_buf, self._dof_arm
-            friction_exponent(self._qvel, dof, p3, neg_p2, f)
+            f = self._friction_buf
+            friction_exponent(self._qvel, self._dof_arm, p3, neg_p2, f)
             np.exp(f, out=f)
-            friction_torque(offset, p1, f, self._qfrc_applied, dof)
-
-        mujoco.mj_step2(self.model, d)
+        else:
+            p1 = offset = f = self._friction_buf
+        out = np.empty(self._out_size)  # fresh: the state's arrays are views of it
+        physics_step(
+            self._model_address,
+            self._data_address,
+            b.f,
+            self._step_consts,
+            self._step_idx,
+            self._omni,
+            self._base_dyn is not None,
+            friction,
+            arm_holding,
+            base_holding,
+            self._applied,
+            self._tau_max,
+            self._qpos,
+            self._qvel,
+            self._ctrl,
+            self._qfrc_applied,
+            self._qfrc_bias,
+            self._hold_vec,
+            self._hold_out,
+            offset,
+            p1,
+            f,
+            self._ee_xpos,
+            self._ee_xmat,
+            out,
+        )
         self.tick += 1
-        mujoco.mj_step1(self.model, d)
-        self._state = self._read_state()
+        self._state = self._state_from(out)
         return self._state
 
     def _read_state(self, sense: bool = True) -> SimState:
-        qpos, qvel = self._qpos, self._qvel
-        base = qpos[self._qadr_base].copy()
-        bvel = qvel[self._vadr_base].copy()
-        yaw = base.item(2)
-        vx, vy, wz = bvel.tolist()
-        quat = np.empty(4)
-        mujoco.mju_mat2Quat(quat, self._ee_xmat)
-        c, s = math.cos(yaw), math.sin(yaw)
-        # the step's accelerations as the velocity change over it: qacc is the acceleration before the
+        """The state of MuJoCo's data now (its mj_step1 done)."""
+        out = np.empty(self._out_size)
+        read_state(
+            self._base.f,
+            self._step_consts,
+            self._step_idx,
+            self._applied,
+            self._qpos,
+            self._qvel,
+            self._ee_xpos,
+            self._ee_xmat,
+            out,
+        )
+        return self._state_from(out, sense)
+
+    def _state_from(self, out: np.ndarray, sense: bool = True) -> SimState:
+        """The SimState of a step's `out` (sim.tick_kernels.read_state's layout), sensed when `sense`."""
+        n = self._n_joints
+        base, bvel = out[OUT_BASE : OUT_BASE + 3], out[OUT_BVEL : OUT_BVEL + 3]
+        q, qd = out[OUT_Q : OUT_Q + n], out[OUT_Q + n : OUT_Q + 2 * n]
+        at = OUT_Q + 3 * n
+        # the step's accelerations are the velocity changes over it: qacc is the acceleration before the
         # implicit integration of the velocity servos' damping, ~1.3x the realized one on this base
-        v_fwd, v_lat = vx * c + vy * s, vy * c - vx * s
-        v_prev, w_prev, lat_prev = self._speeds_for_acc = self._base_speeds_prev
-        dt = self._dt_s
-        acc_v, aw = (v_fwd - v_prev) / dt, (wz - w_prev) / dt
-        acc_lat = (v_lat - lat_prev) / dt
-        self._base_speeds_prev = (v_fwd, wz, v_lat)
-        q, qd = qpos[self._qadr_arm].copy(), qvel[self._vadr_arm].copy()
+        v_fwd, wz, acc_v, aw, v_lat, acc_lat = out[at + 7 :].tolist()
         meas = None
         tick = self.tick
         sensing = self._sensing
@@ -685,9 +774,9 @@ class SimCore:
             wz,
             q,
             qd,
-            self._applied.copy(),  # a float64 array of the core's (the held torque or the hold's)
-            self._ee_xpos.copy(),
-            quat,
+            out[OUT_Q + 2 * n : at],  # the torque applied (the held one or the hold's)
+            out[at : at + 3],
+            out[at + 3 : at + 7],
             self._arm_holding,
             self._base_holding,
             self.counters.rejected_total,

@@ -32,8 +32,9 @@ from sim.estimator import NOMINAL_SLIP, BaseKalman, KalmanParams
 from sim.fidelity import FidelityProfile, Localization, component_rng
 from sim.kinematics import ArmKinematics
 from sim.robot import Robot
-from sim.tick_kernels import encoders_measure
-from sim.trajectory import matrix_to_quat
+from sim.tick_kernels import SENSED_COV, SENSED_EE_POS, SENSED_EE_QUAT, SENSED_POSE, SENSED_SIZE, sensed_tick
+
+_NO_P = np.zeros((3, 3))  # sensed_tick's covariance argument without a Kalman filter (not read)
 
 
 class SensedState(NamedTuple):
@@ -87,16 +88,18 @@ class Sensing:
         self._loc_rng = component_rng(seed, "localization")
         self._cal_rng = component_rng(seed, "odometry_calibration")
         self._kin = ArmKinematics(robot)
+        self._enc_params = np.zeros(4)  # sensed_tick's (noise std, resolution, low-pass gain, dt)
         if self.encoders is not None:
             self._gain = lowpass_gain(dt_s, self.encoders.velocity_cutoff_hz)
             enc = self.encoders
-            self._enc_params = np.array([enc.noise_std_rad, enc.resolution_rad, self._gain, dt_s])
+            self._enc_params[:] = (enc.noise_std_rad, enc.resolution_rad, self._gain, dt_s)
         self._enc_noise = np.empty(self._n)  # each tick's draws (the Generator fills it)
         self._kf: BaseKalman | None = None
         if self.localization is not None:
             self._fix_ticks = max(1, int(round(self.localization.fix_period_s / dt_s)))
             if self.localization.estimator == "kalman":
                 self._kf = BaseKalman(kalman_params(self.localization))
+        self._kf_noise = self._kf.noise_densities if self._kf is not None else np.zeros(7)
         self.fixes = 0
         self._q_prev: np.ndarray | None = None
         self._qd = np.zeros(self._n)
@@ -130,40 +133,108 @@ class Sensing:
         e = self._cal_rng.standard_normal(3) * (loc.speed_scale_std, loc.yaw_rate_scale_std, loc.icr_x_std_m)
         return (k_v + float(e[0]), k_w + float(e[1]), x_icr + float(e[2]))
 
-    def _measure_q(self, q_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """quantize(q_true + noise) and the low-passed differences (sim.tick_kernels.encoders_measure:
-        this module docstring's numpy, compiled), as fresh arrays; the filter's state in place."""
-        noise = self._enc_rng.standard_normal(out=self._enc_noise)  # the same draws as standard_normal(n)
-        has_prev = self._q_prev is not None
-        if not has_prev:
-            self._q_prev = np.empty(self._n)
-        q, qd = np.empty(self._n), np.empty(self._n)
-        encoders_measure(q_true, noise, self._enc_params, self._q_prev, self._qd, has_prev, q, qd)
-        return q, qd
+    def measure(
+        self,
+        tick: int,
+        q_true: np.ndarray,
+        qd_true: np.ndarray,
+        truth: TrueBase,
+        wheel_v: float,
+        wheel_w: float,
+    ) -> SensedState:
+        """The sensed state after `tick` from the truth and the wheels' speeds (v_w m/s, ω_w rad/s).
 
-    def _estimate_base_kalman(self, tick: int, truth: TrueBase, wheel_v: float, wheel_w: float) -> tuple:
-        loc, dt, kf = self.localization, self.dt_s, self._kf
-        if tick > 0:
-            kf.predict(wheel_v * dt, wheel_w * dt)
-            if tick % self._fix_ticks == 0:
-                n = self._loc_rng.standard_normal(3)  # the same draws as the complementary filter's
-                sigma = np.array([loc.fix_noise_xy_m, loc.fix_noise_xy_m, loc.fix_noise_yaw_rad])
-                fix = np.asarray(truth.pose, dtype=float) + sigma * n
-                fix[2] = math.remainder(fix[2], 2.0 * math.pi)
-                kf.update(fix, loc.fix_noise_xy_m, loc.fix_noise_yaw_rad)
-                self.fixes += 1
-        x = kf.x.tolist()
-        kv, kw = (x[3], x[4]) if kf.n == 6 else (1.0, 1.0)  # kf.slip; x_icr moves the pose only: the
-        v, w = kv * wheel_v, kw * wheel_w  # sideways speed stays odometry's 0
+        One compiled call (sim.tick_kernels.sensed_tick) takes the encoders, the filter's predict and the
+        forward kinematics; the draws stay on the components' Generators here, and a fix's update (10 Hz)
+        stays numpy's (its predict then goes alone, first)."""
+        n, kf, dt = self._n, self._kf, self.dt_s
+        out = np.empty(2 * n + SENSED_SIZE)  # fresh: the state's arrays are views of it
+        encoders = self.encoders is not None
+        has_prev = self._q_prev is not None
+        if encoders:
+            self._enc_rng.standard_normal(out=self._enc_noise)  # the same draws as standard_normal(n)
+            if not has_prev:
+                self._q_prev = np.empty(n)
+        predict = False
+        if kf is not None:
+            if tick > 0:
+                if tick % self._fix_ticks == 0:
+                    kf.predict(wheel_v * dt, wheel_w * dt)
+                    self._fix_kalman(truth)
+                else:
+                    predict = True
+            pose_src, P = kf.x, kf.P
+        elif self.localization is not None:
+            pose_src, P = self._estimate_complementary(tick, truth, wheel_v, wheel_w), _NO_P
+        else:
+            pose_src, P = truth.pose, _NO_P
+        kin = self._kin
+        sensed_tick(
+            q_true,
+            qd_true,
+            encoders,
+            self._enc_noise,
+            self._enc_params,
+            self._q_prev if encoders else self._enc_noise,
+            self._qd,
+            has_prev,
+            kf is not None,
+            predict,
+            pose_src,
+            P,
+            self._kf_noise,
+            wheel_v * dt,
+            wheel_w * dt,
+            kin._T_fixed,
+            kin._T_link7_ee,
+            kin._T_base_armbase,
+            out,
+        )
+        at = 2 * n
+        pose = out[at + SENSED_POSE : at + SENSED_POSE + 3]
+        if self.localization is None:
+            base = (pose, truth.v_mps, truth.omega_radps, truth.acc_v_mps2, truth.acc_omega_radps2,
+                    truth.v_lateral_mps, truth.acc_lateral_mps2)  # fmt: skip
+        elif kf is not None:
+            base = self._kalman_speeds(tick, pose, wheel_v, wheel_w)
+        else:
+            base = (pose, *self._complementary_speeds(tick, wheel_v, wheel_w))
+        cov = None if kf is None else out[at + SENSED_COV :].reshape(3, 3)
+        return SensedState(
+            out[:n],
+            out[n:at],
+            *base,
+            out[at + SENSED_EE_POS : at + SENSED_EE_POS + 3],
+            out[at + SENSED_EE_QUAT : at + SENSED_EE_QUAT + 4],
+            cov,
+        )
+
+    def _fix_kalman(self, truth: TrueBase) -> None:
+        """A localization fix fused into the filter (its predict done)."""
+        loc = self.localization
+        n = self._loc_rng.standard_normal(3)  # the same draws as the complementary filter's
+        sigma = np.array([loc.fix_noise_xy_m, loc.fix_noise_xy_m, loc.fix_noise_yaw_rad])
+        fix = np.asarray(truth.pose, dtype=float) + sigma * n
+        fix[2] = math.remainder(fix[2], 2.0 * math.pi)
+        self._kf.update(fix, loc.fix_noise_xy_m, loc.fix_noise_yaw_rad)
+        self.fixes += 1
+
+    def _kalman_speeds(self, tick: int, pose: np.ndarray, wheel_v: float, wheel_w: float) -> tuple:
+        """The filter's base: its pose (a copy of x[:3]), the wheels' speeds times its k_v, k_w, their
+        differences."""
+        kf, dt = self._kf, self.dt_s
+        kv, kw = (float(kf.x[3]), float(kf.x[4])) if kf.n == 6 else (1.0, 1.0)  # x_icr moves the pose only:
+        v, w = kv * wheel_v, kw * wheel_w  # the sideways speed stays odometry's 0
         v_prev, w_prev = self._speeds
         self._speeds = (v, w)
-        self._pose = pose = kf.x[:3].copy()  # never changed in place: the state may share it
+        self._pose = pose  # never changed in place: the state shares it
         acc_v, acc_w = ((v - v_prev) / dt, (w - w_prev) / dt) if tick > 0 else (0.0, 0.0)
         return pose, v, w, acc_v, acc_w, 0.0, 0.0
 
-    def _estimate_base(self, tick: int, truth: TrueBase, wheel_v: float, wheel_w: float) -> tuple:
-        if self._kf is not None:
-            return self._estimate_base_kalman(tick, truth, wheel_v, wheel_w)
+    def _estimate_complementary(
+        self, tick: int, truth: TrueBase, wheel_v: float, wheel_w: float
+    ) -> np.ndarray:
+        """The complementary filter's pose after `tick` (its state `_pose` too)."""
         loc, dt = self.localization, self.dt_s
         x, y, yaw = (float(v) for v in self._pose)
         if tick > 0:
@@ -180,35 +251,15 @@ class Sensing:
                 y += g * (fy - y)
                 yaw += g * math.remainder(fyaw - yaw, 2.0 * math.pi)
                 self.fixes += 1
+        self._pose = np.array([x, y, yaw])
+        return self._pose
+
+    def _complementary_speeds(self, tick: int, wheel_v: float, wheel_w: float) -> tuple:
+        dt = self.dt_s
         v_prev, w_prev = self._speeds
         self._speeds = (wheel_v, wheel_w)
-        self._pose = np.array([x, y, yaw])
         acc_v, acc_w = ((wheel_v - v_prev) / dt, (wheel_w - w_prev) / dt) if tick > 0 else (0.0, 0.0)
-        return self._pose.copy(), wheel_v, wheel_w, acc_v, acc_w, 0.0, 0.0
-
-    def measure(
-        self,
-        tick: int,
-        q_true: np.ndarray,
-        qd_true: np.ndarray,
-        truth: TrueBase,
-        wheel_v: float,
-        wheel_w: float,
-    ) -> SensedState:
-        """The sensed state after `tick` from the truth and the wheels' speeds (v_w m/s, ω_w rad/s)."""
-        if self.encoders is not None:
-            q, qd = self._measure_q(q_true)
-        else:
-            q, qd = q_true.copy(), qd_true.copy()
-        if self.localization is not None:
-            base = self._estimate_base(tick, truth, wheel_v, wheel_w)
-        else:
-            base = (truth.pose.copy(), truth.v_mps, truth.omega_radps, truth.acc_v_mps2,
-                    truth.acc_omega_radps2, truth.v_lateral_mps, truth.acc_lateral_mps2)  # fmt: skip
-        T = self._kin.T_world_ee(q, tuple(base[0].tolist()))
-        kf = self._kf  # a Kalman filter only with localization on
-        cov = None if kf is None else kf.P[:3, :3].copy()
-        return SensedState(q, qd, *base, T[:3, 3].copy(), matrix_to_quat(T[:3, :3]), cov)
+        return wheel_v, wheel_w, acc_v, acc_w, 0.0, 0.0
 
     def state(self) -> dict:
         """What decides the measurements to come (for checkpoints)."""

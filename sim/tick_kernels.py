@@ -17,6 +17,9 @@ from llvmlite import ir
 from numba import njit, types
 from numba.extending import intrinsic
 
+from sim import mj_native as mjn
+from sim.kinematics_jit import world_ee_pose
+
 
 @intrinsic
 def _fma(typingctx, a, b, c):  # noqa: ANN001, ANN202 - numba's intrinsic protocol
@@ -162,3 +165,266 @@ def friction_torque(
     """qfrc[dof] = offset − φ1 / (1 + e), e = exp(friction_exponent): the joints' friction torque [N·m]."""
     for i in range(e.shape[0]):
         qfrc[dof[i]] = offset[i] - p1[i] / (1.0 + e[i])
+
+
+@njit(cache=True)
+def quat_of_rotation(T: np.ndarray, out: np.ndarray) -> None:
+    """sim.trajectory.matrix_to_quat of T[:3, :3] into out (4,): Shepperd's quaternion (wxyz), normalized
+    (its squared norm summed as numpy's ddot does: fused multiply-adds in order), w >= 0."""
+    r00, r01, r02 = T[0, 0], T[0, 1], T[0, 2]
+    r10, r11, r12 = T[1, 0], T[1, 1], T[1, 2]
+    r20, r21, r22 = T[2, 0], T[2, 1], T[2, 2]
+    tr = r00 + r11 + r22
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        w, x, y, z = 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
+    elif r00 > r11 and r00 > r22:
+        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
+        w, x, y, z = (r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s
+    elif r11 > r22:
+        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
+        w, x, y, z = (r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s
+    else:
+        s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
+        w, x, y, z = (r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s
+    norm = math.sqrt(_fma(z, z, _fma(y, y, _fma(x, x, w * w))))
+    w, x, y, z = w / norm, x / norm, y / norm, z / norm
+    if not w >= 0:
+        w, x, y, z = -w, -x, -y, -z
+    out[0], out[1], out[2], out[3] = w, x, y, z
+
+
+# where sensed_tick writes its measurement in `out`, n the robot's arm joints: q, qd, then at 2n the base
+# pose (3), the EE position (3), its quaternion (4) and the pose covariance (9, row-major)
+SENSED_POSE, SENSED_EE_POS, SENSED_EE_QUAT, SENSED_COV, SENSED_SIZE = 0, 3, 6, 10, 19
+
+
+@njit(cache=True)
+def sensed_tick(
+    q_true: np.ndarray,
+    qd_true: np.ndarray,
+    encoders: bool,
+    noise: np.ndarray,
+    enc_params: np.ndarray,
+    q_prev: np.ndarray,
+    qd: np.ndarray,
+    has_prev: bool,
+    kalman: bool,
+    predict: bool,
+    pose: np.ndarray,
+    P: np.ndarray,
+    kf_noise: np.ndarray,
+    ds_m: float,
+    dtheta_rad: float,
+    T_fixed: np.ndarray,
+    T_link7_ee: np.ndarray,
+    T_base_armbase: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """sim.sensing.Sensing.measure's numerics in one call, into out (2n + SENSED_SIZE,): the encoders
+    (`encoders_measure`; off: the truth), with `kalman` the filter's predict (when `predict`: `ekf_predict`
+    on pose = its x and P) and P[:3, :3] as the covariance, the base pose (pose[:3]), and the forward
+    kinematics of the measured q at it (sim.kinematics_jit.world_ee_pose, `quat_of_rotation`)."""
+    n = q_true.shape[0]
+    q_out, qd_out = out[:n], out[n : 2 * n]
+    if encoders:
+        encoders_measure(q_true, noise, enc_params, q_prev, qd, has_prev, q_out, qd_out)
+    else:
+        q_out[:] = q_true
+        qd_out[:] = qd_true
+    if predict:
+        ekf_predict(pose, P, kf_noise, ds_m, dtheta_rad)
+    at = 2 * n
+    for i in range(3):
+        out[at + SENSED_POSE + i] = pose[i]
+    T = world_ee_pose(T_fixed, T_link7_ee, T_base_armbase, q_out, pose[0], pose[1], pose[2])
+    for i in range(3):
+        out[at + SENSED_EE_POS + i] = T[i, 3]
+    quat_of_rotation(T, out[at + SENSED_EE_QUAT : at + SENSED_EE_QUAT + 4])
+    if kalman:
+        for i in range(3):
+            for j in range(3):
+                out[at + SENSED_COV + 3 * i + j] = P[i, j]
+
+
+# the base's command state the step kernel reads and writes (sim.physics._Base's array), by index
+BASE_V, BASE_W, BASE_CMD_V, BASE_CMD_W, BASE_DV_STEP, BASE_DW_STEP = 0, 1, 2, 3, 4, 5
+BASE_WHEEL_V, BASE_WHEEL_W, BASE_VY, BASE_CMD_VY, BASE_WHEEL_VY = 6, 7, 8, 9, 10
+BASE_PREV_V, BASE_PREV_W, BASE_PREV_LAT = 11, 12, 13  # (v, ω, lateral) of the last state read
+BASE_ACC_V, BASE_ACC_W, BASE_ACC_LAT = 14, 15, 16  # the speeds that state's accelerations are from
+BASE_SIZE = 17
+# the step's constants (sim.physics.SimCore._step_consts), by index
+C_DV_MAX, C_DW_MAX, C_LAG_GAIN, C_LONG_SLIP, C_YAW_EXPANSION, C_ICR_X, C_HOLD_T, C_DT = range(8)
+C_SIZE = 8
+# the MuJoCo addresses the step kernel indexes (starts of contiguous runs), by index
+I_QPOS_BASE, I_QPOS_ARM, I_DOF_BASE, I_DOF_ARM, I_YAW, I_ACT_ARM, I_ACT_X, I_ACT_Y, I_ACT_W = range(9)
+I_SIZE = 9
+# the state a step reads (`out`), n the arm's joints: the base pose (3), its world velocity (3), q, qd, the
+# applied torque (n each), the EE position (3) and quaternion (4), then the base's forward speed, yaw rate,
+# their accelerations, the sideways speed and its acceleration
+OUT_BASE, OUT_BVEL, OUT_Q = 0, 3, 6
+
+
+@njit(cache=True)
+def _clamp(x: float, lo: float, hi: float) -> float:
+    """min(max(x, lo), hi) as the Python floats' (NaN passes through)."""
+    if x < lo:
+        x = lo
+    if x > hi:
+        x = hi
+    return x
+
+
+@njit(cache=True)
+def physics_step(
+    model: int,
+    data: int,
+    base: np.ndarray,
+    consts: np.ndarray,
+    idx: np.ndarray,
+    omni: bool,
+    base_dyn: bool,
+    friction: bool,
+    arm_holding: bool,
+    base_holding: bool,
+    applied: np.ndarray,
+    tau_max: np.ndarray,
+    qpos: np.ndarray,
+    qvel: np.ndarray,
+    ctrl: np.ndarray,
+    qfrc_applied: np.ndarray,
+    qfrc_bias: np.ndarray,
+    hold_vec: np.ndarray,
+    hold_out: np.ndarray,
+    fr_offset: np.ndarray,
+    fr_p1: np.ndarray,
+    fr_exp: np.ndarray,
+    ee_xpos: np.ndarray,
+    ee_xmat: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """sim.physics.SimCore.step from its checks on: the arm's hold torque into `applied` (when holding; else
+    `applied` is the held torque), the base's speeds toward its command (`base`, BASE_*), the controls, the
+    joint friction (fr_exp = exp(friction_exponent), numpy's), mj_step2 and mj_step1, and the state read
+    into `out` (OUT_*); the step's operations in the numpy code's order, so the same floats."""
+    n = applied.shape[0]
+    va = idx[I_DOF_ARM]
+    if arm_holding:  # joint damping through the arm's inertia, D = M / T, plus the bias
+        for i in range(n):
+            hold_vec[va + i] = qvel[va + i]
+        mjn.mj_mulM(mjn.ptr(model), mjn.ptr(data), hold_out.ctypes, hold_vec.ctypes)
+        t_hold = consts[C_HOLD_T]
+        for i in range(n):
+            applied[i] = _clamp(qfrc_bias[va + i] - hold_out[va + i] / t_hold, -tau_max[i], tau_max[i])
+    b = base
+    if omni:
+        if base_holding:
+            tv, tw, tvy, dv, dw = 0.0, 0.0, 0.0, consts[C_DV_MAX], consts[C_DW_MAX]
+        else:
+            tv, tw, tvy, dv, dw = (
+                b[BASE_CMD_V],
+                b[BASE_CMD_W],
+                b[BASE_CMD_VY],
+                b[BASE_DV_STEP],
+                b[BASE_DW_STEP],
+            )
+        ev, evy = tv - b[BASE_V], tvy - b[BASE_VY]
+        gap = math.hypot(ev, evy)
+        if gap <= dv:
+            b[BASE_V], b[BASE_VY] = tv, tvy
+        else:
+            b[BASE_V] += ev * dv / gap
+            b[BASE_VY] += evy * dv / gap
+        b[BASE_W] += _clamp(tw - b[BASE_W], -dw, dw)
+    else:
+        if base_holding:
+            tv, tw, dv, dw = 0.0, 0.0, consts[C_DV_MAX], consts[C_DW_MAX]
+        else:
+            tv, tw, dv, dw = b[BASE_CMD_V], b[BASE_CMD_W], b[BASE_DV_STEP], b[BASE_DW_STEP]
+        b[BASE_V] += _clamp(tv - b[BASE_V], -dv, dv)
+        b[BASE_W] += _clamp(tw - b[BASE_W], -dw, dw)
+    yaw = qpos[idx[I_YAW]]
+    aa = idx[I_ACT_ARM]
+    for i in range(n):
+        ctrl[aa + i] = applied[i]
+    ax, ay, aw = idx[I_ACT_X], idx[I_ACT_Y], idx[I_ACT_W]
+    if omni:
+        v, vy, w = b[BASE_V], b[BASE_VY], b[BASE_W]
+        if base_dyn:  # the velocity loop's lag; no ICR slip on an omni base
+            g = consts[C_LAG_GAIN]
+            b[BASE_WHEEL_V] += g * (v - b[BASE_WHEEL_V])
+            b[BASE_WHEEL_VY] += g * (vy - b[BASE_WHEEL_VY])
+            b[BASE_WHEEL_W] += g * (w - b[BASE_WHEEL_W])
+            v, vy, w = b[BASE_WHEEL_V], b[BASE_WHEEL_VY], b[BASE_WHEEL_W]
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        ctrl[ax] = v * cy - vy * sy
+        ctrl[ay] = v * sy + vy * cy
+        ctrl[aw] = w
+    elif not base_dyn:
+        ctrl[ax] = b[BASE_V] * math.cos(yaw)
+        ctrl[ay] = b[BASE_V] * math.sin(yaw)
+        ctrl[aw] = b[BASE_W]
+    else:  # the velocity loop's lag (exact for a first-order system over one step), then the ICR slip
+        g = consts[C_LAG_GAIN]
+        b[BASE_WHEEL_V] += g * (b[BASE_V] - b[BASE_WHEEL_V])
+        b[BASE_WHEEL_W] += g * (b[BASE_W] - b[BASE_WHEEL_W])
+        v = b[BASE_WHEEL_V] * (1.0 - consts[C_LONG_SLIP])
+        w = b[BASE_WHEEL_W] / consts[C_YAW_EXPANSION]
+        v_lat = -consts[C_ICR_X] * w
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        ctrl[ax] = v * cy - v_lat * sy
+        ctrl[ay] = v * sy + v_lat * cy
+        ctrl[aw] = w
+    if friction:
+        for i in range(n):
+            qfrc_applied[va + i] = fr_offset[i] - fr_p1[i] / (1.0 + fr_exp[i])
+    mjn.mj_step2(mjn.ptr(model), mjn.ptr(data))
+    mjn.mj_step1(mjn.ptr(model), mjn.ptr(data))
+    read_state(base, consts, idx, applied, qpos, qvel, ee_xpos, ee_xmat, out)
+
+
+@njit(cache=True)
+def read_state(
+    base: np.ndarray,
+    consts: np.ndarray,
+    idx: np.ndarray,
+    applied: np.ndarray,
+    qpos: np.ndarray,
+    qvel: np.ndarray,
+    ee_xpos: np.ndarray,
+    ee_xmat: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """sim.physics.SimCore._read_state's numerics into `out` (OUT_*): the step's accelerations as the
+    velocity changes over it (BASE_PREV_* then hold this state's speeds)."""
+    n = applied.shape[0]
+    qb, qa, vb, va = idx[I_QPOS_BASE], idx[I_QPOS_ARM], idx[I_DOF_BASE], idx[I_DOF_ARM]
+    for i in range(3):
+        out[OUT_BASE + i] = qpos[qb + i]
+        out[OUT_BVEL + i] = qvel[vb + i]
+    for i in range(n):
+        out[OUT_Q + i] = qpos[qa + i]
+        out[OUT_Q + n + i] = qvel[va + i]
+        out[OUT_Q + 2 * n + i] = applied[i]
+    at = OUT_Q + 3 * n
+    for i in range(3):
+        out[at + i] = ee_xpos[i]
+    mjn.mju_mat2Quat(out[at + 3 : at + 7].ctypes, ee_xmat.ctypes)
+    yaw = out[OUT_BASE + 2]
+    vx, vy, wz = out[OUT_BVEL], out[OUT_BVEL + 1], out[OUT_BVEL + 2]
+    c, s = math.cos(yaw), math.sin(yaw)
+    v_fwd, v_lat = vx * c + vy * s, vy * c - vx * s
+    dt = consts[C_DT]
+    at += 7
+    out[at] = v_fwd
+    out[at + 1] = wz
+    out[at + 2] = (v_fwd - base[BASE_PREV_V]) / dt
+    out[at + 3] = (wz - base[BASE_PREV_W]) / dt
+    out[at + 4] = v_lat
+    out[at + 5] = (v_lat - base[BASE_PREV_LAT]) / dt
+    base[BASE_ACC_V], base[BASE_ACC_W], base[BASE_ACC_LAT] = (
+        base[BASE_PREV_V],
+        base[BASE_PREV_W],
+        base[BASE_PREV_LAT],
+    )
+    base[BASE_PREV_V], base[BASE_PREV_W], base[BASE_PREV_LAT] = v_fwd, wz, v_lat

@@ -141,3 +141,55 @@ def test_friction_kernels_match_numpy() -> None:
         friction_torque(offset, p1, e, qfrc, dof)
         np.testing.assert_array_equal(qfrc[3:10], ref)  # elementwise IEEE operations: the same floats
         assert (qfrc[:3] == 7.0).all() and (qfrc[10:] == 7.0).all()  # only the arm's dofs written
+
+
+def test_quat_of_rotation_is_matrix_to_quat() -> None:
+    """Every branch of Shepperd's method (random rotations, and turns of about pi about each axis)."""
+    from sim.tick_kernels import quat_of_rotation
+    from sim.trajectory import matrix_to_quat, quat_to_matrix
+
+    rng = np.random.default_rng(3)
+    quats = [rng.standard_normal(4) for _ in range(2000)]
+    quats += [np.eye(4)[i] + 1e-3 * rng.standard_normal(4) for i in range(4) for _ in range(50)]
+    out = np.empty(4)
+    for qt in quats:
+        T = np.eye(4)
+        T[:3, :3] = quat_to_matrix(qt / np.linalg.norm(qt))
+        quat_of_rotation(T, out)
+        assert out.tobytes() == matrix_to_quat(T[:3, :3]).tobytes()
+
+
+def test_sensed_tick_is_the_sensing_numpy() -> None:
+    """The fused measurement against its parts: the encoders' kernel, the filter's predict, T_world_ee and
+    matrix_to_quat, to the bit."""
+    from sim.kinematics import ArmKinematics
+    from sim.robot import load_robot
+    from sim.tick_kernels import SENSED_SIZE, sensed_tick
+    from sim.trajectory import matrix_to_quat
+
+    robot = load_robot()
+    kin = ArmKinematics(robot)
+    rng = np.random.default_rng(4)
+    n = robot.n_joints
+    kf = BaseKalman(kalman_params(Localization(enabled=True, estimate_slip=True)))
+    kf.reset(np.array([0.3, -0.2, 0.4]), (1.01, 0.97, 0.02))
+    params = np.array([1e-5, 6e-6, lowpass_gain(1e-3, 100.0), 1e-3])
+    q_prev, qd = np.empty(n), np.zeros(n)
+    q_prev_ref, qd_ref = np.empty(n), np.zeros(n)
+    x_ref, P_ref = kf.x.copy(), kf.P.copy()
+    for k in range(50):
+        q_true = robot.q_home + 0.3 * rng.standard_normal(n)
+        noise = rng.standard_normal(n)
+        ds, dth = 1e-4 * rng.standard_normal(), 1e-4 * rng.standard_normal()
+        out = np.empty(2 * n + SENSED_SIZE)
+        sensed_tick(q_true, np.zeros(n), True, noise, params, q_prev, qd, k > 0, True, True, kf.x, kf.P,
+                    kf.noise_densities, ds, dth, kin._T_fixed, kin._T_link7_ee, kin._T_base_armbase, out)  # fmt: skip
+        q, qd_out = np.empty(n), np.empty(n)
+        encoders_measure(q_true, noise, params, q_prev_ref, qd_ref, k > 0, q, qd_out)
+        ekf_predict(x_ref, P_ref, kf.noise_densities, ds, dth)
+        T = kin.T_world_ee(q, tuple(x_ref[:3].tolist()))
+        want = np.concatenate(
+            [q, qd_out, x_ref[:3], T[:3, 3], matrix_to_quat(T[:3, :3]), P_ref[:3, :3].ravel()]
+        )
+        assert out.tobytes() == want.tobytes()
+        assert kf.x.tobytes() == x_ref.tobytes() and kf.P.tobytes() == P_ref.tobytes()
