@@ -1,0 +1,133 @@
+"""sim.tick_kernels.physics_step (SimCore.step's compiled part) against the Python step it replaced, kept
+here as the reference: the truth of every tick to the bit, on the skid-steer (ideal and realistic: friction,
+the velocity loop's lag and slip) and the omni base, through the arm's and the base's holds."""
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from sim.fidelity import load_profile
+from sim.physics import SimCore
+from sim.robot import load_robot
+
+
+class _Reference:
+    """The Python step's base and arm numerics (the code physics_step replaced) on a core of its own."""
+
+    def __init__(self, core: SimCore) -> None:
+        self.core, self.prev = core, (0.0, 0.0, 0.0)  # the base's speeds kept in core._base, as the step did
+
+    def step(self, tau_in: np.ndarray | None, cmd: tuple | None) -> tuple:
+        c, d, m = self.core, self.core.data, self.core.model
+        if tau_in is not None:
+            c._accept_torque(tau_in)
+        if cmd is not None:
+            c._accept_base(cmd)
+        b, arm = c._base, c._arm
+        va = c._vadr_arm
+        if c.tick - arm.last_tau_tick >= c._arm_timeout_ticks:
+            vec, res = np.zeros(m.nv), np.zeros(m.nv)
+            vec[va] = d.qvel[va]
+            mujoco.mj_mulM(m, d, res, vec)
+            tau = np.clip(d.qfrc_bias[va] - res[va] / c.config.hold_time_constant_s, -c._tau_max, c._tau_max)
+        else:
+            tau = arm.tau
+        holding = c.tick - b.last_cmd_tick >= c._base_timeout_ticks
+        (tv, tw), tvy = ((0.0, 0.0), 0.0) if holding else (b.cmd, b.cmd_vy)
+        dv, dw = (c._dv_max, c._dw_max) if holding else (b.dv_step, b.dw_step)
+        if c._omni:
+            ev, evy = tv - b.v_mps, tvy - b.vy_mps
+            gap = math.hypot(ev, evy)
+            if gap <= dv:
+                b.v_mps, b.vy_mps = tv, tvy
+            else:
+                b.v_mps += ev * dv / gap
+                b.vy_mps += evy * dv / gap
+        else:
+            b.v_mps += min(max(tv - b.v_mps, -dv), dv)
+        b.omega_radps += min(max(tw - b.omega_radps, -dw), dw)
+        yaw = float(d.qpos[c._yaw_adr])
+        d.ctrl[c._act_arm] = tau
+        ax, ay, aw = c._act_base
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        if c._omni:
+            v, vy, w = b.v_mps, b.vy_mps, b.omega_radps
+            if c._base_dyn is not None:
+                g = c._lag_gain
+                b.wheel_v += g * (v - b.wheel_v)
+                b.wheel_vy += g * (vy - b.wheel_vy)
+                b.wheel_w += g * (w - b.wheel_w)
+                v, vy, w = b.wheel_v, b.wheel_vy, b.wheel_w
+            d.ctrl[ax], d.ctrl[ay], d.ctrl[aw] = v * cy - vy * sy, v * sy + vy * cy, w
+        elif c._base_dyn is None:
+            d.ctrl[ax], d.ctrl[ay], d.ctrl[aw] = b.v_mps * cy, b.v_mps * sy, b.omega_radps
+        else:
+            bd, g = c._base_dyn, c._lag_gain
+            b.wheel_v += g * (b.v_mps - b.wheel_v)
+            b.wheel_w += g * (b.omega_radps - b.wheel_w)
+            v = b.wheel_v * (1.0 - bd.longitudinal_slip)
+            w = b.wheel_w / bd.yaw_expansion
+            v_lat = -bd.icr_x_m * w
+            d.ctrl[ax], d.ctrl[ay], d.ctrl[aw] = v * cy - v_lat * sy, v * sy + v_lat * cy, w
+        if c._friction is not None:
+            p1, neg_p2, p3, offset = c._friction
+            d.qfrc_applied[va] = offset - p1 / (1.0 + np.exp(neg_p2 * (d.qvel[va] + p3)))
+        mujoco.mj_step2(m, d)
+        c.tick += 1
+        mujoco.mj_step1(m, d)
+        # the state read
+        base, bvel = d.qpos[c._qadr_base].copy(), d.qvel[c._vadr_base].copy()
+        quat = np.empty(4)
+        mujoco.mju_mat2Quat(quat, d.site_xmat[c._site])
+        vx, vy, wz = bvel.tolist()
+        cy, sy = math.cos(base[2]), math.sin(base[2])
+        v_fwd, v_lat = vx * cy + vy * sy, vy * cy - vx * sy
+        dt = c._dt_s
+        accs = ((v_fwd - self.prev[0]) / dt, (wz - self.prev[1]) / dt, (v_lat - self.prev[2]) / dt)
+        self.prev = (v_fwd, wz, v_lat)
+        q, qd = d.qpos[c._qadr_arm].copy(), d.qvel[c._vadr_arm].copy()
+        return (
+            base,
+            bvel,
+            q,
+            qd,
+            np.array(tau, dtype=float),
+            d.site_xpos[c._site].copy(),
+            quat,
+            v_fwd,
+            wz,
+            v_lat,
+            accs,
+        )
+
+
+@pytest.mark.parametrize(("robot_name", "fidelity"), [("panda_scout", "ideal"), ("panda_scout", "realistic"),
+                                                       ("ur5_omni", "realistic"), ("ur5_omni", "ideal")])  # fmt: skip
+def test_physics_step_is_the_python_step(robot_name: str, fidelity: str) -> None:
+    robot = load_robot(robot_name)
+    profile = load_profile(fidelity, ["model_error"])  # the same model in both cores
+    kernel = SimCore(robot=robot, profile=profile, base_start=np.array([0.2, -0.1, 0.5]))
+    ref_core = SimCore(robot=robot, profile=profile, base_start=np.array([0.2, -0.1, 0.5]))
+    ref = _Reference(ref_core)
+    rng = np.random.default_rng(5)
+    n = robot.n_joints
+    omni = robot.base.kind == "omni"
+    for k in range(400):
+        # torques on most ticks, none for a while (the arm holds); base commands at 20 Hz, none for 150 ms
+        tau = None if 120 <= k < 160 else 2.0 * rng.standard_normal(n)
+        cmd = None
+        if k % 50 == 0 and not 200 <= k < 350:
+            cmd = (0.4 * rng.uniform(-1, 1), 0.6 * rng.uniform(-1, 1)) + (
+                (0.2 * rng.uniform(-1, 1),) if omni else ()
+            )
+        st = kernel.step(tau, cmd)
+        want = ref.step(tau, cmd)
+        base, bvel, q, qd, applied, ee, quat, v_fwd, wz, v_lat, accs = want
+        for got, exp in ((st.base_pose, base), (st.base_qvel, bvel), (st.q, q), (st.qd, qd), (st.tau, applied),
+                         (st.ee_pos_m, ee), (st.ee_quat_wxyz, quat)):  # fmt: skip
+            assert got.tobytes() == exp.tobytes(), k
+        assert (st.base_v_mps, st.base_omega_radps, st.base_v_lateral_mps) == (v_fwd, wz, v_lat), k
+        assert (st.base_acc_v_mps2, st.base_acc_omega_radps2, st.base_acc_lateral_mps2) == accs, k
+    assert kernel.counters.arm_hold_events == 1 and kernel.counters.base_hold_events == 1  # both holds ran
