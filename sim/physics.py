@@ -29,7 +29,10 @@ for `base_timeout_s` (100 ms) the base stops (decelerating within its limits). B
 
 Step order (MuJoCo's split step): the state returned after tick k has its kinematics and bias forces
 computed (mj_step1); the next `step` sets the controls and integrates (mj_step2), then runs mj_step1 for
-tick k + 1. `sim_time_ns = tick * dt_ns` exactly (integer), so runs compare bit for bit.
+tick k + 1. `sim_time_ns = tick * dt_ns` exactly (integer), so runs compare bit for bit. From the input
+checks on, a step is one compiled call (sim.tick_kernels.physics_step: the hold, the base's speeds, the
+controls, the friction, MuJoCo's mj_step2 and mj_step1 through sim/mj_native.py, the state read), the
+numpy code's operations in its order, so the same floats (tests/sim/test_physics_kernel.py).
 
 Fidelity (`profile`, sim/fidelity.py; default `ideal`: none of this runs, the sim is the exact one):
 the plant side lives here, for the robot's own arm: the profile is first `sim.fidelity.for_robot`'s (a
@@ -204,7 +207,8 @@ def base_command(v_mps: float, omega_radps: float, vy_mps: float = 0.0) -> tuple
 
 
 class SimState(NamedTuple):
-    """The measured state after a tick. World frame unless named; arrays are fresh copies."""
+    """The measured state after a tick. World frame unless named; arrays are fresh (views of one buffer of
+    this state's own: nothing else writes them)."""
 
     tick: int
     sim_time_ns: int

@@ -1,4 +1,6 @@
-"""The sim's per-tick numerics, compiled (numba): the encoders' model, the base EKF's predict, the torque check.
+"""The sim's per-tick numerics, compiled (numba): the step from its input checks on (`physics_step`, MuJoCo's
+calls inside through sim/mj_native.py), the measurement (`sensed_tick`: the encoders' model, the base EKF's
+predict, the forward kinematics), the torque check and the friction's exponent.
 
 Each kernel computes what the numpy code it replaces computed, operation for operation, so the results are
 the same floats: the elementwise steps are the same IEEE operations in the same order (no fastmath, so no

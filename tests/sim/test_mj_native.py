@@ -89,3 +89,20 @@ def test_native_steps_equal_the_bindings_to_the_bit():
     _steps(model._address, d_nb._address, 200)
     assert d_py.qpos.tobytes() == d_nb.qpos.tobytes() and d_py.time == d_nb.time > 0
     assert not np.array_equal(d_py.qpos, model.qpos0)  # it moved
+
+
+@njit(cache=True)
+def _mat2quat(quat: np.ndarray, mat: np.ndarray) -> None:
+    mjn.mju_mat2Quat(quat.ctypes, mat.ctypes)
+
+
+def test_native_mat2quat_equals_the_binding_to_the_bit():
+    rng = np.random.default_rng(1)
+    for _ in range(100):
+        q = rng.standard_normal(4)
+        mat = np.empty(9)
+        mujoco.mju_quat2Mat(mat, q / np.linalg.norm(q))
+        want, got = np.empty(4), np.empty(4)
+        mujoco.mju_mat2Quat(want, mat)
+        _mat2quat(got, mat)
+        assert got.tobytes() == want.tobytes()
