@@ -20,7 +20,6 @@ from numba import njit, types
 from numba.extending import intrinsic
 
 from sim import mj_native as mjn
-from sim.kinematics_jit import world_ee_pose
 
 
 @intrinsic
@@ -170,6 +169,40 @@ def friction_torque(
 
 
 @njit(cache=True)
+def world_ee_pose_into(
+    T_fixed: np.ndarray,
+    T_link7_ee: np.ndarray,
+    T_base_armbase: np.ndarray,
+    q: np.ndarray,
+    x_m: float,
+    y_m: float,
+    yaw_rad: float,
+    T_world_ee: np.ndarray,
+) -> None:
+    """sim.kinematics_jit.world_ee_pose into T_world_ee (4, 4): the same products in the same order, each
+    accumulated as dgemm does (`matmul`), without its BLAS calls (so the same floats, ~1 µs less)."""
+    Rz = np.zeros((4, 4))
+    Rz[2, 2] = Rz[3, 3] = 1.0
+    frame, frame_next, local = np.empty((4, 4)), np.empty((4, 4)), np.empty((4, 4))
+    for i in range(q.shape[0]):
+        c, s = math.cos(q[i]), math.sin(q[i])
+        Rz[0, 0], Rz[1, 1], Rz[1, 0], Rz[0, 1] = c, c, s, -s
+        if i == 0:
+            matmul(T_fixed[0], Rz, frame)
+        else:
+            matmul(T_fixed[i], Rz, local)
+            matmul(frame, local, frame_next)
+            frame, frame_next = frame_next, frame
+    matmul(frame, T_link7_ee, local)  # T_armbase_ee
+    cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
+    T_wb = np.eye(4)
+    T_wb[0, 0], T_wb[0, 1], T_wb[1, 0], T_wb[1, 1] = cy, -sy, sy, cy
+    T_wb[0, 3], T_wb[1, 3] = x_m, y_m
+    matmul(T_wb, T_base_armbase, frame_next)
+    matmul(frame_next, local, T_world_ee)
+
+
+@njit(cache=True)
 def quat_of_rotation(T: np.ndarray, out: np.ndarray) -> None:
     """sim.trajectory.matrix_to_quat of T[:3, :3] into out (4,): Shepperd's quaternion (wxyz), normalized
     (its squared norm summed as numpy's ddot does: fused multiply-adds in order), w >= 0."""
@@ -226,7 +259,7 @@ def sensed_tick(
     """sim.sensing.Sensing.measure's numerics in one call, into out (2n + SENSED_SIZE,): the encoders
     (`encoders_measure`; off: the truth), with `kalman` the filter's predict (when `predict`: `ekf_predict`
     on pose = its x and P) and P[:3, :3] as the covariance, the base pose (pose[:3]), and the forward
-    kinematics of the measured q at it (sim.kinematics_jit.world_ee_pose, `quat_of_rotation`)."""
+    kinematics of the measured q at it (`world_ee_pose_into`, `quat_of_rotation`)."""
     n = q_true.shape[0]
     q_out, qd_out = out[:n], out[n : 2 * n]
     if encoders:
@@ -239,7 +272,8 @@ def sensed_tick(
     at = 2 * n
     for i in range(3):
         out[at + SENSED_POSE + i] = pose[i]
-    T = world_ee_pose(T_fixed, T_link7_ee, T_base_armbase, q_out, pose[0], pose[1], pose[2])
+    T = np.empty((4, 4))
+    world_ee_pose_into(T_fixed, T_link7_ee, T_base_armbase, q_out, pose[0], pose[1], pose[2], T)
     for i in range(3):
         out[at + SENSED_EE_POS + i] = T[i, 3]
     quat_of_rotation(T, out[at + SENSED_EE_QUAT : at + SENSED_EE_QUAT + 4])

@@ -193,3 +193,23 @@ def test_sensed_tick_is_the_sensing_numpy() -> None:
         )
         assert out.tobytes() == want.tobytes()
         assert kf.x.tobytes() == x_ref.tobytes() and kf.P.tobytes() == P_ref.tobytes()
+
+
+@pytest.mark.parametrize("robot_name", ["panda_scout", "fr3_scout", "tiago", "ur5_omni"])
+def test_world_ee_pose_into_is_the_kinematics_kernel(robot_name: str) -> None:
+    """The measurement's FK (dgemm's accumulation, no BLAS calls) against sim.kinematics_jit.world_ee_pose."""
+    from sim.kinematics import ArmKinematics
+    from sim.kinematics_jit import world_ee_pose
+    from sim.robot import load_robot
+    from sim.tick_kernels import world_ee_pose_into
+
+    robot = load_robot(robot_name)
+    kin = ArmKinematics(robot)
+    rng = np.random.default_rng(6)
+    T = np.empty((4, 4))
+    for _ in range(500):
+        q = robot.q_home + rng.standard_normal(robot.n_joints)
+        x, y, yaw = (float(v) for v in 3.0 * rng.standard_normal(3))
+        want = world_ee_pose(kin._T_fixed, kin._T_link7_ee, kin._T_base_armbase, q, x, y, yaw)
+        world_ee_pose_into(kin._T_fixed, kin._T_link7_ee, kin._T_base_armbase, q, x, y, yaw, T)
+        assert T.tobytes() == want.tobytes()
