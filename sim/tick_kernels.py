@@ -160,15 +160,6 @@ def friction_exponent(
 
 
 @njit(cache=True)
-def friction_torque(
-    offset: np.ndarray, p1: np.ndarray, e: np.ndarray, qfrc: np.ndarray, dof: np.ndarray
-) -> None:
-    """qfrc[dof] = offset − φ1 / (1 + e), e = exp(friction_exponent): the joints' friction torque [N·m]."""
-    for i in range(e.shape[0]):
-        qfrc[dof[i]] = offset[i] - p1[i] / (1.0 + e[i])
-
-
-@njit(cache=True)
 def world_ee_pose_into(
     T_fixed: np.ndarray,
     T_link7_ee: np.ndarray,

@@ -16,7 +16,6 @@ from sim.tick_kernels import (
     ekf_predict,
     encoders_measure,
     friction_exponent,
-    friction_torque,
     matmul,
     matmul_bt,
     torque_status,
@@ -127,7 +126,9 @@ def test_torque_status() -> None:
 
 
 def test_friction_kernels_match_numpy() -> None:
-    """offset - φ1 / (1 + exp(-φ2 (q̇ + φ3))) on the arm's dofs, as SimCore computed it in numpy (its exp)."""
+    """offset - φ1 / (1 + exp(-φ2 (q̇ + φ3))) on the arm's dofs, as SimCore computed it in numpy (its exp):
+    the exponent's kernel, then the torque as physics_step takes it (tests/sim/test_physics_kernel.py holds
+    the whole step to the Python one)."""
     rng = np.random.default_rng(3)
     p1, p2, p3 = rng.uniform(0.1, 1.5, 7), rng.uniform(5.0, 60.0, 7), rng.uniform(0.0, 0.2, 7)
     neg_p2, offset = -p2, p1 / (1.0 + np.exp(-p2 * p3))
@@ -138,7 +139,8 @@ def test_friction_kernels_match_numpy() -> None:
         e, qfrc = np.empty(7), np.full(12, 7.0)
         friction_exponent(qvel, dof, p3, neg_p2, e)
         np.exp(e, out=e)
-        friction_torque(offset, p1, e, qfrc, dof)
+        for i, j in enumerate(dof):  # physics_step's loop
+            qfrc[j] = offset[i] - p1[i] / (1.0 + e[i])
         np.testing.assert_array_equal(qfrc[3:10], ref)  # elementwise IEEE operations: the same floats
         assert (qfrc[:3] == 7.0).all() and (qfrc[10:] == 7.0).all()  # only the arm's dofs written
 
