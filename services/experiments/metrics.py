@@ -10,7 +10,8 @@ from __future__ import annotations
 import math
 import weakref
 from collections import Counter
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
@@ -88,6 +89,50 @@ class RunFigures:
         return asdict(self)
 
 
+@dataclass(frozen=True)
+class StateColumns:
+    """What the figures read of a run's RobotState messages, as columns in the states' order: an
+    in-process run records these instead of a message per tick (services/experiments/inproc.py); the
+    figures take either, with the same values to the bit (every field is a double or an integer)."""
+
+    tick: np.ndarray  # (n,) uint64
+    sim_time_ns: np.ndarray  # (n,) int64, header.sim_time_ns
+    # (n, joints + 10) float64: true q [rad], base (x m, y m, yaw rad), EE pose (x, y, z m, qw, qx, qy, qz)
+    truth: np.ndarray
+    contacts: np.ndarray  # (n,) int64
+    arm_holding: np.ndarray  # (n,) bool
+    base_holding: np.ndarray  # (n,) bool
+    task_time_ns: np.ndarray  # (n,) int64: the sim's echo of the newest torque's task time
+    fidelity: str = ""  # the first state's fidelity profile
+
+    def __post_init__(self) -> None:
+        n = len(self.tick)
+        if self.truth.ndim != 2 or self.truth.shape[0] != n or self.truth.shape[1] < 10:
+            raise ValueError(
+                f"StateColumns.truth needs ({n}, joints + 10) values (one row per state), got {self.truth.shape}"
+            )
+        for name in ("sim_time_ns", "contacts", "arm_holding", "base_holding", "task_time_ns"):
+            shape = np.shape(getattr(self, name))
+            if shape != (n,):
+                raise ValueError(f"StateColumns.{name} needs {n} values (one per state), got shape {shape}")
+
+    def __len__(self) -> int:
+        return len(self.tick)
+
+    def rows(self, index: list[int] | np.ndarray) -> StateColumns:
+        """The states of `index` (row numbers), in its order."""
+        return StateColumns(
+            self.tick[index],
+            self.sim_time_ns[index],
+            self.truth[index],
+            self.contacts[index],
+            self.arm_holding[index],
+            self.base_holding[index],
+            self.task_time_ns[index],
+            self.fidelity,
+        )
+
+
 def clean_states(
     states: list[pb.RobotState], n_joints: int, max_tick: int | None = None
 ) -> tuple[list[pb.RobotState], dict[str, int]]:
@@ -99,15 +144,15 @@ def clean_states(
     `duplicate_tick` (a tick already kept: a sim resumed from its checkpoint simulates a few again; the
     first one recorded is kept). States that came out of order (a cache fetch logs them late) are put
     back in order, not left out."""
-    kept, _, skipped = _clean_states_and_truth(states, n_joints, max_tick)
+    kept, _, skipped = _clean_messages(states, n_joints, max_tick)
     return kept, skipped
 
 
-def _clean_states_and_truth(
+def _clean_messages(
     states: list[pb.RobotState], n_joints: int, max_tick: int | None = None
-) -> tuple[list[pb.RobotState], np.ndarray, dict[str, int]]:
-    """`clean_states`, and the truth of every state kept, read once: (states, n_joints + 10) float64 rows
-    of true q [rad], base (x m, y m, yaw rad) and EE pose (x, y, z m, qw, qx, qy, qz)."""
+) -> tuple[list[pb.RobotState], StateColumns, dict[str, int]]:
+    """`clean_states`, and the columns of the states kept (their truth read once: true q, base pose and
+    EE pose of each, or the measured fields where a state has no truth)."""
     skipped: dict[str, int] = {}
 
     def skip(reason: str, n: int = 1) -> None:
@@ -146,9 +191,47 @@ def _clean_states_and_truth(
             skip("q_length", n_short)
         whole = [s for s, ok in zip(whole, finite.tolist(), strict=True) if ok]
         truth = truth[finite]
-    # the run's tick length: what most states say (a stray state can not change it)
     ticks = [s.tick for s in whole]
     sim_ns = [s.header.sim_time_ns for s in whole]
+    out = _in_tick_order(ticks, sim_ns, max_tick, skip)
+    if out is not None:
+        whole, truth = [whole[i] for i in out], truth[out]
+        ticks, sim_ns = [ticks[i] for i in out], [sim_ns[i] for i in out]
+    columns = StateColumns(
+        np.array(ticks, dtype=np.uint64),
+        np.array(sim_ns, dtype=np.int64),
+        truth,
+        np.array([s.contacts for s in whole], dtype=np.int64),
+        np.array([s.arm_holding for s in whole], dtype=bool),
+        np.array([s.base_holding for s in whole], dtype=bool),
+        np.array([s.task_time_ns for s in whole], dtype=np.int64),
+        whole[0].fidelity if whole else "",
+    )
+    return whole, columns, skipped
+
+
+def _clean_columns(columns: StateColumns, max_tick: int | None = None) -> tuple[StateColumns, dict[str, int]]:
+    """`clean_states` of states recorded as columns (every one has its joints: no `q_length`)."""
+    skipped: dict[str, int] = {}
+
+    def skip(reason: str, n: int = 1) -> None:
+        if n:
+            skipped[reason] = skipped.get(reason, 0) + n
+
+    finite = np.isfinite(columns.truth).all(axis=1)
+    if not finite.all():
+        skip("non_finite", int(np.count_nonzero(~finite)))
+        columns = columns.rows(np.flatnonzero(finite))
+    out = _in_tick_order(columns.tick.tolist(), columns.sim_time_ns.tolist(), max_tick, skip)
+    return (columns if out is None else columns.rows(out)), skipped
+
+
+def _in_tick_order(
+    ticks: list[int], sim_ns: list[int], max_tick: int | None, skip: Callable[[str], None]
+) -> list[int] | None:
+    """The states (their `ticks` and `sim_ns` [ns]) kept, as indices in tick order, the others given to
+    `skip` with their reason (`clean_states`' last three); None: all of them, in order already."""
+    # the run's tick length: what most states say (a stray state can not change it)
     lengths = Counter(t_ns // tick for t_ns, tick in zip(sim_ns, ticks, strict=True) if tick > 0)
     dt_ns = lengths.most_common(1)[0][0] if lengths else None
     kept: list[int] = []
@@ -166,9 +249,7 @@ def _clean_states_and_truth(
             skip("duplicate_tick")
         else:
             out.append(i)
-    if out == list(range(len(whole))):
-        return whole, truth, skipped  # in order already, nothing left out: no copies
-    return [whole[i] for i in out], truth[out], skipped
+    return None if out == list(range(len(ticks))) else out
 
 
 def no_figures(scenario: str, planner: str, seed: int, reason: str, skipped: dict[str, int]) -> RunFigures:
@@ -228,6 +309,18 @@ def task_times_s(states: list[pb.RobotState], torques: list[pb.ArmTorque] | Torq
     the states' own `task_time_ns` (the sim's echo of the newest torque's: an arm down to the run's end
     paused the task); before the first: sim time. Torques without the field (recordings from before it)
     count as none."""
+    ticks = [int(s.tick) for s in states]
+    sim_ns = [int(s.header.sim_time_ns) for s in states]
+    return _task_times_s(ticks, sim_ns, [int(s.task_time_ns) for s in states], torques)
+
+
+def _task_times_s(
+    ticks: list[int],
+    sim_ns: list[int],
+    echo_ns: list[int] | np.ndarray,
+    torques: list[pb.ArmTorque] | TorqueTimes | None,
+) -> np.ndarray:
+    """`task_times_s` of states given as columns: their ticks, sim times [ns] and `task_time_ns` echoes."""
     by_tick: dict[int, int] = {}
     if isinstance(torques, TorqueTimes):
         pairs = zip(torques.for_tick, torques.task_time_ns, strict=True)
@@ -237,13 +330,12 @@ def task_times_s(states: list[pb.RobotState], torques: list[pb.ArmTorque] | Torq
         tick, task_ns = int(tick), int(task_ns)
         if (task_ns > 0 or tick == 0) and tick not in by_tick:
             by_tick[tick] = task_ns
-    known = [by_tick.get(int(s.tick)) for s in states]
+    known = [by_tick.get(tick) for tick in ticks]
     if None not in known and min(known, default=0) >= 0:  # a torque for every state: k · 1e-9, as below
-        return np.array(known, dtype=np.int64).reshape(len(states)) * 1e-9
-    sim_ns = [int(s.header.sim_time_ns) for s in states]
-    out = np.empty(len(states))
+        return np.array(known, dtype=np.int64).reshape(len(ticks)) * 1e-9
+    out = np.empty(len(ticks))
     next_known: int | None = None  # the task time of the next state that has a torque
-    for i in range(len(states) - 1, -1, -1):  # backwards: each missing stretch's cap
+    for i in range(len(ticks) - 1, -1, -1):  # backwards: each missing stretch's cap
         if known[i] is not None:
             next_known = known[i]
         elif next_known is not None:
@@ -255,23 +347,28 @@ def task_times_s(states: list[pb.RobotState], torques: list[pb.ArmTorque] | Torq
             out[i] = k * 1e-9
             continue
         run_on = sim_ns[i] if last is None else last[1] + (sim_ns[i] - last[0])
-        if k is None and last is not None and states[i].task_time_ns > 0:
+        if k is None and last is not None and echo_ns[i] > 0:
             # after the last torque (the arm down to the run's end): the task stands where the sim says,
             # the newest torque's task time it echoes (what a restarted arm would go on from)
-            run_on = min(run_on, int(states[i].task_time_ns))
+            run_on = min(run_on, int(echo_ns[i]))
         out[i] = (run_on if k is None else min(run_on, -1 - k)) * 1e-9
     return out
 
 
 def _paused_ticks(states: list[pb.RobotState], torques: list[pb.ArmTorque] | TorqueTimes | None) -> int:
     """How many of the states the arm answered with its task paused (ArmTorque.task_paused)."""
+    return _paused_among([int(s.tick) for s in states], torques)
+
+
+def _paused_among(ticks: list[int], torques: list[pb.ArmTorque] | TorqueTimes | None) -> int:
+    """`_paused_ticks` of the states of `ticks`."""
     if isinstance(torques, TorqueTimes):
         if torques.task_paused is None:
             return 0
         paused = {int(t) for t, p in zip(torques.for_tick, torques.task_paused, strict=True) if p}
     else:
         paused = {int(m.for_tick) for m in torques or [] if m.task_paused}
-    return sum(int(s.tick) in paused for s in states)
+    return sum(tick in paused for tick in ticks) if paused else 0
 
 
 def _episodes(flags: np.ndarray) -> int:
@@ -463,17 +560,29 @@ def irm_score_ratio(
     `grid` is an irm_model.grid.GridBackend (the exact map: the reference, whatever planned the run).
     Samples where no base pose of the slice reaches the EE are left out.
     """
-    samples: list[tuple[pb.RobotState, np.ndarray]] = []  # (state, desired EE pose)
+    sim_ns = [s.header.sim_time_ns for s in states]
+    return _irm_ratio(grid, scenario, sim_ns, lambda i: true_base_pose(states[i]), t_from_s)
+
+
+def _irm_ratio(
+    grid: object,
+    scenario: Scenario,
+    sim_ns: list[int],
+    true_base_of: Callable[[int], tuple[float, float, float]],
+    t_from_s: float = 0.0,
+) -> tuple[float, float, int]:
+    """`irm_score_ratio` of states given as their sim times [ns] and the true base pose of state i."""
+    samples: list[tuple[int, np.ndarray]] = []  # (state, desired EE pose)
     next_t_s = t_from_s
-    for m in states:
-        t_s = m.header.sim_time_ns * 1e-9
+    for i, t_ns in enumerate(sim_ns):
+        t_s = t_ns * 1e-9
         if t_s + 1e-9 < next_t_s:
             continue
         next_t_s = t_s + IRM_RATIO_EVERY_S
-        samples.append((m, scenario.trajectory.sample_world_T(t_s)))
+        samples.append((i, scenario.trajectory.sample_world_T(t_s)))
     bests = _best_of_slices(grid, [T for _, T in samples])
-    reached = [(m, T, best) for (m, T), best in zip(samples, bests, strict=True) if best > 0.0]
-    scores = _scores_at(grid, [T for _, T, _ in reached], [true_base_pose(m) for m, _, _ in reached])
+    reached = [(i, T, best) for (i, T), best in zip(samples, bests, strict=True) if best > 0.0]
+    scores = _scores_at(grid, [T for _, T, _ in reached], [true_base_of(i) for i, _, _ in reached])
     ratios = [score / best for score, (_, _, best) in zip(scores, reached, strict=True)]
     if not ratios:
         raise ValueError(f"no state at t >= {t_from_s:.2f} s with a reachable EE pose: no IRM ratio")
@@ -548,7 +657,7 @@ def _ee_errors(scenario: Scenario, t_task_s: np.ndarray, ee: np.ndarray) -> tupl
 def compute_figures(
     scenario: Scenario,
     robot: Robot,
-    states: list[pb.RobotState],
+    states: list[pb.RobotState] | StateColumns,
     plans: list[pb.MpcPlan] | None = None,
     *,
     planner: str,
@@ -559,7 +668,8 @@ def compute_figures(
     skipped: dict[str, int] | None = None,
     torques: list[pb.ArmTorque] | TorqueTimes | None = None,
 ) -> tuple[RunFigures, TimeSeries]:
-    """Figures and decimated time series of a run from its recorded states (and MPC plans); with
+    """Figures and decimated time series of a run from its recorded states (RobotState messages, or the
+    columns of them an in-process run records: the same figures) and MPC plans; with
         `irm_grid` (a GridBackend) also the IRM ratio over the whole run (`irm_score_ratio`). With the arm's
     `torques`, the EE error is against the reference at the task's time (`task_times_s`).
 
@@ -574,17 +684,30 @@ def compute_figures(
             skipped_samples[reason] = skipped_samples.get(reason, 0) + n
 
     max_tick = None if expected_ticks is None else expected_ticks  # ticks 0..N of an N-tick run
-    states, truth, dropped = _clean_states_and_truth(list(states), robot.n_joints, max_tick)
+    nj = robot.n_joints
+    messages: list[pb.RobotState] | None = None
+    if isinstance(states, StateColumns):
+        if states.truth.shape[1] != nj + 10:
+            raise ValueError(
+                f"the state columns' truth has {states.truth.shape[1]} values a state, the {robot.name} "
+                f"needs {nj} joints + 10 (base and EE pose)"
+            )
+        columns, dropped = _clean_columns(states, max_tick)
+    else:
+        messages, columns, dropped = _clean_messages(list(states), nj, max_tick)
     for reason, n in dropped.items():
         skip(f"state_{reason}", n)
     kin = ArmKinematics(robot)
-    nj = robot.n_joints
+    truth = columns.truth
     svs = _singular_values(kin, np.ascontiguousarray(truth[:, :nj]))  # (states, joints), as it was built
     keep = [i for i, sv in enumerate(svs) if sv is not None]
-    skip("state_no_svd", len(states) - len(keep))
-    if len(keep) < len(states):
-        states, truth = [states[i] for i in keep], truth[keep]
-    if not states:
+    skip("state_no_svd", len(columns) - len(keep))
+    if len(keep) < len(columns):
+        columns = columns.rows(keep)
+        truth = columns.truth
+        if messages and keep:  # the fidelity of the first state kept
+            columns = replace(columns, fidelity=messages[keep[0]].fidelity)
+    if not len(columns):
         return no_figures(
             scenario.name,
             planner,
@@ -597,11 +720,12 @@ def compute_figures(
     good_plans = [p for p in plans or [] if math.isfinite(p.solve_ms)]
     skip("plan_non_finite", len(plans or []) - len(good_plans))
     plans = good_plans
-    n = len(states)
-    t_s = np.array([s.header.sim_time_ns for s in states], dtype=np.int64) * 1e-9
+    n = len(columns)
+    ticks, sim_ns = columns.tick.tolist(), columns.sim_time_ns.tolist()
+    t_s = columns.sim_time_ns * 1e-9  # int64 [ns]
     # the reference each state is measured against: the trajectory at the task's time (paused while a
     # service the task needs was down); without torques (or pauses) that is the sim time
-    t_task_s = task_times_s(states, torques) if torques else t_s
+    t_task_s = _task_times_s(ticks, sim_ns, columns.task_time_ns, torques) if torques else t_s
     pos_err, rot_err = _ee_errors(scenario, t_task_s, truth[:, nj + 3 :])
     lower, upper = robot.q_lower, robot.q_upper
     margin = NEAR_LIMIT_FRACTION * (upper - lower)
@@ -610,7 +734,7 @@ def compute_figures(
     sigma_min = SV[:, -1].copy()
     near = np.any((Q - lower < margin) | (upper - Q < margin), axis=1)
     base_xy = truth[:, nj : nj + 2]  # (n, 2)
-    contacts = np.array([s.contacts > 0 for s in states])
+    contacts = columns.contacts > 0
     solve_stats = median_p99([p.solve_ms for p in plans or []])
     fallbacks: dict[str, int] = {}
     backends: dict[str, int] = {}
@@ -640,20 +764,22 @@ def compute_figures(
         base_path_m=float(np.sum(np.linalg.norm(np.diff(base_xy, axis=0), axis=1))),
         collisions=collisions,
         contact_ticks=int(contacts.sum()),
-        arm_hold_ticks=int(sum(s.arm_holding for s in states)),
-        base_hold_ticks=int(sum(s.base_holding for s in states)),
+        arm_hold_ticks=int(np.count_nonzero(columns.arm_holding)),
+        base_hold_ticks=int(np.count_nonzero(columns.base_holding)),
         solve_ms_median=solve_stats.get("median", 0.0),
         solve_ms_p99=solve_stats.get("p99", 0.0),
         plan_fallbacks=fallbacks,
         irm_backends=backends,
         success=bool(completed and collisions == 0 and ee_rms < SUCCESS_EE_RMS_M),
         skipped_samples=skipped_samples,
-        fidelity=states[0].fidelity or "ideal",
-        task_paused_ticks=_paused_ticks(states, torques),
+        fidelity=columns.fidelity or "ideal",
+        task_paused_ticks=_paused_among(ticks, torques),
     )
     if irm_grid is not None:
         try:
-            figures.irm_ratio_mean, figures.irm_ratio_min, _ = irm_score_ratio(irm_grid, scenario, states)
+            figures.irm_ratio_mean, figures.irm_ratio_min, _ = _irm_ratio(
+                irm_grid, scenario, sim_ns, lambda i: tuple(truth[i, nj : nj + 3].tolist())
+            )
         except ValueError:  # no reachable EE pose in the run: no ratio (None), the rest stands
             pass
     k = slice(None, None, max(1, series_every))
