@@ -13,9 +13,10 @@ from the same settings the runner hands the services, fed as each shell feeds it
   step waits for, and gets exactly that answer (every service is alive and answers every tick, so no
   deadline ever passes: the clock is fed time 0);
 * arm: `services.arm.core.ArmController` (warmed up as the service warms it), fed the state through the
-  same conversion (`state_to_msg`, `measurement_from_msg`), at the task time of its `TaskClock` (no
-  service ever goes down here, so task time is sim time), with the joint plans' posture target and the
-  EE horizon of every MPC tick computed as services/arm/service.py computes them;
+  same conversion (`state_to_msg`, `measurement_from_msg`; without messages `measurement_from_sim`, the
+  same measurement to the bit), at the task time of its `TaskClock` (no service ever goes down here, so
+  task time is sim time), with the joint plans' posture target and the EE horizon of every MPC tick
+  computed as services/arm/service.py computes them;
 * irm-* planners: `services.mpc.core.MpcCore` built by the service's own `build_core` (with the fallback
   grid of `--fallback-map`), `begin` / `finish` around the IRM query as services/mpc/service.py does it,
   through the same messages (`build_query`, `answer_query` of the IRM core, `guide_from_answer`);
@@ -25,7 +26,11 @@ from the same settings the runner hands the services, fed as each shell feeds it
   (their tick and task time, as `metrics.TorqueTimes` columns: no message per tick).
 
 The conversions through protobuf are exact (every field on the way is a double or an integer; the one
-float32 field, the IRM map's cells, feeds no planner), and they are kept where a service has them.
+float32 field, the IRM map's cells, feeds no planner), and they are kept where a service has them. A run
+that keeps no messages (`keep_messages=False`: a sweep's worker needs figures only) skips those that only
+copy: the arm reads its measurement from the SimState, a RobotState is built for the planner's ticks
+alone, and the figures read the states' fields from `metrics.StateColumns` recorded tick by tick; the
+same numbers, so the same figures to the bit (tests/services/test_inproc_columns.py holds them equal).
 """
 
 from __future__ import annotations
@@ -45,15 +50,17 @@ from irm_model.learned import DEFAULT_WEIGHTS_PATH, LearnedBackend
 from schemas import irmpc_pb2 as pb
 from services.arm.core import (
     ArmController,
+    ArmMeasurement,
     HorizonSampler,
     PostureBook,
     TaskClock,
     joint_plan_from_msg,
     measurement_from_msg,
+    measurement_from_sim,
 )
 from services.arm.service import ArmSettings, warm_up
 from services.errors import ServicesError
-from services.experiments.metrics import RunFigures, TimeSeries, TorqueTimes, compute_figures
+from services.experiments.metrics import RunFigures, StateColumns, TimeSeries, TorqueTimes, compute_figures
 from services.experiments.runner import (
     PLANNERS,
     SCENARIOS,
@@ -78,7 +85,7 @@ from services.planning.irm_guide import BackendIrm, IrmGuide
 from services.settings import load_robot_setting
 from services.sim.clock import LockstepClock, Step
 from services.sim.core import SimServiceConfig, build_world, state_to_msg
-from sim.physics import SimCore, base_command
+from sim.physics import SimCore, SimState, base_command
 from sim.scenario import Scenario, load_scenario
 
 # what the runner hands the services (services/experiments/runner.py, service_commands)
@@ -120,19 +127,27 @@ class _Arm:
     def add_plan(self, msg: pb.JointPlan) -> None:
         self.postures.add(joint_plan_from_msg(msg, self.controller.n_joints))
 
-    def step(self, msg: pb.RobotState) -> tuple[list[float], int, Horizon | None]:
-        """The torque (a list, as ArmTorque carries it) for a state, its task time [ns], and the EE horizon
-        on MPC ticks."""
-        meas = measurement_from_msg(msg, self.controller.n_joints)
-        if msg.task_time_ns > 0:  # as the service (a restarted arm); no effect after the first tick
-            self.clock.start_at(meas.tick, meas.sim_time_ns, int(msg.task_time_ns))
+    def step(self, msg: pb.RobotState) -> tuple[np.ndarray, int, Horizon | None]:
+        """The torque (n,) [N·m] for a state message, its task time [ns], and the EE horizon on MPC
+        ticks."""
+        return self._step(measurement_from_msg(msg, self.controller.n_joints), int(msg.task_time_ns))
+
+    def step_sim(self, state: SimState, echo_task_ns: int) -> tuple[np.ndarray, int, Horizon | None]:
+        """`step` of the message `state_to_msg` would make of `state` (its `task_time_ns`: `echo_task_ns`),
+        read from the state itself (`measurement_from_sim`: the same measurement to the bit)."""
+        return self._step(measurement_from_sim(state), echo_task_ns)
+
+    def _step(self, meas: ArmMeasurement, echo_task_ns: int) -> tuple[np.ndarray, int, Horizon | None]:
+        if echo_task_ns > 0:  # as the service (a restarted arm); no effect after the first tick
+            self.clock.start_at(meas.tick, meas.sim_time_ns, echo_task_ns)
         task_ns, paused = self.clock.at_tick(meas.tick, meas.sim_time_ns)
         q_posture = self.postures.target(meas.sim_time_ns, meas.tick)
         cmd = self.controller.step(meas, task_ns * 1e-9, q_posture, hold=paused)
         horizon = None
         if meas.tick % self.mpc_period_ticks == 0:
             horizon = horizon_from_msg(self.horizons.message(meas.sim_time_ns, task_ns, paused))
-        return cmd.tau.tolist(), task_ns, horizon
+        # a fresh array each step (the sim copies what it takes): the values an ArmTorque would carry
+        return cmd.tau, task_ns, horizon
 
 
 # ------------------------------------------------------------------------------------------ the planners
@@ -330,6 +345,41 @@ def _irm_core(s: IrmSettings) -> IrmServiceCore:
 # ------------------------------------------------------------------------------------------ the run
 
 
+class _StateLog:
+    """What the figures read of each state (`metrics.StateColumns`), recorded tick by tick in place of
+    the RobotState `state_to_msg` would make: the same values (the message copies doubles and integers
+    exactly), copied out at the tick (no later change to the state's arrays reaches them)."""
+
+    def __init__(self, n_states: int, n_joints: int, fidelity: str) -> None:
+        self._truth = np.empty((n_states, n_joints + 10))  # as StateColumns.truth
+        self._rows: list[tuple[int, int, int, bool, bool, int]] = []
+        self._fidelity = fidelity
+
+    def add(self, state: SimState, task_time_ns: int) -> None:
+        """The state, with the task time the sim echoes with it [ns]."""
+        row = self._truth[len(self._rows)]
+        np.concatenate((state.q, state.base_pose, state.ee_pos_m, state.ee_quat_wxyz), out=row)
+        fields = (state.tick, state.sim_time_ns, state.contacts, state.arm_holding, state.base_holding)
+        self._rows.append((*fields, task_time_ns))
+
+    def columns(self) -> StateColumns:
+        """The states recorded so far."""
+        n = len(self._rows)
+        tick, sim_ns, contacts, arm_holding, base_holding, task_ns = (
+            zip(*self._rows, strict=True) if n else [()] * 6
+        )
+        return StateColumns(
+            np.array(tick, dtype=np.uint64),
+            np.array(sim_ns, dtype=np.int64),
+            self._truth[:n],
+            np.array(contacts, dtype=np.int64),
+            np.array(arm_holding, dtype=bool),
+            np.array(base_holding, dtype=bool),
+            np.array(task_ns, dtype=np.int64),
+            self._fidelity,
+        )
+
+
 def run_inproc(
     scenario: str,
     planner: str,
@@ -366,9 +416,11 @@ def run_inproc(
     period = cfg.mpc_period_ticks
     fidelity = sim.profile.name
     timing = sim.arm_link is not None  # the timing component's links are on
-    torques: dict[int, list[float]] = {}  # computed from the state of tick k, until the sim takes them
+    torques: dict[int, np.ndarray] = {}  # computed from the state of tick k, until the sim takes them
     cmds: dict[int, tuple[float, float]] = {}
     states: list[pb.RobotState] = []
+    # without messages, what the figures read of each state (ticks 0..n_ticks)
+    log = None if keep_messages else _StateLog(n_ticks + 1, sim.robot.n_joints, fidelity)
     plans: list[pb.MpcPlan] = []
     book = HorizonBook()
     qpos: dict[int, np.ndarray] = {}
@@ -379,22 +431,29 @@ def run_inproc(
     task_time_ns = 0
     state = sim.state
     while True:
-        msg = state_to_msg(state, pb.RobotState(), fidelity)
-        msg.task_time_ns = task_time_ns  # the sim echoes the newest torque's task time
-        states.append(msg)
         tick = state.tick
+        planner_tick = tick % period == 0
+        msg = None
+        if keep_messages or planner_tick:  # the planners read a message (built before any service runs)
+            msg = state_to_msg(state, pb.RobotState(), fidelity)
+            msg.task_time_ns = task_time_ns  # the sim echoes the newest torque's task time
         if tick in snapshot_ticks:
             qpos[tick] = sim.data.qpos.copy()
         # the services answer this state (the last one too: its plan is in the recording), the arm first:
         # its EE horizon is what the planner waits for
-        torques[tick], task_ns, horizon = arm.step(msg)
+        if keep_messages:
+            states.append(msg)
+            torques[tick], task_ns, horizon = arm.step(msg)
+        else:
+            log.add(state, task_time_ns)
+            torques[tick], task_ns, horizon = arm.step_sim(state, task_time_ns)
         task_ns_of[tick] = task_ns
         torque_ticks.append(tick)
         torque_task_ns.append(task_ns)
         if horizon is not None:
             book.add(horizon)
-        if tick % period == 0:
-            cmds[tick], plan_msg, joint = base.tick(msg, book.for_stamp(int(msg.header.sim_time_ns)))
+        if planner_tick:
+            cmds[tick], plan_msg, joint = base.tick(msg, book.for_stamp(state.sim_time_ns))
             plans.append(plan_msg)
             if joint is not None:
                 arm.add_plan(joint)
@@ -421,7 +480,7 @@ def run_inproc(
     figures, series = compute_figures(
         sc,
         sim.robot,
-        states,
+        states if keep_messages else log.columns(),
         plans,
         planner=planner,
         seed=settings.seed,
