@@ -69,8 +69,8 @@ def run(args: argparse.Namespace) -> dict:
     settings = _settings(args, robot)
     torch.set_num_threads(1)
     load0 = os.getloadavg()[0]
-    # warm-up: the IRM files read, first calls compiled
-    run_inproc(args.scenario, args.planner, replace(settings, duration_s=0.1))
+    # warm-up: the IRM files read, first calls compiled (on the path the run takes)
+    run_inproc(args.scenario, args.planner, replace(settings, duration_s=0.1), keep_messages=False)
     t0, c0 = time.perf_counter(), time.process_time()
     res = run_inproc(args.scenario, args.planner, settings, keep_messages=False)
     wall_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
