@@ -5,8 +5,12 @@ compute_figures cleans columns as it cleans messages."""
 
 from __future__ import annotations
 
+import json
 import math
+import subprocess
+import sys
 from dataclasses import asdict
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,14 +21,13 @@ from irm_model.network import IrmNet, NetConfig
 from schemas import irmpc_pb2 as pb
 from services.arm.core import measurement_from_msg, measurement_from_sim
 from services.experiments import inproc, metrics
-from services.experiments.inproc import run_inproc
-from services.experiments.runner import RunSettings
 from services.sim.core import SimServiceConfig, build_world, state_to_msg
 from sim.robot import load_robot
 from sim.scenario import load_scenario
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 ROBOT = load_robot()
+ROOT = Path(__file__).resolve().parents[2]
 # the bitcheck's six runs (scenario, planner, fidelity, seed): both base kinds of planner, both backends
 RUNS = [
     ("linear", "irm-grid", "realistic", 0),
@@ -182,20 +185,42 @@ def test_columns_that_do_not_fit_are_refused():
         metrics.compute_figures(load_scenario("linear", ROBOT), ROBOT, short, planner="p", seed=0)
 
 
+# One run in a fresh process: a run's last bits may depend on what ran before it in the process (seen
+# after other tests' runs, whatever the mode), so each mode's run starts from the same history.
+_RUN_ONE = """
+import json, sys, torch
+from dataclasses import asdict
+from services.experiments.inproc import run_inproc
+from services.experiments.runner import RunSettings
+torch.set_num_threads(1)
+scenario, planner, fidelity, seed, grid, weights, duration_s, keep = json.loads(sys.argv[1])
+settings = RunSettings(seed=seed, duration_s=duration_s, fidelity=fidelity, irm_map=grid, irm_weights=weights)
+res = run_inproc(scenario, planner, settings, keep_messages=keep)
+figures = asdict(res.figures)
+for wall_clock in ("solve_ms_median", "solve_ms_p99"):  # the QP's solve time is not the run's
+    del figures[wall_clock]
+print(json.dumps({"figures": figures, "series": asdict(res.series), "states": len(res.states),
+                  "sim_time_s": res.sim_time_s, "clock": res.clock_counters}))
+"""
+
+
+def _run_in_a_fresh_process(keep_messages: bool, *args: object) -> dict:
+    argv = json.dumps([*args, keep_messages])
+    out = subprocess.run(
+        [sys.executable, "-c", _RUN_ONE, argv], capture_output=True, text=True, check=True, cwd=ROOT
+    )
+    return json.loads(out.stdout.splitlines()[-1])  # JSON floats are repr's: to the bit
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize(("scenario", "planner", "fidelity", "seed"), RUNS)
 def test_a_run_without_messages_has_the_figures_of_one_with_them(
     scenario, planner, fidelity, seed, small_map_path, weights_path
 ):
-    settings = RunSettings(
-        seed=seed, duration_s=DURATION_S, fidelity=fidelity, irm_map=small_map_path, irm_weights=weights_path
-    )
-    with_msgs = run_inproc(scenario, planner, settings, keep_messages=True)
-    without = run_inproc(scenario, planner, settings, keep_messages=False)
-    assert len(with_msgs.states) == int(DURATION_S * 1000) + 1 and without.states == without.plans == []
-    a, b = asdict(with_msgs.figures), asdict(without.figures)
-    for wall_clock in ("solve_ms_median", "solve_ms_p99"):  # the QP's solve time is not the run's
-        del a[wall_clock], b[wall_clock]
-    assert repr(a) == repr(b)  # to the bit (repr tells -0.0 from 0.0)
-    assert with_msgs.series == without.series
-    assert with_msgs.sim_time_s == without.sim_time_s and with_msgs.clock_counters == without.clock_counters
+    args = (scenario, planner, fidelity, seed, str(small_map_path), str(weights_path), DURATION_S)
+    with_msgs = _run_in_a_fresh_process(True, *args)
+    without = _run_in_a_fresh_process(False, *args)
+    assert with_msgs["states"] == int(DURATION_S * 1000) + 1 and without["states"] == 0
+    assert with_msgs["figures"]["ticks"] == with_msgs["states"]
+    del with_msgs["states"], without["states"]
+    assert json.dumps(with_msgs) == json.dumps(without)  # as text: -0.0 is not 0.0, NaN is NaN
