@@ -35,6 +35,7 @@ same numbers, so the same figures to the bit (tests/services/test_inproc_columns
 
 from __future__ import annotations
 
+import gc
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -429,6 +430,10 @@ def run_inproc(
     torque_ticks: list[int] = []
     torque_task_ns: list[int] = []
     task_time_ns = 0
+    if not gc.get_freeze_count():
+        # the process's first run: what is alive now (torch, numba, MuJoCo, the maps: ~300k objects) lives
+        # as long as the process, and each full collection during a run re-scanned it (0.12 s of CPU)
+        gc.freeze()
     state = sim.state
     while True:
         tick = state.tick
