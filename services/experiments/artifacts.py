@@ -3,7 +3,8 @@
 `ensure_irm_artifacts()` returns (map path, weights path). A cached file is reused only when it loads for
 this robot model (its hash) and format; otherwise it is rebuilt with fixed seeds, showing progress. The
 sizes are the demo's: a map of DEMO_SAMPLES samples at the default resolutions (about a minute on 2 cores)
-and a network trained on it within DEMO_TRAIN_BUDGET_S. `irmpc irm build` / `irmpc irm train` make the
+and a network trained on it by epochs, without a wall-time budget (DEMO_TRAIN_BUDGET_S = 0: a budget
+that binds makes the weights depend on the machine's speed and load). `irmpc irm build` / `irmpc irm train` make the
 full-size ones (artifacts/irm/grid.npz, learned.safetensors): `choose_irm_artifacts` takes those when they
 load for this robot (`irmpc run`, `compare`), the demo ones otherwise, and says which it took.
 """
@@ -26,7 +27,7 @@ BUILT_MAP = ARTIFACTS / "grid.npz"  # irm_model.grid.DEFAULT_MAP_PATH: what `irm
 BUILT_WEIGHTS = ARTIFACTS / "learned.safetensors"  # irm_model.learned.DEFAULT_WEIGHTS_PATH (`irm train`)
 DEMO_SAMPLES = 20_000_000
 DEMO_SEED = 0
-DEMO_TRAIN_BUDGET_S = 240.0
+DEMO_TRAIN_BUDGET_S = 0.0  # none: the same weights wherever the demo trains them (train.py's epochs)
 
 
 def _map_ok(path: Path, robot_hash: str) -> bool:
@@ -41,15 +42,19 @@ def _map_ok(path: Path, robot_hash: str) -> bool:
     return meta.get("robot_hash") == robot_hash
 
 
-def _weights_ok(path: Path, robot_hash: str) -> bool:
+def _weights_ok(path: Path, robot_hash: str, demo: bool = False) -> bool:
     from irm_model.learned import read_info
 
     if not path.is_file():
         return False
     try:
-        return read_info(path).robot_hash == robot_hash
+        info = read_info(path)
     except (IrmError, OSError, ValueError, KeyError):
         return False
+    if info.robot_hash != robot_hash:
+        return False
+    # demo weights trained under a wall-time budget (the demo's before) are not the demo's: trained again
+    return not demo or info.train_config.get("train", {}).get("time_budget_s") == DEMO_TRAIN_BUDGET_S
 
 
 def build_map(path: Path, samples: int = DEMO_SAMPLES, seed: int = DEMO_SEED) -> Path:
@@ -82,7 +87,9 @@ def train_weights(map_path: Path, path: Path, budget_s: float = DEMO_TRAIN_BUDGE
     robot = load_robot()
     t0 = time.perf_counter()
     print(
-        f"training the learned IRM on {map_path.name} (budget {budget_s:.0f} s) -> {path}",
+        f"training the learned IRM on {map_path.name} ("
+        + (f"budget {budget_s:.0f} s" if budget_s > 0 else "by epochs, no time budget")
+        + f") -> {path}",
         file=sys.stderr,
         flush=True,
     )
@@ -179,7 +186,7 @@ def ensure_irm_artifacts(need_weights: bool = True) -> tuple[Path, Path | None]:
         build_map(DEMO_MAP)
     weights = None
     if need_weights:
-        if not _weights_ok(DEMO_WEIGHTS, robot_hash):
+        if not _weights_ok(DEMO_WEIGHTS, robot_hash, demo=True):
             train_weights(DEMO_MAP, DEMO_WEIGHTS)
         weights = DEMO_WEIGHTS
     return DEMO_MAP, weights
