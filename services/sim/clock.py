@@ -38,7 +38,12 @@ another leave, while one still works on the run. Only live services are waited f
   takes, so a killed arm changes what the run does by the restart only, never by how long it took. It is
   waited for up to `start_timeout_s` from when it went (then `LockstepStall`), and when its token is back
   the states it owes an answer to are to be sent again (`take_resend`): the restarted process never saw
-  them.
+  them;
+* a service that answered once, went and came back (not of `wait_while_down`: the MPC over a cut link) is
+  not waited for until its next answer, whatever tick that is for: its token may come back before its
+  subscriptions' routes do (a client's reconnect through a router), so the states since are lost to it
+  and an answer to them would never come. Its answers are used when they fall on their ticks, as a dead
+  service's; once one came, it is waited for as before.
 
 `RealtimeClock` (paced, never waits for an input): tick slot k ends at start + k * timestep_s, start being
 when the first state was published. At the end of its slot a tick takes the newest torque and base command
@@ -162,6 +167,8 @@ class LockstepClock:
         self.wait_while_down = frozenset(wait_while_down)
         self._seen: set[str] = set()  # services whose token was up once
         self._resend: tuple[int, int] | None = None  # (first, last) ticks whose states are to go out again
+        self._answered: set[str] = set()  # services that sent an answer once
+        self._rejoined: set[str] = set()  # answered once, went, came back, and not answered since
 
     # ------------------------------------------------------------ what the clock knows
 
@@ -196,6 +203,8 @@ class LockstepClock:
                 self._alive.add(service)
                 self._seen.add(service)
                 self._joined_after[service] = self._published  # it may have missed the states up to it
+                if service in self._answered and service not in self.wait_while_down:
+                    self._rejoined.add(service)  # its routes may lag its token: not awaited until it answers
                 for inp in self._inputs:
                     if inp.want is not None and inp.service == service and service in self.wait_while_down:
                         # waited for while down: back, it answers from the awaited state on, sent again
@@ -301,8 +310,8 @@ class LockstepClock:
             return
         pending = inp.pending
         down_waited = self._waits_down(inp.service)  # as if alive: what it sent before it went counts
-        if (
-            not down_waited and inp.service not in self._alive
+        if not down_waited and (
+            inp.service not in self._alive or inp.service in self._rejoined
         ):  # not waited for: its newest answer, if it is this tick's
             if pending:
                 newest = max(pending)
@@ -328,7 +337,11 @@ class LockstepClock:
 
     def _await_early(self, inp: _Input, want: int, now: float) -> None:
         """Wait for `want`'s answer before this step, for the next one: once in, it waits in pending."""
-        if inp.service not in self._alive or any(t >= want for t in inp.pending):
+        if (
+            inp.service not in self._alive
+            or inp.service in self._rejoined
+            or any(t >= want for t in inp.pending)
+        ):
             return  # not waited for, or here (or passed over) already: the next step's _await decides
         if self._joined_after.get(inp.service, -1) >= want:
             # (re)joined after the state of `want` was out: it may never have seen it, and it sees the
@@ -347,6 +360,9 @@ class LockstepClock:
         inp.deadline = now + inp.timeout_s
 
     def _arrived(self, inp: _Input, for_tick: int, value: object) -> None:
+        self._answered.add(inp.service)
+        self._rejoined.discard(inp.service)  # it hears the states again: waited for from the next one on
+        self._joined.discard(inp.service)  # and past its first (slow) answer: the tick's deadline
         want = inp.want
         if want is not None and inp.early and for_tick >= want:
             inp.want, inp.early = None, False  # the next step takes (or passes over) it

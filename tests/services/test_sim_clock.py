@@ -422,10 +422,71 @@ def test_a_planner_that_came_back_after_an_mpc_tick_is_not_awaited_early_for_it(
     assert c.on_torque(9, "tau9", 0.0) == Step(9, "tau9", None, ())
     c.on_stepped(9)
     c.on_published(10, 0.0)
-    assert c.awaited("base_cmd") == 5  # awaited where it is used, as before the early wait
+    assert c.awaited("base_cmd") is None  # it answered before it went: not awaited until it answers again
     c.on_base_cmd(10, (0.2, 0.0), 0.0)  # it answers the state it saw: tick 5's is not coming
-    assert c.on_torque(10, "tau10", 0.0) == Step(10, "tau10", None, ("base_cmd_skipped",))
-    assert c.counters == counts(base_cmd_skipped=1)
+    assert c.on_torque(10, "tau10", 0.0) == Step(10, "tau10", None, ())
+    assert c.counters == counts()
+    for k in range(11, 15):  # answering again: the state of tick 15 waits for the command of tick 10 ...
+        c.on_stepped(k - 1)
+        c.on_published(k, 0.0)
+        c.on_torque(k, f"tau{k}", 0.0)
+    c.on_stepped(14)
+    c.on_published(15, 0.0)
+    assert c.on_torque(15, "tau15", 0.0) == Step(15, "tau15", (0.2, 0.0), ())  # ... which came already
+    c.on_stepped(15)
+    c.on_published(19, 0.0)
+    assert c.awaited("base_cmd") == 15  # and the next one is awaited early, as before it went
+
+
+def test_a_planner_whose_token_comes_back_before_its_routes_is_not_waited_for_until_it_answers():
+    """A planner's link cut and given back (a client reconnecting through a router): its token may reach
+    the sim before its subscriptions' routes do, so it never sees the states published in between, the
+    state of an MPC tick among them. Were its answer awaited, the run would stall on a live planner
+    (LockstepStall, seen on a three-host run); it is not awaited until its next answer, of any tick."""
+    c = running(lockstep(base_cmds=True, mpc_period_ticks=5, base_cmd_delay_periods=1), "arm", "mpc")
+    play_with_early_command(c, 5, command_at=4)  # it answered the state of tick 0
+    c.on_published(5, 0.0)
+    c.on_peer("mpc", False, 0.0)  # cut: gone before it answers tick 5
+    assert c.on_torque(5, "tau5", 0.0) == Step(5, "tau5", (0.1, 0.0), ())
+    c.on_stepped(5)
+    c.on_published(6, 0.0)
+    c.on_torque(6, "tau6", 0.0)
+    c.on_stepped(6)
+    c.on_published(7, 0.0)
+    c.on_peer("mpc", True, 1.0)  # its token is back at tick 7: the states of 8 to 10 never reach it
+    for k in range(7, 14):
+        if k > 7:
+            c.on_published(k, 0.0)
+        assert c.awaited("base_cmd") is None, k  # tick 10's command, awaited early at 14, is not coming
+        assert c.on_torque(k, f"tau{k}", 0.0) == Step(k, f"tau{k}", None, ()), k
+        c.on_stepped(k)
+    c.on_published(14, 0.0)
+    assert c.awaited("base_cmd") is None  # not early either: it has not answered since it came back
+    c.on_base_cmd(10, (0.3, 0.0), 0.0)  # the answer comes (the routes are up): in time for tick 15
+    assert c.on_torque(14, "tau14", 0.0) == Step(14, "tau14", None, ())
+    c.on_stepped(14)
+    assert c.on_published(15, 0.0) == Wait(TICK_S)  # the torque only: the command is in
+    assert c.on_torque(15, "tau15", 0.0) == Step(15, "tau15", (0.3, 0.0), ())
+    c.on_stepped(15)
+    c.on_published(19, 0.0)
+    assert c.awaited("base_cmd") == 15  # waited for again, early, with the tick's deadline
+    assert c.on_torque(19, "tau19", 0.0) == Wait(TICK_S)
+    with pytest.raises(LockstepStall, match="mpc is alive but sent no base_cmd for tick 15"):
+        c.on_time(TICK_S)
+    assert c.counters == counts()
+
+
+def test_a_planner_that_flaps_before_its_first_answer_is_still_waited_for_it():
+    """Only a service that answered before is not waited for when back: a token that flaps at start-up
+    (before the run's first answer) keeps the start's wait, so a lockstep run's start never depends on it."""
+    c = running(lockstep(base_cmds=True, mpc_period_ticks=5, base_cmd_delay_periods=0), "arm")
+    c.on_peer("mpc", True, 0.0)
+    c.on_peer("mpc", False, 0.0)
+    c.on_peer("mpc", True, 0.5)
+    c.on_published(0, 1.0)
+    assert c.awaited("base_cmd") == 0
+    assert c.on_torque(0, "tau0", 1.0) == Wait(1.0 + START_S)  # its first answer: the start's bound
+    assert c.on_base_cmd(0, (0.1, 0.0), 2.0) == Step(0, "tau0", (0.1, 0.0), ())
 
 
 # ------------------------------------------------------------ lockstep: an arm that goes down is waited for
