@@ -90,7 +90,7 @@ from sim.physics import SimCore, SimState, base_command
 from sim.scenario import Scenario, load_scenario
 
 # what the runner hands the services (services/experiments/runner.py, service_commands)
-IRM_LATENCY_BUDGET_MS = 1000.0  # irm --latency-budget-ms
+IRM_LATENCY_BUDGET_MS = 0.0  # irm --latency-budget-ms: none in lockstep (the runner's)
 KEEP_PLANS = 8  # the arm keeps this many joint plans (services/arm/service.py)
 
 

@@ -206,8 +206,9 @@ def service_commands(
     map_args = ["--map", str(settings.irm_map)] if settings.irm_map else []
     if planner.startswith("irm-"):
         backend = planner.removeprefix("irm-")
-        # a generous latency budget: a wall-clock fallback would make lockstep runs differ under load
-        irm = [*svc, "irm", *peer, *robot, "--backend", backend, *map_args, "--latency-budget-ms", "1000"]
+        # no latency budget in lockstep: a wall-clock fallback would make its runs differ under load
+        budget_ms = "0" if settings.clock == "lockstep" else "1000"
+        irm = [*svc, "irm", *peer, *robot, "--backend", backend, *map_args, "--latency-budget-ms", budget_ms]
         if settings.irm_weights:
             irm += ["--weights", str(settings.irm_weights)]
         cmds["irm"] = irm

@@ -14,7 +14,8 @@ answer (`fallback_reason`) and in its status, when the learned weights
 
 * are missing, corrupt or for another robot model (at start or at a switch: `learned_error`),
 * give non-finite values or raise (that query is answered again by the grid),
-* miss the latency budget `latency_budget_ms` on `latency_strikes` answers in a row.
+* miss the latency budget `latency_budget_ms` on `latency_strikes` answers in a row (0: no budget, for
+  lockstep runs: how long an answer took on this machine must never change what the run does).
 
 A switch takes effect at the next answer (queries are served one at a time; the backend to switch to is
 loaded first, so answers never stop). Bad queries (NaN, shapes, another robot) get an error result with
@@ -81,7 +82,8 @@ class QueryLimits:
 
 @dataclass(frozen=True)
 class CoreConfig:
-    latency_budget_ms: float = 100.0  # one 10 Hz MPC period: a slower learned answer is a strike against it
+    # one 10 Hz MPC period: a slower learned answer is a strike against it; 0: no budget (lockstep)
+    latency_budget_ms: float = 100.0
     latency_strikes: int = 3  # strikes in a row before falling back to the grid
     centroid: CentroidSpec = field(default_factory=CentroidSpec)
     map: MapSpec = field(default_factory=MapSpec)
@@ -318,7 +320,7 @@ class IrmServiceCore:
                 reason = self._reason
             name = FALLBACK
             result, problem = self._evaluate(self._grid, name, *args)
-        elif name == "learned" and not problem:
+        elif name == "learned" and not problem and self.config.latency_budget_ms > 0:
             with self._lock:
                 budget = self.config.latency_budget_ms
                 if elapsed_ms > budget:

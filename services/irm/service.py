@@ -69,7 +69,8 @@ class IrmSettings:
     )
     device: str = setting("cpu", "torch device of the learned backend: cpu, cuda, cuda:1")
     latency_budget_ms: float = setting(
-        CoreConfig.latency_budget_ms, "answer time budget of the learned backend [ms]"
+        CoreConfig.latency_budget_ms,
+        "answer time budget of the learned backend [ms]; 0: none (lockstep runs)",
     )
     latency_strikes: int = setting(
         CoreConfig.latency_strikes, "budget misses in a row before the grid takes over"
@@ -154,8 +155,11 @@ def main(args: argparse.Namespace) -> int:
     settings = settings_from_args(IrmSettings, args)
     if settings.torch_threads > 0:
         torch.set_num_threads(settings.torch_threads)
-    if settings.latency_strikes < 1 or not settings.latency_budget_ms > 0:
-        raise ServicesError("--latency-strikes must be >= 1 and --latency-budget-ms > 0")
+    if settings.latency_strikes < 1 or not settings.latency_budget_ms >= 0:
+        raise ServicesError(
+            f"--latency-strikes must be >= 1 (got {settings.latency_strikes}) and --latency-budget-ms >= 0 "
+            f"(got {settings.latency_budget_ms:g}; 0: no budget)"
+        )
     robot = load_robot_setting(settings.robot)
     # the defaults are the Panda's files: another robot's are its own (irm_model names them per robot)
     map_path = default_map_path(robot) if settings.map_path == DEFAULT_MAP_PATH else settings.map_path

@@ -67,7 +67,7 @@ args = [
 args = ["--scenario", "linear", "--mpc-period-ticks", "50"]
 
 [services.irm]
-args = ["--backend", "grid", "--map", "{map}", "--latency-budget-ms", "1000"]
+args = ["--backend", "grid", "--map", "{map}", "--latency-budget-ms", "0"]
 
 [services.mpc]
 args = [

@@ -84,6 +84,12 @@ def test_every_planner_gets_the_same_sim_limits_and_arm():
         arm = [a for a in c["arm"] if a != "--nullspace" and a != "posture"]
         assert arm == cmds["irm-grid"]["arm"]  # one controller for all, posture mode aside
     assert cmds["irm-learned"]["irm"][cmds["irm-learned"]["irm"].index("--backend") + 1] == "learned"
+    irm = cmds["irm-learned"]["irm"]
+    assert irm[irm.index("--latency-budget-ms") + 1] == "0"  # lockstep: no wall-clock fallback
+    realtime = service_commands(
+        "linear", "irm-learned", RunSettings(clock="realtime"), "tcp/127.0.0.1:1", Path("r.mcap")
+    )["irm"]
+    assert float(realtime[realtime.index("--latency-budget-ms") + 1]) > 0
 
 
 def _compare(out: Path, map_path: Path) -> subprocess.CompletedProcess:

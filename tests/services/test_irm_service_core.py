@@ -179,6 +179,23 @@ def test_missing_the_latency_budget_in_a_row_falls_back(grid, net):
     assert core.counters()["latency_misses"] == 5
 
 
+def test_a_budget_of_0_never_falls_back_however_slow_the_answers(grid, net):
+    """Lockstep runs pass --latency-budget-ms 0: the learned backend answers whatever the machine's load."""
+    clock = FakeClock()
+    slow = Slow(learned_loader(net)(), clock, 10.0)  # 10 s per answer
+    core = IrmServiceCore(
+        grid,
+        lambda: slow,
+        "learned",
+        robot_hash=ROBOT.model_hash,
+        config=CoreConfig(latency_budget_ms=0.0, latency_strikes=1),
+        clock=clock,
+    )
+    T, b = horizon()
+    assert [core.answer(T, b, 0.3).backend for _ in range(4)] == ["learned"] * 4
+    assert core.counters()["latency_misses"] == 0 and not core.fallback_reason
+
+
 def test_switch_changes_the_next_answer(grid, net):
     core = core_with(grid, learned_loader(net))
     T, b = horizon()
