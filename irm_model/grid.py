@@ -26,6 +26,7 @@ import time
 import warnings
 from pathlib import Path
 
+import numba
 import numpy as np
 import torch
 
@@ -73,8 +74,28 @@ def gradient_stencil(step: np.ndarray) -> np.ndarray:
 
 def gradient_from_stencil(s: np.ndarray, step: np.ndarray) -> np.ndarray:
     """The gradient (..., 3) from the scores (..., 49) at `gradient_stencil(step)`'s offsets."""
-    d = np.asarray(s)[..., 1:].reshape(*np.shape(s)[:-1], len(_GRAD_CORNERS), 6)
-    return ((d[..., :3] - d[..., 3:]) / (2 * np.asarray(step, dtype=np.float64))).mean(axis=-2)
+    s = np.asarray(s)
+    h = np.asarray(step, dtype=np.float64)
+    if s.ndim == 2 and s.shape[1] == 1 + 6 * len(_GRAD_CORNERS) and s.dtype == np.float64 and h.shape == (3,):
+        return _gradient_kernel(s, h)  # the MPC's (K, 49) each tick: compiled
+    d = s[..., 1:].reshape(*np.shape(s)[:-1], len(_GRAD_CORNERS), 6)
+    return ((d[..., :3] - d[..., 3:]) / (2 * h)).mean(axis=-2)
+
+
+@numba.njit(cache=True)
+def _gradient_kernel(s, h):  # noqa: ANN001, ANN202 - numba: the types of the call
+    """`gradient_from_stencil` of scores (K, 49), operation for operation: each corner's central
+    difference over 2h, then numpy's mean over the 8 corners (summed in order from the first, over 8)."""
+    K = s.shape[0]
+    out = np.empty((K, 3))
+    for k in range(K):
+        for a in range(3):
+            two_h = 2 * h[a]
+            acc = (s[k, 1 + a] - s[k, 4 + a]) / two_h
+            for c in range(1, 8):
+                acc += (s[k, 1 + 6 * c + a] - s[k, 4 + 6 * c + a]) / two_h
+            out[k, a] = acc / 8
+    return out
 
 
 class UnreachableWarning(UserWarning):

@@ -23,6 +23,7 @@ the reason and no values. Thread-safe: the Zenoh shell calls `answer` and `switc
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 import warnings
@@ -30,6 +31,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from irm_model.backend import BaseGrid, IrmBackend, check_pairs
@@ -379,6 +381,17 @@ class IrmServiceCore:
     ) -> tuple[np.ndarray, np.ndarray]:
         T = np.asarray(T_world_ee, dtype=np.float64)
         b = np.asarray(base_xy_yaw, dtype=np.float64)
+        if (
+            T.ndim == 3
+            and T.shape[1:] == (4, 4)
+            and b.shape == (len(T), 3)
+            and len(b)
+            and math.isfinite(sigma_m)
+            and sigma_m > 0
+        ):  # every MPC query: the checks below in one pass over the poses, their errors by the checks
+            far = _finite_far(T, b)  # the largest |position| coordinate; NaN when a value is not finite
+            if far <= self.config.limits.max_abs_position_m and orthonormality_error(T) <= 1e-3:
+                return T, b
         if T.ndim != 3 or b.ndim != 2 or len(T) != len(b):
             raise IrmError(
                 f"want T_world_ee (K, 4, 4) and base_xy_yaw (K, 3) of one length, got {T.shape} and {b.shape}"
@@ -466,6 +479,23 @@ class IrmServiceCore:
         return MapSlice(
             grid.x0_m - 0.5 * m.resolution_m, grid.y0_m - 0.5 * m.resolution_m, m.resolution_m, scores
         )
+
+
+@numba.njit(cache=True)
+def _finite_far(T, b):  # noqa: ANN001, ANN202 - numba: the types of the call
+    """max(|T[:, :3, 3]|, |b[:, :2]|) of poses (K, 4, 4) and bases (K, 3) whose values are all finite
+    (IrmServiceCore._check's), else NaN."""
+    far = 0.0
+    for k in range(T.shape[0]):
+        for i in range(4):
+            for j in range(4):
+                if not math.isfinite(T[k, i, j]):
+                    return math.nan
+        for i in range(3):
+            if not math.isfinite(b[k, i]):
+                return math.nan
+        far = max(far, abs(T[k, 0, 3]), abs(T[k, 1, 3]), abs(T[k, 2, 3]), abs(b[k, 0]), abs(b[k, 1]))
+    return far
 
 
 def _of_another_robot(map_path: str | Path | None, robot: Robot) -> bool:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numba
@@ -19,10 +20,10 @@ class QueryError(ValueError):
 
 def poses_to_matrices(poses: list[pb.Pose]) -> np.ndarray:
     """T (K, 4, 4) of Pose messages; quaternions are normalized (a zero one gives NaN rows)."""
-    K = len(poses)
-    p = np.array([(q.x, q.y, q.z) for q in poses], dtype=np.float64).reshape(K, 3)
-    q = np.array([(q.qw, q.qx, q.qy, q.qz) for q in poses], dtype=np.float64).reshape(K, 4)
-    return _matrices_kernel(p, q)
+    # one pass over the messages: (position, quaternion wxyz) per pose
+    rows = np.array([(q.x, q.y, q.z, q.qw, q.qx, q.qy, q.qz) for q in poses], dtype=np.float64)
+    rows = rows.reshape(len(poses), 7)
+    return _matrices_kernel(rows[:, :3], rows[:, 3:])
 
 
 @numba.njit(cache=True)
@@ -53,11 +54,9 @@ def query_arrays(query: pb.IrmQuery) -> tuple[np.ndarray, np.ndarray]:
             f"query has {K} EE poses but {len(query.base_x)}/{len(query.base_y)}/{len(query.base_yaw)} "
             "base x/y/yaw values; all must have one per horizon step"
         )
-    T = poses_to_matrices(list(query.T_world_ee))
-    b = np.stack(
-        (np.asarray(query.base_x, float), np.asarray(query.base_y, float), np.asarray(query.base_yaw, float)),
-        axis=1,
-    ).reshape(K, 3)
+    T = poses_to_matrices(query.T_world_ee)
+    xyz = itertools.chain(query.base_x, query.base_y, query.base_yaw)
+    b = np.fromiter(xyz, np.float64, 3 * K).reshape(3, K).T.copy()  # (K, 3), C order
     return T, b
 
 

@@ -14,6 +14,7 @@ mean stays on the local mode when the score has several in yaw (left or right of
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numba
@@ -45,6 +46,18 @@ class IrmGuide:
 
     def problem(self, n_rows: int) -> str | None:
         """Why this guide cannot be used for a horizon of `n_rows` steps, or None when it can."""
+        if (
+            self.hess is None
+            and self.dt_ns > 0
+            and all(
+                type(a) is np.ndarray and a.dtype == np.float64
+                for a in (self.base_xy_yaw, self.score, self.grad, self.centroid)
+            )
+            and self.score.shape == (n_rows,)
+            and self.base_xy_yaw.shape == self.grad.shape == self.centroid.shape == (n_rows, 3)
+            and _values_ok(self.base_xy_yaw, self.score, self.grad, self.centroid)
+        ):  # every tick's answer: the checks below in one pass
+            return None
         arrays = {"base_xy_yaw": (3,), "score": (), "grad": (3,), "centroid": (3,)}
         for name, tail in arrays.items():
             a = np.asarray(getattr(self, name))
@@ -64,7 +77,10 @@ class IrmGuide:
 
     def at_time(self, stamp_ns: int, n_rows: int) -> IrmGuide:
         """This guide resampled to steps stamp_ns + k·dt_ns (k < n_rows), holding the nearest step (a
-        shifted previous answer); values are as evaluated, at the poses they were evaluated at."""
+        shifted previous answer); values are as evaluated, at the poses they were evaluated at. At its
+        own stamp and length it is the guide itself (its arrays shared, as no caller writes them)."""
+        if stamp_ns == self.stamp_ns and n_rows == self.n_steps:
+            return self
         k = np.rint((stamp_ns - self.stamp_ns) / self.dt_ns + np.arange(n_rows)).astype(int)
         k = np.clip(k, 0, self.n_steps - 1)
         return replace(
@@ -122,6 +138,9 @@ class BackendIrm:
         # the yaw offsets' sin and cos as the centroid's numpy code took them (a strided (1, L) view)
         self._sin_dyaw = np.sin(self._offsets[None, :, 2])[0].copy()
         self._cos_dyaw = np.cos(self._offsets[None, :, 2])[0].copy()
+        self._off_x = self._offsets[:, 0].copy()
+        self._off_y = self._offsets[:, 1].copy()
+        self._stencil: tuple[bytes, np.ndarray, np.ndarray] | None = None  # (grad_step, its stencil, lattice)
 
     @staticmethod
     def from_config(backend: IrmBackend, cfg: object) -> BackendIrm:
@@ -172,10 +191,15 @@ class BackendIrm:
         # (K, 5): Σw, Σw·x, Σw·y, Σw·sin Δyaw, Σw·cos Δyaw, compiled (the numpy code's 20 passes over
         # (K, L) temporaries cost ~10x the arithmetic), summed as its sum(axis=1) sums
         sums = _centroid_sums(
-            s, b, self._offsets[:, 0].copy(), self._offsets[:, 1].copy(), self._prior, self._sin_dyaw,
-            self._cos_dyaw, float(self.good_fraction),
+            s, b, self._off_x, self._off_y, self._prior, self._sin_dyaw, self._cos_dyaw, float(self.good_fraction),
         )  # fmt: skip
         wsum = sums[:, 0]
+        if len(wsum) and wsum.min() > 0:  # every step has a good pose (the usual case): fewer passes
+            out = np.empty((len(b), 3))
+            out[:, 0] = sums[:, 1] / wsum
+            out[:, 1] = sums[:, 2] / wsum
+            out[:, 2] = b[:, 2] + np.arctan2(sums[:, 3], sums[:, 4])
+            return out
         safe = np.where(wsum > 0, wsum, 1.0)
         out = b.copy()
         ok = wsum > 0
@@ -215,9 +239,13 @@ class BackendIrm:
         if not hasattr(self.backend, "score_grouped") or step is None:
             s, g = self.backend.score_and_grad(T, b)
             return np.asarray(s, np.float64), np.asarray(g, np.float64), self.centroid(T, b)
-        stencil = gradient_stencil(step)  # (M, 3): the grid's own gradient stencil
+        key = np.asarray(step, dtype=np.float64).tobytes()
+        cached = self._stencil  # one read: the irm service's threads may replace it meanwhile
+        if cached is None or cached[0] != key:
+            stencil = gradient_stencil(step)  # (M, 3): the grid's own gradient stencil
+            cached = self._stencil = (key, stencil, np.concatenate((stencil, self._offsets)))
+        _, stencil, lattice = cached
         M = len(stencil)
-        lattice = np.concatenate((stencil, self._offsets))
         if hasattr(self.backend, "score_offsets"):  # the same poses, the lattice's yaws shared (the grid)
             s = self.backend.score_offsets(T, b, lattice)
         else:
@@ -240,6 +268,19 @@ class BackendIrm:
             backend=self.backend.name,
             robot_hash=self.backend.robot_hash,
         )
+
+
+@numba.njit(cache=True)
+def _values_ok(base_xy_yaw, score, grad, centroid):  # noqa: ANN001, ANN202 - numba: the types of the call
+    """`IrmGuide.problem`'s value checks: every value finite and the scores within [0, 1] (±1e-9)."""
+    for k in range(score.shape[0]):
+        if not (score[k] >= -1e-9 and score[k] <= 1 + 1e-9):  # NaN fails too
+            return False
+        for i in range(3):
+            finite = math.isfinite(base_xy_yaw[k, i]) and math.isfinite(grad[k, i])
+            if not (finite and math.isfinite(centroid[k, i])):
+                return False
+    return True
 
 
 @numba.njit(cache=True)

@@ -210,3 +210,22 @@ def test_grouped_scores_equal_pairwise_scores(small_backend):
     assert grouped.max() > 0  # the test poses are in reach: the comparison is not between zeros
     with pytest.raises(IrmError, match=r"\(K, L, 3\)"):
         small_backend.score_grouped(T, bases[:, :, :2])
+
+
+@pytest.mark.parametrize("K", [0, 1, 21, 500])
+def test_gradient_kernel_is_the_numpy_stencil_difference_bit_for_bit(K):
+    from irm_model.grid import gradient_from_stencil
+
+    rng = np.random.default_rng(K)
+    s = rng.random((K, 49))
+    s[::3, 5:20] = 0.0  # equal neighbours: zero differences
+    s[1::4] = np.round(s[1::4] * 4) / 4
+    step = np.array([0.05, 0.05, 0.5 * math.pi / 8])
+    d = s[:, 1:].reshape(K, 8, 6)
+    want = ((d[..., :3] - d[..., 3:]) / (2 * step)).mean(axis=-2)
+    got = gradient_from_stencil(s, step)
+    np.testing.assert_array_equal(got, want)
+    assert not np.any(np.signbit(got) != np.signbit(want))
+    wide = np.concatenate((s, rng.random((K, 7))), axis=1)[:, :49]  # a strided view, as the MPC passes
+    np.testing.assert_array_equal(gradient_from_stencil(wide, step), want)
+    np.testing.assert_array_equal(gradient_from_stencil(s[None], step)[0], want)  # (..., 49): numpy's

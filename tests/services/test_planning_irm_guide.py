@@ -149,3 +149,63 @@ def test_centroid_kernel_is_the_numpy_centroid_bit_for_bit(n_xy, n_yaw):
         want = guide._centroid_from_scores_numpy(s, b)
         np.testing.assert_array_equal(got, want)
         np.testing.assert_array_equal(got[3], b[3])
+
+
+class _Arr(np.ndarray):
+    """An ndarray by another type: IrmGuide.problem takes its checks one by one for it."""
+
+
+def _problem_general(guide, n_rows):
+    """IrmGuide.problem's checks one by one (its fast path must agree with them)."""
+    fields = ("base_xy_yaw", "score", "grad", "centroid")
+    return dataclasses.replace(
+        guide, **{f: np.asarray(getattr(guide, f)).view(_Arr) for f in fields}
+    ).problem(n_rows)
+
+
+@pytest.mark.parametrize(
+    "change",
+    [
+        {},
+        {"score": np.full(4, 1.0 + 1e-10)},
+        {"score": np.array([0.5, -1e-8, 0.5, 0.5])},
+        {"score": np.array([0.5, np.nan, 0.5, 0.5])},
+        {"score": np.array([0.5, 1.5, 0.5, 0.5])},
+        {"grad": np.array([[0.0, np.inf, 0.0]] * 4)},
+        {"centroid": np.array([[0.0, 0.0, np.nan]] * 4)},
+        {"base_xy_yaw": np.array([[-np.inf, 0.0, 0.0]] * 4)},
+        {"grad": np.zeros((4, 2))},
+        {"score": np.zeros(3)},
+        {"score": np.zeros(4, dtype=np.float32)},
+        {"dt_ns": 0},
+        {"hess": np.zeros((4, 3, 3))},
+        {"hess": np.full((4, 3, 3), np.nan)},
+    ],
+)
+def test_guide_problem_fast_path_agrees_with_the_checks(change):
+    rng = np.random.default_rng(0)
+    g = IrmGuide(
+        rng.normal(size=(4, 3)), rng.uniform(0, 1, 4), rng.normal(size=(4, 3)), rng.normal(size=(4, 3)), 7, 10
+    )
+    g = dataclasses.replace(g, **change)
+    for n in (4, 3):
+        assert g.problem(n) == _problem_general(g, n), (change, n)
+    if not change:
+        assert g.problem(4) is None
+
+
+def test_guide_at_its_own_stamp_is_itself_and_shifted_is_resampled():
+    rng = np.random.default_rng(1)
+    g = IrmGuide(
+        rng.normal(size=(4, 3)),
+        rng.uniform(0, 1, 4),
+        rng.normal(size=(4, 3)),
+        rng.normal(size=(4, 3)),
+        70,
+        10,
+    )
+    assert g.at_time(70, 4) is g
+    s = g.at_time(80, 4)  # one step on: the last held
+    np.testing.assert_array_equal(s.score, g.score[[1, 2, 3, 3]])
+    assert s.stamp_ns == 80
+    np.testing.assert_array_equal(g.at_time(70, 5).score, g.score[[0, 1, 2, 3, 3]])
