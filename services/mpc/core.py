@@ -55,6 +55,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from services.mpc.config import MpcConfig
@@ -187,6 +188,59 @@ class _Tick:
     begin_s: float
 
 
+def irm_terms(
+    guide: IrmGuide, x_bar: np.ndarray, curv: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The IRM's part of a tick's linearization at x̄ (K, 3): the guide's score moved to x̄ (K,)
+    (`IrmGuide.recentred`), the reference x̂ (K, 3) (the centroids, their yaw unwrapped next to x̄'s), and
+    φ (K,), ∇φ (K, 3) of `MpcCore._phi_model` with curvature W (K, 3, 3). Compiled (`_irm_terms_kernel`):
+    their ~25 numpy calls on (K, 3) arrays cost ~20x the arithmetic."""
+    args = (x_bar, guide.base_xy_yaw, guide.score, guide.grad, guide.centroid, curv)
+    K = len(x_bar)
+    if not all(isinstance(a, np.ndarray) and a.dtype == np.float64 and a.flags.c_contiguous for a in args) or (
+        x_bar.shape, guide.base_xy_yaw.shape, guide.score.shape, guide.grad.shape, guide.centroid.shape, curv.shape
+    ) != ((K, 3), (K, 3), (K,), (K, 3), (K, 3), (K, 3, 3)):  # fmt: skip
+        score, _, _ = guide.recentred(x_bar)
+        x_ref = guide.centroid.copy()
+        x_ref[:, 2] = x_bar[:, 2] + dyn.wrap_angle(x_ref[:, 2] - x_bar[:, 2])
+        return (score, x_ref, *MpcCore._phi_model(guide, x_bar, curv))
+    return _irm_terms_kernel(*args)
+
+
+@numba.njit(cache=True)
+def _wrap(a):  # noqa: ANN001, ANN202 - numba: dynamics.wrap_angle of a float (Python's % is numpy's)
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
+@numba.njit(cache=True)
+def _irm_terms_kernel(x_bar, base, score, grad, centroid, curv):  # noqa: ANN001, ANN202 - numba
+    """`irm_terms`'s numpy code, operation for operation: its einsums over 3 sum as numpy's do on
+    contiguous (K, 3) rows, 0 + ((p0 + p2) + p1); np.clip keeps NaN and -0."""
+    K = x_bar.shape[0]
+    s_out, x_ref, phi, phi_grad = np.empty(K), np.empty((K, 3)), np.empty(K), np.empty((K, 3))
+    for k in range(K):
+        d0 = x_bar[k, 0] - base[k, 0]
+        d1 = x_bar[k, 1] - base[k, 1]
+        d2 = _wrap(x_bar[k, 2] - base[k, 2])
+        g0, g1, g2 = grad[k, 0], grad[k, 1], grad[k, 2]
+        e = 0.0 + ((g0 * d0 + g2 * d2) + g1 * d1)  # ∇s·d
+        s = score[k] + e
+        if s < 0.0:
+            s = 0.0
+        if s > 1.0:
+            s = 1.0
+        s_out[k] = s
+        x_ref[k, 0], x_ref[k, 1] = centroid[k, 0], centroid[k, 1]
+        x_ref[k, 2] = x_bar[k, 2] + _wrap(centroid[k, 2] - x_bar[k, 2])
+        w0 = 0.0 + ((curv[k, 0, 0] * d0 + curv[k, 0, 2] * d2) + curv[k, 0, 1] * d1)  # W d
+        w1 = 0.0 + ((curv[k, 1, 0] * d0 + curv[k, 1, 2] * d2) + curv[k, 1, 1] * d1)
+        w2 = 0.0 + ((curv[k, 2, 0] * d0 + curv[k, 2, 2] * d2) + curv[k, 2, 1] * d1)
+        q = 0.0 + ((d0 * w0 + d2 * w2) + d1 * w1)  # dᵀW d
+        phi[k] = ((1.0 - score[k]) - e) + 0.5 * q
+        phi_grad[k, 0], phi_grad[k, 1], phi_grad[k, 2] = w0 - g0, w1 - g1, w2 - g2
+    return s_out, x_ref, phi, phi_grad
+
+
 class MpcCore:
     """IRM-guided base MPC; see the module docstring. Pure and synchronous: drive it with `step()`."""
 
@@ -217,6 +271,9 @@ class MpcCore:
         self.dt_s = c.horizon.dt_s
         self.dt_ns = int(round(self.dt_s * 1e9))
         self.n_steps = N
+        self._steps = np.arange(N)  # step indices k = 0..N-1
+        self._step_ns = self.dt_ns * np.arange(N + 1, dtype=np.int64)  # k·dt [ns], k = 0..N
+        self._step_ns.setflags(write=False)
         v_max = lim.v_max_mps if lim.v_max_mps is not None else base.v_max_mps
         v_min = lim.v_min_mps if lim.v_min_mps is not None else -v_max
         w_max = lim.omega_max_radps if lim.omega_max_radps is not None else base.omega_max_radps
@@ -252,6 +309,9 @@ class MpcCore:
         )
         self._hold_weights = Weights(q, w.terminal_factor * q, self.weights.r, self.weights.s, 0.0, w.trust)
         self._curv = np.array([w.irm_curvature_xy, w.irm_curvature_xy, w.irm_curvature_yaw])
+        # W_k of a guide without a Hessian (every answer over the bus): the same each tick, shared read-only
+        self._curv_rows = psd_curvature(None, self._curv, N + 1)
+        self._curv_rows.setflags(write=False)
         self.estimate = c.estimate
         if obstacles is None:
             obstacles = ObstacleMap.from_records(c.obstacles.map)
@@ -285,7 +345,7 @@ class MpcCore:
     # ------------------------------------------------------------------------------------- helpers
 
     def _times(self, stamp_ns: int) -> np.ndarray:
-        return stamp_ns + self.dt_ns * np.arange(self.n_steps + 1, dtype=np.int64)
+        return stamp_ns + self._step_ns
 
     def _u_prev(self, state: BaseState) -> np.ndarray:
         u = (
@@ -300,8 +360,8 @@ class MpcCore:
         if self._plan is None:
             return np.tile(u_prev, (self.n_steps, 1)), self.n_steps
         offset = int(math.floor((stamp_ns - self._plan.stamp_ns) / self.dt_ns + 1e-6))
-        idx = np.clip(offset + np.arange(self.n_steps), 0, self.n_steps - 1)
-        return self._plan.inputs[idx].copy(), max(offset, 0)
+        idx = np.clip(offset + self._steps, 0, self.n_steps - 1)
+        return self._plan.inputs[idx], max(offset, 0)  # indexing by an array copies
 
     def nominal(self, state: BaseState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The linearization point for `state`: times (N+1,) [ns], ū (N, nu) and x̄ (N+1, 3). The service
@@ -592,13 +652,10 @@ class MpcCore:
 
         K = self.n_steps + 1
         if guide is not None:
-            score, _, hess = guide.recentred(x_bar)
-            x_ref = guide.centroid.copy()
-            x_ref[:, 2] = x_bar[:, 2] + dyn.wrap_angle(x_ref[:, 2] - x_bar[:, 2])
-            curv = psd_curvature(hess if guide.hess is not None else None, self._curv, K)
+            curv = self._curv_rows if guide.hess is None else psd_curvature(guide.hess, self._curv, K)
             # φ's quadratic model is centred where the IRM was asked (the guide's poses), whatever x̄ is:
             # centred at a crept x̄ (_creep) its curvature pulled a standing base along the creep
-            phi, phi_grad = self._phi_model(guide, x_bar, curv)
+            score, x_ref, phi, phi_grad = irm_terms(guide, x_bar, curv)
             weights, backend = self.weights, guide.backend
         else:
             score = None

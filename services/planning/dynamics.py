@@ -58,6 +58,8 @@ def jacobians(x: np.ndarray, u: np.ndarray, dt_s: float) -> tuple[np.ndarray, np
     u = np.asarray(u, dtype=np.float64)
     heading = x[..., 2] + 0.5 * dt_s * u[..., 1]
     c, s = np.cos(heading), np.sin(heading)
+    if x.ndim == 2 and x.shape == (len(u), NX) and u.shape[1:] == (NU,):  # a trajectory (N, 3): compiled
+        return _jacobians_kernel(u, c, s, float(dt_s))
     v = u[..., 0]
     batch = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
     A = np.zeros(batch + (3, 3))
@@ -73,9 +75,32 @@ def jacobians(x: np.ndarray, u: np.ndarray, dt_s: float) -> tuple[np.ndarray, np
     return A, B
 
 
+@numba.njit(cache=True)
+def _jacobians_kernel(u, c, s, dt_s):  # noqa: ANN001, ANN202 - numba: the types of the call
+    """`jacobians` of N steps from cos and sin of their headings (numpy's: its cos may round otherwise
+    than libm's), the products as its numpy expressions take them, left to right."""
+    n = u.shape[0]
+    A = np.zeros((n, 3, 3))
+    B = np.zeros((n, 3, 2))
+    for k in range(n):
+        v = u[k, 0]
+        A[k, 0, 0] = A[k, 1, 1] = A[k, 2, 2] = 1.0
+        A[k, 0, 2] = -dt_s * v * s[k]
+        A[k, 1, 2] = dt_s * v * c[k]
+        B[k, 0, 0] = dt_s * c[k]
+        B[k, 1, 0] = dt_s * s[k]
+        B[k, 0, 1] = -0.5 * dt_s * dt_s * v * s[k]
+        B[k, 1, 1] = 0.5 * dt_s * dt_s * v * c[k]
+        B[k, 2, 1] = dt_s
+    return A, B
+
+
 def rollout(x0: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:
     """States (N+1, 3) from x0 (3,) under inputs u (N, 2); row 0 is x0."""
     u = np.asarray(u, dtype=np.float64)
+    x0 = np.asarray(x0, dtype=np.float64)
+    if u.ndim == 2 and u.shape[1] == NU and x0.shape == (NX,):  # compiled: the same scalar maths
+        return _rollout_kernel(x0, u, float(dt_s))
     xs = np.empty((len(u) + 1, NX))
     x, y, yaw = (float(v) for v in np.asarray(x0, dtype=np.float64))
     xs[0] = x, y, yaw
@@ -85,6 +110,22 @@ def rollout(x0: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:
         y += dt_s * v * math.sin(heading)
         yaw += dt_s * w
         xs[k + 1] = x, y, yaw
+    return xs
+
+
+@numba.njit(cache=True)
+def _rollout_kernel(x0, u, dt_s):  # noqa: ANN001, ANN202 - numba: the types of the call
+    """`rollout`'s loop, operation for operation (libm's cos and sin, as math's)."""
+    xs = np.empty((u.shape[0] + 1, NX))
+    x, y, yaw = x0[0], x0[1], x0[2]
+    xs[0, 0], xs[0, 1], xs[0, 2] = x, y, yaw
+    for k in range(u.shape[0]):
+        v, w = u[k, 0], u[k, 1]
+        heading = yaw + 0.5 * dt_s * w
+        x += dt_s * v * math.cos(heading)
+        y += dt_s * v * math.sin(heading)
+        yaw += dt_s * w
+        xs[k + 1, 0], xs[k + 1, 1], xs[k + 1, 2] = x, y, yaw
     return xs
 
 

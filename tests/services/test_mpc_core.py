@@ -444,3 +444,42 @@ def test_orthonormality_error_is_the_numpy_maximum():
     T = np.tile(np.eye(4), (3, 1, 1))
     T[1, 0, 0] = np.nan
     assert np.isnan(orthonormality_error(T))
+
+
+def _irm_terms_numpy(guide, x_bar, curv):
+    """The numpy code `irm_terms`' kernel replaced: recentred score, x̂ and the φ model."""
+    score, _, _ = guide.recentred(x_bar)
+    x_ref = guide.centroid.copy()
+    x_ref[:, 2] = x_bar[:, 2] + dyn.wrap_angle(x_ref[:, 2] - x_bar[:, 2])
+    return (score, x_ref, *MpcCore._phi_model(guide, x_bar, curv))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_irm_terms_kernel_is_the_numpy_code_bit_for_bit(seed):
+    from services.mpc.core import irm_terms
+
+    rng = np.random.default_rng(seed)
+    K = (21, 1, 5, 21, 41, 300)[seed]
+    x_bar = rng.uniform([-5, -5, -9], [5, 5, 9], (K, 3))
+    base = x_bar + rng.normal(0, 0.05, (K, 3))
+    base[::4] = x_bar[::4]  # d = 0 (and -0 products below)
+    base[1::6, 2] += 2 * np.pi  # yaw wrapped
+    grad = rng.normal(0, 3, (K, 3))
+    grad[::3, 1] = -0.0
+    score = rng.uniform(-0.2, 1.2, K).clip(0, 1)
+    score[::5] = rng.choice([0.0, 1.0, 0.999], len(score[::5]))
+    centroid = base + rng.normal(0, 0.3, (K, 3))
+    centroid[::2, 2] += rng.choice([-4, 4], len(centroid[::2])) * np.pi
+    W = rng.normal(size=(K, 3, 3))
+    curv = np.einsum("kij,klj->kil", W, W)
+    curv[::3] = 0.0
+    guide = IrmGuide(base, score, grad, centroid, 0, 100_000_000)
+    got, want = irm_terms(guide, x_bar, curv), _irm_terms_numpy(guide, x_bar, curv)
+    for g, w in zip(got, want, strict=True):
+        assert g.shape == w.shape
+        np.testing.assert_array_equal(g, w)
+        assert not np.any(np.signbit(g) != np.signbit(w))
+    # other layouts take the numpy code
+    got = irm_terms(guide, np.asfortranarray(x_bar), curv)
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_array_equal(g, w)

@@ -185,3 +185,59 @@ def test_condensed_sensitivity_kernel_is_the_numpy_recursion_bit_for_bit(seed):
         np.testing.assert_array_equal(np.signbit(got), np.signbit(want))  # zeros of the same sign too
     with pytest.raises(PlanningError, match="A \\(N, 3, 3\\)"):
         dyn.condensed_sensitivity(np.zeros((3, 3)), np.zeros((3, 3, 2)))
+
+
+def _rollout_python(x0, u, dt_s):
+    """The unicycle rollout's scalar Python loop (what `rollout`'s kernel replaced)."""
+    import math
+
+    xs = np.empty((len(u) + 1, 3))
+    x, y, yaw = (float(v) for v in x0)
+    xs[0] = x, y, yaw
+    for k, (v, w) in enumerate(np.asarray(u, dtype=np.float64).tolist()):
+        heading = yaw + 0.5 * dt_s * w
+        x += dt_s * v * math.cos(heading)
+        y += dt_s * v * math.sin(heading)
+        yaw += dt_s * w
+        xs[k + 1] = x, y, yaw
+    return xs
+
+
+def _jacobians_numpy(x, u, dt_s):
+    """The unicycle Jacobians in numpy (what `jacobians`' kernel replaced for trajectories)."""
+    heading = x[..., 2] + 0.5 * dt_s * u[..., 1]
+    c, s = np.cos(heading), np.sin(heading)
+    v = u[..., 0]
+    A = np.zeros(x.shape[:-1] + (3, 3))
+    A[..., 0, 0] = A[..., 1, 1] = A[..., 2, 2] = 1.0
+    A[..., 0, 2] = -dt_s * v * s
+    A[..., 1, 2] = dt_s * v * c
+    B = np.zeros(x.shape[:-1] + (3, 2))
+    B[..., 0, 0] = dt_s * c
+    B[..., 1, 0] = dt_s * s
+    B[..., 0, 1] = -0.5 * dt_s * dt_s * v * s
+    B[..., 1, 1] = 0.5 * dt_s * dt_s * v * c
+    B[..., 2, 1] = dt_s
+    return A, B
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_rollout_and_jacobian_kernels_are_the_python_code_bit_for_bit(seed):
+    rng = np.random.default_rng(seed)
+    n = (0, 1, 20, 20, 57, 200)[seed]
+    x0 = rng.uniform([-30, -30, -40], [30, 30, 40])
+    u = rng.uniform([-1.5, -1.0], [1.5, 1.0], (n, 2))
+    u[::5, 1] = 0.0
+    u[::7, 0] = -0.0
+    dt = (0.1, 0.05, 0.1, 0.037, 0.1, 0.2)[seed]
+    np.testing.assert_array_equal(dyn.rollout(x0, u, dt), _rollout_python(x0, u, dt))
+    xs = dyn.rollout(x0, u, dt)[:-1]
+    for got, want in zip(dyn.jacobians(xs, u, dt), _jacobians_numpy(xs, u, dt), strict=True):
+        assert got.shape == want.shape
+        np.testing.assert_array_equal(got, want)
+        assert not np.any(np.signbit(got) != np.signbit(want))
+    # a list and a single step still take the numpy code, with the same values
+    np.testing.assert_array_equal(dyn.rollout(list(x0), u.tolist(), dt), _rollout_python(x0, u, dt))
+    if n:
+        for got, want in zip(dyn.jacobians(xs[0], u[0], dt), _jacobians_numpy(xs[0], u[0], dt), strict=True):
+            np.testing.assert_array_equal(got, want)
