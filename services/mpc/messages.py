@@ -4,13 +4,14 @@ the bus; the in-process runner (services/experiments/inproc.py) hands them to th
 
 from __future__ import annotations
 
+import itertools
 import math
 
+import numba
 import numpy as np
 
 from schemas import irmpc_pb2 as pb
 from services.mpc.core import BasePlan, BaseState, IrmRequest
-from services.planning.horizon import matrix_to_pose
 from services.planning.irm_guide import IrmGuide
 
 SOURCE = "mpc"  # the header.source of the MPC service's messages
@@ -18,6 +19,7 @@ SOURCE = "mpc"  # the header.source of the MPC service's messages
 
 def state_from_msg(msg: pb.RobotState) -> BaseState:
     """The base state of a RobotState, stamped with its sim time (its sideways speed: base_v_lateral)."""
+    cov = msg.base_pose_cov
     return BaseState(
         int(msg.header.sim_time_ns),
         float(msg.base_x),
@@ -26,7 +28,7 @@ def state_from_msg(msg: pb.RobotState) -> BaseState:
         float(msg.base_v),
         float(msg.base_omega),
         float(msg.base_v_lateral),
-        np.array(msg.base_pose_cov, dtype=np.float64).reshape(3, 3) if len(msg.base_pose_cov) == 9 else None,
+        np.fromiter(cov, np.float64, 9).reshape(3, 3) if len(cov) == 9 else None,
     )
 
 
@@ -46,13 +48,51 @@ def build_query(
     msg.header.seq = seq
     msg.header.sim_time_ns = int(stamp_ns)
     msg.header.source = SOURCE
-    for T in T_world_ee:
-        matrix_to_pose(T, msg.T_world_ee.add())
+    poses = msg.T_world_ee
+    for x, y, z, qw, qx, qy, qz in pose_rows(T_world_ee).tolist():
+        p = poses.add()
+        p.x, p.y, p.z, p.qw, p.qx, p.qy, p.qz = x, y, z, qw, qx, qy, qz
     msg.base_x.extend(base_xy_yaw[:, 0].tolist())
     msg.base_y.extend(base_xy_yaw[:, 1].tolist())
     msg.base_yaw.extend(base_xy_yaw[:, 2].tolist())
-    msg.sim_time_ns.extend(int(t) for t in times_ns)
+    msg.sim_time_ns.extend(np.asarray(times_ns, dtype=np.int64).tolist())
     return msg
+
+
+def pose_rows(T_world_ee: np.ndarray) -> np.ndarray:
+    """(K, 7) (x, y, z, qw, qx, qy, qz) of poses (K, 4, 4): the Pose fields services.planning.horizon.matrix_to_pose fills, value
+    for value (Shepperd's quaternion, w >= 0), compiled: per pose its Python maths cost ~1 us."""
+    T = np.ascontiguousarray(T_world_ee, dtype=np.float64)
+    if T.ndim != 3 or T.shape[1:] != (4, 4):
+        raise ValueError(f"pose_rows: want poses (K, 4, 4), got {T.shape}")
+    return _pose_rows_kernel(T)
+
+
+@numba.njit(cache=True)
+def _pose_rows_kernel(T):  # noqa: ANN001, ANN202 - numba: the types of the call
+    """sim.trajectory.shepperd_wxyz and matrix_to_pose's sign, operation for operation."""
+    out = np.empty((T.shape[0], 7))
+    for k in range(T.shape[0]):
+        r00, r01, r02 = T[k, 0, 0], T[k, 0, 1], T[k, 0, 2]
+        r10, r11, r12 = T[k, 1, 0], T[k, 1, 1], T[k, 1, 2]
+        r20, r21, r22 = T[k, 2, 0], T[k, 2, 1], T[k, 2, 2]
+        tr = r00 + r11 + r22
+        if tr > 0:
+            s = 2.0 * math.sqrt(tr + 1.0)
+            w, x, y, z = 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
+        elif r00 > r11 and r00 > r22:
+            s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
+            w, x, y, z = (r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s
+        elif r11 > r22:
+            s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
+            w, x, y, z = (r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s
+        else:
+            s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
+            w, x, y, z = (r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s
+        sign = -1.0 if w < 0 else 1.0
+        out[k, 0], out[k, 1], out[k, 2] = T[k, 0, 3], T[k, 1, 3], T[k, 2, 3]
+        out[k, 3], out[k, 4], out[k, 5], out[k, 6] = sign * w, sign * x, sign * y, sign * z
+    return out
 
 
 def guide_from_answer(
@@ -81,17 +121,20 @@ def guide_from_answer(
         return None, f"irm_refused:shape:{sorted(lens)}!={K}"
     guide = IrmGuide(
         base_xy_yaw=np.array(base_xy_yaw, dtype=np.float64),
-        score=np.array(answer.score, dtype=np.float64),
-        grad=np.stack((answer.grad_x, answer.grad_y, answer.grad_yaw), axis=1).astype(np.float64),
-        centroid=np.stack((answer.centroid_x, answer.centroid_y, answer.centroid_yaw), axis=1).astype(
-            np.float64
-        ),
+        score=np.fromiter(answer.score, np.float64, K),
+        grad=_columns(K, answer.grad_x, answer.grad_y, answer.grad_yaw),
+        centroid=_columns(K, answer.centroid_x, answer.centroid_y, answer.centroid_yaw),
         stamp_ns=int(stamp_ns),
         dt_ns=int(dt_ns),
         backend=answer.backend,
         robot_hash=answer.robot_hash,
     )
     return guide, ""
+
+
+def _columns(K: int, *fields: object) -> np.ndarray:
+    """(K, len(fields)) float64 of repeated double fields of K values each, one per column (C order)."""
+    return np.fromiter(itertools.chain(*fields), np.float64, K * len(fields)).reshape(len(fields), K).T.copy()
 
 
 def plan_to_msg(plan: BasePlan) -> pb.MpcPlan:
@@ -105,18 +148,23 @@ def plan_to_msg(plan: BasePlan) -> pb.MpcPlan:
         reason=plan.reason,
     )
     msg.header.sim_time_ns = int(plan.stamp_ns)
-    msg.x.extend(plan.states[:, 0].tolist())
-    msg.y.extend(plan.states[:, 1].tolist())
-    msg.yaw.extend(plan.states[:, 2].tolist())
-    twists = plan.input_twists  # (N, 3) (v, vy, ω)
-    msg.v.extend(twists[:, 0].tolist())
-    msg.omega.extend(twists[:, 2].tolist())
-    if plan.inputs.shape[1] == 3:  # an omni base's plan; a unicycle's has no vy
-        msg.vy.extend(twists[:, 1].tolist())
-    msg.sim_time_ns.extend(int(t) for t in plan.times_ns)
-    msg.ref_x.extend(plan.refs[:, 0].tolist())
-    msg.ref_y.extend(plan.refs[:, 1].tolist())
-    msg.ref_yaw.extend(plan.refs[:, 2].tolist())
+    x, y, yaw = np.asarray(plan.states, dtype=np.float64).T.tolist()
+    msg.x.extend(x)
+    msg.y.extend(y)
+    msg.yaw.extend(yaw)
+    inputs = np.asarray(plan.inputs, dtype=np.float64)
+    if inputs.shape[1] == 3:  # an omni base's plan, (vx, vy, ω); a unicycle's (v, ω) has no vy
+        v, vy, omega = inputs.T.tolist()
+        msg.vy.extend(vy)
+    else:
+        v, omega = inputs.T.tolist()
+    msg.v.extend(v)
+    msg.omega.extend(omega)
+    msg.sim_time_ns.extend(np.asarray(plan.times_ns, dtype=np.int64).tolist())
+    ref_x, ref_y, ref_yaw = np.asarray(plan.refs, dtype=np.float64).T.tolist()
+    msg.ref_x.extend(ref_x)
+    msg.ref_y.extend(ref_y)
+    msg.ref_yaw.extend(ref_yaw)
     for name, value in plan.cost_terms.items():
         if math.isfinite(value):
             msg.cost_terms[name] = float(value)

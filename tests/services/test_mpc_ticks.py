@@ -180,3 +180,41 @@ def test_the_query_and_guide_of_a_request_round_trip_through_the_messages(core_s
     np.testing.assert_array_equal(guide.centroid, g.centroid)
     np.testing.assert_array_equal(guide.base_xy_yaw, req.base_xy_yaw)
     core.finish(guide)
+
+
+def test_query_encoding_is_matrix_to_pose_and_the_answer_decoding_keeps_its_values():
+    from scipy.spatial.transform import Rotation
+
+    from services.mpc.messages import build_query, guide_from_answer
+    from services.planning.horizon import matrix_to_pose
+
+    rng = np.random.default_rng(3)
+    K = 40
+    T = np.tile(np.eye(4), (K, 1, 1))
+    T[:, :3, :3] = Rotation.random(K, random_state=4).as_matrix()
+    T[:4, :3, :3] = [np.eye(3), np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1])]
+    T[:, :3, 3] = rng.normal(size=(K, 3))
+    base = rng.normal(size=(K, 3))
+    times = 5 + 100 * np.arange(K, dtype=np.int64)
+    q = build_query(7, "h", 5, times, T, base, 0.3)
+    for k in range(K):
+        want = matrix_to_pose(T[k], pb.Pose())
+        got = q.T_world_ee[k]
+        for f in ("x", "y", "z", "qw", "qx", "qy", "qz"):
+            a, b = getattr(got, f), getattr(want, f)
+            assert a == b and np.signbit(a) == np.signbit(b), (k, f)
+    assert list(q.sim_time_ns) == times.tolist()
+    ans = pb.IrmAnswer(query_seq=7, backend="grid", robot_hash="h")
+    vals = rng.normal(size=(7, K))
+    for name, v in zip(
+        ("score", "grad_x", "grad_y", "grad_yaw", "centroid_x", "centroid_y", "centroid_yaw"),
+        vals,
+        strict=True,
+    ):
+        getattr(ans, name).extend(v.tolist())
+    guide, why = guide_from_answer(ans, q, base, 5, 100)
+    assert why == ""
+    np.testing.assert_array_equal(guide.score, vals[0])
+    np.testing.assert_array_equal(guide.grad, vals[1:4].T)
+    np.testing.assert_array_equal(guide.centroid, vals[4:].T)
+    assert guide.grad.flags.c_contiguous and guide.centroid.flags.c_contiguous
