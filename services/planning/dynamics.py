@@ -45,7 +45,8 @@ def step(x: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:
     x = np.asarray(x, dtype=np.float64)
     u = np.asarray(u, dtype=np.float64)
     heading = x[..., 2] + 0.5 * dt_s * u[..., 1]
-    out = np.empty(np.broadcast_shapes(x.shape, u.shape[:-1] + (3,)))
+    one = x.shape == (NX,) and u.shape == (NU,)  # one pose (the MPC's prediction): no broadcast to work out
+    out = np.empty(NX if one else np.broadcast_shapes(x.shape, u.shape[:-1] + (3,)))
     out[..., 0] = x[..., 0] + dt_s * u[..., 0] * np.cos(heading)
     out[..., 1] = x[..., 1] + dt_s * u[..., 0] * np.sin(heading)
     out[..., 2] = x[..., 2] + dt_s * u[..., 1]

@@ -241,3 +241,13 @@ def test_rollout_and_jacobian_kernels_are_the_python_code_bit_for_bit(seed):
     if n:
         for got, want in zip(dyn.jacobians(xs[0], u[0], dt), _jacobians_numpy(xs[0], u[0], dt), strict=True):
             np.testing.assert_array_equal(got, want)
+
+
+def test_one_step_is_the_batched_step_bit_for_bit():
+    rng = np.random.default_rng(9)
+    for _ in range(200):
+        x = rng.uniform([-30, -30, -40], [30, 30, 40])
+        u = rng.uniform([-1.5, -1.0], [1.5, 1.0])
+        dt = rng.uniform(0.001, 0.2)
+        np.testing.assert_array_equal(dyn.step(x, u, dt), dyn.step(x[None], u[None], dt)[0])
+    assert dyn.step(np.zeros((4, 3)), np.ones(2), DT).shape == (4, 3)  # broadcast as before
