@@ -559,26 +559,10 @@ class ArmController:
         smp = self.trajectory.sample_lists(t_s)
         if hold:  # a paused task: the pose at t_s, at rest
             smp = (smp[0], smp[1], [0.0] * 3, [0.0] * 3, [0.0] * 3, [0.0] * 3)
-        (px, py, pz), _, (vx, vy, vz), (ox, oy, oz), (ax, ay, az), (alx, aly, alz) = smp
-        c, s = math.cos(yaw), math.sin(yaw)
-        tx, ty, tz = self._t_base_A
-        # base origin -> arm base in the world, and the arm base's world velocity and acceleration
-        rx, ry = c * tx - s * ty, s * tx + c * ty
-        vAx, vAy = v * c - u * s - w * ry, v * s + u * c + w * rx
-        # d/dt R(yaw) (v, u) = R(yaw) (vd - ω u, ud + ω v), plus the mount's α × ρ and ω × (ω × ρ)
-        aAx = (vd - w * u) * c - (ud + w * v) * s - wd * ry - w * w * rx
-        aAy = (vd - w * u) * s + (ud + w * v) * c + wd * rx - w * w * ry
-        r0, r1, r2 = px - (x + rx), py - (y + ry), pz - tz
-        d0, d1, d2 = vx - vAx, vy - vAy, vz
-        dd0, dd1, dd2 = ax - aAx, ay - aAy, az
-        # ω_b = (0, 0, w): ω × u = (-w u_y, w u_x, 0)
-        rel = (
-            *(r0, r1, r2),
-            *(d0 + w * r1, d1 - w * r0, d2),
-            *(ox, oy, oz - w),
-            *(dd0 + wd * r1 + 2.0 * w * d1 - w * w * r0, dd1 - wd * r0 - 2.0 * w * d0 - w * w * r1, dd2),
-            *(alx + w * oy, aly - w * ox, alz - wd),
-        )
+        # one formula: the compiled step's (law.relative_reference); plain floats, so one specialization
+        flat = tuple(float(c) for i in (0, 2, 3, 4, 5) for c in smp[i])
+        base = (float(x), float(y), float(yaw), float(v), float(w), float(vd), float(wd), float(u), float(ud))
+        rel = law.relative_reference(flat, base, self._t_base_A_tuple)
         return rel, smp
 
     def _R_world_d(self, quat_wxyz: list) -> np.ndarray:

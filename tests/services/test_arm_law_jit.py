@@ -4,6 +4,7 @@ profile (its momentum observer on), with a posture target, paused, and near the 
 
 from __future__ import annotations
 
+import hashlib
 import math
 
 import mujoco
@@ -20,7 +21,7 @@ from services.arm.core import (
 from sim.fidelity import load_profile
 from sim.physics import SimConfig, SimCore
 from sim.scenario import load_scenario
-from sim.trajectory import shepperd_wxyz
+from sim.trajectory import Trajectory, Waypoint, quat_from_rpy, shepperd_wxyz
 
 
 def _rotation_vector(R: list) -> tuple[float, float, float]:
@@ -269,3 +270,39 @@ def test_the_lspb_sample_kernel_equals_sample_lists():
     assert load_scenario("inspection").trajectory.compiled_table() is None
     turning = [Waypoint(0.0, np.zeros(3), [1.0, 0, 0, 0]), Waypoint(4.0, np.ones(3), [0.0, 1.0, 0, 0])]
     assert Trajectory(turning, "lspb").compiled_table() is None
+
+
+def _turning_trajectory(generator: str) -> Trajectory:
+    """Four waypoints of a turning orientation (no compiled table: the Python sample)."""
+    waypoints = [
+        Waypoint(
+            0.5 + 2.0 * i,
+            np.array([0.5 + 0.1 * i, -0.2 + 0.15 * i, 0.6 - 0.05 * i]),
+            quat_from_rpy(3.1 - 0.2 * i, 0.1 * i, 0.3 * i),
+        )
+        for i in range(4)
+    ]
+    return Trajectory(waypoints, generator)
+
+
+# sha256 of ArmController._relative_reference's 15 floats and sample over 200 times and base states, as the
+# Python formula gave them before it called the kernel (law_jit.relative_reference, the one formula since)
+_RELATIVE_REFERENCE_DIGESTS = {
+    "bspline": "f5f67c33ddff5ad3e9b8bd47464ea60bcb5f6db97a8868b9cf8981aafd947cda",
+    "catmull_rom": "b86d12231fdb37c9d53e6b131b2acb69ad3bf0066e3980a441855d2e2fa1d8a6",
+}
+
+
+@pytest.mark.parametrize("generator", sorted(_RELATIVE_REFERENCE_DIGESTS))
+def test_the_relative_reference_of_a_spline_is_unchanged_to_the_bit(generator):
+    ctrl = ArmController(_turning_trajectory(generator))
+    assert ctrl.trajectory.compiled_table() is None
+    rng = np.random.default_rng(17)
+    digest = hashlib.sha256()
+    for k, t in enumerate(np.linspace(0.0, 7.5, 200)):
+        base = tuple(float(v) for v in rng.normal(size=9))
+        rel, smp = ctrl._relative_reference(float(t), *base, hold=k % 7 == 0)
+        digest.update(np.array(rel).tobytes())
+        for part in smp:
+            digest.update(np.array(part, dtype=np.float64).tobytes())
+    assert digest.hexdigest() == _RELATIVE_REFERENCE_DIGESTS[generator]
