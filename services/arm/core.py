@@ -53,6 +53,7 @@ import numpy as np
 from schemas import irmpc_pb2 as pb
 from services.arm import law_jit as law
 from services.errors import ServicesError
+from services.planning.horizon import EeHorizon, Horizon, rotation_from_wxyz
 from sim.fidelity import ArmCompensation
 from sim.kinematics import ArmDynamics, ArmKinematics, is_singular
 from sim.model import dof_index, index_slice
@@ -835,6 +836,12 @@ class HorizonSampler:
     def __init__(self, trajectory: Trajectory, steps: int, dt_s: float) -> None:
         self.trajectory, self.steps, self.dt_s = trajectory, steps, dt_s
         self._offsets_ns = [int(round(k * dt_s * 1e9)) for k in range(steps)]
+        self._offsets = np.array(self._offsets_ns, dtype=np.int64)
+        self._table_of: Trajectory | None = None  # the trajectory whose compiled table is _table
+        self._table: np.ndarray | None = None
+        self._R_d: np.ndarray | None = None  # the table's orientation, as pose_to_matrix makes it
+        self._quat_key: list | None = None  # the last orientation `horizon` turned into a matrix, and it
+        self._quat_R: np.ndarray | None = None
 
     def message(self, sim_time_ns: int, task_ns: int | None = None, paused: bool = False) -> pb.EeHorizon:
         """The EeHorizon of the state at `sim_time_ns`, from task time `task_ns` [ns] (None: sim time); a
@@ -856,6 +863,35 @@ class HorizonSampler:
         msg.sim_time_ns.extend([sim_time_ns + dt_ns for dt_ns in self._offsets_ns])
         msg.twist.extend(twist)
         return msg
+
+    def horizon(self, sim_time_ns: int, task_ns: int | None = None, paused: bool = False) -> Horizon:
+        """`horizon_from_msg(self.message(...))` to the bit, without the message (the in-process runner's
+        arm: no bus between it and the planner). An LSPB of a constant orientation is sampled compiled
+        (law.lspb_horizon, the operations of `sample_lists`); its orientation is made into a matrix once."""
+        if self.trajectory is not self._table_of:
+            self._table_of, self._table = self.trajectory, self.trajectory.compiled_table()
+            if self._table is not None:
+                self._R_d = rotation_from_wxyz(*self._table[5:9].tolist())
+        t_s = (sim_time_ns if task_ns is None else task_ns) * 1e-9
+        T = np.empty((self.steps, 4, 4))
+        vel = np.zeros(3)
+        if self._table is not None:
+            law.lspb_horizon(self._table, t_s, float(self.dt_s), bool(paused), self._R_d, T, vel)
+        else:
+            sample = self.trajectory.sample_lists
+            last_vel = None
+            for k in range(self.steps):
+                pos, quat, last_vel, _, _, _ = sample(t_s if paused else t_s + k * self.dt_s)
+                if quat != self._quat_key:  # a constant orientation: one matrix
+                    self._quat_key, self._quat_R = quat, rotation_from_wxyz(*quat)
+                T[k, :3, :3] = self._quat_R
+                T[k, :3, 3] = pos
+                T[k, 3] = (0.0, 0.0, 0.0, 1.0)
+            if last_vel is not None and not paused:
+                last = np.array(last_vel, dtype=np.float64)
+                if np.all(np.isfinite(last)):
+                    vel = last
+        return Horizon(int(sim_time_ns), EeHorizon(self._offsets + int(sim_time_ns), T), vel)
 
 
 def joint_plan_from_msg(msg: object, n_joints: int) -> JointPlanTrack:

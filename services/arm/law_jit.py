@@ -33,6 +33,7 @@ __all__ = [
     "W_QDD",
     "W_TASK",
     "finish_torque",
+    "lspb_horizon",
     "momentum_update",
     "relative_reference",
     "rotation_vector",
@@ -518,6 +519,27 @@ def lspb_sample(table: np.ndarray, t_s: float) -> tuple:
         a2 += x2 * ddr
     smp = (p0, p1, p2, v0, v1, v2, 0.0, 0.0, 0.0, a0, a1, a2, 0.0, 0.0, 0.0)
     return smp, (table[5], table[6], table[7], table[8])
+
+
+@njit(cache=True)
+def lspb_horizon(
+    table: np.ndarray, t_s: float, dt_s: float, paused: bool, R_d: np.ndarray, T: np.ndarray, vel: np.ndarray
+) -> None:
+    """services.arm.core.HorizonSampler.horizon's poses of an LSPB of a constant orientation: T (K, 4, 4)
+    the poses at t_s + k dt_s (all at t_s where `paused`), of the orientation R_d (3, 3) (as
+    services.planning.horizon.pose_to_matrix makes it of the table's quaternion), and vel (3,) the last
+    one's linear velocity (left as it is where `paused` or not finite, as horizon_from_msg reads it)."""
+    n_steps = T.shape[0]
+    smp = (0.0,) * 15
+    for k in range(n_steps):
+        smp, _ = lspb_sample(table, t_s if paused else t_s + k * dt_s)
+        for i in range(3):
+            T[k, i, 0], T[k, i, 1], T[k, i, 2] = R_d[i, 0], R_d[i, 1], R_d[i, 2]
+            T[k, i, 3] = smp[i]
+        T[k, 3, 0], T[k, 3, 1], T[k, 3, 2], T[k, 3, 3] = 0.0, 0.0, 0.0, 1.0
+    if n_steps > 0 and not paused:
+        if math.isfinite(smp[3]) and math.isfinite(smp[4]) and math.isfinite(smp[5]):
+            vel[0], vel[1], vel[2] = smp[3], smp[4], smp[5]
 
 
 @njit(cache=True)

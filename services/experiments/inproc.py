@@ -81,7 +81,7 @@ from services.mpc.messages import irm_guide, irm_query, plan_to_msg, state_from_
 from services.mpc.service import MpcServiceConfig, build_core
 from services.planner.core import PHYSICS_TICK_NS, PlannerCore, joint_plan_message, plan_message
 from services.planner.service import PlannerServiceConfig
-from services.planning.horizon import Horizon, HorizonBook, horizon_from_msg
+from services.planning.horizon import Horizon, HorizonBook
 from services.planning.irm_guide import BackendIrm, IrmGuide
 from services.settings import load_robot_setting
 from services.sim.clock import LockstepClock, Step
@@ -146,7 +146,7 @@ class _Arm:
         cmd = self.controller.step(meas, task_ns * 1e-9, q_posture, hold=paused)
         horizon = None
         if meas.tick % self.mpc_period_ticks == 0:
-            horizon = horizon_from_msg(self.horizons.message(meas.sim_time_ns, task_ns, paused))
+            horizon = self.horizons.horizon(meas.sim_time_ns, task_ns, paused)  # no message on the way
         # a fresh array each step (the sim copies what it takes): the values an ArmTorque would carry
         return cmd.tau, task_ns, horizon
 

@@ -77,16 +77,21 @@ def _orthonormality_kernel(T):  # noqa: ANN001, ANN202 - numba: the types of the
     return worst
 
 
-def pose_to_matrix(p: pb.Pose) -> np.ndarray:
-    """(4, 4) of a Pose; the quaternion is normalized, a zero (or non-finite) one gives NaN rotation."""
-    q = np.array([p.qw, p.qx, p.qy, p.qz], dtype=np.float64)
+def rotation_from_wxyz(qw: float, qx: float, qy: float, qz: float) -> np.ndarray:
+    """(3, 3) of a quaternion (w, x, y, z), normalized first; a zero (or non-finite) one gives NaN."""
+    q = np.array([qw, qx, qy, qz], dtype=np.float64)
     n = float(np.linalg.norm(q))
+    if not (n > 1e-9 and math.isfinite(n)):
+        return np.full((3, 3), np.nan)
+    return quat_to_matrix(q / n)
+
+
+def pose_to_matrix(p: pb.Pose) -> np.ndarray:
+    """(4, 4) of a Pose; the quaternion is normalized, a zero (or non-finite) one gives NaN rotation
+    (`rotation_from_wxyz`)."""
     T = np.eye(4)
     T[:3, 3] = (p.x, p.y, p.z)
-    if not (n > 1e-9 and math.isfinite(n)):
-        T[:3, :3] = np.nan
-        return T
-    T[:3, :3] = quat_to_matrix(q / n)
+    T[:3, :3] = rotation_from_wxyz(p.qw, p.qx, p.qy, p.qz)
     return T
 
 

@@ -10,7 +10,8 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from services.arm.closed_loop import run_closed_loop
-from services.arm.core import ArmController, ArmControllerError, ArmGains, ArmMeasurement
+from services.arm.core import ArmController, ArmControllerError, ArmGains, ArmMeasurement, HorizonSampler
+from services.planning.horizon import horizon_from_msg
 from sim.kinematics import ArmDynamics, ArmKinematics
 from sim.robot import load_robot
 from sim.scenario import load_scenario, scenario_path, solve_ik
@@ -198,3 +199,36 @@ def test_a_turning_base_s_sideways_slip_is_fed_forward(linear_origin):
     )
     assert rms(with_slip) < 0.5 * rms(without)
     assert rms(with_slip) < 1e-5
+
+
+def _same_horizon(a, b) -> bool:
+    """Two decoded horizons equal to the bit (stamp, times and their dtype, poses, last velocity)."""
+    return (
+        a.stamp_ns == b.stamp_ns
+        and a.ee.sim_time_ns.dtype == b.ee.sim_time_ns.dtype
+        and a.ee.sim_time_ns.tobytes() == b.ee.sim_time_ns.tobytes()
+        and a.ee.T_world_ee.shape == b.ee.T_world_ee.shape
+        and a.ee.T_world_ee.tobytes() == b.ee.T_world_ee.tobytes()
+        and a.last_vel_mps.tobytes() == b.last_vel_mps.tobytes()
+    )
+
+
+@pytest.mark.parametrize("scenario", ["linear", "spray", "inspection"])
+def test_the_sampled_horizon_equals_its_message_decoded_to_the_bit(scenario):
+    trajectory = load_scenario(scenario).trajectory
+    assert (trajectory.compiled_table() is not None) == (scenario == "linear")  # compiled and Python
+    for steps, dt_s in ((20, 0.05), (7, 0.013), (1, 0.05), (0, 0.05)):
+        sampler = HorizonSampler(trajectory, steps, dt_s)
+        for sim_ns, task_ns in (
+            (0, 0),
+            (2_000_000_000, 1_500_000_000),
+            (5_050_000_000, None),
+            (10**12, 10**12),
+        ):
+            for paused in (False, True):
+                want = horizon_from_msg(sampler.message(sim_ns, task_ns, paused))
+                assert _same_horizon(sampler.horizon(sim_ns, task_ns, paused), want), (steps, sim_ns, paused)
+        for t_ns in range(0, 15_000_000_000, 37_000_000):  # along the whole path
+            assert _same_horizon(
+                sampler.horizon(t_ns + 1000, t_ns), horizon_from_msg(sampler.message(t_ns + 1000, t_ns))
+            )
