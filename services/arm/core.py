@@ -62,6 +62,10 @@ from sim.trajectory import Trajectory, TrajectorySample, quat_to_matrix
 
 log = logging.getLogger(__name__)
 
+_NDARRAY, _F64 = np.ndarray, np.dtype(np.float64)
+_NO_ACC = (math.nan, math.nan)  # no measured base acceleration: the controller's filter gives it
+_ARM_STEP_LSPB, _DECIDE, _STEP_DONE = law.arm_step_lspb, law.DECIDE, law.STEP_DONE
+
 
 class ArmControllerError(ServicesError):
     """Bad controller settings or input."""
@@ -231,6 +235,17 @@ class TaskClock:
         """(task time [ns], paused) for the state of `tick` at `sim_time_ns`; applies the events given
         since the last state."""
         tick, sim_time_ns = int(tick), int(sim_time_ns)
+        if tick > self._max_tick and not self._down and not self._went_down:
+            # the common case, a new tick with every needed service up: what the general path gives then
+            self._max_tick = tick
+            lag_ns = self._lag_ns
+            self.paused = False
+            self._last = (tick, sim_time_ns)
+            history = self._history
+            history[tick] = (lag_ns, False)
+            if len(history) > self.HISTORY_TICKS:
+                del history[next(iter(history))]
+            return sim_time_ns - lag_ns, False
         if tick in self._history and tick <= self._max_tick:
             self._went_down = set()  # (the sim itself went away and came back from its checkpoint)
             self._lag_ns, self.paused = self._history[tick]  # simulated again: as it was
@@ -468,6 +483,9 @@ class ArmController:
             misc[law.M_OBS_GAIN], misc[law.M_OBS_MAX] = self.observer.gain_per_s, self.observer.max_nm
             misc[law.M_OBS_MAX_GAP] = self.observer.MAX_GAP_S
         self._layout = self._step_layout()
+        # the manipulability gain without and with a posture target (the "posture" mode drops it then)
+        self._alpha = g.alpha
+        self._alpha_with_posture = 0.0 if nullspace == "posture" else g.alpha
         self._table_of: Trajectory | None = None  # the trajectory whose compiled table is _table
         self._table: np.ndarray | None = None
         self.reset()
@@ -628,33 +646,93 @@ class ArmController:
         `q_posture` (n,) [rad]: a posture target for the null space (a whole-body planner's joint plan at
         t_s), or None; ArmControllerError when it is not n finite values.
         """
+        if t_s is None:
+            t_s = meas.sim_time_ns * 1e-9
+        acc = meas.base_acc if meas.base_acc is not None else _NO_ACC
+        u_b, ud_b = meas.base_lateral
+        tau, out, H, pos_err, rot_err, clamped = self._step(
+            meas.sim_time_ns,
+            t_s,
+            q_posture,
+            hold,
+            meas.q,
+            meas.qd,
+            meas.base_pose,
+            meas.base_v_mps,
+            meas.base_omega_radps,
+            acc[0],
+            acc[1],
+            u_b,
+            ud_b,
+            meas.tau_applied,
+        )
         n = self.n_joints
-        if q_posture is not None:
+        return ArmCommand(tau, out[n : n + 3], out[n + 3 :], H, pos_err, rot_err, clamped)
+
+    def step_state(
+        self, state: object, t_s: float, q_posture: np.ndarray | None = None, *, hold: bool = False
+    ) -> np.ndarray:
+        """`step(measurement_from_sim(state), t_s, q_posture, hold=hold).tau` of a sim.physics.SimState,
+        read from the state's fields (the in-process runner's arm: no measurement or command tuple)."""
+        m = state.meas
+        if m is None:  # the exact sim: the state itself
+            m = state
+        return self._step(
+            state.sim_time_ns,
+            t_s,
+            q_posture,
+            hold,
+            m.q,
+            m.qd,
+            m.base_pose,
+            m.base_v_mps,
+            m.base_omega_radps,
+            m.base_acc_v_mps2,
+            m.base_acc_omega_radps2,
+            m.base_v_lateral_mps,
+            m.base_acc_lateral_mps2,
+            state.tau,
+        )[0]
+
+    def _step(
+        self,
+        sim_time_ns: int,
+        t_s: float,
+        q_posture: np.ndarray | None,
+        hold: bool,
+        q: np.ndarray,
+        qd: np.ndarray,
+        base_pose: np.ndarray,
+        v_b: float,
+        w_b: float,
+        acc_v: float,
+        acc_w: float,
+        u_b: float,
+        ud_b: float,
+        tau_in: np.ndarray | None,
+    ) -> tuple[np.ndarray, np.ndarray, float, float, float, bool]:
+        """`step` of the measurement's fields (its acceleration NaN where not measured): (tau (n,), out (n + 7,):
+        the torque (tau is a view of it), the reference's position and orientation; H, |e_pos|, |e_rot|,
+        clamped)."""
+        n = self.n_joints
+        posture = q_posture is not None
+        if posture:
             q_posture = np.asarray(q_posture, dtype=np.float64)
             if q_posture.shape != (n,) or not np.isfinite(q_posture).all():
                 raise ArmControllerError(f"posture target needs {n} finite values, got {q_posture.tolist()}")
-        if t_s is None:
-            t_s = meas.sim_time_ns * 1e-9
-        q = np.asarray(meas.q, dtype=np.float64)
-        qd = np.asarray(meas.qd, dtype=np.float64)
-        base_pose = np.asarray(meas.base_pose, dtype=np.float64)
-        v_b, w_b = float(meas.base_v_mps), float(meas.base_omega_radps)
+        # float64 arrays (the sim's, a message's) are taken as they are, anything else converted
+        if type(q) is not _NDARRAY or q.dtype is not _F64:
+            q = np.asarray(q, dtype=np.float64)
+        if type(qd) is not _NDARRAY or qd.dtype is not _F64:
+            qd = np.asarray(qd, dtype=np.float64)
+        if type(base_pose) is not _NDARRAY or base_pose.dtype is not _F64:
+            base_pose = np.asarray(base_pose, dtype=np.float64)
+        v_b, w_b = float(v_b), float(w_b)
         if q.shape != (n,) or qd.shape != (n,) or base_pose.shape != (3,):
             self._bad_state(q, qd, base_pose, v_b, w_b)
-        g = self.gains
         # the base's rates (its acceleration filter runs in sim time, whatever the task's time does); a
         # measured acceleration replaces the filter's where it is finite, a sideways pair that is not is 0
-        acc_meas = meas.base_acc if meas.base_acc is not None else (math.nan, math.nan)
-        u_b, ud_b = meas.base_lateral
-        rates = (
-            meas.sim_time_ns * 1e-9,
-            v_b,
-            w_b,
-            float(acc_meas[0]),
-            float(acc_meas[1]),
-            float(u_b),
-            float(ud_b),
-        )
+        rates = (sim_time_ns * 1e-9, v_b, w_b, float(acc_v), float(acc_w), float(u_b), float(ud_b))
         # One compiled call (law.arm_step) from here to the torque: MuJoCo on the controller's model (M,
         # the bias, the EE pose and Jacobian in one pass), steps 2-3 in world coordinates (they are
         # R_world_A times the A-frame ones: the gains act per 3-D block, isotropically, so q̈ and the torque
@@ -663,24 +741,26 @@ class ArmController:
         # the observer and the clamp; an LSPB of a constant orientation is sampled there too. The two rare
         # branches come back here: J's rank where only its singular values decide, and the damped solve
         # near singularities.
-        posture = q_posture is not None
-        observer = self.observer
+        observe = self.observer is not None
         tau_applied, reported = self._zeros_n, False
-        if observer is not None and meas.tau_applied is not None:
-            tau_in = np.asarray(meas.tau_applied, dtype=np.float64)
+        if observe and tau_in is not None:
+            if type(tau_in) is not _NDARRAY or tau_in.dtype is not _F64:
+                tau_in = np.asarray(tau_in, dtype=np.float64)
             if tau_in.shape == (n,):  # else malformed: not reported, the observer starts again (and a NaN
                 tau_applied, reported = tau_in, True  # or inf: the kernel's finite_tau_only)
-        alpha = 0.0 if (posture and self.nullspace == "posture") else g.alpha
-        target = q_posture if posture else self._zeros_n
-        obs_args = (observer is not None, reported, tau_applied)
+        if posture:
+            alpha, target = self._alpha_with_posture, q_posture
+        else:
+            alpha, target = self._alpha, self._zeros_n
         if self.trajectory is not self._table_of:
             self._table_of, self._table = self.trajectory, self.trajectory.compiled_table()
         out = np.empty(n + 7)  # the torque, the reference's position and orientation
         tau = out[:n]
-        if self._table is not None:
+        table = self._table
+        if table is not None:
             step_args = (
                 self._layout,
-                self._table,
+                table,
                 float(t_s),
                 hold,
                 q,
@@ -691,8 +771,10 @@ class ArmController:
                 target,
                 posture,
             )
-            step = law.arm_step_lspb
-            step_out = out
+            status, H, pos_err, rot_err, clamped = _ARM_STEP_LSPB(
+                *step_args, _DECIDE, observe, reported, tau_applied, out
+            )
+            step, step_out = _ARM_STEP_LSPB, out
         else:
             pos_d, quat_d, vel_d, omega_d, acc_d, alpha_d = self.trajectory.sample_lists(t_s)
             if hold:  # a paused task: the pose at t_s, at rest
@@ -700,27 +782,31 @@ class ArmController:
             out[n : n + 3], out[n + 3 :] = pos_d, quat_d
             smp = (*pos_d, *vel_d, *omega_d, *acc_d, *alpha_d)
             step_args = (self._layout, q, qd, base_pose, rates, smp, tuple(quat_d), alpha, target, posture)
-            step = law.arm_step
-            step_out = tau
-        status, H, pos_err, rot_err, clamped = step(*step_args, law.DECIDE, *obs_args, step_out)
-        if status == law.STEP_BAD_STATE:
-            self._bad_state(q, qd, base_pose, v_b, w_b)
-        if status == law.STEP_UNDECIDED:  # J's conditioning is in the band only its singular values decide
-            rank = (
-                law.SINGULAR
-                if is_singular(np.ascontiguousarray(self._J_arm()), self._pinv_T)
-                else law.FULL_RANK
+            step, step_out = law.arm_step, tau
+            status, H, pos_err, rot_err, clamped = step(
+                *step_args, _DECIDE, observe, reported, tau_applied, tau
             )
-            status, H, pos_err, rot_err, clamped = step(*step_args, rank, *obs_args, step_out)
-        if status == law.STEP_DAMPED:
-            # q̈ = J⁺ (ẍ_ref - J̇q̇) + N null with N = I - J⁺J, as null + J⁺ task, task = ẍ_ref - J̇q̇ - J null
-            J = self._J_arm()
-            A = J @ J.T
-            if H < g.singular_manip:  # damped least squares near singularities
-                A += (g.damping_max**2) * (1.0 - (H / g.singular_manip) ** 2) * self._eye6
-            qdd = self._null + J.T @ np.linalg.solve(A, self._task)
-            clamped = law.arm_finish(self._layout, qdd, base_pose, rates, *obs_args, tau)
-        return ArmCommand(tau, out[n : n + 3], out[n + 3 :], H, pos_err, rot_err, clamped)
+        if status != _STEP_DONE:
+            obs_args = (observe, reported, tau_applied)
+            if status == law.STEP_BAD_STATE:
+                self._bad_state(q, qd, base_pose, v_b, w_b)
+            if status == law.STEP_UNDECIDED:  # J's conditioning: in the band only its singular values decide
+                rank = (
+                    law.SINGULAR
+                    if is_singular(np.ascontiguousarray(self._J_arm()), self._pinv_T)
+                    else law.FULL_RANK
+                )
+                status, H, pos_err, rot_err, clamped = step(*step_args, rank, *obs_args, step_out)
+            if status == law.STEP_DAMPED:
+                # q̈ = J⁺ (ẍ_ref - J̇q̇) + N null with N = I - J⁺J, as null + J⁺ task, task = ẍ_ref - J̇q̇ - J null
+                g = self.gains
+                J = self._J_arm()
+                A = J @ J.T
+                if H < g.singular_manip:  # damped least squares near singularities
+                    A += (g.damping_max**2) * (1.0 - (H / g.singular_manip) ** 2) * self._eye6
+                qdd = self._null + J.T @ np.linalg.solve(A, self._task)
+                clamped = law.arm_finish(self._layout, qdd, base_pose, rates, *obs_args, tau)
+        return tau, out, H, pos_err, rot_err, clamped
 
     def _bad_state(
         self, q: np.ndarray, qd: np.ndarray, base_pose: np.ndarray, v_b: float, w_b: float

@@ -51,13 +51,11 @@ from irm_model.learned import DEFAULT_WEIGHTS_PATH, LearnedBackend
 from schemas import irmpc_pb2 as pb
 from services.arm.core import (
     ArmController,
-    ArmMeasurement,
     HorizonSampler,
     PostureBook,
     TaskClock,
     joint_plan_from_msg,
     measurement_from_msg,
-    measurement_from_sim,
 )
 from services.arm.service import ArmSettings, warm_up
 from services.errors import ServicesError
@@ -114,7 +112,8 @@ class InprocResult:
 class _Arm:
     """What services/arm/service.py's ArmService does per state, without the bus: the posture target of
     the joint plans (services.arm.core.PostureBook), the controller's step, the EE horizon on MPC ticks
-    (services.arm.core.HorizonSampler)."""
+    (services.arm.core.HorizonSampler: `horizon`, its message's decoded horizon to the bit, without the
+    message)."""
 
     def __init__(self, controller: ArmController, settings: ArmSettings) -> None:
         self.controller = controller
@@ -124,6 +123,7 @@ class _Arm:
         self.mpc_period_ticks = settings.mpc_period_ticks
         self.horizons = HorizonSampler(controller.trajectory, settings.horizon_steps, settings.horizon_dt_s)
         self.postures = PostureBook(settings.mpc_period_ticks, KEEP_PLANS)
+        self._started = False  # the task clock has seen a state (TaskClock.start_at acts only before)
 
     def add_plan(self, msg: pb.JointPlan) -> None:
         self.postures.add(joint_plan_from_msg(msg, self.controller.n_joints))
@@ -131,24 +131,33 @@ class _Arm:
     def step(self, msg: pb.RobotState) -> tuple[np.ndarray, int, Horizon | None]:
         """The torque (n,) [N·m] for a state message, its task time [ns], and the EE horizon on MPC
         ticks."""
-        return self._step(measurement_from_msg(msg, self.controller.n_joints), int(msg.task_time_ns))
+        meas = measurement_from_msg(msg, self.controller.n_joints)
+        tick, sim_ns = meas.tick, meas.sim_time_ns
+        task_ns, paused = self._task(tick, sim_ns, int(msg.task_time_ns))
+        q_posture = self.postures.target(sim_ns, tick)
+        cmd = self.controller.step(meas, task_ns * 1e-9, q_posture, hold=paused)
+        horizon = None if tick % self.mpc_period_ticks else self.horizons.horizon(sim_ns, task_ns, paused)
+        return cmd.tau, task_ns, horizon
 
     def step_sim(self, state: SimState, echo_task_ns: int) -> tuple[np.ndarray, int, Horizon | None]:
         """`step` of the message `state_to_msg` would make of `state` (its `task_time_ns`: `echo_task_ns`),
-        read from the state itself (`measurement_from_sim`: the same measurement to the bit)."""
-        return self._step(measurement_from_sim(state), echo_task_ns)
-
-    def _step(self, meas: ArmMeasurement, echo_task_ns: int) -> tuple[np.ndarray, int, Horizon | None]:
-        if echo_task_ns > 0:  # as the service (a restarted arm); no effect after the first tick
-            self.clock.start_at(meas.tick, meas.sim_time_ns, echo_task_ns)
-        task_ns, paused = self.clock.at_tick(meas.tick, meas.sim_time_ns)
-        q_posture = self.postures.target(meas.sim_time_ns, meas.tick)
-        cmd = self.controller.step(meas, task_ns * 1e-9, q_posture, hold=paused)
-        horizon = None
-        if meas.tick % self.mpc_period_ticks == 0:
-            horizon = self.horizons.horizon(meas.sim_time_ns, task_ns, paused)  # no message on the way
+        read from the state itself (`ArmController.step_state`: `measurement_from_sim`'s measurement, the
+        same to the bit)."""
+        tick, sim_ns = state.tick, state.sim_time_ns
+        task_ns, paused = self._task(tick, sim_ns, echo_task_ns)
+        q_posture = self.postures.target(sim_ns, tick)
         # a fresh array each step (the sim copies what it takes): the values an ArmTorque would carry
-        return cmd.tau, task_ns, horizon
+        tau = self.controller.step_state(state, task_ns * 1e-9, q_posture, hold=paused)
+        horizon = None if tick % self.mpc_period_ticks else self.horizons.horizon(sim_ns, task_ns, paused)
+        return tau, task_ns, horizon
+
+    def _task(self, tick: int, sim_time_ns: int, echo_task_ns: int) -> tuple[int, bool]:
+        """The task time [ns] of a state and whether the task is paused (the service's TaskClock calls)."""
+        if not self._started:
+            self._started = True
+            if echo_task_ns > 0:  # as the service (a restarted arm); no effect after the first tick
+                self.clock.start_at(tick, sim_time_ns, echo_task_ns)
+        return self.clock.at_tick(tick, sim_time_ns)
 
 
 # ------------------------------------------------------------------------------------------ the planners

@@ -133,7 +133,8 @@ def _numpy_step(
 def _compare(
     scenario: str, profile: str, ticks: int, gains: ArmGains | None = None, posture=None, hold_every=0
 ):
-    """Drive the sim with the compiled controller; the numpy step on a twin sees every measurement too."""
+    """Drive the sim with the compiled controller; the numpy step on a twin sees every measurement too, and
+    a third twin reads each state itself (`ArmController.step_state`)."""
     sc = load_scenario(scenario)
     prof = load_profile(profile)
     sim = SimCore(sc.build_model(), sc.base_start, sc.q_start, SimConfig(seed=0), profile=prof, tool=sc.tool)
@@ -142,6 +143,8 @@ def _compare(
         sc.trajectory, gains, nullspace="posture" if posture is not None else "manip", compensation=comp
     )
     ref = ArmController(sc.trajectory, gains, nullspace=new.nullspace, compensation=comp)
+    # the in-process runner's path, from the state's fields: the same torque
+    via_state = ArmController(sc.trajectory, gains, nullspace=new.nullspace, compensation=comp)
     obs = None if new.observer is None else _NumpyObserver(comp.observer_gain_per_s, comp.observer_max_nm, 7)
     st = sim.state
     damped = clamped = 0
@@ -153,6 +156,7 @@ def _compare(
         cmd = new.step(meas, t_s, q_post, hold=hold)
         tau, H, pos_err, rot_err, was_clamped = _numpy_step(ref, obs, meas, t_s, q_post, hold)
         assert cmd.tau.tobytes() == tau.tobytes(), f"tick {k}: {cmd.tau - tau}"
+        assert via_state.step_state(st, t_s, q_post, hold=hold).tobytes() == tau.tobytes(), f"tick {k}"
         assert (cmd.manipulability, cmd.pos_err_m, cmd.rot_err_rad, cmd.clamped) == (
             H,
             pos_err,
