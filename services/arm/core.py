@@ -63,6 +63,7 @@ from sim.trajectory import Trajectory, TrajectorySample, quat_to_matrix
 log = logging.getLogger(__name__)
 
 _NDARRAY, _F64 = np.ndarray, np.dtype(np.float64)
+_SHAPE_3 = (3,)  # a base pose's
 _NO_ACC = (math.nan, math.nan)  # no measured base acceleration: the controller's filter gives it
 _ARM_STEP_LSPB, _DECIDE, _STEP_DONE = law.arm_step_lspb, law.DECIDE, law.STEP_DONE
 
@@ -469,6 +470,7 @@ class ArmController:
         self._qdd, self._null = self._work[law.W_QDD, :n], self._work[law.W_NULL, :n]
         self._task = self._work[law.W_TASK, :6]
         self._pinv_T = np.zeros((6, n), order="F")  # (J Jᵀ)⁻¹ J as LAPACK leaves it
+        self._shape_n = (n,)  # the shape of q, q̇ and τ
         self._zeros_n = np.zeros(n)  # the kernels' stand-in for no posture target, no disturbance estimate
         self.compensation = compensation if compensation is not None else ArmCompensation()
         self.observer: MomentumObserver | None = None
@@ -648,23 +650,35 @@ class ArmController:
         """
         if t_s is None:
             t_s = meas.sim_time_ns * 1e-9
+        # float64 arrays (the sim's, a message's) are taken as they are, anything else converted
+        q, qd, base_pose, tau_in = meas.q, meas.qd, meas.base_pose, meas.tau_applied
+        if type(q) is not _NDARRAY or q.dtype is not _F64:
+            q = np.asarray(q, dtype=np.float64)
+        if type(qd) is not _NDARRAY or qd.dtype is not _F64:
+            qd = np.asarray(qd, dtype=np.float64)
+        if type(base_pose) is not _NDARRAY or base_pose.dtype is not _F64:
+            base_pose = np.asarray(base_pose, dtype=np.float64)
+        if tau_in is not None and (type(tau_in) is not _NDARRAY or tau_in.dtype is not _F64):
+            tau_in = np.asarray(tau_in, dtype=np.float64)
+        v_b, w_b = float(meas.base_v_mps), float(meas.base_omega_radps)
+        shape_n = self._shape_n
+        if q.shape != shape_n or qd.shape != shape_n or base_pose.shape != _SHAPE_3:
+            self._bad_state(q, qd, base_pose, v_b, w_b)
+        # the base's rates (its acceleration filter runs in sim time, whatever the task's time does); a
+        # measured acceleration replaces the filter's where it is finite, a sideways pair that is not is 0
         acc = meas.base_acc if meas.base_acc is not None else _NO_ACC
         u_b, ud_b = meas.base_lateral
+        rates = (
+            meas.sim_time_ns * 1e-9,
+            v_b,
+            w_b,
+            float(acc[0]),
+            float(acc[1]),
+            float(u_b),
+            float(ud_b),
+        )
         tau, out, H, pos_err, rot_err, clamped = self._step(
-            meas.sim_time_ns,
-            t_s,
-            q_posture,
-            hold,
-            meas.q,
-            meas.qd,
-            meas.base_pose,
-            meas.base_v_mps,
-            meas.base_omega_radps,
-            acc[0],
-            acc[1],
-            u_b,
-            ud_b,
-            meas.tau_applied,
+            t_s, q_posture, hold, q, qd, base_pose, rates, tau_in
         )
         n = self.n_joints
         return ArmCommand(tau, out[n : n + 3], out[n + 3 :], H, pos_err, rot_err, clamped)
@@ -673,66 +687,44 @@ class ArmController:
         self, state: object, t_s: float, q_posture: np.ndarray | None = None, *, hold: bool = False
     ) -> np.ndarray:
         """`step(measurement_from_sim(state), t_s, q_posture, hold=hold).tau` of a sim.physics.SimState,
-        read from the state's fields (the in-process runner's arm: no measurement or command tuple)."""
+        read from the state's fields (the in-process runner's arm: no measurement or command tuple). The
+        sim's arrays are float64 and its speeds floats: taken as they are (the kernel checks the arrays'
+        lengths and values, ArmControllerError as `step` raises it)."""
         m = state.meas
         if m is None:  # the exact sim: the state itself
             m = state
-        return self._step(
-            state.sim_time_ns,
-            t_s,
-            q_posture,
-            hold,
-            m.q,
-            m.qd,
-            m.base_pose,
+        rates = (
+            state.sim_time_ns * 1e-9,
             m.base_v_mps,
             m.base_omega_radps,
             m.base_acc_v_mps2,
             m.base_acc_omega_radps2,
             m.base_v_lateral_mps,
             m.base_acc_lateral_mps2,
-            state.tau,
-        )[0]
+        )
+        return self._step(t_s, q_posture, hold, m.q, m.qd, m.base_pose, rates, state.tau)[0]
 
     def _step(
         self,
-        sim_time_ns: int,
         t_s: float,
         q_posture: np.ndarray | None,
         hold: bool,
         q: np.ndarray,
         qd: np.ndarray,
         base_pose: np.ndarray,
-        v_b: float,
-        w_b: float,
-        acc_v: float,
-        acc_w: float,
-        u_b: float,
-        ud_b: float,
+        rates: tuple,
         tau_in: np.ndarray | None,
     ) -> tuple[np.ndarray, np.ndarray, float, float, float, bool]:
-        """`step` of the measurement's fields (its acceleration NaN where not measured): (tau (n,), out (n + 7,):
-        the torque (tau is a view of it), the reference's position and orientation; H, |e_pos|, |e_rot|,
-        clamped)."""
+        """`step` of float64 arrays q, q̇ (n,), the base pose (3,) and the applied torque (n,) or None (any
+        other length: not reported), `rates` the base's as law.arm_step takes them (sim time [s], v, ω, the
+        measured v̇ and ω̇ or NaN, the sideways u and u̇): (tau (n,), out (n + 7,): the torque (tau is a view
+        of it), the reference's position and orientation; H, |e_pos|, |e_rot|, clamped)."""
         n = self.n_joints
         posture = q_posture is not None
         if posture:
             q_posture = np.asarray(q_posture, dtype=np.float64)
             if q_posture.shape != (n,) or not np.isfinite(q_posture).all():
                 raise ArmControllerError(f"posture target needs {n} finite values, got {q_posture.tolist()}")
-        # float64 arrays (the sim's, a message's) are taken as they are, anything else converted
-        if type(q) is not _NDARRAY or q.dtype is not _F64:
-            q = np.asarray(q, dtype=np.float64)
-        if type(qd) is not _NDARRAY or qd.dtype is not _F64:
-            qd = np.asarray(qd, dtype=np.float64)
-        if type(base_pose) is not _NDARRAY or base_pose.dtype is not _F64:
-            base_pose = np.asarray(base_pose, dtype=np.float64)
-        v_b, w_b = float(v_b), float(w_b)
-        if q.shape != (n,) or qd.shape != (n,) or base_pose.shape != (3,):
-            self._bad_state(q, qd, base_pose, v_b, w_b)
-        # the base's rates (its acceleration filter runs in sim time, whatever the task's time does); a
-        # measured acceleration replaces the filter's where it is finite, a sideways pair that is not is 0
-        rates = (sim_time_ns * 1e-9, v_b, w_b, float(acc_v), float(acc_w), float(u_b), float(ud_b))
         # One compiled call (law.arm_step) from here to the torque: MuJoCo on the controller's model (M,
         # the bias, the EE pose and Jacobian in one pass), steps 2-3 in world coordinates (they are
         # R_world_A times the A-frame ones: the gains act per 3-D block, isotropically, so q̈ and the torque
@@ -743,11 +735,10 @@ class ArmController:
         # near singularities.
         observe = self.observer is not None
         tau_applied, reported = self._zeros_n, False
-        if observe and tau_in is not None:
-            if type(tau_in) is not _NDARRAY or tau_in.dtype is not _F64:
-                tau_in = np.asarray(tau_in, dtype=np.float64)
-            if tau_in.shape == (n,):  # else malformed: not reported, the observer starts again (and a NaN
-                tau_applied, reported = tau_in, True  # or inf: the kernel's finite_tau_only)
+        # a malformed applied torque is not reported (the observer starts again), a NaN or inf neither (the
+        # kernel's finite_tau_only)
+        if observe and tau_in is not None and tau_in.shape == self._shape_n:
+            tau_applied, reported = tau_in, True
         if posture:
             alpha, target = self._alpha_with_posture, q_posture
         else:
@@ -758,10 +749,11 @@ class ArmController:
         tau = out[:n]
         table = self._table
         if table is not None:
-            step_args = (
+            t_s = float(t_s)
+            status, H, pos_err, rot_err, clamped = _ARM_STEP_LSPB(
                 self._layout,
                 table,
-                float(t_s),
+                t_s,
                 hold,
                 q,
                 qd,
@@ -770,11 +762,15 @@ class ArmController:
                 alpha,
                 target,
                 posture,
+                _DECIDE,
+                observe,
+                reported,
+                tau_applied,
+                out,
             )
-            status, H, pos_err, rot_err, clamped = _ARM_STEP_LSPB(
-                *step_args, _DECIDE, observe, reported, tau_applied, out
-            )
-            step, step_out = _ARM_STEP_LSPB, out
+            if status != _STEP_DONE:
+                step_args = (self._layout, table, t_s, hold, q, qd, base_pose, rates, alpha, target, posture)
+                step, step_out = _ARM_STEP_LSPB, out
         else:
             pos_d, quat_d, vel_d, omega_d, acc_d, alpha_d = self.trajectory.sample_lists(t_s)
             if hold:  # a paused task: the pose at t_s, at rest
@@ -789,7 +785,7 @@ class ArmController:
         if status != _STEP_DONE:
             obs_args = (observe, reported, tau_applied)
             if status == law.STEP_BAD_STATE:
-                self._bad_state(q, qd, base_pose, v_b, w_b)
+                self._bad_state(q, qd, base_pose, rates[1], rates[2])
             if status == law.STEP_UNDECIDED:  # J's conditioning: in the band only its singular values decide
                 rank = (
                     law.SINGULAR
@@ -850,9 +846,7 @@ class JointPlanTrack:
             raise ArmControllerError("joint plan needs finite joint angles at strictly increasing times")
         self.sim_time_ns, self.q, self.planner = t, qa, planner
         self._t_s = (t - t[0]) * 1e-9
-        self._cols = [
-            np.ascontiguousarray(qa[:, j]) for j in range(qa.shape[1])
-        ]  # np.interp's fp, copied once
+        self._q = np.ascontiguousarray(qa)  # the kernel's rows (law.plan_at)
 
     @property
     def start_ns(self) -> int:
@@ -869,7 +863,9 @@ class JointPlanTrack:
         if len(self._t_s) == 1:
             return self.q[0].copy()
         x = (t_ns - self.start_ns) * 1e-9
-        return np.array([np.interp(x, self._t_s, col) for col in self._cols])
+        out = np.empty(self._q.shape[1])
+        law.plan_at(self._t_s, self._q, x, out)  # np.interp's values per joint, in one call
+        return out
 
 
 class PostureBook:

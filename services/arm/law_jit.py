@@ -35,6 +35,7 @@ __all__ = [
     "finish_torque",
     "lspb_horizon",
     "momentum_update",
+    "plan_at",
     "relative_reference",
     "rotation_vector",
     "state_checksum",
@@ -210,6 +211,49 @@ def task_space_qdd(
 
 
 @njit(cache=True)
+def plan_at(t_s: np.ndarray, q: np.ndarray, x: float, out: np.ndarray) -> None:
+    """services.arm.core.JointPlanTrack.at's interpolation: out[j] = np.interp(x, t_s, q[:, j]) for the
+    plan's rows q (M, n) at strictly increasing times t_s (M,), M >= 2, the operations of numpy's C code
+    (arr_interp of one point: no precomputed slopes; an exact hit and the last time give the row itself,
+    a NaN from the left end is taken again from the right one)."""
+    m = t_s.shape[0]
+    n = q.shape[1]
+    if x != x:
+        out[:] = x
+        return
+    if x < t_s[0]:
+        out[:] = q[0]
+        return
+    if x > t_s[m - 1]:
+        out[:] = q[m - 1]
+        return
+    lo, hi = 0, m - 1  # t_s[lo] <= x <= t_s[hi]: the j with t_s[j] <= x < t_s[j + 1], or m - 1
+    if x == t_s[m - 1]:
+        lo = m - 1
+    else:
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            if t_s[mid] <= x:
+                lo = mid
+            else:
+                hi = mid
+    j = lo
+    if j == m - 1 or t_s[j] == x:
+        out[:] = q[j]
+        return
+    dt = t_s[j + 1] - t_s[j]
+    for c in range(n):
+        y0, y1 = q[j, c], q[j + 1, c]
+        slope = (y1 - y0) / dt
+        v = slope * (x - t_s[j]) + y0
+        if v != v:  # NaN one way: the other
+            v = slope * (x - t_s[j + 1]) + y1
+            if v != v and y0 == y1:
+                v = y0
+        out[c] = v
+
+
+@njit(cache=True)
 def momentum_update(
     M_arm: np.ndarray,
     nu: np.ndarray,
@@ -326,7 +370,7 @@ A_SEEN, A_T, A_V, A_W, A_VD, A_WD = range(6)
 # `arm_step`'s status: the torque is in `tau`; or q̈ needs the damped solve (FULL_RANK with H below
 # singular_manip, or SINGULAR), left to the caller with work[W_TASK] and work[W_NULL] (then `arm_finish`);
 # or the rank is undecided (RANK_UNDECIDED: decide with the singular values and call again); or the state
-# has a NaN or inf (nothing done: the caller raises)
+# has a NaN or inf, or arrays of the wrong length (nothing done: the caller raises)
 STEP_DONE, STEP_DAMPED, STEP_UNDECIDED, STEP_BAD_STATE = range(4)
 
 
@@ -466,7 +510,8 @@ def arm_step(
 
     Returns (status, H, |e_pos|, |e_rot|, clamped): STEP_DONE, the torque is in `tau`; STEP_DAMPED, q̈ needs
     the damped solve (the caller's, then `arm_finish`); STEP_UNDECIDED, the rank needs the singular values
-    (call again with the decision); STEP_BAD_STATE, a NaN or inf in the state (nothing done)."""
+    (call again with the decision); STEP_BAD_STATE, a NaN or inf in the state, or q, q̇ not of n entries or
+    the base pose not of 3 (nothing done)."""
     return _step(
         layout,
         q,
@@ -610,6 +655,8 @@ def _step(
     """`arm_step`'s body."""
     n, nv = layout[L_N], layout[L_NV]
     m, d = mjn.ptr(layout[L_MODEL]), mjn.ptr(layout[L_DATA])
+    if q.shape[0] != n or qd.shape[0] != n or base_pose.shape[0] != 3:
+        return STEP_BAD_STATE, 0.0, 0.0, 0.0, False
     checksum = state_checksum(q, qd) + base_pose[0] + base_pose[1] + base_pose[2] + rates[1] + rates[2]
     if not math.isfinite(checksum):  # nan/inf if any entry is
         return STEP_BAD_STATE, 0.0, 0.0, 0.0, False

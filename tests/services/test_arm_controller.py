@@ -10,9 +10,17 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from services.arm.closed_loop import run_closed_loop
-from services.arm.core import ArmController, ArmControllerError, ArmGains, ArmMeasurement, HorizonSampler
+from services.arm.core import (
+    ArmController,
+    ArmControllerError,
+    ArmGains,
+    ArmMeasurement,
+    HorizonSampler,
+    measurement_from_sim,
+)
 from services.planning.horizon import horizon_from_msg
 from sim.kinematics import ArmDynamics, ArmKinematics
+from sim.physics import SimConfig, SimCore
 from sim.robot import load_robot
 from sim.scenario import load_scenario, scenario_path, solve_ik
 from sim.trajectory import matrix_to_quat, quat_log, quat_to_matrix
@@ -232,3 +240,24 @@ def test_the_sampled_horizon_equals_its_message_decoded_to_the_bit(scenario):
             assert _same_horizon(
                 sampler.horizon(t_ns + 1000, t_ns), horizon_from_msg(sampler.message(t_ns + 1000, t_ns))
             )
+
+
+def test_a_bad_sim_state_is_refused_by_step_state(linear):
+    """The in-process runner's path takes the sim's arrays as they are: the kernel checks their lengths and
+    values, and the error is `step`'s."""
+    ctrl = ArmController(linear.trajectory)
+    st = SimCore(linear.build_model(), linear.base_start, linear.q_start, SimConfig(seed=0)).state
+    assert st.meas is None  # the exact sim: the state itself
+    assert (
+        ctrl.step_state(st, 0.0).tobytes()
+        == ArmController(linear.trajectory).step(measurement_from_sim(st), 0.0).tau.tobytes()
+    )
+    for bad in (
+        st._replace(q=np.zeros(5)),
+        st._replace(qd=np.zeros(8)),
+        st._replace(base_pose=np.zeros(2)),
+        st._replace(qd=np.full(7, np.nan)),
+        st._replace(base_v_mps=math.inf),
+    ):
+        with pytest.raises(ArmControllerError, match="state needs 7 q, 7 qd, 3 base pose values, all finite"):
+            ctrl.step_state(bad, 0.0)

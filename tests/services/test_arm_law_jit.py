@@ -310,3 +310,19 @@ def test_the_relative_reference_of_a_spline_is_unchanged_to_the_bit(generator):
         for part in smp:
             digest.update(np.array(part, dtype=np.float64).tobytes())
     assert digest.hexdigest() == _RELATIVE_REFERENCE_DIGESTS[generator]
+
+
+def test_the_plan_kernel_equals_numpy_s_interp():
+    """JointPlanTrack.at's kernel (law_jit.plan_at) against np.interp per joint, to the bit: inside, at every
+    row's time, at both ends and outside, on plans of 2 to 40 rows (huge values too)."""
+    rng = np.random.default_rng(8)
+    for m in (2, 3, 5, 11, 40):
+        t = np.cumsum(rng.uniform(1e-3, 0.2, size=m))
+        t -= t[0]
+        q = rng.normal(size=(m, 7)) * (1e300 if m == 3 else 1.0)
+        xs = np.concatenate((t, rng.uniform(-0.1, t[-1] + 0.1, size=200), [-1e-12, t[-1] * (1 + 1e-15)]))
+        out = np.empty(7)
+        for x in xs:
+            law_jit.plan_at(t, q, float(x), out)
+            want = np.array([np.interp(x, t, q[:, j]) for j in range(7)])
+            assert out.tobytes() == want.tobytes(), (m, x)
