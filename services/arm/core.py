@@ -768,9 +768,10 @@ class ArmController:
                 tau_applied,
                 out,
             )
-            if status != _STEP_DONE:
-                step_args = (self._layout, table, t_s, hold, q, qd, base_pose, rates, alpha, target, posture)
-                step, step_out = _ARM_STEP_LSPB, out
+            if status == _STEP_DONE:  # (nearly every tick)
+                return tau, out, H, pos_err, rot_err, clamped
+            step_args = (self._layout, table, t_s, hold, q, qd, base_pose, rates, alpha, target, posture)
+            step, step_out = _ARM_STEP_LSPB, out
         else:
             pos_d, quat_d, vel_d, omega_d, acc_d, alpha_d = self.trajectory.sample_lists(t_s)
             if hold:  # a paused task: the pose at t_s, at rest

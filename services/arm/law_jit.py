@@ -1,6 +1,8 @@
 """Compiled (numba) kernels of the arm controller's 1 kHz step (issue #17): steps 2-3 of the task-space law
 (services/arm/core.py's module docstring) in world coordinates, the momentum observer's update, and the
-torque's last sum and clamp; one call each instead of a few dozen numpy calls.
+torque's last sum and clamp; one call each instead of a few dozen numpy calls. Beside them, the arm's
+other per-tick arithmetic: an LSPB's sample (`lspb_sample`) and EE horizon (`lspb_horizon`), a joint
+plan's interpolation (`plan_at`).
 
 Bit for bit the numpy code they replace: the same scalar and elementwise operations in the same order, the
 same matrix products through the same BLAS (numba's np.dot calls scipy's, whose OpenBLAS gives numpy's
