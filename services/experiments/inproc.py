@@ -144,7 +144,10 @@ class _Arm:
         read from the state itself (`ArmController.step_state`: `measurement_from_sim`'s measurement, the
         same to the bit)."""
         tick, sim_ns = state.tick, state.sim_time_ns
-        task_ns, paused = self._task(tick, sim_ns, echo_task_ns)
+        if self._started:  # the clock alone (start_at acts only on the first state)
+            task_ns, paused = self.clock.at_tick(tick, sim_ns)
+        else:
+            task_ns, paused = self._task(tick, sim_ns, echo_task_ns)
         q_posture = self.postures.target(sim_ns, tick)
         # a fresh array each step (the sim copies what it takes): the values an ArmTorque would carry
         tau = self.controller.step_state(state, task_ns * 1e-9, q_posture, hold=paused)
