@@ -53,6 +53,7 @@ import numpy as np
 from schemas import irmpc_pb2 as pb
 from services.arm import law_jit as law
 from services.errors import ServicesError
+from services.planning.horizon import EeHorizon, Horizon, rotation_from_wxyz
 from sim.fidelity import ArmCompensation
 from sim.kinematics import ArmDynamics, ArmKinematics, is_singular
 from sim.model import dof_index, index_slice
@@ -60,6 +61,11 @@ from sim.robot import Robot, load_robot
 from sim.trajectory import Trajectory, TrajectorySample, quat_to_matrix
 
 log = logging.getLogger(__name__)
+
+_NDARRAY, _F64 = np.ndarray, np.dtype(np.float64)
+_SHAPE_3 = (3,)  # a base pose's
+_NO_ACC = (math.nan, math.nan)  # no measured base acceleration: the controller's filter gives it
+_ARM_STEP_LSPB, _DECIDE, _STEP_DONE = law.arm_step_lspb, law.DECIDE, law.STEP_DONE
 
 
 class ArmControllerError(ServicesError):
@@ -230,6 +236,17 @@ class TaskClock:
         """(task time [ns], paused) for the state of `tick` at `sim_time_ns`; applies the events given
         since the last state."""
         tick, sim_time_ns = int(tick), int(sim_time_ns)
+        if tick > self._max_tick and not self._down and not self._went_down:
+            # the common case, a new tick with every needed service up: what the general path gives then
+            self._max_tick = tick
+            lag_ns = self._lag_ns
+            self.paused = False
+            self._last = (tick, sim_time_ns)
+            history = self._history
+            history[tick] = (lag_ns, False)
+            if len(history) > self.HISTORY_TICKS:
+                del history[next(iter(history))]
+            return sim_time_ns - lag_ns, False
         if tick in self._history and tick <= self._max_tick:
             self._went_down = set()  # (the sim itself went away and came back from its checkpoint)
             self._lag_ns, self.paused = self._history[tick]  # simulated again: as it was
@@ -453,6 +470,7 @@ class ArmController:
         self._qdd, self._null = self._work[law.W_QDD, :n], self._work[law.W_NULL, :n]
         self._task = self._work[law.W_TASK, :6]
         self._pinv_T = np.zeros((6, n), order="F")  # (J Jᵀ)⁻¹ J as LAPACK leaves it
+        self._shape_n = (n,)  # the shape of q, q̇ and τ
         self._zeros_n = np.zeros(n)  # the kernels' stand-in for no posture target, no disturbance estimate
         self.compensation = compensation if compensation is not None else ArmCompensation()
         self.observer: MomentumObserver | None = None
@@ -467,6 +485,9 @@ class ArmController:
             misc[law.M_OBS_GAIN], misc[law.M_OBS_MAX] = self.observer.gain_per_s, self.observer.max_nm
             misc[law.M_OBS_MAX_GAP] = self.observer.MAX_GAP_S
         self._layout = self._step_layout()
+        # the manipulability gain without and with a posture target (the "posture" mode drops it then)
+        self._alpha = g.alpha
+        self._alpha_with_posture = 0.0 if nullspace == "posture" else g.alpha
         self._table_of: Trajectory | None = None  # the trajectory whose compiled table is _table
         self._table: np.ndarray | None = None
         self.reset()
@@ -559,26 +580,10 @@ class ArmController:
         smp = self.trajectory.sample_lists(t_s)
         if hold:  # a paused task: the pose at t_s, at rest
             smp = (smp[0], smp[1], [0.0] * 3, [0.0] * 3, [0.0] * 3, [0.0] * 3)
-        (px, py, pz), _, (vx, vy, vz), (ox, oy, oz), (ax, ay, az), (alx, aly, alz) = smp
-        c, s = math.cos(yaw), math.sin(yaw)
-        tx, ty, tz = self._t_base_A
-        # base origin -> arm base in the world, and the arm base's world velocity and acceleration
-        rx, ry = c * tx - s * ty, s * tx + c * ty
-        vAx, vAy = v * c - u * s - w * ry, v * s + u * c + w * rx
-        # d/dt R(yaw) (v, u) = R(yaw) (vd - ω u, ud + ω v), plus the mount's α × ρ and ω × (ω × ρ)
-        aAx = (vd - w * u) * c - (ud + w * v) * s - wd * ry - w * w * rx
-        aAy = (vd - w * u) * s + (ud + w * v) * c + wd * rx - w * w * ry
-        r0, r1, r2 = px - (x + rx), py - (y + ry), pz - tz
-        d0, d1, d2 = vx - vAx, vy - vAy, vz
-        dd0, dd1, dd2 = ax - aAx, ay - aAy, az
-        # ω_b = (0, 0, w): ω × u = (-w u_y, w u_x, 0)
-        rel = (
-            *(r0, r1, r2),
-            *(d0 + w * r1, d1 - w * r0, d2),
-            *(ox, oy, oz - w),
-            *(dd0 + wd * r1 + 2.0 * w * d1 - w * w * r0, dd1 - wd * r0 - 2.0 * w * d0 - w * w * r1, dd2),
-            *(alx + w * oy, aly - w * ox, alz - wd),
-        )
+        # one formula: the compiled step's (law.relative_reference); plain floats, so one specialization
+        flat = tuple(float(c) for i in (0, 2, 3, 4, 5) for c in smp[i])
+        base = (float(x), float(y), float(yaw), float(v), float(w), float(vd), float(wd), float(u), float(ud))
+        rel = law.relative_reference(flat, base, self._t_base_A_tuple)
         return rel, smp
 
     def _R_world_d(self, quat_wxyz: list) -> np.ndarray:
@@ -643,33 +648,83 @@ class ArmController:
         `q_posture` (n,) [rad]: a posture target for the null space (a whole-body planner's joint plan at
         t_s), or None; ArmControllerError when it is not n finite values.
         """
-        n = self.n_joints
-        if q_posture is not None:
-            q_posture = np.asarray(q_posture, dtype=np.float64)
-            if q_posture.shape != (n,) or not np.isfinite(q_posture).all():
-                raise ArmControllerError(f"posture target needs {n} finite values, got {q_posture.tolist()}")
         if t_s is None:
             t_s = meas.sim_time_ns * 1e-9
-        q = np.asarray(meas.q, dtype=np.float64)
-        qd = np.asarray(meas.qd, dtype=np.float64)
-        base_pose = np.asarray(meas.base_pose, dtype=np.float64)
+        # float64 arrays (the sim's, a message's) are taken as they are, anything else converted
+        q, qd, base_pose, tau_in = meas.q, meas.qd, meas.base_pose, meas.tau_applied
+        if type(q) is not _NDARRAY or q.dtype is not _F64:
+            q = np.asarray(q, dtype=np.float64)
+        if type(qd) is not _NDARRAY or qd.dtype is not _F64:
+            qd = np.asarray(qd, dtype=np.float64)
+        if type(base_pose) is not _NDARRAY or base_pose.dtype is not _F64:
+            base_pose = np.asarray(base_pose, dtype=np.float64)
+        if tau_in is not None and (type(tau_in) is not _NDARRAY or tau_in.dtype is not _F64):
+            tau_in = np.asarray(tau_in, dtype=np.float64)
         v_b, w_b = float(meas.base_v_mps), float(meas.base_omega_radps)
-        if q.shape != (n,) or qd.shape != (n,) or base_pose.shape != (3,):
+        shape_n = self._shape_n
+        if q.shape != shape_n or qd.shape != shape_n or base_pose.shape != _SHAPE_3:
             self._bad_state(q, qd, base_pose, v_b, w_b)
-        g = self.gains
         # the base's rates (its acceleration filter runs in sim time, whatever the task's time does); a
         # measured acceleration replaces the filter's where it is finite, a sideways pair that is not is 0
-        acc_meas = meas.base_acc if meas.base_acc is not None else (math.nan, math.nan)
+        acc = meas.base_acc if meas.base_acc is not None else _NO_ACC
         u_b, ud_b = meas.base_lateral
         rates = (
             meas.sim_time_ns * 1e-9,
             v_b,
             w_b,
-            float(acc_meas[0]),
-            float(acc_meas[1]),
+            float(acc[0]),
+            float(acc[1]),
             float(u_b),
             float(ud_b),
         )
+        tau, out, H, pos_err, rot_err, clamped = self._step(
+            t_s, q_posture, hold, q, qd, base_pose, rates, tau_in
+        )
+        n = self.n_joints
+        return ArmCommand(tau, out[n : n + 3], out[n + 3 :], H, pos_err, rot_err, clamped)
+
+    def step_state(
+        self, state: object, t_s: float, q_posture: np.ndarray | None = None, *, hold: bool = False
+    ) -> np.ndarray:
+        """`step(measurement_from_sim(state), t_s, q_posture, hold=hold).tau` of a sim.physics.SimState,
+        read from the state's fields (the in-process runner's arm: no measurement or command tuple). The
+        sim's arrays are float64 and its speeds floats: taken as they are (the kernel checks the arrays'
+        lengths and values, ArmControllerError as `step` raises it)."""
+        m = state.meas
+        if m is None:  # the exact sim: the state itself
+            m = state
+        rates = (
+            state.sim_time_ns * 1e-9,
+            m.base_v_mps,
+            m.base_omega_radps,
+            m.base_acc_v_mps2,
+            m.base_acc_omega_radps2,
+            m.base_v_lateral_mps,
+            m.base_acc_lateral_mps2,
+        )
+        return self._step(t_s, q_posture, hold, m.q, m.qd, m.base_pose, rates, state.tau)[0]
+
+    def _step(
+        self,
+        t_s: float,
+        q_posture: np.ndarray | None,
+        hold: bool,
+        q: np.ndarray,
+        qd: np.ndarray,
+        base_pose: np.ndarray,
+        rates: tuple,
+        tau_in: np.ndarray | None,
+    ) -> tuple[np.ndarray, np.ndarray, float, float, float, bool]:
+        """`step` of float64 arrays q, q̇ (n,), the base pose (3,) and the applied torque (n,) or None (any
+        other length: not reported), `rates` the base's as law.arm_step takes them (sim time [s], v, ω, the
+        measured v̇ and ω̇ or NaN, the sideways u and u̇): (tau (n,), out (n + 7,): the torque (tau is a view
+        of it), the reference's position and orientation; H, |e_pos|, |e_rot|, clamped)."""
+        n = self.n_joints
+        posture = q_posture is not None
+        if posture:
+            q_posture = np.asarray(q_posture, dtype=np.float64)
+            if q_posture.shape != (n,) or not np.isfinite(q_posture).all():
+                raise ArmControllerError(f"posture target needs {n} finite values, got {q_posture.tolist()}")
         # One compiled call (law.arm_step) from here to the torque: MuJoCo on the controller's model (M,
         # the bias, the EE pose and Jacobian in one pass), steps 2-3 in world coordinates (they are
         # R_world_A times the A-frame ones: the gains act per 3-D block, isotropically, so q̈ and the torque
@@ -678,25 +733,27 @@ class ArmController:
         # the observer and the clamp; an LSPB of a constant orientation is sampled there too. The two rare
         # branches come back here: J's rank where only its singular values decide, and the damped solve
         # near singularities.
-        posture = q_posture is not None
-        observer = self.observer
+        observe = self.observer is not None
         tau_applied, reported = self._zeros_n, False
-        if observer is not None and meas.tau_applied is not None:
-            tau_in = np.asarray(meas.tau_applied, dtype=np.float64)
-            if tau_in.shape == (n,):  # else malformed: not reported, the observer starts again (and a NaN
-                tau_applied, reported = tau_in, True  # or inf: the kernel's finite_tau_only)
-        alpha = 0.0 if (posture and self.nullspace == "posture") else g.alpha
-        target = q_posture if posture else self._zeros_n
-        obs_args = (observer is not None, reported, tau_applied)
+        # a malformed applied torque is not reported (the observer starts again), a NaN or inf neither (the
+        # kernel's finite_tau_only)
+        if observe and tau_in is not None and tau_in.shape == self._shape_n:
+            tau_applied, reported = tau_in, True
+        if posture:
+            alpha, target = self._alpha_with_posture, q_posture
+        else:
+            alpha, target = self._alpha, self._zeros_n
         if self.trajectory is not self._table_of:
             self._table_of, self._table = self.trajectory, self.trajectory.compiled_table()
         out = np.empty(n + 7)  # the torque, the reference's position and orientation
         tau = out[:n]
-        if self._table is not None:
-            step_args = (
+        table = self._table
+        if table is not None:
+            t_s = float(t_s)
+            status, H, pos_err, rot_err, clamped = _ARM_STEP_LSPB(
                 self._layout,
-                self._table,
-                float(t_s),
+                table,
+                t_s,
                 hold,
                 q,
                 qd,
@@ -705,9 +762,16 @@ class ArmController:
                 alpha,
                 target,
                 posture,
+                _DECIDE,
+                observe,
+                reported,
+                tau_applied,
+                out,
             )
-            step = law.arm_step_lspb
-            step_out = out
+            if status == _STEP_DONE:  # (nearly every tick)
+                return tau, out, H, pos_err, rot_err, clamped
+            step_args = (self._layout, table, t_s, hold, q, qd, base_pose, rates, alpha, target, posture)
+            step, step_out = _ARM_STEP_LSPB, out
         else:
             pos_d, quat_d, vel_d, omega_d, acc_d, alpha_d = self.trajectory.sample_lists(t_s)
             if hold:  # a paused task: the pose at t_s, at rest
@@ -715,27 +779,31 @@ class ArmController:
             out[n : n + 3], out[n + 3 :] = pos_d, quat_d
             smp = (*pos_d, *vel_d, *omega_d, *acc_d, *alpha_d)
             step_args = (self._layout, q, qd, base_pose, rates, smp, tuple(quat_d), alpha, target, posture)
-            step = law.arm_step
-            step_out = tau
-        status, H, pos_err, rot_err, clamped = step(*step_args, law.DECIDE, *obs_args, step_out)
-        if status == law.STEP_BAD_STATE:
-            self._bad_state(q, qd, base_pose, v_b, w_b)
-        if status == law.STEP_UNDECIDED:  # J's conditioning is in the band only its singular values decide
-            rank = (
-                law.SINGULAR
-                if is_singular(np.ascontiguousarray(self._J_arm()), self._pinv_T)
-                else law.FULL_RANK
+            step, step_out = law.arm_step, tau
+            status, H, pos_err, rot_err, clamped = step(
+                *step_args, _DECIDE, observe, reported, tau_applied, tau
             )
-            status, H, pos_err, rot_err, clamped = step(*step_args, rank, *obs_args, step_out)
-        if status == law.STEP_DAMPED:
-            # q̈ = J⁺ (ẍ_ref - J̇q̇) + N null with N = I - J⁺J, as null + J⁺ task, task = ẍ_ref - J̇q̇ - J null
-            J = self._J_arm()
-            A = J @ J.T
-            if H < g.singular_manip:  # damped least squares near singularities
-                A += (g.damping_max**2) * (1.0 - (H / g.singular_manip) ** 2) * self._eye6
-            qdd = self._null + J.T @ np.linalg.solve(A, self._task)
-            clamped = law.arm_finish(self._layout, qdd, base_pose, rates, *obs_args, tau)
-        return ArmCommand(tau, out[n : n + 3], out[n + 3 :], H, pos_err, rot_err, clamped)
+        if status != _STEP_DONE:
+            obs_args = (observe, reported, tau_applied)
+            if status == law.STEP_BAD_STATE:
+                self._bad_state(q, qd, base_pose, rates[1], rates[2])
+            if status == law.STEP_UNDECIDED:  # J's conditioning: in the band only its singular values decide
+                rank = (
+                    law.SINGULAR
+                    if is_singular(np.ascontiguousarray(self._J_arm()), self._pinv_T)
+                    else law.FULL_RANK
+                )
+                status, H, pos_err, rot_err, clamped = step(*step_args, rank, *obs_args, step_out)
+            if status == law.STEP_DAMPED:
+                # q̈ = J⁺ (ẍ_ref - J̇q̇) + N null with N = I - J⁺J, as null + J⁺ task, task = ẍ_ref - J̇q̇ - J null
+                g = self.gains
+                J = self._J_arm()
+                A = J @ J.T
+                if H < g.singular_manip:  # damped least squares near singularities
+                    A += (g.damping_max**2) * (1.0 - (H / g.singular_manip) ** 2) * self._eye6
+                qdd = self._null + J.T @ np.linalg.solve(A, self._task)
+                clamped = law.arm_finish(self._layout, qdd, base_pose, rates, *obs_args, tau)
+        return tau, out, H, pos_err, rot_err, clamped
 
     def _bad_state(
         self, q: np.ndarray, qd: np.ndarray, base_pose: np.ndarray, v_b: float, w_b: float
@@ -779,9 +847,7 @@ class JointPlanTrack:
             raise ArmControllerError("joint plan needs finite joint angles at strictly increasing times")
         self.sim_time_ns, self.q, self.planner = t, qa, planner
         self._t_s = (t - t[0]) * 1e-9
-        self._cols = [
-            np.ascontiguousarray(qa[:, j]) for j in range(qa.shape[1])
-        ]  # np.interp's fp, copied once
+        self._q = np.ascontiguousarray(qa)  # the kernel's rows (law.plan_at)
 
     @property
     def start_ns(self) -> int:
@@ -798,7 +864,9 @@ class JointPlanTrack:
         if len(self._t_s) == 1:
             return self.q[0].copy()
         x = (t_ns - self.start_ns) * 1e-9
-        return np.array([np.interp(x, self._t_s, col) for col in self._cols])
+        out = np.empty(self._q.shape[1])
+        law.plan_at(self._t_s, self._q, x, out)  # np.interp's values per joint, in one call
+        return out
 
 
 class PostureBook:
@@ -851,6 +919,12 @@ class HorizonSampler:
     def __init__(self, trajectory: Trajectory, steps: int, dt_s: float) -> None:
         self.trajectory, self.steps, self.dt_s = trajectory, steps, dt_s
         self._offsets_ns = [int(round(k * dt_s * 1e9)) for k in range(steps)]
+        self._offsets = np.array(self._offsets_ns, dtype=np.int64)
+        self._table_of: Trajectory | None = None  # the trajectory whose compiled table is _table
+        self._table: np.ndarray | None = None
+        self._R_d: np.ndarray | None = None  # the table's orientation, as pose_to_matrix makes it
+        self._quat_key: list | None = None  # the last orientation `horizon` turned into a matrix, and it
+        self._quat_R: np.ndarray | None = None
 
     def message(self, sim_time_ns: int, task_ns: int | None = None, paused: bool = False) -> pb.EeHorizon:
         """The EeHorizon of the state at `sim_time_ns`, from task time `task_ns` [ns] (None: sim time); a
@@ -872,6 +946,35 @@ class HorizonSampler:
         msg.sim_time_ns.extend([sim_time_ns + dt_ns for dt_ns in self._offsets_ns])
         msg.twist.extend(twist)
         return msg
+
+    def horizon(self, sim_time_ns: int, task_ns: int | None = None, paused: bool = False) -> Horizon:
+        """`horizon_from_msg(self.message(...))` to the bit, without the message (the in-process runner's
+        arm: no bus between it and the planner). An LSPB of a constant orientation is sampled compiled
+        (law.lspb_horizon, the operations of `sample_lists`); its orientation is made into a matrix once."""
+        if self.trajectory is not self._table_of:
+            self._table_of, self._table = self.trajectory, self.trajectory.compiled_table()
+            if self._table is not None:
+                self._R_d = rotation_from_wxyz(*self._table[5:9].tolist())
+        t_s = (sim_time_ns if task_ns is None else task_ns) * 1e-9
+        T = np.empty((self.steps, 4, 4))
+        vel = np.zeros(3)
+        if self._table is not None:
+            law.lspb_horizon(self._table, t_s, float(self.dt_s), bool(paused), self._R_d, T, vel)
+        else:
+            sample = self.trajectory.sample_lists
+            last_vel = None
+            for k in range(self.steps):
+                pos, quat, last_vel, _, _, _ = sample(t_s if paused else t_s + k * self.dt_s)
+                if quat != self._quat_key:  # a constant orientation: one matrix
+                    self._quat_key, self._quat_R = quat, rotation_from_wxyz(*quat)
+                T[k, :3, :3] = self._quat_R
+                T[k, :3, 3] = pos
+                T[k, 3] = (0.0, 0.0, 0.0, 1.0)
+            if last_vel is not None and not paused:
+                last = np.array(last_vel, dtype=np.float64)
+                if np.all(np.isfinite(last)):
+                    vel = last
+        return Horizon(int(sim_time_ns), EeHorizon(self._offsets + int(sim_time_ns), T), vel)
 
 
 def joint_plan_from_msg(msg: object, n_joints: int) -> JointPlanTrack:
