@@ -64,6 +64,7 @@ from typing import NamedTuple
 import mujoco
 import numpy as np
 
+from sim import tick_kernels as tk
 from sim.errors import SimError
 from sim.fidelity import FidelityProfile, component_rng, for_robot
 from sim.links import LateLink
@@ -104,6 +105,18 @@ from sim.tick_kernels import (
     C_LONG_SLIP,
     C_SIZE,
     C_YAW_EXPANSION,
+    CODE_ARM_HOLD,
+    CODE_BASE_HOLD,
+    CODE_CLAMPED,
+    CODE_COUNTED,
+    CODE_REJECTED,
+    CODE_UNSENSED,
+    F_BASE_DYN,
+    F_ENCODERS,
+    F_FRICTION,
+    F_KALMAN,
+    F_OMNI,
+    F_SENSE,
     I_ACT_ARM,
     I_ACT_W,
     I_ACT_X,
@@ -117,11 +130,32 @@ from sim.tick_kernels import (
     OUT_BASE,
     OUT_BVEL,
     OUT_Q,
+    SENSED_COV,
+    SENSED_EE_POS,
+    SENSED_EE_QUAT,
+    SENSED_POSE,
+    SENSED_SIZE,
+    TB_ARM_TIMEOUT,
+    TB_BASE_TIMEOUT,
+    TB_ENC_ROWS,
+    TB_FIX_TICKS,
+    TB_FLAGS,
+    TB_IDX,
+    TB_KF_N,
+    TB_KF_P,
+    TB_KF_X,
+    TB_N,
+    TB_NQ,
+    TB_NU,
+    TB_NV,
+    TB_SIZE,
     TORQUE_NONFINITE,
     TORQUE_OK,
     friction_exponent,
-    physics_step,
     read_state,
+    sim_tick,
+    tick_out_size,
+    tick_state_size,
     torque_status,
 )
 
@@ -191,6 +225,8 @@ class SimCounters:
 
 
 SNAPSHOT_VERSION = 1  # of SimCore.snapshot's layout
+_F64 = np.dtype(np.float64)
+_new_tuple = tuple.__new__  # a NamedTuple from its fields' tuple, without its Python __new__ (per tick)
 
 
 def _meas_field(v: object) -> object:
@@ -430,7 +466,99 @@ class SimCore:
         self._qfrc_bias = self.data.qfrc_bias
         # the addresses stay valid while the model and data live (they are this core's)
         self._model_address, self._data_address = self.model._address, self.data._address
-        self._out_size = OUT_Q + 3 * self._n_joints + 13
+        self._out_size = tick_state_size(self._n_joints)
+        self._tick_out_size = tick_out_size(self._n_joints)
+        self._tau_shape = (self._n_joints,)
+        self._no_tau = np.zeros(self._n_joints)  # sim_tick's torque argument when none came (not read)
+        n, s0 = self._n_joints, tick_state_size(self._n_joints)
+        sensed, meas = s0 + 2 * n, s0 + 2 * n + SENSED_SIZE
+        # the SimState's and SensedState's arrays in sim_tick's out, as slices (built once)
+        self._sl_state = tuple(
+            slice(a, b)
+            for a, b in (
+                (OUT_BASE, OUT_BASE + 3),
+                (OUT_BVEL, OUT_BVEL + 3),
+                (OUT_Q, OUT_Q + n),
+                (OUT_Q + n, OUT_Q + 2 * n),
+                (OUT_Q + 2 * n, OUT_Q + 3 * n),
+                (OUT_Q + 3 * n, OUT_Q + 3 * n + 3),
+                (OUT_Q + 3 * n + 3, OUT_Q + 3 * n + 7),
+                (OUT_Q + 3 * n + 7, s0),
+            )
+        )
+        self._sl_meas = tuple(
+            slice(a, b)
+            for a, b in (
+                (s0, s0 + n),
+                (s0 + n, sensed),
+                (sensed + SENSED_POSE, sensed + SENSED_POSE + 3),
+                (sensed + SENSED_EE_POS, sensed + SENSED_EE_POS + 3),
+                (sensed + SENSED_EE_QUAT, sensed + SENSED_EE_QUAT + 4),
+                (sensed + SENSED_COV, sensed + SENSED_COV + 9),
+                (meas, meas + 4),
+            )
+        )
+
+    def _bind(self) -> None:
+        """sim_tick's table of the arrays a step reads and writes (their addresses), after every change of
+        which arrays those are (a reset, a restore; the filter's after a fix). The core keeps the arrays
+        (`_bound`), so an address stays valid while the table holds it."""
+        n = self._n_joints
+        arrays = {
+            tk.TB_BASE: self._base.f,
+            tk.TB_CONSTS: self._step_consts,
+            tk.TB_APPLIED: self._applied,
+            tk.TB_HELD: self._arm.tau,
+            tk.TB_TAU_MAX: self._tau_max,
+            tk.TB_QPOS: self._qpos,
+            tk.TB_QVEL: self._qvel,
+            tk.TB_CTRL: self._ctrl,
+            tk.TB_QFRC_APPLIED: self._qfrc_applied,
+            tk.TB_QFRC_BIAS: self._qfrc_bias,
+            tk.TB_HOLD_VEC: self._hold_vec,
+            tk.TB_HOLD_OUT: self._hold_out,
+            tk.TB_EE_XPOS: self._ee_xpos,
+            tk.TB_EE_XMAT: self._ee_xmat,
+        }
+        if self._friction is not None:
+            p1, _, _, offset = self._friction
+            arrays[tk.TB_FR_OFFSET], arrays[tk.TB_FR_P1] = offset, p1
+        arrays[tk.TB_FR_EXP] = self._friction_buf
+        arrays.setdefault(tk.TB_FR_OFFSET, self._friction_buf)  # not read without friction
+        arrays.setdefault(tk.TB_FR_P1, self._friction_buf)
+        sensing = self._sensing
+        flags = (F_OMNI if self._omni else 0) | (F_BASE_DYN if self._base_dyn is not None else 0)
+        flags |= F_FRICTION if self._friction is not None else 0
+        tab = np.zeros(TB_SIZE, dtype=np.int64)
+        if sensing is not None:
+            loc = sensing.localization
+            if loc is None or loc.estimator == "kalman":  # the complementary filter stays Python's
+                flags |= F_SENSE
+            flags |= F_ENCODERS if sensing.encoders is not None else 0
+            sa = sensing.tick_arrays()
+            if sensing._kf is not None:
+                flags |= F_KALMAN
+                tab[TB_KF_N], tab[TB_FIX_TICKS] = sensing._kf.n, sensing._fix_ticks
+            tab[TB_ENC_ROWS] = sa["enc_block"].shape[0]
+            for name, slot in (("enc_block", tk.TB_ENC_BLOCK), ("enc_params", tk.TB_ENC_PARAMS),
+                               ("q_prev", tk.TB_Q_PREV), ("qd", tk.TB_QD), ("kf_noise", tk.TB_KF_NOISE),
+                               ("T_fixed", tk.TB_T_FIXED), ("T_link7_ee", tk.TB_T_LINK7_EE),
+                               ("T_base_armbase", tk.TB_T_BASE_ARMBASE), ("speeds", tk.TB_SPEEDS),
+                               ("kf_x", TB_KF_X), ("kf_P", TB_KF_P)):  # fmt: skip
+                if name in sa:
+                    arrays[slot] = sa[name]
+        for slot, a in arrays.items():
+            if a.dtype != np.float64 or not a.flags.c_contiguous:
+                raise SimError(f"sim_tick's array {slot} is not C-contiguous float64 ({a.dtype}, {a.flags})")
+            tab[slot] = a.ctypes.data
+        tab[tk.TB_MODEL], tab[tk.TB_DATA] = self._model_address, self._data_address
+        tab[TB_N], tab[TB_NQ], tab[TB_NV], tab[TB_NU] = n, self.model.nq, self.model.nv, self.model.nu
+        tab[TB_FLAGS] = flags
+        tab[TB_ARM_TIMEOUT], tab[TB_BASE_TIMEOUT] = self._arm_timeout_ticks, self._base_timeout_ticks
+        tab[TB_IDX : TB_IDX + I_SIZE] = self._step_idx
+        self._tab, self._bound = tab, arrays
+        self._rejected = self.counters.rejected_total  # the state's rejected_commands, kept per change
+        self._kalman = (flags & F_KALMAN) != 0
 
     # ------------------------------------------------------------ lifecycle
 
@@ -458,6 +586,7 @@ class SimCore:
         self._new_fidelity_state(q0)
         mujoco.mj_step1(self.model, d)  # (the new _Base: the last state read at rest)
         self._state = self._read_state()
+        self._bind()
         return self._state
 
     def _new_fidelity_state(self, q0: np.ndarray) -> None:
@@ -578,6 +707,7 @@ class SimCore:
         self._state = self._read_state(sense=False)
         if meas is not None:  # the measurement of this tick was taken before the snapshot: not again
             self._state = self._state._replace(meas=meas)
+        self._bind()
         return self._state
 
     @property
@@ -602,7 +732,7 @@ class SimCore:
                 return False
             self.counters.torque_clamped += 1
             t = np.clip(t, -self._tau_max, self._tau_max)
-        self._arm.tau = t
+        self._arm.tau[:] = t  # the held torque's own buffer (sim_tick reads it by address)
         self._arm.last_tau_tick = self.tick
         return True
 
@@ -671,70 +801,119 @@ class SimCore:
             arm_torque: (n,) joint torques [N·m] for this tick, or None.
             base_cmd: (v [m/s], ω [rad/s]) or (v, ω, vy [m/s]) for this tick, or None.
         """
-        c = self.counters
-        if arm_torque is not None:
+        tick, arm = self.tick, self._arm
+        if arm_torque is None:
+            tau, has_tau = self._no_tau, False
+        elif (
+            type(arm_torque) is np.ndarray
+            and arm_torque.dtype == _F64
+            and arm_torque.shape == self._tau_shape
+        ):
+            tau, has_tau = arm_torque, True  # the kernel checks it (torque_status) and copies it in
+        else:  # another type or shape: numpy's conversion and the checks here
             self._accept_torque(arm_torque)
+            tau, has_tau = self._no_tau, False
+            self._rejected = self.counters.rejected_total
         if base_cmd is not None:
             self._accept_base(base_cmd)
+            self._rejected = self.counters.rejected_total
+        if (
+            self._friction is not None
+        ):  # the plant's joint friction, opposing the motion (the robot's), from this q̇
+            # offset - p1 / (1 + exp(-φ2 (q̇ + φ3))): the exponent compiled, numpy's exp, the rest in the step
+            _, neg_p2, p3, _ = self._friction
+            f = self._friction_buf
+            friction_exponent(self._qvel, self._dof_arm, p3, neg_p2, f)
+            np.exp(f, out=f)
+        sensing = self._sensing
+        row, has_prev = 0, False
+        if sensing is not None and sensing.encoders is not None:
+            row, has_prev = sensing.next_noise_row(), sensing._has_prev
+        out = np.empty(self._tick_out_size)  # fresh: the state's arrays are views of it
+        code = sim_tick(
+            self._tab, tick, arm.last_tau_tick, self._base.last_cmd_tick, tau, has_tau, row, has_prev, out
+        )
+        if has_tau and not code & CODE_REJECTED:
+            arm.last_tau_tick = tick
+        if code & CODE_COUNTED:
+            self._count(code)
+        elif self._arm_holding or self._base_holding:
+            self._arm_holding = self._base_holding = False
+        self.tick = tick = tick + 1
+        sl = self._sl_state
+        v_fwd, wz, acc_v, aw, v_lat, acc_lat = out[sl[7]].tolist()
+        base = out[sl[0]]
+        meas = None
+        if sensing is not None:
+            if code & CODE_UNSENSED or not self._tab[TB_FLAGS] & F_SENSE:
+                b = self._base  # the wheels' speeds: behind the velocity loop's lag, or the commanded ones
+                wheel_v, wheel_w = (
+                    (b.v_mps, b.omega_radps) if self._base_dyn is None else (b.wheel_v, b.wheel_w)
+                )
+                truth = TrueBase(base, v_fwd, wz, acc_v, aw, v_lat, acc_lat)
+                meas = sensing.measure(tick, out[sl[2]], out[sl[3]], truth, wheel_v, wheel_w, row)
+                if self._kalman:  # the fix's update made the filter's arrays anew
+                    kf = sensing._kf
+                    self._tab[TB_KF_X], self._tab[TB_KF_P] = kf.x.ctypes.data, kf.P.ctypes.data
+                    self._bound[TB_KF_X], self._bound[TB_KF_P] = kf.x, kf.P
+            else:
+                ml = self._sl_meas
+                pose = out[ml[2]]
+                if self._kalman:
+                    v, w, av, aw_m = out[ml[6]].tolist()
+                    sensing._pose = pose  # never changed in place: the state shares it
+                    meas = _new_tuple(SensedState, (out[ml[0]], out[ml[1]], pose, v, w, av, aw_m, 0.0, 0.0,
+                                                    out[ml[3]], out[ml[4]], out[ml[5]].reshape(3, 3)))  # fmt: skip
+                else:  # the localization off: the truth's base
+                    meas = _new_tuple(SensedState, (out[ml[0]], out[ml[1]], pose, v_fwd, wz, acc_v, aw, v_lat,
+                                                    acc_lat, out[ml[3]], out[ml[4]], None))  # fmt: skip
+                if has_prev is False and sensing.encoders is not None:
+                    sensing._has_prev = True
+        self._state = state = _new_tuple(
+            SimState,
+            (
+                tick,
+                tick * self._dt_ns,
+                base,
+                out[sl[1]],
+                v_fwd,
+                wz,
+                out[sl[2]],
+                out[sl[3]],
+                out[sl[4]],  # the torque applied (the held one or the hold's)
+                out[sl[5]],
+                out[sl[6]],
+                self._arm_holding,
+                self._base_holding,
+                self._rejected,
+                self.data.ncon,  # the floor collides with nothing, so every contact involves the robot
+                acc_v,
+                aw,
+                v_lat,
+                acc_lat,
+                meas,
+            ),
+        )
+        return state
 
-        # arm: the last fresh torque, or hold when it is too old (the kernel computes the hold's torque)
-        arm_holding = self.tick - self._arm.last_tau_tick >= self._arm_timeout_ticks
+    def _count(self, code: int) -> None:
+        """The counters and the watchdogs' flags of a step's CODE_* bits (sim_tick's)."""
+        c = self.counters
+        if code & CODE_CLAMPED:
+            c.torque_clamped += 1
+        if code & CODE_REJECTED:
+            c.torque_rejected += 1
+        arm_holding, base_holding = bool(code & CODE_ARM_HOLD), bool(code & CODE_BASE_HOLD)
         if arm_holding:
-            self._applied = np.empty(self._n_joints)
             c.arm_hold_ticks += 1
             if not self._arm_holding:
                 c.arm_hold_events += 1
-        else:
-            self._applied = self._arm.tau
-        self._arm_holding = arm_holding
-        # base: its speeds toward the command (or zero when stale) within the acceleration limits
-        b = self._base
-        base_holding = self.tick - b.last_cmd_tick >= self._base_timeout_ticks
         if base_holding:
             c.base_hold_ticks += 1
             if not self._base_holding:
                 c.base_hold_events += 1
-        self._base_holding = base_holding
-        friction = self._friction is not None
-        if friction:  # the plant's joint friction, opposing the motion (the robot's), from this q̇
-            # offset - p1 / (1 + exp(-φ2 (q̇ + φ3))): the exponent compiled, numpy's exp, the rest in the step
-            p1, neg_p2, p3, offset = self._friction
-            f = self._friction_buf
-            friction_exponent(self._qvel, self._dof_arm, p3, neg_p2, f)
-            np.exp(f, out=f)
-        else:
-            p1 = offset = f = self._friction_buf
-        out = np.empty(self._out_size)  # fresh: the state's arrays are views of it
-        physics_step(
-            self._model_address,
-            self._data_address,
-            b.f,
-            self._step_consts,
-            self._step_idx,
-            self._omni,
-            self._base_dyn is not None,
-            friction,
-            arm_holding,
-            base_holding,
-            self._applied,
-            self._tau_max,
-            self._qpos,
-            self._qvel,
-            self._ctrl,
-            self._qfrc_applied,
-            self._qfrc_bias,
-            self._hold_vec,
-            self._hold_out,
-            offset,
-            p1,
-            f,
-            self._ee_xpos,
-            self._ee_xmat,
-            out,
-        )
-        self.tick += 1
-        self._state = self._state_from(out)
-        return self._state
+        self._arm_holding, self._base_holding = arm_holding, base_holding
+        self._rejected = c.rejected_total
 
     def _read_state(self, sense: bool = True) -> SimState:
         """The state of MuJoCo's data now (its mj_step1 done)."""
@@ -760,7 +939,7 @@ class SimCore:
         at = OUT_Q + 3 * n
         # the step's accelerations are the velocity changes over it: qacc is the acceleration before the
         # implicit integration of the velocity servos' damping, ~1.3x the realized one on this base
-        v_fwd, wz, acc_v, aw, v_lat, acc_lat = out[at + 7 :].tolist()
+        v_fwd, wz, acc_v, aw, v_lat, acc_lat = out[at + 7 : at + 13].tolist()
         meas = None
         tick = self.tick
         sensing = self._sensing

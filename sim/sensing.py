@@ -35,6 +35,7 @@ from sim.robot import Robot
 from sim.tick_kernels import SENSED_COV, SENSED_EE_POS, SENSED_EE_QUAT, SENSED_POSE, SENSED_SIZE, sensed_tick
 
 _NO_P = np.zeros((3, 3))  # sensed_tick's covariance argument without a Kalman filter (not read)
+ENC_BLOCK_ROWS = 256  # ticks of encoder draws made at once (one Generator call: the same draws, in order)
 
 
 class SensedState(NamedTuple):
@@ -93,7 +94,11 @@ class Sensing:
             self._gain = lowpass_gain(dt_s, self.encoders.velocity_cutoff_hz)
             enc = self.encoders
             self._enc_params[:] = (enc.noise_std_rad, enc.resolution_rad, self._gain, dt_s)
-        self._enc_noise = np.empty(self._n)  # each tick's draws (the Generator fills it)
+        # the encoders' draws, ENC_BLOCK_ROWS ticks at a time (one row a tick): filling the block draws what
+        # as many calls of n would, in the same order; `_enc_block_state` is the Generator's state before it
+        self._enc_block = np.zeros((ENC_BLOCK_ROWS, self._n))
+        self._enc_next = ENC_BLOCK_ROWS  # the next row to take (the block's end: draw a new one)
+        self._enc_block_state: dict | None = None
         self._kf: BaseKalman | None = None
         if self.localization is not None:
             self._fix_ticks = max(1, int(round(self.localization.fix_period_s / dt_s)))
@@ -101,10 +106,13 @@ class Sensing:
                 self._kf = BaseKalman(kalman_params(self.localization))
         self._kf_noise = self._kf.noise_densities if self._kf is not None else np.zeros(7)
         self.fixes = 0
-        self._q_prev: np.ndarray | None = None
+        # the encoders' last q (valid with _has_prev) and filtered q̇; the base speeds of the last measurement:
+        # buffers of their own for the life of the sensing (sim.tick_kernels.sim_tick writes them by address)
+        self._q_prev = np.zeros(self._n)
+        self._has_prev = False
         self._qd = np.zeros(self._n)
         self._pose = np.zeros(3)
-        self._speeds = (0.0, 0.0)
+        self._speeds = np.zeros(2)
 
     @property
     def active(self) -> bool:
@@ -112,10 +120,10 @@ class Sensing:
 
     def reset(self, q_true: np.ndarray, base_pose_true: np.ndarray) -> None:
         """At tick 0: the velocity filter at rest, the base estimate at the true start (a localized start)."""
-        self._q_prev = None
-        self._qd = np.zeros(self._n)
+        self._has_prev = False
+        self._qd[:] = 0.0
         self._pose = np.array(base_pose_true, dtype=float)
-        self._speeds = (0.0, 0.0)
+        self._speeds[:] = 0.0
         self.fixes = 0
         if self._kf is not None:
             self._kf.reset(self._pose, self._start_slip())
@@ -133,6 +141,45 @@ class Sensing:
         e = self._cal_rng.standard_normal(3) * (loc.speed_scale_std, loc.yaw_rate_scale_std, loc.icr_x_std_m)
         return (k_v + float(e[0]), k_w + float(e[1]), x_icr + float(e[2]))
 
+    def next_noise_row(self) -> int:
+        """The row of `_enc_block` that holds this tick's encoder draws (a new block drawn when one is used
+        up); encoders on only."""
+        row = self._enc_next
+        if row == ENC_BLOCK_ROWS:
+            self._enc_block_state = self._enc_rng.bit_generator.state
+            self._enc_rng.standard_normal(out=self._enc_block)  # row by row: standard_normal(n) per tick's
+            row = 0
+        self._enc_next = row + 1
+        return row
+
+    def _enc_rng_state(self) -> dict:
+        """The encoders' Generator state as if each tick had drawn its own n (the block's rows taken)."""
+        if self._enc_block_state is None:
+            return self._enc_rng.bit_generator.state
+        rng = np.random.Generator(type(self._enc_rng.bit_generator)())
+        rng.bit_generator.state = self._enc_block_state
+        rng.standard_normal(self._enc_next * self._n)
+        return rng.bit_generator.state
+
+    def tick_arrays(self) -> dict[str, np.ndarray]:
+        """The buffers sim.tick_kernels.sim_tick reads and writes by address (SimCore._bind): valid until a
+        `reset` or `set_state` (the filter's until its next fix)."""
+        kin = self._kin
+        arrays = {
+            "enc_block": self._enc_block,
+            "enc_params": self._enc_params,
+            "q_prev": self._q_prev,
+            "qd": self._qd,
+            "kf_noise": self._kf_noise,
+            "T_fixed": kin._T_fixed,
+            "T_link7_ee": kin._T_link7_ee,
+            "T_base_armbase": kin._T_base_armbase,
+            "speeds": self._speeds,
+        }
+        if self._kf is not None:
+            arrays["kf_x"], arrays["kf_P"] = self._kf.x, self._kf.P
+        return arrays
+
     def measure(
         self,
         tick: int,
@@ -141,20 +188,23 @@ class Sensing:
         truth: TrueBase,
         wheel_v: float,
         wheel_w: float,
+        noise_row: int | None = None,
     ) -> SensedState:
-        """The sensed state after `tick` from the truth and the wheels' speeds (v_w m/s, ω_w rad/s).
+        """The sensed state after `tick` from the truth and the wheels' speeds (v_w m/s, ω_w rad/s);
+        `noise_row`: the encoders' draws of this tick taken already (`next_noise_row`), else taken here.
 
         One compiled call (sim.tick_kernels.sensed_tick) takes the encoders, the filter's predict and the
         forward kinematics; the draws stay on the components' Generators here, and a fix's update (10 Hz)
-        stays numpy's (its predict then goes alone, first)."""
+        stays numpy's (its predict then goes alone, first). SimCore's step measures in its own kernel
+        (sim.tick_kernels.sim_tick) but on a fix's ticks and with the complementary filter."""
         n, kf, dt = self._n, self._kf, self.dt_s
         out = np.empty(2 * n + SENSED_SIZE)  # fresh: the state's arrays are views of it
         encoders = self.encoders is not None
-        has_prev = self._q_prev is not None
+        has_prev = self._has_prev
+        noise = self._enc_block[0]  # not read without encoders
         if encoders:
-            self._enc_rng.standard_normal(out=self._enc_noise)  # the same draws as standard_normal(n)
-            if not has_prev:
-                self._q_prev = np.empty(n)
+            noise = self._enc_block[self.next_noise_row() if noise_row is None else noise_row]
+            self._has_prev = True
         predict = False
         if kf is not None:
             if tick > 0:
@@ -173,9 +223,9 @@ class Sensing:
             q_true,
             qd_true,
             encoders,
-            self._enc_noise,
+            noise,
             self._enc_params,
-            self._q_prev if encoders else self._enc_noise,
+            self._q_prev,
             self._qd,
             has_prev,
             kf is not None,
@@ -225,8 +275,8 @@ class Sensing:
         kf, dt = self._kf, self.dt_s
         kv, kw = (float(kf.x[3]), float(kf.x[4])) if kf.n == 6 else (1.0, 1.0)  # x_icr moves the pose only:
         v, w = kv * wheel_v, kw * wheel_w  # the sideways speed stays odometry's 0
-        v_prev, w_prev = self._speeds
-        self._speeds = (v, w)
+        v_prev, w_prev = self._speeds.tolist()
+        self._speeds[0], self._speeds[1] = v, w
         self._pose = pose  # never changed in place: the state shares it
         acc_v, acc_w = ((v - v_prev) / dt, (w - w_prev) / dt) if tick > 0 else (0.0, 0.0)
         return pose, v, w, acc_v, acc_w, 0.0, 0.0
@@ -256,31 +306,34 @@ class Sensing:
 
     def _complementary_speeds(self, tick: int, wheel_v: float, wheel_w: float) -> tuple:
         dt = self.dt_s
-        v_prev, w_prev = self._speeds
-        self._speeds = (wheel_v, wheel_w)
+        v_prev, w_prev = self._speeds.tolist()
+        self._speeds[0], self._speeds[1] = wheel_v, wheel_w
         acc_v, acc_w = ((wheel_v - v_prev) / dt, (wheel_w - w_prev) / dt) if tick > 0 else (0.0, 0.0)
         return wheel_v, wheel_w, acc_v, acc_w, 0.0, 0.0
 
     def state(self) -> dict:
         """What decides the measurements to come (for checkpoints)."""
         return {
-            "q_prev": None if self._q_prev is None else self._q_prev.tolist(),
+            "q_prev": self._q_prev.tolist() if self._has_prev else None,
             "qd": self._qd.tolist(),
             "pose": self._pose.tolist(),
-            "speeds": list(self._speeds),
+            "speeds": self._speeds.tolist(),
             "fixes": self.fixes,
-            "enc_rng": self._enc_rng.bit_generator.state,
+            "enc_rng": self._enc_rng_state(),
             "loc_rng": self._loc_rng.bit_generator.state,
             "kalman": None if self._kf is None else self._kf.state(),
         }
 
     def set_state(self, s: dict) -> None:
-        # float64 buffers: the encoders' kernel updates them in place
-        self._q_prev = None if s["q_prev"] is None else np.array(s["q_prev"], dtype=np.float64)
-        self._qd, self._pose = np.array(s["qd"], dtype=np.float64), np.array(s["pose"])
-        self._speeds = tuple(s["speeds"])
+        # into the float64 buffers the kernels update in place
+        self._has_prev = s["q_prev"] is not None
+        if self._has_prev:
+            self._q_prev[:] = s["q_prev"]
+        self._qd[:], self._pose = s["qd"], np.array(s["pose"])
+        self._speeds[:] = s["speeds"]
         self.fixes = int(s["fixes"])
         self._enc_rng.bit_generator.state = s["enc_rng"]
+        self._enc_next, self._enc_block_state = ENC_BLOCK_ROWS, None  # the next tick draws a new block
         self._loc_rng.bit_generator.state = s["loc_rng"]
         if self._kf is not None:
             if s.get("kalman") is None:

@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 from llvmlite import ir
-from numba import njit, types
+from numba import carray, njit, types
 from numba.extending import intrinsic
 
 from sim import mj_native as mjn
@@ -455,3 +455,172 @@ def read_state(
         base[BASE_PREV_LAT],
     )
     base[BASE_PREV_V], base[BASE_PREV_W], base[BASE_PREV_LAT] = v_fwd, wz, v_lat
+
+
+# `sim_tick`'s table (SimCore._bind): the addresses of the float64 arrays a tick reads and writes (each
+# C-contiguous, held alive by the core), then its sizes, flags and limits, then the step's MuJoCo indices
+(TB_MODEL, TB_DATA, TB_BASE, TB_CONSTS, TB_APPLIED, TB_HELD, TB_TAU_MAX, TB_QPOS, TB_QVEL, TB_CTRL,
+ TB_QFRC_APPLIED, TB_QFRC_BIAS, TB_HOLD_VEC, TB_HOLD_OUT, TB_FR_OFFSET, TB_FR_P1, TB_FR_EXP, TB_EE_XPOS,
+ TB_EE_XMAT, TB_ENC_BLOCK, TB_ENC_PARAMS, TB_Q_PREV, TB_QD, TB_KF_X, TB_KF_P, TB_KF_NOISE, TB_T_FIXED,
+ TB_T_LINK7_EE, TB_T_BASE_ARMBASE, TB_SPEEDS, TB_N, TB_NQ, TB_NV, TB_NU, TB_KF_N, TB_ENC_ROWS, TB_FLAGS,
+ TB_ARM_TIMEOUT, TB_BASE_TIMEOUT, TB_FIX_TICKS, TB_IDX) = range(41)  # fmt: skip
+TB_SIZE = TB_IDX + I_SIZE
+# TB_FLAGS' bits: the base and fidelity components the tick runs, and whether it senses (the encoders and
+# the base's Kalman filter or truth; the complementary filter stays Python's)
+F_OMNI, F_BASE_DYN, F_FRICTION, F_SENSE, F_ENCODERS, F_KALMAN = 1, 2, 4, 8, 16, 32
+# what `sim_tick` returns, bits: the arm and the base held, the torque clamped or refused (non-finite), the
+# measurement left to Python (a localization fix's tick: the filter's update is numpy's)
+CODE_ARM_HOLD, CODE_BASE_HOLD, CODE_CLAMPED, CODE_REJECTED, CODE_UNSENSED = 1, 2, 4, 8, 16
+CODE_COUNTED = CODE_ARM_HOLD | CODE_BASE_HOLD | CODE_CLAMPED | CODE_REJECTED
+# `sim_tick`'s out, n the arm's joints: the step's state (OUT_*, TICK_STATE_SIZE(n) values), the sensed
+# state (sensed_tick's, at TICK_SENSED(n)), the filter's speeds (v, ω, their accelerations, at TICK_MEAS(n))
+
+
+def tick_state_size(n: int) -> int:
+    """The size of physics_step's `out` for n arm joints."""
+    return OUT_Q + 3 * n + 13
+
+
+def tick_out_size(n: int) -> int:
+    """The size of sim_tick's `out` for n arm joints."""
+    return tick_state_size(n) + 2 * n + SENSED_SIZE + 4
+
+
+@njit(cache=True)
+def _arr(tab: np.ndarray, slot: int, n: int) -> np.ndarray:
+    """The (n,) float64 array at the address in tab[slot]."""
+    return carray(mjn.f64_ptr(tab[slot]), (n,))
+
+
+@njit(cache=True)
+def sim_tick(
+    tab: np.ndarray,
+    tick: int,
+    last_tau_tick: int,
+    last_cmd_tick: int,
+    tau_in: np.ndarray,
+    has_tau: bool,
+    enc_row: int,
+    has_prev: bool,
+    out: np.ndarray,
+) -> int:
+    """sim.physics.SimCore.step's numerics in one call, the arrays by address (`tab`, TB_*): a fresh torque
+    checked (`torque_status`; clamped as np.clip does) into the held torque, the watchdogs, `physics_step`
+    (the friction's exp(exponent) already in its buffer, numpy's), then with F_SENSE the measurement of the
+    state after it (`sensed_tick` on the encoders' draws of row `enc_row` of their block, the Kalman
+    filter's predict and speeds as sim.sensing.Sensing's) unless that tick takes a localization fix
+    (CODE_UNSENSED: the caller measures). Returns the CODE_* bits; `out` as tick_out_size's layout."""
+    n, flags = tab[TB_N], tab[TB_FLAGS]
+    code = 0
+    held, tau_max, applied = _arr(tab, TB_HELD, n), _arr(tab, TB_TAU_MAX, n), _arr(tab, TB_APPLIED, n)
+    if has_tau:
+        status = torque_status(tau_in, tau_max)
+        if status == TORQUE_OK:
+            for i in range(n):
+                held[i] = tau_in[i]
+            last_tau_tick = tick
+        elif status == TORQUE_CLAMP:
+            for i in range(n):
+                held[i] = _clamp(tau_in[i], -tau_max[i], tau_max[i])
+            last_tau_tick = tick
+            code |= CODE_CLAMPED
+        else:
+            code |= CODE_REJECTED
+    arm_holding = tick - last_tau_tick >= tab[TB_ARM_TIMEOUT]
+    base_holding = tick - last_cmd_tick >= tab[TB_BASE_TIMEOUT]
+    if arm_holding:
+        code |= CODE_ARM_HOLD
+    else:
+        for i in range(n):
+            applied[i] = held[i]
+    if base_holding:
+        code |= CODE_BASE_HOLD
+    nq, nv = tab[TB_NQ], tab[TB_NV]
+    base, consts = _arr(tab, TB_BASE, BASE_SIZE), _arr(tab, TB_CONSTS, C_SIZE)
+    qpos, qvel = _arr(tab, TB_QPOS, nq), _arr(tab, TB_QVEL, nv)
+    base_dyn = (flags & F_BASE_DYN) != 0
+    state_size = OUT_Q + 3 * n + 13
+    physics_step(
+        tab[TB_MODEL],
+        tab[TB_DATA],
+        base,
+        consts,
+        tab[TB_IDX : TB_IDX + I_SIZE],
+        (flags & F_OMNI) != 0,
+        base_dyn,
+        (flags & F_FRICTION) != 0,
+        arm_holding,
+        base_holding,
+        applied,
+        tau_max,
+        qpos,
+        qvel,
+        _arr(tab, TB_CTRL, tab[TB_NU]),
+        _arr(tab, TB_QFRC_APPLIED, nv),
+        _arr(tab, TB_QFRC_BIAS, nv),
+        _arr(tab, TB_HOLD_VEC, nv),
+        _arr(tab, TB_HOLD_OUT, nv),
+        _arr(tab, TB_FR_OFFSET, n),
+        _arr(tab, TB_FR_P1, n),
+        _arr(tab, TB_FR_EXP, n),
+        _arr(tab, TB_EE_XPOS, 3),
+        _arr(tab, TB_EE_XMAT, 9),
+        out[:state_size],
+    )
+    if (flags & F_SENSE) == 0:
+        return code
+    kalman = (flags & F_KALMAN) != 0
+    tick += 1  # the state's
+    if kalman and tick > 0 and tick % tab[TB_FIX_TICKS] == 0:
+        return code | CODE_UNSENSED
+    if base_dyn:  # the wheels' speeds: behind the velocity loop's lag, or the commanded ones
+        wheel_v, wheel_w = base[BASE_WHEEL_V], base[BASE_WHEEL_W]
+    else:
+        wheel_v, wheel_w = base[BASE_V], base[BASE_W]
+    encoders = (flags & F_ENCODERS) != 0
+    dt = consts[C_DT]
+    kf_n = tab[TB_KF_N]
+    noise = carray(mjn.f64_ptr(tab[TB_ENC_BLOCK]), (tab[TB_ENC_ROWS], n))[enc_row]
+    q_prev = _arr(tab, TB_Q_PREV, n)
+    if kalman:
+        pose = _arr(tab, TB_KF_X, kf_n)
+        P = carray(mjn.f64_ptr(tab[TB_KF_P]), (kf_n, kf_n))
+    else:  # the truth's pose (the localization off)
+        pose = out[OUT_BASE : OUT_BASE + 3]
+        P = np.zeros((3, 3))  # not read
+    sensed = state_size + 2 * n + SENSED_SIZE
+    sensed_tick(
+        out[OUT_Q : OUT_Q + n],
+        out[OUT_Q + n : OUT_Q + 2 * n],
+        encoders,
+        noise,
+        _arr(tab, TB_ENC_PARAMS, 4),
+        q_prev,
+        _arr(tab, TB_QD, n),
+        has_prev,
+        kalman,
+        kalman and tick > 0,
+        pose,
+        P,
+        _arr(tab, TB_KF_NOISE, 7),
+        wheel_v * dt,
+        wheel_w * dt,
+        carray(mjn.f64_ptr(tab[TB_T_FIXED]), (n, 4, 4)),
+        carray(mjn.f64_ptr(tab[TB_T_LINK7_EE]), (4, 4)),
+        carray(mjn.f64_ptr(tab[TB_T_BASE_ARMBASE]), (4, 4)),
+        out[state_size:sensed],
+    )
+    if kalman:  # sim.sensing.Sensing._kalman_speeds: the wheels' speeds times k_v, k_w, their differences
+        if kf_n == 6:
+            kv, kw = pose[3], pose[4]
+        else:
+            kv, kw = 1.0, 1.0
+        v, w = kv * wheel_v, kw * wheel_w
+        speeds = _arr(tab, TB_SPEEDS, 2)
+        if tick > 0:
+            acc_v, acc_w = (v - speeds[0]) / dt, (w - speeds[1]) / dt
+        else:
+            acc_v, acc_w = 0.0, 0.0
+        speeds[0], speeds[1] = v, w
+        out[sensed], out[sensed + 1], out[sensed + 2], out[sensed + 3] = v, w, acc_v, acc_w
+    return code
