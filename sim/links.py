@@ -5,7 +5,9 @@ already counted); with probability `late_probability` it is late by 1..`max_extr
 (uniform), drawn per command from the link's own Generator. `pop(tick)` gives the newest command due by
 `tick` that is newer (by key) than the last one given, or None; older ones it overtook are dropped
 (counted), as a real link's receiver drops a command that arrives after a newer one. Deterministic for a
-seed: the draws follow the sequence of pushes, which lockstep fixes.
+seed: the draws follow the sequence of pushes, which lockstep fixes. The uniforms are drawn UNIFORM_BLOCK at
+a time (one Generator call: the same values, in order); a late command's lateness is drawn after its own
+uniform, from the Generator put back to just after it, so the stream is the one a draw per push makes.
 """
 
 from __future__ import annotations
@@ -13,6 +15,8 @@ from __future__ import annotations
 import numpy as np
 
 from sim.errors import SimError
+
+UNIFORM_BLOCK = 256  # pushes' uniforms drawn at once
 
 
 def _key(item: tuple[int, int, object]) -> int:
@@ -33,16 +37,36 @@ class LateLink:
         self._last_key: int | None = None
         self.late = 0  # commands delayed beyond their lockstep tick
         self.dropped = 0  # commands overtaken by a newer one
+        self._uniforms: list[float] = []  # the block's uniforms, the next at _next; the Generator's state
+        self._next = UNIFORM_BLOCK  # before the block in _block_state (None: no block drawn)
+        self._block_state: dict | None = None
 
     def push(self, key: int, due_tick: int, payload: object) -> int:
         """Queue a command (key: the tick it answers); returns the tick it is released at."""
-        extra = 0
-        if self._rng.random() < self.late_probability:
-            extra = 1 + int(self._rng.integers(self.max_extra_ticks))
+        i = self._next
+        if i == UNIFORM_BLOCK:
+            self._block_state = self._rng.bit_generator.state
+            self._uniforms = self._rng.random(UNIFORM_BLOCK).tolist()  # as UNIFORM_BLOCK calls of random()
+            i = 0
+        self._next = i + 1
+        release = due_tick
+        if self._uniforms[i] < self.late_probability:
+            self._rng.bit_generator.state = self._block_state  # to just after this command's uniform
+            self._rng.random(i + 1)
+            release += 1 + int(self._rng.integers(self.max_extra_ticks))
+            self._next, self._block_state = UNIFORM_BLOCK, None  # the next push draws a block from here
             self.late += 1
-        release = due_tick + extra
         self._queue.append((release, key, payload))
         return release
+
+    def _rng_state(self) -> dict:
+        """The Generator's state as if each push had drawn its own uniform (the block's taken)."""
+        if self._block_state is None:
+            return self._rng.bit_generator.state
+        rng = np.random.Generator(type(self._rng.bit_generator)())
+        rng.bit_generator.state = self._block_state
+        rng.random(self._next)
+        return rng.bit_generator.state
 
     def pop(self, tick: int) -> object | None:
         """The newest command released by `tick` (None: none new)."""
@@ -74,7 +98,7 @@ class LateLink:
             "last_key": self._last_key,
             "late": self.late,
             "dropped": self.dropped,
-            "rng": self._rng.bit_generator.state,
+            "rng": self._rng_state(),
         }
 
     def set_state(self, state: dict) -> None:
@@ -82,3 +106,4 @@ class LateLink:
         self._last_key = state["last_key"]
         self.late, self.dropped = int(state["late"]), int(state["dropped"])
         self._rng.bit_generator.state = state["rng"]
+        self._next, self._block_state = UNIFORM_BLOCK, None

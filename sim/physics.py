@@ -30,9 +30,13 @@ for `base_timeout_s` (100 ms) the base stops (decelerating within its limits). B
 Step order (MuJoCo's split step): the state returned after tick k has its kinematics and bias forces
 computed (mj_step1); the next `step` sets the controls and integrates (mj_step2), then runs mj_step1 for
 tick k + 1. `sim_time_ns = tick * dt_ns` exactly (integer), so runs compare bit for bit. From the input
-checks on, a step is one compiled call (sim.tick_kernels.physics_step: the hold, the base's speeds, the
-controls, the friction, MuJoCo's mj_step2 and mj_step1 through sim/mj_native.py, the state read), the
-numpy code's operations in its order, so the same floats (tests/sim/test_physics_kernel.py).
+checks on, a step is one compiled call (sim.tick_kernels.sim_tick, its arrays by address: the torque's
+check (a (n,) float64 array's; another type or shape goes through numpy's conversion first), the watchdogs,
+physics_step's hold, base speeds, controls, friction, MuJoCo's mj_step2 and mj_step1 through
+sim/mj_native.py and state read, then the measurement: sensed_tick and the filter's speeds, but on a
+localization fix's ticks and with the complementary filter, which stay `Sensing.measure`'s), the numpy
+code's operations in its order, so the same floats (tests/sim/test_physics_kernel.py). The friction's
+exp() and the random draws stay numpy's, before the call.
 
 Fidelity (`profile`, sim/fidelity.py; default `ideal`: none of this runs, the sim is the exact one):
 the plant side lives here, for the robot's own arm: the profile is first `sim.fidelity.for_robot`'s (a
@@ -244,7 +248,7 @@ def base_command(v_mps: float, omega_radps: float, vy_mps: float = 0.0) -> tuple
 
 class SimState(NamedTuple):
     """The measured state after a tick. World frame unless named; arrays are fresh (views of one buffer of
-    this state's own: nothing else writes them)."""
+    this state's own, its `meas`'s arrays too: nothing else writes them)."""
 
     tick: int
     sim_time_ns: int

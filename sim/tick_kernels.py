@@ -1,6 +1,8 @@
 """The sim's per-tick numerics, compiled (numba): the step from its input checks on (`physics_step`, MuJoCo's
 calls inside through sim/mj_native.py), the measurement (`sensed_tick`: the encoders' model, the base EKF's
-predict, the forward kinematics), the torque check and the friction's exponent.
+predict, the forward kinematics), the torque check and the friction's exponent; `sim_tick`, SimCore's whole
+step in one call (the checks, the watchdogs, physics_step, sensed_tick), takes its arrays by address (one
+int64 table: a call's cost grows with its array arguments).
 
 Each kernel computes what the numpy code it replaces computed, operation for operation, so the results are
 the same floats: the elementwise steps are the same IEEE operations in the same order (no fastmath, so no

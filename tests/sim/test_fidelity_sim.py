@@ -258,6 +258,25 @@ def test_late_link_delays_by_whole_ticks_and_drops_overtaken_commands():
     assert link.late == int((extra > 0).sum())
 
 
+@pytest.mark.parametrize("p_late", [0.02, 0.3, 1.0])
+def test_late_link_draws_as_one_uniform_per_push(p_late: float) -> None:
+    """The link's block of uniforms (sim.links.UNIFORM_BLOCK) gives the releases and the Generator state
+    (`state()`, mid-block too) of a draw per push (the code it replaced), across blocks and late commands;
+    a link restored from a mid-block state continues as the original."""
+    link, rng = LateLink(p_late, 3, np.random.default_rng(4)), np.random.default_rng(4)
+    for k in range(700):
+        extra = 1 + int(rng.integers(3)) if rng.random() < p_late else 0
+        assert link.push(k, k, (k,)) == k + extra, k
+        link.pop(k)
+        if k % 97 == 0:
+            assert link.state()["rng"] == rng.bit_generator.state, k
+    again = LateLink(p_late, 3, np.random.default_rng(99))
+    again.set_state(link.state())
+    assert [again.push(k, k, (k,)) for k in range(700, 900)] == [
+        link.push(k, k, (k,)) for k in range(700, 900)
+    ]
+
+
 def test_timing_links_exist_only_with_the_component():
     assert core(None).arm_link is None and core(None).base_link is None
     sim = core(only(timing=Timing(enabled=True)))

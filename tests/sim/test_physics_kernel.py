@@ -11,6 +11,7 @@ import pytest
 from sim.fidelity import load_profile
 from sim.physics import SimCore
 from sim.robot import load_robot
+from sim.tick_kernels import F_SENSE, TB_FLAGS
 
 
 class _Reference:
@@ -131,3 +132,43 @@ def test_physics_step_is_the_python_step(robot_name: str, fidelity: str) -> None
         assert (st.base_v_mps, st.base_omega_radps, st.base_v_lateral_mps) == (v_fwd, wz, v_lat), k
         assert (st.base_acc_v_mps2, st.base_acc_omega_radps2, st.base_acc_lateral_mps2) == accs, k
     assert kernel.counters.arm_hold_events == 1 and kernel.counters.base_hold_events == 1  # both holds ran
+
+
+def _python_sensing(core: SimCore) -> SimCore:
+    """The core with its step's measurement left to sim.sensing.Sensing.measure (the code sim_tick's sensing
+    replaced) on every tick."""
+    core._tab[TB_FLAGS] &= ~F_SENSE
+    return core
+
+
+def _state_bits(st: object) -> list:
+    """Every field of a SimState (and of its meas) as bytes or values, arrays with their shape."""
+    out = []
+    for v in (*st[:-1], *(st.meas or ())):
+        out.append((v.shape, v.tobytes()) if isinstance(v, np.ndarray) else (type(v), v))
+    return out
+
+
+@pytest.mark.parametrize("off", [[], ["localization"], ["encoders"], ["timing", "base", "friction"]])
+def test_sim_tick_senses_as_the_sensing_does(off: list[str]) -> None:
+    """sim.tick_kernels.sim_tick's measurement (the encoders, the Kalman filter's predict and speeds, the
+    forward kinematics) is Sensing.measure's to the bit, over a fix's ticks (the filter's update in numpy),
+    an encoder block's end, the arm's and the base's holds, clamped, refused and listed torques."""
+    profile = load_profile("realistic", off)
+    kernel, python = (SimCore(profile=profile, base_start=np.array([0.2, -0.1, 0.5])) for _ in range(2))
+    _python_sensing(python)
+    rng = np.random.default_rng(3)
+    for k in range(420):
+        tau = None if 120 <= k < 160 else 2.0 * rng.standard_normal(7)
+        if tau is not None and k % 37 == 0:
+            tau[k % 7] = (np.nan, 1e4, -1e4)[k % 3]  # refused (non-finite) or clamped
+        if tau is not None and k % 41 == 0:
+            tau = tau.tolist()  # not an array: numpy's conversion
+        cmd = (0.4 * rng.uniform(-1, 1), 0.6 * rng.uniform(-1, 1)) if k % 50 == 0 and k < 300 else None
+        st, want = kernel.step(tau, cmd), python.step(tau, cmd)
+        assert _state_bits(st) == _state_bits(want), k
+    assert kernel.counters == python.counters
+    assert kernel.counters.torque_rejected > 0 and kernel.counters.torque_clamped > 0
+    assert kernel.counters.arm_hold_events == 1 and kernel.counters.base_hold_events == 1
+    if kernel._sensing is not None:
+        assert kernel._sensing.state() == python._sensing.state()
