@@ -84,6 +84,9 @@ from sim.model import (
 from sim.robot import Robot, load_robot
 from sim.sensing import SensedState, Sensing, TrueBase
 from sim.tick_kernels import (
+    B_FRESH,
+    B_HAS_PREV,
+    B_TAU,
     BASE_ACC_LAT,
     BASE_ACC_V,
     BASE_CMD_V,
@@ -113,6 +116,7 @@ from sim.tick_kernels import (
     CODE_BASE_HOLD,
     CODE_CLAMPED,
     CODE_COUNTED,
+    CODE_FRICTION_STALE,
     CODE_REJECTED,
     CODE_UNSENSED,
     F_BASE_DYN,
@@ -467,6 +471,8 @@ class SimCore:
         self._step_consts = consts
         if self._friction is None:
             self._friction_buf = np.zeros(self._n_joints)  # not read
+        # the next step's friction exponent (sim_tick leaves it) and the arm's q̇ it is of
+        self._fr_exponent, self._fr_qvel = np.zeros(self._n_joints), np.zeros(self._n_joints)
         self._qfrc_bias = self.data.qfrc_bias
         # the addresses stay valid while the model and data live (they are this core's)
         self._model_address, self._data_address = self.model._address, self.data._address
@@ -525,11 +531,14 @@ class SimCore:
             tk.TB_EE_XMAT: self._ee_xmat,
         }
         if self._friction is not None:
-            p1, _, _, offset = self._friction
+            p1, neg_p2, p3, offset = self._friction
             arrays[tk.TB_FR_OFFSET], arrays[tk.TB_FR_P1] = offset, p1
+            arrays[tk.TB_FR_P3], arrays[tk.TB_FR_NEG_P2] = p3, neg_p2
+            self._fr_qvel.fill(np.nan)  # the exponent is of no q̇ yet: the first step computes it
         arrays[tk.TB_FR_EXP] = self._friction_buf
-        arrays.setdefault(tk.TB_FR_OFFSET, self._friction_buf)  # not read without friction
-        arrays.setdefault(tk.TB_FR_P1, self._friction_buf)
+        arrays[tk.TB_FR_EXPONENT], arrays[tk.TB_FR_QVEL] = self._fr_exponent, self._fr_qvel
+        for slot in (tk.TB_FR_OFFSET, tk.TB_FR_P1, tk.TB_FR_P3, tk.TB_FR_NEG_P2):
+            arrays.setdefault(slot, self._friction_buf)  # not read without friction
         sensing = self._sensing
         flags = (F_OMNI if self._omni else 0) | (F_BASE_DYN if self._base_dyn is not None else 0)
         flags |= F_FRICTION if self._friction is not None else 0
@@ -821,22 +830,26 @@ class SimCore:
         if base_cmd is not None:
             self._accept_base(base_cmd)
             self._rejected = self.counters.rejected_total
-        if (
-            self._friction is not None
-        ):  # the plant's joint friction, opposing the motion (the robot's), from this q̇
-            # offset - p1 / (1 + exp(-φ2 (q̇ + φ3))): the exponent compiled, numpy's exp, the rest in the step
+        friction = self._friction is not None
+        if friction:  # the plant's joint friction, opposing the motion (the robot's), from this q̇:
+            # offset - p1 / (1 + exp(-φ2 (q̇ + φ3))), the exponent compiled (by the last step, of the q̇ it
+            # left), numpy's exp, the rest in the step
+            np.exp(self._fr_exponent, out=self._friction_buf)
+        sensing = self._sensing
+        row, bits = 0, B_TAU if has_tau else 0
+        if sensing is not None and sensing.encoders is not None:
+            row = sensing.next_noise_row()
+            if sensing._has_prev:
+                bits |= B_HAS_PREV
+        out = np.empty(self._tick_out_size)  # fresh: the state's arrays are views of it
+        last_tau_tick, last_cmd_tick = arm.last_tau_tick, self._base.last_cmd_tick
+        code = sim_tick(self._tab, tick, last_tau_tick, last_cmd_tick, tau, bits, row, out)
+        if code == CODE_FRICTION_STALE:  # q̇ set since the last step (a reset, a restore, a caller): anew
             _, neg_p2, p3, _ = self._friction
             f = self._friction_buf
             friction_exponent(self._qvel, self._dof_arm, p3, neg_p2, f)
             np.exp(f, out=f)
-        sensing = self._sensing
-        row, has_prev = 0, False
-        if sensing is not None and sensing.encoders is not None:
-            row, has_prev = sensing.next_noise_row(), sensing._has_prev
-        out = np.empty(self._tick_out_size)  # fresh: the state's arrays are views of it
-        code = sim_tick(
-            self._tab, tick, arm.last_tau_tick, self._base.last_cmd_tick, tau, has_tau, row, has_prev, out
-        )
+            code = sim_tick(self._tab, tick, last_tau_tick, last_cmd_tick, tau, bits | B_FRESH, row, out)
         if has_tau and not code & CODE_REJECTED:
             arm.last_tau_tick = tick
         if code & CODE_COUNTED:
@@ -871,7 +884,7 @@ class SimCore:
                 else:  # the localization off: the truth's base
                     meas = _new_tuple(SensedState, (out[ml[0]], out[ml[1]], pose, v_fwd, wz, acc_v, aw, v_lat,
                                                     acc_lat, out[ml[3]], out[ml[4]], None))  # fmt: skip
-                if has_prev is False and sensing.encoders is not None:
+                if not bits & B_HAS_PREV and sensing.encoders is not None:
                     sensing._has_prev = True
         self._state = state = _new_tuple(
             SimState,

@@ -464,8 +464,9 @@ def read_state(
 (TB_MODEL, TB_DATA, TB_BASE, TB_CONSTS, TB_APPLIED, TB_HELD, TB_TAU_MAX, TB_QPOS, TB_QVEL, TB_CTRL,
  TB_QFRC_APPLIED, TB_QFRC_BIAS, TB_HOLD_VEC, TB_HOLD_OUT, TB_FR_OFFSET, TB_FR_P1, TB_FR_EXP, TB_EE_XPOS,
  TB_EE_XMAT, TB_ENC_BLOCK, TB_ENC_PARAMS, TB_Q_PREV, TB_QD, TB_KF_X, TB_KF_P, TB_KF_NOISE, TB_T_FIXED,
- TB_T_LINK7_EE, TB_T_BASE_ARMBASE, TB_SPEEDS, TB_N, TB_NQ, TB_NV, TB_NU, TB_KF_N, TB_ENC_ROWS, TB_FLAGS,
- TB_ARM_TIMEOUT, TB_BASE_TIMEOUT, TB_FIX_TICKS, TB_IDX) = range(41)  # fmt: skip
+ TB_T_LINK7_EE, TB_T_BASE_ARMBASE, TB_SPEEDS, TB_FR_EXPONENT, TB_FR_QVEL, TB_FR_P3, TB_FR_NEG_P2, TB_N, TB_NQ,
+ TB_NV, TB_NU, TB_KF_N, TB_ENC_ROWS, TB_FLAGS, TB_ARM_TIMEOUT, TB_BASE_TIMEOUT, TB_FIX_TICKS,
+ TB_IDX) = range(45)  # fmt: skip
 TB_SIZE = TB_IDX + I_SIZE
 # TB_FLAGS' bits: the base and fidelity components the tick runs, and whether it senses (the encoders and
 # the base's Kalman filter or truth; the complementary filter stays Python's)
@@ -474,6 +475,11 @@ F_OMNI, F_BASE_DYN, F_FRICTION, F_SENSE, F_ENCODERS, F_KALMAN = 1, 2, 4, 8, 16, 
 # measurement left to Python (a localization fix's tick: the filter's update is numpy's)
 CODE_ARM_HOLD, CODE_BASE_HOLD, CODE_CLAMPED, CODE_REJECTED, CODE_UNSENSED = 1, 2, 4, 8, 16
 CODE_COUNTED = CODE_ARM_HOLD | CODE_BASE_HOLD | CODE_CLAMPED | CODE_REJECTED
+# the friction's exponent is of another q̇ than the joints' now (they were set since the last step, or it is
+# the first): nothing done; the caller computes it (friction_exponent, numpy's exp) and calls again, B_FRESH
+CODE_FRICTION_STALE = 32
+# `sim_tick`'s `bits`: a fresh torque in tau_in, the encoders' previous q valid, the friction's exp fresh
+B_TAU, B_HAS_PREV, B_FRESH = 1, 2, 4
 # `sim_tick`'s out, n the arm's joints: the step's state (OUT_*, TICK_STATE_SIZE(n) values), the sensed
 # state (sensed_tick's, at TICK_SENSED(n)), the filter's speeds (v, ω, their accelerations, at TICK_MEAS(n))
 
@@ -501,21 +507,31 @@ def sim_tick(
     last_tau_tick: int,
     last_cmd_tick: int,
     tau_in: np.ndarray,
-    has_tau: bool,
+    bits: int,
     enc_row: int,
-    has_prev: bool,
     out: np.ndarray,
 ) -> int:
     """sim.physics.SimCore.step's numerics in one call, the arrays by address (`tab`, TB_*): a fresh torque
     checked (`torque_status`; clamped as np.clip does) into the held torque, the watchdogs, `physics_step`
-    (the friction's exp(exponent) already in its buffer, numpy's), then with F_SENSE the measurement of the
-    state after it (`sensed_tick` on the encoders' draws of row `enc_row` of their block, the Kalman
-    filter's predict and speeds as sim.sensing.Sensing's) unless that tick takes a localization fix
-    (CODE_UNSENSED: the caller measures). Returns the CODE_* bits; `out` as tick_out_size's layout."""
+    (the friction's exp(exponent) in its buffer, numpy's, of the exponent the last call left: the joints'
+    q̇ it was of must be theirs still, else CODE_FRICTION_STALE and nothing done), then with F_SENSE the
+    measurement of the state after it (`sensed_tick` on the encoders' draws of row `enc_row` of their block,
+    the Kalman filter's predict and speeds as sim.sensing.Sensing's) unless that tick takes a localization
+    fix (CODE_UNSENSED: the caller measures), and the friction's exponent of the new q̇ (`friction_exponent`'s
+    operations) for the next call. Returns the CODE_* bits; `out` as tick_out_size's layout."""
     n, flags = tab[TB_N], tab[TB_FLAGS]
+    nq, nv = tab[TB_NQ], tab[TB_NV]
+    qpos, qvel = _arr(tab, TB_QPOS, nq), _arr(tab, TB_QVEL, nv)
+    va = tab[TB_IDX + I_DOF_ARM]
+    friction = (flags & F_FRICTION) != 0
+    if friction and (bits & B_FRESH) == 0:
+        fr_qvel = _arr(tab, TB_FR_QVEL, n)
+        for i in range(n):
+            if not qvel[va + i] == fr_qvel[i]:  # (NaN: stale too)
+                return CODE_FRICTION_STALE
     code = 0
     held, tau_max, applied = _arr(tab, TB_HELD, n), _arr(tab, TB_TAU_MAX, n), _arr(tab, TB_APPLIED, n)
-    if has_tau:
+    if bits & B_TAU:
         status = torque_status(tau_in, tau_max)
         if status == TORQUE_OK:
             for i in range(n):
@@ -537,9 +553,7 @@ def sim_tick(
             applied[i] = held[i]
     if base_holding:
         code |= CODE_BASE_HOLD
-    nq, nv = tab[TB_NQ], tab[TB_NV]
     base, consts = _arr(tab, TB_BASE, BASE_SIZE), _arr(tab, TB_CONSTS, C_SIZE)
-    qpos, qvel = _arr(tab, TB_QPOS, nq), _arr(tab, TB_QVEL, nv)
     base_dyn = (flags & F_BASE_DYN) != 0
     state_size = OUT_Q + 3 * n + 13
     physics_step(
@@ -550,7 +564,7 @@ def sim_tick(
         tab[TB_IDX : TB_IDX + I_SIZE],
         (flags & F_OMNI) != 0,
         base_dyn,
-        (flags & F_FRICTION) != 0,
+        friction,
         arm_holding,
         base_holding,
         applied,
@@ -569,6 +583,14 @@ def sim_tick(
         _arr(tab, TB_EE_XMAT, 9),
         out[:state_size],
     )
+    if (
+        friction
+    ):  # the next step's exponent (friction_exponent's operations), of the q̇ now (mj_step1 keeps it)
+        p3, neg_p2 = _arr(tab, TB_FR_P3, n), _arr(tab, TB_FR_NEG_P2, n)
+        exponent, fr_qvel = _arr(tab, TB_FR_EXPONENT, n), _arr(tab, TB_FR_QVEL, n)
+        for i in range(n):
+            exponent[i] = neg_p2[i] * (qvel[va + i] + p3[i])
+            fr_qvel[i] = qvel[va + i]
     if (flags & F_SENSE) == 0:
         return code
     kalman = (flags & F_KALMAN) != 0
@@ -599,7 +621,7 @@ def sim_tick(
         _arr(tab, TB_ENC_PARAMS, 4),
         q_prev,
         _arr(tab, TB_QD, n),
-        has_prev,
+        (bits & B_HAS_PREV) != 0,
         kalman,
         kalman and tick > 0,
         pose,

@@ -1,6 +1,7 @@
 """sim.tick_kernels.physics_step (SimCore.step's compiled part) against the Python step it replaced, kept
 here as the reference: the truth of every tick to the bit, on the skid-steer (ideal and realistic: friction,
-the velocity loop's lag and slip) and the omni base, through the arm's and the base's holds."""
+the velocity loop's lag and slip) and the omni base, through the arm's and the base's holds and (realistic) a q̇
+set between steps (the friction's exponent sim_tick left for the step is then of another q̇)."""
 
 import math
 
@@ -123,6 +124,10 @@ def test_physics_step_is_the_python_step(robot_name: str, fidelity: str) -> None
             cmd = (0.4 * rng.uniform(-1, 1), 0.6 * rng.uniform(-1, 1)) + (
                 (0.2 * rng.uniform(-1, 1),) if omni else ()
             )
+        if k == 250 and fidelity == "realistic":  # q̇ set between steps: the friction's exponent the kernel
+            # left is stale, computed anew
+            for c in (kernel, ref_core):
+                c.data.qvel[c._vadr_arm] += 0.3
         st = kernel.step(tau, cmd)
         want = ref.step(tau, cmd)
         base, bvel, q, qd, applied, ee, quat, v_fwd, wz, v_lat, accs = want
