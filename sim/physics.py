@@ -571,7 +571,9 @@ class SimCore:
         tab[TB_IDX : TB_IDX + I_SIZE] = self._step_idx
         self._tab, self._bound = tab, arrays
         self._rejected = self.counters.rejected_total  # the state's rejected_commands, kept per change
-        self._kalman = (flags & F_KALMAN) != 0
+        # what the step reads of the flags, as Python bools
+        self._kalman, self._sense_in_kernel = (flags & F_KALMAN) != 0, (flags & F_SENSE) != 0
+        self._encoders = (flags & F_ENCODERS) != 0
 
     # ------------------------------------------------------------ lifecycle
 
@@ -837,7 +839,7 @@ class SimCore:
             np.exp(self._fr_exponent, out=self._friction_buf)
         sensing = self._sensing
         row, bits = 0, B_TAU if has_tau else 0
-        if sensing is not None and sensing.encoders is not None:
+        if self._encoders:
             row = sensing.next_noise_row()
             if sensing._has_prev:
                 bits |= B_HAS_PREV
@@ -862,7 +864,7 @@ class SimCore:
         base = out[sl[0]]
         meas = None
         if sensing is not None:
-            if code & CODE_UNSENSED or not self._tab[TB_FLAGS] & F_SENSE:
+            if code & CODE_UNSENSED or not self._sense_in_kernel:
                 b = self._base  # the wheels' speeds: behind the velocity loop's lag, or the commanded ones
                 wheel_v, wheel_w = (
                     (b.v_mps, b.omega_radps) if self._base_dyn is None else (b.wheel_v, b.wheel_w)
@@ -884,7 +886,7 @@ class SimCore:
                 else:  # the localization off: the truth's base
                     meas = _new_tuple(SensedState, (out[ml[0]], out[ml[1]], pose, v_fwd, wz, acc_v, aw, v_lat,
                                                     acc_lat, out[ml[3]], out[ml[4]], None))  # fmt: skip
-                if not bits & B_HAS_PREV and sensing.encoders is not None:
+                if self._encoders and not bits & B_HAS_PREV:
                     sensing._has_prev = True
         self._state = state = _new_tuple(
             SimState,

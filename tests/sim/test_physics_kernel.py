@@ -143,6 +143,7 @@ def _python_sensing(core: SimCore) -> SimCore:
     """The core with its step's measurement left to sim.sensing.Sensing.measure (the code sim_tick's sensing
     replaced) on every tick."""
     core._tab[TB_FLAGS] &= ~F_SENSE
+    core._sense_in_kernel = False
     return core
 
 
