@@ -4,6 +4,7 @@ the velocity loop's lag and slip) and the omni base, through the arm's and the b
 set between steps (the friction's exponent sim_tick left for the step is then of another q̇)."""
 
 import math
+from dataclasses import replace
 
 import mujoco
 import numpy as np
@@ -155,12 +156,17 @@ def _state_bits(st: object) -> list:
     return out
 
 
-@pytest.mark.parametrize("off", [[], ["localization"], ["encoders"], ["timing", "base", "friction"]])
-def test_sim_tick_senses_as_the_sensing_does(off: list[str]) -> None:
+@pytest.mark.parametrize(
+    ("off", "localization"),
+    [([], {}), (["localization"], {}), (["encoders"], {}), (["timing", "base", "friction"], {}),
+     ([], {"estimate_slip": False}), ([], {"estimator": "complementary"})],
+)  # fmt: skip
+def test_sim_tick_senses_as_the_sensing_does(off: list[str], localization: dict) -> None:
     """sim.tick_kernels.sim_tick's measurement (the encoders, the Kalman filter's predict and speeds, the
     forward kinematics) is Sensing.measure's to the bit, over a fix's ticks (the filter's update in numpy),
     an encoder block's end, the arm's and the base's holds, clamped, refused and listed torques."""
     profile = load_profile("realistic", off)
+    profile = replace(profile, localization=replace(profile.localization, **localization))
     kernel, python = (SimCore(profile=profile, base_start=np.array([0.2, -0.1, 0.5])) for _ in range(2))
     _python_sensing(python)
     rng = np.random.default_rng(3)
