@@ -11,7 +11,9 @@ base command for tick k arrived (`on_torque`, `on_base_cmd`), a service's liveli
 * `Wait(until)`: an input is still awaited; act on the next event, or call `on_time` at `until`.
 * `HOLD`: no state waits for its step (before the first is published, after a step until the next one).
 
-No session, no locks, no threads, no clock: a test drives a clock event by event.
+No session, no locks, no threads, no clock: a test drives a clock event by event. Where every service
+stays alive and answers every state in order (the in-process run), `LockstepClock.step_in_order` decides a
+whole step in one call: the decision and the counters of those events.
 
 `LockstepClock` (reproducible runs): tick k waits for the torque computed from the state of tick
 k - torque_delay_ticks (none before that), and, with base commands, on MPC ticks (k % mpc_period_ticks == 0,
@@ -56,6 +58,7 @@ starts more than one timestep after its slot ended counts as a deadline miss (`d
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
 from services.errors import ServicesError
@@ -287,6 +290,47 @@ class LockstepClock:
         """The core stepped from the state of `tick`: nothing to decide until the next state is out."""
         self._tick = None
         return HOLD
+
+    def step_in_order(
+        self, tick: int, torques: Sequence[object], base_cmds: Mapping[int, tuple[float, ...]]
+    ) -> Step:
+        """The step from the state of `tick` in a run where every service stays alive and answers every
+        state, in order, before the next one is published, and no deadline ever passes (the in-process
+        run, services/experiments/inproc.py): `on_published(tick)`, the answers it awaits, and
+        `on_stepped(tick)` in one call, with the decision and the counters the events give (the tests drive
+        both over whole runs). `torques[k]` is the torque computed from the state of tick k, for every k up
+        to `tick`; `base_cmds[k]` the base command computed from the state of MPC tick k, for every MPC
+        tick up to `tick`. The clock is left as after `on_stepped`: the caller steps on the decision.
+        Raises ServicesError where the run is not in order (a service not alive or back after it went,
+        an event's answer not yet taken, a step not done)."""
+        t, b = self._torque, self._base
+        alive = self._alive
+        if (
+            self._tick is not None
+            or t.want is not None
+            or b.want is not None
+            or t.pending
+            or b.pending
+            or self._rejoined
+            or t.service not in alive
+            or (self.base_cmds and b.service not in alive)
+        ):
+            raise ServicesError(
+                f"lockstep: tick {tick} can not be decided in order (every service alive and answered, no "
+                "event pending, the last step done): drive the clock event by event"
+            )
+        self._published = tick
+        # every service answered every state so far: none is taken for one that comes back (on_peer)
+        self._answered.add(t.service)
+        want = tick - self.torque_delay_ticks
+        tau = torques[want] if want >= 0 else None
+        if not self.base_cmds:
+            return Step(tick, tau, None)
+        self._answered.add(b.service)
+        want = tick - self.base_cmd_delay_ticks
+        if tick % self.mpc_period_ticks == 0 and want >= 0:
+            return Step(tick, tau, base_cmds[want])
+        return Step(tick, tau, None)
 
     def decide(self) -> Decision:
         """The decision now (no event)."""

@@ -5,6 +5,7 @@ misses and resyncs, fresh inputs)."""
 
 import pytest
 
+from services.errors import ServicesError
 from services.sim.clock import CLOCK_COUNTERS, HOLD, LockstepClock, LockstepStall, RealtimeClock, Step, Wait
 
 TICK_S, START_S = 0.05, 30.0
@@ -548,3 +549,79 @@ def test_a_planner_that_dies_is_not_waited_for_when_only_the_arm_is():
     c.on_torque(0, "tau0", 0.001)
     assert c.on_peer("mpc", False, 0.002) == Step(0, "tau0", None, ("lockstep_timeouts",))
     assert c.take_resend() is None
+
+
+# ------------------------------------------------------------ lockstep: every answer in order, in one call
+
+
+def _in_order_run(**kw) -> tuple[list[str], dict[int, tuple[float, float]]]:
+    """A run's answers: the torque of each tick's state, the base command of each MPC tick's."""
+    n_ticks, period = 40, kw.get("mpc_period_ticks", 50)
+    return [f"tau{k}" for k in range(n_ticks)], {k: (0.1 * k, -0.01 * k) for k in range(0, n_ticks, period)}
+
+
+def _by_events(clock: LockstepClock, torques: list, cmds: dict, as_they_come: bool) -> list:
+    """The steps of the run by events: each answer delivered when the clock awaits it (the in-process
+    runner's `lockstep_events`), or as soon as it is computed, before the clock asks (a bus)."""
+    steps = []
+    for k in range(len(torques)):
+        d = clock.on_published(k, 0.001 * k)
+        if as_they_come:
+            d = clock.on_torque(k, torques[k], 0.001 * k)
+            if k in cmds:
+                d = clock.on_base_cmd(k, cmds[k], 0.001 * k)
+        else:
+            for stream, answers, deliver in (
+                ("torque", torques, clock.on_torque),
+                ("base_cmd", cmds, clock.on_base_cmd),
+            ):
+                want = clock.awaited(stream)
+                if want is not None:
+                    d = deliver(want, answers[want], 0.001 * k)
+        steps.append(d)
+        assert clock.on_stepped(k) == HOLD
+    return steps
+
+
+@pytest.mark.parametrize("torque_delay_ticks", [0, 1, 2])
+@pytest.mark.parametrize("base_cmd_delay_periods", [0, 1, 2])
+@pytest.mark.parametrize("base_cmds", [True, False])
+@pytest.mark.parametrize("as_they_come", [True, False])
+def test_a_step_decided_in_one_call_is_the_one_its_events_give(
+    torque_delay_ticks, base_cmd_delay_periods, base_cmds, as_they_come
+):
+    kw = {
+        "torque_delay_ticks": torque_delay_ticks,
+        "base_cmds": base_cmds,
+        "mpc_period_ticks": 5,
+        "base_cmd_delay_periods": base_cmd_delay_periods,
+    }
+    by_events, in_one_call = running(lockstep(**kw), "arm", "mpc"), running(lockstep(**kw), "arm", "mpc")
+    torques, cmds = _in_order_run(**kw)
+    want = _by_events(by_events, torques, cmds, as_they_come)
+    got = [in_one_call.step_in_order(k, torques, cmds) for k in range(len(torques))]
+    assert got == want
+    assert all(type(d) is Step for d in got)
+    assert in_one_call.counters == by_events.counters == counts()
+    assert in_one_call.tick is None and in_one_call.decide() == HOLD  # as after on_stepped
+
+
+def test_a_step_is_decided_in_one_call_only_in_an_in_order_run():
+    torques, cmds = ["tau0", "tau1"], {0: (0.1, 0.0)}
+    kw = {"base_cmds": True, "mpc_period_ticks": 5, "base_cmd_delay_periods": 0}
+    with pytest.raises(ServicesError, match="in order"):  # the planner is not up
+        running(lockstep(**kw), "arm").step_in_order(0, torques, cmds)
+    c = running(lockstep(**kw), "arm", "mpc")
+    c.on_published(0, 0.0)
+    with pytest.raises(ServicesError, match="in order"):  # the step of tick 0 is being decided
+        c.step_in_order(0, torques, cmds)
+    c = running(lockstep(**kw), "arm", "mpc")
+    c.on_torque(1, "tau1", 0.0)  # an answer the events keep for its tick
+    with pytest.raises(ServicesError, match="in order"):
+        c.step_in_order(0, torques, cmds)
+    c = running(lockstep(**kw), "arm", "mpc")
+    assert c.step_in_order(0, torques, cmds) == Step(0, "tau0", (0.1, 0.0), ())
+    c.on_peer("mpc", False, 0.0)
+    c.on_peer("mpc", True, 0.0)  # back, not yet answering
+    with pytest.raises(ServicesError, match="in order"):
+        c.step_in_order(1, torques, cmds)
