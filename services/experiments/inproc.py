@@ -10,8 +10,9 @@ from the same settings the runner hands the services, fed as each shell feeds it
   core's late links, as the service's `_late`), scheduled by the same pure clock
   (`services.sim.clock.LockstepClock`): tick k publishes the state of tick k; the clock says which tick's
   torque (k - torque_delay_ticks) and base command (on MPC ticks: k - base_cmd_delay_periods · period) the
-  step waits for, and gets exactly that answer (every service is alive and answers every tick, so no
-  deadline ever passes: the clock is fed time 0);
+  step waits for, and gets exactly that answer (every service is alive and answers every tick in order,
+  so no deadline ever passes: the clock decides each step in one call, `LockstepClock.step_in_order`, the
+  decision its events give);
 * arm: `services.arm.core.ArmController` (warmed up as the service warms it), fed the state through the
   same conversion (`state_to_msg`, `measurement_from_msg`; without messages `measurement_from_sim`, the
   same measurement to the bit), at the task time of its `TaskClock` (no service ever goes down here, so
@@ -244,17 +245,6 @@ def build_sim(cfg: SimServiceConfig) -> tuple[Scenario, SimCore]:
     return world.scenario, world.core
 
 
-def _late(sim: SimCore, tick: int, tau: object | None, base: object | None) -> tuple:
-    """services/sim/service.py's SimService._late: the step's commands through the timing component's
-    links (each may come out a few ticks later, seeded)."""
-    arm, base_link = sim.arm_link, sim.base_link
-    if tau is not None:
-        arm.push(tick, tick, tau)
-    if base is not None:
-        base_link.push(tick, tick, base)
-    return arm.pop(tick), base_link.pop(tick)
-
-
 def build_arm(scenario: str, planner: str, settings: RunSettings) -> _Arm:
     arm = ArmSettings(
         robot=settings.robot,
@@ -346,25 +336,54 @@ def _irm_core(s: IrmSettings) -> IrmServiceCore:
 # ------------------------------------------------------------------------------------------ the run
 
 
+# the state log copies this many states into its columns at a time: a few numpy calls per batch, not per
+# tick, and a bounded number of states kept alive in between
+STATE_LOG_BATCH = 256
+
+
 class _StateLog:
     """What the figures read of each state (`metrics.StateColumns`), recorded tick by tick in place of
     the RobotState `state_to_msg` would make: the same values (the message copies doubles and integers
-    exactly), copied out at the tick (no later change to the state's arrays reaches them)."""
+    exactly). The states are kept as they come and copied into the columns `batch` at a time (and at
+    `columns`): a SimState's arrays are its own, nothing writes them after its tick (sim.physics.SimState),
+    so a copy made later holds the values of the tick."""
 
-    def __init__(self, n_states: int, n_joints: int, fidelity: str) -> None:
+    def __init__(self, n_states: int, n_joints: int, fidelity: str, batch: int = STATE_LOG_BATCH) -> None:
         self._truth = np.empty((n_states, n_joints + 10))  # as StateColumns.truth
+        self._n_joints = n_joints
         self._rows: list[tuple[int, int, int, bool, bool, int]] = []
         self._fidelity = fidelity
+        self._batch = batch
+        self._pending: list[tuple[SimState, int]] = []  # (state, echoed task time) not yet copied
 
     def add(self, state: SimState, task_time_ns: int) -> None:
         """The state, with the task time the sim echoes with it [ns]."""
-        row = self._truth[len(self._rows)]
-        np.concatenate((state.q, state.base_pose, state.ee_pos_m, state.ee_quat_wxyz), out=row)
-        fields = (state.tick, state.sim_time_ns, state.contacts, state.arm_holding, state.base_holding)
-        self._rows.append((*fields, task_time_ns))
+        pending = self._pending
+        pending.append((state, task_time_ns))
+        if len(pending) >= self._batch:
+            self._flush()
+
+    def _flush(self) -> None:
+        """Copy the pending states into the columns."""
+        pending = self._pending
+        if not pending:
+            return
+        at, nj = len(self._rows), self._n_joints
+        rows = self._truth[at : at + len(pending)]
+        states = [s for s, _ in pending]
+        np.stack([s.q for s in states], out=rows[:, :nj])
+        np.stack([s.base_pose for s in states], out=rows[:, nj : nj + 3])
+        np.stack([s.ee_pos_m for s in states], out=rows[:, nj + 3 : nj + 6])
+        np.stack([s.ee_quat_wxyz for s in states], out=rows[:, nj + 6 :])
+        self._rows += [
+            (s.tick, s.sim_time_ns, s.contacts, s.arm_holding, s.base_holding, task_ns)
+            for s, task_ns in pending
+        ]
+        pending.clear()
 
     def columns(self) -> StateColumns:
         """The states recorded so far."""
+        self._flush()
         n = len(self._rows)
         tick, sim_ns, contacts, arm_holding, base_holding, task_ns = (
             zip(*self._rows, strict=True) if n else [()] * 6
@@ -381,6 +400,25 @@ class _StateLog:
         )
 
 
+def _decide_by_events(
+    clock: LockstepClock, tick: int, torques: list[np.ndarray | None], cmds: dict[int, tuple[float, ...]]
+) -> tuple[Step, int]:
+    """`LockstepClock.step_in_order` by the events the sim service feeds its clock: the state of `tick`
+    published, the answers it awaits (`torques[k]`, `cmds[k]`: computed from the state of tick k), the
+    step. The step, and the tick whose torque it takes (-1: none)."""
+    d = clock.on_published(tick, 0.0)
+    taken = clock.awaited("torque")
+    if taken is not None:
+        d = clock.on_torque(taken, torques[taken], 0.0)
+    want = clock.awaited("base_cmd")
+    if want is not None:
+        d = clock.on_base_cmd(want, cmds[want], 0.0)
+    if type(d) is not Step:
+        raise ServicesError(f"in-process lockstep: tick {tick} is not ready to step ({d})")
+    clock.on_stepped(tick)  # no event comes between the decision and the step
+    return d, -1 if taken is None else taken
+
+
 def run_inproc(
     scenario: str,
     planner: str,
@@ -388,11 +426,14 @@ def run_inproc(
     *,
     snapshot_ticks: tuple[int, ...] = (),
     keep_messages: bool = True,
+    lockstep_events: bool = False,
 ) -> InprocResult:
     """Run `scenario` with `planner` in this process, in lockstep; the figures as `run_experiment` gives
     them (see the module docstring). The sim's whole MuJoCo configuration (qpos) is kept at the ticks of
     `snapshot_ticks` (for rendering); `keep_messages=False` drops the state and plan messages from the
-    result (a sweep's workers send back figures only)."""
+    result (a sweep's workers send back figures only). The clock decides each step in one call
+    (`LockstepClock.step_in_order`: every service here answers every state in order);
+    `lockstep_events=True` feeds it the events the sim service feeds it instead: the same run, slower."""
     settings = settings or RunSettings()
     _check(scenario, planner)
     check_base_kind(load_run_robot(settings.robot), planner)
@@ -415,26 +456,28 @@ def run_inproc(
     duration_s = cfg.duration_s if cfg.duration_s is not None else sc.duration_s
     n_ticks = int(round(duration_s / sim.config.timestep_s))
     period = cfg.mpc_period_ticks
+    torque_delay = clock.torque_delay_ticks
     fidelity = sim.profile.name
-    timing = sim.arm_link is not None  # the timing component's links are on
-    torques: dict[int, np.ndarray] = {}  # computed from the state of tick k, until the sim takes them
-    cmds: dict[int, tuple[float, float]] = {}
+    arm_link, base_link = sim.arm_link, sim.base_link  # the timing component's links (None: off)
+    # the answers to the state of tick k, at k: every service answers every state, in order
+    torques: list[np.ndarray | None] = []  # the torque (None once the sim took it)
+    task_ns: list[int] = []  # its task time [ns]: with the ticks, what the figures read of the ArmTorques
+    cmds: dict[int, tuple[float, ...]] = {}  # the base command of each MPC tick
     states: list[pb.RobotState] = []
     # without messages, what the figures read of each state (ticks 0..n_ticks)
     log = None if keep_messages else _StateLog(n_ticks + 1, sim.robot.n_joints, fidelity)
     plans: list[pb.MpcPlan] = []
     book = HorizonBook()
+    snapshots = frozenset(snapshot_ticks)
     qpos: dict[int, np.ndarray] = {}
-    task_ns_of: dict[int, int] = {}  # the task time of each torque not yet taken [ns]
-    # what the figures read of the ArmTorque messages a recording would hold (never paused here)
-    torque_ticks: list[int] = []
-    torque_task_ns: list[int] = []
     task_time_ns = 0
     if not gc.get_freeze_count():
         # the process's first run: what is alive now (torch, numba, MuJoCo, the maps: ~300k objects) lives
         # as long as the process, and each full collection during a run re-scanned it (0.12 s of CPU)
         gc.freeze()
     state = sim.state
+    if state.tick != 0:
+        raise ServicesError(f"in-process run: the sim starts at tick {state.tick}, not 0")
     while True:
         tick = state.tick
         planner_tick = tick % period == 0
@@ -442,19 +485,18 @@ def run_inproc(
         if keep_messages or planner_tick:  # the planners read a message (built before any service runs)
             msg = state_to_msg(state, pb.RobotState(), fidelity)
             msg.task_time_ns = task_time_ns  # the sim echoes the newest torque's task time
-        if tick in snapshot_ticks:
+        if tick in snapshots:
             qpos[tick] = sim.data.qpos.copy()
         # the services answer this state (the last one too: its plan is in the recording), the arm first:
         # its EE horizon is what the planner waits for
         if keep_messages:
             states.append(msg)
-            torques[tick], task_ns, horizon = arm.step(msg)
+            tau, tau_task_ns, horizon = arm.step(msg)
         else:
             log.add(state, task_time_ns)
-            torques[tick], task_ns, horizon = arm.step_sim(state, task_time_ns)
-        task_ns_of[tick] = task_ns
-        torque_ticks.append(tick)
-        torque_task_ns.append(task_ns)
+            tau, tau_task_ns, horizon = arm.step_sim(state, task_time_ns)
+        torques.append(tau)
+        task_ns.append(tau_task_ns)
         if horizon is not None:
             book.add(horizon)
         if planner_tick:
@@ -464,24 +506,23 @@ def run_inproc(
                 arm.add_plan(joint)
         if tick >= n_ticks:
             break
-        # the sim's clock: what this tick waits for, and the answers it gets
-        d = clock.on_published(tick, 0.0)
-        want = clock.awaited("torque")
-        if want is not None:
-            d = clock.on_torque(want, torques.pop(want), 0.0)
-            task_time_ns = task_ns_of.pop(want)
-        want = clock.awaited("base_cmd")
-        if want is not None:
-            d = clock.on_base_cmd(want, cmds.pop(want), 0.0)
-        if type(d) is not Step:
-            raise ServicesError(f"in-process lockstep: tick {tick} is not ready to step ({d})")
-        for old in [k for k in torques if k < tick - 1]:  # answers the clock did not want
-            del torques[old], task_ns_of[old]
+        # the sim's clock: the step, with the answers it takes
+        if lockstep_events:
+            d, taken = _decide_by_events(clock, tick, torques, cmds)
+        else:
+            d = clock.step_in_order(tick, torques, cmds)
+            taken = tick - torque_delay  # the torque it takes (the clock's rule)
+        if taken >= 0:
+            task_time_ns = task_ns[taken]  # echoed from the next state on
+            torques[taken] = None
         tau, base_cmd = d.tau, d.base_cmd
-        if timing:
-            tau, base_cmd = _late(sim, d.tick, tau, base_cmd)
+        if arm_link is not None:  # services/sim/service.py's SimService._late: through the late links
+            if tau is not None:
+                arm_link.push(tick, tick, tau)
+            if base_cmd is not None:
+                base_link.push(tick, tick, base_cmd)
+            tau, base_cmd = arm_link.pop(tick), base_link.pop(tick)
         state = sim.step(tau, base_cmd)
-        clock.on_stepped(d.tick)
     figures, series = compute_figures(
         sc,
         sim.robot,
@@ -491,7 +532,7 @@ def run_inproc(
         seed=settings.seed,
         expected_ticks=int(round(duration_s * 1000)),
         irm_grid=reference_grid(settings.irm_map, sim.robot),
-        torques=TorqueTimes(torque_ticks, torque_task_ns),
+        torques=TorqueTimes(list(range(len(task_ns))), task_ns),
     )
     return InprocResult(
         figures,

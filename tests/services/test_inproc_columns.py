@@ -84,11 +84,12 @@ def test_the_measurement_from_the_state_is_the_one_read_back_from_its_message(fi
     assert (state.meas is not None) == (fidelity == "realistic")  # sensed, or the truth itself
 
 
-def test_the_state_log_holds_the_fields_of_the_messages():
+@pytest.mark.parametrize("batch", [7, inproc.STATE_LOG_BATCH])  # copied in batches, and all at the end
+def test_the_state_log_holds_the_fields_of_the_messages(batch):
     sc = load_scenario("linear", ROBOT)
     world = build_world(SimServiceConfig(scenario="linear", clock="lockstep", seed=1, fidelity="realistic"))
     sim = world.core
-    log = inproc._StateLog(51, ROBOT.n_joints, sim.profile.name)
+    log = inproc._StateLog(51, ROBOT.n_joints, sim.profile.name, batch=batch)
     msgs = []
     state = sim.state
     for k in range(51):
