@@ -222,8 +222,30 @@ def _clean_columns(columns: StateColumns, max_tick: int | None = None) -> tuple[
     if not finite.all():
         skip("non_finite", int(np.count_nonzero(~finite)))
         columns = columns.rows(np.flatnonzero(finite))
+    if _in_order_already(columns.tick, columns.sim_time_ns, max_tick):
+        return columns, skipped
     out = _in_tick_order(columns.tick.tolist(), columns.sim_time_ns.tolist(), max_tick, skip)
     return (columns if out is None else columns.rows(out)), skipped
+
+
+def _in_order_already(tick: np.ndarray, sim_ns: np.ndarray, max_tick: int | None) -> bool:
+    """Whether `_in_tick_order` keeps every state as it is (returns None, skips none), tested on the
+    columns at once: ticks strictly increasing, within max_tick, each sim time tick × one tick length.
+    False where that is not so or not sure (the states then go through `_in_tick_order`)."""
+    if len(tick) == 0:
+        return True
+    if int(tick.max()) >= 2**62:  # far off any run's clock: not as int64
+        return False
+    ticks = tick.astype(np.int64)
+    if (max_tick is not None and int(ticks[-1]) > max_tick) or not (np.diff(ticks) > 0).all():
+        return False
+    moving = ticks > 0
+    if moving.any():  # the run's tick length: what every state says here (the most common one)
+        lengths = sim_ns[moving] // ticks[moving]
+        dt_ns = int(lengths[0])
+        if not (lengths == dt_ns).all() or not (sim_ns == ticks * dt_ns).all():
+            return False
+    return True
 
 
 def _in_tick_order(
@@ -321,6 +343,12 @@ def _task_times_s(
     torques: list[pb.ArmTorque] | TorqueTimes | None,
 ) -> np.ndarray:
     """`task_times_s` of states given as columns: their ticks, sim times [ns] and `task_time_ns` echoes."""
+    if isinstance(torques, TorqueTimes) and torques.for_tick == ticks and ticks:
+        # a torque for every state, one each (ticks strictly increasing): what the loop below finds, at once
+        tick = np.array(ticks, dtype=np.int64)
+        task_ns = np.array(torques.task_time_ns, dtype=np.int64).reshape(len(ticks))
+        if (np.diff(tick) > 0).all() and ((task_ns > 0) | ((tick == 0) & (task_ns == 0))).all():
+            return task_ns * 1e-9
     by_tick: dict[int, int] = {}
     if isinstance(torques, TorqueTimes):
         pairs = zip(torques.for_tick, torques.task_time_ns, strict=True)
@@ -589,27 +617,25 @@ def _irm_ratio(
     return float(np.mean(ratios)), float(np.min(ratios)), len(ratios)
 
 
-def _singular_values(kin: ArmKinematics, Q: np.ndarray) -> list[np.ndarray | None]:
-    """The singular values (6,) of the Jacobian at each configuration (a row of Q (states, joints)), None
-    where it has no SVD (LAPACK fails, or gives a non-finite value). One batched call (LAPACK once per
-    matrix, as matrix by matrix: the same values to the bit); matrix by matrix only when the batch fails."""
+def _singular_values(kin: ArmKinematics, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The singular values (states, min(6, joints)) of the Jacobian at each configuration (a row of Q
+    (states, joints)), and which states have them (states,) bool: not where LAPACK fails or gives a
+    non-finite value (their row is NaN). One batched call (LAPACK once per matrix, as matrix by matrix:
+    the same values to the bit); matrix by matrix only when the batch fails."""
+    k = min(6, kin.n_joints)
     if len(Q) == 0:
-        return []
+        return np.empty((0, k)), np.empty(0, dtype=bool)
     J = kin.jacobians(Q)  # (states, 6, joints), kin.jacobian's values stacked
     try:
-        svs = np.linalg.svd(J, compute_uv=False)  # (states, 6)
-        finite = np.isfinite(svs).all(axis=1)  # one test for all, not one per state
-        return [sv if ok else None for sv, ok in zip(svs, finite.tolist(), strict=True)]
+        svs = np.ascontiguousarray(np.linalg.svd(J, compute_uv=False))  # (states, k)
     except np.linalg.LinAlgError:
-        pass
-    out: list[np.ndarray | None] = []
-    for Ji in J:
-        try:
-            sv = np.linalg.svd(Ji, compute_uv=False)
-        except np.linalg.LinAlgError:
-            sv = None
-        out.append(sv if sv is not None and np.all(np.isfinite(sv)) else None)
-    return out
+        svs = np.full((len(J), k), np.nan)
+        for i, Ji in enumerate(J):
+            try:
+                svs[i] = np.linalg.svd(Ji, compute_uv=False)
+            except np.linalg.LinAlgError:
+                pass
+    return svs, np.isfinite(svs).all(axis=1)
 
 
 def _dot_rows(v: np.ndarray) -> np.ndarray:
@@ -619,13 +645,50 @@ def _dot_rows(v: np.ndarray) -> np.ndarray:
     return (v[:, None, :] @ v[:, :, None])[:, 0, 0]
 
 
+def _lspb_poses(table: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+    """The poses (n, 7: x, y, z m, qw, qx, qy, qz) of an LSPB of a constant orientation at the times t_s
+    (n,) [s], from its `compiled_table`: sim.trajectory's _Lspb and _smooth_ramp, blend by blend, over all
+    times at once with the scalar code's operations (each blend's ramp, then p += Δv · R), to the bit."""
+    tb, n_blends = float(table[0]), int(table[1])
+    h = 0.5 * tb
+    t_s = np.asarray(t_s, dtype=np.float64)
+    p = np.empty((len(t_s), 3))
+    p[:] = table[2:5]
+    going = np.ones(len(t_s), dtype=bool)  # no blend met yet that has not started (the scalar loop's break)
+    for k in range(n_blends):
+        centre, dv = table[9 + 4 * k], table[10 + 4 * k : 13 + 4 * k]
+        tau = t_s - centre
+        u = tau + h
+        before, after = tau <= -h, tau >= h
+        r = np.where(before, 0.0, np.where(after, tau, u * u / (2.0 * tb)))
+        dr = np.where(before, 0.0, np.where(after, 1.0, u / tb))
+        going &= (r != 0.0) | (dr != 0.0)
+        if not going.any():
+            break
+        p = np.where(going[:, None], p + dv * r[:, None], p)
+    out = np.empty((len(t_s), 7))
+    out[:, :3] = p
+    out[:, 3:] = table[5:9]
+    return out
+
+
+def _reference_poses(trajectory: object, t_s: np.ndarray) -> np.ndarray:
+    """The trajectory's poses (n, 7: x, y, z m, qw, qx, qy, qz) at the times t_s (n,) [s], as
+    `sample_lists` gives them: an LSPB of a constant orientation all at once (`_lspb_poses`), another
+    time by time."""
+    table = trajectory.compiled_table() if hasattr(trajectory, "compiled_table") else None
+    if table is not None:
+        return _lspb_poses(table, t_s)
+    sample = trajectory.sample_lists
+    ref = np.array([(*pos, *quat) for pos, quat, *_ in map(sample, t_s.tolist())], dtype=np.float64)
+    return ref.reshape(len(t_s), 7)
+
+
 def _ee_errors(scenario: Scenario, t_task_s: np.ndarray, ee: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(position error [m], rotation error [rad]) (n,) of the true EE poses `ee` (n, 7: x, y, z m, qw,
     qx, qy, qz) against the trajectory at the task times: |ref − p| and |sim.trajectory.rotation_error(
     q_ref, q)|, over all states at once with the scalar code's operations, to the bit."""
-    sample = scenario.trajectory.sample_lists
-    ref = np.array([(*pos, *quat) for pos, quat, *_ in map(sample, t_task_s.tolist())], dtype=np.float64)
-    ref = ref.reshape(len(ee), 7)
+    ref = _reference_poses(scenario.trajectory, t_task_s)
     d = ref[:, :3] - ee[:, :3]
     pos_err = np.sqrt(_dot_rows(d))
     # q_e = q_ref ⊗ conj(q) (sim.trajectory.quat_mul, term by term in its order), in w >= 0
@@ -699,13 +762,15 @@ def compute_figures(
         skip(f"state_{reason}", n)
     kin = ArmKinematics(robot)
     truth = columns.truth
-    svs = _singular_values(kin, np.ascontiguousarray(truth[:, :nj]))  # (states, joints), as it was built
-    keep = [i for i, sv in enumerate(svs) if sv is not None]
-    skip("state_no_svd", len(columns) - len(keep))
-    if len(keep) < len(columns):
+    svs, has_svd = _singular_values(kin, np.ascontiguousarray(truth[:, :nj]))  # (states, joints), as built
+    n_svd = int(np.count_nonzero(has_svd))
+    skip("state_no_svd", len(columns) - n_svd)
+    if n_svd < len(columns):
+        keep = np.flatnonzero(has_svd)
         columns = columns.rows(keep)
         truth = columns.truth
-        if messages and keep:  # the fidelity of the first state kept
+        svs = svs[keep]
+        if messages and n_svd:  # the fidelity of the first state kept
             columns = replace(columns, fidelity=messages[keep[0]].fidelity)
     if not len(columns):
         return no_figures(
@@ -729,9 +794,8 @@ def compute_figures(
     pos_err, rot_err = _ee_errors(scenario, t_task_s, truth[:, nj + 3 :])
     lower, upper = robot.q_lower, robot.q_upper
     margin = NEAR_LIMIT_FRACTION * (upper - lower)
-    SV = np.array([svs[i] for i in keep])  # (states, 6)
-    manip = np.prod(SV, axis=1)  # = sqrt(det(J Jᵀ)); row by row as np.prod(sv)
-    sigma_min = SV[:, -1].copy()
+    manip = np.prod(svs, axis=1)  # = sqrt(det(J Jᵀ)); row by row as np.prod(sv) (C order, as one row)
+    sigma_min = svs[:, -1].copy()
     near = np.any((Q - lower < margin) | (upper - Q < margin), axis=1)
     base_xy = truth[:, nj : nj + 2]  # (n, 2)
     contacts = columns.contacts > 0

@@ -1,6 +1,8 @@
 """compute_figures' whole-run arithmetic against the code it replaces: the slice's best from the bounds of
-its (r, z) columns (`_bounded_slice_best`) and the EE errors of every state at once (`_ee_errors`), both to
-the bit; `clean_states`' reasons in the order a state-by-state pass meets them."""
+its (r, z) columns (`_bounded_slice_best`), the EE errors of every state at once (`_ee_errors`) and an
+LSPB's reference at every state's time at once (`_reference_poses`), all to the bit; `clean_states`'
+reasons in the order a state-by-state pass meets them, and the states in tick order (`_in_order_already`)
+and the task times of a torque for every state (`_task_times_s`) found at once as state by state."""
 
 from __future__ import annotations
 
@@ -18,7 +20,7 @@ from services.experiments import metrics
 from sim.errors import SimError
 from sim.robot import load_robot
 from sim.scenario import load_scenario
-from sim.trajectory import rotation_error
+from sim.trajectory import Trajectory, Waypoint, rotation_error
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 ROBOT = load_robot()
@@ -203,3 +205,85 @@ def test_the_row_maxima_of_float16_scores_on_their_bits_are_numpys():
     signed[4, :] = -0.5  # a sign bit: compared by value
     signed[5, 0] = -0.0
     assert np.array_equal(metrics._row_max_float16(signed), signed.max(axis=1))
+
+
+def _lspb(n_waypoints: int, blend_s: float, rng: np.random.Generator) -> Trajectory:
+    times = np.cumsum(rng.uniform(2.2 * blend_s, 4.0 * blend_s, n_waypoints)) - 3.0 * blend_s
+    quat = np.array([0.0, 1.0, 0.0, 0.0])  # one orientation: the compiled (vectorized) kind
+    return Trajectory(
+        [Waypoint(float(t), rng.normal(0.0, 0.5, 3), quat) for t in times], "lspb", blend_s=blend_s
+    )
+
+
+def test_an_lspb_sampled_at_every_time_at_once_is_sampled_time_by_time_to_the_bit():
+    rng = np.random.default_rng(5)
+    trajectories = [load_scenario("linear", ROBOT).trajectory, _lspb(2, 0.5, rng), _lspb(7, 0.3, rng)]
+    for trajectory in trajectories:
+        table = trajectory.compiled_table()
+        assert table is not None
+        tb, centres = table[0], table[9::4]
+        t0, t1 = trajectory.t_start_s, trajectory.t_end_s
+        edges = np.concatenate([centres - 0.5 * tb, centres, centres + 0.5 * tb])  # each ramp's branches
+        t_s = np.concatenate([np.linspace(t0 - 1.0, t1 + 1.0, 2001), edges, rng.uniform(t0, t1, 500)])
+        got = metrics._reference_poses(trajectory, t_s)
+        want = np.array([(*pos, *quat) for pos, quat, *_ in map(trajectory.sample_lists, t_s.tolist())])
+        assert got.shape == want.shape and got.tobytes() == want.tobytes()
+    spray = load_scenario("spray", ROBOT).trajectory  # not compiled: time by time
+    assert spray.compiled_table() is None
+    t_s = np.linspace(-0.5, spray.t_end_s + 0.5, 300)
+    want = np.array([(*pos, *quat) for pos, quat, *_ in map(spray.sample_lists, t_s.tolist())])
+    assert metrics._reference_poses(spray, t_s).tobytes() == want.tobytes()
+
+
+def _tick_order(ticks: list[int], sim_ns: list[int], max_tick: int | None) -> tuple[list[int] | None, dict]:
+    skipped: dict[str, int] = {}
+
+    def skip(reason: str) -> None:
+        skipped[reason] = skipped.get(reason, 0) + 1
+
+    return metrics._in_tick_order(ticks, sim_ns, max_tick, skip), skipped
+
+
+@pytest.mark.parametrize(
+    ("ticks", "sim_ns", "max_tick", "in_order"),
+    [
+        ([0, 1, 2, 3], [0, 10, 20, 30], None, True),
+        ([0, 1, 2, 3], [0, 10, 20, 30], 3, True),
+        ([], [], 5, True),
+        ([0], [0], None, True),
+        ([5, 6, 9], [50, 60, 90], None, True),  # a recording's later part
+        ([0, 1, 2, 3], [0, 10, 20, 30], 2, False),  # one past the run's end
+        ([0, 1, 1, 2], [0, 10, 10, 20], None, False),  # a tick twice
+        ([0, 2, 1, 3], [0, 20, 10, 30], None, False),  # out of order
+        ([0, 1, 2, 3], [0, 10, 21, 30], None, False),  # off the run's clock
+        ([0, 1, 2, 3], [5, 10, 20, 30], None, False),  # tick 0 not at 0
+        ([0, 1, 2], [0, 10, 30], None, False),  # two tick lengths
+        ([0, 2**63 + 1], [0, 10], None, False),  # far off: not as int64
+    ],
+)
+def test_states_found_in_tick_order_at_once_are_those_the_state_by_state_pass_keeps_as_they_are(
+    ticks, sim_ns, max_tick, in_order
+):
+    fast = metrics._in_order_already(
+        np.array(ticks, dtype=np.uint64), np.array(sim_ns, dtype=np.int64), max_tick
+    )
+    assert fast == in_order
+    if fast:
+        assert _tick_order(ticks, sim_ns, max_tick) == (None, {})
+
+
+def test_task_times_of_a_torque_for_every_state_at_once_are_those_of_the_loop():
+    ms = 1_000_000
+    cases = [
+        ([0, 1, 2, 3], [0, 1 * ms, 2 * ms, 3 * ms]),  # at once
+        ([0, 1, 1, 2], [0, 1 * ms, 5 * ms, 2 * ms]),  # a tick twice: the first torque counts
+        ([0, 1, 2, 3], [0, 1 * ms, 0, 3 * ms]),  # one without a task time (an old recording)
+        ([0, 1, 2, 3], [-1, 1 * ms, 2 * ms, 3 * ms]),
+        ([3, 4, 5], [3 * ms, 3 * ms, 4 * ms]),  # paused, then on
+    ]
+    for ticks, task_ns in cases:
+        states = [_state(k, [0.0] * ROBOT.n_joints) for k in ticks]
+        messages = [pb.ArmTorque(for_tick=k, task_time_ns=t) for k, t in zip(ticks, task_ns, strict=True)]
+        want = metrics.task_times_s(states, messages)
+        got = metrics._task_times_s(ticks, [k * ms for k in ticks], [0] * len(ticks), _columns(messages))
+        assert got.tobytes() == want.tobytes(), (ticks, task_ns)

@@ -36,11 +36,12 @@ def _qs(n: int) -> np.ndarray:
 
 def test_the_batched_svd_has_the_values_of_matrix_by_matrix_also_when_it_falls_back(monkeypatch):
     kin, Q = ArmKinematics(ROBOT), _qs(20)
-    one_by_one = [np.linalg.svd(J, compute_uv=False) for J in kin.jacobians(Q)]
-    batched = metrics._singular_values(kin, Q)
+    one_by_one = np.array([np.linalg.svd(J, compute_uv=False) for J in kin.jacobians(Q)])
+    batched, has_svd = metrics._singular_values(kin, Q)
     # the same LAPACK routine per matrix: the same bits here; to rounding on any CPU (a batch's copies
     # may sit at other alignments, which a vectorized kernel may round differently)
-    assert all(np.allclose(a, b, rtol=1e-12, atol=1e-15) for a, b in zip(batched, one_by_one, strict=True))
+    assert has_svd.all() and np.allclose(batched, one_by_one, rtol=1e-12, atol=1e-15)
+    assert batched.flags.c_contiguous  # its rows' products are reduced as one row's
 
     svd = np.linalg.svd
 
@@ -50,9 +51,20 @@ def test_the_batched_svd_has_the_values_of_matrix_by_matrix_also_when_it_falls_b
         return svd(a, *args, **kwargs)
 
     monkeypatch.setattr(np.linalg, "svd", batch_fails)
-    fallback = metrics._singular_values(kin, Q)
-    assert all(np.array_equal(a, b) for a, b in zip(fallback, one_by_one, strict=True))
-    assert metrics._singular_values(kin, np.empty((0, ROBOT.n_joints))) == []
+    fallback, has_svd = metrics._singular_values(kin, Q)
+    assert has_svd.all() and np.array_equal(fallback, one_by_one)
+
+    def third_fails(a, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN202
+        if np.ndim(a) == 3 or np.array_equal(a, kin.jacobians(Q[2:3])[0]):
+            raise np.linalg.LinAlgError("SVD did not converge")
+        return svd(a, *args, **kwargs)
+
+    monkeypatch.setattr(np.linalg, "svd", third_fails)
+    fallback, has_svd = metrics._singular_values(kin, Q)
+    assert has_svd.tolist() == [i != 2 for i in range(20)]
+    assert np.array_equal(fallback[has_svd], one_by_one[has_svd]) and np.isnan(fallback[2]).all()
+    none, has_svd = metrics._singular_values(kin, np.empty((0, ROBOT.n_joints)))
+    assert none.shape == (0, 6) and has_svd.shape == (0,)
 
 
 def test_a_state_without_an_svd_is_left_out_of_every_figure_and_counted(monkeypatch):
@@ -61,8 +73,9 @@ def test_a_state_without_an_svd_is_left_out_of_every_figure_and_counted(monkeypa
     svd_values = metrics._singular_values
 
     def none_for_the_third(kin, Q):  # noqa: ANN001, ANN202
-        svs = svd_values(kin, Q)
-        return [None if i == 2 else sv for i, sv in enumerate(svs)]
+        svs, has_svd = svd_values(kin, Q)
+        svs[2], has_svd[2] = np.nan, False
+        return svs, has_svd
 
     expected, expected_series = compute_figures(SC, ROBOT, states[:2] + states[3:], planner="t", seed=0)
     monkeypatch.setattr(metrics, "_singular_values", none_for_the_third)
