@@ -37,6 +37,7 @@ same numbers, so the same figures to the bit (tests/services/test_inproc_columns
 from __future__ import annotations
 
 import gc
+import operator
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -339,6 +340,13 @@ def _irm_core(s: IrmSettings) -> IrmServiceCore:
 # the state log copies this many states into its columns at a time: a few numpy calls per batch, not per
 # tick, and a bounded number of states kept alive in between
 STATE_LOG_BATCH = 256
+# what StateColumns.truth holds of a SimState, in its order
+_TRUTH_FIELDS = (
+    operator.attrgetter("q"),
+    operator.attrgetter("base_pose"),
+    operator.attrgetter("ee_pos_m"),
+    operator.attrgetter("ee_quat_wxyz"),
+)
 
 
 class _StateLog:
@@ -349,8 +357,10 @@ class _StateLog:
     so a copy made later holds the values of the tick."""
 
     def __init__(self, n_states: int, n_joints: int, fidelity: str, batch: int = STATE_LOG_BATCH) -> None:
-        self._truth = np.empty((n_states, n_joints + 10))  # as StateColumns.truth
-        self._n_joints = n_joints
+        # StateColumns.truth's parts, each flat (state after state): true q [rad], base pose (x m, y m,
+        # yaw rad), EE position [m], EE orientation (wxyz)
+        self._widths = (n_joints, 3, 3, 4)
+        self._parts = tuple(np.empty(n_states * k) for k in self._widths)
         self._rows: list[tuple[int, int, int, bool, bool, int]] = []
         self._fidelity = fidelity
         self._batch = batch
@@ -364,17 +374,15 @@ class _StateLog:
             self._flush()
 
     def _flush(self) -> None:
-        """Copy the pending states into the columns."""
+        """Copy the pending states into the columns: each part of every state in one concatenation (into
+        the part's rows, which lie one after another)."""
         pending = self._pending
         if not pending:
             return
-        at, nj = len(self._rows), self._n_joints
-        rows = self._truth[at : at + len(pending)]
+        at, to = len(self._rows), len(self._rows) + len(pending)
         states = [s for s, _ in pending]
-        np.stack([s.q for s in states], out=rows[:, :nj])
-        np.stack([s.base_pose for s in states], out=rows[:, nj : nj + 3])
-        np.stack([s.ee_pos_m for s in states], out=rows[:, nj + 3 : nj + 6])
-        np.stack([s.ee_quat_wxyz for s in states], out=rows[:, nj + 6 :])
+        for part, k, values in zip(self._parts, self._widths, _TRUTH_FIELDS, strict=True):
+            np.concatenate([values(s) for s in states], out=part[at * k : to * k])
         self._rows += [
             (s.tick, s.sim_time_ns, s.contacts, s.arm_holding, s.base_holding, task_ns)
             for s, task_ns in pending
@@ -391,7 +399,10 @@ class _StateLog:
         return StateColumns(
             np.array(tick, dtype=np.uint64),
             np.array(sim_ns, dtype=np.int64),
-            self._truth[:n],
+            np.concatenate(
+                [part[: n * k].reshape(n, k) for part, k in zip(self._parts, self._widths, strict=True)],
+                axis=1,
+            ),
             np.array(contacts, dtype=np.int64),
             np.array(arm_holding, dtype=bool),
             np.array(base_holding, dtype=bool),
