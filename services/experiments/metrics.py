@@ -617,6 +617,11 @@ def _irm_ratio(
     return float(np.mean(ratios)), float(np.min(ratios)), len(ratios)
 
 
+# states per batch of ArmKinematics.jacobians: its work arrays (batch, joints, 4, 4) stay in the cache
+# (~1 MB); batches of 4096 took twice the CPU. Any batch gives the same values (the same products per state)
+JACOBIAN_BATCH = 1024
+
+
 def _singular_values(kin: ArmKinematics, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The singular values (states, min(6, joints)) of the Jacobian at each configuration (a row of Q
     (states, joints)), and which states have them (states,) bool: not where LAPACK fails or gives a
@@ -625,7 +630,7 @@ def _singular_values(kin: ArmKinematics, Q: np.ndarray) -> tuple[np.ndarray, np.
     k = min(6, kin.n_joints)
     if len(Q) == 0:
         return np.empty((0, k)), np.empty(0, dtype=bool)
-    J = kin.jacobians(Q)  # (states, 6, joints), kin.jacobian's values stacked
+    J = kin.jacobians(Q, chunk=JACOBIAN_BATCH)  # (states, 6, joints), kin.jacobian's values stacked
     try:
         svs = np.ascontiguousarray(np.linalg.svd(J, compute_uv=False))  # (states, k)
     except np.linalg.LinAlgError:

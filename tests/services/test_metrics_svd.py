@@ -83,3 +83,10 @@ def test_a_state_without_an_svd_is_left_out_of_every_figure_and_counted(monkeypa
     assert fig.skipped_samples == {"state_no_svd": 1}
     assert dataclasses.replace(fig, skipped_samples={}) == expected
     assert series == expected_series
+
+
+def test_the_jacobians_batched_as_the_figures_batch_them_are_those_of_one_batch():
+    kin, Q = ArmKinematics(ROBOT), _qs(2 * metrics.JACOBIAN_BATCH + 7)
+    assert (
+        kin.jacobians(Q, chunk=metrics.JACOBIAN_BATCH).tobytes() == kin.jacobians(Q, chunk=len(Q)).tobytes()
+    )
