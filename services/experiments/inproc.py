@@ -430,6 +430,20 @@ def _decide_by_events(
     return d, -1 if taken is None else taken
 
 
+_frozen = False  # this process's first run froze what its set-up left alive (or found it frozen)
+
+
+def _freeze_once() -> None:
+    """At the process's first run, freeze what is alive (torch, numba, MuJoCo, the maps: ~300k objects):
+    it lives as long as the process, and each full collection during a run re-scanned it (0.12 s of CPU).
+    Asked once: gc.get_freeze_count walks every frozen object (25-50 ms of CPU each time)."""
+    global _frozen
+    if not _frozen:
+        if not gc.get_freeze_count():
+            gc.freeze()
+        _frozen = True
+
+
 def run_inproc(
     scenario: str,
     planner: str,
@@ -482,10 +496,7 @@ def run_inproc(
     snapshots = frozenset(snapshot_ticks)
     qpos: dict[int, np.ndarray] = {}
     task_time_ns = 0
-    if not gc.get_freeze_count():
-        # the process's first run: what is alive now (torch, numba, MuJoCo, the maps: ~300k objects) lives
-        # as long as the process, and each full collection during a run re-scanned it (0.12 s of CPU)
-        gc.freeze()
+    _freeze_once()
     state = sim.state
     if state.tick != 0:
         raise ServicesError(f"in-process run: the sim starts at tick {state.tick}, not 0")

@@ -62,3 +62,14 @@ def test_steps_decided_in_one_call_are_those_of_the_events(
         setattr(events_run.figures, name, 0.0)
     assert asdict(run.figures) == asdict(events_run.figures)
     assert asdict(run.series) == asdict(events_run.series)
+
+
+def test_the_first_run_freezes_what_is_alive_and_no_run_asks_again(monkeypatch):
+    calls = []
+    monkeypatch.setattr(inproc, "_frozen", False)
+    monkeypatch.setattr(inproc.gc, "get_freeze_count", lambda: calls.append("count") or 0)
+    monkeypatch.setattr(inproc.gc, "freeze", lambda: calls.append("freeze"))
+    for _ in range(3):
+        inproc._freeze_once()
+    # asked once: the count walks every frozen object (tens of ms with torch, numba and MuJoCo loaded)
+    assert calls == ["count", "freeze"]
