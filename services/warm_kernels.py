@@ -9,8 +9,9 @@ robot computer can run it once after an install (the cache is reused until a ker
 
 It runs the paths that reach every kernel: in-process runs of a fraction of a second, ideal and
 realistic, with the irm-grid MPC (on a small map built here: the kernels' types do not depend on its
-size) and the whole-body planner. A kernel that only a rare branch reaches (the arm's damped,
-near-singular step) still compiles when it is first met.
+size) and the whole-body planner, and the arm's rare damped branch (`law_jit.arm_finish`, ~1.5 s of CPU
+to compile) on a step at a singular configuration, with and without the realistic profile's observer:
+met cold in the middle of a run, it stalled the arm's answer for that long.
 """
 
 from __future__ import annotations
@@ -53,7 +54,29 @@ def main() -> None:
                 RunSettings(duration_s=0.11, fidelity=fidelity, irm_map=path),
                 keep_messages=False,
             )
+    _warm_damped_step()
     print(f"irmpc: numba kernels compiled and cached ({time.process_time() - t0:.1f} s CPU)", file=sys.stderr)
+
+
+def _warm_damped_step() -> None:
+    """One arm step at the Panda's stretched singularity (every wrist axis in line: H ~ 4e-4), which takes
+    the damped least-squares branch, with the ideal and the realistic profile's controller."""
+    import numpy as np
+
+    from services.arm.core import ArmController, ArmMeasurement
+    from services.arm.service import ArmSettings
+    from services.settings import load_robot_setting
+    from sim.scenario import load_scenario
+
+    for fidelity in ("ideal", "realistic"):
+        s = ArmSettings(scenario="linear", fidelity=fidelity)
+        robot = load_robot_setting(s.robot)
+        controller = ArmController(
+            load_scenario(s.scenario, robot).trajectory, s.gains(), robot=robot, compensation=s.compensation()
+        )
+        q = np.array([0.0, 0.0, 0.0, -0.0698, 0.0, 0.0, 0.0])  # q4 at its stretched limit
+        tau_applied = np.zeros(7)
+        controller.step(ArmMeasurement(0, 0, np.zeros(3), 0.0, 0.0, q, np.zeros(7), tau_applied=tau_applied))
 
 
 if __name__ == "__main__":
