@@ -72,11 +72,29 @@ class EstimateConfig:
     estimate, so the error shows at the EE. The cost ee_error_weight·E[|EE error|²] per step is an input
     cost r_k = w·dt²·(σ_v², L_k²·σ_ω² + σ_icr²) (L_k: the EE reference's horizontal distance from x̄_k):
     moving, and turning most, costs tracking while the estimate is uncertain. All 0 (the default): an
-    exact estimate (the `ideal` profile), no term. `estimate_overrides` gives a localization's values."""
+    exact estimate (the `ideal` profile), no term. `estimate_overrides` gives a localization's values.
+
+    The filter's process noise is the part of the odometry's error no calibration removes: a variance per
+    metre driven and per radian turned (q_long, q_lat, q_yaw,m; q_yaw), so a step adds
+    dt·(|v|·(q_long + q_lat + L_k²·q_yaw,m) + |ω|·L_k²·q_yaw) to the expected EE error². Linear in |u|, it
+    enters the QP as the quadratic that touches it at the step's nominal speed a = max(|ū_k|, floor)
+    (|u| ≤ u²/(2a) + a/2, the constant dropped): w·dt·c_k/(2a), the same slope at ū_k. Per input the
+    larger of the two costs is taken, not their sum: the slip's was chosen alone, and summed with it an
+    uncalibrated base stalled behind the EE (spray, `realistic`, seeds 0/1: 525/421 mm EE RMS); so the
+    process noise is a floor under the cost of motion that a calibrated odometry's small σ leaves."""
 
     speed_scale_std: float = 0.0  # 1σ of the forward speed scale k_v [-]
     yaw_rate_scale_std: float = 0.0  # 1σ of the yaw rate scale k_w [-]
     icr_x_std_m: float = 0.0  # 1σ of the ICRs' x (sideways speed −x_icr·ω) [m]
+    # the estimator's process noise (a localization's long_var_m2_per_m, ...): variance per metre / radian
+    long_var_m2_per_m: float = 0.0  # along the heading [m²/m]
+    lat_var_m2_per_m: float = 0.0  # sideways [m²/m]
+    yaw_var_rad2_per_rad: float = 0.0  # yaw per radian turned [rad²/rad]
+    yaw_var_rad2_per_m: float = 0.0  # yaw per metre driven [rad²/m]
+    # the nominal speeds below which the process noise's quadratic is taken at the floor (its weight
+    # w·dt·c/(2a) would grow without bound at a standing base) [m/s, rad/s]
+    noise_speed_floor_mps: float = 0.05
+    noise_yaw_rate_floor_radps: float = 0.05
     # w on the expected EE error² [1/m²]: (0.5 mm)² costs 1, a third of w_irm·φ at the worst IRM score.
     # Chosen on `inspection` under `realistic` (seeds 0-2): 1e6 left seed 0 at 4.7 mm EE RMS, 4e6 4.1 mm
     ee_error_weight: float = 4.0e6
@@ -86,24 +104,44 @@ class EstimateConfig:
     # 5 mm, irm-grid): 3e5 / 1e6 left their EE RMS at 5.40 / 5.28 mm mean (5.45 without), manipulability
     # as without; 2e6 and 4e6 pull the base under the EE and halve the manipulability (0.055, 0.050)
     pose_error_weight: float = 1.0e6
+    # the reach measure of that term (costs.reach_gate): its weight at a step fades from full at IRM score
+    # `pose_score_full` to 0 at `pose_score_floor` (the score at the step's nominal base pose), so it does
+    # not pull the base to where the arm is stretched or singular (score ~0 there). Chosen on `spray` under
+    # a calibrated odometry (seeds 15, 18, 13, irm-grid): 0.5/0.7, 0.6/0.8, 0.7/0.9 left manipulability
+    # mean 0.083, 0.092, 0.098 (0.103 without the term) and EE RMS at most 4.42, 4.47, 4.61 mm (4.76)
+    pose_score_floor: float = 0.7
+    pose_score_full: float = 0.9
+
+    @property
+    def noise_active(self) -> bool:
+        """Whether the process noise's motion cost is on."""
+        q = (
+            self.long_var_m2_per_m,
+            self.lat_var_m2_per_m,
+            self.yaw_var_rad2_per_rad,
+            self.yaw_var_rad2_per_m,
+        )
+        return self.ee_error_weight > 0 and max(q) > 0
 
     @property
     def active(self) -> bool:
         stds = (self.speed_scale_std, self.yaw_rate_scale_std, self.icr_x_std_m)
-        return self.ee_error_weight > 0 and max(stds) > 0
+        return (self.ee_error_weight > 0 and max(stds) > 0) or self.noise_active
 
 
 def estimate_overrides(localization: Any) -> list[str]:
     """The `[estimate]` overrides ("table.key=value") for a base estimate made by `localization` (a
-    sim.fidelity.Localization): its estimator's priors on the slip (what its odometry has not calibrated);
-    none when it is off (the estimate is exact). Not the slip itself: the MPC never sees the truth."""
+    sim.fidelity.Localization): its estimator's priors on the slip (what its odometry has not calibrated)
+    and its process noise (what no calibration removes); none when it is off (the estimate is exact). Not
+    the slip itself: the MPC never sees the truth."""
     if not getattr(localization, "enabled", False):
         return []
-    return [
-        f"estimate.speed_scale_std={float(localization.speed_scale_std)!r}",
-        f"estimate.yaw_rate_scale_std={float(localization.yaw_rate_scale_std)!r}",
-        f"estimate.icr_x_std_m={float(localization.icr_x_std_m)!r}",
-    ]
+    keys = ("speed_scale_std", "yaw_rate_scale_std", "icr_x_std_m", *PROCESS_NOISE_KEYS)
+    return [f"estimate.{k}={float(getattr(localization, k))!r}" for k in keys]
+
+
+# the localization's process noise, under the same names in [estimate]
+PROCESS_NOISE_KEYS = ("long_var_m2_per_m", "lat_var_m2_per_m", "yaw_var_rad2_per_rad", "yaw_var_rad2_per_m")
 
 
 @dataclass(frozen=True)
@@ -172,6 +210,11 @@ class MpcConfig:
             v = getattr(e, f.name)
             if not (math.isfinite(v) and v >= 0):
                 raise MpcError(f"estimate.{f.name} must be finite and ≥ 0, got {v}")
+        if not (e.pose_score_floor <= e.pose_score_full <= 1.0):
+            raise MpcError(
+                "estimate: need 0 ≤ pose_score_floor ≤ pose_score_full ≤ 1 (IRM scores), got "
+                f"{e.pose_score_floor}, {e.pose_score_full}"
+            )
         if irm.yaw_reference not in ("centroid", "free"):
             raise MpcError(f"irm.yaw_reference {irm.yaw_reference!r}; valid: 'centroid', 'free'")
         if irm.sigma_m <= 0 or irm.sigma_yaw_rad <= 0 or irm.centroid_n_xy < 1 or irm.centroid_n_yaw < 1:

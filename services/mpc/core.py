@@ -68,6 +68,7 @@ from services.mpc.costs import (
     estimate_pose_terms,
     input_correction,
     psd_curvature,
+    reach_gate,
 )
 from services.mpc.errors import MpcError
 from services.mpc.obstacles import Footprint, ObstacleMap
@@ -333,10 +334,12 @@ class MpcCore:
         phi = 1.0 - guide.score - np.einsum("ki,ki->k", guide.grad, d) + 0.5 * np.einsum("ki,ki->k", d, Wd)
         return phi, Wd - guide.grad
 
-    def _estimate_r(self, x_bar: np.ndarray, T_ee: np.ndarray) -> np.ndarray | None:
+    def _estimate_r(self, x_bar: np.ndarray, T_ee: np.ndarray, u_bar: np.ndarray) -> np.ndarray | None:
         """The input cost (N, nu) of motion to the base estimate (config.EstimateConfig): w·dt²·(σ_v²,
-        L_k²·σ_ω² + σ_icr²), L_k the EE reference's horizontal distance from x̄_k; None when inactive.
-        On an omni base σ_v is taken for the sideways speed's scale as well: (σ_v², σ_v², ...)."""
+        L_k²·σ_ω² + σ_icr²), L_k the EE reference's horizontal distance from x̄_k, or where larger the
+        process noise's w·dt·c_k/(2·max(|ū_k|, floor)) (c_k: its EE error² per metre, per radian); None
+        when inactive.
+        On an omni base σ_v and the noise per metre are taken for the sideways speed as well."""
         e = self.estimate
         if not e.active:
             return None
@@ -345,14 +348,30 @@ class MpcCore:
         r = np.empty((self.n_steps, self.model.nu))
         r[:, :-1] = scale * e.speed_scale_std**2
         r[:, -1] = scale * (lever_m**2 * e.yaw_rate_scale_std**2 + e.icr_x_std_m**2)
+        if e.noise_active:
+            lever2 = lever_m**2
+            c_move = e.long_var_m2_per_m + e.lat_var_m2_per_m + lever2 * e.yaw_var_rad2_per_m  # [m²/m]
+            c_turn = lever2 * e.yaw_var_rad2_per_rad  # [m²/rad]
+            speed = np.maximum(np.abs(u_bar[:, :-1]), e.noise_speed_floor_mps)
+            rate = np.maximum(np.abs(u_bar[:, -1]), e.noise_yaw_rate_floor_radps)
+            half = 0.5 * e.ee_error_weight * self.dt_s
+            noise = np.empty_like(r)
+            noise[:, :-1] = half * c_move[:, None] / speed
+            noise[:, -1] = half * c_turn / rate
+            r = np.maximum(r, noise)  # a floor under the slip's cost (config.EstimateConfig: why not the sum)
         return r
 
-    def _estimate_pose(self, pose_cov: np.ndarray | None, T_ee: np.ndarray, x_bar: np.ndarray) -> dict:
+    def _estimate_pose(
+        self, pose_cov: np.ndarray | None, T_ee: np.ndarray, x_bar: np.ndarray, score: np.ndarray
+    ) -> dict:
         """The pose estimate's expected EE error² at steps 1..N (costs.estimate_pose_terms) as
-        BaseLinearization fields; {} when the state has no covariance or the weight is 0."""
-        w = self.estimate.pose_error_weight
-        if pose_cov is None or w <= 0:
+        BaseLinearization fields, its weight at each step faded by the IRM's score there (`score` (N+1,)
+        at x̄, costs.reach_gate), so it does not pull the base out of the well-reachable set; {} when the state
+        has no covariance or the weight is 0."""
+        e = self.estimate
+        if pose_cov is None or e.pose_error_weight <= 0:
             return {}
+        w = e.pose_error_weight * reach_gate(score[1:], e.pose_score_floor, e.pose_score_full)
         hess, grad, value = estimate_pose_terms(pose_cov, T_ee[1:, :2, 3], x_bar[1:, :2], w)
         return {"est_hess": hess, "est_grad": grad, "est_value": value}
 
@@ -605,12 +624,12 @@ class MpcCore:
             x_ref = np.tile(x0, (K, 1))
             phi, phi_grad, curv = np.zeros(K), np.zeros((K, 3)), np.zeros((K, 3, 3))
             weights, backend = self._hold_weights, ""
-        r_est = self._estimate_r(x_bar, T_ee)
+        r_est = self._estimate_r(x_bar, T_ee, u_bar)
         if r_est is not None:  # only with an uncertain estimate: the exact one keeps its QP bit for bit
             weights = dataclasses.replace(weights, r_estimate=r_est)
         A, B = self.model.jacobians(x_bar[:-1], u_bar, self.dt_s)
         slack, jac, active = self._obstacle_terms(x_bar)
-        est = self._estimate_pose(req.state.pose_cov, T_ee, x_bar) if guide is not None else {}
+        est = self._estimate_pose(req.state.pose_cov, T_ee, x_bar, score) if guide is not None else {}
         lin = BaseLinearization(
             x0=x0, u_prev=u_prev, u_bar=u_bar, x_bar=x_bar, A=A, B=B, x_ref=x_ref,
             phi=phi, phi_grad=phi_grad, phi_curv=curv, obs_slack=slack, obs_jac=jac, obs_active=active, **est,

@@ -135,11 +135,22 @@ def psd_curvature(hess_score: np.ndarray | None, diag: np.ndarray, n_rows: int) 
     return W
 
 
+def reach_gate(score: np.ndarray, floor: float, full: float) -> np.ndarray:
+    """The pose-estimate term's share (K,) at IRM scores `score` (K,): 0 at or below `floor`, 1 at or above
+    `full`, linear between. The term's pull toward a shorter lever knows nothing of reach; gated, it moves
+    the base only while the IRM still scores the pose well, and fades out before the arm's reach ends."""
+    s = np.asarray(score, dtype=np.float64)
+    if full <= floor:
+        return (s >= full).astype(np.float64)
+    return np.clip((s - floor) / (full - floor), 0.0, 1.0)
+
+
 def estimate_pose_terms(
-    pose_cov: np.ndarray, ee_xy_m: np.ndarray, base_xy_m: np.ndarray, weight: float
+    pose_cov: np.ndarray, ee_xy_m: np.ndarray, base_xy_m: np.ndarray, weight: float | np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """w·E[|EE error|²] of K base poses from the pose estimate's covariance P (3, 3) over (x, y, yaw), as a
-    quadratic in the base's δx: Hessian (K, 3, 3), gradient (K, 3) and value (K,) at δx = 0.
+    quadratic in the base's δx: Hessian (K, 3, 3), gradient (K, 3) and value (K,) at δx = 0; `weight` a
+    number or one per pose (K,).
 
     The arm holds the EE at its reference through the estimated base, so an estimate error (δp, δθ) moves
     the true EE by δp + δθ·(−d_y, d_x), d = EE − base (horizontal, the lever). Its expected square is
@@ -150,6 +161,7 @@ def estimate_pose_terms(
     d = np.asarray(ee_xy_m, dtype=np.float64) - np.asarray(base_xy_m, dtype=np.float64)  # (K, 2)
     p_tt, p_xt, p_yt = P[2, 2], P[0, 2], P[1, 2]
     K = len(d)
+    weight = np.broadcast_to(np.asarray(weight, dtype=np.float64), (K,))
     hess = np.zeros((K, 3, 3))
     hess[:, 0, 0] = hess[:, 1, 1] = 2.0 * weight * p_tt
     grad = np.zeros((K, 3))  # ∂/∂δp with d = d̄ − δp
