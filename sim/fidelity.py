@@ -2,7 +2,10 @@
 
 A profile is a TOML file (`sim/fidelity/<name>.toml`, or any path) with one table per component; every
 component has `enabled` and its own parameters. `ideal` switches every component off: the sim is then
-today's, bit for bit (no component code runs, no random number is drawn). `realistic` switches all on.
+today's, bit for bit (no component code runs, no random number is drawn). `realistic` switches all on,
+its odometry calibrated on the floor before the task (`odometry_calibrated`, with the calibration drive's
+measured uncertainty); `realistic_uncalibrated` is the same robot as it comes, its slip learned during the
+task from the priors alone.
 
 Components (the values are the `realistic` ones; sources in sim/fidelity/realistic.toml too):
 
@@ -68,7 +71,7 @@ from sim.errors import SimError
 from sim.robot import Robot
 
 FIDELITY_DIR = Path(__file__).with_name("fidelity")
-PROFILES: tuple[str, ...] = ("ideal", "realistic")
+PROFILES: tuple[str, ...] = ("ideal", "realistic", "realistic_uncalibrated")
 
 
 class FidelityError(SimError):
@@ -366,7 +369,7 @@ def parse_profile(data: dict, source: str = "<data>") -> FidelityProfile:
 
 
 def profile_path(name_or_path: str | Path) -> Path:
-    """The file of a named profile (`ideal`, `realistic`) or a path to a .toml file."""
+    """The file of a named profile (PROFILES) or a path to a .toml file."""
     text = str(name_or_path)
     if text in PROFILES:
         return FIDELITY_DIR / f"{text}.toml"

@@ -223,11 +223,14 @@ def test_bad_profiles_name_the_field_and_what_is_valid(edit, match):
 
 def test_the_complementary_estimator_needs_no_kalman_values():
     data = realistic_data()
-    data["localization"].update(estimator="complementary", fix_noise_xy_m=0.0, start_std_m=0.0)
+    # (a calibrated odometry is the Kalman filter's slip states: off with them)
+    data["localization"].update(
+        estimator="complementary", fix_noise_xy_m=0.0, start_std_m=0.0, odometry_calibrated=False
+    )
     loc = parse_profile(data, "ok.toml").localization  # exact fixes and no filter: nothing to refuse
     assert loc.estimator == "complementary" and loc.fix_gain == 0.1
     data = realistic_data()
-    data["localization"].update(estimate_slip=False, icr_x_std_m=0.0)
+    data["localization"].update(estimate_slip=False, icr_x_std_m=0.0, odometry_calibrated=False)
     assert not parse_profile(data, "ok.toml").localization.estimate_slip  # the slip priors are unused
 
 
