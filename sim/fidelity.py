@@ -381,13 +381,25 @@ def profile_path(name_or_path: str | Path) -> Path:
 def load_profile(
     name_or_path: str | Path = "ideal", off: tuple[str, ...] | list[str] = ()
 ) -> FidelityProfile:
-    """Load a profile (FidelityError says what is wrong), less the components in `off`."""
+    """Load a profile (FidelityError says what is wrong), less the components in `off`. A file parsed before
+    in this process with the same text is not parsed again (the profile is immutable: shared)."""
     path = profile_path(name_or_path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise FidelityError(f"{path}: not valid TOML: {exc}") from None
-    return parse_profile(data, str(path)).without(*off)
+    text = path.read_text()
+    key = (str(path), text)
+    profile = _PARSED.get(key)
+    if profile is None:
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise FidelityError(f"{path}: not valid TOML: {exc}") from None
+        profile = _PARSED[key] = parse_profile(data, str(path))
+    return profile.without(*off)
+
+
+# Every service of an in-process run loads the profile (5 times a run): a process parses a file once, and
+# again when its text changes. The profile is frozen all through (scalars only): sharing it is safe.
+# key: the path as named, the file's text; value: the profile it parses into
+_PARSED: dict[tuple[str, str], FidelityProfile] = {}
 
 
 def parse_off(text: str | None) -> tuple[str, ...]:

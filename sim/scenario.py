@@ -45,7 +45,10 @@ A scenario is a TOML file (`sim/scenarios/<name>.toml`, or any path):
 
 from __future__ import annotations
 
+import copy
+import hashlib
 import math
+import pickle
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -341,10 +344,25 @@ def parse_scenario(data: dict, source: str = "<data>", robot: Robot | None = Non
 
 
 def load_scenario(name_or_path: str | Path, robot: Robot | None = None) -> Scenario:
-    """Load `linear`, `spray`, `inspection` or a TOML file; ScenarioError says what is wrong."""
+    """Load `linear`, `spray`, `inspection` or a TOML file; ScenarioError says what is wrong. A file parsed
+    before in this process, with the same text and for the same robot, is not parsed (nor its IK solved)
+    again: the scenario comes back as a copy (nothing a caller does to it reaches the next one)."""
     path = scenario_path(name_or_path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
-    return parse_scenario(data, str(path), robot)
+    robot = robot or load_robot()
+    text = path.read_text()
+    # the robot's whole content (a pickle's bytes are equal only for equal robots): the IK reads its chain
+    key = (str(path), text, hashlib.sha256(pickle.dumps(robot, protocol=5)).digest())
+    scenario = _PARSED.get(key)
+    if scenario is None:
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+        scenario = _PARSED[key] = parse_scenario(data, str(path), robot)
+    return copy.deepcopy(scenario)
+
+
+# Every service of an in-process run loads the scenario (3 times a run, each with its IK: ~2.5 ms): a
+# process parses a file once per robot, and again when its text changes. What is kept is never handed out.
+# key: the path as named, the file's text, the robot's pickle's digest; value: the scenario parsed
+_PARSED: dict[tuple[str, str, bytes], Scenario] = {}
