@@ -19,7 +19,6 @@ into the text the `Robot` carries (and MuJoCo compiles, and the model hash cover
 
 from __future__ import annotations
 
-import copy
 import hashlib
 import math
 import os
@@ -452,10 +451,25 @@ def load_robot_file(path: Path, T_flange_tool: np.ndarray | None = None) -> Robo
         except OSError:
             unchanged = False  # gone: parsed again, to fail as it does
         if unchanged:
-            return copy.deepcopy(robot)
+            return _copied(robot)
     robot, urdf_file, urdf_text = _parse_robot_file(path, text, where, T_flange_tool)
     _PARSED[key] = (urdf_file, _digest(urdf_text), robot)
-    return copy.deepcopy(robot)
+    return _copied(robot)
+
+
+def _copied(robot: Robot) -> Robot:
+    """A copy of a parsed robot that shares nothing a caller can change: its arrays (its own, its joints')
+    are copied; the rest is frozen dataclasses, tuples and scalars (copy.deepcopy: ~6x the CPU)."""
+    joints = tuple(
+        replace(j, T_parent_joint=j.T_parent_joint.copy(), axis=j.axis.copy()) for j in robot.joints
+    )
+    return replace(
+        robot,
+        joints=joints,
+        T_base_armbase=robot.T_base_armbase.copy(),
+        T_link7_flange=robot.T_link7_flange.copy(),
+        T_flange_tool=robot.T_flange_tool.copy(),
+    )
 
 
 def _parse_robot_file(
