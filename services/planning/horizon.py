@@ -30,6 +30,8 @@ class EeHorizon:
         T = np.asarray(self.T_world_ee)
         if T.ndim != 3 or T.shape[1:] != (4, 4) or t.shape != (len(T),) or len(T) == 0:
             return f"shape: times {t.shape}, poses {T.shape}; expected (M,) and (M, 4, 4), M ≥ 1"
+        if T.dtype == np.float64 and t.dtype in (np.int64, np.float64):
+            return _PROBLEMS[_problem_kernel(np.ascontiguousarray(t), np.ascontiguousarray(T))]
         if not np.all(np.isfinite(T)):
             return "nan: a pose is not finite"
         if np.any(np.diff(t) <= 0):
@@ -40,11 +42,22 @@ class EeHorizon:
 
     def at(self, times_ns: np.ndarray) -> np.ndarray:
         """Poses (K, 4, 4) at `times_ns`: positions interpolated linearly, rotations of the nearest sample,
-        both held at the ends."""
+        both held at the ends. Compiled for strictly increasing sample times and no NaN query (the MPC's
+        case): the same operations as the numpy code it falls back to otherwise (np.searchsorted, np.interp)."""
         t = np.asarray(self.sim_time_ns, dtype=np.float64)
         T = np.asarray(self.T_world_ee, dtype=np.float64)
         q = np.asarray(times_ns, dtype=np.float64)
         out = np.empty((len(q), 4, 4))
+        if (
+            t.ndim == 1
+            and q.ndim == 1
+            and len(t)
+            and T.shape == (len(t), 4, 4)
+            and _poses_at_kernel(
+                np.ascontiguousarray(t), np.ascontiguousarray(T), np.ascontiguousarray(q), out
+            )
+        ):
+            return out
         nearest = np.clip(np.searchsorted(t, q), 0, len(t) - 1)
         prev = np.clip(nearest - 1, 0, len(t) - 1)
         pick = np.where(np.abs(t[prev] - q) <= np.abs(t[nearest] - q), prev, nearest)
@@ -52,6 +65,81 @@ class EeHorizon:
         for i in range(3):
             out[:, i, 3] = np.interp(q, t, T[:, i, 3])
         return out
+
+
+@numba.njit(cache=True)
+def _poses_at_kernel(t, T, q, out):  # noqa: ANN001, ANN202 - numba: the types of the call
+    """`EeHorizon.at` into `out` (K, 4, 4); False (nothing meant) unless t is strictly increasing and no
+    query is NaN. Per query: j with t[j] <= q < t[j + 1] (the one index np.searchsorted and np.interp's
+    search agree on then), the rotation of the nearer of t[j], t[j + 1] (the earlier on a tie), and
+    np.interp's arithmetic: slope (f[j+1] - f[j]) / (t[j+1] - t[j]), slope (q - t[j]) + f[j], from the
+    right when that is NaN, f[j] when both are and f[j] == f[j+1]."""
+    M = t.shape[0]
+    for j in range(M - 1):
+        if not t[j] < t[j + 1]:
+            return False
+    for k in range(q.shape[0]):
+        if q[k] != q[k]:
+            return False
+    for k in range(q.shape[0]):
+        x = q[k]
+        # searchsorted (side left): the first index with t >= x
+        lo, hi = 0, M
+        while lo < hi:
+            mid = (lo + hi) >> 1
+            if t[mid] < x:
+                lo = mid + 1
+            else:
+                hi = mid
+        nearest = min(lo, M - 1)
+        prev = max(nearest - 1, 0)
+        pick = prev if abs(t[prev] - x) <= abs(t[nearest] - x) else nearest
+        for a in range(4):
+            for b in range(4):
+                out[k, a, b] = T[pick, a, b]
+        for i in range(3):
+            if x < t[0]:
+                v = T[0, i, 3]
+            elif x >= t[M - 1]:  # np.interp: the last sample's value at and after it
+                v = T[M - 1, i, 3]
+            else:
+                j = lo - 1 if t[lo] > x else lo  # t[j] <= x < t[j + 1]
+                if t[j] == x:
+                    v = T[j, i, 3]
+                else:
+                    slope = (T[j + 1, i, 3] - T[j, i, 3]) / (t[j + 1] - t[j])
+                    v = slope * (x - t[j]) + T[j, i, 3]
+                    if v != v:
+                        v = slope * (x - t[j + 1]) + T[j + 1, i, 3]
+                        if v != v and T[j, i, 3] == T[j + 1, i, 3]:
+                            v = T[j, i, 3]
+            out[k, i, 3] = v
+    return True
+
+
+_PROBLEMS: tuple[str | None, ...] = (
+    None,
+    "nan: a pose is not finite",
+    "times: not strictly increasing",
+    "rotation: not orthonormal",
+)
+
+
+@numba.njit(cache=True)
+def _problem_kernel(t, T):  # noqa: ANN001, ANN202 - numba: the types of the call
+    """`EeHorizon.problem`'s checks in its order, as an index into _PROBLEMS (0: none): a pose not finite,
+    times not strictly increasing (np.diff's differences, as its dtype computes them), not orthonormal."""
+    for k in range(T.shape[0]):
+        for a in range(4):
+            for b in range(4):
+                if not np.isfinite(T[k, a, b]):
+                    return 1
+    for j in range(t.shape[0] - 1):
+        if t[j + 1] - t[j] <= 0:
+            return 2
+    if _orthonormality_kernel(T) > 1e-3:
+        return 3
+    return 0
 
 
 def orthonormality_error(T: np.ndarray) -> float:
@@ -115,11 +203,30 @@ class Horizon:
 
     def extended(self, until_ns: int, dt_ns: int) -> EeHorizon:
         """The horizon extended to `until_ns` at its last linear velocity (orientation held), in steps of
-        dt_ns; unchanged when it already reaches that far or is unusable (the core refuses it then)."""
+        dt_ns; unchanged when it already reaches that far or is unusable (the core refuses it then). Compiled
+        for float64 poses and velocity and a whole dt_ns (`_extend_kernel`), else numpy's same operations."""
         t = np.asarray(self.ee.sim_time_ns, dtype=np.int64)
         if self.ee.problem() is not None or t[-1] >= until_ns or dt_ns <= 0:
             return self.ee
-        extra = t[-1] + dt_ns * np.arange(1, int(math.ceil((until_ns - t[-1]) / dt_ns)) + 1, dtype=np.int64)
+        n_extra = int(math.ceil((until_ns - t[-1]) / dt_ns))
+        T_ee = np.asarray(self.ee.T_world_ee)
+        vel = np.asarray(self.last_vel_mps)
+        if (
+            T_ee.dtype == np.float64
+            and vel.dtype == np.float64
+            and vel.shape == (3,)
+            and isinstance(dt_ns, int | np.integer)
+        ):
+            times = np.empty(len(t) + n_extra, dtype=np.int64)
+            poses = np.empty((len(t) + n_extra, 4, 4))
+            finite = _extend_kernel(
+                np.ascontiguousarray(t), np.ascontiguousarray(T_ee), vel, np.int64(dt_ns), times, poses
+            )
+            out = EeHorizon(times, poses)
+            if finite:
+                object.__setattr__(out, "_usable", True)
+            return out
+        extra = t[-1] + dt_ns * np.arange(1, n_extra + 1, dtype=np.int64)
         T_last = np.asarray(self.ee.T_world_ee[-1])
         T_extra = np.repeat(T_last[None], len(extra), axis=0)
         T_extra[:, :3, 3] += ((extra - t[-1]) * 1e-9)[:, None] * self.last_vel_mps[None]
@@ -129,6 +236,32 @@ class Horizon:
         if np.all(np.isfinite(T_extra)):
             object.__setattr__(out, "_usable", True)
         return out
+
+
+@numba.njit(cache=True)
+def _extend_kernel(t, T, vel, dt_ns, times, poses):  # noqa: ANN001, ANN202 - numba: the types of the call
+    """`Horizon.extended`'s arrays into `times` (M + n,) and `poses` (M + n, 4, 4): the horizon's rows, then
+    n copies of its last pose, the k-th moved by ((k dt_ns) 1e-9) vel (int64 ns to float, as numpy's);
+    whether those added poses are all finite."""
+    M = t.shape[0]
+    finite = True
+    for k in range(M):
+        times[k] = t[k]
+        for a in range(4):
+            for b in range(4):
+                poses[k, a, b] = T[k, a, b]
+    for k in range(M, times.shape[0]):
+        times[k] = t[M - 1] + dt_ns * (k - M + 1)
+        ds = (times[k] - t[M - 1]) * 1e-9
+        for a in range(4):
+            for b in range(4):
+                v = T[M - 1, a, b]
+                if b == 3 and a < 3:
+                    v = v + ds * vel[a]
+                poses[k, a, b] = v
+                if not np.isfinite(v):
+                    finite = False
+    return finite
 
 
 class HorizonBook:
