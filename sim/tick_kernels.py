@@ -22,6 +22,7 @@ from numba import carray, njit, types
 from numba.extending import intrinsic
 
 from sim import mj_native as mjn
+from sim.rotation_jit import shepperd_wxyz
 
 
 @intrinsic
@@ -202,19 +203,7 @@ def quat_of_rotation(T: np.ndarray, out: np.ndarray) -> None:
     r00, r01, r02 = T[0, 0], T[0, 1], T[0, 2]
     r10, r11, r12 = T[1, 0], T[1, 1], T[1, 2]
     r20, r21, r22 = T[2, 0], T[2, 1], T[2, 2]
-    tr = r00 + r11 + r22
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        w, x, y, z = 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
-    elif r00 > r11 and r00 > r22:
-        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
-        w, x, y, z = (r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s
-    elif r11 > r22:
-        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
-        w, x, y, z = (r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s
-    else:
-        s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
-        w, x, y, z = (r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s
+    w, x, y, z = shepperd_wxyz(r00, r01, r02, r10, r11, r12, r20, r21, r22)
     norm = math.sqrt(_fma(z, z, _fma(y, y, _fma(x, x, w * w))))
     w, x, y, z = w / norm, x / norm, y / norm, z / norm
     if not w >= 0:

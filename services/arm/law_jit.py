@@ -18,6 +18,7 @@ from numba import carray, farray, njit
 
 from sim import mj_native as mjn
 from sim.kinematics_jit import _UPLO_U, DECIDE, FULL_RANK, RANK_UNDECIDED, SINGULAR, differential_into
+from sim.rotation_jit import shepperd_wxyz
 
 # the rows of `task_space_qdd`'s params array (4, max(n, 6)), which ArmController fills: the joint-limit
 # margins' inner edges and the push's gain per joint, then the gains
@@ -51,19 +52,7 @@ def rotation_vector(
 ) -> tuple[float, float, float]:
     """The rotation vector of the rotation matrix (r00 ... r22): 2 log(q), q its unit
     quaternion by Shepperd's method (sim.trajectory.shepperd_wxyz) with w >= 0; the same operations."""
-    tr = r00 + r11 + r22
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        w, x, y, z = 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
-    elif r00 > r11 and r00 > r22:
-        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
-        w, x, y, z = (r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s
-    elif r11 > r22:
-        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
-        w, x, y, z = (r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s
-    else:
-        s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
-        w, x, y, z = (r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s
+    w, x, y, z = shepperd_wxyz(r00, r01, r02, r10, r11, r12, r20, r21, r22)
     n = math.sqrt(w * w + x * x + y * y + z * z)
     if w < 0:
         n = -n

@@ -13,6 +13,7 @@ import numpy as np
 from schemas import irmpc_pb2 as pb
 from services.mpc.core import BasePlan, BaseState, IrmRequest
 from services.planning.irm_guide import IrmGuide
+from sim.rotation_jit import shepperd_wxyz
 
 SOURCE = "mpc"  # the header.source of the MPC service's messages
 
@@ -76,19 +77,7 @@ def _pose_rows_kernel(T):  # noqa: ANN001, ANN202 - numba: the types of the call
         r00, r01, r02 = T[k, 0, 0], T[k, 0, 1], T[k, 0, 2]
         r10, r11, r12 = T[k, 1, 0], T[k, 1, 1], T[k, 1, 2]
         r20, r21, r22 = T[k, 2, 0], T[k, 2, 1], T[k, 2, 2]
-        tr = r00 + r11 + r22
-        if tr > 0:
-            s = 2.0 * math.sqrt(tr + 1.0)
-            w, x, y, z = 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
-        elif r00 > r11 and r00 > r22:
-            s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
-            w, x, y, z = (r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s
-        elif r11 > r22:
-            s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
-            w, x, y, z = (r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s
-        else:
-            s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
-            w, x, y, z = (r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s
+        w, x, y, z = shepperd_wxyz(r00, r01, r02, r10, r11, r12, r20, r21, r22)
         sign = -1.0 if w < 0 else 1.0
         out[k, 0], out[k, 1], out[k, 2] = T[k, 0, 3], T[k, 1, 3], T[k, 2, 3]
         out[k, 3], out[k, 4], out[k, 5], out[k, 6] = sign * w, sign * x, sign * y, sign * z
