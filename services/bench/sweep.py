@@ -4,7 +4,10 @@
   scenario with `--planner` under `--fidelity` (default realistic, what the sweeps run), in this process on one core (torch on one thread), after a short warm-up run
   that reads the IRM files (a sweep's worker reads them once): sim seconds / wall seconds of the whole run,
   figures included (target >= 10); `inproc_real_time_factor_cpu` the same on the process's CPU time (a
-  shared machine's other work stretches the wall time, not the CPU time).
+  shared machine's other work stretches the wall time, not the CPU time). The process is pinned to one
+  core for the warm-up and the run (`inproc_core`; where the OS has no affinity, None): on a 2-vCPU VM an
+  unpinned run that the scheduler moved between cores took ~40 % more CPU time in about half the
+  processes (irm-grid: 8.3-9.5 against 10.7-12.8 unpinned; 9.3-12.7, 13 of 14 >= 10, pinned).
 * `runs_per_hour`: `--jobs` runs (default: one per core) of the same length at once on local worker
   processes, as `irmpc sweep` spreads them; runs / wall time, scaled to an hour, for runs of that length,
   and `runs_per_hour_full_scenario` scaled to the scenario's own duration (wall time grows with sim time).
@@ -69,11 +72,19 @@ def run(args: argparse.Namespace) -> dict:
     settings = _settings(args, robot)
     torch.set_num_threads(1)
     load0 = os.getloadavg()[0]
-    # warm-up: the IRM files read, first calls compiled (on the path the run takes)
-    run_inproc(args.scenario, args.planner, replace(settings, duration_s=0.1), keep_messages=False)
-    t0, c0 = time.perf_counter(), time.process_time()
-    res = run_inproc(args.scenario, args.planner, settings, keep_messages=False)
-    wall_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
+    cores = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    core = min(cores) if cores else None
+    if core is not None:
+        os.sched_setaffinity(0, {core})  # one core, as the figure says (the pool below gets them all back)
+    try:
+        # warm-up: the IRM files read, first calls compiled (on the path the run takes)
+        run_inproc(args.scenario, args.planner, replace(settings, duration_s=0.1), keep_messages=False)
+        t0, c0 = time.perf_counter(), time.process_time()
+        res = run_inproc(args.scenario, args.planner, settings, keep_messages=False)
+        wall_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
+    finally:
+        if core is not None:
+            os.sched_setaffinity(0, cores)
     rtf = res.sim_time_s / wall_s
 
     workers = args.jobs or sw.default_jobs()
@@ -95,6 +106,7 @@ def run(args: argparse.Namespace) -> dict:
         "inproc_cpu_s": cpu_s,
         "inproc_real_time_factor_cpu": res.sim_time_s / cpu_s,
         "inproc_real_time_factor_target": 10.0,
+        "inproc_core": core,
         "jobs": workers,
         "runs_per_hour": runs_per_hour,
         "runs_per_hour_full_scenario": 3600.0 / per_run_full_s,
